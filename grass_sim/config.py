@@ -1,0 +1,218 @@
+"""Configuration of the field and the solver: plain dataclasses, validated on construction.
+
+Every number has a unit in its docstring; every out-of-range value raises `ParameterError`
+naming the parameter, so the CLI, the node and the tests report the same one-line reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from grass_sim.errors import ParameterError
+
+PRECISIONS = ('0', '1', '2', '3', '4', '5', '6', '7', '8', 'exact')
+"""Collision precision: an OBB-tree depth (0 = root box only) or `exact` (triangles)."""
+
+EXACT_DEPTH = 1 << 30
+"""Internal depth used for `exact`: deeper than any tree, so the descent ends at the leaves."""
+
+
+def _positive(name: str, value: float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise ParameterError(f'{name} must be a finite number > 0, got {value!r}')
+
+
+def _range(name: str, pair: tuple[float, float]) -> None:
+    lo, hi = pair
+    _positive(f'{name}[0]', lo)
+    _positive(f'{name}[1]', hi)
+    if lo > hi:
+        raise ParameterError(f'{name} must be (min, max) with min <= max, got {pair!r}')
+
+
+def parse_precision(value: Any) -> int:
+    """Return the tree depth for a precision value (int 0..8 or 'exact'); raise on anything else."""
+    text = str(value).strip().lower()
+    if text not in PRECISIONS:
+        raise ParameterError(f'precision must be one of 0..8 or "exact", got {value!r}')
+    return EXACT_DEPTH if text == 'exact' else int(text)
+
+
+def precision_name(depth: int) -> str:
+    """Inverse of `parse_precision`: 'exact' or the depth as text."""
+    return 'exact' if depth >= EXACT_DEPTH else str(depth)
+
+
+@dataclass(frozen=True)
+class FieldConfig:
+    """Static layout of the grass field in the `map` frame (metres, z up, ground at z = 0)."""
+
+    size: tuple[float, float] = (32.0, 32.0)
+    """Field extent along x and y [m]."""
+    center: tuple[float, float] = (0.0, 0.0)
+    """Field centre in the map frame [m]."""
+    cell_size: float = 1.0
+    """Edge of a square cell, the unit of culling [m]."""
+    patches_per_cell: int = 4
+    """Patches along each cell edge (4 gives 4 x 4 patches of 0.25 m)."""
+    blades_per_cell: int = 1024
+    """Blades per cell; must be (patches_per_cell * k)^2 so that patches hold k x k blades."""
+    segments: int = 4
+    """Skeleton segments per blade (n in the paper)."""
+    height_range: tuple[float, float] = (0.12, 0.30)
+    """Blade rest height, uniform in [min, max] [m]."""
+    width_range: tuple[float, float] = (0.004, 0.008)
+    """Blade width, uniform in [min, max] [m] (drawing only)."""
+    stiffness_range: tuple[float, float] = (0.8, 1.2)
+    """Relative blade stiffness, uniform in [min, max] (1 = nominal); divides the bend offset."""
+    lean_max: float = 0.15
+    """Largest random rest lean of a blade from vertical [rad]."""
+    seed: int = 7
+    """Random seed for planting: same seed, same field."""
+
+    def __post_init__(self) -> None:
+        _positive('field.size[0]', self.size[0])
+        _positive('field.size[1]', self.size[1])
+        for i, c in enumerate(self.center):
+            if not math.isfinite(c):
+                raise ParameterError(f'field.center[{i}] must be finite, got {c!r}')
+        _positive('field.cell_size', self.cell_size)
+        if not isinstance(self.patches_per_cell, int) or self.patches_per_cell < 1:
+            raise ParameterError(
+                f'field.patches_per_cell must be an integer >= 1, got {self.patches_per_cell!r}')
+        if not isinstance(self.blades_per_cell, int) or self.blades_per_cell < 1:
+            raise ParameterError(
+                f'field.blades_per_cell must be an integer >= 1, got {self.blades_per_cell!r}')
+        side = math.isqrt(self.blades_per_cell)
+        if side * side != self.blades_per_cell or side % self.patches_per_cell:
+            raise ParameterError(
+                'field.blades_per_cell must be a square (patches_per_cell * k)^2, e.g. 1024 '
+                f'for 4 patches per cell edge; got {self.blades_per_cell}')
+        if not isinstance(self.segments, int) or self.segments < 1:
+            raise ParameterError(f'field.segments must be an integer >= 1, got {self.segments!r}')
+        _range('field.height_range', self.height_range)
+        _range('field.width_range', self.width_range)
+        _range('field.stiffness_range', self.stiffness_range)
+        if not (0.0 <= self.lean_max < math.pi / 2):
+            raise ParameterError(f'field.lean_max must be in [0, pi/2) rad, got {self.lean_max!r}')
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ParameterError(f'field.seed must be an integer >= 0, got {self.seed!r}')
+
+    @property
+    def cells(self) -> tuple[int, int]:
+        """Number of cells along x and y (the size is rounded up to whole cells)."""
+        return (max(1, math.ceil(self.size[0] / self.cell_size - 1e-9)),
+                max(1, math.ceil(self.size[1] / self.cell_size - 1e-9)))
+
+    @property
+    def blades_per_cell_side(self) -> int:
+        """Blades along a cell edge (32 for 1024 blades per cell)."""
+        return math.isqrt(self.blades_per_cell)
+
+    @property
+    def blades_per_patch_side(self) -> int:
+        """Blades along a patch edge (8 by default)."""
+        return self.blades_per_cell_side // self.patches_per_cell
+
+    @property
+    def patch_size(self) -> float:
+        """Edge of a square patch [m]."""
+        return self.cell_size / self.patches_per_cell
+
+    @property
+    def blade_count(self) -> int:
+        """Blades in the whole field."""
+        cx, cy = self.cells
+        return cx * cy * self.blades_per_cell
+
+    @property
+    def origin(self) -> tuple[float, float]:
+        """Map-frame position of the field's lower-left corner [m]."""
+        cx, cy = self.cells
+        return (self.center[0] - 0.5 * cx * self.cell_size,
+                self.center[1] - 0.5 * cy * self.cell_size)
+
+    def replace(self, **changes: Any) -> 'FieldConfig':
+        """Return a copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """Tuning of collision, propagation and bending; all may change between steps."""
+
+    precision: int = 3
+    """OBB-tree depth of the collision test (0 = root box), or `EXACT_DEPTH` for triangles."""
+    attenuation: float = 0.5
+    """att of the propagation: a child receives att times its parent's force component."""
+    life_threshold: float = 0.5
+    """L of the propagation: a blade whose force magnitude is <= L is dead [m/s]."""
+    max_generations: int = 8
+    """Most generations the force spreads from the directly hit blades."""
+    bend_gain: float = 0.012
+    """Scale from force (speed times normal) [m/s] to the base offset of eq. 10 [m] per step."""
+    weight_m: float = 1.0
+    """m of eq. 11-12: the cubic weight P(s) = m s^3 / 6 + a s^2 + b s + c."""
+    weight_a: float = 0.25
+    """a of eq. 11-12."""
+    weight_b: float = 0.5
+    """b of eq. 11-12."""
+    weight_c: float = 0.05
+    """c of eq. 11-12."""
+    spring_tau: float = 0.4
+    """Time constant of the elastic spring-back toward the lodged rest pose [s]."""
+    plasticity: float = 0.9
+    """Fraction of a contact's tilt that a blade keeps as lodging once the vehicle has gone."""
+    eqn_min: float = 0.25
+    """An equivalent normal shorter than this is replaced by the hit box face's normal."""
+    ground_clearance: float = 0.002
+    """Lowest height a blade vertex may take [m] (the pressed mat of grass)."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.precision, int) or self.precision < 0:
+            raise ParameterError(f'precision must be 0..8 or "exact", got {self.precision!r}')
+        if not (0.0 <= self.attenuation <= 1.0):
+            raise ParameterError(f'attenuation (att) must be in [0, 1], got {self.attenuation!r}')
+        if not (math.isfinite(self.life_threshold) and self.life_threshold >= 0.0):
+            raise ParameterError(
+                f'life_threshold (L) must be a finite number >= 0, got {self.life_threshold!r}')
+        if not isinstance(self.max_generations, int) or not 0 <= self.max_generations <= 64:
+            raise ParameterError(
+                f'max_generations must be an integer in [0, 64], got {self.max_generations!r}')
+        _positive('bend_gain', self.bend_gain)
+        for name in ('weight_m', 'weight_a', 'weight_b', 'weight_c'):
+            if not math.isfinite(getattr(self, name)):
+                raise ParameterError(f'{name} must be finite, got {getattr(self, name)!r}')
+        _positive('spring_tau', self.spring_tau)
+        if not (0.0 <= self.plasticity <= 1.0):
+            raise ParameterError(f'plasticity must be in [0, 1], got {self.plasticity!r}')
+        if not (0.0 <= self.eqn_min <= 1.0):
+            raise ParameterError(f'eqn_min must be in [0, 1], got {self.eqn_min!r}')
+        if not (0.0 <= self.ground_clearance < 0.05):
+            raise ParameterError(
+                f'ground_clearance must be in [0, 0.05) m, got {self.ground_clearance!r}')
+
+    def replace(self, **changes: Any) -> 'SolverConfig':
+        """Return a copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """A vehicle to load: its mesh source and placement in its own frame."""
+
+    name: str = 'tank'
+    """Vehicle name (the node's vehicle list entry)."""
+    mesh: str = 'builtin:tank'
+    """Mesh path (STL, OBJ, PLY, GLB, ...) or `builtin:tank`."""
+    scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    """Scale applied to the mesh vertices, per axis."""
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Translation applied after scaling, in the vehicle frame [m]."""
+    leaf_size: int = 4
+    """Most triangles in an OBB-tree leaf."""
+    extra: dict = field(default_factory=dict, compare=False)
+    """Adapter data (topic, message type, ...) that the core ignores."""
