@@ -162,7 +162,7 @@ class SolverConfig:
     """b of eq. 11-12."""
     weight_c: float = 0.05
     """c of eq. 11-12."""
-    spring_tau: float = 0.4
+    spring_tau: float = 0.25
     """Time constant of the elastic spring-back toward the lodged rest pose [s]."""
     plasticity: float = 0.9
     """Fraction of a contact's tilt that a blade keeps as lodging once the vehicle has gone."""
@@ -172,7 +172,8 @@ class SolverConfig:
     """Lowest height a blade vertex may take [m] (the pressed mat of grass)."""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.precision, int) or self.precision < 0:
+        if self.precision != EXACT_DEPTH and not (
+                isinstance(self.precision, int) and 0 <= self.precision <= 8):
             raise ParameterError(f'precision must be 0..8 or "exact", got {self.precision!r}')
         if not (0.0 <= self.attenuation <= 1.0):
             raise ParameterError(f'attenuation (att) must be in [0, 1], got {self.attenuation!r}')

@@ -1,0 +1,128 @@
+"""`grass-sim bench`: timed scenarios, printed as a table or as one JSON object.
+
+Each scenario is a function `(device, quick) -> list[dict]`; every dict carries at least
+`name`, `blades`, `device`, `ms_per_step_median` and `ms_per_step_p99`. Other modules add
+scenarios with `@scenario('name')`. Speed is measured here, never by timed assertions in tests.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from typing import Callable
+
+import numpy as np
+
+from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
+from grass_sim.control import VehiclePose
+
+SCENARIOS: dict[str, Callable[[str, bool], list[dict]]] = {}
+"""Registered scenarios by name, in registration order."""
+EXTRA_SCENARIO_MODULES: tuple[str, ...] = ()
+"""Modules that register more scenarios when imported (adapters: node, replay, LOD)."""
+
+
+def scenario(name: str):
+    """Register a benchmark scenario function under `name`."""
+    def register(fn):
+        SCENARIOS[name] = fn
+        return fn
+    return register
+
+
+def summarize(name: str, blades: int, device: str, step_ms: list[float], **extra) -> dict:
+    """One scenario's result row from per-step wall times [ms]."""
+    t = np.asarray(step_ms, dtype=np.float64)
+    row = {'name': name, 'blades': int(blades), 'device': device,
+           'ms_per_step_median': round(float(np.median(t)), 3),
+           'ms_per_step_p99': round(float(np.percentile(t, 99)), 3),
+           'steps': int(t.size)}
+    row.update(extra)
+    return row
+
+
+def drive_straight(sim, *, speed: float = 5.0, dt: float = 0.02, steps: int,
+                   start_x: float | None = None, y: float = 0.0, warmup: int = 5) -> list[float]:
+    """Drive every vehicle of `sim` along +x at `speed` [m/s]; per-step wall times [ms]."""
+    x0 = sim.field.origin[0] + 4.0 if start_x is None else start_x
+    times = []
+    for k in range(warmup + steps):
+        pose = VehiclePose.from_xy_yaw(x0 + speed * k * dt, y, 0.0, speed=speed)
+        report = sim.step({n: pose for n in sim.vehicle_names}, dt)
+        if k >= warmup:
+            times.append(report.step_ms)
+    return times
+
+
+@scenario('default')
+def bench_default(device: str, quick: bool) -> list[dict]:
+    """The default scene: 1,048,576 blades, built-in tank at 5 m/s, precision 3, 50 Hz."""
+    from grass_sim.simulation import Simulation
+
+    field = FieldConfig(size=(12.0, 12.0)) if quick else FieldConfig()
+    sim = Simulation(field, [VehicleSpec()], SolverConfig(precision=3), device=device)
+    times = drive_straight(sim, steps=30 if quick else 250)
+    return [summarize('default_tank_5mps_precision3', field.blade_count, sim.device, times,
+                      precision=3, active_blades=sim.solver.last_stats.active_blades)]
+
+
+@scenario('dense')
+def bench_dense(device: str, quick: bool) -> list[dict]:
+    """Brute-force baseline: the default scene with every blade tested every step."""
+    from grass_sim.simulation import Simulation
+
+    field = FieldConfig(size=(12.0, 12.0)) if quick else FieldConfig()
+    sim = Simulation(field, [VehicleSpec()], SolverConfig(precision=3), device=device,
+                     cull=False)
+    times = drive_straight(sim, steps=5 if quick else 20, warmup=2)
+    return [summarize('dense_baseline_precision3', field.blade_count, sim.device, times,
+                      precision=3)]
+
+
+def run(names: list[str] | None, device: str, *, quick: bool = False) -> dict:
+    """Run the named scenarios (all by default); return {'scenarios': [...], 'machine': {...}}."""
+    import importlib
+
+    for module in EXTRA_SCENARIO_MODULES:
+        importlib.import_module(module)
+    rows = []
+    for name in names or list(SCENARIOS):
+        if name not in SCENARIOS:
+            raise KeyError(f'unknown scenario {name!r}; known: {", ".join(SCENARIOS)}')
+        rows.extend(SCENARIOS[name](device, quick))
+    return {'scenarios': rows, 'machine': machine_info(),
+            'date': time.strftime('%Y-%m-%d', time.gmtime())}
+
+
+def machine_info() -> dict:
+    """Processor, core count and Python of this machine."""
+    import os
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open('/proc/cpuinfo') as f:
+            for line in f:
+                if line.startswith('model name'):
+                    cpu = line.split(':', 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {'cpu': cpu, 'cores': os.cpu_count(), 'python': platform.python_version()}
+
+
+def format_table(result: dict) -> str:
+    """The result as an aligned text table."""
+    head = f"{'scenario':<40} {'device':<8} {'blades':>10} {'median ms':>10} {'p99 ms':>9}"
+    lines = [head, '-' * len(head)]
+    for r in result['scenarios']:
+        lines.append(f"{r['name']:<40} {r['device']:<8} {r['blades']:>10,} "
+                     f"{r['ms_per_step_median']:>10.3f} {r['ms_per_step_p99']:>9.3f}")
+    m = result['machine']
+    lines.append(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, "
+                 f"{result['date']}")
+    return '\n'.join(lines)
+
+
+def dumps(result: dict) -> str:
+    """The result as one JSON object."""
+    return json.dumps(result)

@@ -1,0 +1,176 @@
+"""Deformation of polygon blades (paper §3.3.2, eqs. 10-13), spring-back and lodging.
+
+Blades reached this step (gen >= 0) bend under their force:
+  (10) base = ((F . n_hat) / num) * n_hat, n_hat the unit vector perpendicular to the root-tip
+       axis AB in the plane of AB and F. Our reading for an axial force (a vehicle face pressing
+       down the blade's length, where F . n_hat vanishes): a compressive axial part buckles the
+       blade, so its magnitude is added along n_hat, and n_hat falls back to the direction of
+       travel of the vehicle that hit it. The offset is scaled by bend_gain / stiffness [s].
+  (11-12) vertex k (top of segment k) moves by P(s) * base with s = k / n and the cubic weight
+       P(s) = m s^3 / 6 + a s^2 + b s + c (constants are parameters).
+  (13) length preservation from the root up: V'_k = V'_{k-1} + L * normalize(V_k + off_k - V'_{k-1}).
+Every other blade of the listed patches springs back toward its lodged rest pose (a straight
+blade along `lodge`) by the factor alpha = 1 - exp(-dt / tau), with the same length-preserving
+walk. A blade that was reached keeps `plasticity` of its tilt as lodging (`lodge` leans further,
+never back: slow recovery is a later model). No vertex goes below `clearance`. In exact mode a
+vertex found inside a vehicle mesh lays the rest of the blade flat on the ground.
+"""
+
+import warp as wp
+
+from grass_sim.kernels.geometry import patch_blade
+
+wp.set_module_options({'enable_backward': False})
+
+
+@wp.func
+def horizontal_dir(v: wp.vec3, fallback: wp.vec3) -> wp.vec3:
+    """Unit horizontal part of v, else of fallback, else +x."""
+    h = wp.vec3(v[0], v[1], 0.0)
+    if wp.length(h) > 1.0e-6:
+        return wp.normalize(h)
+    h = wp.vec3(fallback[0], fallback[1], 0.0)
+    if wp.length(h) > 1.0e-6:
+        return wp.normalize(h)
+    return wp.vec3(1.0, 0.0, 0.0)
+
+
+@wp.func
+def place_vertex(prev: wp.vec3, target: wp.vec3, seg: float, clearance: float,
+                 fallback: wp.vec3) -> wp.vec3:
+    """Eq. 13 step: the vertex at distance seg from prev toward target, kept above clearance."""
+    d = target - prev
+    if wp.length(d) < 1.0e-9:
+        d = wp.vec3(0.0, 0.0, 1.0)
+    v = prev + seg * wp.normalize(d)
+    if v[2] < clearance:
+        dz = clearance - prev[2]
+        h = horizontal_dir(d, fallback)
+        if dz * dz < seg * seg:
+            v = prev + wp.sqrt(seg * seg - dz * dz) * h + wp.vec3(0.0, 0.0, dz)
+        else:
+            v = prev + seg * h
+            v = wp.vec3(v[0], v[1], wp.max(v[2], clearance))
+    return v
+
+
+@wp.func
+def inside_vehicle(p: wp.vec3, vehicle_count: int, mesh_ids: wp.array(dtype=wp.uint64),
+                   to_vehicle: wp.array(dtype=wp.transform), lo: wp.array(dtype=wp.vec3),
+                   hi: wp.array(dtype=wp.vec3), max_dist: float) -> bool:
+    """Is map-frame point p inside any vehicle's (watertight) mesh?
+
+    Only points within max_dist [m] of the surface are classified (a blade vertex cannot be
+    deeper inside a vehicle than a blade is long); the bound keeps the closest-point search short.
+    """
+    for i in range(vehicle_count):
+        q = wp.transform_point(to_vehicle[i], p)
+        a = lo[i]
+        c = hi[i]
+        if q[0] > a[0] and q[1] > a[1] and q[2] > a[2] and q[0] < c[0] and q[1] < c[1] \
+                and q[2] < c[2]:
+            r = wp.mesh_query_point_sign_winding_number(mesh_ids[i], q, max_dist)
+            if r.result and r.sign < 0.0:
+                return True
+    return False
+
+
+@wp.func
+def bend_base(a: wp.vec3, tip: wp.vec3, f: wp.vec3, count: int, travel: wp.vec3,
+              scale: float) -> wp.vec3:
+    """Eq. 10 base offset [m] for force f on blade root a, tip `tip`, `count` hit segments."""
+    t = wp.normalize(tip - a)
+    axial = wp.dot(f, t)
+    perp = f - axial * t
+    mag = wp.length(perp)
+    n_hat = wp.vec3(0.0, 0.0, 0.0)
+    if mag > 1.0e-6:
+        n_hat = perp / mag
+    if axial < 0.0:
+        if mag <= 1.0e-6:
+            w = horizontal_dir(travel, wp.vec3(1.0, 0.0, 0.0))
+            w = w - wp.dot(w, t) * t
+            if wp.length(w) > 1.0e-6:
+                n_hat = wp.normalize(w)
+        mag = mag - axial
+    return (mag / float(wp.max(count, 1))) * scale * n_hat
+
+
+@wp.kernel
+def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_patch: int,
+                  nodes: wp.array2d(dtype=wp.vec3), segments: int,
+                  length: wp.array(dtype=wp.float32), rest_dir: wp.array(dtype=wp.vec3),
+                  stiffness: wp.array(dtype=wp.float32), gen: wp.array(dtype=wp.int32),
+                  force: wp.array(dtype=wp.vec3), num: wp.array(dtype=wp.int32),
+                  travel_dir: wp.array(dtype=wp.vec3), lodge: wp.array(dtype=wp.vec3),
+                  bend_gain: float, wm: float, wa: float, wb: float, wc: float, alpha: float,
+                  plasticity: float, clearance: float, exact: int, vehicle_count: int,
+                  mesh_ids: wp.array(dtype=wp.uint64), to_vehicle: wp.array(dtype=wp.transform),
+                  mesh_lo: wp.array(dtype=wp.vec3), mesh_hi: wp.array(dtype=wp.vec3),
+                  inside_dist: float, settle_eps: float, moving: wp.array(dtype=wp.int32)):
+    """Bend reached blades (eqs. 10-13), spring the others back, update lodging.
+
+    A blade springing back whose tip is within settle_eps [m] of its lodged rest pose snaps onto
+    it; every other blade marks its patch as still moving (`moving[patch] = 1`).
+    """
+    b = patch_blade(wp.tid() + start, patch_list, blades_per_patch)
+    root = nodes[0, b]
+    seg = length[b] / float(segments)
+    reached = gen[b] >= 0
+    travel = travel_dir[b]
+    base = wp.vec3(0.0, 0.0, 0.0)
+    if reached:
+        base = bend_base(root, nodes[segments, b], force[b], num[b], travel,
+                         bend_gain / stiffness[b])
+    rest = lodge[b]
+    prev = root
+    flat = int(0)
+    fall = horizontal_dir(nodes[segments, b] - root, travel)
+    for k in range(1, segments + 1):
+        v = nodes[k, b]
+        target = v
+        if reached:
+            s = float(k) / float(segments)
+            target = v + (wm * s * s * s / 6.0 + wa * s * s + wb * s + wc) * base
+        else:
+            target = v + alpha * (root + (float(k) * seg) * rest - v)
+        if flat != 0:
+            target = prev + seg * fall - wp.vec3(0.0, 0.0, 1.0)
+        v = place_vertex(prev, target, seg, clearance, travel)
+        if exact != 0 and flat == 0:
+            if inside_vehicle(v, vehicle_count, mesh_ids, to_vehicle, mesh_lo, mesh_hi,
+                              inside_dist):
+                flat = 1
+                v = place_vertex(prev, prev + 0.1 * seg * fall - wp.vec3(0.0, 0.0, seg), seg,
+                                 clearance, travel)
+        nodes[k, b] = v
+        prev = v
+    if reached or flat != 0:
+        d = wp.normalize(prev - root)
+        r0 = rest_dir[b]
+        cand = wp.normalize((1.0 - plasticity) * r0 + plasticity * d)
+        if cand[2] < rest[2]:
+            lodge[b] = cand
+        moving[b // blades_per_patch] = 1
+    elif wp.length(prev - (root + length[b] * rest)) < settle_eps:
+        for k in range(1, segments + 1):
+            nodes[k, b] = root + (float(k) * seg) * rest
+    else:
+        moving[b // blades_per_patch] = 1
+
+
+@wp.kernel
+def reset_blades(root: wp.array(dtype=wp.vec3), length: wp.array(dtype=wp.float32),
+                 rest_dir: wp.array(dtype=wp.vec3), segments: int,
+                 nodes: wp.array2d(dtype=wp.vec3), lodge: wp.array(dtype=wp.vec3),
+                 gen: wp.array(dtype=wp.int32), force: wp.array(dtype=wp.vec3),
+                 num: wp.array(dtype=wp.int32)):
+    """Put every blade upright at its rest pose, with no lodging and no contact."""
+    b = wp.tid()
+    seg = length[b] / float(segments)
+    for k in range(segments + 1):
+        nodes[k, b] = root[b] + (float(k) * seg) * rest_dir[b]
+    lodge[b] = rest_dir[b]
+    gen[b] = -1
+    force[b] = wp.vec3(0.0, 0.0, 0.0)
+    num[b] = 0

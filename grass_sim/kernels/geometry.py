@@ -1,0 +1,77 @@
+"""Geometric predicates for the collision kernels (paper §3.2): @wp.func only."""
+
+import warp as wp
+
+wp.set_module_options({'enable_backward': False})
+
+EPS = wp.constant(1.0e-9)
+
+
+@wp.func
+def segment_hits_obb(a: wp.vec3, b: wp.vec3, center: wp.vec3, axes: wp.mat33,
+                     half: wp.vec3) -> bool:
+    """Slab test: does segment a-b (vehicle frame) meet the box (centre, rows u v w, half)?"""
+    la = axes * (a - center)
+    d = axes * (b - a)
+    t0 = float(0.0)
+    t1 = float(1.0)
+    for i in range(3):
+        if wp.abs(d[i]) < EPS:
+            if wp.abs(la[i]) > half[i]:
+                return False
+        else:
+            inv = 1.0 / d[i]
+            ta = (-half[i] - la[i]) * inv
+            tb = (half[i] - la[i]) * inv
+            t0 = wp.max(t0, wp.min(ta, tb))
+            t1 = wp.min(t1, wp.max(ta, tb))
+            if t0 > t1:
+                return False
+    return True
+
+
+@wp.func
+def obb_face_normal(p: wp.vec3, center: wp.vec3, axes: wp.mat33, half: wp.vec3) -> wp.vec3:
+    """Outward normal (vehicle frame) of the box face nearest to point p, relative to size."""
+    q = axes * (p - center)
+    best = int(0)
+    best_r = float(-1.0)
+    for i in range(3):
+        r = wp.abs(q[i]) / wp.max(half[i], 1.0e-6)
+        if r > best_r:
+            best_r = r
+            best = i
+    s = wp.where(q[best] >= 0.0, 1.0, -1.0)
+    row = wp.vec3(axes[best, 0], axes[best, 1], axes[best, 2])
+    return s * row
+
+
+@wp.func
+def segment_hits_triangle(a: wp.vec3, b: wp.vec3, p0: wp.vec3, p1: wp.vec3,
+                          p2: wp.vec3) -> bool:
+    """Moller-Trumbore for a segment: does a-b cross triangle p0 p1 p2 (edges included)?"""
+    d = b - a
+    e1 = p1 - p0
+    e2 = p2 - p0
+    h = wp.cross(d, e2)
+    det = wp.dot(e1, h)
+    scale = wp.length(d) * wp.length(e1) * wp.length(e2) + EPS
+    if wp.abs(det) <= 1.0e-12 * scale:
+        return False
+    inv = 1.0 / det
+    s = a - p0
+    u = wp.dot(s, h) * inv
+    if u < -1.0e-7 or u > 1.0 + 1.0e-7:
+        return False
+    q = wp.cross(s, e1)
+    v = wp.dot(d, q) * inv
+    if v < -1.0e-7 or u + v > 1.0 + 1.0e-7:
+        return False
+    t = wp.dot(e2, q) * inv
+    return t >= -1.0e-7 and t <= 1.0 + 1.0e-7
+
+
+@wp.func
+def patch_blade(tid: int, patch_list: wp.array(dtype=wp.int32), blades_per_patch: int) -> int:
+    """Blade index of thread tid in a launch over the listed patches."""
+    return patch_list[tid // blades_per_patch] * blades_per_patch + tid % blades_per_patch

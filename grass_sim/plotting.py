@@ -1,0 +1,59 @@
+"""PNG pictures of trampling maps (matplotlib, imported on use, headless backend)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+from grass_sim.trampling_map import TramplingMap
+
+
+def save_map_png(grid: TramplingMap, path: str | Path, *,
+                 tracks: Mapping[str, np.ndarray] | None = None,
+                 field_rect: tuple[float, float, float, float] | None = None,
+                 title: str = 'Trampling map') -> Path:
+    """Write the map as a PNG: flattened percent in colour, metres on the axes.
+
+    Args:
+        grid: The map to draw.
+        path: Output file; parent folders are created.
+        tracks: Optional vehicle paths, name -> (K, 2) map-frame xy [m], drawn as lines.
+        field_rect: (x0, y0, x1, y1) field outline in the map frame [m].
+        title: Figure title.
+    """
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = np.ma.masked_less(grid.data.astype(np.float32), 0)
+    x0, y0 = grid.origin
+    extent = (x0, x0 + grid.width * grid.resolution, y0, y0 + grid.height * grid.resolution)
+    fig, ax = plt.subplots(figsize=(7.5, 6.5), dpi=120)
+    cmap = matplotlib.colormaps['YlGn_r'].copy()
+    cmap.set_bad('#dddddd')
+    im = ax.imshow(data, origin='lower', extent=extent, cmap=cmap, vmin=0, vmax=100,
+                   interpolation='nearest')
+    fig.colorbar(im, ax=ax, label='flattened [%]', shrink=0.85)
+    if field_rect is not None:
+        fx0, fy0, fx1, fy1 = field_rect
+        ax.plot([fx0, fx1, fx1, fx0, fx0], [fy0, fy0, fy1, fy1, fy0], color='black', lw=1.0,
+                label='field')
+    for i, (name, xy) in enumerate((tracks or {}).items()):
+        xy = np.asarray(xy, dtype=np.float64)
+        if xy.size:
+            ax.plot(xy[:, 0], xy[:, 1], lw=0.8, ls='--', color=f'C{(i + 1) % 10}',
+                    label=f'{name} path')
+    if tracks or field_rect is not None:
+        ax.legend(loc='upper right', fontsize=8, framealpha=0.8)
+    ax.set_xlabel('x [m] (map frame)')
+    ax.set_ylabel('y [m] (map frame)')
+    ax.set_title(title)
+    ax.set_aspect('equal')
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path

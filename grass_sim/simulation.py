@@ -1,0 +1,255 @@
+"""Simulation: the one object that owns the device, the arrays and the compiled kernels.
+
+    sim = Simulation(FieldConfig(), [VehicleSpec()], SolverConfig(), device='cpu')
+    sim.step({'tank': VehiclePose.from_xy_yaw(-10.0, 0.0, 0.0, speed=5.0)}, dt=0.02)
+    grid = sim.trampling_map()
+
+Every entry point (CLI, node, replay, bench, tests) goes through `step`, so all run the same code.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+import numpy as np
+import warp as wp
+
+from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
+from grass_sim.control import VehicleControl, VehiclePose
+from grass_sim.errors import ParameterError
+from grass_sim.model import GrassModel, build_model
+from grass_sim.solver import SolverTrample, StepStats
+from grass_sim.state import GrassState, new_state, reset_state
+from grass_sim.trampling_map import MapSampler, TramplingMap
+
+log = logging.getLogger('grass_sim')
+
+
+@dataclass
+class StepReport:
+    """What one `Simulation.step` did."""
+
+    step_ms: float
+    """Wall time of the step [ms] (kernels finished)."""
+    active_blades: int
+    """Blades deformed or springing back."""
+    contact_blades: int
+    """Blades tested for collision."""
+    skipped: list[tuple[str, str]] = field(default_factory=list)
+    """Vehicles left out of the step, with the reason."""
+
+
+def resolve_device(device: str | None) -> str:
+    """'auto' or None picks CUDA when present, else CPU; 'cuda' fails clearly without a GPU."""
+    wp.init()
+    text = (device or 'auto').strip().lower()
+    if text == 'auto':
+        return 'cuda:0' if wp.get_cuda_device_count() > 0 else 'cpu'
+    if text.startswith('cuda'):
+        if wp.get_cuda_device_count() == 0:
+            raise ParameterError('device "cuda" requested but Warp finds no CUDA device')
+        return 'cuda:0' if text == 'cuda' else text
+    if text == 'cpu':
+        return 'cpu'
+    raise ParameterError(f'device must be auto, cpu or cuda, got {device!r}')
+
+
+class _VelocityEstimate:
+    """Velocity from successive distinct poses of one vehicle (map frame, m/s)."""
+
+    def __init__(self) -> None:
+        self.position: np.ndarray | None = None
+        self.elapsed = 0.0
+        self.velocity = np.zeros(3)
+
+    def update(self, position: np.ndarray, dt: float) -> np.ndarray:
+        self.elapsed += dt
+        if self.position is None:
+            self.position = position
+            self.elapsed = 0.0
+        elif not np.array_equal(position, self.position):
+            if self.elapsed > 0.0:
+                self.velocity = (position - self.position) / self.elapsed
+            self.position = position
+            self.elapsed = 0.0
+        return self.velocity
+
+
+class Simulation:
+    """A field, its vehicles, the solver and the state, on one Warp device."""
+
+    def __init__(self, field: FieldConfig | None = None,
+                 vehicles: Sequence[VehicleSpec] | None = None,
+                 solver: SolverConfig | None = None, *, device: str | None = 'auto',
+                 map_resolution: float | None = None, threads: int | None = None,
+                 cull: bool = True):
+        """Build the model, allocate the state and load the kernels (not deferred to step 1).
+
+        Args:
+            field: Field layout; default `FieldConfig()` (32 m x 32 m, 1,048,576 blades).
+            vehicles: Vehicles to load; default one `builtin:tank` called 'tank'.
+            solver: Solver tuning; default `SolverConfig()`.
+            device: 'auto', 'cpu' or 'cuda'.
+            map_resolution: Trampling map cell edge [m]; default the patch edge.
+            threads: CPU threads per launch (default: cores, at most 4).
+            cull: False tests every blade every step (benchmark baseline only).
+        """
+        field = field or FieldConfig()
+        vehicles = [VehicleSpec()] if vehicles is None else list(vehicles)
+        names = [v.name for v in vehicles]
+        if len(set(names)) != len(names):
+            raise ParameterError(f'vehicle names must be unique, got {names}')
+        self.device = resolve_device(device)
+        self._sampler = MapSampler(field, map_resolution)
+        with wp.ScopedDevice(self.device):
+            self.model: GrassModel = build_model(field, vehicles, self.device)
+            self.solver = SolverTrample(self.model, solver or SolverConfig(), threads=threads,
+                                        cull=cull)
+            self.state: GrassState = new_state(self.model)
+        self._velocity = {n: _VelocityEstimate() for n in names}
+        self._poses: dict[str, VehiclePose] = {}
+        self._map: TramplingMap | None = None
+        self._map_version = 0
+
+    # -- properties ----------------------------------------------------------------------------
+
+    @property
+    def vehicle_names(self) -> list[str]:
+        """Names of the vehicles, in model order."""
+        return [v.name for v in self.model.vehicles]
+
+    @property
+    def field(self) -> FieldConfig:
+        """The field's configuration."""
+        return self.model.config
+
+    @property
+    def solver_config(self) -> SolverConfig:
+        """The solver's current tuning."""
+        return self.solver.config
+
+    @property
+    def time(self) -> float:
+        """Simulated time since the start or the last reset [s]."""
+        return self.state.time
+
+    def set_solver_config(self, config: SolverConfig) -> None:
+        """Change precision or constants; takes effect at the next step."""
+        if not isinstance(config, SolverConfig):
+            raise ParameterError('set_solver_config needs a SolverConfig')
+        self.solver.config = config
+
+    # -- stepping ------------------------------------------------------------------------------
+
+    def _control(self, name: str, pose: VehiclePose, dt: float) -> VehicleControl:
+        position = np.asarray(pose.position, dtype=np.float64)
+        estimate = self._velocity[name].update(position, dt)
+        velocity = estimate if pose.velocity is None else np.asarray(pose.velocity, float)
+        return VehicleControl(self.model.vehicle_index(name), pose.rotation(), position,
+                              velocity)
+
+    def step(self, poses: Mapping[str, VehiclePose], dt: float) -> StepReport:
+        """Advance by dt [s] with the given vehicle poses (map frame); others sit out.
+
+        A vehicle with a non-finite pose or velocity, or a zero quaternion, is skipped for this
+        step with a warning; the grass it would have touched is left as it was.
+        """
+        if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
+            raise ParameterError(f'dt must be a finite number > 0 s, got {dt!r}')
+        t0 = time.perf_counter()
+        controls, skipped = [], []
+        for name, pose in poses.items():
+            if name not in self._velocity:
+                skipped.append((name, 'unknown vehicle'))
+                continue
+            reason = pose.problem()
+            if reason is not None:
+                skipped.append((name, reason))
+                log.warning('vehicle %s skipped for this step: %s', name, reason)
+                continue
+            self._poses[name] = pose
+            controls.append(self._control(name, pose, dt))
+        with wp.ScopedDevice(self.device):
+            stats: StepStats = self.solver.step(self.state, controls, float(dt))
+            wp.synchronize_device(self.device)
+        return StepReport((time.perf_counter() - t0) * 1e3, stats.active_blades,
+                          stats.contact_blades, skipped)
+
+    def reset(self) -> None:
+        """All grass back to rest, the map cleared, time 0, velocity estimates forgotten."""
+        with wp.ScopedDevice(self.device):
+            reset_state(self.model, self.state)
+        for name in self._velocity:
+            self._velocity[name] = _VelocityEstimate()
+        self._poses.clear()
+
+    # -- outputs -------------------------------------------------------------------------------
+
+    def patch_flattened(self) -> np.ndarray:
+        """Mean flattened fraction per patch, (patches_y, patches_x) float32 in [0, 1]."""
+        px, py = self.model.layout.patches
+        return self.state.patch_flat.numpy().reshape(py, px)
+
+    def trampling_map(self) -> TramplingMap:
+        """The current trampling map (a new version whenever its content changed)."""
+        data = self._sampler.sample(self.state.patch_flat.numpy())
+        if self._map is None or not np.array_equal(data, self._map.data):
+            self._map_version += 1
+            self._map = TramplingMap(data, self._sampler.origin, self._sampler.resolution,
+                                     self._map_version)
+        return self._map
+
+    def blade_vertices(self) -> np.ndarray:
+        """All blade vertices, (blade_count, segments + 1, 3) float32, map frame [m]."""
+        return np.ascontiguousarray(self.state.nodes.numpy().transpose(1, 0, 2))
+
+    def blade_segments(self, center_xy: Sequence[float], radius: float,
+                       max_blades: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Blades whose roots lie within radius [m] of a map-frame point, nearest first.
+
+        Returns:
+            (points, flattened): (k, segments + 1, 3) float32 vertices in the map frame and
+            (k,) float32 flattened fractions in [0, 1].
+        """
+        layout = self.model.layout
+        c = np.asarray(center_xy, dtype=np.float64)[:2]
+        x0, x1, y0, y1 = layout.patch_range(c - radius, c + radius)
+        if x0 >= x1 or y0 >= y1:
+            n = self.model.segments + 1
+            return np.zeros((0, n, 3), np.float32), np.zeros(0, np.float32)
+        px, _ = layout.patches
+        patches = (np.arange(y0, y1)[:, None] * px + np.arange(x0, x1)[None, :]).ravel()
+        bpp = layout.blades_per_patch
+        ids = (patches[:, None] * bpp + np.arange(bpp)[None, :]).ravel()
+        d2 = ((self.model.host_root[ids, :2] - c) ** 2).sum(axis=1)
+        keep = d2 <= radius * radius
+        ids, d2 = ids[keep], d2[keep]
+        order = np.argsort(d2, kind='stable')
+        if max_blades is not None:
+            order = order[:max_blades]
+        ids = np.sort(ids[order])
+        nodes = self.state.nodes.numpy()[:, ids, :]
+        rest_tip = self.model.rest_tip_z.numpy()[ids]
+        flat = np.clip(1.0 - nodes[-1, :, 2] / np.maximum(rest_tip, 1e-6), 0.0, 1.0)
+        return np.ascontiguousarray(nodes.transpose(1, 0, 2)), flat.astype(np.float32)
+
+    def patch_state(self) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+        """(centres (P, 2) map frame [m], patch edge [m], flattened (P,), mean rest height (P,))."""
+        if not hasattr(self, '_patch_heights'):
+            bpp = self.model.layout.blades_per_patch
+            tips = self.model.rest_tip_z.numpy().reshape(-1, bpp)
+            self._patch_heights = tips.mean(axis=1).astype(np.float32)
+            self._patch_centers = self.model.layout.patch_centers()
+        return (self._patch_centers, self.model.config.patch_size,
+                self.state.patch_flat.numpy().astype(np.float32), self._patch_heights)
+
+    def vehicle_triangles(self, name: str) -> np.ndarray:
+        """The vehicle's triangles, (T, 3, 3) float32 in the vehicle frame [m]."""
+        return self.model.vehicles[self.model.vehicle_index(name)].triangles
+
+    def vehicle_pose(self, name: str) -> VehiclePose | None:
+        """The last pose applied to this vehicle, or None."""
+        return self._poses.get(name)

@@ -1,0 +1,319 @@
+"""SolverTrample: one step of collision, propagation and deformation (paper §3).
+
+`step(state, controls, dt)` culls on the host (a few small NumPy operations on the patch grid),
+then launches kernels only over the patches that can be touched:
+  1. cells whose blades can reach the vehicle's root box (paper §3.2 step 2), refined to patches
+     that can reach a node of the tree cut at depth <= CULL_DEPTH that comes down to grass height;
+  2. those patches dilated by the propagation reach, for propagation;
+  3. plus patches still springing back from an earlier contact, for deformation.
+Nothing per step loops over blades in Python.
+"""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from grass_sim.config import EXACT_DEPTH, SolverConfig
+from grass_sim.control import VehicleControl
+from grass_sim.kernels.collide import clear_contacts, collide_segments
+from grass_sim.kernels.deform import deform_blades
+from grass_sim.kernels.propagate import end_contacts, propagate_generation
+from grass_sim.kernels.trampling import patch_flattened
+from grass_sim.model import GrassModel
+from grass_sim.state import GrassState
+
+CULL_DEPTH = 4
+"""Tree depth whose boxes refine the cell culling to patches."""
+SETTLE_EPS = 1.0e-3
+"""A blade whose tip is this close to its lodged rest pose [m] snaps onto it and stops moving."""
+KERNEL_MODULES = ('grass_sim.kernels.collide', 'grass_sim.kernels.propagate',
+                  'grass_sim.kernels.deform', 'grass_sim.kernels.trampling')
+
+
+@dataclass
+class StepStats:
+    """What a step touched."""
+
+    cells: int = 0
+    """Cells whose blades can reach a vehicle's root box."""
+    contact_blades: int = 0
+    """Blades tested for collision."""
+    active_blades: int = 0
+    """Blades deformed or springing back."""
+    generations: int = 0
+    """Propagation generations launched."""
+
+
+def _box_corners(tree, nodes: np.ndarray) -> np.ndarray:
+    """Corners of the tree's boxes `nodes`, (K, 8, 3) vehicle frame [m]."""
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
+                     dtype=np.float64)
+    half = tree.half[nodes].astype(np.float64)            # (K, 3)
+    axes = tree.axes[nodes].astype(np.float64)            # (K, 3, 3) rows u v w
+    offs = np.einsum('ci,ki,kij->kcj', signs, half, axes)
+    return tree.center[nodes][:, None, :].astype(np.float64) + offs
+
+
+def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
+    """Boolean (rows, cols) mask grown by r cells in x and y (a square structuring element)."""
+    out = mask
+    for _ in range(max(0, r) if mask.any() else 0):
+        rows = out.copy()
+        rows[1:, :] |= out[:-1, :]
+        rows[:-1, :] |= out[1:, :]
+        out = rows.copy()
+        out[:, 1:] |= rows[:, :-1]
+        out[:, :-1] |= rows[:, 1:]
+    return out
+
+
+def quat_from_rotation(r: np.ndarray) -> np.ndarray:
+    """Unit quaternion (x, y, z, w) of a rotation matrix (3, 3)."""
+    m = np.asarray(r, dtype=np.float64)
+    tr = np.trace(m)
+    if tr > 0.0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
+    else:
+        i = int(np.argmax(np.diag(m)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
+        q = [0.0, 0.0, 0.0, (m[k, j] - m[j, k]) / s]
+        q[i] = 0.25 * s
+        q[j] = (m[j, i] + m[i, j]) / s
+        q[k] = (m[k, i] + m[i, k]) / s
+    q = np.asarray(q)
+    return q / np.linalg.norm(q)
+
+
+def world_to_vehicle(control: VehicleControl) -> np.ndarray:
+    """The inverse of the vehicle's pose as Warp transform components (px py pz qx qy qz qw)."""
+    rt = control.rotation.T
+    return np.concatenate([-rt @ control.position, quat_from_rotation(rt)])
+
+
+FAR_AWAY = np.array([1e9, 1e9, 1e9, 0.0, 0.0, 0.0, 1.0])
+"""Transform that puts every point far outside a vehicle that is not in this step."""
+
+
+class SolverTrample:
+    """Steps a GrassState for any number of vehicles; holds the model and tuning, no state."""
+
+    def __init__(self, model: GrassModel, config: SolverConfig | None = None, *,
+                 threads: int | None = None, cull: bool = True):
+        """Load the kernels on the model's device now, not in the first step.
+
+        Args:
+            model: The static field and vehicles.
+            config: Tuning; defaults to `SolverConfig()`.
+            threads: CPU launches split over this many threads (Warp's CPU kernels are serial);
+                default: the machine's core count, at most 4. Ignored on CUDA.
+            cull: False tests every blade every step (the dense baseline of the benchmark).
+        """
+        self.cull = cull
+        self.model = model
+        self.config = config or SolverConfig()
+        cores = threads or min(4, max(1, len(_cpu_affinity())))
+        self._threads = 1 if model.device.startswith('cuda') else cores
+        self._pool = ThreadPoolExecutor(self._threads) if self._threads > 1 else None
+        for name in KERNEL_MODULES:
+            wp.load_module(name, device=model.device)
+        px, py = model.layout.patches
+        self._patch_shape = (py, px)
+        v = model.vehicles
+        d = model.device
+        self._mesh_ids = wp.array([m.mesh.id for m in v] or [0], dtype=wp.uint64, device=d)
+        self._mesh_lo = wp.array([m.lo for m in v] or [[0, 0, 0]], dtype=wp.vec3, device=d)
+        self._mesh_hi = wp.array([m.hi for m in v] or [[0, 0, 0]], dtype=wp.vec3, device=d)
+        self._to_vehicle = wp.zeros(max(1, len(v)), dtype=wp.transform, device=d)
+        self._host_to_vehicle = np.tile(FAR_AWAY, (max(1, len(v)), 1)).astype(np.float32)
+        self._moving = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
+        self.last_stats = StepStats()
+
+    # -- launching ---------------------------------------------------------------------------
+
+    def _launch(self, kernel, patches: wp.array, count: int, inputs: list) -> None:
+        """Launch `kernel` over the blades of `count` listed patches, split over CPU threads."""
+        bpp = self.model.layout.blades_per_patch
+        dim = count * bpp
+        if dim == 0:
+            return
+        if self._pool is None or dim < 4096:
+            wp.launch(kernel, dim=dim, inputs=[patches, 0, bpp] + inputs,
+                      device=self.model.device)
+            return
+        bounds = np.linspace(0, dim, self._threads + 1).astype(int)
+        jobs = [self._pool.submit(wp.launch, kernel, dim=int(b - a),
+                                  inputs=[patches, int(a), bpp] + inputs,
+                                  device=self.model.device)
+                for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+        for j in jobs:
+            j.result()
+
+    def _upload(self, patch_ids: np.ndarray) -> wp.array:
+        return wp.array(patch_ids.astype(np.int32), dtype=wp.int32, device=self.model.device)
+
+    # -- culling -----------------------------------------------------------------------------
+
+    def contact_mask(self, control: VehicleControl) -> tuple[np.ndarray, int]:
+        """Patches whose blades can reach the vehicle, and the count of cells culled in.
+
+        Returns:
+            (mask, cells): mask is a (patches_y, patches_x) bool array; cells counts the cells
+            whose blade bounding box overlaps the vehicle's root box (paper §3.2 step 2).
+        """
+        model = self.model
+        tree = model.vehicles[control.index].tree
+        reach = model.max_length
+        mask = np.zeros(self._patch_shape, dtype=bool)
+        if not self.cull:
+            cx, cy = model.config.cells
+            return ~mask, cx * cy
+        root = _box_corners(tree, np.array([0])) @ control.rotation.T + control.position
+        lo, hi = root[0].min(axis=0), root[0].max(axis=0)
+        if lo[2] > reach or hi[2] < 0.0:
+            return mask, 0
+        cfg = model.config
+        ox, oy = cfg.origin
+        cx, cy = cfg.cells
+        c0 = np.clip(np.floor((lo[:2] - reach - (ox, oy)) / cfg.cell_size), 0, (cx, cy))
+        c1 = np.clip(np.floor((hi[:2] + reach - (ox, oy)) / cfg.cell_size) + 1, 0, (cx, cy))
+        cells = int(max(0, c1[0] - c0[0]) * max(0, c1[1] - c0[1]))
+        if cells == 0:
+            return mask, 0
+        depth = min(self.config.precision, CULL_DEPTH)
+        nodes = tree.cut(depth)
+        corners = _box_corners(tree, nodes) @ control.rotation.T + control.position
+        nlo, nhi = corners.min(axis=1), corners.max(axis=1)
+        keep = (nlo[:, 2] <= reach) & (nhi[:, 2] >= 0.0)
+        for a, b in zip(nlo[keep], nhi[keep]):
+            x0, x1, y0, y1 = model.layout.patch_range(a[:2] - reach, b[:2] + reach)
+            mask[y0:y1, x0:x1] = True
+        return mask, cells
+
+    def generations(self, speeds: list[float]) -> int:
+        """Generations the force can live: att^g * F_max > L bounds g (|EqN| <= 1)."""
+        cfg = self.config
+        f_max = sum(speeds)
+        if cfg.max_generations == 0 or cfg.attenuation == 0.0 or f_max <= cfg.life_threshold:
+            return 0
+        if cfg.attenuation >= 1.0 or cfg.life_threshold == 0.0:
+            return cfg.max_generations
+        g = math.ceil(math.log(cfg.life_threshold / f_max) / math.log(cfg.attenuation)) + 1
+        return int(min(cfg.max_generations, max(1, g)))
+
+    # -- the step ----------------------------------------------------------------------------
+
+    def step(self, state: GrassState, controls: list[VehicleControl], dt: float) -> StepStats:
+        """Advance `state` in place by dt [s] with the vehicles in `controls` (map frame)."""
+        model, cfg = self.model, self.config
+        stats = StepStats()
+        contact = np.zeros(self._patch_shape, dtype=bool)
+        moving = []
+        for c in controls:
+            mask, cells = self.contact_mask(c)
+            stats.cells += cells
+            if mask.any():
+                contact |= mask
+                moving.append(c)
+        state.time += dt
+        self._host_to_vehicle[:] = FAR_AWAY
+        for c in controls:
+            self._host_to_vehicle[c.index] = world_to_vehicle(c)
+        stats.generations = self.generations([float(np.linalg.norm(c.velocity))
+                                              for c in moving])
+        side = model.layout.side
+        domain = _dilate(contact, math.ceil(stats.generations / side))
+        state.last_contact[domain.ravel()] = state.time
+        state.unsettled |= domain.ravel()
+        contact_ids = np.flatnonzero(contact.ravel())
+        domain_ids = np.flatnonzero(domain.ravel())
+        active_ids = np.flatnonzero(state.unsettled)
+        bpp = model.layout.blades_per_patch
+        stats.contact_blades = contact_ids.size * bpp
+        stats.active_blades = active_ids.size * bpp
+        if active_ids.size == 0:
+            self.last_stats = stats
+            return stats
+        domain_wp = self._upload(domain_ids)
+        contact_wp = self._upload(contact_ids)
+        self.clear(state, domain_wp, domain_ids.size)
+        for c in moving:
+            self.collide(state, c, contact_wp, contact_ids.size)
+        self.propagate(state, domain_wp, domain_ids.size, stats.generations)
+        active_wp = self._upload(active_ids)
+        self.deform(state, active_wp, active_ids.size, dt)
+        wp.launch(patch_flattened, dim=active_ids.size,
+                  inputs=[active_wp, bpp, state.nodes, model.segments, model.rest_tip_z],
+                  outputs=[state.patch_flat], device=model.device)
+        self._launch(end_contacts, domain_wp, domain_ids.size, [state.gen])
+        state.unsettled[active_ids] = self._moving.numpy()[active_ids] != 0
+        self.last_stats = stats
+        return stats
+
+    def clear(self, state: GrassState, patches: wp.array, count: int) -> None:
+        """Reset the contact buffers of the listed patches."""
+        self._launch(clear_contacts, patches, count,
+                     [state.force, state.gen, state.num, state.hit_vehicle, state.travel_dir])
+
+    def collide(self, state: GrassState, control: VehicleControl, patches: wp.array,
+                count: int) -> None:
+        """Collision and direct force (eq. 7) of one vehicle over the listed patches."""
+        model, cfg = self.model, self.config
+        veh = model.vehicles[control.index]
+        inv = world_to_vehicle(control)
+        rot = wp.quat(*quat_from_rotation(control.rotation).astype(np.float32))
+        vel = control.velocity
+        flat = np.array([vel[0], vel[1], 0.0])
+        travel = flat / np.linalg.norm(flat) if np.linalg.norm(flat) > 1e-9 else flat
+        a = veh.arrays
+        exact = cfg.precision >= EXACT_DEPTH
+        self._launch(collide_segments, patches, count, [
+            state.nodes, model.segments, wp.transform(*inv.astype(np.float32)), rot,
+            float(np.linalg.norm(vel)), wp.vec3(*travel.astype(np.float32)), control.index,
+            a['center'], a['axes'], a['half'], a['eqn'], a['left'], a['right'], a['depth'],
+            a['tri_start'], a['tri_count'], a['tri_verts'], a['tri_normals'],
+            min(cfg.precision, EXACT_DEPTH), int(exact), cfg.eqn_min,
+            state.force, state.gen, state.num, state.normal, state.hit_vehicle,
+            state.travel_dir])
+
+    def propagate(self, state: GrassState, patches: wp.array, count: int,
+                  generations: int) -> None:
+        """Spread the direct forces for `generations` generations over the listed patches."""
+        model, cfg = self.model, self.config
+        px, _ = model.layout.patches
+        gw, gh = model.layout.blade_grid
+        for g in range(1, generations + 1):
+            self._launch(propagate_generation, patches, count, [
+                model.layout.side, px, gw, gh, g, cfg.attenuation, cfg.life_threshold,
+                state.gen, state.force])
+
+    def deform(self, state: GrassState, patches: wp.array, count: int, dt: float) -> None:
+        """Bend, spring back and lodge the listed patches' blades (eqs. 10-13)."""
+        model, cfg = self.model, self.config
+        exact = cfg.precision >= EXACT_DEPTH
+        if exact:
+            self._to_vehicle.assign(self._host_to_vehicle)
+        alpha = 1.0 - math.exp(-dt / cfg.spring_tau)
+        self._moving.zero_()
+        self._launch(deform_blades, patches, count, [
+            state.nodes, model.segments, model.length, model.rest_dir, model.stiffness,
+            state.gen, state.force, state.num, state.travel_dir, state.lodge,
+            cfg.bend_gain, cfg.weight_m, cfg.weight_a, cfg.weight_b, cfg.weight_c, alpha,
+            cfg.plasticity, cfg.ground_clearance, int(exact), len(model.vehicles),
+            self._mesh_ids, self._to_vehicle, self._mesh_lo, self._mesh_hi,
+            1.5 * model.max_length, SETTLE_EPS,
+            self._moving])
+
+
+def _cpu_affinity() -> set:
+    import os
+    try:
+        return os.sched_getaffinity(0)
+    except AttributeError:
+        return set(range(os.cpu_count() or 1))

@@ -1,0 +1,80 @@
+"""State: the time-varying arrays of a field (blade vertices, lodging, contact buffers)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from grass_sim.kernels.deform import reset_blades
+from grass_sim.model import GrassModel
+
+
+@dataclass
+class GrassState:
+    """Per-blade arrays (length blade_count, storage order) and per-patch results.
+
+    The solver updates a state in place: each kernel reads and writes its own blade only, except
+    propagation, which reads generation g - 1 and writes blades of generation -1, so no second
+    buffer is needed for deterministic results.
+    """
+
+    nodes: wp.array2d
+    """Skeleton vertices, vec3 shape (segments + 1, blade_count), map frame [m]; row k holds
+    vertex k of every blade (eq. 6 layout)."""
+    lodge: wp.array
+    """Unit direction of the lodged rest pose (the spring-back target), vec3."""
+    force: wp.array
+    """Force of this step (eq. 7, or propagated) [m/s], vec3."""
+    gen: wp.array
+    """Generation: 0 directly hit, g > 0 reached by propagation, -1 untouched, int32."""
+    num: wp.array
+    """Number of collided segments this step, int32."""
+    normal: wp.array
+    """Mean equivalent normal of the contact, map frame, vec3 (valid where num > 0)."""
+    hit_vehicle: wp.array
+    """Index of the last vehicle that hit the blade this step, -1 none, int32."""
+    travel_dir: wp.array
+    """Unit horizontal direction of travel of that vehicle, vec3."""
+    patch_flat: wp.array
+    """Mean flattened fraction per patch, float32 [0, 1]."""
+    last_contact: np.ndarray
+    """Host: simulation time a patch last had blades near a vehicle [s], -inf never."""
+    unsettled: np.ndarray
+    """Host: patches with blades still moving (springing back or in contact), bool (P,)."""
+    time: float = 0.0
+    """Simulation time [s]."""
+
+
+def new_state(model: GrassModel) -> GrassState:
+    """Allocate a state with every blade at rest."""
+    n = model.blade_count
+    d = model.device
+    state = GrassState(
+        nodes=wp.zeros((model.segments + 1, n), dtype=wp.vec3, device=d),
+        lodge=wp.zeros(n, dtype=wp.vec3, device=d),
+        force=wp.zeros(n, dtype=wp.vec3, device=d),
+        gen=wp.zeros(n, dtype=wp.int32, device=d),
+        num=wp.zeros(n, dtype=wp.int32, device=d),
+        normal=wp.zeros(n, dtype=wp.vec3, device=d),
+        hit_vehicle=wp.full(n, -1, dtype=wp.int32, device=d),
+        travel_dir=wp.zeros(n, dtype=wp.vec3, device=d),
+        patch_flat=wp.zeros(model.layout.patch_count, dtype=wp.float32, device=d),
+        last_contact=np.full(model.layout.patch_count, -np.inf),
+        unsettled=np.zeros(model.layout.patch_count, dtype=bool),
+    )
+    reset_state(model, state)
+    return state
+
+
+def reset_state(model: GrassModel, state: GrassState) -> None:
+    """Every blade back upright at rest, no lodging, map cleared, time 0."""
+    wp.launch(reset_blades, dim=model.blade_count,
+              inputs=[model.root, model.length, model.rest_dir, model.segments],
+              outputs=[state.nodes, state.lodge, state.gen, state.force, state.num],
+              device=model.device)
+    state.patch_flat.zero_()
+    state.last_contact[:] = -np.inf
+    state.unsettled[:] = False
+    state.time = 0.0
