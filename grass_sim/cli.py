@@ -6,11 +6,18 @@ Heavy modules are imported inside the command that needs them, so `--help` is in
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import sys
 from pathlib import Path
 
 from grass_sim.errors import GrassSimError
+
+
+def _out(args: argparse.Namespace):
+    """Where a command's result goes: the real stdout, even while `--json` redirects it."""
+    return getattr(args, 'stdout', None) or sys.stdout
 
 
 def _device_arg(p: argparse.ArgumentParser) -> None:
@@ -23,7 +30,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from grass_sim import bench
 
     result = bench.run(args.scenario or None, args.device, quick=args.quick)
-    print(bench.dumps(result) if args.json else bench.format_table(result))
+    print(bench.dumps(result) if args.json else bench.format_table(result), file=_out(args))
     return 0
 
 
@@ -33,15 +40,113 @@ def cmd_drive(args: argparse.Namespace) -> int:
 
     summary = drive_across(out_dir=Path(args.out), device=args.device, speed=args.speed,
                            precision=args.precision, progress_bar=not args.json)
-    print(json.dumps(summary) if args.json else _format_summary(summary))
+    print(json.dumps(summary) if args.json else _format_summary(summary), file=_out(args))
     return 0
 
 
 def _format_summary(summary: dict) -> str:
-    keys = [('blades', 'blades'), ('steps', 'steps'), ('ms_per_step_median', 'ms/step (median)'),
-            ('trampled_area_m2', 'area trampled [m^2]'), ('png', 'map picture'),
-            ('mcap', 'session MCAP')]
-    return '\n'.join(f'{label:<22} {summary[k]}' for k, label in keys if k in summary)
+    keys = [('bag', 'bag'), ('vehicles', 'vehicles'), ('device', 'device'),
+            ('blades', 'blades'), ('steps', 'steps'), ('bag_duration_s', 'bag duration [s]'),
+            ('wall_time_s', 'wall time [s]'), ('ms_per_step_median', 'ms/step (median)'),
+            ('realtime_factor', 'real-time factor'), ('trampled_area_m2', 'area trampled [m^2]'),
+            ('png', 'map picture'), ('mcap', 'session MCAP')]
+    return '\n'.join(f'{label:<22} {_text(summary[k])}' for k, label in keys
+                     if summary.get(k) is not None)
+
+
+def _text(value: object) -> str:
+    return ', '.join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
+
+
+MAX_WARNINGS = 20
+"""Most warning lines printed; the rest are counted."""
+
+
+def _print_warnings(warnings: list[str]) -> None:
+    for line in warnings[:MAX_WARNINGS]:
+        print(f'grass-sim: warning: {line}', file=sys.stderr)
+    if len(warnings) > MAX_WARNINGS:
+        print(f'grass-sim: warning: ... and {len(warnings) - MAX_WARNINGS} more',
+              file=sys.stderr)
+
+
+def _mesh_args(items: list[str] | None) -> dict[str, str]:
+    """{topic: mesh} from `--mesh TOPIC=PATH` arguments."""
+    from grass_sim.errors import ParameterError
+
+    meshes = {}
+    for item in items or []:
+        topic, sep, path = item.partition('=')
+        if not sep or not topic.strip() or not path.strip():
+            raise ParameterError(f'--mesh needs TOPIC=PATH, got {item!r}')
+        meshes[topic.strip()] = path.strip()
+    return meshes
+
+
+def _replay_outputs(bag: Path, out: str | None, png: str | None) -> tuple[Path, Path]:
+    stem = bag.stem if bag.suffix == '.mcap' else bag.name
+    return (Path(out) if out else Path('out') / f'{stem}_replay.mcap',
+            Path(png) if png else Path('out') / f'{stem}_map.png')
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Replay a bag's vehicle poses offline; write the session MCAP and the map PNG."""
+    from grass_sim.replay import replay_bag
+
+    bag = Path(args.bag)
+    out, png = _replay_outputs(bag, args.out, args.png)
+    summary = replay_bag(bag, out=out, png=png, params=args.params,
+                         meshes=_mesh_args(args.mesh), device=args.device,
+                         progress=not args.json, markers=args.markers)
+    _print_warnings(summary.warnings)
+    result = summary.to_dict()
+    print(json.dumps(result) if args.json else _format_summary(result), file=_out(args))
+    return 0
+
+
+def find_demo_bag() -> Path:
+    """`bags/demo.mcap` of the source checkout, else the installed `share/grass_sim/bags/`."""
+    from grass_sim.errors import BagError
+
+    candidates = [Path(__file__).resolve().parents[1] / 'bags' / 'demo.mcap']
+    prefixes = [p for p in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
+    for prefix in prefixes + [sys.prefix]:
+        candidates.append(Path(prefix) / 'share' / 'grass_sim' / 'bags' / 'demo.mcap')
+    for path in candidates:
+        if path.is_file():
+            return path
+    raise BagError('demo bag not found; looked for ' + ', '.join(map(str, candidates)))
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Replay the demo bag on the default field; write out/demo_session.mcap and the PNG."""
+    from grass_sim.replay import replay_bag
+
+    bag = find_demo_bag()
+    out_dir = Path(args.out_dir)
+    print(f'grass-sim demo: replaying {bag} (60 s: a tank drives a figure-eight, then a rover '
+          'crosses) on the default 32 m x 32 m field ...', flush=True)
+    summary = replay_bag(bag, out=out_dir / 'demo_session.mcap',
+                         png=out_dir / 'demo_map.png', device=args.device,
+                         progress=not args.json)
+    _print_warnings(summary.warnings)
+    result = summary.to_dict()
+    if args.json:
+        print(json.dumps(result), file=_out(args))
+        return 0
+    print(_format_summary(result))
+    print(f'\nmap picture:  {Path(summary.png).resolve()}\n'
+          f'session MCAP: {Path(summary.mcap).resolve()} (open it in Foxglove, or '
+          '`ros2 bag play` it)')
+    return 0
+
+
+def cmd_play(args: argparse.Namespace) -> int:
+    """Publish a bag on live ROS topics with /clock (rclpy)."""
+    from grass_sim.ros.play import run_play
+
+    return run_play(args.bag, rate=args.rate, loop=args.loop, topics=args.topics,
+                    clock_hz=args.clock_hz, delay_s=args.delay)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -67,13 +172,68 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--precision', default='3', help='collision precision: 0..8 or exact')
     p.add_argument('--json', action='store_true', help='print the summary as JSON')
     p.set_defaults(func=cmd_drive)
+    _add_replay(sub)
+    _add_demo(sub)
+    _add_play(sub)
     return parser
+
+
+def _add_replay(sub) -> None:
+    p = sub.add_parser(
+        'replay', help='replay a rosbag2 MCAP offline: session MCAP + trampling map PNG',
+        description='Steps the simulator in bag time at a fixed dt with the vehicle poses of '
+        'every PoseStamped/Odometry topic (or the vehicles of --params), faster than real '
+        'time, and writes the session MCAP and a PNG of the final trampling map.',
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument('bag', help='rosbag2 MCAP file or bag directory')
+    p.add_argument('--out', metavar='OUT.mcap',
+                   help='session MCAP to write (default: out/<bag>_replay.mcap)')
+    p.add_argument('--png', metavar='MAP.png',
+                   help='PNG of the final map (default: out/<bag>_map.png)')
+    p.add_argument('--params', metavar='FILE.yaml', help='node parameter file')
+    p.add_argument('--mesh', action='append', metavar='TOPIC=PATH',
+                   help='mesh of the vehicle on TOPIC (repeatable; default builtin:tank)')
+    _device_arg(p)
+    p.add_argument('--json', action='store_true', help='print the summary as one JSON object')
+    p.add_argument('--markers', action='store_true',
+                   help='also write /grass_sim/markers (marker_rate_hz, default 1 Hz)')
+    p.set_defaults(func=cmd_replay)
+
+
+def _add_demo(sub) -> None:
+    p = sub.add_parser('demo', help='replay the 60 s demo bag on the default field',
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument('--out-dir', default='out',
+                   help='where demo_session.mcap and demo_map.png are written')
+    _device_arg(p)
+    p.add_argument('--json', action='store_true', help='print the summary as one JSON object')
+    p.set_defaults(func=cmd_demo)
+
+
+def _add_play(sub) -> None:
+    p = sub.add_parser(
+        'play', help='publish a bag on live topics with /clock (like ros2 bag play --clock)',
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument('bag', help='rosbag2 MCAP file or bag directory')
+    p.add_argument('--rate', type=float, default=1.0, help='playback speed factor')
+    p.add_argument('--loop', action='store_true', help='start again at the end (the clock '
+                   'jumps back)')
+    p.add_argument('--topics', nargs='+', metavar='TOPIC', help='only these topics')
+    p.add_argument('--clock-hz', type=float, default=40.0,
+                   help='/clock publish rate in wall time [Hz]; 0 = no /clock')
+    p.add_argument('--delay', type=float, default=0.5,
+                   help='wait this long after creating the publishers, for discovery [s]')
+    p.set_defaults(func=cmd_play)
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `grass-sim` console script."""
     args = build_parser().parse_args(argv)
     try:
+        args.stdout = sys.stdout
+        if getattr(args, 'json', False):  # stdout holds only the JSON (Warp prints a banner)
+            with contextlib.redirect_stdout(sys.stderr):
+                return int(args.func(args) or 0)
         return int(args.func(args) or 0)
     except GrassSimError as exc:
         print(f'grass-sim: error: {exc}', file=sys.stderr)

@@ -91,8 +91,9 @@ class FieldConfig:
             raise ParameterError(
                 'field.blades_per_cell must be a square (patches_per_cell * k)^2, e.g. 1024 '
                 f'for 4 patches per cell edge; got {self.blades_per_cell}')
-        if not isinstance(self.segments, int) or self.segments < 1:
-            raise ParameterError(f'field.segments must be an integer >= 1, got {self.segments!r}')
+        if not isinstance(self.segments, int) or not 1 <= self.segments <= 16:
+            raise ParameterError(
+                f'field.segments must be an integer in [1, 16], got {self.segments!r}')
         _range('field.height_range', self.height_range)
         _range('field.width_range', self.width_range)
         _range('field.stiffness_range', self.stiffness_range)

@@ -41,11 +41,14 @@ def _vehicle_model(spec: VehicleSpec, device: str) -> VehicleModel:
     mesh = load_vehicle_mesh(spec.mesh, scale=tuple(scale), offset=tuple(spec.offset))
     tree = ObbTree.build(mesh.vertices, mesh.faces, leaf_size=spec.leaf_size)
     axes = np.ascontiguousarray(tree.axes, dtype=np.float32)
+    corners = tree.node_corners()                  # (N, 8, 3) vehicle frame
     arrays = {
         'center': wp.array(tree.center, dtype=wp.vec3, device=device),
         'axes': wp.array(axes, dtype=wp.mat33, device=device),
         'half': wp.array(tree.half, dtype=wp.vec3, device=device),
         'eqn': wp.array(tree.eqn, dtype=wp.vec3, device=device),
+        'box_lo': wp.array(corners.min(axis=1) - 1e-5, dtype=wp.vec3, device=device),
+        'box_hi': wp.array(corners.max(axis=1) + 1e-5, dtype=wp.vec3, device=device),
         'left': wp.array(tree.left, dtype=wp.int32, device=device),
         'right': wp.array(tree.right, dtype=wp.int32, device=device),
         'depth': wp.array(tree.depth, dtype=wp.int32, device=device),

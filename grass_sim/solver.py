@@ -204,7 +204,8 @@ class SolverTrample:
             return 0
         if cfg.attenuation >= 1.0 or cfg.life_threshold == 0.0:
             return cfg.max_generations
-        g = math.ceil(math.log(cfg.life_threshold / f_max) / math.log(cfg.attenuation)) + 1
+        # Generation g exists only if generation g - 1 was alive: att^(g-1) * F_max > L.
+        g = math.ceil(math.log(cfg.life_threshold / f_max) / math.log(cfg.attenuation))
         return int(min(cfg.max_generations, max(1, g)))
 
     # -- the step ----------------------------------------------------------------------------
@@ -276,9 +277,9 @@ class SolverTrample:
         self._launch(collide_segments, patches, count, [
             state.nodes, model.segments, wp.transform(*inv.astype(np.float32)), rot,
             float(np.linalg.norm(vel)), wp.vec3(*travel.astype(np.float32)), control.index,
-            a['center'], a['axes'], a['half'], a['eqn'], a['left'], a['right'], a['depth'],
-            a['tri_start'], a['tri_count'], a['tri_verts'], a['tri_normals'],
-            min(cfg.precision, EXACT_DEPTH), int(exact), cfg.eqn_min,
+            a['center'], a['axes'], a['half'], a['eqn'], a['box_lo'], a['box_hi'], a['left'],
+            a['right'], a['depth'],
+            veh.mesh.id, min(cfg.precision, EXACT_DEPTH), int(exact), cfg.eqn_min,
             state.force, state.gen, state.num, state.normal, state.hit_vehicle,
             state.travel_dir])
 
@@ -286,11 +287,10 @@ class SolverTrample:
                   generations: int) -> None:
         """Spread the direct forces for `generations` generations over the listed patches."""
         model, cfg = self.model, self.config
-        px, _ = model.layout.patches
-        gw, gh = model.layout.blade_grid
+        px, py = model.layout.patches
         for g in range(1, generations + 1):
             self._launch(propagate_generation, patches, count, [
-                model.layout.side, px, gw, gh, g, cfg.attenuation, cfg.life_threshold,
+                model.layout.side, px, py, g, cfg.attenuation, cfg.life_threshold,
                 state.gen, state.force])
 
     def deform(self, state: GrassState, patches: wp.array, count: int, dt: float) -> None:

@@ -2,59 +2,112 @@
 
 One thread per blade of the listed patches. Each skeleton segment descends the vehicle's OBB tree
 from the root; a node is entered only if the segment meets its box, and the descent ends at the
-precision depth (or at a leaf). At `exact` precision the leaves' triangles are tested instead of
-the leaf boxes. The first terminal node (or triangle) a segment meets gives that segment's normal:
+precision depth (or at a leaf). At `exact` precision the segment is tested against the mesh's
+triangles through Warp's mesh BVH (`mesh_query_ray` with the segment as a ray of length 1), which
+finds the same triangles as descending our tree to its leaves, at a fraction of the cost. The first terminal node (or triangle) a segment meets gives that segment's normal:
 the node's equivalent normal (eq. 8), or, where the node's faces cancel (|EqN| < eqn_min, e.g.
 the closed root box), the outward normal of the box face nearest to the segment's midpoint.
 """
 
 import warp as wp
 
-from grass_sim.kernels.geometry import (obb_face_normal, patch_blade, segment_hits_obb,
-                                        segment_hits_triangle)
+from grass_sim.kernels.geometry import obb_face_normal, patch_blade, segment_hits_obb
 
 wp.set_module_options({'enable_backward': False})
 
 STACK_SIZE = 48
+MAX_SEGMENTS = 16
 Stack = wp.types.vector(length=STACK_SIZE, dtype=wp.int32)
+Points = wp.types.matrix(shape=(MAX_SEGMENTS + 1, 3), dtype=wp.float32)
 
 
 @wp.func
-def segment_normal(a: wp.vec3, b: wp.vec3,
-                   center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
-                   half: wp.array(dtype=wp.vec3), eqn: wp.array(dtype=wp.vec3),
-                   left: wp.array(dtype=wp.int32), right: wp.array(dtype=wp.int32),
-                   depth: wp.array(dtype=wp.int32), tri_start: wp.array(dtype=wp.int32),
-                   tri_count: wp.array(dtype=wp.int32), tri_verts: wp.array(dtype=wp.vec3),
-                   tri_normals: wp.array(dtype=wp.vec3), max_depth: int, exact: int,
-                   eqn_min: float) -> wp.vec4:
-    """Descend the tree for segment a-b; returns (normal, 1) on a hit, (0, 0, 0, 0) on a miss."""
-    stack = Stack()
-    stack[0] = 0
+def point(p: Points, k: int) -> wp.vec3:
+    """Row k of a points matrix as a vector."""
+    return wp.vec3(p[k, 0], p[k, 1], p[k, 2])
+
+
+@wp.func
+def boxes_overlap(lo: wp.vec3, hi: wp.vec3, a: wp.vec3, b: wp.vec3) -> bool:
+    """Do the axis-aligned boxes [lo, hi] and [a, b] overlap?"""
+    return (lo[0] <= b[0] and a[0] <= hi[0] and lo[1] <= b[1] and a[1] <= hi[1]
+            and lo[2] <= b[2] and a[2] <= hi[2])
+
+
+@wp.func
+def terminal_normal(p: Points, s: int, node: int, center: wp.array(dtype=wp.vec3),
+                    axes: wp.array(dtype=wp.mat33), half: wp.array(dtype=wp.vec3),
+                    eqn: wp.array(dtype=wp.vec3), eqn_min: float) -> wp.vec3:
+    """Normal a terminal node gives segment s: its EqN (eq. 8), else the nearest box face's."""
+    n = eqn[node]
+    if wp.length(n) < eqn_min:
+        n = obb_face_normal(0.5 * (point(p, s) + point(p, s + 1)), center[node], axes[node],
+                            half[node])
+    return n
+
+
+@wp.func
+def descend_tree(p: Points, segments: int, lo: wp.vec3, hi: wp.vec3,
+                 center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
+                 half: wp.array(dtype=wp.vec3), eqn: wp.array(dtype=wp.vec3),
+                 box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
+                 left: wp.array(dtype=wp.int32), right: wp.array(dtype=wp.int32),
+                 depth: wp.array(dtype=wp.int32), max_depth: int, eqn_min: float) -> wp.vec4:
+    """All segments of one blade down the tree at once; returns (sum of normals, hit count).
+
+    A segment enters a node only if it met the parent's box; its descent ends at the first
+    terminal node (precision depth or leaf) it meets, in depth-first left-to-right order. The
+    blade's vehicle-frame AABB [lo, hi] against each node's AABB rejects whole subtrees cheaply.
+    """
+    nodes = Stack()
+    masks = Stack()
+    nodes[0] = 0
+    masks[0] = (1 << segments) - 1
     sp = int(1)
-    while sp > 0:
+    open_mask = (1 << segments) - 1
+    acc = wp.vec3(0.0, 0.0, 0.0)
+    count = int(0)
+    while sp > 0 and open_mask != 0:
         sp -= 1
-        node = stack[sp]
-        if not segment_hits_obb(a, b, center[node], axes[node], half[node]):
+        node = nodes[sp]
+        mask = masks[sp] & open_mask
+        if mask == 0 or not boxes_overlap(lo, hi, box_lo[node], box_hi[node]):
             continue
-        is_leaf = left[node] < 0
-        if is_leaf and exact != 0:
-            t0 = tri_start[node]
-            for t in range(t0, t0 + tri_count[node]):
-                if segment_hits_triangle(a, b, tri_verts[3 * t], tri_verts[3 * t + 1],
-                                         tri_verts[3 * t + 2]):
-                    n = tri_normals[t]
-                    return wp.vec4(n[0], n[1], n[2], 1.0)
-        elif is_leaf or (exact == 0 and depth[node] >= max_depth):
-            n = eqn[node]
-            if wp.length(n) < eqn_min:
-                n = obb_face_normal(0.5 * (a + b), center[node], axes[node], half[node])
-            return wp.vec4(n[0], n[1], n[2], 1.0)
+        hit = int(0)
+        for s in range(segments):
+            if (mask >> s) & 1 != 0:
+                if segment_hits_obb(point(p, s), point(p, s + 1), center[node], axes[node],
+                                    half[node]):
+                    hit = hit | (1 << s)
+        if hit == 0:
+            continue
+        if left[node] < 0 or depth[node] >= max_depth:
+            for s in range(segments):
+                if (hit >> s) & 1 != 0:
+                    acc += terminal_normal(p, s, node, center, axes, half, eqn, eqn_min)
+                    count += 1
+            open_mask = open_mask & ~hit
         elif sp + 2 <= STACK_SIZE:
-            stack[sp] = right[node]
-            stack[sp + 1] = left[node]
+            nodes[sp] = right[node]
+            masks[sp] = hit
+            nodes[sp + 1] = left[node]
+            masks[sp + 1] = hit
             sp += 2
-    return wp.vec4(0.0, 0.0, 0.0, 0.0)
+    return wp.vec4(acc[0], acc[1], acc[2], float(count))
+
+
+@wp.func
+def exact_hits(p: Points, segments: int, mesh: wp.uint64) -> wp.vec4:
+    """Exact precision: each segment against the triangles (Warp's mesh BVH, ray of length 1)."""
+    acc = wp.vec3(0.0, 0.0, 0.0)
+    count = int(0)
+    for s in range(segments):
+        a = point(p, s)
+        q = wp.mesh_query_ray(mesh, a, point(p, s + 1) - a, 1.0)
+        if q.result:
+            acc += wp.normalize(q.normal)
+            count += 1
+    return wp.vec4(acc[0], acc[1], acc[2], float(count))
 
 
 @wp.kernel
@@ -64,11 +117,10 @@ def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_pe
                      travel: wp.vec3, vehicle: int,
                      center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
                      half: wp.array(dtype=wp.vec3), eqn: wp.array(dtype=wp.vec3),
+                     box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
                      left: wp.array(dtype=wp.int32), right: wp.array(dtype=wp.int32),
-                     depth: wp.array(dtype=wp.int32), tri_start: wp.array(dtype=wp.int32),
-                     tri_count: wp.array(dtype=wp.int32), tri_verts: wp.array(dtype=wp.vec3),
-                     tri_normals: wp.array(dtype=wp.vec3), max_depth: int, exact: int,
-                     eqn_min: float,
+                     depth: wp.array(dtype=wp.int32), mesh: wp.uint64, max_depth: int,
+                     exact: int, eqn_min: float,
                      force: wp.array(dtype=wp.vec3), gen: wp.array(dtype=wp.int32),
                      num: wp.array(dtype=wp.int32), normal: wp.array(dtype=wp.vec3),
                      hit_vehicle: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3)):
@@ -79,19 +131,27 @@ def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_pe
     vehicles sums their forces.
     """
     b = patch_blade(wp.tid() + start, patch_list, blades_per_patch)
-    a = wp.transform_point(world_to_vehicle, nodes[0, b])
-    count = int(0)
-    acc = wp.vec3(0.0, 0.0, 0.0)
-    for s in range(segments):
-        c = wp.transform_point(world_to_vehicle, nodes[s + 1, b])
-        hit = segment_normal(a, c, center, axes, half, eqn, left, right, depth, tri_start,
-                             tri_count, tri_verts, tri_normals, max_depth, exact, eqn_min)
-        if hit[3] > 0.0:
-            count += 1
-            acc += wp.vec3(hit[0], hit[1], hit[2])
-        a = c
+    p = Points()
+    lo = wp.vec3(1.0e30, 1.0e30, 1.0e30)
+    hi = wp.vec3(-1.0e30, -1.0e30, -1.0e30)
+    for k in range(segments + 1):
+        q = wp.transform_point(world_to_vehicle, nodes[k, b])
+        p[k, 0] = q[0]
+        p[k, 1] = q[1]
+        p[k, 2] = q[2]
+        lo = wp.min(lo, q)
+        hi = wp.max(hi, q)
+    if not boxes_overlap(lo, hi, box_lo[0], box_hi[0]):
+        return
+    hits = wp.vec4(0.0, 0.0, 0.0, 0.0)
+    if exact != 0:
+        hits = exact_hits(p, segments, mesh)
+    else:
+        hits = descend_tree(p, segments, lo, hi, center, axes, half, eqn, box_lo, box_hi, left,
+                            right, depth, max_depth, eqn_min)
+    count = int(hits[3])
     if count > 0:
-        n_world = wp.quat_rotate(vehicle_rot, acc / float(count))
+        n_world = wp.quat_rotate(vehicle_rot, wp.vec3(hits[0], hits[1], hits[2]) / float(count))
         # A vehicle presses grass down or aside, never lifts it: a loose box whose faces point
         # up on average would otherwise pull blades upright.
         n_world = wp.vec3(n_world[0], n_world[1], wp.min(n_world[2], 0.0))

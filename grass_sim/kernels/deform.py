@@ -115,14 +115,17 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
     """
     b = patch_blade(wp.tid() + start, patch_list, blades_per_patch)
     root = nodes[0, b]
-    seg = length[b] / float(segments)
     reached = gen[b] >= 0
+    rest = lodge[b]
+    seg = length[b] / float(segments)
+    if not reached:
+        if wp.length(nodes[segments, b] - (root + (float(segments) * seg) * rest)) == 0.0:
+            return  # settled on its lodged pose: the common case in an active patch
     travel = travel_dir[b]
     base = wp.vec3(0.0, 0.0, 0.0)
     if reached:
         base = bend_base(root, nodes[segments, b], force[b], num[b], travel,
                          bend_gain / stiffness[b])
-    rest = lodge[b]
     prev = root
     flat = int(0)
     fall = horizontal_dir(nodes[segments, b] - root, travel)
@@ -152,7 +155,7 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
         if cand[2] < rest[2]:
             lodge[b] = cand
         moving[b // blades_per_patch] = 1
-    elif wp.length(prev - (root + length[b] * rest)) < settle_eps:
+    elif wp.length(prev - (root + (float(segments) * seg) * rest)) < settle_eps:
         for k in range(1, segments + 1):
             nodes[k, b] = root + (float(k) * seg) * rest
     else:

@@ -74,4 +74,5 @@ def segment_hits_triangle(a: wp.vec3, b: wp.vec3, p0: wp.vec3, p1: wp.vec3,
 @wp.func
 def patch_blade(tid: int, patch_list: wp.array(dtype=wp.int32), blades_per_patch: int) -> int:
     """Blade index of thread tid in a launch over the listed patches."""
-    return patch_list[tid // blades_per_patch] * blades_per_patch + tid % blades_per_patch
+    q = tid // blades_per_patch
+    return patch_list[q] * blades_per_patch + (tid - q * blades_per_patch)

@@ -18,13 +18,6 @@ wp.set_module_options({'enable_backward': False})
 
 
 @wp.func
-def grid_blade(gx: int, gy: int, patches_x: int, side: int) -> int:
-    """Storage index of the blade at global grid slot (gx, gy)."""
-    patch = (gy // side) * patches_x + gx // side
-    return patch * side * side + (gy % side) * side + gx % side
-
-
-@wp.func
 def parent_push(nb: int, g: int, life: float, gen: wp.array(dtype=wp.int32),
                 force: wp.array(dtype=wp.vec3)) -> wp.vec3:
     """Force of neighbour nb if it is an alive parent of generation g - 1, else zero."""
@@ -38,37 +31,49 @@ def parent_push(nb: int, g: int, life: float, gen: wp.array(dtype=wp.int32),
 
 @wp.kernel
 def propagate_generation(patch_list: wp.array(dtype=wp.int32), start: int,
-                         blades_per_patch: int, side: int, patches_x: int, grid_w: int,
-                         grid_h: int, g: int, att: float, life: float,
+                         blades_per_patch: int, side: int, patches_x: int, patches_y: int,
+                         g: int, att: float, life: float,
                          gen: wp.array(dtype=wp.int32), force: wp.array(dtype=wp.vec3)):
-    """Give generation g to every unreached blade that an alive generation g - 1 pushes at."""
+    """Give generation g to every unreached blade that an alive generation g - 1 pushes at.
+
+    Neighbours inside the patch are b -+ 1 (x) and b -+ side (y); across a patch edge they are
+    the matching blade of the next patch, so no grid-to-storage division is needed per neighbour.
+    """
     b = patch_blade(wp.tid() + start, patch_list, blades_per_patch)
     if gen[b] != -1:
         return
-    local = b % blades_per_patch
     patch = b // blades_per_patch
-    gx = (patch % patches_x) * side + local % side
-    gy = (patch // patches_x) * side + local // side
+    local = b - patch * blades_per_patch
+    ly = local // side
+    lx = local - ly * side
+    py = patch // patches_x
+    px = patch - py * patches_x
+    row = patches_x * blades_per_patch
+    edge = (side - 1) * side
     fx = float(0.0)
     fy = float(0.0)
     reached = int(0)
-    if gx > 0:
-        f = parent_push(grid_blade(gx - 1, gy, patches_x, side), g, life, gen, force)
+    if lx > 0 or px > 0:
+        nb = wp.where(lx > 0, b - 1, b - blades_per_patch + side - 1)
+        f = parent_push(nb, g, life, gen, force)
         if f[0] > 0.0:
             fx += att * f[0]
             reached = 1
-    if gx + 1 < grid_w:
-        f = parent_push(grid_blade(gx + 1, gy, patches_x, side), g, life, gen, force)
+    if lx < side - 1 or px < patches_x - 1:
+        nb = wp.where(lx < side - 1, b + 1, b + blades_per_patch - side + 1)
+        f = parent_push(nb, g, life, gen, force)
         if f[0] < 0.0:
             fx += att * f[0]
             reached = 1
-    if gy > 0:
-        f = parent_push(grid_blade(gx, gy - 1, patches_x, side), g, life, gen, force)
+    if ly > 0 or py > 0:
+        nb = wp.where(ly > 0, b - side, b - row + edge)
+        f = parent_push(nb, g, life, gen, force)
         if f[1] > 0.0:
             fy += att * f[1]
             reached = 1
-    if gy + 1 < grid_h:
-        f = parent_push(grid_blade(gx, gy + 1, patches_x, side), g, life, gen, force)
+    if ly < side - 1 or py < patches_y - 1:
+        nb = wp.where(ly < side - 1, b + side, b + row - edge)
+        f = parent_push(nb, g, life, gen, force)
         if f[1] < 0.0:
             fy += att * f[1]
             reached = 1

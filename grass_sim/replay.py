@@ -1,0 +1,661 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Offline, deterministic replay of a recorded drive: a rosbag2 MCAP in, a session MCAP and a
+PNG of the trampling map out. No rclpy.
+
+    summary = replay_bag('bags/demo.mcap', out='out/demo.mcap', png='out/demo.png')
+
+* Vehicles: every `geometry_msgs/msg/PoseStamped` or `nav_msgs/msg/Odometry` topic becomes a
+  vehicle named after its topic (`/tank/pose` -> `tank`, `/rover/odom` -> `rover`) with the
+  mesh `builtin:tank`, unless the parameter file lists `vehicles` (then exactly those, each on
+  its `vehicles.<name>.topic`); `meshes` ({topic: mesh}) gives a topic its own mesh.
+* Time: fixed steps of dt = 1 / sim_rate_hz (default 50 Hz) in bag time (log times), from the
+  first pose message to the last. Step k at t0 + k dt uses, per vehicle, the latest message
+  logged at or before that time; a vehicle with none yet sits out. The velocity is the
+  Odometry twist (rotated into the pose frame) or, for PoseStamped, derived by the core from
+  successive poses; a vehicle whose latest pose is older than 0.5 s is held still (velocity
+  0), as the node does.
+* Output MCAP (via `SessionRecorder`): the vehicle input topics as raw bytes with their
+  original log and publish times, `/grass_sim/trampling_map` (OccupancyGrid) every 1 /
+  map_rate_hz (default 2 Hz) of bag time plus the final map, `/grass_sim/parameters` (the
+  effective parameters as a node parameter file) and, with `markers=True`, a small
+  `/grass_sim/markers` MarkerArray (ground coloured by the map, vehicle meshes) every
+  1 / marker_rate_hz of bag time (default 1 Hz; the node's 10 Hz would make the file large).
+* Parameters: a node parameter file (`grass_sim:` or `/**:` then `ros__parameters:`), read with
+  PyYAML; the keys used are `field.*`, `precision`, `propagation.*`, `bending.*`,
+  `map.resolution`, `sim_rate_hz`, `map_rate_hz`, `marker_rate_hz`, `frame_id`, `vehicles` and
+  `vehicles.<name>.{topic,type,mesh,scale,offset}`; the node's other keys are accepted and
+  ignored, anything else gives a warning.
+
+The same bag, parameters and device give a bit-identical map. Damaged bags: whatever
+`grass_sim.io.bag_reader` can read is used, with its warnings; `BagError` only when no usable
+pose is left.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, replace
+import math
+import os
+from pathlib import Path
+import re
+import time
+from typing import Any, Mapping
+
+import numpy as np
+import yaml
+
+from grass_sim.config import (
+    FieldConfig, parse_precision, precision_name, SolverConfig, VehicleSpec,
+)
+from grass_sim.control import VehiclePose
+from grass_sim.errors import BagError, ParameterError
+from grass_sim.io.bag_reader import BagContents, open_bag, pose_tracks, PoseTrack
+from grass_sim.trampling_map import TramplingMap
+
+DEFAULT_SIM_RATE_HZ = 50.0
+DEFAULT_MAP_RATE_HZ = 2.0
+DEFAULT_MARKER_RATE_HZ = 1.0
+DEFAULT_MAP_RESOLUTION = 0.25
+POSE_TIMEOUT_S = 0.5
+"""A vehicle whose latest pose is older than this [s] is held still, as in the node."""
+MESSAGE_TYPES = {'PoseStamped': 'geometry_msgs/msg/PoseStamped',
+                 'Odometry': 'nav_msgs/msg/Odometry'}
+_TOPIC_SUFFIXES = ('pose', 'odom', 'odometry', 'pose_stamped', 'poses')
+_NODE_ONLY_KEYS = ('use_sim_time', 'device', 'viewpoint.', 'markers.', 'qos_overrides.',
+                   'record.', 'start_type_description_service')
+_SOLVER_KEYS = {'propagation.attenuation': 'attenuation',
+                'propagation.life_threshold': 'life_threshold',
+                'propagation.max_generations': 'max_generations', 'bending.gain': 'bend_gain',
+                'bending.spring_tau': 'spring_tau', 'bending.plasticity': 'plasticity'}
+_FIELD_VECTORS = ('size', 'center', 'height_range', 'width_range', 'stiffness_range')
+_FIELD_SCALARS = ('cell_size', 'patches_per_cell', 'blades_per_cell', 'segments', 'lean_max',
+                  'seed')
+_VEHICLE_KEYS = ('topic', 'type', 'mesh', 'scale', 'offset', 'qos')
+
+
+# ---- parameters ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ReplayParams:
+    """What a replay is configured by (the node's parameters that matter offline)."""
+
+    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
+    """Field layout."""
+    solver: SolverConfig = dataclasses.field(default_factory=SolverConfig)
+    """Solver tuning."""
+    map_resolution: float = DEFAULT_MAP_RESOLUTION
+    """Trampling map cell edge [m]."""
+    sim_rate_hz: float = DEFAULT_SIM_RATE_HZ
+    """Step rate in bag time [Hz]; dt = 1 / sim_rate_hz."""
+    map_rate_hz: float = DEFAULT_MAP_RATE_HZ
+    """Maps written per second of bag time [Hz]; 0 writes only the final map."""
+    marker_rate_hz: float = DEFAULT_MARKER_RATE_HZ
+    """MarkerArrays per second of bag time when markers are on [Hz]."""
+    frame_id: str = 'map'
+    """Field frame; poses in another frame are used as they are, with a warning."""
+    vehicles: tuple[VehicleSpec, ...] | None = None
+    """Vehicles with `extra['topic']` (absolute) and `extra['type']`; None: one per topic."""
+    source: str = ''
+    """Parameter file it came from, if any."""
+
+
+def _node_sections(data: Any, path: tuple[str, ...] = ()) -> list[tuple[str, dict]]:
+    """(node path, ros__parameters) of every section of a parameter file."""
+    sections = []
+    if isinstance(data, dict):
+        for key, value in data.items():
+            if key == 'ros__parameters' and isinstance(value, dict):
+                sections.append(('/'.join(path), value))
+            elif isinstance(value, dict):
+                sections.extend(_node_sections(value, path + (str(key).strip('/'),)))
+    return sections
+
+
+def _flatten(values: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
+    """Nested parameter dicts to dotted names (`field: {size: ..}` -> `field.size`)."""
+    flat: dict[str, Any] = {}
+    for key, value in values.items():
+        name = f'{prefix}{key}'
+        if isinstance(value, dict):
+            flat.update(_flatten(value, name + '.'))
+        else:
+            flat[name] = value
+    return flat
+
+
+def read_param_file(path: str | os.PathLike) -> dict[str, Any]:
+    """Flat parameter values for node `grass_sim` from a ROS 2 parameter file.
+
+    Wildcard sections (`/**`, `/*`) are applied first, then sections for `grass_sim` (also
+    `/grass_sim` or `/ns/grass_sim`), so the node's own values win.
+
+    Raises:
+        ParameterError: Unreadable file, bad YAML, or no section for this node.
+    """
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text(encoding='utf-8'))
+    except OSError as exc:
+        raise ParameterError(f'{path}: cannot read the parameter file ({exc.strerror})') from None
+    except yaml.YAMLError as exc:
+        raise ParameterError(f'{path}: not valid YAML ({" ".join(str(exc).split())})') from None
+    sections = _node_sections(data)
+    wild = [v for p, v in sections if '*' in p]
+    mine = [v for p, v in sections if '*' not in p and p.split('/')[-1] == 'grass_sim']
+    if not wild and not mine:
+        raise ParameterError(
+            f'{path}: no "grass_sim:" or "/**:" section with "ros__parameters:"')
+    values: dict[str, Any] = {}
+    for section in wild + mine:
+        values.update(_flatten(section))
+    return values
+
+
+def _number(values: Mapping[str, Any], name: str, default: float) -> float:
+    value = values.get(name, default)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(
+            value):
+        raise ParameterError(f'{name} must be a finite number, got {value!r}')
+    return float(value)
+
+
+def _vector(values: Mapping[str, Any], name: str, default: tuple, length: int) -> tuple:
+    value = values.get(name, default)
+    try:
+        items = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ParameterError(f'{name} must be a list of {length} numbers, got {value!r}') from None
+    if len(items) != length or not all(math.isfinite(v) for v in items):
+        raise ParameterError(f'{name} must be {length} finite numbers, got {value!r}')
+    return items
+
+
+def _field(values: Mapping[str, Any]) -> FieldConfig:
+    base = FieldConfig()
+    changes = {}
+    for key in _FIELD_VECTORS:
+        if f'field.{key}' in values:
+            changes[key] = _vector(values, f'field.{key}', getattr(base, key), 2)
+    for key in _FIELD_SCALARS:
+        if f'field.{key}' in values:
+            changes[key] = values[f'field.{key}']
+    return base.replace(**changes)
+
+
+def _solver(values: Mapping[str, Any]) -> SolverConfig:
+    changes: dict[str, Any] = {}
+    if 'precision' in values:
+        changes['precision'] = parse_precision(values['precision'])
+    for name, key in _SOLVER_KEYS.items():
+        if name in values:
+            value = values[name]
+            changes[key] = value if key == 'max_generations' else _number(values, name, 0.0)
+    if 'bending.weights' in values:
+        m, a, b, c = _vector(values, 'bending.weights', (), 4)
+        changes.update(weight_m=m, weight_a=a, weight_b=b, weight_c=c)
+    try:
+        return SolverConfig().replace(**changes)
+    except ParameterError as exc:
+        raise ParameterError(f'solver parameters: {exc}') from None
+
+
+def _absolute_topic(topic: str, node: str = 'grass_sim') -> str:
+    topic = topic.strip()
+    if topic.startswith('~/'):
+        return f'/{node}/{topic[2:]}'
+    return topic if topic.startswith('/') else '/' + topic
+
+
+def _vehicle(values: Mapping[str, Any], name: str) -> VehicleSpec:
+    prefix = f'vehicles.{name}.'
+    topic = values.get(prefix + 'topic', f'{name}/pose')
+    kind = values.get(prefix + 'type', 'PoseStamped')
+    if not isinstance(topic, str) or not topic.strip():
+        raise ParameterError(f'{prefix}topic must be a non-empty string, got {topic!r}')
+    if kind not in MESSAGE_TYPES:
+        raise ParameterError(f'{prefix}type must be PoseStamped or Odometry, got {kind!r}')
+    mesh = values.get(prefix + 'mesh', 'builtin:tank')
+    if not isinstance(mesh, str):
+        raise ParameterError(f'{prefix}mesh must be a string, got {mesh!r}')
+    return VehicleSpec(
+        name=name, mesh=mesh, scale=_vector(values, prefix + 'scale', (1.0, 1.0, 1.0), 3),
+        offset=_vector(values, prefix + 'offset', (0.0, 0.0, 0.0), 3),
+        extra={'topic': _absolute_topic(topic), 'type': MESSAGE_TYPES[kind]})
+
+
+def _vehicles(values: Mapping[str, Any]) -> tuple[VehicleSpec, ...] | None:
+    if 'vehicles' not in values:
+        return None
+    names = values['vehicles']
+    if isinstance(names, str) or not isinstance(names, list) or not all(
+            isinstance(n, str) and re.match(r'^[A-Za-z][A-Za-z0-9_]*$', n) for n in names):
+        raise ParameterError(f'vehicles must be a list of names (letters, digits, _), '
+                             f'got {names!r}')
+    if len(set(names)) != len(names):
+        raise ParameterError(f'vehicles must be unique, got {names!r}')
+    return tuple(_vehicle(values, n) for n in names)
+
+
+def _unknown_keys(values: Mapping[str, Any], names: tuple[str, ...]) -> list[str]:
+    known = {'precision', 'map.resolution', 'sim_rate_hz', 'map_rate_hz', 'marker_rate_hz',
+             'frame_id', 'vehicles', 'bending.weights', *_SOLVER_KEYS,
+             *(f'field.{k}' for k in _FIELD_VECTORS + _FIELD_SCALARS),
+             *(f'vehicles.{n}.{k}' for n in names for k in _VEHICLE_KEYS)}
+    return sorted(k for k in values if k not in known and not k.startswith(_NODE_ONLY_KEYS))
+
+
+def params_from_values(values: Mapping[str, Any], source: str = '',
+                       warnings: list[str] | None = None) -> ReplayParams:
+    """ReplayParams from flat parameter values; missing keys keep the node's defaults.
+
+    Raises:
+        ParameterError: A value is invalid (the message names the parameter).
+    """
+    vehicles = _vehicles(values)
+    rates = {k: _number(values, k, d) for k, d in (
+        ('sim_rate_hz', DEFAULT_SIM_RATE_HZ), ('map_rate_hz', DEFAULT_MAP_RATE_HZ),
+        ('marker_rate_hz', DEFAULT_MARKER_RATE_HZ))}
+    if rates['sim_rate_hz'] <= 0.0:
+        raise ParameterError(f'sim_rate_hz must be > 0 Hz, got {rates["sim_rate_hz"]!r}')
+    if rates['map_rate_hz'] < 0.0 or rates['marker_rate_hz'] < 0.0:
+        raise ParameterError('map_rate_hz and marker_rate_hz must be >= 0 Hz')
+    resolution = _number(values, 'map.resolution', DEFAULT_MAP_RESOLUTION)
+    if resolution <= 0.0:
+        raise ParameterError(f'map.resolution must be > 0 m, got {resolution!r}')
+    frame_id = values.get('frame_id', 'map')
+    if not isinstance(frame_id, str) or not frame_id.strip():
+        raise ParameterError(f'frame_id must be a non-empty string, got {frame_id!r}')
+    unknown = _unknown_keys(values, tuple(v.name for v in vehicles or ()))
+    if unknown and warnings is not None:
+        warnings.append(f'{source or "parameters"}: unknown parameters ignored: '
+                        f'{", ".join(unknown)}')
+    return ReplayParams(
+        field=_field(values), solver=_solver(values), map_resolution=resolution,
+        sim_rate_hz=rates['sim_rate_hz'], map_rate_hz=rates['map_rate_hz'],
+        marker_rate_hz=rates['marker_rate_hz'], frame_id=frame_id.strip(), vehicles=vehicles,
+        source=source)
+
+
+def load_params(path: str | os.PathLike, warnings: list[str] | None = None) -> ReplayParams:
+    """ReplayParams from a node parameter file (see `read_param_file`)."""
+    return params_from_values(read_param_file(path), str(path), warnings)
+
+
+def params_yaml(params: ReplayParams, vehicles: list[VehicleSpec]) -> str:
+    """The effective parameters as a node parameter file (replayable with `--params`)."""
+    f, s = params.field, params.solver
+    values: dict[str, Any] = {f'field.{k}': list(getattr(f, k)) for k in _FIELD_VECTORS}
+    values.update({f'field.{k}': getattr(f, k) for k in _FIELD_SCALARS})
+    values['precision'] = precision_name(s.precision)
+    values.update({name: getattr(s, key) for name, key in _SOLVER_KEYS.items()})
+    values['bending.weights'] = [s.weight_m, s.weight_a, s.weight_b, s.weight_c]
+    values.update({'sim_rate_hz': params.sim_rate_hz, 'map_rate_hz': params.map_rate_hz,
+                   'marker_rate_hz': params.marker_rate_hz,
+                   'map.resolution': params.map_resolution, 'frame_id': params.frame_id,
+                   'vehicles': [v.name for v in vehicles]})
+    kinds = {t: k for k, t in MESSAGE_TYPES.items()}
+    for v in vehicles:
+        p = f'vehicles.{v.name}.'
+        values.update({p + 'topic': v.extra['topic'], p + 'type': kinds[v.extra['type']],
+                       p + 'mesh': v.mesh, p + 'scale': list(v.scale),
+                       p + 'offset': list(v.offset)})
+    return yaml.safe_dump({'grass_sim': {'ros__parameters': values}}, sort_keys=False)
+
+
+# ---- vehicles --------------------------------------------------------------------------------
+
+
+def vehicle_name(topic: str) -> str:
+    """Vehicle name of a pose topic: `/tank/pose` -> `tank`, `/rover/odom` -> `rover`."""
+    parts = [p for p in topic.strip('/').split('/') if p]
+    if len(parts) > 1 and parts[-1].lower() in _TOPIC_SUFFIXES:
+        parts = parts[:-1]
+    name = re.sub(r'[^A-Za-z0-9_]', '_', '_'.join(parts)) or 'vehicle'
+    return name if name[0].isalpha() else 'v_' + name
+
+
+def _auto_vehicles(tracks: Mapping[str, PoseTrack]) -> list[VehicleSpec]:
+    """One vehicle per pose topic, named after it (made unique when two topics clash)."""
+    names = {t: vehicle_name(t) for t in sorted(tracks)}
+    clashes = {n for n in names.values() if list(names.values()).count(n) > 1}
+    specs, used = [], set()
+    for topic, name in names.items():
+        if name in clashes:
+            name = re.sub(r'[^A-Za-z0-9_]', '_', topic.strip('/')) or 'vehicle'
+        base, k = name, 2
+        while name in used:
+            name, k = f'{base}_{k}', k + 1
+        used.add(name)
+        specs.append(VehicleSpec(name=name, extra={'topic': topic,
+                                                   'type': tracks[topic].type_name}))
+    return specs
+
+
+def bind_vehicles(tracks: Mapping[str, PoseTrack], params: ReplayParams,
+                  meshes: Mapping[str, str], warnings: list[str]
+                  ) -> list[tuple[VehicleSpec, PoseTrack]]:
+    """Pair each vehicle with its pose track; problems are appended to `warnings`."""
+    specs = list(params.vehicles) if params.vehicles is not None else _auto_vehicles(tracks)
+    meshes = {_absolute_topic(t): m for t, m in meshes.items()}
+    pairs = []
+    for spec in specs:
+        topic = spec.extra['topic']
+        track = tracks.get(topic)
+        if track is None:
+            warnings.append(f'vehicle {spec.name}: no usable poses on {topic} in the bag')
+            continue
+        if track.type_name != spec.extra['type']:
+            warnings.append(f'vehicle {spec.name}: {topic} is {track.type_name}, not '
+                            f'{spec.extra["type"]}; read as {track.type_name}')
+        if track.frame_id != params.frame_id:
+            warnings.append(f'vehicle {spec.name}: poses on {topic} are in frame '
+                            f'"{track.frame_id}", not "{params.frame_id}"; used as they are')
+        extra = {**spec.extra, 'type': track.type_name}
+        pairs.append((replace(spec, mesh=meshes.get(topic, spec.mesh), extra=extra), track))
+    bound = {s.extra['topic'] for s, _ in pairs}
+    for topic in sorted(set(tracks) - bound):
+        warnings.append(f'{topic}: not in the vehicles list of the parameters; ignored')
+    for topic in sorted(set(meshes) - bound):
+        warnings.append(f'--mesh {topic}: no vehicle on that topic; ignored')
+    return pairs
+
+
+# ---- stepping --------------------------------------------------------------------------------
+
+
+@dataclass
+class _Driver:
+    """Per-step poses of one vehicle from its track."""
+
+    name: str
+    track: PoseTrack
+    index: np.ndarray
+    """Per step: index of the latest pose logged at or before the step time, or -1."""
+
+    def pose(self, k: int, t_ns: int) -> VehiclePose | None:
+        i = int(self.index[k])
+        if i < 0:
+            return None
+        tr = self.track
+        velocity = None if tr.velocity is None else tuple(float(v) for v in tr.velocity[i])
+        if t_ns - int(tr.log_time_ns[i]) > POSE_TIMEOUT_S * 1e9:
+            velocity = (0.0, 0.0, 0.0)
+        return VehiclePose(tuple(float(v) for v in tr.position[i]),
+                           tuple(float(v) for v in tr.orientation[i]), velocity)
+
+
+def step_times(tracks: list[PoseTrack], dt_ns: int, duration_s: float | None
+               ) -> np.ndarray:
+    """Step times [ns]: t0 + k dt from the first pose log time to the last (or t0 + duration)."""
+    t0 = min(int(t.log_time_ns[0]) for t in tracks)
+    t1 = max(int(t.log_time_ns[-1]) for t in tracks)
+    if duration_s is not None:
+        t1 = min(t1, t0 + int(round(duration_s * 1e9)))
+    return t0 + np.arange((t1 - t0) // dt_ns + 1, dtype=np.int64) * dt_ns
+
+
+@dataclass
+class ReplaySummary:
+    """What a replay did; `to_dict()` is what `grass-sim replay --json` prints."""
+
+    bag: str
+    device: str
+    blades: int
+    steps: int
+    dt_s: float
+    bag_duration_s: float
+    """Bag time covered by the steps [s]."""
+    wall_time_s: float
+    """Whole replay: reading, building, stepping, writing, PNG [s]."""
+    step_wall_s: float
+    """The stepping loop alone, outputs included [s]."""
+    ms_per_step_median: float
+    ms_per_step_p99: float
+    realtime_factor: float
+    """Bag time stepped per second of stepping-loop wall time."""
+    trampled_area_m2: float
+    """Area at least 50 % flattened [m^2]."""
+    topics: dict[str, str]
+    """Pose topic -> vehicle name."""
+    maps_written: int = 0
+    markers_written: int = 0
+    mcap: str | None = None
+    png: str | None = None
+    warnings: list[str] = dataclasses.field(default_factory=list)
+    map: TramplingMap | None = dataclasses.field(default=None, repr=False)
+    """The final trampling map (not in `to_dict`)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready summary."""
+        out = {k: v for k, v in self.__dict__.items() if k != 'map'}
+        out['vehicles'] = sorted(self.topics.values())
+        return out
+
+
+def _round(value: float, digits: int = 3) -> float:
+    return float(round(float(value), digits))
+
+
+# ---- outputs ---------------------------------------------------------------------------------
+
+
+def _ground(grid: TramplingMap, max_cells: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """TRIANGLE_LIST of the map as coarse ground quads at z = 0, coloured by flattening."""
+    rows, cols = grid.data.shape
+    block = max(1, math.ceil(max(rows, cols) / max_cells))
+    br, bc = math.ceil(rows / block), math.ceil(cols / block)
+    pad = np.full((br * block, bc * block), -1, np.int16)
+    pad[:rows, :cols] = grid.data
+    blocks = pad.reshape(br, block, bc, block).transpose(0, 2, 1, 3).reshape(br, bc, -1)
+    valid = blocks >= 0
+    mean = np.where(valid, blocks, 0).sum(axis=2) / np.maximum(valid.sum(axis=2), 1)
+    r, c = np.nonzero(valid.any(axis=2))
+    edge = block * grid.resolution
+    x0, y0 = grid.origin[0] + c * edge, grid.origin[1] + r * edge
+    xs = np.stack([x0, x0 + edge, x0 + edge, x0, x0 + edge, x0], axis=1)
+    ys = np.stack([y0, y0, y0 + edge, y0, y0 + edge, y0 + edge], axis=1)
+    points = np.stack([xs, ys, np.zeros_like(xs)], axis=2).reshape(-1, 3)
+    f = (mean[r, c] / 100.0)[:, None]
+    color = (1.0 - f) * np.array([0.26, 0.56, 0.15, 1.0]) + f * np.array([0.6, 0.54, 0.28, 1.0])
+    return points, np.repeat(color, 6, axis=0)
+
+
+def marker_array_bytes(sim: Any, grid: TramplingMap, stamp_ns: int, frame_id: str) -> bytes:
+    """CDR MarkerArray: DELETEALL, the ground coloured by the map, each placed vehicle."""
+    from grass_sim.ros import cdr
+
+    header = cdr.HeaderSpec.from_nanoseconds(stamp_ns, frame_id)
+    points, colors = _ground(grid)
+    specs = [cdr.MarkerSpec(header=header, action=cdr.DELETEALL),
+             cdr.MarkerSpec(header=header, ns='ground', type=cdr.TRIANGLE_LIST,
+                            points=points, colors=colors)]
+    for index, name in enumerate(sim.vehicle_names):
+        pose = sim.vehicle_pose(name)
+        if pose is not None:
+            specs.append(cdr.MarkerSpec(
+                header=header, ns='vehicles', id=index, type=cdr.TRIANGLE_LIST,
+                pose=cdr.PoseSpec(tuple(map(float, pose.position)),
+                                  tuple(map(float, pose.orientation))),
+                color=(0.33, 0.38, 0.24, 1.0),
+                points=sim.vehicle_triangles(name).reshape(-1, 3)))
+    return cdr.encode_marker_array(specs)
+
+
+class _Outputs:
+    """The session MCAP of a replay: inputs in log-time order, maps, markers."""
+
+    def __init__(self, path: Path | None, contents: BagContents, topics: list[str],
+                 params: ReplayParams, markers: bool) -> None:
+        from grass_sim.io.recorder import SessionRecorder
+
+        self.maps = self.markers = 0
+        self._inputs = [m for m in contents.messages if m.topic in set(topics)]
+        self._next = 0
+        self._frame = params.frame_id
+        self.recorder = None
+        if path is None:
+            return
+        path.parent.mkdir(parents=True, exist_ok=True)
+        period = 1.0 / params.marker_rate_hz if markers and params.marker_rate_hz > 0 else None
+        self.recorder = SessionRecorder(path, marker_period_s=period, chunk_interval_s=None)
+        for topic in topics:
+            info = contents.topics[topic]
+            self.recorder.add_input(topic, info.type_name, info.qos_profiles)
+
+    def inputs_until(self, t_ns: int) -> None:
+        """Write the input messages logged at or before `t_ns` (all with `t_ns=None`)."""
+        if self.recorder is None:
+            return
+        while self._next < len(self._inputs) and (
+                t_ns is None or self._inputs[self._next].log_time_ns <= t_ns):
+            m = self._inputs[self._next]
+            self.recorder.record_input(m.topic, m.data, m.log_time_ns, m.publish_time_ns)
+            self._next += 1
+
+    def map(self, grid: TramplingMap, t_ns: int, load_ns: int) -> None:
+        self.maps += 1
+        if self.recorder is not None:
+            self.recorder.record_map(grid, t_ns, frame_id=self._frame, map_load_time_ns=load_ns)
+
+    def markers_due(self, t_ns: int) -> bool:
+        return self.recorder is not None and self.recorder.markers_due(t_ns)
+
+    def marker(self, sim: Any, grid: TramplingMap, t_ns: int) -> None:
+        if self.recorder.record_markers(marker_array_bytes(sim, grid, t_ns, self._frame), t_ns):
+            self.markers += 1
+
+    def finish(self) -> None:
+        if self.recorder is not None:
+            self.inputs_until(None)
+            self.recorder.finish()
+
+
+# ---- the replay ------------------------------------------------------------------------------
+
+
+def _load(bag: str | os.PathLike, params: ReplayParams | str | os.PathLike | None,
+          meshes: Mapping[str, str] | None, warnings: list[str]):
+    """Open the bag and the parameters; pair vehicles with tracks, or raise `BagError`."""
+    if params is None:
+        params = ReplayParams()
+    elif not isinstance(params, ReplayParams):
+        params = load_params(params, warnings)
+    contents = open_bag(bag)
+    tracks = pose_tracks(contents)
+    warnings.extend(contents.warnings)
+    if not tracks:
+        found = ', '.join(f'{t} ({i.type_name or "unknown type"})'
+                          for t, i in sorted(contents.topics.items()))
+        raise BagError(f'{bag}: nothing to replay: no usable geometry_msgs/msg/PoseStamped or '
+                       f'nav_msgs/msg/Odometry messages (topics: {found or "none"})'
+                       + (f'; {len(warnings)} warnings' if warnings else ''))
+    pairs = bind_vehicles(tracks, params, meshes or {}, warnings)
+    if not pairs:
+        raise BagError(f'{bag}: nothing to replay: none of the vehicles in {params.source} '
+                       f'has poses in the bag (pose topics: {", ".join(sorted(tracks))})')
+    return params, contents, pairs
+
+
+def _run_steps(sim: Any, drivers: list[_Driver], times: np.ndarray, params: ReplayParams,
+               outputs: _Outputs, markers: bool, show_progress: bool) -> list[float]:
+    """Step through `times`, writing inputs, maps and markers as they come due."""
+    from grass_sim.scenarios import progress
+
+    dt = (int(times[1] - times[0]) if len(times) > 1 else
+          int(round(1e9 / params.sim_rate_hz))) / 1e9
+    map_period = int(round(1e9 / params.map_rate_hz)) if params.map_rate_hz > 0 else None
+    next_map, last_map = int(times[0]), None
+    step_ms: list[float] = []
+    with progress(len(times), 'replaying', show_progress) as bar:
+        for k, t in enumerate(times.tolist()):
+            outputs.inputs_until(t)
+            poses = {d.name: p for d in drivers if (p := d.pose(k, t)) is not None}
+            step_ms.append(sim.step(poses, dt).step_ms)
+            if map_period is not None and t >= next_map:
+                outputs.map(sim.trampling_map(), t, int(times[0]))
+                next_map, last_map = next_map + map_period, t
+            if markers and outputs.markers_due(t):
+                outputs.marker(sim, sim.trampling_map(), t)
+            bar.update(1)
+    if last_map != int(times[-1]):
+        outputs.map(sim.trampling_map(), int(times[-1]), int(times[0]))
+    return step_ms
+
+
+def _png(path: Path, grid: TramplingMap, field_config: FieldConfig,
+         drivers: list[_Driver], t_end: int, bag: str) -> None:
+    from grass_sim.plotting import save_map_png
+
+    x0, y0 = field_config.origin
+    cx, cy = field_config.cells
+    rect = (x0, y0, x0 + cx * field_config.cell_size, y0 + cy * field_config.cell_size)
+    tracks = {d.name: d.track.position[d.track.log_time_ns <= t_end, :2] for d in drivers}
+    save_map_png(grid, path, tracks=tracks, field_rect=rect,
+                 title=f'Trampling map, replay of {Path(bag).name}')
+
+
+def replay_bag(bag: str | os.PathLike, *, out: str | os.PathLike | None = None,
+               png: str | os.PathLike | None = None,
+               params: ReplayParams | str | os.PathLike | None = None,
+               meshes: Mapping[str, str] | None = None, device: str = 'cpu',
+               progress: bool = True, markers: bool = False,
+               duration_s: float | None = None) -> ReplaySummary:
+    """Replay a bag's vehicle poses through the simulator (see the module docstring).
+
+    Args:
+        bag: rosbag2 MCAP file or bag directory.
+        out: Session MCAP to write (inputs, maps, parameters, markers); None writes none.
+        png: PNG of the final map to write; None writes none.
+        params: `ReplayParams`, or a node parameter file; None: the node's defaults.
+        meshes: Topic -> mesh path (or `builtin:tank`), overriding the parameters.
+        device: Warp device: 'cpu', 'cuda' or 'auto'.
+        progress: Show a progress bar when stderr is a terminal.
+        markers: Also write `/grass_sim/markers` at `marker_rate_hz` of bag time.
+        duration_s: Replay only the first `duration_s` of bag time (None: all) [s].
+
+    Returns:
+        The summary, with the final map in `summary.map`.
+
+    Raises:
+        BagError: The bag cannot be read, or no usable pose is left in it.
+        ParameterError, MeshError, FieldTooLargeError: Bad parameters or mesh.
+    """
+    from grass_sim.simulation import Simulation
+
+    t_start = time.perf_counter()
+    warnings: list[str] = []
+    params, contents, pairs = _load(bag, params, meshes, warnings)
+    dt_ns = max(1, int(round(1e9 / params.sim_rate_hz)))
+    times = step_times([t for _, t in pairs], dt_ns, duration_s)
+    specs = [s for s, _ in pairs]
+    sim = Simulation(params.field, specs, params.solver, device=device,
+                     map_resolution=params.map_resolution)
+    drivers = [_Driver(s.name, t, np.searchsorted(t.log_time_ns, times, side='right') - 1)
+               for s, t in pairs]
+    outputs = _Outputs(Path(out) if out is not None else None, contents,
+                       [s.extra['topic'] for s in specs], params, markers)
+    try:
+        if outputs.recorder is not None:
+            outputs.recorder.record_parameters(params_yaml(params, specs), int(times[0]))
+        t_loop = time.perf_counter()
+        step_ms = _run_steps(sim, drivers, times, params, outputs, markers, progress)
+        loop_s = time.perf_counter() - t_loop
+    finally:
+        outputs.finish()
+    grid = sim.trampling_map()
+    if png is not None:
+        _png(Path(png), grid, params.field, drivers, int(times[-1]), str(bag))
+    stepped_s = len(times) * dt_ns / 1e9
+    return ReplaySummary(
+        bag=str(bag), device=sim.device, blades=params.field.blade_count, steps=len(times),
+        dt_s=dt_ns / 1e9, bag_duration_s=_round(int(times[-1] - times[0]) / 1e9),
+        wall_time_s=_round(time.perf_counter() - t_start), step_wall_s=_round(loop_s),
+        ms_per_step_median=_round(np.median(step_ms)),
+        ms_per_step_p99=_round(np.percentile(step_ms, 99)),
+        realtime_factor=_round(stepped_s / max(loop_s, 1e-9)),
+        trampled_area_m2=_round(grid.trampled_area()),
+        topics={s.extra['topic']: s.name for s in specs}, maps_written=outputs.maps,
+        markers_written=outputs.markers, mcap=None if out is None else str(out),
+        png=None if png is None else str(png), warnings=warnings, map=grid)

@@ -1,0 +1,366 @@
+"""The vehicle's OBB binary hierarchy (paper section 3.2) with eq. 8 equivalent normals.
+
+Built once when a vehicle is loaded, top-down: the root box holds the whole mesh, each inner
+node splits its triangles in two along one of its box's axes, and leaves hold at most
+`leaf_size` triangles. All arrays are in the vehicle frame (x forward, y left, z up) in metres,
+float32 / int32, so they can go to the GPU as they are.
+
+Box fit: each node's candidate axes are (a) the principal axes of its triangles' vertices,
+each vertex weighted by a third of its triangle's area (uniform weights if the node has no
+area), and (b) the vehicle frame's axes; the candidate whose padded box has the smaller volume
+wins (ties go to the vehicle axes, which also covers coplanar and axis-aligned sets). The
+extents come from projecting every vertex of the node onto the axes, plus `pad` on each side,
+so every box contains all of its triangles. A child's box is fit to the child's own triangles
+and is not necessarily inside its parent's box.
+
+Split (the paper does not say how): `split='median'` cuts at the median of the triangle
+centroids along the box's longest axis (a balanced tree). The default `split='sah'` sorts the
+centroids along each box axis and takes the axis and cut of the smallest surface-area
+heuristic, keeping at least a quarter of the triangles on each side (depth <= about
+log_{4/3}(T / leaf_size)). On the built-in tank it separates the hull and turret from the
+tracks early, so the boxes of a cut at depth 4-8 cover much less of the grass layer under the
+vehicle than the median split's (which mixes both tracks and the hull down to depth ~8):
+collision precision then improves steadily with depth.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from grass_sim.errors import ParameterError
+
+_TIE = 1.0 - 1e-9
+"""PCA axes replace the vehicle axes only if their box is smaller by more than this ratio."""
+
+
+def _triangle_geometry(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Areas [m^2] and unit normals of (T, 3, 3) triangles (zero normal if degenerate)."""
+    cross = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+    double = np.linalg.norm(cross, axis=1)
+    normals = np.divide(cross, double[:, None], out=np.zeros_like(cross),
+                        where=double[:, None] > 0.0)
+    return 0.5 * double, normals
+
+
+def _box_for_axes(points: np.ndarray, axes: np.ndarray,
+                  pad: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Centre [m], padded half extents [m] and volume [m^3] of the box of `points` whose
+    axes are the rows of `axes`."""
+    proj = points @ axes.T
+    lo, hi = proj.min(0), proj.max(0)
+    half = 0.5 * (hi - lo) + pad
+    return axes.T @ (0.5 * (lo + hi)), half, float(np.prod(half))
+
+
+def _pca_axes(points: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Rows: the weighted principal axes of `points`, largest spread first, right-handed."""
+    total = weights.sum()
+    if not total > 0.0:
+        weights, total = np.ones(len(points)), float(len(points))
+    mean = weights @ points / total
+    dev = points - mean
+    cov = (dev * weights[:, None]).T @ dev / total
+    _, vecs = np.linalg.eigh(cov)
+    axes = vecs[:, ::-1].T.copy()
+    (ax, ay, az), (bx, by, bz) = axes[0], axes[1]
+    axes[2] = (ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx)  # u x v: right-handed
+    return axes
+
+
+def _fit_obb(tris: np.ndarray, areas: np.ndarray,
+             pad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Oriented box of (k, 3, 3) triangles: centre (3,), axes (3, 3) rows, half (3,) [m]."""
+    points = tris.reshape(-1, 3)
+    identity = np.eye(3)
+    c_id, h_id, v_id = _box_for_axes(points, identity, pad)
+    pca = _pca_axes(points, np.repeat(areas / 3.0, 3))
+    c_pca, h_pca, v_pca = _box_for_axes(points, pca, pad)
+    if v_pca < _TIE * v_id:
+        return c_pca, pca, h_pca
+    return c_id, identity, h_id
+
+
+SPLITS = ('sah', 'median')
+"""Split rules of `ObbTree.build`."""
+
+BALANCE = 0.25
+"""With `split='sah'`, each child keeps at least this fraction of its parent's triangles."""
+
+
+def _surface_area(extent: np.ndarray) -> np.ndarray:
+    """Half the surface area of boxes with (..., 3) full extents [m^2]."""
+    ex, ey, ez = extent[..., 0], extent[..., 1], extent[..., 2]
+    return ex * ey + ey * ez + ex * ez
+
+
+def _sah_cost(lo: np.ndarray, hi: np.ndarray, cuts: np.ndarray, pad: float) -> np.ndarray:
+    """Surface-area-heuristic cost of cutting sorted triangles at each of `cuts`.
+
+    Args:
+        lo: (m, k, 3) per-triangle minimum in the parent's box axes [m], one row of triangles
+            per candidate axis, sorted along that axis.
+        hi: (m, k, 3) per-triangle maximum, same order [m].
+        cuts: (c,) sizes of the first child.
+        pad: Box margin [m].
+
+    Returns:
+        (m, c) cost: sum over the two children of (box surface area x triangle count) [m^2].
+    """
+    k = lo.shape[1]
+    pre = np.maximum.accumulate(hi, axis=1) - np.minimum.accumulate(lo, axis=1)
+    suf = (np.maximum.accumulate(hi[:, ::-1], axis=1)
+           - np.minimum.accumulate(lo[:, ::-1], axis=1))[:, ::-1]
+    return (_surface_area(pre[:, cuts - 1] + 2.0 * pad) * cuts
+            + _surface_area(suf[:, cuts] + 2.0 * pad) * (k - cuts))
+
+
+def _split_order(tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray, half: np.ndarray,
+                 split: str, pad: float) -> tuple[np.ndarray, int]:
+    """How to split a node: a permutation of its triangles and the size of the first child.
+
+    Candidates are the box axes along which the triangle centroids spread, longest first.
+    `split='median'`: sorted by centroid along the longest candidate, cut at the median
+    (k // 2). `split='sah'`: sorted by centroid along a candidate and cut anywhere that leaves
+    at least `BALANCE` of the triangles in each child, choosing the axis and cut of the
+    smallest surface-area-heuristic cost (`_sah_cost`, boxes measured in the parent's axes);
+    near-ties go to the longer axis, then to the more balanced cut. In both, a half split by
+    count in the current order if all centroids coincide.
+    """
+    k = len(centroids)
+    proj = centroids @ axes[np.argsort(-half, kind='stable')].T
+    spread = np.ptp(proj, axis=0) > 1e-12 * (1.0 + np.abs(proj).max(axis=0))
+    if not spread.any():
+        return np.arange(k), k // 2
+    orders = np.argsort(proj[:, spread], axis=0, kind='stable').T
+    if split == 'median':
+        return orders[0], k // 2
+    local = tris @ axes.T
+    first = max(1, min(k // 2, math.ceil(BALANCE * k)))
+    cuts = np.arange(first, k - first + 1)
+    cost = _sah_cost(local.min(axis=1)[orders], local.max(axis=1)[orders], cuts, pad)
+    near = cost <= cost.min() * (1.0 + 1e-6)
+    rank = np.arange(len(orders))[:, None] * (k + 1.0) + np.abs(cuts - 0.5 * k)[None, :]
+    axis, cut = np.unravel_index(np.argmin(np.where(near, rank, np.inf)), cost.shape)
+    return orders[axis], int(cuts[cut])
+
+
+def _check_inputs(vertices: np.ndarray, faces: np.ndarray, leaf_size: int, pad: float,
+                  split: str) -> None:
+    """Raise ParameterError naming the first bad argument."""
+    if split not in SPLITS:
+        raise ParameterError(f'split must be one of {SPLITS}, got {split!r}')
+    if isinstance(leaf_size, bool) or not isinstance(leaf_size, (int, np.integer)) \
+            or leaf_size < 1:
+        raise ParameterError(f'leaf_size must be an integer >= 1, got {leaf_size!r}')
+    if not (isinstance(pad, (int, float, np.floating)) and np.isfinite(pad) and pad >= 0.0):
+        raise ParameterError(f'pad must be a finite number >= 0 [m], got {pad!r}')
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise ParameterError(f'vertices must have shape (V, 3), got {vertices.shape}')
+    if not np.all(np.isfinite(vertices)):
+        raise ParameterError('vertices must all be finite')
+    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
+        raise ParameterError(f'faces must have shape (F, 3) with F >= 1, got {faces.shape}')
+    if not np.issubdtype(faces.dtype, np.integer):
+        raise ParameterError(f'faces must be integer vertex indices, got dtype {faces.dtype}')
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise ParameterError(f'faces index vertices outside [0, {len(vertices) - 1}]: '
+                             f'min {faces.min()}, max {faces.max()}')
+
+
+@dataclass(eq=False)
+class ObbTree:
+    """OBB binary hierarchy of a vehicle mesh; node 0 is the root, children follow parents.
+
+    Nodes are stored breadth first, so the nodes of one depth are contiguous. Every node,
+    inner or leaf, owns the contiguous triangle range `triangles[tri_start : tri_start +
+    tri_count]`, and the two children's ranges split their parent's range in two.
+    """
+
+    center: np.ndarray
+    """(N, 3) float32 box centres, vehicle frame [m]."""
+    axes: np.ndarray
+    """(N, 3, 3) float32; rows are the box's unit axes u, v, w (orthonormal, right-handed)."""
+    half: np.ndarray
+    """(N, 3) float32 half extents along u, v, w [m], `pad` included."""
+    eqn: np.ndarray
+    """(N, 3) float32 equivalent normal of eq. 8, sum(S_i N_i) / sum(S_i), not renormalised
+    (its length is 1 for a flat node and near 0 for a closed one); zero if the node has no
+    area."""
+    area: np.ndarray
+    """(N,) float32 total triangle area of the node [m^2]."""
+    left: np.ndarray
+    """(N,) int32 index of the first child, -1 for a leaf."""
+    right: np.ndarray
+    """(N,) int32 index of the second child, -1 for a leaf."""
+    depth: np.ndarray
+    """(N,) int32 depth, root = 0."""
+    tri_start: np.ndarray
+    """(N,) int32 first triangle of the node's range."""
+    tri_count: np.ndarray
+    """(N,) int32 number of triangles in the node's range."""
+    triangles: np.ndarray
+    """(T, 3, 3) float32 triangle vertices [m], reordered so that node ranges are contiguous."""
+    tri_normals: np.ndarray
+    """(T, 3) float32 unit normals of `triangles` (right-hand rule; zero if degenerate)."""
+    tri_order: np.ndarray
+    """(T,) int32: `triangles[k]` is face `tri_order[k]` of the input."""
+
+    @classmethod
+    def build(cls, vertices: np.ndarray, faces: np.ndarray, *, leaf_size: int = 4,
+              pad: float = 1e-4, split: str = 'sah') -> 'ObbTree':
+        """Build the hierarchy top-down.
+
+        Args:
+            vertices: (V, 3) vertex positions, vehicle frame [m].
+            faces: (F, 3) integer vertex indices, F >= 1; normals follow the right-hand rule.
+            leaf_size: Most triangles in a leaf (>= 1).
+            pad: Margin added to every half extent [m] (>= 0).
+            split: 'sah' (surface area heuristic, the default) or 'median' (median of the
+                centroids along the longest box axis); see the module docstring.
+
+        Returns:
+            The tree.
+
+        Raises:
+            ParameterError: Naming `leaf_size`, `pad`, `split`, `vertices` or `faces` when
+                invalid.
+        """
+        verts = np.asarray(vertices, dtype=np.float64)
+        face_idx = np.asarray(faces)
+        _check_inputs(verts, face_idx, leaf_size, pad, split)
+        tris = verts[face_idx.astype(np.int64)]
+        areas, normals = _triangle_geometry(tris)
+        weighted = areas[:, None] * normals
+        centroids = tris.mean(axis=1)
+        order = np.arange(len(tris))
+        nodes: dict[str, list] = {k: [] for k in ('center', 'axes', 'half', 'eqn', 'area',
+                                                  'left', 'right', 'depth', 'start', 'count')}
+        _append_node(nodes, 0, len(tris), 0)
+        i = 0
+        while i < len(nodes['start']):
+            start, count = nodes['start'][i], nodes['count'][i]
+            idx = order[start:start + count]
+            center, axes, half = _fit_obb(tris[idx], areas[idx], float(pad))
+            total = areas[idx].sum()
+            nodes['center'].append(center)
+            nodes['axes'].append(axes)
+            nodes['half'].append(half)
+            nodes['area'].append(total)
+            nodes['eqn'].append(weighted[idx].sum(0) / total if total > 0.0 else np.zeros(3))
+            if count > leaf_size:
+                perm, mid = _split_order(tris[idx], centroids[idx], axes, half, split,
+                                         float(pad))
+                order[start:start + count] = idx[perm]
+                nodes['left'].append(len(nodes['start']))
+                _append_node(nodes, start, mid, nodes['depth'][i] + 1)
+                nodes['right'].append(len(nodes['start']))
+                _append_node(nodes, start + mid, count - mid, nodes['depth'][i] + 1)
+            else:
+                nodes['left'].append(-1)
+                nodes['right'].append(-1)
+            i += 1
+        return cls._from_lists(nodes, tris, normals, order)
+
+    @classmethod
+    def _from_lists(cls, nodes: dict[str, list], tris: np.ndarray, normals: np.ndarray,
+                    order: np.ndarray) -> 'ObbTree':
+        """Pack the per-node lists and the reordered triangles into the tree's arrays."""
+        f32, i32 = np.float32, np.int32
+        return cls(center=np.array(nodes['center'], f32).reshape(-1, 3),
+                   axes=np.array(nodes['axes'], f32).reshape(-1, 3, 3),
+                   half=np.array(nodes['half'], f32).reshape(-1, 3),
+                   eqn=np.array(nodes['eqn'], f32).reshape(-1, 3),
+                   area=np.array(nodes['area'], f32),
+                   left=np.array(nodes['left'], i32), right=np.array(nodes['right'], i32),
+                   depth=np.array(nodes['depth'], i32),
+                   tri_start=np.array(nodes['start'], i32),
+                   tri_count=np.array(nodes['count'], i32),
+                   triangles=tris[order].astype(f32), tri_normals=normals[order].astype(f32),
+                   tri_order=order.astype(i32))
+
+    @property
+    def node_count(self) -> int:
+        """Number of nodes N."""
+        return int(len(self.center))
+
+    @property
+    def triangle_count(self) -> int:
+        """Number of triangles T."""
+        return int(len(self.triangles))
+
+    @property
+    def max_depth(self) -> int:
+        """Depth of the deepest leaf (0 for a tree that is one leaf)."""
+        return int(self.depth.max())
+
+    @property
+    def is_leaf(self) -> np.ndarray:
+        """(N,) bool, True for leaves."""
+        return self.left < 0
+
+    def cut(self, depth: int) -> np.ndarray:
+        """Nodes that act at collision precision `depth`.
+
+        Args:
+            depth: Tree depth, >= 0 (0 = root box only; any depth beyond `max_depth`, such as
+                `config.EXACT_DEPTH`, gives the leaves).
+
+        Returns:
+            (K,) int32 node indices, ascending: the nodes at that depth plus the leaves above
+            it; together their triangle ranges cover every triangle exactly once.
+
+        Raises:
+            ParameterError: If `depth` is not an integer >= 0.
+        """
+        if isinstance(depth, bool) or not isinstance(depth, (int, np.integer)) or depth < 0:
+            raise ParameterError(f'depth must be an integer >= 0, got {depth!r}')
+        mask = (self.depth == depth) | (self.is_leaf & (self.depth < depth))
+        return np.flatnonzero(mask).astype(np.int32)
+
+    def node_corners(self) -> np.ndarray:
+        """(N, 8, 3) float64 corners of every node's box, vehicle frame [m]."""
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
+                         dtype=np.float64)
+        local = signs[None] * self.half.astype(np.float64)[:, None, :]
+        return self.center.astype(np.float64)[:, None, :] + local @ self.axes.astype(np.float64)
+
+    def root_aabb(self) -> tuple[np.ndarray, np.ndarray]:
+        """Axis-aligned bounds of the root box (it holds every triangle), for culling cells.
+
+        Deeper boxes may poke out of their parent's box (see `all_boxes_aabb`); a descent that
+        only tests a node's children after the node itself was hit never reaches beyond the
+        root box, so these bounds suffice for it.
+
+        Returns:
+            (lo, hi), each (3,) float64, vehicle frame [m].
+        """
+        return self._aabb(np.array([0]))
+
+    def all_boxes_aabb(self) -> tuple[np.ndarray, np.ndarray]:
+        """Axis-aligned bounds of the union of every node's box, vehicle frame [m].
+
+        Use these instead of `root_aabb` to cull for a test that checks the nodes of a cut
+        directly, without testing their ancestors first.
+        """
+        return self._aabb(np.arange(self.node_count))
+
+    def _aabb(self, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) float64 axis-aligned bounds of the boxes of `nodes` [m]."""
+        axes = self.axes[nodes].astype(np.float64)
+        ext = (np.abs(axes) * self.half[nodes].astype(np.float64)[:, :, None]).sum(axis=1)
+        center = self.center[nodes].astype(np.float64)
+        return (center - ext).min(axis=0), (center + ext).max(axis=0)
+
+    def __repr__(self) -> str:
+        return (f'ObbTree(nodes={self.node_count}, triangles={self.triangle_count}, '
+                f'max_depth={self.max_depth})')
+
+
+def _append_node(nodes: dict[str, list], start: int, count: int, depth: int) -> None:
+    """Register a node's triangle range and depth; its box is fit when it is visited."""
+    nodes['start'].append(start)
+    nodes['count'].append(count)
+    nodes['depth'].append(depth)
