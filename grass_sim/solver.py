@@ -133,6 +133,9 @@ class SolverTrample:
         self._to_vehicle = wp.zeros(max(1, len(v)), dtype=wp.transform, device=d)
         self._host_to_vehicle = np.tile(FAR_AWAY, (max(1, len(v)), 1)).astype(np.float32)
         self._moving = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
+        self.blade_level: np.ndarray | None = None
+        """Optional (patches_y, patches_x) bool mask of patches simulated as blades; None = all.
+        Patches outside it are left to the level-of-detail layer (billboards)."""
         self.last_stats = StepStats()
 
     # -- launching ---------------------------------------------------------------------------
@@ -219,6 +222,8 @@ class SolverTrample:
         for c in controls:
             mask, cells = self.contact_mask(c)
             stats.cells += cells
+            if self.blade_level is not None:
+                mask &= self.blade_level
             if mask.any():
                 contact |= mask
                 moving.append(c)
@@ -230,6 +235,8 @@ class SolverTrample:
                                               for c in moving])
         side = model.layout.side
         domain = _dilate(contact, math.ceil(stats.generations / side))
+        if self.blade_level is not None:
+            domain &= self.blade_level
         state.last_contact[domain.ravel()] = state.time
         state.unsettled |= domain.ravel()
         contact_ids = np.flatnonzero(contact.ravel())
