@@ -1,5 +1,5 @@
 # grass_sim: everything a fresh Debian machine needs comes from PyPI into .venv.
-PYTHON ?= python3.11
+PYTHON ?= $(shell scripts/bootstrap-python.sh)
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
@@ -7,6 +7,7 @@ STAMP := $(VENV)/.installed
 .PHONY: venv demo test bench clean
 
 $(STAMP): requirements.txt requirements-test.txt setup.py
+	test -n "$(PYTHON)"
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -r requirements-test.txt
