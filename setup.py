@@ -15,6 +15,7 @@ setup(
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', glob('config/*.yaml')),
         ('share/' + package_name + '/rviz', glob('rviz/*.rviz')),
+        ('share/' + package_name + '/bags', ['bags/demo.mcap', 'bags/straight_tank.mcap']),
     ],
     install_requires=['setuptools'],
     zip_safe=True,

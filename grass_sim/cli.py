@@ -20,6 +20,15 @@ def _out(args: argparse.Namespace):
     return getattr(args, 'stdout', None) or sys.stdout
 
 
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows defaults, except None and False (options whose help says what happens)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        if action.default in (None, False):
+            return action.help or ''
+        return super()._get_help_string(action)
+
+
 def _device_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument('--device', default='cpu', choices=('auto', 'cpu', 'cuda'),
                    help='Warp device')
@@ -134,7 +143,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result), file=_out(args))
         return 0
-    print(_format_summary(result))
+    print(_format_summary({k: v for k, v in result.items() if k not in ('png', 'mcap')}))
     print(f'\nmap picture:  {Path(summary.png).resolve()}\n'
           f'session MCAP: {Path(summary.mcap).resolve()} (open it in Foxglove, or '
           '`ros2 bag play` it)')
@@ -184,7 +193,7 @@ def _add_replay(sub) -> None:
         description='Steps the simulator in bag time at a fixed dt with the vehicle poses of '
         'every PoseStamped/Odometry topic (or the vehicles of --params), faster than real '
         'time, and writes the session MCAP and a PNG of the final trampling map.',
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=_Help)
     p.add_argument('bag', help='rosbag2 MCAP file or bag directory')
     p.add_argument('--out', metavar='OUT.mcap',
                    help='session MCAP to write (default: out/<bag>_replay.mcap)')
@@ -202,7 +211,7 @@ def _add_replay(sub) -> None:
 
 def _add_demo(sub) -> None:
     p = sub.add_parser('demo', help='replay the 60 s demo bag on the default field',
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=_Help)
     p.add_argument('--out-dir', default='out',
                    help='where demo_session.mcap and demo_map.png are written')
     _device_arg(p)
@@ -213,7 +222,7 @@ def _add_demo(sub) -> None:
 def _add_play(sub) -> None:
     p = sub.add_parser(
         'play', help='publish a bag on live topics with /clock (like ros2 bag play --clock)',
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=_Help)
     p.add_argument('bag', help='rosbag2 MCAP file or bag directory')
     p.add_argument('--rate', type=float, default=1.0, help='playback speed factor')
     p.add_argument('--loop', action='store_true', help='start again at the end (the clock '

@@ -426,10 +426,12 @@ class ReplaySummary:
     warnings: list[str] = dataclasses.field(default_factory=list)
     map: TramplingMap | None = dataclasses.field(default=None, repr=False)
     """The final trampling map (not in `to_dict`)."""
+    step_ms: list[float] = dataclasses.field(default_factory=list, repr=False)
+    """Wall time of each core step [ms] (not in `to_dict`)."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary."""
-        out = {k: v for k, v in self.__dict__.items() if k != 'map'}
+        out = {k: v for k, v in self.__dict__.items() if k not in ('map', 'step_ms')}
         out['vehicles'] = sorted(self.topics.values())
         return out
 
@@ -658,4 +660,5 @@ def replay_bag(bag: str | os.PathLike, *, out: str | os.PathLike | None = None,
         trampled_area_m2=_round(grid.trampled_area()),
         topics={s.extra['topic']: s.name for s in specs}, maps_written=outputs.maps,
         markers_written=outputs.markers, mcap=None if out is None else str(out),
-        png=None if png is None else str(png), warnings=warnings, map=grid)
+        png=None if png is None else str(png), warnings=warnings, map=grid,
+        step_ms=step_ms)

@@ -1,0 +1,33 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Benchmark scenario `replay_demo`: the 60 s demo bag replayed offline at the node's 50 Hz.
+
+Registered with `grass_sim.bench` on import (list this module in `EXTRA_SCENARIO_MODULES`).
+The issue's target: at least 5x real time on the 2-core CPU, 100x on the GPU machine.
+"""
+
+from __future__ import annotations
+
+from grass_sim.bench import scenario, summarize
+
+QUICK_DURATION_S = 5.0
+"""Bag time replayed in quick mode [s]."""
+
+
+@scenario('replay_demo')
+def bench_replay_demo(device: str, quick: bool) -> list[dict]:
+    """Replay `bags/demo.mcap` on the default field (quick: its first 5 s), no files written.
+
+    Returns:
+        One row: ms/step median and p99 of the core's steps, the whole replay's wall time
+        [s] and `realtime_factor` (bag time stepped per second of stepping-loop wall time).
+    """
+    from grass_sim.cli import find_demo_bag
+    from grass_sim.replay import replay_bag
+
+    summary = replay_bag(find_demo_bag(), device=device, progress=False,
+                         duration_s=QUICK_DURATION_S if quick else None)
+    return [summarize('replay_demo_50hz', summary.blades, summary.device, summary.step_ms,
+                      wall_time_s=summary.wall_time_s, step_wall_s=summary.step_wall_s,
+                      bag_duration_s=summary.bag_duration_s,
+                      realtime_factor=summary.realtime_factor,
+                      trampled_area_m2=summary.trampled_area_m2)]

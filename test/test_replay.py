@@ -1,0 +1,344 @@
+# SPDX-License-Identifier: Apache-2.0
+"""grass_sim.replay and `grass-sim replay`: determinism, third-party bags, outputs, bad bags.
+
+Small fields only (12 m x 12 m, 256 blades per cell) so the whole file runs in well under a
+minute on two cores; speed is measured by `grass-sim bench`, not here.
+"""
+
+import importlib.util
+import json
+from pathlib import Path
+import struct
+
+from mcap.reader import make_reader
+from mcap.writer import Writer
+from mcap_ros2.decoder import DecoderFactory
+import numpy as np
+import pytest
+
+from grass_sim import cli
+from grass_sim.errors import BagError, ParameterError
+from grass_sim.io import qos
+from grass_sim.io.bag_reader import open_bag
+from grass_sim.io.mcap_writer import SessionWriter
+from grass_sim.io.ros_types import message_definition
+from grass_sim.replay import load_params, replay_bag, vehicle_name
+
+REPO = Path(__file__).resolve().parents[1]
+BAGS = REPO / 'bags'
+STRAIGHT = BAGS / 'straight_tank.mcap'
+T0 = 1_700_000_000 * 10**9
+POSE = 'geometry_msgs/msg/PoseStamped'
+ODOM = 'nav_msgs/msg/Odometry'
+SMALL = """\
+grass_sim:
+  ros__parameters:
+    field.size: [12.0, 12.0]
+    field.blades_per_cell: 256
+"""
+SUMMARY_KEYS = {'bag', 'device', 'blades', 'steps', 'dt_s', 'bag_duration_s', 'wall_time_s',
+                'step_wall_s', 'ms_per_step_median', 'ms_per_step_p99', 'realtime_factor',
+                'trampled_area_m2', 'topics', 'vehicles', 'maps_written', 'markers_written',
+                'mcap', 'png', 'warnings'}
+
+
+def _load_make_bags():
+    spec = importlib.util.spec_from_file_location('make_bags', BAGS / 'make_bags.py')
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+make_bags = _load_make_bags()
+encode_pose = make_bags.encoder(POSE)
+
+
+@pytest.fixture
+def small(tmp_path) -> Path:
+    """A parameter file for a 12 m x 12 m field with 256 blades per cell."""
+    path = tmp_path / 'small.yaml'
+    path.write_text(SMALL)
+    return path
+
+
+def _pose_bag(path: Path, n: int = 150, chunk_size: int = 2048) -> Path:
+    """A tank along +x at y = 0, 5 m/s, 50 Hz, many small chunks (x = -4 + 0.1 k)."""
+    with SessionWriter(path, chunk_interval_s=None, chunk_size=chunk_size) as writer:
+        writer.add_topic('/tank/pose', POSE, [qos.SENSOR_DATA])
+        for k in range(n):
+            stamp = T0 + k * 20_000_000
+            writer.write('/tank/pose', encode_pose(make_bags.pose_stamped(
+                stamp, 'map', (-4.0 + 0.1 * k, 0.0, 0.0), 0.0)), stamp, stamp - 500)
+    return path
+
+
+def _run_cli(capsys, *args) -> tuple[int, str, str]:
+    code = cli.main([str(a) for a in args])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def _replay_cli(capsys, bag: Path, small: Path, tmp_path: Path, *extra):
+    return _run_cli(capsys, 'replay', bag, '--params', small, '--out', tmp_path / 'out.mcap',
+                    '--png', tmp_path / 'map.png', '--json', *extra)
+
+
+def _read_out(path: Path):
+    with open(path, 'rb') as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        return list(reader.iter_decoded_messages(log_time_order=True))
+
+
+# -- core behaviour ----------------------------------------------------------------------------
+
+
+def test_replay_is_deterministic(small):
+    first = replay_bag(STRAIGHT, params=small, progress=False)
+    second = replay_bag(STRAIGHT, params=small, progress=False)
+    assert first.steps == second.steps == 251  # 5 s at 50 Hz, both ends included
+    assert first.map.data.dtype == np.int8
+    assert np.array_equal(first.map.data, second.map.data)
+    assert first.map.data.tobytes() == second.map.data.tobytes()
+    assert first.trampled_area_m2 == second.trampled_area_m2 > 30.0
+
+
+def test_vehicle_names_and_params(tmp_path):
+    assert vehicle_name('/tank/pose') == 'tank'
+    assert vehicle_name('/rover/odom') == 'rover'
+    assert vehicle_name('/robots/a/odometry') == 'robots_a'
+    assert vehicle_name('/pose') == 'pose'
+    assert vehicle_name('/1x/pose') == 'v_1x'
+    path = tmp_path / 'p.yaml'
+    path.write_text('/**:\n  ros__parameters:\n    sim_rate_hz: 25.0\n    precision: exact\n'
+                    'grass_sim:\n  ros__parameters:\n    sim_rate_hz: 20.0\n'
+                    '    field: {size: [8.0, 6.0]}\n    vehicles: [t]\n'
+                    '    vehicles.t.topic: tank/pose\n    bogus: 1\n')
+    warnings = []
+    params = load_params(path, warnings)
+    assert params.sim_rate_hz == 20.0 and params.field.size == (8.0, 6.0)
+    assert params.solver.precision > 8  # exact
+    assert params.vehicles[0].extra == {'topic': '/tank/pose', 'type': POSE}
+    assert warnings and 'bogus' in warnings[0]
+    path.write_text('grass_sim:\n  ros__parameters:\n    field.blades_per_cell: 100\n')
+    with pytest.raises(ParameterError, match='field.blades_per_cell'):
+        load_params(path)
+    path.write_text('other_node:\n  ros__parameters: {a: 1}\n')
+    with pytest.raises(ParameterError, match='no "grass_sim:"'):
+        load_params(path)
+
+
+def test_params_vehicle_list_selects_topics(tmp_path):
+    path = tmp_path / 'p.yaml'
+    path.write_text(SMALL + '    vehicles: [rover]\n    vehicles.rover.topic: /rover/odom\n'
+                    '    vehicles.rover.type: Odometry\n')
+    summary = replay_bag(BAGS / 'demo.mcap', params=path, progress=False, duration_s=0.5)
+    assert summary.topics == {'/rover/odom': 'rover'}
+    assert any('/tank/pose: not in the vehicles list' in w for w in summary.warnings)
+
+
+def test_third_party_rosbags_odometry_bag(small, tmp_path):
+    """A bag written by rosbags (not our writer), Odometry only: it tramples along the path."""
+    rosbags = pytest.importorskip('rosbags.rosbag2')
+    from rosbags.typesys import get_typestore, Stores
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    Odometry = store.types[ODOM]
+    Header, Time = store.types['std_msgs/msg/Header'], store.types['builtin_interfaces/msg/Time']
+    geo = {n: store.types[f'geometry_msgs/msg/{n}'] for n in (
+        'Pose', 'Point', 'Quaternion', 'PoseWithCovariance', 'Twist', 'TwistWithCovariance',
+        'Vector3')}
+    bag_dir = tmp_path / 'husky_bag'
+    cov = np.zeros(36, np.float64)
+    with rosbags.Writer(bag_dir, version=9, storage_plugin=rosbags.StoragePlugin.MCAP) as w:
+        conn = w.add_connection('/husky/odom', ODOM, typestore=store)
+        for k in range(151):  # x = 2 m, y from -6 to 6 at 4 m/s, heading +y
+            t = T0 + k * 20_000_000
+            sec, nsec = divmod(t, 10**9)
+            pose = geo['Pose'](position=geo['Point'](x=2.0, y=-6.0 + 0.08 * k, z=0.0),
+                               orientation=geo['Quaternion'](x=0.0, y=0.0, z=0.7071067811865476,
+                                                             w=0.7071067811865476))
+            zero = geo['Vector3'](x=0.0, y=0.0, z=0.0)
+            twist = geo['Twist'](linear=geo['Vector3'](x=4.0, y=0.0, z=0.0), angular=zero)
+            msg = Odometry(header=Header(stamp=Time(sec=sec, nanosec=nsec), frame_id='map'),
+                           child_frame_id='base_link',
+                           pose=geo['PoseWithCovariance'](pose=pose, covariance=cov),
+                           twist=geo['TwistWithCovariance'](twist=twist, covariance=cov))
+            w.write(conn, t, store.serialize_cdr(msg, ODOM))
+    summary = replay_bag(bag_dir, params=small, progress=False)
+    assert summary.topics == {'/husky/odom': 'husky'}
+    grid = summary.map
+    on_path = [grid.data[grid.cell_of(2.0, y)] for y in np.arange(-4.0, 4.1, 1.0)]
+    assert min(on_path) >= 50, on_path
+    assert grid.data[grid.cell_of(-4.0, 0.0)] == 0  # far from the path: upright
+    assert summary.trampled_area_m2 > 20.0
+
+
+# -- outputs -----------------------------------------------------------------------------------
+
+
+def test_out_mcap_holds_inputs_and_maps(small, tmp_path):
+    out = tmp_path / 'session.mcap'
+    summary = replay_bag(STRAIGHT, out=out, params=small, progress=False)
+    decoded = _read_out(out)
+    original = [m for m in open_bag(STRAIGHT).messages if m.topic == '/tank/pose']
+    inputs = [(m.data, m.log_time, m.publish_time) for _, c, m, _ in decoded
+              if c.topic == '/tank/pose']
+    assert inputs == [(m.data, m.log_time_ns, m.publish_time_ns) for m in original]
+    grids = [(m, msg) for _, c, m, msg in decoded if c.topic == '/grass_sim/trampling_map']
+    assert len(grids) == summary.maps_written == 11  # every 0.5 s of the 5 s bag
+    stamps = [m.log_time for m, _ in grids]
+    assert np.all(np.diff(stamps) == 500_000_000)
+    _, last = grids[-1]
+    grid = summary.map
+    assert (last.info.width, last.info.height) == (grid.width, grid.height) == (48, 48)
+    assert last.info.resolution == pytest.approx(0.25)
+    assert (last.info.origin.position.x, last.info.origin.position.y) == (-6.0, -6.0)
+    assert last.header.frame_id == 'map'
+    data = np.asarray(last.data, np.int8).reshape(grid.height, grid.width)
+    assert np.array_equal(data, grid.data)
+    params = [msg.data for _, c, _, msg in decoded if c.topic == '/grass_sim/parameters']
+    replayed = tmp_path / 'again.yaml'
+    replayed.write_text(params[0])
+    assert load_params(replayed).field == load_params(small).field
+
+
+def test_png_and_json_summary(small, tmp_path, capsys):
+    code, out, err = _replay_cli(capsys, STRAIGHT, small, tmp_path, '--markers')
+    assert code == 0, err
+    summary = json.loads(out)
+    assert SUMMARY_KEYS <= set(summary)
+    assert summary['vehicles'] == ['tank'] and summary['steps'] == 251
+    assert summary['trampled_area_m2'] > 30.0 and summary['realtime_factor'] > 0
+    assert summary['markers_written'] == 6  # 1 Hz over 5 s, both ends
+    png = (tmp_path / 'map.png').read_bytes()
+    assert png[:8] == b'\x89PNG\r\n\x1a\n'
+    width, height = struct.unpack('>II', png[16:24])
+    assert 400 <= width <= 2000 and 400 <= height <= 2000
+    markers = [msg for _, c, _, msg in _read_out(tmp_path / 'out.mcap')
+               if c.topic == '/grass_sim/markers']
+    assert len(markers) == 6 and markers[-1].markers[1].ns == 'ground'
+
+
+def test_text_summary_and_mesh_argument(small, tmp_path, capsys):
+    code, out, _ = _run_cli(capsys, 'replay', STRAIGHT, '--params', small, '--out',
+                            tmp_path / 'o.mcap', '--png', tmp_path / 'o.png',
+                            '--mesh', '/tank/pose=builtin:tank', '--mesh', '/x=builtin:tank')
+    assert code == 0
+    assert 'area trampled [m^2]' in out and 'real-time factor' in out
+    code, _, err = _run_cli(capsys, 'replay', STRAIGHT, '--params', small, '--mesh', 'nope')
+    assert code == 2 and err.strip() == "grass-sim: error: --mesh needs TOPIC=PATH, got 'nope'"
+
+
+def test_demo_command_wiring(small, tmp_path, capsys, monkeypatch):
+    """`grass-sim demo` finds the demo bag and writes both files (patched to 0.5 s, small)."""
+    import grass_sim.replay as replay_module
+
+    assert cli.find_demo_bag() == BAGS / 'demo.mcap'
+    real = replay_module.replay_bag
+    monkeypatch.setattr(replay_module, 'replay_bag', lambda bag, **kw: real(
+        bag, **kw, params=small, duration_s=0.5))
+    code, out, err = _run_cli(capsys, 'demo', '--out-dir', tmp_path / 'demo')
+    assert code == 0, err
+    assert (tmp_path / 'demo' / 'demo_session.mcap').is_file()
+    assert (tmp_path / 'demo' / 'demo_map.png').is_file()
+    assert str((tmp_path / 'demo' / 'demo_map.png').resolve()) in out
+    assert 'rover, tank' in out
+
+
+# -- bad bags ----------------------------------------------------------------------------------
+
+
+def _error_line(err: str) -> str:
+    lines = [line for line in err.splitlines() if line.startswith('grass-sim: error:')]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def _inputs_written(path: Path) -> int:
+    return sum(1 for _, c, _, _ in _read_out(path) if c.topic == '/tank/pose')
+
+
+def test_truncated_bag_uses_complete_chunks(small, tmp_path, capsys):
+    bag = _pose_bag(tmp_path / 'cut.mcap')
+    data = bag.read_bytes()
+    bag.write_bytes(data[:int(len(data) * 0.6)])
+    readable = len(open_bag(bag).messages)
+    assert 0 < readable < 150
+    code, out, err = _replay_cli(capsys, bag, small, tmp_path)
+    assert code == 0 and 'truncated' in err
+    assert _inputs_written(tmp_path / 'out.mcap') == readable
+    assert json.loads(out)['warnings']
+    bag.write_bytes(data[:40])  # nothing usable left
+    code, _, err = _replay_cli(capsys, bag, small, tmp_path)
+    assert code == 2 and 'nothing to replay' in _error_line(err)
+
+
+def test_bit_flipped_chunk_is_skipped(small, tmp_path, capsys):
+    bag = _pose_bag(tmp_path / 'flip.mcap')
+    with open(bag, 'rb') as stream:
+        chunks = make_reader(stream).get_summary().chunk_indexes
+    data = bytearray(bag.read_bytes())
+    middle = chunks[len(chunks) // 2]
+    data[middle.chunk_start_offset + middle.chunk_length - 20] ^= 0x40
+    bag.write_bytes(bytes(data))
+    readable = len(open_bag(bag).messages)
+    assert 0 < readable < 150
+    code, _, err = _replay_cli(capsys, bag, small, tmp_path)
+    assert code == 0 and 'corrupt' in err
+    assert _inputs_written(tmp_path / 'out.mcap') == readable
+
+
+def test_empty_and_non_mcap_files_fail_clearly(small, tmp_path, capsys):
+    empty = tmp_path / 'empty.mcap'
+    empty.write_bytes(b'')
+    code, _, err = _replay_cli(capsys, empty, small, tmp_path)
+    assert code == 2 and 'empty file' in _error_line(err)
+    junk = tmp_path / 'junk.mcap'
+    junk.write_bytes(b'not a bag at all' * 10)
+    code, _, err = _replay_cli(capsys, junk, small, tmp_path)
+    assert code == 2 and 'not an MCAP file' in _error_line(err)
+    code, _, err = _replay_cli(capsys, tmp_path / 'missing.mcap', small, tmp_path)
+    assert code == 2 and 'no such file' in _error_line(err)
+
+
+def _raw_bag(path: Path, topics: list[tuple[str, str, str | None]], poses: int = 50) -> Path:
+    """An MCAP written with the plain mcap writer: (topic, type, schema text or None)."""
+    with open(path, 'wb') as stream:
+        writer = Writer(stream)
+        writer.start(profile='ros2', library='test')
+        for topic, type_name, text in topics:
+            schema = 0 if text is None else writer.register_schema(
+                type_name, 'ros2msg', text.encode())
+            channel = writer.register_channel(topic, 'cdr', schema)
+            for k in range(poses):
+                t = T0 + k * 20_000_000
+                payload = (encode_pose(make_bags.pose_stamped(t, 'map', (0.1 * k, 0, 0), 0.0))
+                           if type_name == POSE else b'\x00\x01\x00\x00' + struct.pack('<i', k))
+                writer.add_message(channel, t, payload, t)
+        writer.finish()
+    return path
+
+
+def test_no_pose_topics_fails_clearly(small, tmp_path, capsys):
+    bag = _raw_bag(tmp_path / 'chatter.mcap', [('/count', 'std_msgs/msg/Int32', 'int32 data')])
+    code, _, err = _replay_cli(capsys, bag, small, tmp_path)
+    line = _error_line(err)
+    assert code == 2 and 'nothing to replay' in line and '/count (std_msgs/msg/Int32)' in line
+    with pytest.raises(BagError, match='nothing to replay'):
+        replay_bag(bag, params=small, progress=False)
+
+
+def test_unknown_message_types_are_skipped(small, tmp_path, capsys):
+    bag = _raw_bag(tmp_path / 'mixed.mcap', [
+        ('/tank/pose', POSE, message_definition(POSE)),
+        ('/custom', 'foo_msgs/msg/Bar', 'int32 x'),
+        ('/mystery', 'who_knows/msg/What', None)])
+    code, out, err = _replay_cli(capsys, bag, small, tmp_path)
+    assert code == 0, err
+    assert 'foo_msgs/msg/Bar' in err and '/mystery' in err
+    assert json.loads(out)['vehicles'] == ['tank']
+    assert _inputs_written(tmp_path / 'out.mcap') == 50
+    only_unknown = _raw_bag(tmp_path / 'unknown.mcap', [('/custom', 'foo_msgs/msg/Bar',
+                                                          'int32 x')])
+    code, _, err = _replay_cli(capsys, only_unknown, small, tmp_path)
+    assert code == 2 and 'foo_msgs/msg/Bar' in _error_line(err)
