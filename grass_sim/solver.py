@@ -27,8 +27,9 @@ from grass_sim.kernels.trampling import patch_flattened
 from grass_sim.model import GrassModel
 from grass_sim.state import GrassState
 
-CULL_DEPTH = 4
-"""Tree depth whose boxes refine the cell culling to patches."""
+CULL_DEPTH = 6
+"""Deepest tree cut whose boxes refine the cell culling to patches (never deeper than the
+precision, so culling stays conservative)."""
 SETTLE_EPS = 1.0e-3
 """A blade whose tip is this close to its lodged rest pose [m] snaps onto it and stops moving."""
 KERNEL_MODULES = ('grass_sim.kernels.collide', 'grass_sim.kernels.propagate',
@@ -70,6 +71,19 @@ def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
         out[:, 1:] |= rows[:, :-1]
         out[:, :-1] |= rows[:, 1:]
     return out
+
+
+def _footprint(axes: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A rectangle holding a box's shadow on the ground: (unit direction u, half extents).
+
+    u is the horizontal direction of the box axis with the longest horizontal part; the extents
+    along u and its perpendicular sum the axes' projections (the shadow is their Minkowski sum).
+    """
+    flat = axes[:, :2]
+    i = int(np.argmax(np.linalg.norm(flat, axis=1)))
+    u = flat[i] / max(np.linalg.norm(flat[i]), 1e-12)
+    v = np.array([-u[1], u[0]])
+    return u, np.array([np.sum(half * np.abs(flat @ u)), np.sum(half * np.abs(flat @ v))])
 
 
 def quat_from_rotation(r: np.ndarray) -> np.ndarray:
@@ -133,6 +147,7 @@ class SolverTrample:
         self._to_vehicle = wp.zeros(max(1, len(v)), dtype=wp.transform, device=d)
         self._host_to_vehicle = np.tile(FAR_AWAY, (max(1, len(v)), 1)).astype(np.float32)
         self._moving = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
+        self._patch_hit = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
         self.blade_level: np.ndarray | None = None
         """Optional (patches_y, patches_x) bool mask of patches simulated as blades; None = all.
         Patches outside it are left to the level-of-detail layer (billboards)."""
@@ -193,10 +208,20 @@ class SolverTrample:
         nodes = tree.cut(depth)
         corners = _box_corners(tree, nodes) @ control.rotation.T + control.position
         nlo, nhi = corners.min(axis=1), corners.max(axis=1)
-        keep = (nlo[:, 2] <= reach) & (nhi[:, 2] >= 0.0)
-        for a, b in zip(nlo[keep], nhi[keep]):
-            x0, x1, y0, y1 = model.layout.patch_range(a[:2] - reach, b[:2] + reach)
-            mask[y0:y1, x0:x1] = True
+        keep = np.flatnonzero((nlo[:, 2] <= reach) & (nhi[:, 2] >= 0.0))
+        world_axes = tree.axes[nodes].astype(np.float64) @ control.rotation.T   # rows: u v w
+        centers = corners.mean(axis=1)
+        margin = reach + cfg.patch_size * math.sqrt(0.5)
+        for k in keep:
+            x0, x1, y0, y1 = model.layout.patch_range(nlo[k, :2] - reach, nhi[k, :2] + reach)
+            if x0 >= x1 or y0 >= y1:
+                continue
+            u, ext = _footprint(world_axes[k], tree.half[nodes[k]].astype(np.float64))
+            px = ox + (np.arange(x0, x1) + 0.5) * cfg.patch_size - centers[k, 0]
+            py = oy + (np.arange(y0, y1) + 0.5) * cfg.patch_size - centers[k, 1]
+            du = np.abs(px[None, :] * u[0] + py[:, None] * u[1])
+            dv = np.abs(-px[None, :] * u[1] + py[:, None] * u[0])
+            mask[y0:y1, x0:x1] |= (du <= ext[0] + margin) & (dv <= ext[1] + margin)
         return mask, cells
 
     def generations(self, speeds: list[float]) -> int:
@@ -233,36 +258,44 @@ class SolverTrample:
             self._host_to_vehicle[c.index] = world_to_vehicle(c)
         stats.generations = self.generations([float(np.linalg.norm(c.velocity))
                                               for c in moving])
-        side = model.layout.side
-        domain = _dilate(contact, math.ceil(stats.generations / side))
-        if self.blade_level is not None:
-            domain &= self.blade_level
-        state.last_contact[domain.ravel()] = state.time
-        state.unsettled |= domain.ravel()
-        contact_ids = np.flatnonzero(contact.ravel())
-        domain_ids = np.flatnonzero(domain.ravel())
-        active_ids = np.flatnonzero(state.unsettled)
         bpp = model.layout.blades_per_patch
+        contact_ids = np.flatnonzero(contact.ravel())
         stats.contact_blades = contact_ids.size * bpp
+        if contact_ids.size:
+            self._collide_all(state, moving, contact_ids)
+            hit = self._patch_hit.numpy().reshape(self._patch_shape) != 0
+            self._patch_hit.zero_()
+            domain = _dilate(hit, math.ceil(stats.generations / model.layout.side))
+            if self.blade_level is not None:
+                domain &= self.blade_level
+            domain_ids = np.flatnonzero(domain.ravel())
+            domain_wp = self._upload(domain_ids)
+            self.propagate(state, domain_wp, domain_ids.size, stats.generations)
+            state.last_contact[contact_ids] = state.time
+            state.unsettled[domain_ids] = True
+        active_ids = np.flatnonzero(state.unsettled)
         stats.active_blades = active_ids.size * bpp
-        if active_ids.size == 0:
-            self.last_stats = stats
-            return stats
-        domain_wp = self._upload(domain_ids)
-        contact_wp = self._upload(contact_ids)
-        self.clear(state, domain_wp, domain_ids.size)
-        for c in moving:
-            self.collide(state, c, contact_wp, contact_ids.size)
-        self.propagate(state, domain_wp, domain_ids.size, stats.generations)
-        active_wp = self._upload(active_ids)
-        self.deform(state, active_wp, active_ids.size, dt)
-        wp.launch(patch_flattened, dim=active_ids.size,
-                  inputs=[active_wp, bpp, state.nodes, model.segments, model.rest_tip_z],
-                  outputs=[state.patch_flat], device=model.device)
-        self._launch(end_contacts, domain_wp, domain_ids.size, [state.gen])
-        state.unsettled[active_ids] = self._moving.numpy()[active_ids] != 0
+        if active_ids.size:
+            active_wp = self._upload(active_ids)
+            self.deform(state, active_wp, active_ids.size, dt)
+            wp.launch(patch_flattened, dim=active_ids.size,
+                      inputs=[active_wp, bpp, state.nodes, model.segments, model.rest_tip_z],
+                      outputs=[state.patch_flat], device=model.device)
+            if contact_ids.size:
+                self._launch(end_contacts, domain_wp, domain_ids.size, [state.gen])
+            state.unsettled[active_ids] = self._moving.numpy()[active_ids] != 0
         self.last_stats = stats
         return stats
+
+    def _collide_all(self, state: GrassState, moving: list[VehicleControl],
+                     contact_ids: np.ndarray) -> None:
+        """Collide every moving vehicle; one vehicle overwrites, several accumulate forces."""
+        contact_wp = self._upload(contact_ids)
+        accumulate = len(moving) > 1
+        if accumulate:
+            self.clear(state, contact_wp, contact_ids.size)
+        for c in moving:
+            self.collide(state, c, contact_wp, contact_ids.size, accumulate=accumulate)
 
     def clear(self, state: GrassState, patches: wp.array, count: int) -> None:
         """Reset the contact buffers of the listed patches."""
@@ -270,8 +303,12 @@ class SolverTrample:
                      [state.force, state.gen, state.num, state.hit_vehicle, state.travel_dir])
 
     def collide(self, state: GrassState, control: VehicleControl, patches: wp.array,
-                count: int) -> None:
-        """Collision and direct force (eq. 7) of one vehicle over the listed patches."""
+                count: int, *, accumulate: bool = False) -> None:
+        """Collision and direct force (eq. 7) of one vehicle over the listed patches.
+
+        Without `accumulate` every listed blade's contact buffers are overwritten (no clear
+        needed); with it, hits add to what earlier vehicles wrote (after `clear`).
+        """
         model, cfg = self.model, self.config
         veh = model.vehicles[control.index]
         inv = world_to_vehicle(control)
@@ -287,8 +324,9 @@ class SolverTrample:
             a['center'], a['axes'], a['half'], a['eqn'], a['box_lo'], a['box_hi'], a['left'],
             a['right'], a['depth'],
             veh.mesh.id, min(cfg.precision, EXACT_DEPTH), int(exact), cfg.eqn_min,
+            int(accumulate),
             state.force, state.gen, state.num, state.normal, state.hit_vehicle,
-            state.travel_dir])
+            state.travel_dir, self._patch_hit])
 
     def propagate(self, state: GrassState, patches: wp.array, count: int,
                   generations: int) -> None:
@@ -298,7 +336,7 @@ class SolverTrample:
         for g in range(1, generations + 1):
             self._launch(propagate_generation, patches, count, [
                 model.layout.side, px, py, g, cfg.attenuation, cfg.life_threshold,
-                state.gen, state.force])
+                state.gen, state.force, state.num, state.travel_dir])
 
     def deform(self, state: GrassState, patches: wp.array, count: int, dt: float) -> None:
         """Bend, spring back and lodge the listed patches' blades (eqs. 10-13)."""

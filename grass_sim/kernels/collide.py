@@ -120,17 +120,22 @@ def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_pe
                      box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
                      left: wp.array(dtype=wp.int32), right: wp.array(dtype=wp.int32),
                      depth: wp.array(dtype=wp.int32), mesh: wp.uint64, max_depth: int,
-                     exact: int, eqn_min: float,
+                     exact: int, eqn_min: float, accumulate: int,
                      force: wp.array(dtype=wp.vec3), gen: wp.array(dtype=wp.int32),
                      num: wp.array(dtype=wp.int32), normal: wp.array(dtype=wp.vec3),
-                     hit_vehicle: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3)):
+                     hit_vehicle: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3),
+                     patch_hit: wp.array(dtype=wp.int32)):
     """Test every segment of a blade against one vehicle; on a hit write eq. 7's force.
 
     EqF = |V| * EqN (eq. 7) with EqN the mean over the blade's collided segments of their
     normals, rotated into the map frame, its upward part dropped. A blade hit by several
-    vehicles sums their forces.
+    vehicles sums their forces (accumulate = 1, after `clear_contacts`); with accumulate = 0
+    the buffers of every listed blade are overwritten. A patch with a hit gets patch_hit = 1.
     """
     b = patch_blade(wp.tid() + start, patch_list, blades_per_patch)
+    if accumulate == 0:
+        force[b] = wp.vec3(0.0, 0.0, 0.0)
+        num[b] = 0
     p = Points()
     lo = wp.vec3(1.0e30, 1.0e30, 1.0e30)
     hi = wp.vec3(-1.0e30, -1.0e30, -1.0e30)
@@ -161,6 +166,7 @@ def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_pe
         normal[b] = n_world
         hit_vehicle[b] = vehicle
         travel_dir[b] = travel
+        patch_hit[b // blades_per_patch] = 1
 
 
 @wp.kernel

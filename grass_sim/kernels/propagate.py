@@ -33,7 +33,8 @@ def parent_push(nb: int, g: int, life: float, gen: wp.array(dtype=wp.int32),
 def propagate_generation(patch_list: wp.array(dtype=wp.int32), start: int,
                          blades_per_patch: int, side: int, patches_x: int, patches_y: int,
                          g: int, att: float, life: float,
-                         gen: wp.array(dtype=wp.int32), force: wp.array(dtype=wp.vec3)):
+                         gen: wp.array(dtype=wp.int32), force: wp.array(dtype=wp.vec3),
+                         num: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3)):
     """Give generation g to every unreached blade that an alive generation g - 1 pushes at.
 
     Neighbours inside the patch are b -+ 1 (x) and b -+ side (y); across a patch edge they are
@@ -78,8 +79,10 @@ def propagate_generation(patch_list: wp.array(dtype=wp.int32), start: int,
             fy += att * f[1]
             reached = 1
     if reached != 0:
-        force[b] = force[b] + wp.vec3(fx, fy, 0.0)
+        force[b] = wp.vec3(fx, fy, 0.0)     # EF_own is 0: the blade was not hit this step
         gen[b] = g
+        num[b] = 0
+        travel_dir[b] = wp.vec3(0.0, 0.0, 0.0)
 
 
 @wp.kernel
