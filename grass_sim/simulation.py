@@ -20,6 +20,7 @@ import warp as wp
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.control import VehicleControl, VehiclePose
 from grass_sim.errors import ParameterError
+from grass_sim.lod import LodConfig, LodController, PatchLevels
 from grass_sim.model import GrassModel, build_model
 from grass_sim.solver import SolverTrample, StepStats
 from grass_sim.state import GrassState, new_state, reset_state
@@ -85,7 +86,7 @@ class Simulation:
                  vehicles: Sequence[VehicleSpec] | None = None,
                  solver: SolverConfig | None = None, *, device: str | None = 'auto',
                  map_resolution: float | None = None, threads: int | None = None,
-                 cull: bool = True):
+                 cull: bool = True, lod: LodConfig | None = None):
         """Build the model, allocate the state and load the kernels (not deferred to step 1).
 
         Args:
@@ -96,6 +97,8 @@ class Simulation:
             map_resolution: Trampling map cell edge [m]; default the patch edge.
             threads: CPU threads per launch (default: cores, at most 4).
             cull: False tests every blade every step (benchmark baseline only).
+            lod: Levels of detail from a viewpoint (see `grass_sim.lod`); None (the default)
+                simulates every patch as blades.
         """
         field = field or FieldConfig()
         vehicles = [VehicleSpec()] if vehicles is None else list(vehicles)
@@ -109,6 +112,7 @@ class Simulation:
             self.solver = SolverTrample(self.model, solver or SolverConfig(), threads=threads,
                                         cull=cull)
             self.state: GrassState = new_state(self.model)
+            self.lod: LodController | None = None if lod is None else LodController(self, lod)
         self._velocity = {n: _VelocityEstimate() for n in names}
         self._poses: dict[str, VehiclePose] = {}
         self._map: TramplingMap | None = None
@@ -173,7 +177,11 @@ class Simulation:
             self._poses[name] = pose
             controls.append(self._control(name, pose, dt))
         with wp.ScopedDevice(self.device):
+            if self.lod is not None:
+                self.lod.begin_step(controls)
             stats: StepStats = self.solver.step(self.state, controls, float(dt))
+            if self.lod is not None:
+                self.lod.end_step(controls)
             wp.synchronize_device(self.device)
         return StepReport((time.perf_counter() - t0) * 1e3, stats.active_blades,
                           stats.contact_blades, skipped)
@@ -182,9 +190,35 @@ class Simulation:
         """All grass back to rest, the map cleared, time 0, velocity estimates forgotten."""
         with wp.ScopedDevice(self.device):
             reset_state(self.model, self.state)
+            if self.lod is not None:
+                self.lod.reset()
         for name in self._velocity:
             self._velocity[name] = _VelocityEstimate()
         self._poses.clear()
+
+    # -- level of detail -----------------------------------------------------------------------
+
+    def set_viewpoint(self, x: float, y: float, yaw: float = 0.0) -> None:
+        """Place the level-of-detail viewpoint (map frame x, y [m], heading yaw [rad]).
+
+        Takes effect at the next step; ignored when the simulation has no `lod`.
+        """
+        if self.lod is not None:
+            self.lod.set_viewpoint(x, y, yaw)
+
+    def patch_levels(self) -> PatchLevels | None:
+        """Per-patch levels for drawing, or None without `lod`.
+
+        Returns a `grass_sim.lod.PatchLevels`: (patches_y, patches_x) arrays `level` (int8,
+        0 blades, 1 billboard, 2 ground), `blade_alpha`, `billboard_alpha`, `ground_alpha`
+        (float32 vertex alphas of eqs. 2, 1/5 and 4), `blade_count` (int32 K of eq. 3: draw the
+        patch's blades `lod.draw_order[:K]`), `slope` ((py, px, 3) float32 billboard slope in
+        units of the patch's mean rest height, map frame; top edge at centre + height * slope,
+        heights from `patch_state`), `simulated` (bool, blade level in the last step),
+        `distance` [m], and `cell_visible` ((cells_y, cells_x) bool, False where the field of
+        view culls the cell; `visible` expands it per patch). Alphas and K are 0 in culled cells.
+        """
+        return None if self.lod is None else self.lod.patch_levels()
 
     # -- outputs -------------------------------------------------------------------------------
 

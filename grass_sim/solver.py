@@ -273,7 +273,9 @@ class SolverTrample:
             self.propagate(state, domain_wp, domain_ids.size, stats.generations)
             state.last_contact[contact_ids] = state.time
             state.unsettled[domain_ids] = True
-        active_ids = np.flatnonzero(state.unsettled)
+        active = state.unsettled if self.blade_level is None else (
+            state.unsettled & self.blade_level.ravel())
+        active_ids = np.flatnonzero(active)
         stats.active_blades = active_ids.size * bpp
         if active_ids.size:
             active_wp = self._upload(active_ids)

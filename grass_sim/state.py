@@ -30,7 +30,8 @@ class GrassState:
     gen: wp.array
     """Generation: 0 directly hit, g > 0 reached by propagation, -1 untouched, int32."""
     num: wp.array
-    """Number of collided segments this step, int32."""
+    """Number of collided segments, int32; valid for the blades of this step's contact patches
+    (elsewhere it keeps the value of the last step that tested the blade)."""
     normal: wp.array
     """Mean equivalent normal of the contact, map frame, vec3 (valid where num > 0)."""
     hit_vehicle: wp.array

@@ -1,0 +1,394 @@
+"""Hybrid level of detail (paper §2.2, §3.3.2 (2), §3.3.3): blades, billboards, ground.
+
+Distances d [m] are horizontal, from the viewpoint to a patch centre in the `map` frame. Near the
+viewpoint a patch is geometric blades, further out one billboard (a tussock with a slope vector),
+far away flat ground, with the transition bands [d1, d2] = [blade_far, billboard_far] and
+[d1', d2'] = [ground_near, ground_far] of eqs. 1-5. Cells outside the viewpoint's horizontal field
+of view are culled as a whole (drawn nothing, simulated as billboards).
+
+Simulation follows the levels: only blade-level patches (the drawn level 0, i.e. d < d2 where
+eq. 3 still draws blades, plus, with `blades_near_vehicles`, every patch within `vehicle_radius`
+of a vehicle and every patch whose blades are still moving) are collided, propagated and bent;
+the others are billboards that a vehicle tilts by eq. 14 (kernels/billboard.py, which documents
+the readings of eqs. 14-19). A billboard's flattened fraction (1 - slope.z) is written into the
+trampling map's source, so the map stays correct at every level. Blade state is kept while a
+patch is a billboard (its patch is frozen: a patch left springing back resumes on return).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import warp as wp
+
+from grass_sim.config import FieldConfig
+from grass_sim.control import VehicleControl
+from grass_sim.errors import ParameterError
+from grass_sim.kernels.billboard import billboard_tilt, billboard_to_blades, blades_to_billboard
+
+TWO_PI = 2.0 * math.pi
+ROUNDING = 1.0e-9
+"""Added to n_max * Kp before the floor of eq. 3, so that 0.3 * 10 counts as 3 blades."""
+
+
+def _finite(name: str, value: Any, lo: float = 0.0) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) \
+            or not math.isfinite(value) or value < lo:
+        raise ParameterError(f'{name} must be a finite number >= {lo:g}, got {value!r}')
+
+
+@dataclass(frozen=True)
+class LodConfig:
+    """Levels of detail by distance from the viewpoint (paper §2.2); validated on construction."""
+
+    blade_far: float = 10.0
+    """d1 [m]: blades fade out (and thin out by eq. 3) from here ..."""
+    billboard_far: float = 15.0
+    """d2 [m]: ... to here, where only the billboard is left (band [d1, d2], eqs. 1-3)."""
+    ground_near: float = 30.0
+    """d1' [m]: billboards fade into the ground from here ..."""
+    ground_far: float = 40.0
+    """d2' [m]: ... to here, where only the ground is left (band [d1', d2'], eqs. 4-5)."""
+    fov: float = TWO_PI
+    """Horizontal field of view [rad], centred on the viewpoint's heading; cells wholly outside
+    it are culled; 2 pi = no culling."""
+    blades_near_vehicles: bool = True
+    """Keep patches within vehicle_radius of any vehicle (and patches still moving) at blade
+    level whatever the viewpoint, so the trampling map does not depend on the viewer; False is
+    the paper's pure viewpoint LOD."""
+    vehicle_radius: float = 6.0
+    """Radius around a vehicle's map-frame origin kept at blade level [m]; it should exceed the
+    vehicle's half diagonal plus the blades' and the propagation's reach (tank: 3.9 + 0.6)."""
+    billboard_depth: int = 0
+    """Depth of the vehicle's OBB-tree cut a billboard is tested against (0 = root box, the
+    paper's single OBB; no exact collision at billboard level)."""
+    billboard_gain: float = 1.0
+    """Scale of eq. 14's tilt D_hat * R / |D| per step (1 = the reconstructed equation)."""
+
+    def __post_init__(self) -> None:
+        names = ('lod.blade_far', 'lod.billboard_far', 'lod.ground_near', 'lod.ground_far')
+        values = (self.blade_far, self.billboard_far, self.ground_near, self.ground_far)
+        for name, value in zip(names, values):
+            _finite(name, value)
+        for (n0, v0), (n1, v1) in zip(zip(names, values), zip(names[1:], values[1:])):
+            if v1 < v0 or (v1 == v0 and n1 != 'lod.ground_near'):
+                rel = '>=' if n1 == 'lod.ground_near' else '>'
+                raise ParameterError(f'{n1} must be {rel} {n0} ({v0!r} m), got {v1!r}')
+        _finite('lod.fov', self.fov)
+        if not 0.0 < self.fov <= TWO_PI + 1e-9:
+            raise ParameterError(f'lod.fov must be in (0, 2 pi] rad, got {self.fov!r}')
+        if not isinstance(self.blades_near_vehicles, bool):
+            raise ParameterError(
+                'lod.blades_near_vehicles must be true or false, '
+                f'got {self.blades_near_vehicles!r}')
+        _finite('lod.vehicle_radius', self.vehicle_radius)
+        if isinstance(self.billboard_depth, bool) or not isinstance(self.billboard_depth, int) \
+                or not 0 <= self.billboard_depth <= 8:
+            raise ParameterError(
+                f'lod.billboard_depth must be an integer in [0, 8], got {self.billboard_depth!r}')
+        _finite('lod.billboard_gain', self.billboard_gain)
+
+    def replace(self, **changes: Any) -> 'LodConfig':
+        """Return a copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+# -- eqs. 1-5 -------------------------------------------------------------------------------------
+
+def _ramp(d: Any, lo: float, hi: float) -> np.ndarray:
+    """(d - lo) / (hi - lo) clamped to [0, 1], float64; a step at hi when hi <= lo."""
+    d = np.asarray(d, dtype=np.float64)
+    if hi <= lo:
+        return (d >= hi).astype(np.float64)
+    return np.clip((d - lo) / (hi - lo), 0.0, 1.0)
+
+
+def billboard_weight(d: Any, d1: float, d2: float) -> np.ndarray:
+    """Eq. 1: Kb(d) = (d - d1) / (d2 - d1), clamped to [0, 1] (0 nearer than d1, 1 beyond d2)."""
+    return _ramp(d, d1, d2)
+
+
+def polygon_weight(d: Any, d1: float, d2: float) -> np.ndarray:
+    """Eq. 2: Kp(d) = 1 - Kb(d), the blades' weight (vertex alpha)."""
+    return 1.0 - billboard_weight(d, d1, d2)
+
+
+def texture_weight(d: Any, d1p: float, d2p: float) -> np.ndarray:
+    """Eq. 4: Kt(d) = (d - d1') / (d2' - d1'), clamped to [0, 1], the ground texture's weight."""
+    return _ramp(d, d1p, d2p)
+
+
+def far_billboard_weight(d: Any, d1p: float, d2p: float) -> np.ndarray:
+    """Eq. 5: Kb'(d) = 1 - Kt(d), the billboard's weight in the billboard/ground band."""
+    return 1.0 - texture_weight(d, d1p, d2p)
+
+
+def blade_count(n_max: Any, d: Any, d1: float, d2: float) -> np.ndarray:
+    """Eq. 3: K = floor(n_max * Kp(d)) blades drawn in a patch of n_max blades, int64."""
+    n = np.asarray(n_max, dtype=np.float64)
+    return np.floor(n * polygon_weight(d, d1, d2) + ROUNDING).astype(np.int64)
+
+
+# -- levels ---------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PatchLevels:
+    """What each patch is and how to draw it, for one viewpoint.
+
+    Patch arrays are (patches_y, patches_x), row index = y, like `Simulation.patch_flattened`.
+    Drawing weights are zero in culled cells (draw nothing there).
+    """
+
+    distance: np.ndarray
+    """Horizontal distance from the viewpoint to the patch centre, float32 [m]."""
+    level: np.ndarray
+    """Drawn level, int8: 0 blades (d < d2: blades drawn, thinned by eq. 3 in [d1, d2]),
+    1 billboard (d2 <= d < d2'), 2 ground only (d >= d2'); culled cells are at least 1."""
+    blade_alpha: np.ndarray
+    """Blades' vertex alpha Kp (eq. 2), float32 [0, 1]."""
+    billboard_alpha: np.ndarray
+    """Billboard's vertex alpha, float32 [0, 1]: Kb (eq. 1) in [d1, d2], 1 between the bands,
+    Kb' = 1 - Kt (eq. 5) in [d1', d2']."""
+    ground_alpha: np.ndarray
+    """Ground texture's alpha Kt (eq. 4), float32 [0, 1]."""
+    blade_count: np.ndarray
+    """K of eq. 3, blades to draw in the patch, int32 (of blades_per_patch)."""
+    cell_visible: np.ndarray
+    """(cells_y, cells_x) bool: False for a cell culled by the field of view."""
+    slope: np.ndarray | None = None
+    """(patches_y, patches_x, 3) float32 billboard slope in units of the patch's mean rest
+    height (top edge at centre + height * slope, map frame; rest (0, 0, 1)); None when not
+    simulated."""
+    simulated: np.ndarray | None = None
+    """bool: patches simulated as blades in the last step (level 0, or kept near a vehicle);
+    None when not simulated."""
+
+    @property
+    def visible(self) -> np.ndarray:
+        """Per-patch visibility (its cell's flag), (patches_y, patches_x) bool."""
+        k = self.level.shape[0] // self.cell_visible.shape[0]
+        return np.repeat(np.repeat(self.cell_visible, k, axis=0), k, axis=1)
+
+
+def cell_visibility(field: FieldConfig, x: float, y: float, yaw: float,
+                    fov: float) -> np.ndarray:
+    """(cells_y, cells_x) bool: cells that meet the horizontal wedge of half angle fov / 2.
+
+    A cell is tested by its circumscribed circle (conservative: never culls a visible cell);
+    the cell holding the viewpoint is always visible.
+    """
+    cx, cy = field.cells
+    if fov >= TWO_PI - 1e-9:
+        return np.ones((cy, cx), dtype=bool)
+    ox, oy = field.origin
+    s = field.cell_size
+    gx, gy = np.meshgrid(ox + (np.arange(cx) + 0.5) * s, oy + (np.arange(cy) + 0.5) * s)
+    dx, dy = gx - x, gy - y
+    dist = np.hypot(dx, dy)
+    r = s * math.sqrt(0.5)
+    off = np.abs((np.arctan2(dy, dx) - yaw + math.pi) % TWO_PI - math.pi)
+    spread = np.arcsin(np.clip(r / np.maximum(dist, 1e-12), 0.0, 1.0))
+    return (dist <= r) | (off <= 0.5 * fov + spread)
+
+
+def compute_levels(field: FieldConfig, config: LodConfig, x: float, y: float,
+                   yaw: float = 0.0) -> PatchLevels:
+    """Levels, weights (eqs. 1-5) and field-of-view culling for a viewpoint.
+
+    Args:
+        field: The field's layout.
+        config: Bands and field of view.
+        x: Viewpoint x in the map frame [m].
+        y: Viewpoint y in the map frame [m].
+        yaw: Viewpoint heading in the map frame [rad] (the centre of the field of view).
+    """
+    p = field.patches_per_cell
+    cx, cy = field.cells
+    ox, oy = field.origin
+    ps = field.patch_size
+    gx, gy = np.meshgrid(ox + (np.arange(cx * p) + 0.5) * ps, oy + (np.arange(cy * p) + 0.5) * ps)
+    d = np.hypot(gx - x, gy - y)
+    cells = cell_visibility(field, x, y, yaw, config.fov)
+    seen = np.repeat(np.repeat(cells, p, axis=0), p, axis=1)
+    d1, d2, d1p, d2p = (config.blade_far, config.billboard_far, config.ground_near,
+                        config.ground_far)
+    level = np.where(d < d2, 0, np.where(d < d2p, 1, 2)).astype(np.int8)
+    level[~seen] = np.maximum(level[~seen], 1)
+    kb = billboard_weight(d, d1, d2)
+    kt = texture_weight(d, d1p, d2p)
+    n_max = field.blades_per_patch_side ** 2
+    return PatchLevels(
+        distance=d.astype(np.float32), level=level,
+        blade_alpha=np.where(seen, 1.0 - kb, 0.0).astype(np.float32),
+        billboard_alpha=np.where(seen, np.minimum(kb, 1.0 - kt), 0.0).astype(np.float32),
+        ground_alpha=np.where(seen, kt, 0.0).astype(np.float32),
+        blade_count=np.where(seen, blade_count(n_max, d, d1, d2), 0).astype(np.int32),
+        cell_visible=cells)
+
+
+# -- the controller -------------------------------------------------------------------------------
+
+class LodController:
+    """Per step: levels from the viewpoint, the solver's blade-level mask, transfers, eq. 14."""
+
+    def __init__(self, sim: Any, config: LodConfig):
+        """Allocate the billboard state of `sim` (a Simulation); viewpoint at the field centre."""
+        if not isinstance(config, LodConfig):
+            raise ParameterError('lod must be a LodConfig')
+        self.sim = sim
+        self.config = config
+        model = sim.model
+        layout = model.layout
+        self._shape = layout.patches[::-1]
+        self._bpp = layout.blades_per_patch
+        count = layout.patch_count
+        centers = layout.patch_centers()
+        self._centers = centers.astype(np.float64)
+        heights = model.rest_tip_z.numpy().reshape(count, self._bpp).mean(axis=1)
+        up = np.tile(np.float32([0.0, 0.0, 1.0]), (count, 1))
+        d = model.device
+        wp.load_module('grass_sim.kernels.billboard', device=d)
+        self.slope = wp.array(up, dtype=wp.vec3, device=d)
+        """Billboard slope per patch, vec3 in units of the patch's mean rest height."""
+        self._slope_switch = wp.array(up, dtype=wp.vec3, device=d)
+        self._height = wp.array(heights.astype(np.float32), dtype=wp.float32, device=d)
+        base = np.zeros((count, 3), np.float32)
+        base[:, :2] = centers
+        self._base = wp.array(base, dtype=wp.vec3, device=d)
+        self._blade = np.ones(self._shape, dtype=bool)
+        self._before = np.zeros(count, dtype=bool)
+        self._levels: PatchLevels | None = None
+        self.viewpoint = tuple(float(c) for c in model.config.center) + (0.0,)
+        """(x [m], y [m], yaw [rad]) in the map frame."""
+        self.draw_order = np.random.default_rng(model.config.seed).permutation(
+            self._bpp).astype(np.int32)
+        """A fixed order of a patch's local blade indices: draw its first K (eq. 3), spread
+        over the patch."""
+
+    # -- viewpoint and levels ------------------------------------------------------------------
+
+    def set_viewpoint(self, x: float, y: float, yaw: float = 0.0) -> None:
+        """Move the viewpoint (map frame x, y [m], heading yaw [rad]); used from the next step."""
+        for name, v in (('x', x), ('y', y), ('yaw', yaw)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ParameterError(f'viewpoint {name} must be a finite number, got {v!r}')
+        vp = (float(x), float(y), float(yaw))
+        if vp != self.viewpoint:
+            self.viewpoint = vp
+            self._levels = None
+
+    def levels(self) -> PatchLevels:
+        """Drawn levels for the current viewpoint (cached until it moves)."""
+        if self._levels is None:
+            self._levels = compute_levels(self.sim.model.config, self.config, *self.viewpoint)
+        return self._levels
+
+    def patch_levels(self) -> PatchLevels:
+        """`levels()` plus the billboard slopes and the blade-level mask of the last step."""
+        slope = self.slope.numpy().reshape(self._shape + (3,)).astype(np.float32)
+        return dataclasses.replace(self.levels(), slope=slope, simulated=self._blade.copy())
+
+    def reset(self) -> None:
+        """Billboards upright, every patch back at blade level (after the state's reset)."""
+        up = np.tile(np.float32([0.0, 0.0, 1.0]), (self.slope.shape[0], 1))
+        self.slope.assign(up)
+        self._slope_switch.assign(up)
+        self._blade[:] = True
+
+    # -- the step ------------------------------------------------------------------------------
+
+    def begin_step(self, controls: list[VehicleControl]) -> None:
+        """Before the solver: choose the blade-level patches, transfer those that switch."""
+        state = self.sim.state
+        blade = self.levels().level == 0
+        if self.config.blades_near_vehicles:
+            blade = blade | self._near(controls) | state.unsettled.reshape(self._shape)
+        self._transfer(blade)
+        state.unsettled[~blade.ravel()] = False     # billboards are frozen as blades
+        self.sim.solver.blade_level = blade
+        self._before = state.unsettled.copy()
+
+    def end_step(self, controls: list[VehicleControl]) -> None:
+        """After the solver: eq. 14 on billboards, eqs. 15-18 on drawn blade patches that moved."""
+        self._tilt(controls)
+        state = self.sim.state
+        moved = (self._before | state.unsettled).reshape(self._shape) & self._blade
+        moved &= self.levels().billboard_alpha > 0.0
+        if moved.any():
+            self._to_billboard(np.flatnonzero(moved.ravel()))
+
+    def _near(self, controls: list[VehicleControl]) -> np.ndarray:
+        """Patches whose centres lie within vehicle_radius of a vehicle's origin."""
+        near = np.zeros(self._centers.shape[0], dtype=bool)
+        r2 = self.config.vehicle_radius ** 2
+        for c in controls:
+            near |= ((self._centers - c.position[:2]) ** 2).sum(axis=1) <= r2
+        return near.reshape(self._shape)
+
+    def _transfer(self, blade: np.ndarray) -> None:
+        """Eqs. 15-18 for patches leaving blade level, eq. 19 for patches coming back."""
+        leave = np.flatnonzero((self._blade & ~blade).ravel())
+        enter = np.flatnonzero((~self._blade & blade).ravel())
+        if leave.size:
+            self._to_billboard(leave)
+        if enter.size:
+            self._to_blades(enter)
+            self.sim.state.unsettled[enter] = True   # resume; the solver refreshes patch_flat
+        self._blade = blade
+
+    def _ids(self, ids: np.ndarray) -> wp.array:
+        return wp.array(ids.astype(np.int32), dtype=wp.int32, device=self.sim.model.device)
+
+    def _to_billboard(self, ids: np.ndarray) -> None:
+        model, state = self.sim.model, self.sim.state
+        wp.launch(blades_to_billboard, dim=ids.size,
+                  inputs=[self._ids(ids), self._bpp, state.nodes, model.segments, model.rest_dir,
+                          self.slope, self._slope_switch], device=model.device)
+
+    def _to_blades(self, ids: np.ndarray) -> None:
+        model, state = self.sim.model, self.sim.state
+        wp.launch(billboard_to_blades, dim=ids.size * self._bpp,
+                  inputs=[self._ids(ids), 0, self._bpp, state.nodes, model.segments,
+                          model.length, state.lodge, self.slope, self._slope_switch,
+                          self.sim.solver.config.ground_clearance], device=model.device)
+
+    def _tilt(self, controls: list[VehicleControl]) -> None:
+        """Eq. 14: every billboard patch whose skeleton line meets a vehicle box tilts."""
+        if self._blade.all() or not controls:
+            return
+        model = self.sim.model
+        reach = model.max_length
+        mask = np.zeros(self._shape, dtype=bool)
+        boxes = []
+        for c in controls:
+            center, axes, half = self._boxes(c)
+            ext = (np.abs(axes) * half[:, :, None]).sum(axis=1)
+            lo, hi = center - ext, center + ext
+            keep = (lo[:, 2] <= reach) & (hi[:, 2] >= 0.0)
+            for a, b in zip(lo[keep], hi[keep]):
+                x0, x1, y0, y1 = model.layout.patch_range(a[:2] - reach, b[:2] + reach)
+                mask[y0:y1, x0:x1] = True
+            boxes.append((center[keep], axes[keep], half[keep]))
+        ids = np.flatnonzero((mask & ~self._blade).ravel())
+        if ids.size == 0:
+            return
+        center, axes, half = (np.concatenate(parts).astype(np.float32) for parts in zip(*boxes))
+        d = model.device
+        wp.launch(billboard_tilt, dim=ids.size, inputs=[
+            self._ids(ids), self._base, self._height, wp.array(center, dtype=wp.vec3, device=d),
+            wp.array(axes, dtype=wp.mat33, device=d), wp.array(half, dtype=wp.vec3, device=d),
+            len(center), self.config.billboard_gain, self.sim.solver.config.ground_clearance,
+            self.slope, self.sim.state.patch_flat], device=d)
+
+    def _boxes(self, control: VehicleControl) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The vehicle's tree cut at billboard_depth, map frame: centres, axes (rows), halves."""
+        tree = self.sim.model.vehicles[control.index].tree
+        nodes = tree.cut(self.config.billboard_depth)
+        rot = control.rotation
+        center = tree.center[nodes].astype(np.float64) @ rot.T + control.position
+        axes = tree.axes[nodes].astype(np.float64) @ rot.T
+        return center, axes, tree.half[nodes].astype(np.float64)
