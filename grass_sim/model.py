@@ -57,6 +57,10 @@ def _vehicle_model(spec: VehicleSpec, device: str) -> VehicleModel:
         'tri_verts': wp.array(tree.triangles.reshape(-1, 3), dtype=wp.vec3, device=device),
         'tri_normals': wp.array(tree.tri_normals, dtype=wp.vec3, device=device),
     }
+    count = tree.node_count
+    for name, dtype in (('world_center', wp.vec3), ('world_axes', wp.mat33),
+                        ('world_eqn', wp.vec3), ('world_lo', wp.vec3), ('world_hi', wp.vec3)):
+        arrays[name] = wp.zeros(count, dtype=dtype, device=device)   # this step's map frame
     points = wp.array(np.asarray(mesh.vertices, np.float32), dtype=wp.vec3, device=device)
     indices = wp.array(np.asarray(mesh.faces, np.int32).ravel(), dtype=wp.int32, device=device)
     wmesh = wp.Mesh(points=points, indices=indices, support_winding_number=True)

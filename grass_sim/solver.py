@@ -20,7 +20,7 @@ import warp as wp
 
 from grass_sim.config import EXACT_DEPTH, SolverConfig
 from grass_sim.control import VehicleControl
-from grass_sim.kernels.collide import clear_contacts, collide_segments
+from grass_sim.kernels.collide import clear_contacts, collide_segments, place_boxes
 from grass_sim.kernels.deform import deform_blades
 from grass_sim.kernels.propagate import end_contacts, propagate_generation
 from grass_sim.kernels.trampling import patch_flattened
@@ -320,11 +320,17 @@ class SolverTrample:
         travel = flat / np.linalg.norm(flat) if np.linalg.norm(flat) > 1e-9 else flat
         a = veh.arrays
         exact = cfg.precision >= EXACT_DEPTH
+        wp.launch(place_boxes, dim=veh.tree.node_count, inputs=[
+            a['center'], a['axes'], a['half'], a['eqn'],
+            wp.mat33(*control.rotation.astype(np.float32).ravel()),
+            wp.vec3(*control.position.astype(np.float32))],
+            outputs=[a['world_center'], a['world_axes'], a['world_eqn'], a['world_lo'],
+                     a['world_hi']], device=model.device)
         self._launch(collide_segments, patches, count, [
             state.nodes, model.segments, wp.transform(*inv.astype(np.float32)), rot,
             float(np.linalg.norm(vel)), wp.vec3(*travel.astype(np.float32)), control.index,
-            a['center'], a['axes'], a['half'], a['eqn'], a['box_lo'], a['box_hi'], a['left'],
-            a['right'], a['depth'],
+            a['world_center'], a['world_axes'], a['half'], a['world_eqn'], a['world_lo'],
+            a['world_hi'], a['left'], a['right'], a['depth'],
             veh.mesh.id, min(cfg.precision, EXACT_DEPTH), int(exact), cfg.eqn_min,
             int(accumulate),
             state.force, state.gen, state.num, state.normal, state.hit_vehicle,

@@ -15,16 +15,36 @@ from grass_sim.kernels.geometry import obb_face_normal, patch_blade, segment_hit
 
 wp.set_module_options({'enable_backward': False})
 
-STACK_SIZE = 48
-MAX_SEGMENTS = 16
+STACK_SIZE = 16
+"""Enough for precision <= 8: a depth-first descent to depth d holds at most d + 1 entries."""
 Stack = wp.types.vector(length=STACK_SIZE, dtype=wp.int32)
-Points = wp.types.matrix(shape=(MAX_SEGMENTS + 1, 3), dtype=wp.float32)
 
 
-@wp.func
-def point(p: Points, k: int) -> wp.vec3:
-    """Row k of a points matrix as a vector."""
-    return wp.vec3(p[k, 0], p[k, 1], p[k, 2])
+@wp.kernel
+def place_boxes(center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
+                half: wp.array(dtype=wp.vec3), eqn: wp.array(dtype=wp.vec3),
+                rot: wp.mat33, pos: wp.vec3,
+                center_out: wp.array(dtype=wp.vec3), axes_out: wp.array(dtype=wp.mat33),
+                eqn_out: wp.array(dtype=wp.vec3), lo_out: wp.array(dtype=wp.vec3),
+                hi_out: wp.array(dtype=wp.vec3)):
+    """Move every tree box into the map frame for this step (x_map = rot x_vehicle + pos).
+
+    Testing map-frame segments against map-frame boxes spares each blade the transform of
+    its vertices; the tree has a few thousand nodes, the contact patches tens of thousands of
+    blades. Axes stay rows (u v w), so `axes * (p - c)` gives box coordinates.
+    """
+    i = wp.tid()
+    a = axes[i] * wp.transpose(rot)
+    c = rot * center[i] + pos
+    h = half[i]
+    ext = wp.vec3(0.0, 0.0, 0.0)
+    for k in range(3):
+        ext += h[k] * wp.vec3(wp.abs(a[k, 0]), wp.abs(a[k, 1]), wp.abs(a[k, 2]))
+    center_out[i] = c
+    axes_out[i] = a
+    eqn_out[i] = rot * eqn[i]
+    lo_out[i] = c - ext - wp.vec3(1.0e-5, 1.0e-5, 1.0e-5)
+    hi_out[i] = c + ext + wp.vec3(1.0e-5, 1.0e-5, 1.0e-5)
 
 
 @wp.func
@@ -35,78 +55,80 @@ def boxes_overlap(lo: wp.vec3, hi: wp.vec3, a: wp.vec3, b: wp.vec3) -> bool:
 
 
 @wp.func
-def terminal_normal(p: Points, s: int, node: int, center: wp.array(dtype=wp.vec3),
-                    axes: wp.array(dtype=wp.mat33), half: wp.array(dtype=wp.vec3),
-                    eqn: wp.array(dtype=wp.vec3), eqn_min: float) -> wp.vec3:
-    """Normal a terminal node gives segment s: its EqN (eq. 8), else the nearest box face's."""
-    n = eqn[node]
-    if wp.length(n) < eqn_min:
-        n = obb_face_normal(0.5 * (point(p, s) + point(p, s + 1)), center[node], axes[node],
-                            half[node])
-    return n
-
-
-@wp.func
-def descend_tree(p: Points, segments: int, lo: wp.vec3, hi: wp.vec3,
-                 center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
+def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp.vec3,
+                 hi: wp.vec3, center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
                  half: wp.array(dtype=wp.vec3), eqn: wp.array(dtype=wp.vec3),
                  box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
                  left: wp.array(dtype=wp.int32), right: wp.array(dtype=wp.int32),
                  depth: wp.array(dtype=wp.int32), max_depth: int, eqn_min: float) -> wp.vec4:
-    """All segments of one blade down the tree at once; returns (sum of normals, hit count).
+    """All segments of blade b down the tree at once; returns (sum of normals, hit count).
 
     A segment enters a node only if it met the parent's box; its descent ends at the first
     terminal node (precision depth or leaf) it meets, in depth-first left-to-right order. The
-    blade's vehicle-frame AABB [lo, hi] against each node's AABB rejects whole subtrees cheaply.
+    blade's AABB [lo, hi] against each node's AABB rejects whole subtrees cheaply. The normal
+    of a terminal node is its EqN (eq. 8), or where the node's faces cancel (|EqN| < eqn_min)
+    the outward normal of the box face nearest to the segment's midpoint. Map frame throughout.
     """
-    nodes = Stack()
-    masks = Stack()
-    nodes[0] = 0
-    masks[0] = (1 << segments) - 1
+    stack_node = Stack()
+    stack_mask = Stack()
+    stack_node[0] = 0
+    stack_mask[0] = (1 << segments) - 1
     sp = int(1)
     open_mask = (1 << segments) - 1
     acc = wp.vec3(0.0, 0.0, 0.0)
     count = int(0)
     while sp > 0 and open_mask != 0:
         sp -= 1
-        node = nodes[sp]
-        mask = masks[sp] & open_mask
+        node = stack_node[sp]
+        mask = stack_mask[sp] & open_mask
         if mask == 0 or not boxes_overlap(lo, hi, box_lo[node], box_hi[node]):
             continue
+        c = center[node]
+        m = axes[node]
+        h = half[node]
         hit = int(0)
         for s in range(segments):
             if (mask >> s) & 1 != 0:
-                if segment_hits_obb(point(p, s), point(p, s + 1), center[node], axes[node],
-                                    half[node]):
+                if segment_hits_obb(nodes[s, b], nodes[s + 1, b], c, m, h):
                     hit = hit | (1 << s)
         if hit == 0:
             continue
         if left[node] < 0 or depth[node] >= max_depth:
+            n = eqn[node]
             for s in range(segments):
                 if (hit >> s) & 1 != 0:
-                    acc += terminal_normal(p, s, node, center, axes, half, eqn, eqn_min)
+                    if wp.length(n) < eqn_min:
+                        acc += obb_face_normal(0.5 * (nodes[s, b] + nodes[s + 1, b]), c, m, h)
+                    else:
+                        acc += n
                     count += 1
             open_mask = open_mask & ~hit
         elif sp + 2 <= STACK_SIZE:
-            nodes[sp] = right[node]
-            masks[sp] = hit
-            nodes[sp + 1] = left[node]
-            masks[sp + 1] = hit
+            stack_node[sp] = right[node]
+            stack_mask[sp] = hit
+            stack_node[sp + 1] = left[node]
+            stack_mask[sp + 1] = hit
             sp += 2
     return wp.vec4(acc[0], acc[1], acc[2], float(count))
 
 
 @wp.func
-def exact_hits(p: Points, segments: int, mesh: wp.uint64) -> wp.vec4:
-    """Exact precision: each segment against the triangles (Warp's mesh BVH, ray of length 1)."""
+def exact_hits(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int,
+               world_to_vehicle: wp.transform, vehicle_rot: wp.quat, mesh: wp.uint64) -> wp.vec4:
+    """Exact precision: each segment against the triangles (Warp's mesh BVH, ray of length 1).
+
+    Returns the sum of the hit triangles' unit normals in the map frame and the hit count.
+    """
     acc = wp.vec3(0.0, 0.0, 0.0)
     count = int(0)
+    a = wp.transform_point(world_to_vehicle, nodes[0, b])
     for s in range(segments):
-        a = point(p, s)
-        q = wp.mesh_query_ray(mesh, a, point(p, s + 1) - a, 1.0)
+        c = wp.transform_point(world_to_vehicle, nodes[s + 1, b])
+        q = wp.mesh_query_ray(mesh, a, c - a, 1.0)
         if q.result:
-            acc += wp.normalize(q.normal)
+            acc += wp.quat_rotate(vehicle_rot, wp.normalize(q.normal))
             count += 1
+        a = c
     return wp.vec4(acc[0], acc[1], acc[2], float(count))
 
 
@@ -127,36 +149,33 @@ def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_pe
                      patch_hit: wp.array(dtype=wp.int32)):
     """Test every segment of a blade against one vehicle; on a hit write eq. 7's force.
 
-    EqF = |V| * EqN (eq. 7) with EqN the mean over the blade's collided segments of their
-    normals, rotated into the map frame, its upward part dropped. A blade hit by several
-    vehicles sums their forces (accumulate = 1, after `clear_contacts`); with accumulate = 0
-    the buffers of every listed blade are overwritten. A patch with a hit gets patch_hit = 1.
+    The tree arrays are this step's map-frame boxes (`place_boxes`). EqF = |V| * EqN (eq. 7)
+    with EqN the mean over the blade's collided segments of their normals, its upward part
+    dropped. A blade hit by several vehicles sums their forces (accumulate = 1, after
+    `clear_contacts`); with accumulate = 0 the buffers of every listed blade are overwritten.
+    A patch with a hit gets patch_hit = 1.
     """
     b = patch_blade(wp.tid() + start, patch_list, blades_per_patch)
     if accumulate == 0:
         force[b] = wp.vec3(0.0, 0.0, 0.0)
         num[b] = 0
-    p = Points()
-    lo = wp.vec3(1.0e30, 1.0e30, 1.0e30)
-    hi = wp.vec3(-1.0e30, -1.0e30, -1.0e30)
-    for k in range(segments + 1):
-        q = wp.transform_point(world_to_vehicle, nodes[k, b])
-        p[k, 0] = q[0]
-        p[k, 1] = q[1]
-        p[k, 2] = q[2]
+    lo = nodes[0, b]
+    hi = lo
+    for k in range(1, segments + 1):
+        q = nodes[k, b]
         lo = wp.min(lo, q)
         hi = wp.max(hi, q)
     if not boxes_overlap(lo, hi, box_lo[0], box_hi[0]):
         return
     hits = wp.vec4(0.0, 0.0, 0.0, 0.0)
     if exact != 0:
-        hits = exact_hits(p, segments, mesh)
+        hits = exact_hits(nodes, b, segments, world_to_vehicle, vehicle_rot, mesh)
     else:
-        hits = descend_tree(p, segments, lo, hi, center, axes, half, eqn, box_lo, box_hi, left,
-                            right, depth, max_depth, eqn_min)
+        hits = descend_tree(nodes, b, segments, lo, hi, center, axes, half, eqn, box_lo, box_hi,
+                            left, right, depth, max_depth, eqn_min)
     count = int(hits[3])
     if count > 0:
-        n_world = wp.quat_rotate(vehicle_rot, wp.vec3(hits[0], hits[1], hits[2]) / float(count))
+        n_world = wp.vec3(hits[0], hits[1], hits[2]) / float(count)
         # A vehicle presses grass down or aside, never lifts it: a loose box whose faces point
         # up on average would otherwise pull blades upright.
         n_world = wp.vec3(n_world[0], n_world[1], wp.min(n_world[2], 0.0))
