@@ -59,11 +59,17 @@ def resolve_device(device: str | None) -> str:
 
 
 class _VelocityEstimate:
-    """Velocity from successive distinct poses of one vehicle (map frame, m/s)."""
+    """Velocity from successive distinct poses of one vehicle (map frame, m/s).
+
+    Between distinct poses the last estimate holds; once a pose has stayed the same for longer
+    than 2.5 times the last interval between distinct poses (at least 0.1 s), the vehicle has
+    stopped and the estimate drops to zero.
+    """
 
     def __init__(self) -> None:
         self.position: np.ndarray | None = None
         self.elapsed = 0.0
+        self.interval = 0.0
         self.velocity = np.zeros(3)
 
     def update(self, position: np.ndarray, dt: float) -> np.ndarray:
@@ -74,8 +80,11 @@ class _VelocityEstimate:
         elif not np.array_equal(position, self.position):
             if self.elapsed > 0.0:
                 self.velocity = (position - self.position) / self.elapsed
+            self.interval = self.elapsed
             self.position = position
             self.elapsed = 0.0
+        elif self.elapsed > max(2.5 * self.interval, 0.1):
+            self.velocity = np.zeros(3)
         return self.velocity
 
 

@@ -1,0 +1,59 @@
+# Default parameters of the grass_sim node (`ros2 run grass_sim grass_node`), all at their
+# defaults. Installed to share/grass_sim/config/ and loaded when no --params-file is given.
+# Floats are written with a decimal point: rclpy rejects `1` for a double parameter.
+# Structural parameters (field.*, vehicles, vehicles.*, map.resolution, frame_id, device,
+# viewpoint.topic) are read-only; the others can change at run time (`ros2 param set`).
+grass_sim:
+  ros__parameters:
+    use_sim_time: false
+
+    # Field layout in the map frame [m].
+    field.size: [32.0, 32.0]
+    field.center: [0.0, 0.0]
+    field.cell_size: 1.0
+    field.patches_per_cell: 4
+    field.blades_per_cell: 1024          # (patches_per_cell * k)^2
+    field.segments: 4
+    field.height_range: [0.12, 0.30]     # [m]
+    field.width_range: [0.004, 0.008]    # [m]
+    field.stiffness_range: [0.8, 1.2]
+    field.lean_max: 0.15                 # [rad]
+    field.seed: 7
+
+    # Vehicles: one entry per name, with dotted per-vehicle keys.
+    vehicles: ['tank']
+    vehicles.tank.topic: tank/pose       # relative, so namespaces and remaps apply
+    vehicles.tank.type: PoseStamped      # PoseStamped or Odometry
+    vehicles.tank.mesh: builtin:tank     # or a mesh file (STL, OBJ, PLY, GLB)
+    vehicles.tank.scale: [1.0, 1.0, 1.0]
+    vehicles.tank.offset: [0.0, 0.0, 0.0]
+    vehicles.tank.qos: sensor_data       # sensor_data or reliable
+
+    # Solver (run time).
+    precision: 3                         # OBB-tree depth 0..8 or exact
+    propagation.attenuation: 0.5
+    propagation.life_threshold: 0.5      # [m/s]
+    propagation.max_generations: 8
+    bending.gain: 0.012
+    bending.weights: [1.0, 0.25, 0.5, 0.05]   # m, a, b, c
+    bending.spring_tau: 0.25             # [s]
+    bending.plasticity: 0.9
+
+    # Rates (run time) [Hz]; 0 turns the periodic output off. The map is also published
+    # after every simulation step that changed it.
+    sim_rate_hz: 50.0
+    map_rate_hz: 2.0
+    marker_rate_hz: 10.0
+
+    map.resolution: 0.25                 # [m]
+    frame_id: map
+    device: auto                         # auto, cpu, cuda or cuda:N
+
+    # Level of detail of ~/markers around the viewpoint.
+    viewpoint.mode: vehicle              # vehicle, point or topic
+    viewpoint.vehicle: ''                # empty = the first vehicle
+    viewpoint.point: [0.0, 0.0, 0.0]     # [m]
+    viewpoint.topic: viewpoint           # geometry_msgs/PoseStamped, topic mode
+    markers.blade_radius: 3.0            # [m]
+    markers.max_blades: 25000
+    markers.billboard_radius: 12.0       # [m]

@@ -1,0 +1,600 @@
+# SPDX-License-Identifier: Apache-2.0
+"""GrassSimNode with in-process publishers and subscribers (one executor, bounded spins).
+
+The field is small (12 m x 12 m, 256 blades per cell, CPU) so the module runs in well under
+two minutes. Each module uses its own ROS domain and localhost-only discovery.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+import time
+from typing import Any, Callable
+
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import OccupancyGrid, Odometry
+import numpy as np
+import pytest
+import rclpy
+from rclpy.duration import Duration
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import String
+from visualization_msgs.msg import Marker, MarkerArray
+
+from grass_sim.config import EXACT_DEPTH, FieldConfig, SolverConfig, VehicleSpec
+from grass_sim.errors import ParameterError
+from grass_sim.ros import params
+from grass_sim.ros.node import GrassSimNode, main, MAP_QOS
+
+REPO = Path(__file__).resolve().parents[1]
+DOMAIN_ID = str(1 + os.getpid() % 100)
+SPEED = 4.0                      # [m/s]
+TANK_Y = 2.0                     # tank drives along +x at this y [m]
+ROVER_X = -2.0                   # rover drives along +y at this x [m]
+START, END = -4.5, 4.5           # along-track start and end of both paths [m]
+MARGIN = 0.5                     # allowed trampling beyond the swept footprint [m]
+TRAMPLED = 10                    # map value counted as trampled [%]
+CLEARLY = 25                     # every cross-section of a path reaches this somewhere [%]
+RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def P(name: str, value: Any) -> Parameter:
+    """Shorthand for a parameter override."""
+    return Parameter(name, value=value)
+
+
+BASE = [P('field.size', [12.0, 12.0]), P('field.blades_per_cell', 256), P('device', 'cpu'),
+        P('map_rate_hz', 5.0), P('marker_rate_hz', 5.0)]
+TWO_VEHICLES = BASE + [
+    P('vehicles', ['tank', 'rover']), P('vehicles.tank.scale', [0.5, 0.5, 0.5]),
+    P('vehicles.rover.type', 'Odometry'), P('vehicles.rover.scale', [0.3, 0.3, 0.3])]
+
+
+@pytest.fixture(scope='module')
+def context():
+    """An rclpy context in this module's own domain, localhost only."""
+    saved = {k: os.environ.get(k) for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')}
+    os.environ['ROS_DOMAIN_ID'] = DOMAIN_ID
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+    for key, value in saved.items():
+        if value is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = value
+
+
+class Harness:
+    """The node under test, a probe node for test publishers/subscribers, one executor."""
+
+    count = 0
+
+    def __init__(self, context, overrides: list[Parameter], namespace: str = '') -> None:
+        Harness.count += 1
+        self.ns = namespace              # topic prefix, e.g. '/simtime'
+        self.node = GrassSimNode(context=context, parameter_overrides=overrides,
+                                 namespace=namespace or None)
+        self.probe = rclpy.create_node(f'probe{Harness.count}', context=context)
+        self.executor = SingleThreadedExecutor(context=context)
+        self.executor.add_node(self.node)
+        self.executor.add_node(self.probe)
+        self.stats: list[dict] = []
+        self.probe.create_subscription(
+            String, f'{namespace}/grass_sim/stats',
+            lambda m: self.stats.append(json.loads(m.data)),
+            RELIABLE)
+
+    def spin_for(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.005)
+
+    def spin_until(self, done: Callable[[], bool], timeout: float = 5.0) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if done():
+                return True
+            self.executor.spin_once(timeout_sec=0.01)
+        return done()
+
+    def receive(self, msg_type, topic: str, qos, done=lambda m: True, timeout: float = 5.0):
+        """Subscribe (now), spin until a message satisfying `done` arrives, return it."""
+        got: list = []
+        sub = self.probe.create_subscription(msg_type, topic, got.append, qos)
+        try:
+            assert self.spin_until(lambda: any(done(m) for m in got), timeout), \
+                f'no suitable message on {topic}'
+            return [m for m in got if done(m)][-1]
+        finally:
+            self.probe.destroy_subscription(sub)
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.probe.destroy_node()
+
+
+def pose_msg(x: float, y: float, yaw: float, stamp: Time, frame: str = 'map') -> PoseStamped:
+    msg = PoseStamped()
+    msg.header.frame_id, msg.header.stamp = frame, stamp
+    msg.pose.position.x, msg.pose.position.y = x, y
+    msg.pose.orientation.z, msg.pose.orientation.w = math.sin(yaw / 2), math.cos(yaw / 2)
+    return msg
+
+
+def odom_msg(x: float, y: float, yaw: float, speed: float, stamp: Time) -> Odometry:
+    msg = Odometry()
+    msg.header = pose_msg(x, y, yaw, stamp).header
+    msg.child_frame_id = 'rover'
+    msg.pose.pose = pose_msg(x, y, yaw, stamp).pose
+    msg.twist.twist.linear.x = speed          # body frame: forward
+    return msg
+
+
+def drive_two_vehicles(h: Harness) -> float:
+    """Tank along +x at y = TANK_Y (PoseStamped), rover along +y at x = ROVER_X (Odometry).
+
+    Returns the along-track position of the last poses [m].
+    """
+    tank = h.probe.create_publisher(PoseStamped, '/tank/pose', 10)
+    rover = h.probe.create_publisher(Odometry, '/rover/pose', 10)
+    h.spin_until(lambda: tank.get_subscription_count() and rover.get_subscription_count())
+    t0, last, s = time.monotonic(), -1.0, START
+    while s < END:
+        t = time.monotonic() - t0
+        if t - last >= 0.02:
+            last, s = t, min(START + SPEED * t, END)
+            stamp = h.node.get_clock().now().to_msg()
+            tank.publish(pose_msg(s, TANK_Y, 0.0, stamp))
+            rover.publish(odom_msg(ROVER_X, s, math.pi / 2, SPEED, stamp))
+        h.executor.spin_once(timeout_sec=0.002)
+    h.spin_for(0.3)
+    return s
+
+
+@pytest.fixture(scope='module')
+def driven(context):
+    """A node whose two vehicles have driven their crossing paths once."""
+    h = Harness(context, TWO_VEHICLES)
+    h.end = drive_two_vehicles(h)
+    yield h
+    h.close()
+
+
+def footprint(h: Harness, name: str) -> tuple[float, float, float, float]:
+    """(min x, max x, min y, max y) of a vehicle's triangles in its own frame [m]."""
+    v = h.node.simulation.vehicle_triangles(name).reshape(-1, 3)
+    return float(v[:, 0].min()), float(v[:, 0].max()), float(v[:, 1].min()), float(v[:, 1].max())
+
+
+def grid_array(msg: OccupancyGrid) -> np.ndarray:
+    return np.array(msg.data, dtype=np.int8).reshape(msg.info.height, msg.info.width)
+
+
+def cell_centers(msg: OccupancyGrid) -> tuple[np.ndarray, np.ndarray]:
+    res, o = msg.info.resolution, msg.info.origin.position
+    xs = o.x + (np.arange(msg.info.width) + 0.5) * res
+    ys = o.y + (np.arange(msg.info.height) + 0.5) * res
+    return np.meshgrid(xs, ys)
+
+
+# ---- parameters and defaults ---------------------------------------------------------------
+
+def test_defaults_equal_config_dataclasses() -> None:
+    values = {p.name: p.default for p in params.all_params(['tank'])}
+    settings = params.settings_from_values(values)
+    assert settings.field == FieldConfig()
+    assert settings.solver == SolverConfig()
+    assert settings.vehicles[0] == VehicleSpec()
+    assert settings.vehicles[0].extra == {'topic': 'tank/pose', 'type': 'PoseStamped',
+                                          'qos': 'sensor_data'}
+    assert settings.rates == params.Rates(50.0, 2.0, 10.0)
+    assert (settings.map_resolution, settings.frame_id, settings.device) == (0.25, 'map', 'auto')
+    assert settings.viewpoint.vehicle == 'tank'
+
+
+def test_parameter_file_lists_every_parameter_at_its_default() -> None:
+    yaml = pytest.importorskip('yaml')
+    data = yaml.safe_load((REPO / 'config' / 'grass_sim.yaml').read_text())
+    values = data['grass_sim']['ros__parameters']
+    assert values.pop('use_sim_time') is False
+    expected = {p.name: p.default for p in params.all_params(['tank'])}
+    assert set(values) == set(expected)
+    for name, default in expected.items():
+        assert values[name] == default, name
+        assert type(values[name]) is type(default), f'{name}: write floats with a decimal point'
+        if isinstance(default, list):
+            assert [type(v) for v in values[name]] == [type(v) for v in default], name
+
+
+def test_descriptors_mark_structural_parameters_read_only() -> None:
+    read_only = {p.name for p in params.all_params(['tank']) if p.read_only}
+    assert {'field.size', 'field.seed', 'vehicles', 'vehicles.tank.mesh', 'map.resolution',
+            'frame_id', 'device'} <= read_only
+    assert not read_only & {'precision', 'sim_rate_hz', 'map_rate_hz', 'marker_rate_hz',
+                            'propagation.attenuation', 'bending.gain', 'bending.weights'}
+    for p in params.all_params(['tank']):
+        assert p.descriptor().description
+
+
+def test_default_params_file_falls_back_to_sys_prefix(monkeypatch) -> None:
+    import sys
+
+    monkeypatch.delenv('AMENT_PREFIX_PATH', raising=False)
+    assert params.package_share_directory() == Path(sys.prefix) / 'share' / 'grass_sim'
+
+
+@pytest.mark.parametrize('override,error,needle', [
+    (P('sim_rate_hz', -5.0), InvalidParameterValueException, 'sim_rate_hz'),
+    (P('sim_rate_hz', 50), InvalidParameterTypeException, 'sim_rate_hz'),
+    (P('field.blades_per_cell', 100), ParameterError, 'field.blades_per_cell'),
+    (P('precision', 'banana'), ParameterError, 'precision'),
+    (P('vehicles.tank.type', 'Twist'), ParameterError, 'vehicles.tank.type'),
+    (P('vehicles', ['tank', 'bad name']), ParameterError, 'vehicles'),
+    (P('device', 'tpu'), ParameterError, 'device'),
+])
+def test_invalid_parameters_rejected_at_startup(context, override, error, needle) -> None:
+    with pytest.raises(error, match=needle.replace('.', r'\.')):
+        GrassSimNode('bad_params', context=context, parameter_overrides=BASE + [override])
+
+
+def test_main_exits_1_with_a_clear_message(capfd) -> None:
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    code = main(['grass_node', '--ros-args', '-p', 'sim_rate_hz:=-1.0'])
+    assert code == 1
+    assert 'sim_rate_hz' in capfd.readouterr().err
+
+
+def test_help_lists_parameters(capsys) -> None:
+    assert main(['grass_node', '--help']) == 0
+    out = capsys.readouterr().out
+    for name in ('field.size', 'vehicles.tank.topic', 'precision', 'markers.blade_radius'):
+        assert name in out
+
+
+# ---- the two-vehicle run --------------------------------------------------------------------
+
+def test_late_subscriber_gets_map_trampled_along_both_paths_only(driven: Harness) -> None:
+    msg = driven.receive(OccupancyGrid, '/grass_sim/trampling_map', MAP_QOS)
+    assert msg.header.frame_id == 'map'
+    assert msg.info.resolution == pytest.approx(0.25)
+    assert (msg.info.origin.position.x, msg.info.origin.position.y) == (-6.0, -6.0)
+    data, (xs, ys) = grid_array(msg), cell_centers(msg)
+    assert data.min() >= 0 and data.max() <= 100      # the whole map holds grass
+
+    tx0, tx1, ty0, ty1 = footprint(driven, 'tank')
+    rx0, rx1, ry0, ry1 = footprint(driven, 'rover')  # rover frame; it heads +y (yaw 90 deg)
+    tank = ((xs >= START + tx0) & (xs <= driven.end + tx1)
+            & (ys >= TANK_Y + ty0) & (ys <= TANK_Y + ty1))
+    rover = ((xs >= ROVER_X - ry1) & (xs <= ROVER_X - ry0)
+             & (ys >= START + rx0) & (ys <= driven.end + rx1))
+
+    def grown(x0, x1, y0, y1):
+        return ((xs >= x0 - MARGIN) & (xs <= x1 + MARGIN)
+                & (ys >= y0 - MARGIN) & (ys <= y1 + MARGIN))
+
+    allowed = (grown(START + tx0, driven.end + tx1, TANK_Y + ty0, TANK_Y + ty1)
+               | grown(ROVER_X - ry1, ROVER_X - ry0, START + rx0, driven.end + rx1))
+    outside = (data >= TRAMPLED) & ~allowed
+    assert not outside.any(), f'trampled outside the paths at {np.argwhere(outside)[:10]}'
+    assert (data[~allowed] == 0).mean() > 0.95
+
+    # Along each path (past the first metre, where the vehicles start from rest), every
+    # cross-section is trampled somewhere under the footprint.
+    columns = (xs[0] > START + 1.0) & (xs[0] < driven.end)
+    assert np.all(np.where(tank, data, 0).max(axis=0)[columns] >= CLEARLY)
+    rows = (ys[:, 0] > START + 1.0) & (ys[:, 0] < driven.end)
+    assert np.all(np.where(rover, data, 0).max(axis=1)[rows] >= CLEARLY)
+    assert (data[tank] >= TRAMPLED).mean() > 0.5
+    assert (data[rover] >= TRAMPLED).mean() > 0.5
+
+
+def _check_marker_array(msg: MarkerArray) -> dict[str, list[Marker]]:
+    assert msg.markers[0].action == Marker.DELETEALL
+    layers: dict[str, list[Marker]] = {}
+    for m in msg.markers[1:]:
+        assert m.action == Marker.ADD
+        assert m.header.frame_id == 'map'
+        layers.setdefault(m.ns, []).append(m)
+        n = len(m.points)
+        assert n > 0
+        if m.type == Marker.LINE_LIST:
+            assert n % 2 == 0
+        else:
+            assert m.type == Marker.TRIANGLE_LIST and n % 3 == 0
+        assert len(m.colors) in (0, n)
+        xyz = np.array([(p.x, p.y, p.z) for p in m.points])
+        rgba = np.array([(c.r, c.g, c.b, c.a) for c in m.colors]).reshape(-1, 4)
+        assert np.all(np.isfinite(xyz)) and np.all(np.isfinite(rgba))
+        assert np.all((rgba >= 0.0) & (rgba <= 1.0))
+        q = m.pose.orientation
+        assert math.isclose(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w, 1.0, rel_tol=1e-6)
+        if m.ns != 'vehicles':
+            assert q.w == 1.0
+    return layers
+
+
+def test_marker_array_layers(driven: Harness) -> None:
+    first = driven.receive(MarkerArray, '/grass_sim/markers', RELIABLE, timeout=5.0)
+    layers = _check_marker_array(first)
+    assert set(layers) == {'blades', 'billboards', 'ground', 'vehicles'}
+    assert [m.id for m in layers['blades']] == [0]
+    assert sorted(m.id for m in layers['vehicles']) == [0, 1]
+    assert layers['blades'][0].type == Marker.LINE_LIST
+    assert len(layers['blades'][0].points) == 2 * 4 * (len(layers['blades'][0].points) // 8)
+    tank = next(m for m in layers['vehicles'] if m.id == 0)
+    assert tank.pose.position.x == pytest.approx(driven.end)
+    assert tank.pose.position.y == pytest.approx(TANK_Y)
+    stamp = first.markers[0].header.stamp
+    second = driven.receive(MarkerArray, '/grass_sim/markers', RELIABLE,
+                            done=lambda m: m.markers[0].header.stamp != stamp)
+    again = _check_marker_array(second)
+    assert {(ns, m.id) for ns, ms in again.items() for m in ms} == \
+        {(ns, m.id) for ns, ms in layers.items() for m in ms}
+
+
+def test_blades_are_drawn_around_the_followed_vehicle(driven: Harness) -> None:
+    specs = driven.node.marker_specs()
+    blades = next(s for s in specs if s.ns == 'blades')
+    roots = blades.points[0::8]
+    distance = np.hypot(roots[:, 0] - driven.end, roots[:, 1] - TANK_Y)
+    assert distance.max() <= driven.node.settings.markers.blade_radius + 0.2
+
+
+@pytest.mark.parametrize('mode', ['point', 'topic'])
+def test_viewpoint_point_and_topic(driven: Harness, mode: str) -> None:
+    node = driven.node
+    target = (-3.0, -3.5) if mode == 'point' else (3.5, -3.0)
+    assert _set(node, 'viewpoint.point', [-target[0], -target[1], 0.0]).successful
+    if mode == 'point':
+        assert _set(node, 'viewpoint.point', [target[0], target[1], 0.0]).successful
+    else:                                      # viewpoint.topic 'viewpoint' is relative
+        pub = driven.probe.create_publisher(PoseStamped, '/viewpoint', 10)
+        assert driven.spin_until(lambda: pub.get_subscription_count() > 0)
+        pub.publish(pose_msg(target[0], target[1], 0.0, node.get_clock().now().to_msg()))
+        driven.spin_for(0.2)
+    assert _set(node, 'viewpoint.mode', mode).successful
+    try:
+        blades = next(s for s in node.marker_specs() if s.ns == 'blades')
+        roots = blades.points[0::8]
+        distance = np.hypot(roots[:, 0] - target[0], roots[:, 1] - target[1])
+        assert distance.max() <= node.settings.markers.blade_radius + 0.2
+    finally:
+        assert _set(node, 'viewpoint.mode', 'vehicle').successful
+
+
+def test_map_is_published_after_steps_that_change_it(driven: Harness) -> None:
+    node = driven.node
+    assert _set(node, 'map_rate_hz', 0.0).successful        # no periodic publishing
+    try:
+        tank = driven.probe.create_publisher(PoseStamped, '/tank/pose', 10)
+        assert driven.spin_until(lambda: tank.get_subscription_count() > 0)
+        before = node.stats()['maps_published']
+        for k in range(10):                                   # drive back a little
+            stamp = node.get_clock().now().to_msg()
+            tank.publish(pose_msg(driven.end - 0.08 * k, TANK_Y, 0.0, stamp))
+            driven.spin_for(0.02)
+        assert node.stats()['maps_published'] >= before + 3
+    finally:
+        assert _set(node, 'map_rate_hz', 5.0).successful
+
+
+def test_stats_topic_reports_steps_and_counters(driven: Harness) -> None:
+    assert driven.spin_until(lambda: len(driven.stats) >= 1, 3.0)
+    stats = driven.stats[-1]
+    assert stats['steps'] > 50
+    assert stats['step_ms'] > 0.0 and stats['active_blades'] >= 0
+    assert stats['device'] == 'cpu' and stats['precision'] == '3'
+    for name in ('tank', 'rover'):
+        counts = stats['vehicles'][name]
+        assert counts['received'] > 50
+        assert counts['applied'] > 0.5 * counts['received']
+        assert counts['rejected'] == counts['dropped'] == 0
+
+
+# ---- bad inputs ----------------------------------------------------------------------------
+
+def test_bad_poses_are_counted_and_the_node_stays_alive(driven: Harness) -> None:
+    h, node = driven, driven.node
+    tank = h.probe.create_publisher(PoseStamped, '/tank/pose', 10)
+    rover = h.probe.create_publisher(Odometry, '/rover/pose', 10)
+    h.spin_until(lambda: tank.get_subscription_count() and rover.get_subscription_count())
+    before = node.stats()['vehicles']
+
+    def send(pub, msg, vehicle: str) -> None:
+        count = node.stats()['vehicles'][vehicle]['received']
+        pub.publish(msg)
+        assert h.spin_until(
+            lambda: node.stats()['vehicles'][vehicle]['received'] > count, 2.0)
+
+    now = node.get_clock().now()
+    stamp = now.to_msg()
+    x = driven.end
+    send(tank, pose_msg(float('nan'), TANK_Y, 0.0, stamp), 'tank')
+    inf = pose_msg(x, TANK_Y, 0.0, stamp)
+    inf.pose.orientation.z = float('inf')
+    send(tank, inf, 'tank')
+    zero = pose_msg(x, TANK_Y, 0.0, stamp)
+    zero.pose.orientation.w = 0.0
+    send(tank, zero, 'tank')
+    send(tank, pose_msg(x, TANK_Y, 0.0, stamp, frame='odom'), 'tank')
+    send(tank, pose_msg(x, TANK_Y, 0.0, stamp), 'tank')              # good
+    older = (now - Duration(seconds=1.0)).to_msg()
+    send(tank, pose_msg(x, TANK_Y, 0.0, older), 'tank')              # out of order
+    bad_twist = odom_msg(ROVER_X, driven.end, math.pi / 2, SPEED, stamp)
+    bad_twist.twist.twist.linear.y = float('-inf')
+    send(rover, bad_twist, 'rover')
+    steps = node.stats()['steps']
+    h.spin_for(0.3)
+
+    after = driven.stats[-1] if driven.stats else None
+    assert h.spin_until(lambda: driven.stats and driven.stats[-1] is not after
+                        and driven.stats[-1]['steps'] > steps, 3.0)
+    counts = driven.stats[-1]['vehicles']
+    delta = {k: counts['tank'][k] - before['tank'][k] for k in counts['tank']}
+    assert delta['received'] == 6
+    assert delta['rejected'] == 3
+    assert delta['dropped_frame'] == 1 and delta['dropped_stale'] == 1 and delta['dropped'] == 2
+    assert delta['applied'] == 1
+    assert counts['rover']['rejected'] - before['rover']['rejected'] == 1
+    assert counts['tank']['skipped_by_core'] == counts['rover']['skipped_by_core'] == 0
+    assert np.all(np.isfinite(node.simulation.vehicle_pose('tank').position))
+
+
+# ---- run-time parameter changes ------------------------------------------------------------
+
+def _set(node: GrassSimNode, name: str, value: Any):
+    return node.set_parameters([P(name, value)])[0]
+
+
+@pytest.mark.parametrize('name,value,needle', [
+    ('propagation.attenuation', 1.5, 'out of range'),
+    ('sim_rate_hz', 0.0, 'out of range'),
+    ('bending.gain', 0.0, 'bending.gain'),
+    ('bending.weights', [1.0, 2.0], 'bending.weights'),
+    ('bending.weights', [1.0, 2.0, float('nan'), 0.0], 'bending.weights'),
+    ('precision', 'banana', 'precision'),
+    ('precision', 9, 'precision'),
+    ('precision', 2.0, 'precision'),
+    ('viewpoint.mode', 'above', 'viewpoint.mode'),
+    ('viewpoint.vehicle', 'boat', 'viewpoint.vehicle'),
+    ('field.size', [20.0, 20.0], 'read-only'),
+    ('device', 'cuda', 'read-only'),
+    ('vehicles.tank.topic', 'other', 'read-only'),
+    ('markers.max_blades', -1, 'out of range'),
+])
+def test_invalid_runtime_change_is_rejected_unchanged(driven: Harness, name, value,
+                                                      needle) -> None:
+    node = driven.node
+    before_value = node.get_parameter(name).value
+    before_solver = node.simulation.solver_config
+    result = _set(node, name, value)
+    assert not result.successful
+    assert needle in result.reason
+    assert node.get_parameter(name).value == before_value
+    assert node.simulation.solver_config == before_solver
+
+
+def test_atomic_change_is_all_or_nothing(driven: Harness) -> None:
+    node = driven.node
+    before = node.simulation.solver_config
+    result = node.set_parameters_atomically(
+        [P('bending.plasticity', 0.5), P('propagation.attenuation', -1.0)])
+    assert not result.successful
+    assert node.get_parameter('bending.plasticity').value == before.plasticity
+    assert node.simulation.solver_config == before
+
+
+def test_runtime_precision_and_constants_take_effect(driven: Harness) -> None:
+    node = driven.node
+    assert _set(node, 'precision', 'exact').successful
+    assert node.simulation.solver_config.precision == EXACT_DEPTH
+    assert _set(node, 'bending.plasticity', 0.7).successful
+    assert node.simulation.solver_config.plasticity == 0.7
+    assert node.simulation.solver_config.precision == EXACT_DEPTH
+    steps = node.stats()['steps']
+    driven.spin_for(0.2)
+    assert node.stats()['steps'] > steps
+    assert node.stats()['precision'] == 'exact'
+    assert _set(node, 'precision', 3).successful
+    assert _set(node, 'bending.plasticity', SolverConfig().plasticity).successful
+    assert node.simulation.solver_config == SolverConfig()
+
+
+def test_runtime_rate_change_recreates_timers(driven: Harness) -> None:
+    node = driven.node
+    assert _set(node, 'marker_rate_hz', 4.0).successful
+    assert node.timer_period_s('markers') == pytest.approx(0.25)
+    assert _set(node, 'map_rate_hz', 0.0).successful
+    assert node.timer_period_s('map') is None
+    assert _set(node, 'map_rate_hz', 5.0).successful
+    assert node.timer_period_s('map') == pytest.approx(0.2)
+    assert _set(node, 'sim_rate_hz', 100.0).successful
+    assert node.timer_period_s('sim') == pytest.approx(0.01)
+    assert _set(node, 'sim_rate_hz', 50.0).successful
+    assert _set(node, 'marker_rate_hz', 5.0).successful
+
+
+def test_parameter_service_rejects_with_reason(driven: Harness) -> None:
+    client = AsyncParameterClient(driven.probe, 'grass_sim')
+    assert driven.spin_until(lambda: client.services_are_ready(), 5.0)
+    future = client.set_parameters([P('sim_rate_hz', 5000.0), P('bending.spring_tau', 0.5)])
+    assert driven.spin_until(future.done, 5.0)
+    bad, good = future.result().results
+    assert not bad.successful and 'sim_rate_hz' in bad.reason
+    assert good.successful
+    assert driven.node.simulation.solver_config.spring_tau == 0.5
+    assert _set(driven.node, 'bending.spring_tau', SolverConfig().spring_tau).successful
+
+
+# ---- simulated time ------------------------------------------------------------------------
+
+def test_sim_time_clock_and_backward_jump_reset(context) -> None:
+    # Its own namespace, so the module's other node (also /grass_sim) does not interfere.
+    h = Harness(context, BASE + [P('use_sim_time', True),
+                                 P('vehicles.tank.scale', [0.5, 0.5, 0.5])], '/simtime')
+    try:
+        clock = h.probe.create_publisher(Clock, '/clock', 10)
+        tank = h.probe.create_publisher(PoseStamped, '/simtime/tank/pose', 10)
+        h.spin_for(0.3)
+        assert h.node.get_clock().now().nanoseconds == 0
+        assert h.node.stats()['steps'] == 0          # nothing happens before /clock
+
+        def publish_clock(t: float) -> Time:
+            sec = int(math.floor(t))
+            stamp = Time(sec=sec, nanosec=int(round((t - sec) * 1e9)))
+            clock.publish(Clock(clock=stamp))
+            return stamp
+
+        # Sim time runs twice as fast as wall time: 20 ms of /clock every ~10 ms.
+        t, t_first = 100.0, None
+        while t < 102.0:
+            stamp = publish_clock(t)
+            if h.node.get_clock().now().nanoseconds > 0 and t_first is None:
+                t_first = t
+            tank.publish(pose_msg(-4.0 + SPEED * (t - 100.0), 0.0, 0.0, stamp))
+            h.spin_for(0.01)
+            t += 0.02
+        h.spin_for(0.1)
+        sim = h.node.simulation
+        assert t_first is not None and h.node.stats()['steps'] > 20
+        assert sim.time == pytest.approx(t - t_first, abs=0.15)     # dt from /clock, not wall
+        assert sim.trampling_map().data.max() >= CLEARLY
+        maps = h.node.stats()['maps_published']
+
+        publish_clock(50.0)                                # a bag loop
+        assert h.spin_until(lambda: h.node.stats()['resets'] == 1, 3.0)
+        msg = h.receive(OccupancyGrid, '/simtime/grass_sim/trampling_map', MAP_QOS)
+        assert grid_array(msg).max() == 0
+        assert h.node.stats()['maps_published'] > maps
+        assert sim.trampling_map().data.max() == 0
+
+        # A pose left over from before the jump is dropped; poses stamped in the new
+        # (earlier) time are accepted.
+        h.spin_for(0.2)
+        leftover = pose_msg(4.0, 0.0, 0.0, Time(sec=101, nanosec=990_000_000))
+        stale = h.node.stats()['vehicles']['tank']['dropped_stale']
+        tank.publish(leftover)
+        assert h.spin_until(
+            lambda: h.node.stats()['vehicles']['tank']['dropped_stale'] == stale + 1, 2.0)
+        stale += 1
+        for k in range(10):
+            stamp = publish_clock(50.02 + 0.02 * k)
+            tank.publish(pose_msg(0.0, -3.0, 0.0, stamp))
+            h.spin_for(0.02)
+        assert h.node.stats()['vehicles']['tank']['dropped_stale'] == stale
+        assert sim.vehicle_pose('tank').position[1] == pytest.approx(-3.0)
+    finally:
+        h.close()
