@@ -23,6 +23,7 @@ from grass_sim.control import VehicleControl
 from grass_sim.kernels.collide import clear_contacts, collide_segments, place_boxes
 from grass_sim.kernels.deform import deform_blades
 from grass_sim.kernels.propagate import end_contacts, propagate_generation
+from grass_sim.kernels.resident import finish_patches, gate_vehicle, mark_domain
 from grass_sim.kernels.trampling import patch_flattened
 from grass_sim.model import GrassModel
 from grass_sim.state import GrassState
@@ -33,7 +34,8 @@ precision, so culling stays conservative)."""
 SETTLE_EPS = 1.0e-3
 """A blade whose tip is this close to its lodged rest pose [m] snaps onto it and stops moving."""
 KERNEL_MODULES = ('grass_sim.kernels.collide', 'grass_sim.kernels.propagate',
-                  'grass_sim.kernels.deform', 'grass_sim.kernels.trampling')
+                  'grass_sim.kernels.deform', 'grass_sim.kernels.trampling',
+                  'grass_sim.kernels.resident')
 
 
 @dataclass
@@ -119,7 +121,7 @@ class SolverTrample:
     """Steps a GrassState for any number of vehicles; holds the model and tuning, no state."""
 
     def __init__(self, model: GrassModel, config: SolverConfig | None = None, *,
-                 threads: int | None = None, cull: bool = True):
+                 threads: int | None = None, cull: bool = True, resident: bool | None = None):
         """Load the kernels on the model's device now, not in the first step.
 
         Args:
@@ -128,7 +130,10 @@ class SolverTrample:
             threads: CPU launches split over this many threads (Warp's CPU kernels are serial);
                 default: the machine's core count, at most 4. Ignored on CUDA.
             cull: False tests every blade every step (the dense baseline of the benchmark).
+            resident: True culls on the device with no host round trip (`step_resident`);
+                default: on CUDA. Same results as the host-culled step.
         """
+        self.resident = model.device.startswith('cuda') if resident is None else resident
         self.cull = cull
         self.model = model
         self.config = config or SolverConfig()
@@ -148,6 +153,12 @@ class SolverTrample:
         self._host_to_vehicle = np.tile(FAR_AWAY, (max(1, len(v)), 1)).astype(np.float32)
         self._moving = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
         self._patch_hit = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
+        self._no_gate = wp.zeros(1, dtype=wp.int32, device=d)
+        count = model.layout.patch_count
+        self._all_patches = wp.array(np.arange(count, dtype=np.int32), device=d)
+        self._gate = wp.zeros(count, dtype=wp.int32, device=d)
+        self._domain = wp.zeros(count, dtype=wp.int32, device=d)
+        self._active = wp.zeros(count, dtype=wp.int32, device=d)
         self.blade_level: np.ndarray | None = None
         """Optional (patches_y, patches_x) bool mask of patches simulated as blades; None = all.
         Patches outside it are left to the level-of-detail layer (billboards)."""
@@ -240,6 +251,8 @@ class SolverTrample:
 
     def step(self, state: GrassState, controls: list[VehicleControl], dt: float) -> StepStats:
         """Advance `state` in place by dt [s] with the vehicles in `controls` (map frame)."""
+        if self.resident and self.blade_level is None and self.cull:
+            return self.step_resident(state, controls, dt)
         model, cfg = self.model, self.config
         stats = StepStats()
         contact = np.zeros(self._patch_shape, dtype=bool)
@@ -281,13 +294,76 @@ class SolverTrample:
             active_wp = self._upload(active_ids)
             self.deform(state, active_wp, active_ids.size, dt)
             wp.launch(patch_flattened, dim=active_ids.size,
-                      inputs=[active_wp, bpp, state.nodes, model.segments, model.rest_tip_z],
-                      outputs=[state.patch_flat], device=model.device)
+                      inputs=[active_wp, bpp, state.nodes, model.segments, model.rest_tip_z,
+                              state.patch_flat, self._no_gate, 0], device=model.device)
             if contact_ids.size:
-                self._launch(end_contacts, domain_wp, domain_ids.size, [state.gen])
+                self._launch(end_contacts, domain_wp, domain_ids.size,
+                             [state.gen, self._no_gate, 0])
             state.unsettled[active_ids] = self._moving.numpy()[active_ids] != 0
         self.last_stats = stats
         return stats
+
+    def step_resident(self, state: GrassState, controls: list[VehicleControl],
+                      dt: float) -> StepStats:
+        """The step with culling on the device: every launch covers all patches, gated.
+
+        Gates reproduce the host step's patch sets (root box reach, hit patches dilated by the
+        propagation reach, unsettled patches), so results are the same; no patch list goes up
+        and no flag comes down, which is what a GPU needs. Blade counts are not reported (-1).
+        """
+        model, cfg = self.model, self.config
+        layout = model.layout
+        count, allp = layout.patch_count, self._all_patches
+        stats = StepStats(contact_blades=-1, active_blades=-1)
+        state.time += dt
+        self._host_to_vehicle[:] = FAR_AWAY
+        for c in controls:
+            self._host_to_vehicle[c.index] = world_to_vehicle(c)
+        moving = [c for c in controls if self._root_reaches_field(c)]
+        stats.generations = self.generations([float(np.linalg.norm(c.velocity))
+                                              for c in moving])
+        ox, oy = model.config.origin
+        px, py = layout.patches
+        for c in moving:
+            self.place(c)
+            a = model.vehicles[c.index].arrays
+            wp.launch(gate_vehicle, dim=count, inputs=[
+                a['world_lo'], a['world_hi'], ox, oy, model.config.patch_size, px,
+                model.max_length, self._gate], device=model.device)
+        accumulate = len(moving) > 1
+        if accumulate:
+            self.clear(state, allp, count, gate=self._gate)
+        for c in moving:
+            self.collide(state, c, allp, count, accumulate=accumulate, gate=self._gate,
+                         placed=True)
+        radius = math.ceil(stats.generations / layout.side)
+        wp.launch(mark_domain, dim=count, inputs=[self._patch_hit, radius, px, py,
+                                                  state.unsettled_dev, self._domain,
+                                                  self._active], device=model.device)
+        self.propagate(state, allp, count, stats.generations, gate=self._domain)
+        self.deform(state, allp, count, dt, gate=self._active)
+        wp.launch(patch_flattened, dim=count, inputs=[
+            allp, layout.blades_per_patch, state.nodes, model.segments, model.rest_tip_z,
+            state.patch_flat, self._active, 1], device=model.device)
+        self._launch(end_contacts, allp, count, [state.gen, self._domain, 1])
+        wp.launch(finish_patches, dim=count, inputs=[self._moving, self._active,
+                                                     state.unsettled_dev, self._patch_hit,
+                                                     self._gate], device=model.device)
+        self.last_stats = stats
+        return stats
+
+    def _root_reaches_field(self, control: VehicleControl) -> bool:
+        """Can the vehicle's root box meet any blade (a few host flops, no device work)?"""
+        tree = self.model.vehicles[control.index].tree
+        corners = _box_corners(tree, np.array([0]))[0] @ control.rotation.T + control.position
+        lo, hi = corners.min(axis=0), corners.max(axis=0)
+        reach = self.model.max_length
+        cfg = self.model.config
+        ox, oy = cfg.origin
+        cx, cy = cfg.cells
+        return bool(lo[2] <= reach and hi[2] >= 0.0 and hi[0] >= ox - reach
+                    and lo[0] <= ox + cx * cfg.cell_size + reach and hi[1] >= oy - reach
+                    and lo[1] <= oy + cy * cfg.cell_size + reach)
 
     def _collide_all(self, state: GrassState, moving: list[VehicleControl],
                      contact_ids: np.ndarray) -> None:
@@ -299,13 +375,29 @@ class SolverTrample:
         for c in moving:
             self.collide(state, c, contact_wp, contact_ids.size, accumulate=accumulate)
 
-    def clear(self, state: GrassState, patches: wp.array, count: int) -> None:
-        """Reset the contact buffers of the listed patches."""
+    def clear(self, state: GrassState, patches: wp.array, count: int,
+              gate: wp.array | None = None) -> None:
+        """Reset the contact buffers of the listed patches (only gated ones, with a gate)."""
         self._launch(clear_contacts, patches, count,
-                     [state.force, state.gen, state.num, state.hit_vehicle, state.travel_dir])
+                     [state.force, state.gen, state.num, state.hit_vehicle, state.travel_dir,
+                      *self._gate_args(gate)])
+
+    def _gate_args(self, gate: wp.array | None) -> list:
+        return [self._no_gate, 0] if gate is None else [gate, 1]
+
+    def place(self, control: VehicleControl) -> None:
+        """Move the vehicle's tree boxes into the map frame for this step."""
+        a = self.model.vehicles[control.index].arrays
+        wp.launch(place_boxes, dim=self.model.vehicles[control.index].tree.node_count, inputs=[
+            a['center'], a['axes'], a['half'], a['eqn'],
+            wp.mat33(*control.rotation.astype(np.float32).ravel()),
+            wp.vec3(*control.position.astype(np.float32))],
+            outputs=[a['world_center'], a['world_axes'], a['world_eqn'], a['world_lo'],
+                     a['world_hi']], device=self.model.device)
 
     def collide(self, state: GrassState, control: VehicleControl, patches: wp.array,
-                count: int, *, accumulate: bool = False) -> None:
+                count: int, *, accumulate: bool = False, gate: wp.array | None = None,
+                placed: bool = False) -> None:
         """Collision and direct force (eq. 7) of one vehicle over the listed patches.
 
         Without `accumulate` every listed blade's contact buffers are overwritten (no clear
@@ -320,12 +412,8 @@ class SolverTrample:
         travel = flat / np.linalg.norm(flat) if np.linalg.norm(flat) > 1e-9 else flat
         a = veh.arrays
         exact = cfg.precision >= EXACT_DEPTH
-        wp.launch(place_boxes, dim=veh.tree.node_count, inputs=[
-            a['center'], a['axes'], a['half'], a['eqn'],
-            wp.mat33(*control.rotation.astype(np.float32).ravel()),
-            wp.vec3(*control.position.astype(np.float32))],
-            outputs=[a['world_center'], a['world_axes'], a['world_eqn'], a['world_lo'],
-                     a['world_hi']], device=model.device)
+        if not placed:
+            self.place(control)
         self._launch(collide_segments, patches, count, [
             state.nodes, model.segments, wp.transform(*inv.astype(np.float32)), rot,
             float(np.linalg.norm(vel)), wp.vec3(*travel.astype(np.float32)), control.index,
@@ -334,19 +422,20 @@ class SolverTrample:
             veh.mesh.id, min(cfg.precision, EXACT_DEPTH), int(exact), cfg.eqn_min,
             int(accumulate),
             state.force, state.gen, state.num, state.normal, state.hit_vehicle,
-            state.travel_dir, self._patch_hit])
+            state.travel_dir, self._patch_hit, *self._gate_args(gate)])
 
     def propagate(self, state: GrassState, patches: wp.array, count: int,
-                  generations: int) -> None:
+                  generations: int, gate: wp.array | None = None) -> None:
         """Spread the direct forces for `generations` generations over the listed patches."""
         model, cfg = self.model, self.config
         px, py = model.layout.patches
         for g in range(1, generations + 1):
             self._launch(propagate_generation, patches, count, [
                 model.layout.side, px, py, g, cfg.attenuation, cfg.life_threshold,
-                state.gen, state.force, state.num, state.travel_dir])
+                state.gen, state.force, state.num, state.travel_dir, *self._gate_args(gate)])
 
-    def deform(self, state: GrassState, patches: wp.array, count: int, dt: float) -> None:
+    def deform(self, state: GrassState, patches: wp.array, count: int, dt: float,
+               gate: wp.array | None = None) -> None:
         """Bend, spring back and lodge the listed patches' blades (eqs. 10-13)."""
         model, cfg = self.model, self.config
         exact = cfg.precision >= EXACT_DEPTH
@@ -361,7 +450,7 @@ class SolverTrample:
             cfg.plasticity, cfg.ground_clearance, int(exact), len(model.vehicles),
             self._mesh_ids, self._to_vehicle, self._mesh_lo, self._mesh_hi,
             1.5 * model.max_length, SETTLE_EPS,
-            self._moving])
+            self._moving, *self._gate_args(gate)])
 
 
 def _cpu_affinity() -> set:

@@ -44,6 +44,8 @@ class GrassState:
     """Host: simulation time a patch last had blades near a vehicle [s], -inf never."""
     unsettled: np.ndarray
     """Host: patches with blades still moving (springing back or in contact), bool (P,)."""
+    unsettled_dev: wp.array | None = None
+    """Device copy of `unsettled` kept by the resident step, int32 (P,)."""
     time: float = 0.0
     """Simulation time [s]."""
 
@@ -64,6 +66,7 @@ def new_state(model: GrassModel) -> GrassState:
         patch_flat=wp.zeros(model.layout.patch_count, dtype=wp.float32, device=d),
         last_contact=np.full(model.layout.patch_count, -np.inf),
         unsettled=np.zeros(model.layout.patch_count, dtype=bool),
+        unsettled_dev=wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d),
     )
     reset_state(model, state)
     return state
@@ -78,4 +81,5 @@ def reset_state(model: GrassModel, state: GrassState) -> None:
     state.patch_flat.zero_()
     state.last_contact[:] = -np.inf
     state.unsettled[:] = False
+    state.unsettled_dev.zero_()
     state.time = 0.0

@@ -66,8 +66,10 @@ def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp
     A segment enters a node only if it met the parent's box; its descent ends at the first
     terminal node (precision depth or leaf) it meets, in depth-first left-to-right order. The
     blade's AABB [lo, hi] against each node's AABB rejects whole subtrees cheaply. The normal
-    of a terminal node is its EqN (eq. 8), or where the node's faces cancel (|EqN| < eqn_min)
-    the outward normal of the box face nearest to the segment's midpoint. Map frame throughout.
+    of a terminal node is the direction of its EqN (eq. 8: the node acts as a single face, and
+    a face's normal is a unit vector, so |EqF| = |V| whatever the node's size), or where the
+    node's faces cancel (|EqN| < eqn_min) the outward normal of the box face nearest to the
+    segment's midpoint. Map frame throughout.
     """
     stack_node = Stack()
     stack_mask = Stack()
@@ -100,7 +102,7 @@ def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp
                     if wp.length(n) < eqn_min:
                         acc += obb_face_normal(0.5 * (nodes[s, b] + nodes[s + 1, b]), c, m, h)
                     else:
-                        acc += n
+                        acc += wp.normalize(n)
                     count += 1
             open_mask = open_mask & ~hit
         elif sp + 2 <= STACK_SIZE:
@@ -146,16 +148,20 @@ def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_pe
                      force: wp.array(dtype=wp.vec3), gen: wp.array(dtype=wp.int32),
                      num: wp.array(dtype=wp.int32), normal: wp.array(dtype=wp.vec3),
                      hit_vehicle: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3),
-                     patch_hit: wp.array(dtype=wp.int32)):
+                     patch_hit: wp.array(dtype=wp.int32), gate: wp.array(dtype=wp.int32),
+                     use_gate: int):
     """Test every segment of a blade against one vehicle; on a hit write eq. 7's force.
 
     The tree arrays are this step's map-frame boxes (`place_boxes`). EqF = |V| * EqN (eq. 7)
     with EqN the mean over the blade's collided segments of their normals, its upward part
     dropped. A blade hit by several vehicles sums their forces (accumulate = 1, after
     `clear_contacts`); with accumulate = 0 the buffers of every listed blade are overwritten.
-    A patch with a hit gets patch_hit = 1.
+    A patch with a hit gets patch_hit = 1. With use_gate, patches whose gate is 0 are skipped.
     """
     b = patch_blade(wp.tid() + start, patch_list, blades_per_patch)
+    if use_gate != 0:
+        if gate[b // blades_per_patch] == 0:
+            return
     if accumulate == 0:
         force[b] = wp.vec3(0.0, 0.0, 0.0)
         num[b] = 0
@@ -192,9 +198,13 @@ def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_pe
 def clear_contacts(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_patch: int,
                    force: wp.array(dtype=wp.vec3), gen: wp.array(dtype=wp.int32),
                    num: wp.array(dtype=wp.int32), hit_vehicle: wp.array(dtype=wp.int32),
-                   travel_dir: wp.array(dtype=wp.vec3)):
-    """Reset the per-step contact buffers of the listed patches' blades."""
+                   travel_dir: wp.array(dtype=wp.vec3), gate: wp.array(dtype=wp.int32),
+                   use_gate: int):
+    """Reset the per-step contact buffers of the listed patches' blades (gated like collide)."""
     b = patch_blade(wp.tid() + start, patch_list, blades_per_patch)
+    if use_gate != 0:
+        if gate[b // blades_per_patch] == 0:
+            return
     force[b] = wp.vec3(0.0, 0.0, 0.0)
     gen[b] = -1
     num[b] = 0

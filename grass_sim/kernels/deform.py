@@ -107,13 +107,17 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
                   plasticity: float, clearance: float, exact: int, vehicle_count: int,
                   mesh_ids: wp.array(dtype=wp.uint64), to_vehicle: wp.array(dtype=wp.transform),
                   mesh_lo: wp.array(dtype=wp.vec3), mesh_hi: wp.array(dtype=wp.vec3),
-                  inside_dist: float, settle_eps: float, moving: wp.array(dtype=wp.int32)):
+                  inside_dist: float, settle_eps: float, moving: wp.array(dtype=wp.int32),
+                  gate: wp.array(dtype=wp.int32), use_gate: int):
     """Bend reached blades (eqs. 10-13), spring the others back, update lodging.
 
     A blade springing back whose tip is within settle_eps [m] of its lodged rest pose snaps onto
     it; every other blade marks its patch as still moving (`moving[patch] = 1`).
     """
     b = patch_blade(wp.tid() + start, patch_list, blades_per_patch)
+    if use_gate != 0:
+        if gate[b // blades_per_patch] == 0:
+            return
     root = nodes[0, b]
     reached = gen[b] >= 0
     rest = lodge[b]

@@ -34,13 +34,17 @@ def propagate_generation(patch_list: wp.array(dtype=wp.int32), start: int,
                          blades_per_patch: int, side: int, patches_x: int, patches_y: int,
                          g: int, att: float, life: float,
                          gen: wp.array(dtype=wp.int32), force: wp.array(dtype=wp.vec3),
-                         num: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3)):
+                         num: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3),
+                         gate: wp.array(dtype=wp.int32), use_gate: int):
     """Give generation g to every unreached blade that an alive generation g - 1 pushes at.
 
     Neighbours inside the patch are b -+ 1 (x) and b -+ side (y); across a patch edge they are
     the matching blade of the next patch, so no grid-to-storage division is needed per neighbour.
     """
     b = patch_blade(wp.tid() + start, patch_list, blades_per_patch)
+    if use_gate != 0:
+        if gate[b // blades_per_patch] == 0:
+            return
     if gen[b] != -1:
         return
     patch = b // blades_per_patch
@@ -87,7 +91,10 @@ def propagate_generation(patch_list: wp.array(dtype=wp.int32), start: int,
 
 @wp.kernel
 def end_contacts(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_patch: int,
-                 gen: wp.array(dtype=wp.int32)):
+                 gen: wp.array(dtype=wp.int32), gate: wp.array(dtype=wp.int32), use_gate: int):
     """Mark the listed blades unreached again, so stale generations never leak into a step."""
     b = patch_blade(wp.tid() + start, patch_list, blades_per_patch)
+    if use_gate != 0:
+        if gate[b // blades_per_patch] == 0:
+            return
     gen[b] = -1

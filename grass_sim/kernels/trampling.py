@@ -14,9 +14,13 @@ def blade_flattened(tip_z: float, rest_tip_z: float) -> float:
 @wp.kernel
 def patch_flattened(patch_list: wp.array(dtype=wp.int32), blades_per_patch: int,
                     nodes: wp.array2d(dtype=wp.vec3), segments: int,
-                    rest_tip_z: wp.array(dtype=wp.float32), flattened: wp.array(dtype=wp.float32)):
-    """Mean flattened fraction of the blades of each listed patch."""
+                    rest_tip_z: wp.array(dtype=wp.float32), flattened: wp.array(dtype=wp.float32),
+                    gate: wp.array(dtype=wp.int32), use_gate: int):
+    """Mean flattened fraction of the blades of each listed patch (gated: gate[p] != 0)."""
     p = patch_list[wp.tid()]
+    if use_gate != 0:
+        if gate[p] == 0:
+            return
     total = float(0.0)
     for i in range(blades_per_patch):
         b = p * blades_per_patch + i
