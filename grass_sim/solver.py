@@ -20,7 +20,8 @@ import warp as wp
 
 from grass_sim.config import EXACT_DEPTH, SolverConfig
 from grass_sim.control import VehicleControl
-from grass_sim.kernels.collide import clear_contacts, collide_segments, place_boxes
+from grass_sim.kernels.collide import (CONTROL_WIDTH, clear_contacts, collide_segments,
+                                       place_boxes)
 from grass_sim.kernels.deform import deform_blades
 from grass_sim.kernels.propagate import end_contacts, propagate_generation
 from grass_sim.kernels.resident import finish_patches, gate_vehicle, mark_domain
@@ -113,10 +114,6 @@ def world_to_vehicle(control: VehicleControl) -> np.ndarray:
     return np.concatenate([-rt @ control.position, quat_from_rotation(rt)])
 
 
-FAR_AWAY = np.array([1e9, 1e9, 1e9, 0.0, 0.0, 0.0, 1.0])
-"""Transform that puts every point far outside a vehicle that is not in this step."""
-
-
 class SolverTrample:
     """Steps a GrassState for any number of vehicles; holds the model and tuning, no state."""
 
@@ -149,11 +146,19 @@ class SolverTrample:
         self._mesh_ids = wp.array([m.mesh.id for m in v] or [0], dtype=wp.uint64, device=d)
         self._mesh_lo = wp.array([m.lo for m in v] or [[0, 0, 0]], dtype=wp.vec3, device=d)
         self._mesh_hi = wp.array([m.hi for m in v] or [[0, 0, 0]], dtype=wp.vec3, device=d)
-        self._to_vehicle = wp.zeros(max(1, len(v)), dtype=wp.transform, device=d)
-        self._host_to_vehicle = np.tile(FAR_AWAY, (max(1, len(v)), 1)).astype(np.float32)
         self._moving = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
         self._patch_hit = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
         self._no_gate = wp.zeros(1, dtype=wp.int32, device=d)
+        rows = max(1, len(v))
+        self._control = wp.zeros((rows, CONTROL_WIDTH), dtype=wp.float32, device=d)
+        self._scalars = wp.zeros(1, dtype=wp.float32, device=d)
+        cuda = d.startswith('cuda')
+        self._control_host = wp.zeros((rows, CONTROL_WIDTH), dtype=wp.float32, device='cpu',
+                                      pinned=cuda) if cuda else self._control
+        self._scalars_host = wp.zeros(1, dtype=wp.float32, device='cpu',
+                                      pinned=cuda) if cuda else self._scalars
+        self._graph = None
+        self._graph_key = None
         count = model.layout.patch_count
         self._all_patches = wp.array(np.arange(count, dtype=np.int32), device=d)
         self._gate = wp.zeros(count, dtype=wp.int32, device=d)
@@ -266,11 +271,9 @@ class SolverTrample:
                 contact |= mask
                 moving.append(c)
         state.time += dt
-        self._host_to_vehicle[:] = FAR_AWAY
-        for c in controls:
-            self._host_to_vehicle[c.index] = world_to_vehicle(c)
         stats.generations = self.generations([float(np.linalg.norm(c.velocity))
                                               for c in moving])
+        self.write_controls(moving, dt)
         bpp = model.layout.blades_per_patch
         contact_ids = np.flatnonzero(contact.ravel())
         stats.contact_blades = contact_ids.size * bpp
@@ -316,32 +319,51 @@ class SolverTrample:
         count, allp = layout.patch_count, self._all_patches
         stats = StepStats(contact_blades=-1, active_blades=-1)
         state.time += dt
-        self._host_to_vehicle[:] = FAR_AWAY
-        for c in controls:
-            self._host_to_vehicle[c.index] = world_to_vehicle(c)
         moving = [c for c in controls if self._root_reaches_field(c)]
         stats.generations = self.generations([float(np.linalg.norm(c.velocity))
                                               for c in moving])
+        self.write_controls(moving, dt)
+        if not model.device.startswith('cuda'):
+            self._resident_launches(state, stats.generations)
+        else:
+            # One graph per configuration: inputs come from the control arrays, so a replay
+            # costs one small copy and one launch. Generations run to the configured maximum
+            # (extra ones find no living parent), so the graph is independent of speed.
+            key = (id(state), cfg)
+            if self._graph is None or self._graph_key != key:
+                with wp.ScopedCapture(device=model.device) as capture:
+                    self._resident_launches(state, cfg.max_generations)
+                self._graph, self._graph_key = capture.graph, key
+            wp.capture_launch(self._graph)
+        self.last_stats = stats
+        return stats
+
+    def _resident_launches(self, state: GrassState, generations: int) -> None:
+        """The resident step's launches, all over every patch, gated on the device."""
+        model, layout = self.model, self.model.layout
+        count, allp = layout.patch_count, self._all_patches
         ox, oy = model.config.origin
         px, py = layout.patches
-        for c in moving:
+        vehicles = [VehicleControl(i, np.eye(3), np.zeros(3), np.zeros(3))
+                    for i in range(len(model.vehicles))]
+        for c in vehicles:          # inactive vehicles return at once (control flag 0)
             self.place(c)
             a = model.vehicles[c.index].arrays
             wp.launch(gate_vehicle, dim=count, inputs=[
                 a['world_lo'], a['world_hi'], ox, oy, model.config.patch_size, px,
-                model.max_length, self._gate], device=model.device)
-        accumulate = len(moving) > 1
+                model.max_length, self._control, c.index, self._gate], device=model.device)
+        accumulate = len(vehicles) > 1
         if accumulate:
             self.clear(state, allp, count, gate=self._gate)
-        for c in moving:
+        for c in vehicles:
             self.collide(state, c, allp, count, accumulate=accumulate, gate=self._gate,
                          placed=True)
-        radius = math.ceil(stats.generations / layout.side)
+        radius = math.ceil(generations / layout.side)
         wp.launch(mark_domain, dim=count, inputs=[self._patch_hit, radius, px, py,
                                                   state.unsettled_dev, self._domain,
                                                   self._active], device=model.device)
-        self.propagate(state, allp, count, stats.generations, gate=self._domain)
-        self.deform(state, allp, count, dt, gate=self._active)
+        self.propagate(state, allp, count, generations, gate=self._domain)
+        self.deform(state, allp, count, 0.0, gate=self._active)
         wp.launch(patch_flattened, dim=count, inputs=[
             allp, layout.blades_per_patch, state.nodes, model.segments, model.rest_tip_z,
             state.patch_flat, self._active, 1], device=model.device)
@@ -349,8 +371,6 @@ class SolverTrample:
         wp.launch(finish_patches, dim=count, inputs=[self._moving, self._active,
                                                      state.unsettled_dev, self._patch_hit,
                                                      self._gate], device=model.device)
-        self.last_stats = stats
-        return stats
 
     def _root_reaches_field(self, control: VehicleControl) -> bool:
         """Can the vehicle's root box meet any blade (a few host flops, no device work)?"""
@@ -385,13 +405,30 @@ class SolverTrample:
     def _gate_args(self, gate: wp.array | None) -> list:
         return [self._no_gate, 0] if gate is None else [gate, 1]
 
+    def write_controls(self, active: list[VehicleControl], dt: float) -> None:
+        """Put this step's vehicle inputs and dt into the device control arrays."""
+        rows = self._control_host.numpy()
+        rows[:] = 0.0
+        for c in active:
+            vel = np.asarray(c.velocity, dtype=np.float64)
+            flat = np.array([vel[0], vel[1], 0.0])
+            norm = np.linalg.norm(flat)
+            rows[c.index, 0:9] = c.rotation.ravel()
+            rows[c.index, 9:12] = c.position
+            rows[c.index, 12:19] = world_to_vehicle(c)
+            rows[c.index, 19] = np.linalg.norm(vel)
+            rows[c.index, 20:23] = flat / norm if norm > 1e-9 else 0.0
+            rows[c.index, 23] = 1.0
+        self._scalars_host.numpy()[0] = 1.0 - math.exp(-dt / self.config.spring_tau)
+        if self._control_host is not self._control:
+            wp.copy(self._control, self._control_host)
+            wp.copy(self._scalars, self._scalars_host)
+
     def place(self, control: VehicleControl) -> None:
         """Move the vehicle's tree boxes into the map frame for this step."""
         a = self.model.vehicles[control.index].arrays
         wp.launch(place_boxes, dim=self.model.vehicles[control.index].tree.node_count, inputs=[
-            a['center'], a['axes'], a['half'], a['eqn'],
-            wp.mat33(*control.rotation.astype(np.float32).ravel()),
-            wp.vec3(*control.position.astype(np.float32))],
+            a['center'], a['axes'], a['half'], a['eqn'], self._control, control.index],
             outputs=[a['world_center'], a['world_axes'], a['world_eqn'], a['world_lo'],
                      a['world_hi']], device=self.model.device)
 
@@ -405,18 +442,12 @@ class SolverTrample:
         """
         model, cfg = self.model, self.config
         veh = model.vehicles[control.index]
-        inv = world_to_vehicle(control)
-        rot = wp.quat(*quat_from_rotation(control.rotation).astype(np.float32))
-        vel = control.velocity
-        flat = np.array([vel[0], vel[1], 0.0])
-        travel = flat / np.linalg.norm(flat) if np.linalg.norm(flat) > 1e-9 else flat
         a = veh.arrays
         exact = cfg.precision >= EXACT_DEPTH
         if not placed:
             self.place(control)
         self._launch(collide_segments, patches, count, [
-            state.nodes, model.segments, wp.transform(*inv.astype(np.float32)), rot,
-            float(np.linalg.norm(vel)), wp.vec3(*travel.astype(np.float32)), control.index,
+            state.nodes, model.segments, self._control, control.index,
             a['world_center'], a['world_axes'], a['half'], a['world_eqn'], a['world_lo'],
             a['world_hi'], a['left'], a['right'], a['depth'],
             veh.mesh.id, min(cfg.precision, EXACT_DEPTH), int(exact), cfg.eqn_min,
@@ -439,16 +470,13 @@ class SolverTrample:
         """Bend, spring back and lodge the listed patches' blades (eqs. 10-13)."""
         model, cfg = self.model, self.config
         exact = cfg.precision >= EXACT_DEPTH
-        if exact:
-            self._to_vehicle.assign(self._host_to_vehicle)
-        alpha = 1.0 - math.exp(-dt / cfg.spring_tau)
         self._moving.zero_()
         self._launch(deform_blades, patches, count, [
             state.nodes, model.segments, model.length, model.rest_dir, model.stiffness,
             state.gen, state.force, state.num, state.travel_dir, state.lodge,
-            cfg.bend_gain, cfg.weight_m, cfg.weight_a, cfg.weight_b, cfg.weight_c, alpha,
+            cfg.bend_gain, cfg.weight_m, cfg.weight_a, cfg.weight_b, cfg.weight_c, self._scalars,
             cfg.plasticity, cfg.ground_clearance, int(exact), len(model.vehicles),
-            self._mesh_ids, self._to_vehicle, self._mesh_lo, self._mesh_hi,
+            self._mesh_ids, self._control, self._mesh_lo, self._mesh_hi,
             1.5 * model.max_length, SETTLE_EPS,
             self._moving, *self._gate_args(gate)])
 

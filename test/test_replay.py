@@ -99,7 +99,8 @@ def test_replay_is_deterministic(small):
     assert first.map.data.dtype == np.int8
     assert np.array_equal(first.map.data, second.map.data)
     assert first.map.data.tobytes() == second.map.data.tobytes()
-    assert first.trampled_area_m2 == second.trampled_area_m2 > 30.0
+    # Both tracks (0.6 m wide each) cross the whole 12 m field: at least 80 % of that area.
+    assert first.trampled_area_m2 == second.trampled_area_m2 > 0.8 * 2 * 0.6 * 12.0
 
 
 def test_vehicle_names_and_params(tmp_path):
@@ -167,10 +168,12 @@ def test_third_party_rosbags_odometry_bag(small, tmp_path):
     summary = replay_bag(bag_dir, params=small, progress=False)
     assert summary.topics == {'/husky/odom': 'husky'}
     grid = summary.map
-    on_path = [grid.data[grid.cell_of(2.0, y)] for y in np.arange(-4.0, 4.1, 1.0)]
+    # The built-in tank's tracks run 1.45 m either side of its path (x = 2 m).
+    on_path = [grid.data[grid.cell_of(x, y)] for x in (2.0 - 1.45, 2.0 + 1.45)
+               for y in np.arange(-4.0, 4.1, 1.0)]
     assert min(on_path) >= 50, on_path
     assert grid.data[grid.cell_of(-4.0, 0.0)] == 0  # far from the path: upright
-    assert summary.trampled_area_m2 > 20.0
+    assert summary.trampled_area_m2 > 0.8 * 2 * 0.6 * 12.0   # both tracks, the whole field
 
 
 # -- outputs -----------------------------------------------------------------------------------
@@ -208,7 +211,7 @@ def test_png_and_json_summary(small, tmp_path, capsys):
     summary = json.loads(out)
     assert SUMMARY_KEYS <= set(summary)
     assert summary['vehicles'] == ['tank'] and summary['steps'] == 251
-    assert summary['trampled_area_m2'] > 30.0 and summary['realtime_factor'] > 0
+    assert summary['trampled_area_m2'] > 0.8 * 2 * 0.6 * 12.0 and summary['realtime_factor'] > 0
     assert summary['markers_written'] == 6  # 1 Hz over 5 s, both ends
     png = (tmp_path / 'map.png').read_bytes()
     assert png[:8] == b'\x89PNG\r\n\x1a\n'

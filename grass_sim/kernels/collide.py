@@ -15,15 +15,35 @@ from grass_sim.kernels.geometry import obb_face_normal, patch_blade, segment_hit
 
 wp.set_module_options({'enable_backward': False})
 
+CONTROL_WIDTH = 24
+"""Floats per vehicle in the control array: rotation (9, row-major, vehicle -> map), position
+(3) [m], map -> vehicle transform (7: p, q xyzw), speed (1) [m/s], unit travel direction (3),
+active flag (1). Kernels read a step's inputs from it, so a captured CUDA graph replays with
+new poses after one small copy."""
+
 STACK_SIZE = 16
 """Enough for precision <= 8: a depth-first descent to depth d holds at most d + 1 entries."""
 Stack = wp.types.vector(length=STACK_SIZE, dtype=wp.int32)
 
 
+@wp.func
+def control_rotation(control: wp.array2d(dtype=wp.float32), v: int) -> wp.mat33:
+    """Vehicle -> map rotation of vehicle v from the control array."""
+    return wp.mat33(control[v, 0], control[v, 1], control[v, 2], control[v, 3], control[v, 4],
+                    control[v, 5], control[v, 6], control[v, 7], control[v, 8])
+
+
+@wp.func
+def control_to_vehicle(control: wp.array2d(dtype=wp.float32), v: int) -> wp.transform:
+    """Map -> vehicle transform of vehicle v from the control array."""
+    return wp.transform(wp.vec3(control[v, 12], control[v, 13], control[v, 14]),
+                        wp.quat(control[v, 15], control[v, 16], control[v, 17], control[v, 18]))
+
+
 @wp.kernel
 def place_boxes(center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
                 half: wp.array(dtype=wp.vec3), eqn: wp.array(dtype=wp.vec3),
-                rot: wp.mat33, pos: wp.vec3,
+                control: wp.array2d(dtype=wp.float32), vehicle: int,
                 center_out: wp.array(dtype=wp.vec3), axes_out: wp.array(dtype=wp.mat33),
                 eqn_out: wp.array(dtype=wp.vec3), lo_out: wp.array(dtype=wp.vec3),
                 hi_out: wp.array(dtype=wp.vec3)):
@@ -34,6 +54,10 @@ def place_boxes(center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
     blades. Axes stay rows (u v w), so `axes * (p - c)` gives box coordinates.
     """
     i = wp.tid()
+    if control[vehicle, 23] == 0.0:
+        return
+    rot = control_rotation(control, vehicle)
+    pos = wp.vec3(control[vehicle, 9], control[vehicle, 10], control[vehicle, 11])
     a = axes[i] * wp.transpose(rot)
     c = rot * center[i] + pos
     h = half[i]
@@ -137,8 +161,7 @@ def exact_hits(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int,
 @wp.kernel
 def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_patch: int,
                      nodes: wp.array2d(dtype=wp.vec3), segments: int,
-                     world_to_vehicle: wp.transform, vehicle_rot: wp.quat, speed: float,
-                     travel: wp.vec3, vehicle: int,
+                     control: wp.array2d(dtype=wp.float32), vehicle: int,
                      center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
                      half: wp.array(dtype=wp.vec3), eqn: wp.array(dtype=wp.vec3),
                      box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
@@ -159,9 +182,15 @@ def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_pe
     A patch with a hit gets patch_hit = 1. With use_gate, patches whose gate is 0 are skipped.
     """
     b = patch_blade(wp.tid() + start, patch_list, blades_per_patch)
+    if control[vehicle, 23] == 0.0:
+        return
     if use_gate != 0:
         if gate[b // blades_per_patch] == 0:
             return
+    world_to_vehicle = control_to_vehicle(control, vehicle)
+    vehicle_rot = wp.quat_inverse(world_to_vehicle.q)
+    speed = control[vehicle, 19]
+    travel = wp.vec3(control[vehicle, 20], control[vehicle, 21], control[vehicle, 22])
     if accumulate == 0:
         force[b] = wp.vec3(0.0, 0.0, 0.0)
         num[b] = 0

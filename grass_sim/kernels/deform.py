@@ -18,6 +18,7 @@ vertex found inside a vehicle mesh lays the rest of the blade flat on the ground
 
 import warp as wp
 
+from grass_sim.kernels.collide import control_to_vehicle
 from grass_sim.kernels.geometry import patch_blade
 
 wp.set_module_options({'enable_backward': False})
@@ -56,7 +57,7 @@ def place_vertex(prev: wp.vec3, target: wp.vec3, seg: float, clearance: float,
 
 @wp.func
 def inside_vehicle(p: wp.vec3, vehicle_count: int, mesh_ids: wp.array(dtype=wp.uint64),
-                   to_vehicle: wp.array(dtype=wp.transform), lo: wp.array(dtype=wp.vec3),
+                   control: wp.array2d(dtype=wp.float32), lo: wp.array(dtype=wp.vec3),
                    hi: wp.array(dtype=wp.vec3), max_dist: float) -> bool:
     """Is map-frame point p inside any vehicle's (watertight) mesh?
 
@@ -64,7 +65,9 @@ def inside_vehicle(p: wp.vec3, vehicle_count: int, mesh_ids: wp.array(dtype=wp.u
     deeper inside a vehicle than a blade is long); the bound keeps the closest-point search short.
     """
     for i in range(vehicle_count):
-        q = wp.transform_point(to_vehicle[i], p)
+        if control[i, 23] == 0.0:
+            continue
+        q = wp.transform_point(control_to_vehicle(control, i), p)
         a = lo[i]
         c = hi[i]
         if q[0] > a[0] and q[1] > a[1] and q[2] > a[2] and q[0] < c[0] and q[1] < c[1] \
@@ -103,9 +106,10 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
                   stiffness: wp.array(dtype=wp.float32), gen: wp.array(dtype=wp.int32),
                   force: wp.array(dtype=wp.vec3), num: wp.array(dtype=wp.int32),
                   travel_dir: wp.array(dtype=wp.vec3), lodge: wp.array(dtype=wp.vec3),
-                  bend_gain: float, wm: float, wa: float, wb: float, wc: float, alpha: float,
+                  bend_gain: float, wm: float, wa: float, wb: float, wc: float,
+                  step_scalars: wp.array(dtype=wp.float32),
                   plasticity: float, clearance: float, exact: int, vehicle_count: int,
-                  mesh_ids: wp.array(dtype=wp.uint64), to_vehicle: wp.array(dtype=wp.transform),
+                  mesh_ids: wp.array(dtype=wp.uint64), control: wp.array2d(dtype=wp.float32),
                   mesh_lo: wp.array(dtype=wp.vec3), mesh_hi: wp.array(dtype=wp.vec3),
                   inside_dist: float, settle_eps: float, moving: wp.array(dtype=wp.int32),
                   gate: wp.array(dtype=wp.int32), use_gate: int):
@@ -118,6 +122,7 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
     if use_gate != 0:
         if gate[b // blades_per_patch] == 0:
             return
+    alpha = step_scalars[0]
     root = nodes[0, b]
     reached = gen[b] >= 0
     rest = lodge[b]
@@ -145,7 +150,7 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
             target = prev + seg * fall - wp.vec3(0.0, 0.0, 1.0)
         v = place_vertex(prev, target, seg, clearance, travel)
         if exact != 0 and flat == 0:
-            if inside_vehicle(v, vehicle_count, mesh_ids, to_vehicle, mesh_lo, mesh_hi,
+            if inside_vehicle(v, vehicle_count, mesh_ids, control, mesh_lo, mesh_hi,
                               inside_dist):
                 flat = 1
                 v = place_vertex(prev, prev + 0.1 * seg * fall - wp.vec3(0.0, 0.0, seg), seg,

@@ -14,9 +14,12 @@ wp.set_module_options({'enable_backward': False})
 @wp.kernel
 def gate_vehicle(box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
                  origin_x: float, origin_y: float, patch_size: float, patches_x: int,
-                 reach: float, gate: wp.array(dtype=wp.int32)):
+                 reach: float, control: wp.array2d(dtype=wp.float32), vehicle: int,
+                 gate: wp.array(dtype=wp.int32)):
     """gate[p] = 1 where a blade of patch p can reach the vehicle's root box (map frame)."""
     p = wp.tid()
+    if control[vehicle, 23] == 0.0:
+        return
     lo = box_lo[0]
     hi = box_hi[0]
     if lo[2] > reach or hi[2] < 0.0:
