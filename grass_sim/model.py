@@ -36,10 +36,25 @@ class VehicleModel:
     """Triangle vertices, (T, 3, 3) float32, vehicle frame [m] (drawing)."""
 
 
-def _vehicle_model(spec: VehicleSpec, device: str) -> VehicleModel:
-    scale = spec.scale if np.ndim(spec.scale) else (spec.scale,) * 3
-    mesh = load_vehicle_mesh(spec.mesh, scale=tuple(scale), offset=tuple(spec.offset))
+_TREES: dict[tuple, tuple] = {}
+"""Loaded meshes and their trees by (source, scale, offset, leaf size): several vehicles with
+the same mesh, or a second Simulation in one process, build the tree once."""
+
+
+def _mesh_and_tree(spec: VehicleSpec) -> tuple:
+    scale = tuple(spec.scale) if np.ndim(spec.scale) else (spec.scale,) * 3
+    key = (str(spec.mesh), scale, tuple(spec.offset), spec.leaf_size)
+    if str(spec.mesh).startswith('builtin:') and key in _TREES:
+        return _TREES[key]
+    mesh = load_vehicle_mesh(spec.mesh, scale=scale, offset=tuple(spec.offset))
     tree = ObbTree.build(mesh.vertices, mesh.faces, leaf_size=spec.leaf_size)
+    if str(spec.mesh).startswith('builtin:'):     # files may change on disk: load them anew
+        _TREES[key] = (mesh, tree)
+    return mesh, tree
+
+
+def _vehicle_model(spec: VehicleSpec, device: str) -> VehicleModel:
+    mesh, tree = _mesh_and_tree(spec)
     axes = np.ascontiguousarray(tree.axes, dtype=np.float32)
     corners = tree.node_corners()                  # (N, 8, 3) vehicle frame
     arrays = {

@@ -150,15 +150,15 @@ class SolverTrample:
         self._patch_hit = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
         self._no_gate = wp.zeros(1, dtype=wp.int32, device=d)
         rows = max(1, len(v))
-        self._control = wp.zeros((rows, CONTROL_WIDTH), dtype=wp.float32, device=d)
-        self._scalars = wp.zeros(1, dtype=wp.float32, device=d)
+        # Rows 0..V-1: vehicles (see CONTROL_WIDTH); last row: step scalars (spring factor).
+        self._control = wp.zeros((rows + 1, CONTROL_WIDTH), dtype=wp.float32, device=d)
         cuda = d.startswith('cuda')
-        self._control_host = wp.zeros((rows, CONTROL_WIDTH), dtype=wp.float32, device='cpu',
-                                      pinned=cuda) if cuda else self._control
-        self._scalars_host = wp.zeros(1, dtype=wp.float32, device='cpu',
-                                      pinned=cuda) if cuda else self._scalars
-        self._graph = None
-        self._graph_key = None
+        self._control_host = wp.zeros((rows + 1, CONTROL_WIDTH), dtype=wp.float32,
+                                      device='cpu', pinned=True) if cuda else self._control
+        self._control_rows = self._control_host.numpy()
+        self._scalars = self._control[rows]
+        self._root_corners = [_box_corners(m.tree, np.array([0]))[0] for m in v]
+        self._graphs: dict[tuple, object] = {}
         count = model.layout.patch_count
         self._all_patches = wp.array(np.arange(count, dtype=np.int32), device=d)
         self._gate = wp.zeros(count, dtype=wp.int32, device=d)
@@ -326,15 +326,15 @@ class SolverTrample:
         if not model.device.startswith('cuda'):
             self._resident_launches(state, stats.generations)
         else:
-            # One graph per configuration: inputs come from the control arrays, so a replay
-            # costs one small copy and one launch. Generations run to the configured maximum
-            # (extra ones find no living parent), so the graph is independent of speed.
-            key = (id(state), cfg)
-            if self._graph is None or self._graph_key != key:
+            # One graph per configuration and generation count: inputs come from the control
+            # array, so a replay costs one small copy and one launch.
+            key = (id(state), cfg, stats.generations)
+            graph = self._graphs.get(key)
+            if graph is None:
                 with wp.ScopedCapture(device=model.device) as capture:
-                    self._resident_launches(state, cfg.max_generations)
-                self._graph, self._graph_key = capture.graph, key
-            wp.capture_launch(self._graph)
+                    self._resident_launches(state, stats.generations)
+                graph = self._graphs[key] = capture.graph
+            wp.capture_launch(graph)
         self.last_stats = stats
         return stats
 
@@ -374,8 +374,7 @@ class SolverTrample:
 
     def _root_reaches_field(self, control: VehicleControl) -> bool:
         """Can the vehicle's root box meet any blade (a few host flops, no device work)?"""
-        tree = self.model.vehicles[control.index].tree
-        corners = _box_corners(tree, np.array([0]))[0] @ control.rotation.T + control.position
+        corners = self._root_corners[control.index] @ control.rotation.T + control.position
         lo, hi = corners.min(axis=0), corners.max(axis=0)
         reach = self.model.max_length
         cfg = self.model.config
@@ -407,7 +406,7 @@ class SolverTrample:
 
     def write_controls(self, active: list[VehicleControl], dt: float) -> None:
         """Put this step's vehicle inputs and dt into the device control arrays."""
-        rows = self._control_host.numpy()
+        rows = self._control_rows
         rows[:] = 0.0
         for c in active:
             vel = np.asarray(c.velocity, dtype=np.float64)
@@ -419,10 +418,9 @@ class SolverTrample:
             rows[c.index, 19] = np.linalg.norm(vel)
             rows[c.index, 20:23] = flat / norm if norm > 1e-9 else 0.0
             rows[c.index, 23] = 1.0
-        self._scalars_host.numpy()[0] = 1.0 - math.exp(-dt / self.config.spring_tau)
+        rows[-1, 0] = 1.0 - math.exp(-dt / self.config.spring_tau)
         if self._control_host is not self._control:
             wp.copy(self._control, self._control_host)
-            wp.copy(self._scalars, self._scalars_host)
 
     def place(self, control: VehicleControl) -> None:
         """Move the vehicle's tree boxes into the map frame for this step."""
