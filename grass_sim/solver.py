@@ -148,6 +148,7 @@ class SolverTrample:
         self._mesh_hi = wp.array([m.hi for m in v] or [[0, 0, 0]], dtype=wp.vec3, device=d)
         self._moving = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
         self._patch_hit = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
+        self._frontier = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
         self._no_gate = wp.zeros(1, dtype=wp.int32, device=d)
         rows = max(1, len(v))
         # Rows 0..V-1: vehicles (see CONTROL_WIDTH); last row: step scalars (spring factor).
@@ -286,7 +287,7 @@ class SolverTrample:
                 domain &= self.blade_level
             domain_ids = np.flatnonzero(domain.ravel())
             domain_wp = self._upload(domain_ids)
-            self.propagate(state, domain_wp, domain_ids.size, stats.generations)
+            self.propagate(state, domain_wp, domain_ids.size, stats.generations, domain=domain)
             state.last_contact[contact_ids] = state.time
             state.unsettled[domain_ids] = True
         active = state.unsettled if self.blade_level is None else (
@@ -454,14 +455,31 @@ class SolverTrample:
             state.travel_dir, self._patch_hit, *self._gate_args(gate)])
 
     def propagate(self, state: GrassState, patches: wp.array, count: int,
-                  generations: int, gate: wp.array | None = None) -> None:
-        """Spread the direct forces for `generations` generations over the listed patches."""
+                  generations: int, gate: wp.array | None = None,
+                  domain: np.ndarray | None = None) -> None:
+        """Spread the direct forces for `generations` generations over the listed patches.
+
+        With `domain` (the listed patches as a (patches_y, patches_x) mask, host path), each
+        generation after the first runs only on the patches next to those the previous one
+        reached, and propagation stops as soon as a generation reaches nothing.
+        """
         model, cfg = self.model, self.config
         px, py = model.layout.patches
         for g in range(1, generations + 1):
             self._launch(propagate_generation, patches, count, [
                 model.layout.side, px, py, g, cfg.attenuation, cfg.life_threshold,
-                state.gen, state.force, state.num, state.travel_dir, *self._gate_args(gate)])
+                state.gen, state.force, state.num, state.travel_dir, *self._gate_args(gate),
+                self._frontier])
+            if domain is None or g == generations:
+                continue
+            reached = self._frontier.numpy().reshape(self._patch_shape) != 0
+            self._frontier.zero_()
+            ids = np.flatnonzero((_dilate(reached, 1) & domain).ravel())
+            if ids.size == 0:
+                break
+            patches, count = self._upload(ids), ids.size
+        if domain is not None:
+            self._frontier.zero_()
 
     def deform(self, state: GrassState, patches: wp.array, count: int, dt: float,
                gate: wp.array | None = None) -> None:

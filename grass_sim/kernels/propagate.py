@@ -35,7 +35,8 @@ def propagate_generation(patch_list: wp.array(dtype=wp.int32), start: int,
                          g: int, att: float, life: float,
                          gen: wp.array(dtype=wp.int32), force: wp.array(dtype=wp.vec3),
                          num: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3),
-                         gate: wp.array(dtype=wp.int32), use_gate: int):
+                         gate: wp.array(dtype=wp.int32), use_gate: int,
+                         frontier: wp.array(dtype=wp.int32)):
     """Give generation g to every unreached blade that an alive generation g - 1 pushes at.
 
     Neighbours inside the patch are b -+ 1 (x) and b -+ side (y); across a patch edge they are
@@ -87,6 +88,7 @@ def propagate_generation(patch_list: wp.array(dtype=wp.int32), start: int,
         gen[b] = g
         num[b] = 0
         travel_dir[b] = wp.vec3(0.0, 0.0, 0.0)
+        frontier[patch] = 1     # the next generation can only reach this patch's neighbours
 
 
 @wp.kernel

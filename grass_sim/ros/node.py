@@ -4,18 +4,31 @@
 `GrassSimNode` is a thin adapter around `grass_sim.simulation.Simulation`:
 
 * inputs: one `geometry_msgs/PoseStamped` or `nav_msgs/Odometry` topic per vehicle (sensor-data
-  QoS, overridable through `qos_overrides.*` parameters); the latest pose per vehicle is kept,
-  older stamps are dropped, poses in a frame other than `frame_id` are skipped (there is no tf2
-  here), non-finite poses and zero quaternions are rejected. Optionally a PoseStamped viewpoint.
+  QoS, overridable through `qos_overrides.*` parameters), received as raw CDR and deserialized
+  here; the latest pose per vehicle is kept, older stamps are dropped, poses in a frame other
+  than `frame_id` are skipped (there is no tf2 here), non-finite poses and zero quaternions are
+  rejected. Optionally a PoseStamped viewpoint.
 * a simulation timer at `sim_rate_hz` on the node clock (so `use_sim_time` and `/clock` work);
   every step gets the latest pose of every vehicle seen so far, with the Odometry twist rotated
   into the map frame as velocity, or no velocity for PoseStamped (the core derives it). A
   backward time jump (a bag loop) resets the grass.
+* levels of detail (`lod.*`, on by default): the simulation is built with a
+  `grass_sim.lod.LodConfig` and gets the viewpoint (x, y, heading) before every step. With
+  `lod.blades_near_vehicles` (default) the trampling map is the same as without levels.
 * `~/trampling_map` (`nav_msgs/OccupancyGrid`, KeepLast(1), reliable, transient local) after
   every step that changed it (and after a reset), and at `map_rate_hz` in any case;
-  `~/markers` (`visualization_msgs/MarkerArray`, built as CDR bytes with numpy and published
-  raw) at `marker_rate_hz`; `~/stats` (`std_msgs/String` holding one JSON object) at 1 Hz.
-  The periodic map, marker and stats timers run on the steady clock.
+  `~/markers` (`visualization_msgs/MarkerArray`, built as CDR bytes with numpy by
+  `grass_sim.ros.markers` and published raw) at `marker_rate_hz`, following the levels;
+  `~/stats` (`std_msgs/String` holding one JSON object) at 1 Hz. The periodic map, marker and
+  stats timers run on the steady clock.
+* recording (`record.path`): the session goes to a rosbag2-compatible MCAP file through
+  `grass_sim.io.recorder.SessionRecorder`: every vehicle input as received (raw bytes; log time
+  = receive time, or the node clock under `use_sim_time`), every published map, markers
+  (`record.markers`, at most `record.marker_rate_hz`), stats, `/clock` under sim time and the
+  parameters in effect at start (parameter-file YAML). Nothing is recorded while the node
+  clock reads 0 (sim time before the first `/clock`). The file is closed on shutdown
+  (SIGINT, SIGTERM, `destroy_node`); chunks close at least once a second, so after `kill -9`
+  the file is readable up to its last complete chunk.
 
 Run it with `grass_node` (or `ros2 run grass_sim grass_node`); `grass_node --help` lists the
 parameters.
@@ -25,10 +38,11 @@ from __future__ import annotations
 
 import collections
 from dataclasses import dataclass, field
-import functools
 import json
 import math
+from pathlib import Path
 import signal
+import struct
 import sys
 import threading
 import time
@@ -49,15 +63,20 @@ from rclpy.parameter import Parameter
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile,
                        ReliabilityPolicy)
 from rclpy.qos_overriding_options import QoSOverridingOptions
+from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
 from rclpy.timer import Timer
+from rosgraph_msgs.msg import Clock as ClockMessage
 from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
+import yaml
 
 from grass_sim.config import precision_name
 from grass_sim.control import VehiclePose
 from grass_sim.errors import GrassSimError
-from grass_sim.ros import cdr, params
+from grass_sim.io import qos as bag_qos
+from grass_sim.io.recorder import RecorderTopics, SessionRecorder
+from grass_sim.ros import cdr, markers, params
 from grass_sim.simulation import Simulation
 
 NODE_NAME = 'grass_sim'
@@ -93,150 +112,18 @@ RELIABLE_INPUT_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST,
                                 reliability=ReliabilityPolicy.RELIABLE)
 """Input QoS for `vehicles.<name>.qos: reliable`."""
 
-# Colours (r, g, b, a) of the markers.
-ROOT_COLOR = np.array([0.10, 0.28, 0.05, 1.0], np.float32)
-UPRIGHT_COLOR = np.array([0.35, 0.75, 0.20, 1.0], np.float32)
-FLATTENED_COLOR = np.array([0.80, 0.72, 0.38, 1.0], np.float32)
-VEHICLE_COLOR = (0.33, 0.38, 0.24, 1.0)
-COLOR_LEVELS = 64
-"""Steps of the flattening colour scale of the blades."""
-GROUND_CELLS = 64
-"""Most ground quads along each axis."""
+LATENCY_LOG_LIMIT = 1_000_000
+"""Most (pose stamp, map stamp) pairs `GrassSimNode.latency_log` collects."""
+
+CLOCK_INPUT_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
+                             reliability=ReliabilityPolicy.BEST_EFFORT)
+"""QoS of the recorder's own `/clock` subscription (accepts best-effort ClockQoS)."""
+
+MESSAGE_TYPE_NAMES = {PoseStamped: 'geometry_msgs/msg/PoseStamped',
+                      Odometry: 'nav_msgs/msg/Odometry'}
 
 
-# ---- marker geometry (numpy in, numpy out) ---------------------------------------------------
-
-def grass_color(flattened: np.ndarray) -> np.ndarray:
-    """Tip colour of grass by flattened fraction: (..., 4) float32 from (...,) in [0, 1]."""
-    f = np.clip(np.asarray(flattened, np.float32), 0.0, 1.0)[..., None]
-    return (1.0 - f) * UPRIGHT_COLOR + f * FLATTENED_COLOR
-
-
-@functools.lru_cache(maxsize=4)
-def _blade_line_table(nodes: int) -> tuple[np.ndarray, np.ndarray]:
-    """Vertex order of a polyline's LINE_LIST, and its colours per flattening level.
-
-    Returns:
-        (2 (nodes - 1),) vertex indices 0, 1, 1, 2, ..., and (COLOR_LEVELS, 2 (nodes - 1), 4)
-        float32 colours shading from the root colour to the tip colour of each level.
-    """
-    order = np.repeat(np.arange(nodes), 2)[1:-1]
-    s = np.linspace(0.0, 1.0, nodes, dtype=np.float32)[None, :, None]
-    tips = grass_color(np.linspace(0.0, 1.0, COLOR_LEVELS, dtype=np.float32))[:, None, :]
-    table = (1.0 - s) * ROOT_COLOR + s * tips
-    return order, np.ascontiguousarray(table[:, order], dtype=np.float32)
-
-
-def blade_lines(points: np.ndarray, flattened: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """LINE_LIST vertices and colours of blade polylines.
-
-    Args:
-        points: (k, n + 1, 3) blade vertices, root first, map frame [m].
-        flattened: (k,) flattened fraction per blade in [0, 1].
-
-    Returns:
-        (2 k n, 3) segment end points (dtype of `points`) and (2 k n, 4) float32 colours,
-        shading from the root colour to the tip colour (flattening in COLOR_LEVELS steps).
-    """
-    k, nodes, _ = points.shape
-    if k == 0 or nodes < 2:
-        return np.zeros((0, 3), np.float32), np.zeros((0, 4), np.float32)
-    order, table = _blade_line_table(nodes)
-    level = (np.clip(flattened, 0.0, 1.0) * (COLOR_LEVELS - 1) + 0.5).astype(np.intp)
-    pairs = np.take(points, order, axis=1).reshape(-1, 3)
-    colors = np.take(table, level, axis=0).reshape(-1, 4)
-    return pairs, colors
-
-
-def _quads(corners: np.ndarray, corner_colors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two triangles per quad from (q, 4, 3) corners (bl, br, tr, tl) and (q, 4, 4) colours."""
-    order = np.array([0, 1, 2, 0, 2, 3])
-    return (np.take(corners, order, axis=1).reshape(-1, 3),
-            np.take(corner_colors, order, axis=1).reshape(-1, 4))
-
-
-def billboards(centers: np.ndarray, size: float, flattened: np.ndarray, heights: np.ndarray,
-               view_xy: Sequence[float], inner: float, outer: float
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """TRIANGLE_LIST of one upright quad per patch, facing the viewpoint.
-
-    Patches whose centre is further than `inner` and at most `outer` from the viewpoint get a
-    quad as wide as the patch and as high as its mean rest height, lowered as it flattens.
-
-    Args:
-        centers: (P, 2) patch centres, map frame [m].
-        size: Patch edge [m].
-        flattened: (P,) flattened fraction per patch in [0, 1].
-        heights: (P,) mean rest height per patch [m].
-        view_xy: Viewpoint (x, y), map frame [m].
-        inner: Radius inside which blades are drawn instead [m].
-        outer: Radius beyond which only the ground is drawn [m].
-
-    Returns:
-        (6 q, 3) float32 vertices and (6 q, 4) float32 colours.
-    """
-    view = np.asarray(view_xy, np.float32)[:2]
-    offset = np.asarray(centers, np.float32) - view
-    distance2 = np.einsum('ij,ij->i', offset, offset)
-    keep = np.flatnonzero((distance2 > inner * inner) & (distance2 <= outer * outer))
-    if len(keep) == 0:
-        return np.zeros((0, 3), np.float32), np.zeros((0, 4), np.float32)
-    o = offset[keep]
-    f = np.clip(flattened[keep], 0.0, 1.0)
-    half = (0.5 * size / np.sqrt(distance2[keep]))[:, None] * np.stack([-o[:, 1], o[:, 0]], 1)
-    c = o + view
-    corners = np.empty((len(keep), 4, 3), np.float32)
-    corners[:, 0, :2] = c - half
-    corners[:, 1, :2] = c + half
-    corners[:, 2, :2] = c + half
-    corners[:, 3, :2] = c - half
-    corners[:, :2, 2] = 0.0
-    corners[:, 2:, 2] = (heights[keep] * (1.0 - 0.9 * f))[:, None]
-    colors = np.empty((len(keep), 4, 4), np.float32)
-    colors[:, :2] = ROOT_COLOR
-    colors[:, 2:] = grass_color(f)[:, None, :]
-    return _quads(corners, colors)
-
-
-def ground(data: np.ndarray, origin: Sequence[float], resolution: float,
-           max_cells: int = GROUND_CELLS) -> tuple[np.ndarray, np.ndarray]:
-    """TRIANGLE_LIST of a coarse ground coloured by the trampling map, at z = 0.
-
-    Args:
-        data: (height, width) int8 map, row = y, 0..100 flattened, -1 no grass.
-        origin: Map-frame (x, y) of the lower-left corner of cell (0, 0) [m].
-        resolution: Map cell edge [m].
-        max_cells: Most ground quads along each axis; map cells are averaged in blocks.
-
-    Returns:
-        (6 q, 3) float32 vertices and (6 q, 4) float32 colours, one quad per block that
-        holds grass.
-    """
-    rows, cols = data.shape
-    if rows == 0 or cols == 0:
-        return np.zeros((0, 3), np.float32), np.zeros((0, 4), np.float32)
-    block = max(1, math.ceil(max(rows, cols) / max_cells))
-    br, bc = math.ceil(rows / block), math.ceil(cols / block)
-    padded = np.full((br * block, bc * block), -1, np.int16)
-    padded[:rows, :cols] = data
-    blocks = padded.reshape(br, block, bc, block).transpose(0, 2, 1, 3).reshape(br, bc, -1)
-    valid = blocks >= 0
-    count = valid.sum(axis=2)
-    mean = np.where(valid, blocks, 0).sum(axis=2) / np.maximum(count, 1)
-    r, c = np.nonzero(count > 0)
-    edge = block * resolution
-    x0, y0 = origin[0] + c * edge, origin[1] + r * edge
-    x1 = np.minimum(x0 + edge, origin[0] + cols * resolution)
-    y1 = np.minimum(y0 + edge, origin[1] + rows * resolution)
-    corners = np.zeros((len(r), 4, 3), np.float32)
-    corners[:, 0, 0], corners[:, 0, 1] = x0, y0
-    corners[:, 1, 0], corners[:, 1, 1] = x1, y0
-    corners[:, 2, 0], corners[:, 2, 1] = x1, y1
-    corners[:, 3, 0], corners[:, 3, 1] = x0, y1
-    color = 0.75 * grass_color(mean[r, c] / 100.0)
-    color[:, 3] = 1.0
-    return _quads(corners, np.broadcast_to(color[:, None, :], (len(r), 4, 4)))
-
+# ---- helpers --------------------------------------------------------------------------------
 
 def _mean(values: np.ndarray) -> float:
     return float(np.mean(values)) if len(values) else 0.0
@@ -307,6 +194,143 @@ def stamp_ns(msg: Any) -> int:
     return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
 
 
+def yaw_of(orientation: Sequence[float]) -> float:
+    """Heading [rad] of a quaternion (x, y, z, w): the rotation about z of its x axis."""
+    x, y, z, w = (float(v) for v in orientation)
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def offered_profiles(node: Node, topic: str) -> list[dict]:
+    """QoS offered by the publishers of `topic` now, as rosbag2 profile dicts (none: [])."""
+    profiles = []
+    for info in node.get_publishers_info_by_topic(topic):
+        q = info.qos_profile
+        durations = {key: min(getattr(q, key).nanoseconds, bag_qos.INFINITE_NS)
+                     for key in ('deadline', 'lifespan', 'liveliness_lease_duration')}
+        profiles.append(bag_qos.make_profile(
+            history=int(q.history), depth=q.depth, reliability=int(q.reliability),
+            durability=int(q.durability), liveliness=int(q.liveliness),
+            deadline_ns=durations['deadline'], lifespan_ns=durations['lifespan'],
+            liveliness_lease_duration_ns=durations['liveliness_lease_duration'],
+            avoid_ros_namespace_conventions=q.avoid_ros_namespace_conventions))
+    return profiles
+
+
+# ---- recording ------------------------------------------------------------------------------
+
+class NodeRecording:
+    """The node's session recording: a `SessionRecorder` plus the node's rules (issue 4).
+
+    Log times are the node clock (ROS time, so sim time under `use_sim_time`), except that
+    inputs under wall time are logged at their rmw receive time; nothing is written while the
+    clock reads 0. The parameters in effect at start are written before the first message.
+    Thread-safe.
+    """
+
+    def __init__(self, node: Node, settings: params.Recording, parameters_yaml: str) -> None:
+        """Create (truncate) the file `settings.path` (parent folders too).
+
+        Raises:
+            GrassSimError: The file cannot be created.
+        """
+        path = Path(settings.path).expanduser()
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise GrassSimError(
+                f'record.path: cannot create {path.parent} ({exc.strerror})') from None
+        self.recorder = SessionRecorder(
+            path, topics=RecorderTopics.for_node(node.get_fully_qualified_name()),
+            marker_period_s=0.0)
+        self.settings = settings
+        """Current recording settings (`markers` and `marker_rate_hz` change at run time)."""
+        self._node = node
+        self._parameters: str | None = parameters_yaml
+        self._lock = threading.Lock()
+        self._inputs: set[str] = set()
+        self._last_marker_ns: int | None = None
+
+    @property
+    def path(self) -> Path:
+        """The file being written."""
+        return self.recorder.path
+
+    def now(self) -> int | None:
+        """Node-clock time [ns] to log at, or None while it reads 0 (nothing is recorded).
+
+        The first call with a non-zero time writes the start parameters first.
+        """
+        now = self._node.get_clock().now().nanoseconds
+        if now <= 0 or self.recorder.finished:
+            return None
+        with self._lock:
+            text, self._parameters = self._parameters, None
+        if text is not None:
+            self.recorder.record_parameters(text, now)
+        return now
+
+    def input(self, topic: str, type_name: str, data: bytes, info: dict) -> None:
+        """Record one vehicle input as received (raw CDR, rmw message info)."""
+        now = self.now()
+        if now is None:
+            return
+        received = int(info.get('received_timestamp') or 0)
+        sim_time = self._node.get_clock().ros_time_is_active
+        log = now if sim_time or received <= 0 else received
+        source = int(info.get('source_timestamp') or 0)
+        if topic not in self._inputs:
+            self.recorder.add_input(topic, type_name, offered_profiles(self._node, topic))
+            self._inputs.add(topic)
+        self.recorder.record_input(topic, data, log, source if source > 0 else None)
+
+    def clock(self, data: bytes) -> None:
+        """Record a received `/clock` message (only while the node runs on sim time)."""
+        if not self._node.get_clock().ros_time_is_active or len(data) < 12:
+            return
+        sec, nanosec = struct.unpack_from('<iI', data, 4)
+        stamp = sec * 1_000_000_000 + nanosec
+        if stamp > 0 and self.now() is not None:
+            self.recorder.record_clock(stamp)
+
+    def map(self, data: bytes, stamp: int) -> None:
+        """Record a published OccupancyGrid (its CDR) stamped `stamp` [ns]."""
+        if stamp > 0 and self.now() is not None:
+            self.recorder.record_map(data, stamp)
+
+    def markers_due(self) -> bool:
+        """Whether a MarkerArray published now would be recorded."""
+        if not self.settings.markers:
+            return False
+        now = self._node.get_clock().now().nanoseconds
+        rate = self.settings.marker_rate_hz
+        last = self._last_marker_ns
+        if now <= 0:
+            return False
+        # 10 % slack, so that publishing at exactly the recording rate records every one.
+        return (rate <= 0.0 or last is None or now < last
+                or now - last >= 0.9e9 / rate)
+
+    def markers(self, data: bytes) -> bool:
+        """Record a published MarkerArray if due; returns whether it was."""
+        if not self.markers_due():
+            return False
+        now = self.now()
+        if now is None:
+            return False
+        self._last_marker_ns = now
+        return self.recorder.record_markers(data, now)
+
+    def stats(self, text: str) -> None:
+        """Record the stats JSON."""
+        now = self.now()
+        if now is not None:
+            self.recorder.record_stats(text, now)
+
+    def finish(self) -> None:
+        """Write the summary and close the file (idempotent)."""
+        self.recorder.finish()
+
+
 # ---- the node -------------------------------------------------------------------------------
 
 class GrassSimNode(Node):
@@ -331,8 +355,11 @@ class GrassSimNode(Node):
         self._settings = params.settings_from_values(self._values())
         s = self._settings
         self._sim = Simulation(s.field, list(s.vehicles), s.solver, device=s.device,
-                               map_resolution=s.map_resolution)
+                               map_resolution=s.map_resolution,
+                               lod=s.lod if s.lod_enabled else None)
+        self._markers = markers.GrassMarkers(self._sim, float(np.mean(s.field.width_range)))
         self._sim_lock = threading.Lock()
+        self._map_lock = threading.Lock()
         self._input_lock = threading.Lock()
         # One group for the simulation step, one for the outputs (they read the simulation
         # under `_sim_lock`) and one for the inputs, so that a slow step starves neither the
@@ -342,6 +369,8 @@ class GrassSimNode(Node):
         self._input_group = MutuallyExclusiveCallbackGroup()
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._init_state()
+        self._recording = (NodeRecording(self, s.record, self.parameters_yaml())
+                           if s.record.path else None)
         self._create_publishers()
         self._create_inputs()
         self._gs_timers: dict[str, Timer | None] = {'sim': None, 'map': None, 'markers': None}
@@ -372,11 +401,11 @@ class GrassSimNode(Node):
         self._map_version_published: int | None = None
         self._markers_published = 0
         self._map_load_ns = self.get_clock().now().nanoseconds
-        self._viewpoint_xy: tuple[float, float] | None = None
-        self._vehicle_points = {
-            v.name: np.ascontiguousarray(self._sim.vehicle_triangles(v.name).reshape(-1, 3),
-                                         np.float64)
-            for v in self._settings.vehicles}
+        self._viewpoint_pose: tuple[float, float, float] | None = None
+        self._record_errors = 0
+        self.latency_log: list[tuple[int, int]] | None = None
+        """Set to a list to collect (pose header stamp, map header stamp) [ns] for every pose
+        a step used before a map was published (the benchmark's end-to-end latency)."""
 
     def _create_publishers(self) -> None:
         self._map_pub = self.create_publisher(OccupancyGrid, '~/trampling_map', MAP_QOS)
@@ -389,11 +418,16 @@ class GrassSimNode(Node):
             odometry = vehicle.extra['type'] == 'Odometry'
             qos = (qos_profile_sensor_data if vehicle.extra['qos'] == 'sensor_data'
                    else RELIABLE_INPUT_QOS)
+            kind = Odometry if odometry else PoseStamped
             sub = self.create_subscription(
-                Odometry if odometry else PoseStamped, vehicle.extra['topic'],
-                self._pose_callback(vehicle.name), qos, callback_group=self._input_group,
+                kind, vehicle.extra['topic'], self._pose_callback(vehicle.name, kind), qos,
+                callback_group=self._input_group, raw=True,
                 qos_overriding_options=QoSOverridingOptions.with_default_policies())
             self._inputs[vehicle.name] = VehicleInput(vehicle.name, sub.topic_name, odometry)
+        if self._recording is not None:
+            self.create_subscription(ClockMessage, '/clock', self._on_clock_bytes,
+                                     CLOCK_INPUT_QOS, callback_group=self._input_group,
+                                     raw=True)
         self._viewpoint_sub = self.create_subscription(
             PoseStamped, self._settings.viewpoint.topic, self._on_viewpoint,
             qos_profile_sensor_data, callback_group=self._input_group)
@@ -432,7 +466,9 @@ class GrassSimNode(Node):
             f'ready: {s.field.blade_count} blades on {self._sim.device}, '
             f'{s.field.size[0]:g} m x {s.field.size[1]:g} m in frame "{s.frame_id}"; '
             f'inputs: {inputs or "none"}; outputs: {self._map_pub.topic_name}, '
-            f'{self._marker_pub.topic_name}, {self._stats_pub.topic_name}')
+            f'{self._marker_pub.topic_name}, {self._stats_pub.topic_name}; levels of detail '
+            f'{"on" if s.lod_enabled else "off (markers only)"}'
+            + (f'; recording to {self._recording.path}' if self._recording else ''))
 
     # -- public helpers -----------------------------------------------------------------------
 
@@ -481,15 +517,35 @@ class GrassSimNode(Node):
                 self._sim.set_solver_config(new.solver)
         if new.rates != old.rates:
             self._make_timers(new.rates, old.rates)
+        if new.record != old.record and self._recording is not None:
+            self._recording.settings = new.record
         names = ', '.join(f'{p.name}={p.value!r}' for p in parameters)
         self.get_logger().info(f'applied {names}')
 
     # -- inputs -------------------------------------------------------------------------------
 
-    def _pose_callback(self, name: str) -> Callable[[Any], None]:
-        def callback(msg: Any) -> None:
+    def _pose_callback(self, name: str, kind: type) -> Callable[[bytes, dict], None]:
+        """Subscription callback of a vehicle: raw CDR and rmw message info."""
+        type_name = MESSAGE_TYPE_NAMES[kind]
+
+        def callback(data: bytes, info: dict) -> None:
+            if self._recording is not None:
+                self._record(self._recording.input, self._inputs[name].topic, type_name, data,
+                             info)
+            try:
+                msg = deserialize_message(data, kind)
+            except Exception as exc:  # noqa: BLE001 - rclpy raises bare exceptions here
+                with self._input_lock:
+                    self._inputs[name].counts['received'] += 1
+                    self._inputs[name].counts['rejected'] += 1
+                self.get_logger().warning(f'{name}: undecodable message dropped: {exc}',
+                                          throttle_duration_sec=5.0)
+                return
             self._on_pose(name, msg)
         return callback
+
+    def _on_clock_bytes(self, data: bytes) -> None:
+        self._record(self._recording.clock, data)
 
     def _on_pose(self, name: str, msg: PoseStamped | Odometry) -> None:
         """Keep the newest usable pose of a vehicle, counting what is dropped or rejected."""
@@ -547,15 +603,18 @@ class GrassSimNode(Node):
             logger.warning(f'{name}: pose rejected: {reason}', throttle_duration_sec=5.0)
 
     def _on_viewpoint(self, msg: PoseStamped) -> None:
-        p = msg.pose.position
-        if msg.header.frame_id == self._settings.frame_id and math.isfinite(p.x + p.y):
-            self._viewpoint_xy = (p.x, p.y)
+        p, q = msg.pose.position, msg.pose.orientation
+        yaw = yaw_of((q.x, q.y, q.z, q.w))
+        if msg.header.frame_id == self._settings.frame_id and math.isfinite(p.x + p.y + yaw):
+            self._viewpoint_pose = (p.x, p.y, yaw)
 
-    def _take_poses(self, now_ns: int) -> tuple[dict[str, VehiclePose], list[float]]:
+    def _take_poses(self, now_ns: int
+                    ) -> tuple[dict[str, VehiclePose], list[tuple[float, int]]]:
         """The latest pose of every vehicle seen so far; one silent too long is held still.
 
         Returns:
-            The poses by vehicle, and the monotonic arrival times [s] of those not used before.
+            The poses by vehicle, and (monotonic arrival time [s], header stamp [ns]) of those
+            not used before.
         """
         poses, arrivals = {}, []
         with self._input_lock:
@@ -565,7 +624,7 @@ class GrassSimNode(Node):
                 if state.fresh:
                     state.counts['applied'] += 1
                     state.fresh = False
-                    arrivals.append(state.arrived_s)
+                    arrivals.append((state.arrived_s, state.stamp_ns))
                 pose = state.pose
                 if now_ns - state.received_at_ns > POSE_TIMEOUT_S * 1e9:
                     pose = VehiclePose(pose.position, pose.orientation, (0.0, 0.0, 0.0))
@@ -597,13 +656,17 @@ class GrassSimNode(Node):
         with self._sim_lock:
             self._sim.set_viewpoint(*self._viewpoint())   # no-op unless the core has a lod
             report = self._sim.step(poses, dt)
-            published = self._publish_map(locked=True, if_changed=True)
-        if published:
+            grid = self._sim.trampling_map()
+        published = self._publish_map(grid, if_changed=True)
+        if published is not None:
             done = time.monotonic()
-            self._latencies.extend((done - a) * 1e3 for a in arrivals)
-        self._record_step(report)
+            self._latencies.extend((done - a) * 1e3 for a, _ in arrivals)
+            log = self.latency_log
+            if log is not None and len(log) < LATENCY_LOG_LIMIT:
+                log.extend((stamp, published) for _, stamp in arrivals)
+        self._note_step(report)
 
-    def _record_step(self, report: Any) -> None:
+    def _note_step(self, report: Any) -> None:
         self._steps += 1
         self._step_times.append(report.step_ms)
         self._last_report = report
@@ -652,7 +715,7 @@ class GrassSimNode(Node):
                 state.pose, state.stamp_ns, state.fresh = None, None, False
         self._resets += 1
         self._map_load_ns = self.get_clock().now().nanoseconds
-        self._publish_map(locked=True)
+        self._publish_map(self._sim.trampling_map())
 
     # -- outputs ------------------------------------------------------------------------------
 
@@ -660,86 +723,80 @@ class GrassSimNode(Node):
         return cdr.HeaderSpec.from_nanoseconds(self.get_clock().now().nanoseconds,
                                                self._settings.frame_id)
 
-    def _publish_map(self, locked: bool = False, if_changed: bool = False) -> bool:
-        """Publish the trampling map as raw OccupancyGrid CDR.
+    def _publish_map(self, grid: Any = None, if_changed: bool = False) -> int | None:
+        """Publish (and record) the trampling map as raw OccupancyGrid CDR.
+
+        Maps go out in version order: one older than the last published is dropped.
 
         Args:
-            locked: The caller holds the simulation lock.
+            grid: The map (a `TramplingMap`) to publish; None takes the simulation's now
+                (the caller must then not hold the simulation lock).
             if_changed: Publish only if the map's version differs from the last one published.
 
         Returns:
-            Whether a map was published.
+            The header stamp [ns] of the published map, or None when none was published.
         """
-        if locked:
-            grid = self._sim.trampling_map()
-        else:
+        if grid is None:
             with self._sim_lock:
                 grid = self._sim.trampling_map()
-        if if_changed and grid.version == self._map_version_published:
-            return False
-        self._map_version_published = grid.version
-        origin = cdr.PoseSpec((float(grid.origin[0]), float(grid.origin[1]), 0.0))
-        load = divmod(self._map_load_ns, 1_000_000_000)
-        self._map_pub.publish(cdr.encode_occupancy_grid(
-            self._header(), grid.data, resolution=grid.resolution, origin=origin,
-            map_load_time=load))
-        self._maps_published += 1
-        return True
+        with self._map_lock:
+            last = self._map_version_published
+            if last is not None and (grid.version < last or (if_changed and grid.version == last)):
+                return None
+            self._map_version_published = grid.version
+            stamp = self.get_clock().now().nanoseconds
+            origin = cdr.PoseSpec((float(grid.origin[0]), float(grid.origin[1]), 0.0))
+            data = cdr.encode_occupancy_grid(
+                cdr.HeaderSpec.from_nanoseconds(stamp, self._settings.frame_id), grid.data,
+                resolution=grid.resolution, origin=origin,
+                map_load_time=divmod(self._map_load_ns, 1_000_000_000))
+            self._map_pub.publish(data)
+            self._maps_published += 1
+            if self._recording is not None:
+                self._record(self._recording.map, data, stamp)
+        return stamp
 
-    def _viewpoint(self) -> tuple[float, float]:
-        """Viewpoint (x, y) of the level of detail in the map frame [m]."""
+    def _viewpoint(self) -> tuple[float, float, float]:
+        """Viewpoint (x [m], y [m], heading [rad]) of the level of detail, map frame."""
         vp = self._settings.viewpoint
         if vp.mode == 'vehicle':
             pose = self._sim.vehicle_pose(vp.vehicle)
             if pose is not None:
-                return float(pose.position[0]), float(pose.position[1])
-        elif vp.mode == 'topic' and self._viewpoint_xy is not None:
-            return self._viewpoint_xy
-        return vp.point[0], vp.point[1]
+                return (float(pose.position[0]), float(pose.position[1]),
+                        yaw_of(pose.orientation))
+        elif vp.mode == 'topic' and self._viewpoint_pose is not None:
+            return self._viewpoint_pose
+        return vp.point[0], vp.point[1], vp.yaw
+
+    def marker_scene(self) -> markers.MarkerScene:
+        """Copy what one MarkerArray draws from the simulation (under its lock)."""
+        s = self._settings
+        with self._sim_lock:
+            view = self._viewpoint()
+            self._sim.set_viewpoint(*view)     # what the next step uses anyway
+            return self._markers.capture(self._sim, s.lod, view, s.markers.max_blades)
 
     def marker_specs(self) -> list[cdr.MarkerSpec]:
         """Build the markers of one MarkerArray: DELETEALL, blades, billboards, ground, vehicles.
 
-        Layers with nothing to draw are left out; ids are stable (0 per layer, the vehicle
-        index for vehicles).
+        What goes where follows the levels of detail (see `grass_sim.ros.markers`); layers
+        with nothing to draw are left out; ids are stable (0 per layer, the vehicle index for
+        vehicles).
         """
-        lod, header = self._settings.markers, self._header()
-        with self._sim_lock:
-            view = self._viewpoint()
-            blades = self._sim.blade_segments(view, lod.blade_radius, lod.max_blades)
-            patches = self._sim.patch_state()
-            grid = self._sim.trampling_map()
-            poses = {n: self._sim.vehicle_pose(n) for n in self._vehicle_points}
-        specs = [cdr.MarkerSpec(header=header, action=cdr.DELETEALL)]
-        width = float(np.mean(self._settings.field.width_range))
-        layers = [
-            ('blades', cdr.LINE_LIST, (width, 0.0, 0.0), blade_lines(*blades)),
-            ('billboards', cdr.TRIANGLE_LIST, (1.0, 1.0, 1.0),
-             billboards(*patches, view, lod.blade_radius, lod.billboard_radius)),
-            ('ground', cdr.TRIANGLE_LIST, (1.0, 1.0, 1.0),
-             ground(grid.data, grid.origin, grid.resolution)),
-        ]
-        for ns, kind, scale, (points, colors) in layers:
-            if len(points):
-                specs.append(cdr.MarkerSpec(header=header, ns=ns, id=0, type=kind, scale=scale,
-                                            points=points, colors=colors))
-        for index, (name, pose) in enumerate(poses.items()):
-            if pose is not None:
-                specs.append(cdr.MarkerSpec(
-                    header=header, ns='vehicles', id=index, type=cdr.TRIANGLE_LIST,
-                    pose=cdr.PoseSpec(tuple(map(float, pose.position)),
-                                      tuple(map(float, pose.orientation))),
-                    color=VEHICLE_COLOR, points=self._vehicle_points[name]))
-        return specs
+        scene = self.marker_scene()
+        return self._markers.specs(scene, self._header())
 
     def _publish_markers(self) -> None:
-        """Build the MarkerArray as CDR bytes with numpy and publish it raw."""
+        """Build the MarkerArray as CDR bytes with numpy, publish it raw, maybe record it."""
         t0 = time.perf_counter()
         specs = self.marker_specs()
-        self._marker_pub.publish(cdr.encode_marker_array(specs))
+        data = cdr.encode_marker_array(specs)
+        self._marker_pub.publish(data)
         self._marker_ms = (time.perf_counter() - t0) * 1e3
         self._marker_points = sum(len(s.points) for s in specs)
         self._markers_published += 1
+        if self._recording is not None:
+            self._record(self._recording.markers, data)
 
     def stats(self) -> dict[str, Any]:
         """Counters since the start, timings over the last STATS_WINDOW steps [ms]."""
@@ -770,13 +827,51 @@ class GrassSimNode(Node):
             'pose_to_map_ms_p99': _p99(latencies),
             'pose_to_map_ms_max': _max(latencies),
             'vehicles': vehicles,
+            'lod': self._settings.lod_enabled,
+            'recorded': (dict(self._recording.recorder.counts) if self._recording is not None
+                         else None),
+            'record_errors': self._record_errors,
         }
 
     def _publish_stats(self) -> None:
-        self._stats_pub.publish(String(data=json.dumps(self.stats(), sort_keys=True)))
+        text = json.dumps(self.stats(), sort_keys=True)
+        self._stats_pub.publish(String(data=text))
+        if self._recording is not None:
+            self._record(self._recording.stats, text)
+
+    # -- recording ----------------------------------------------------------------------------
+
+    @property
+    def recording(self) -> NodeRecording | None:
+        """The session recording, or None when `record.path` is empty."""
+        return self._recording
+
+    def parameters_yaml(self) -> str:
+        """The current parameter values as a parameter file (`/<node>: ros__parameters:`)."""
+        values = self._values()
+        values['use_sim_time'] = self.get_parameter('use_sim_time').value
+        section = {self.get_fully_qualified_name(): {'ros__parameters': values}}
+        return yaml.safe_dump(section, sort_keys=False, default_flow_style=None)
+
+    def _record(self, write: Callable[..., Any], *args: Any) -> None:
+        """Call a recording method; an error (disk full, file closed) is logged, not raised."""
+        try:
+            write(*args)
+        except (GrassSimError, OSError, ValueError) as exc:
+            self._record_errors += 1
+            self.get_logger().error(f'recording: {exc}', throttle_duration_sec=5.0)
 
     def destroy_node(self) -> None:
-        """Remove the clock jump callback, then destroy the node."""
+        """Close the recording, remove the clock jump callback, then destroy the node."""
+        recording = getattr(self, '_recording', None)
+        if recording is not None and not recording.recorder.finished:
+            try:
+                recording.finish()
+                counts = recording.recorder.counts
+                self.get_logger().info(
+                    f'recorded {sum(counts.values())} messages to {recording.path}')
+            except (GrassSimError, OSError) as exc:
+                self.get_logger().error(f'recording: cannot close {recording.path}: {exc}')
         if getattr(self, '_jump_handle', None) is not None:
             self._jump_handle.unregister()
             self._jump_handle = None

@@ -25,6 +25,7 @@ from rclpy.node import Node
 
 from grass_sim.config import FieldConfig, parse_precision, SolverConfig, VehicleSpec
 from grass_sim.errors import ParameterError
+from grass_sim.lod import LodConfig
 
 PACKAGE = 'grass_sim'
 """Package name, used for the share directory."""
@@ -54,6 +55,12 @@ _SOLVER_FIELD_PARAMS = {
 _FIELD = FieldConfig()
 _SOLVER = SolverConfig()
 _VEHICLE = VehicleSpec()
+_LOD = LodConfig()
+_LOD_ON = True
+"""Default of `lod.enabled`: on, since with `lod.blades_near_vehicles` (the default) the map is
+the same as without levels of detail, while the simulation skips far patches."""
+_LOD_RO = ' Read-only: the simulation cannot change its levels of detail in place.'
+TWO_PI = 2.0 * math.pi
 
 
 @dataclass(frozen=True)
@@ -155,20 +162,54 @@ STATIC_PARAMS: tuple[ParamDef, ...] = (
     ParamDef('device', 'auto', 'Warp device: auto, cpu, cuda or cuda:N.', True),
     # Viewpoint of the level of detail.
     ParamDef('viewpoint.mode', 'vehicle',
-             'Where markers are detailed: vehicle, point or topic (a PoseStamped).'),
+             'Where the level of detail is centred: vehicle, point or topic (a PoseStamped).'),
     ParamDef('viewpoint.vehicle', '', 'Vehicle followed in vehicle mode; empty = the first.'),
     ParamDef('viewpoint.point', [0.0, 0.0, 0.0], 'Fixed viewpoint (x, y, z) in frame_id [m].'),
+    ParamDef('viewpoint.yaw', 0.0,
+             'Heading of the fixed viewpoint in point mode, frame_id [rad]: the centre of'
+             ' lod.fov (vehicle and topic modes use the pose\'s heading).',
+             float_range=(-TWO_PI, TWO_PI)),
     ParamDef('viewpoint.topic', 'viewpoint',
              'PoseStamped topic of the viewpoint in topic mode (relative).', True),
-    # Marker level of detail.
-    ParamDef('markers.blade_radius', 3.0,
-             'Blades within this distance of the viewpoint are drawn as lines [m].',
-             float_range=(0.0, 100.0)),
-    ParamDef('markers.max_blades', 25_000, 'Most blades drawn as lines.',
+    # Level of detail (grass_sim.lod): structural, the simulation cannot change it in place.
+    ParamDef('lod.enabled', _LOD_ON,
+             'Simulate by levels of detail (blades near the viewpoint, billboards, ground);'
+             ' with lod.blades_near_vehicles the map is the same as without.' + _LOD_RO, True),
+    ParamDef('lod.blade_far', _LOD.blade_far,
+             'd1: blades thin out (eq. 3) and fade into billboards from here [m].' + _LOD_RO,
+             True, float_range=(0.0, 10_000.0)),
+    ParamDef('lod.billboard_far', _LOD.billboard_far,
+             'd2 (> d1): only billboards beyond this distance [m].' + _LOD_RO, True,
+             float_range=(0.0, 10_000.0)),
+    ParamDef('lod.ground_near', _LOD.ground_near,
+             "d1' (>= d2): billboards fade into the ground from here [m]." + _LOD_RO, True,
+             float_range=(0.0, 10_000.0)),
+    ParamDef('lod.ground_far', _LOD.ground_far,
+             "d2' (> d1'): only the ground beyond this distance [m]." + _LOD_RO, True,
+             float_range=(0.0, 10_000.0)),
+    ParamDef('lod.fov', _LOD.fov,
+             'Horizontal field of view centred on the viewpoint heading, (0, 2 pi] [rad];'
+             ' cells wholly outside it are culled; 2 pi = none.' + _LOD_RO, True,
+             float_range=(0.0, TWO_PI)),
+    ParamDef('lod.blades_near_vehicles', _LOD.blades_near_vehicles,
+             'Keep patches within lod.vehicle_radius of a vehicle at blade level, so the map'
+             ' does not depend on the viewpoint; false = the paper\'s pure viewpoint LOD.'
+             + _LOD_RO, True),
+    ParamDef('lod.vehicle_radius', _LOD.vehicle_radius,
+             'Radius around each vehicle kept at blade level [m].' + _LOD_RO, True,
+             float_range=(0.0, 10_000.0)),
+    # Marker budget.
+    ParamDef('markers.max_blades', 25_000,
+             'Most blades drawn as lines; when the blade level holds more, the patches nearest'
+             ' the viewpoint keep their blades and the others are drawn as billboards.',
              int_range=(0, 5_000_000)),
-    ParamDef('markers.billboard_radius', 12.0,
-             'Patches out to this distance are drawn as billboards; ground beyond [m].',
-             float_range=(0.0, 1000.0)),
+    # Session recording (issue 4).
+    ParamDef('record.path', '',
+             'Record the session to this MCAP file (rosbag2 layout); empty = off.', True),
+    ParamDef('record.markers', True, 'Also record ~/markers (when recording).'),
+    ParamDef('record.marker_rate_hz', 2.0,
+             'Most recorded MarkerArrays per second of log time [Hz]; 0 = every published one.',
+             float_range=(0.0, 100.0)),
 )
 """Every parameter that does not depend on the vehicle list."""
 
@@ -218,20 +259,30 @@ class Viewpoint:
     """Followed vehicle in `vehicle` mode (resolved: never empty when vehicles exist)."""
     point: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Fixed point in `point` mode (and before anything else is known), frame_id [m]."""
+    yaw: float = 0.0
+    """Heading of the fixed point, frame_id [rad] (the centre of `lod.fov`)."""
     topic: str = 'viewpoint'
     """PoseStamped topic in `topic` mode."""
 
 
 @dataclass(frozen=True)
 class MarkerLod:
-    """Level of detail of the MarkerArray."""
+    """Budget of the MarkerArray (where things are drawn follows the levels of detail)."""
 
-    blade_radius: float = 3.0
-    """Blades within this distance of the viewpoint are lines [m]."""
     max_blades: int = 25_000
     """Most blades drawn as lines."""
-    billboard_radius: float = 12.0
-    """Patches out to this distance are billboards, the rest is ground [m]."""
+
+
+@dataclass(frozen=True)
+class Recording:
+    """Session recording (issue 4)."""
+
+    path: str = ''
+    """MCAP file to record to; empty = no recording (structural)."""
+    markers: bool = True
+    """Whether ~/markers are recorded too (run time)."""
+    marker_rate_hz: float = 2.0
+    """Most recorded MarkerArrays per second of log time [Hz]; 0 = every one (run time)."""
 
 
 @dataclass(frozen=True)
@@ -255,7 +306,14 @@ class NodeSettings:
     viewpoint: Viewpoint
     """Viewpoint (run time, except the topic)."""
     markers: MarkerLod
-    """Marker level of detail (run time)."""
+    """Marker budget (run time)."""
+    lod: LodConfig
+    """Bands and field of view of the levels of detail (structural); the markers follow them
+    also when `lod_enabled` is false."""
+    lod_enabled: bool
+    """Whether the simulation itself runs by levels of detail (structural)."""
+    record: Recording
+    """Session recording."""
 
 
 def _float(values: Mapping[str, Any], name: str) -> float:
@@ -388,7 +446,8 @@ def _viewpoint(values: Mapping[str, Any], names: tuple[str, ...]) -> Viewpoint:
     if not topic:
         raise ParameterError('viewpoint.topic must not be empty')
     return Viewpoint(mode=mode, vehicle=vehicle or (names[0] if names else ''),
-                     point=_vector(values, 'viewpoint.point', 3), topic=topic)
+                     point=_vector(values, 'viewpoint.point', 3),
+                     yaw=_float(values, 'viewpoint.yaw'), topic=topic)
 
 
 def _rates(values: Mapping[str, Any]) -> Rates:
@@ -402,12 +461,39 @@ def _rates(values: Mapping[str, Any]) -> Rates:
 
 
 def _markers(values: Mapping[str, Any]) -> MarkerLod:
-    lod = MarkerLod(blade_radius=_float(values, 'markers.blade_radius'),
-                    max_blades=_int(values, 'markers.max_blades'),
-                    billboard_radius=_float(values, 'markers.billboard_radius'))
-    if lod.blade_radius < 0.0 or lod.billboard_radius < 0.0 or lod.max_blades < 0:
-        raise ParameterError('markers.blade_radius, billboard_radius, max_blades must be >= 0')
+    lod = MarkerLod(max_blades=_int(values, 'markers.max_blades'))
+    if lod.max_blades < 0:
+        raise ParameterError(f'markers.max_blades must be >= 0, got {lod.max_blades!r}')
     return lod
+
+
+def _bool(values: Mapping[str, Any], name: str) -> bool:
+    value = values[name]
+    if not isinstance(value, bool):
+        raise ParameterError(f'{name} must be true or false, got {value!r}')
+    return value
+
+
+def lod_from_values(values: Mapping[str, Any]) -> LodConfig:
+    """Return the `LodConfig` of the `lod.*` parameters; raise `ParameterError` if bad.
+
+    The bands must be ordered: blade_far < billboard_far <= ground_near < ground_far.
+    """
+    return LodConfig(
+        blade_far=_float(values, 'lod.blade_far'),
+        billboard_far=_float(values, 'lod.billboard_far'),
+        ground_near=_float(values, 'lod.ground_near'),
+        ground_far=_float(values, 'lod.ground_far'), fov=_float(values, 'lod.fov'),
+        blades_near_vehicles=_bool(values, 'lod.blades_near_vehicles'),
+        vehicle_radius=_float(values, 'lod.vehicle_radius'))
+
+
+def _recording(values: Mapping[str, Any]) -> Recording:
+    rate = _float(values, 'record.marker_rate_hz')
+    if rate < 0.0:
+        raise ParameterError(f'record.marker_rate_hz must be >= 0 Hz, got {rate!r}')
+    return Recording(path=_str(values, 'record.path').strip(),
+                     markers=_bool(values, 'record.markers'), marker_rate_hz=rate)
 
 
 def settings_from_values(values: Mapping[str, Any],
@@ -438,7 +524,9 @@ def settings_from_values(values: Mapping[str, Any],
         field=field_from_values(values), solver=solver_from_values(values, base_solver),
         vehicles=tuple(vehicle_from_values(values, n) for n in names),
         map_resolution=resolution, frame_id=frame_id, device=device, rates=_rates(values),
-        viewpoint=_viewpoint(values, names), markers=_markers(values))
+        viewpoint=_viewpoint(values, names), markers=_markers(values),
+        lod=lod_from_values(values), lod_enabled=_bool(values, 'lod.enabled'),
+        record=_recording(values))
 
 
 def all_params(names: Iterable[str]) -> tuple[ParamDef, ...]:

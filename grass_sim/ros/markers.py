@@ -1,0 +1,486 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Marker geometry of the grass by level of detail, as numpy arrays (no rclpy).
+
+What `~/markers` shows follows the levels of `grass_sim.lod` (paper §2.2, eqs. 1-5), from the
+simulation's own `patch_levels()` when it runs with a `LodConfig`, else computed for drawing
+alone from the same bands:
+
+* `blades` (LINE_LIST): the blades of level-0 patches, thinned to the first K = floor(n Kp(d))
+  of each patch's fixed `draw_order` (eq. 3), vertex alpha Kp (eq. 2), coloured from the root
+  colour to a tip colour by flattening. At most `max_blades` blades: when the blade level holds
+  more, the patches nearest the viewpoint keep their blades and the others become billboards.
+* `billboards` (TRIANGLE_LIST): one quad per patch facing the viewpoint, as wide as the patch;
+  its bottom edge on the ground at the patch centre, its top edge at bottom + height * slope
+  (the simulation's billboard slope, so tilted billboards are tilted quads; upright and lowered
+  by the flattened fraction where no slope is known); vertex alpha Kb in [d1, d2], 1 between
+  the bands, Kb' = 1 - Kt in [d1', d2'] (eqs. 1, 5).
+* `ground` (TRIANGLE_LIST): blocks of the trampling map at z = 0 coloured by it, vertex alpha
+  Kt (eq. 4) from each corner's distance; blocks that are fully transparent are left out.
+* nothing of the grass in cells culled by the field of view (their alphas and K are 0).
+* `vehicles` (TRIANGLE_LIST): each placed vehicle's mesh at its pose.
+
+All coordinates are in the map frame [m]. `MarkerScene` is what `GrassMarkers.capture` copies
+from the simulation (call it under the simulation's lock); `GrassMarkers.specs` then builds the
+`cdr.MarkerSpec` list without touching the simulation. The offline replay shares `ground` and
+`vehicle_markers`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import functools
+import math
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import warp as wp
+
+from grass_sim.control import VehiclePose
+from grass_sim.lod import compute_levels, LodConfig, PatchLevels, texture_weight
+from grass_sim.ros import cdr
+
+# Colours (r, g, b, a) of the markers.
+ROOT_COLOR = np.array([0.10, 0.28, 0.05, 1.0], np.float32)
+UPRIGHT_COLOR = np.array([0.35, 0.75, 0.20, 1.0], np.float32)
+FLATTENED_COLOR = np.array([0.80, 0.72, 0.38, 1.0], np.float32)
+VEHICLE_COLOR = (0.33, 0.38, 0.24, 1.0)
+COLOR_LEVELS = 64
+"""Steps of the flattening colour scale of the blades."""
+GROUND_CELLS = 64
+"""Most ground quads along each axis."""
+GROUND_SHADE = 0.75
+"""The ground is the grass colour darkened by this factor."""
+NAMESPACES = ('blades', 'billboards', 'ground', 'vehicles')
+"""Marker namespaces, in the order they appear after the DELETEALL."""
+
+_QUAD_ORDER = np.array([0, 1, 2, 0, 2, 3])
+"""Two triangles (bl, br, tr) and (bl, tr, tl) per quad of corners (bl, br, tr, tl)."""
+_EMPTY = (np.zeros((0, 3), np.float64), np.zeros((0, 4), np.float32))
+
+
+# ---- colours and primitives ------------------------------------------------------------------
+
+def grass_color(flattened: np.ndarray) -> np.ndarray:
+    """Tip colour of grass by flattened fraction: (..., 4) float32 from (...,) in [0, 1]."""
+    f = np.clip(np.asarray(flattened, np.float32), 0.0, 1.0)[..., None]
+    return (1.0 - f) * UPRIGHT_COLOR + f * FLATTENED_COLOR
+
+
+@functools.lru_cache(maxsize=4)
+def _blade_color_table(nodes: int) -> np.ndarray:
+    """(COLOR_LEVELS, 2 (nodes - 1), 4) float32 LINE_LIST vertex colours per flattening level,
+    shading from the root colour to the level's tip colour."""
+    order = np.repeat(np.arange(nodes), 2)[1:-1]
+    s = np.linspace(0.0, 1.0, nodes, dtype=np.float32)[None, :, None]
+    tips = grass_color(np.linspace(0.0, 1.0, COLOR_LEVELS, dtype=np.float32))[:, None, :]
+    table = (1.0 - s) * ROOT_COLOR + s * tips
+    table = np.ascontiguousarray(table[:, order], dtype=np.float32)
+    table.flags.writeable = False
+    return table
+
+
+def blade_lines(points: np.ndarray, flattened: np.ndarray, alpha: np.ndarray | None = None,
+                node_major: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """LINE_LIST vertices and colours of blade polylines.
+
+    Args:
+        points: Blade vertices, root first, map frame [m]: (k, n + 1, 3), or (n + 1, k, 3)
+            with `node_major` (the layout of `GrassState.nodes`).
+        flattened: (k,) flattened fraction per blade in [0, 1].
+        alpha: (k,) vertex alpha per blade in [0, 1]; None = opaque.
+        node_major: `points` is (n + 1, k, 3).
+
+    Returns:
+        (2 k n, 3) float64 segment end points and (2 k n, 4) float32 colours, shading from the
+        root colour to the tip colour (flattening in COLOR_LEVELS steps).
+    """
+    nodes_first = np.asarray(points)
+    if not node_major:
+        nodes_first = nodes_first.transpose(1, 0, 2)
+    nodes, k, _ = nodes_first.shape
+    if k == 0 or nodes < 2:
+        return _EMPTY
+    pairs = np.empty((k, nodes - 1, 2, 3), np.float64)
+    pairs[:, :, 0] = nodes_first[:-1].transpose(1, 0, 2)
+    pairs[:, :, 1] = nodes_first[1:].transpose(1, 0, 2)
+    level = (np.clip(flattened, 0.0, 1.0) * (COLOR_LEVELS - 1) + 0.5).astype(np.intp)
+    colors = np.take(_blade_color_table(nodes), level, axis=0)
+    if alpha is not None:
+        faded = np.flatnonzero(alpha < 1.0)
+        colors[faded, :, 3] = alpha[faded, None]
+    return pairs.reshape(-1, 3), colors.reshape(-1, 4)
+
+
+def quads(corners: np.ndarray, corner_colors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """TRIANGLE_LIST of quads: (q, 4, 3) corners (bl, br, tr, tl) and (q, 4, 4) colours in,
+    (6 q, 3) float64 vertices and (6 q, 4) float32 colours out."""
+    return (np.take(corners, _QUAD_ORDER, axis=1).reshape(-1, 3).astype(np.float64),
+            np.take(corner_colors, _QUAD_ORDER, axis=1).reshape(-1, 4).astype(np.float32))
+
+
+def billboard_quads(centers: np.ndarray, size: float, heights: np.ndarray,
+                    flattened: np.ndarray, alpha: np.ndarray, view_xy: Sequence[float],
+                    slope: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """TRIANGLE_LIST of one quad per patch, facing the viewpoint.
+
+    Args:
+        centers: (B, 2) patch centres, map frame [m].
+        size: Patch edge [m]: the quad's width.
+        heights: (B,) mean rest height per patch [m].
+        flattened: (B,) flattened fraction per patch in [0, 1] (the top colour).
+        alpha: (B,) vertex alpha per patch in [0, 1].
+        view_xy: Viewpoint (x, y), map frame [m]; the quads are perpendicular to the line
+            from it (a patch at the viewpoint faces +y).
+        slope: (B, 3) billboard slope in units of the height (top edge = bottom edge +
+            height * slope, rest (0, 0, 1)); None: upright, lowered as the patch flattens.
+
+    Returns:
+        (6 B, 3) float64 vertices and (6 B, 4) float32 colours.
+    """
+    count = len(centers)
+    if count == 0:
+        return _EMPTY
+    cx = np.asarray(centers[:, 0], np.float64)
+    cy = np.asarray(centers[:, 1], np.float64)
+    ox, oy = cx - float(view_xy[0]), cy - float(view_xy[1])
+    distance = np.hypot(ox, oy)
+    at_view = distance <= 1e-9
+    scale = 0.5 * size / np.where(at_view, 1.0, distance)
+    hx, hy = -oy * scale, ox * scale           # half the bottom edge, across the view line
+    hx[at_view], hy[at_view] = -0.5 * size, 0.0
+    h = np.asarray(heights, np.float64)
+    f = np.clip(np.asarray(flattened, np.float32), 0.0, 1.0)
+    if slope is None:
+        tx = ty = np.zeros(count)
+        tz = h * (1.0 - 0.9 * f)
+    else:
+        s = np.asarray(slope, np.float64)
+        tx, ty, tz = h * s[:, 0], h * s[:, 1], h * s[:, 2]
+    points = np.empty((count, 6, 3), np.float64)    # bl, br, tr, bl, tr, tl
+    for axis, (c, half, t) in enumerate(((cx, hx, tx), (cy, hy, ty))):
+        left, right = c - half, c + half
+        points[:, 0, axis] = points[:, 3, axis] = left
+        points[:, 1, axis] = right
+        points[:, 2, axis] = points[:, 4, axis] = right + t
+        points[:, 5, axis] = left + t
+    points[:, 0:2, 2] = points[:, 3, 2] = 0.0
+    points[:, 2, 2] = points[:, 4, 2] = points[:, 5, 2] = tz
+    colors = np.empty((count, 6, 4), np.float32)
+    colors[:, 0:2] = colors[:, 3] = ROOT_COLOR
+    top = grass_color(f)
+    colors[:, 2] = colors[:, 4] = colors[:, 5] = top
+    colors[:, :, 3] = np.asarray(alpha, np.float32)[:, None]
+    return points.reshape(-1, 3), colors.reshape(-1, 4)
+
+
+@dataclass(frozen=True)
+class GroundFade:
+    """How the ground fades in with distance (eq. 4) and where the field of view culls it."""
+
+    view_xy: tuple[float, float]
+    """Viewpoint (x, y), map frame [m]."""
+    near: float
+    """d1' [m]: the ground's alpha Kt is 0 up to here ..."""
+    far: float
+    """d2' [m]: ... and 1 from here."""
+    cell_visible: np.ndarray
+    """(cells_y, cells_x) bool, False for culled cells."""
+    field_origin: tuple[float, float]
+    """Map-frame (x, y) of the field's lower-left corner [m]."""
+    cell_size: float
+    """Edge of a culling cell [m]."""
+
+    def visible(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Whether map-frame points (x, y) [m] lie in a visible cell (outside the field: no)."""
+        rows, cols = self.cell_visible.shape
+        col = np.floor((np.asarray(x) - self.field_origin[0]) / self.cell_size).astype(np.intp)
+        row = np.floor((np.asarray(y) - self.field_origin[1]) / self.cell_size).astype(np.intp)
+        inside = (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
+        out = np.zeros(np.shape(col), dtype=bool)
+        out[inside] = self.cell_visible[row[inside], col[inside]]
+        return out
+
+
+def _map_blocks(data: np.ndarray, max_cells: int) -> tuple[int, np.ndarray, np.ndarray]:
+    """Block edge (in map cells), mean value and count of valid cells per block."""
+    rows, cols = data.shape
+    block = max(1, math.ceil(max(rows, cols) / max_cells))
+    br, bc = math.ceil(rows / block), math.ceil(cols / block)
+    padded = np.full((br * block, bc * block), -1, np.int16)
+    padded[:rows, :cols] = data
+    blocks = padded.reshape(br, block, bc, block).transpose(0, 2, 1, 3).reshape(br, bc, -1)
+    valid = blocks >= 0
+    count = valid.sum(axis=2)
+    mean = np.where(valid, blocks, 0).sum(axis=2) / np.maximum(count, 1)
+    return block, mean, count
+
+
+def ground(data: np.ndarray, origin: Sequence[float], resolution: float,
+           max_cells: int = GROUND_CELLS, fade: GroundFade | None = None
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """TRIANGLE_LIST of a coarse ground coloured by the trampling map, at z = 0.
+
+    Args:
+        data: (height, width) int8 map, row = y, 0..100 flattened, -1 no grass.
+        origin: Map-frame (x, y) of the lower-left corner of cell (0, 0) [m].
+        resolution: Map cell edge [m].
+        max_cells: Most ground quads along each axis; map cells are averaged in blocks.
+        fade: Alpha by distance and field-of-view culling; None = opaque everywhere.
+
+    Returns:
+        (6 q, 3) float64 vertices and (6 q, 4) float32 colours, one quad per block that holds
+        grass (and, with `fade`, lies in a visible cell and is not fully transparent).
+    """
+    rows, cols = data.shape
+    if rows == 0 or cols == 0:
+        return _EMPTY
+    block, mean, count = _map_blocks(data, max_cells)
+    r, c = np.nonzero(count > 0)
+    edge = block * resolution
+    x0, y0 = origin[0] + c * edge, origin[1] + r * edge
+    x1 = np.minimum(x0 + edge, origin[0] + cols * resolution)
+    y1 = np.minimum(y0 + edge, origin[1] + rows * resolution)
+    xs = np.stack([x0, x1, x1, x0], axis=1)
+    ys = np.stack([y0, y0, y1, y1], axis=1)
+    alpha = np.ones(xs.shape, np.float32)
+    if fade is not None:
+        distance = np.hypot(xs - fade.view_xy[0], ys - fade.view_xy[1])
+        alpha = texture_weight(distance, fade.near, fade.far).astype(np.float32)
+        keep = (alpha.max(axis=1) > 0.0) & fade.visible(0.5 * (x0 + x1), 0.5 * (y0 + y1))
+        xs, ys, alpha, r, c = xs[keep], ys[keep], alpha[keep], r[keep], c[keep]
+    corners = np.zeros(xs.shape + (3,))
+    corners[..., 0], corners[..., 1] = xs, ys
+    colors = np.empty(xs.shape + (4,), np.float32)
+    colors[:] = (GROUND_SHADE * grass_color(mean[r, c] / 100.0))[:, None, :]
+    colors[..., 3] = alpha
+    return quads(corners, colors)
+
+
+def vehicle_markers(header: cdr.HeaderSpec, poses: Mapping[str, VehiclePose | None],
+                    points: Mapping[str, np.ndarray]) -> list[cdr.MarkerSpec]:
+    """One TRIANGLE_LIST per placed vehicle, namespace `vehicles`, id = its index in `poses`.
+
+    Args:
+        header: Stamp and frame of the markers.
+        poses: Last pose per vehicle name (None: not placed yet, left out), map frame.
+        points: Triangle vertices per vehicle, (3 T, 3) in the vehicle frame [m].
+    """
+    specs = []
+    for index, (name, pose) in enumerate(poses.items()):
+        if pose is not None:
+            specs.append(cdr.MarkerSpec(
+                header=header, ns='vehicles', id=index, type=cdr.TRIANGLE_LIST,
+                pose=cdr.PoseSpec(tuple(map(float, pose.position)),
+                                  tuple(map(float, pose.orientation))),
+                color=VEHICLE_COLOR, points=points[name]))
+    return specs
+
+
+# ---- blade selection -------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class BladeSelection:
+    """Which blades the markers draw: K of eq. 3 per patch, nearest patches first."""
+
+    ids: np.ndarray
+    """Blade indices (storage order), patch by patch: `draw_order[:K]` of each, int64."""
+    patches: np.ndarray
+    """Flat indices of the patches whose blades are drawn, nearest first, int64."""
+    counts: np.ndarray
+    """Blades drawn per patch of `patches` (K of eq. 3), int64."""
+    cut: np.ndarray
+    """Flat indices of blade-level patches left out for `max_blades` (drawn as billboards)."""
+
+    @property
+    def total(self) -> int:
+        """Blades selected."""
+        return len(self.ids)
+
+
+def select_blades(levels: PatchLevels, blades_per_patch: int, draw_order: np.ndarray,
+                  max_blades: int) -> BladeSelection:
+    """The blades to draw: patches at level 0 with K > 0 (eq. 3), nearest the viewpoint first,
+    as many as fit in `max_blades` (the last one possibly with fewer than its K: exactly
+    `max_blades` are drawn when the blade level holds more).
+
+    Args:
+        levels: Levels and K per patch (K is 0 in culled cells).
+        blades_per_patch: n, blades in a patch.
+        draw_order: A permutation of a patch's local blade indices; the first K are drawn.
+        max_blades: Most blades in total.
+    """
+    count = levels.blade_count.ravel()
+    candidates = np.flatnonzero((levels.level.ravel() == 0) & (count > 0))
+    k = count[candidates].astype(np.int64)
+    if k.sum() > max_blades:
+        order = np.argsort(levels.distance.ravel()[candidates], kind='stable')
+        candidates, k = candidates[order], k[order]
+    total = np.cumsum(k)
+    kept = int(np.searchsorted(total, max_blades, side='right'))
+    if kept < len(candidates) and (total[kept - 1] if kept else 0) < max_blades:
+        kept += 1                # the budget's last patch: only its first blades
+        k = k.copy()
+        k[kept - 1] -= int(total[kept - 1]) - max_blades
+    patches, k, cut = candidates[:kept], k[:kept], candidates[kept:]
+    drawn = int(k.sum())
+    starts = np.repeat(total[:kept] - k, k)
+    local = np.asarray(draw_order, np.int64)[np.arange(drawn) - starts]
+    ids = np.repeat(patches * blades_per_patch, k) + local
+    return BladeSelection(ids, patches, k, cut)
+
+
+@wp.kernel
+def _gather_nodes(nodes: wp.array2d(dtype=wp.vec3), ids: wp.array(dtype=wp.int32),
+                  out: wp.array2d(dtype=wp.vec3)):
+    row, j = wp.tid()
+    out[row, j] = nodes[row, ids[j]]
+
+
+def gather_nodes(nodes: wp.array2d, ids: np.ndarray) -> np.ndarray:
+    """Vertices of some blades, (segments + 1, k, 3) float32 on the host (a copy).
+
+    On the CPU `nodes` is read in place; on a GPU only the selected blades are copied back.
+    """
+    if len(ids) == 0:
+        return np.zeros((nodes.shape[0], 0, 3), np.float32)
+    if nodes.device.is_cpu:
+        return np.take(nodes.numpy(), ids, axis=1)     # faster than fancy indexing
+    device = nodes.device
+    index = wp.array(np.asarray(ids, np.int32), dtype=wp.int32, device=device)
+    out = wp.empty((nodes.shape[0], len(ids)), dtype=wp.vec3, device=device)
+    wp.launch(_gather_nodes, dim=out.shape, inputs=[nodes, index], outputs=[out],
+              device=device)
+    return out.numpy()
+
+
+# ---- scenes ----------------------------------------------------------------------------------
+
+@dataclass
+class MarkerScene:
+    """What one MarkerArray draws, copied from the simulation."""
+
+    viewpoint: tuple[float, float, float]
+    """(x [m], y [m], yaw [rad]) in the map frame the levels are for."""
+    lod: LodConfig
+    """Bands and field of view the levels are for."""
+    levels: PatchLevels
+    """Levels, weights and culling per patch."""
+    selection: BladeSelection
+    """The blades drawn."""
+    blade_nodes: np.ndarray
+    """(segments + 1, k, 3) float32 vertices of the selected blades [m]."""
+    blade_flat: np.ndarray
+    """(k,) flattened fraction of the selected blades."""
+    patch_flat: np.ndarray
+    """(P,) flattened fraction per patch."""
+    grid: Any
+    """The trampling map (`grass_sim.trampling_map.TramplingMap`)."""
+    poses: dict[str, VehiclePose | None]
+    """Last pose per vehicle."""
+
+
+class GrassMarkers:
+    """Builds the grass_sim MarkerArray of one simulation (see the module docstring)."""
+
+    def __init__(self, sim: Any, line_width: float) -> None:
+        """Cache the static arrays of `sim` (a `grass_sim.simulation.Simulation`).
+
+        Args:
+            sim: The simulation; its field, model and vehicles do not change afterwards.
+            line_width: LINE_LIST width of the blades [m].
+        """
+        model = sim.model
+        self.line_width = float(line_width)
+        self.field = sim.field
+        self.blades_per_patch = model.layout.blades_per_patch
+        self.rest_tip_z = np.asarray(model.rest_tip_z.numpy(), np.float32).copy()
+        self.centers, self.patch_size, _, self.heights = sim.patch_state()
+        self.draw_order = (sim.lod.draw_order if sim.lod is not None else
+                           np.random.default_rng(self.field.seed).permutation(
+                               self.blades_per_patch).astype(np.int32))
+        self.vehicle_points = {
+            name: np.ascontiguousarray(sim.vehicle_triangles(name).reshape(-1, 3), np.float64)
+            for name in sim.vehicle_names}
+        self._levels_key: tuple | None = None
+        self._levels: PatchLevels | None = None
+
+    def levels(self, sim: Any, lod: LodConfig, viewpoint: Sequence[float]
+               ) -> tuple[PatchLevels, tuple[float, float, float]]:
+        """The simulation's levels (and its viewpoint) if it has a lod, else computed here."""
+        if sim.lod is not None:
+            return sim.patch_levels(), tuple(float(v) for v in sim.lod.viewpoint)
+        view = tuple(float(v) for v in viewpoint)
+        if self._levels_key != (lod, view):
+            self._levels = compute_levels(self.field, lod, *view)
+            self._levels_key = (lod, view)
+        return self._levels, view
+
+    def capture(self, sim: Any, lod: LodConfig, viewpoint: Sequence[float],
+                max_blades: int) -> MarkerScene:
+        """Copy what the markers need from `sim` (hold the simulation's lock meanwhile).
+
+        Args:
+            sim: The simulation (the one given to the constructor).
+            lod: Bands and field of view to draw by when the simulation has no lod.
+            viewpoint: (x, y, yaw) of the viewpoint, map frame [m, m, rad], when the
+                simulation has no lod (else its own viewpoint is used).
+            max_blades: Most blades drawn.
+        """
+        levels, view = self.levels(sim, lod, viewpoint)
+        config = sim.lod.config if sim.lod is not None else lod
+        selection = select_blades(levels, self.blades_per_patch, self.draw_order, max_blades)
+        nodes = gather_nodes(sim.state.nodes, selection.ids)
+        rest = self.rest_tip_z[selection.ids]
+        flat = np.clip(1.0 - nodes[-1, :, 2] / np.maximum(rest, 1e-6), 0.0, 1.0)
+        _, _, patch_flat, _ = sim.patch_state()
+        poses = {name: sim.vehicle_pose(name) for name in self.vehicle_points}
+        return MarkerScene(view, config, levels, selection, nodes, flat, patch_flat,
+                           sim.trampling_map(), poses)
+
+    def specs(self, scene: MarkerScene, header: cdr.HeaderSpec) -> list[cdr.MarkerSpec]:
+        """The markers: DELETEALL, then blades, billboards, ground (each left out when empty;
+        id 0) and vehicles (id = vehicle index)."""
+        layers = [('blades', cdr.LINE_LIST, (self.line_width, 0.0, 0.0), self.blades(scene)),
+                  ('billboards', cdr.TRIANGLE_LIST, (1.0, 1.0, 1.0), self.billboards(scene)),
+                  ('ground', cdr.TRIANGLE_LIST, (1.0, 1.0, 1.0), self.ground(scene))]
+        specs = [cdr.MarkerSpec(header=header, action=cdr.DELETEALL)]
+        for ns, kind, scale, (points, colors) in layers:
+            if len(points):
+                specs.append(cdr.MarkerSpec(header=header, ns=ns, id=0, type=kind, scale=scale,
+                                            points=points, colors=colors))
+        specs.extend(vehicle_markers(header, scene.poses, self.vehicle_points))
+        return specs
+
+    def blades(self, scene: MarkerScene) -> tuple[np.ndarray, np.ndarray]:
+        """LINE_LIST of the selected blades, alpha Kp of their patch."""
+        sel = scene.selection
+        alpha = np.repeat(scene.levels.blade_alpha.ravel()[sel.patches], sel.counts)
+        return blade_lines(scene.blade_nodes, scene.blade_flat, alpha, node_major=True)
+
+    def billboards(self, scene: MarkerScene) -> tuple[np.ndarray, np.ndarray]:
+        """Billboards where their alpha is > 0, and opaque ones for the patches cut from the
+        blades by `max_blades`."""
+        levels = scene.levels
+        alpha = levels.billboard_alpha.ravel().copy()
+        alpha[scene.selection.cut] = 1.0
+        ids = np.flatnonzero(alpha > 0.0)
+        slope = None
+        if levels.slope is not None:
+            slope = levels.slope.reshape(-1, 3)[ids]
+            is_cut = np.zeros(alpha.shape, dtype=bool)
+            is_cut[scene.selection.cut] = True
+            cut = is_cut[ids]
+            if cut.any():    # simulated as blades near the viewpoint: no billboard state
+                f = np.clip(scene.patch_flat[ids[cut]], 0.0, 1.0)
+                slope[cut] = 0.0
+                slope[cut, 2] = 1.0 - 0.9 * f
+        return billboard_quads(self.centers[ids], self.patch_size, self.heights[ids],
+                               scene.patch_flat[ids], alpha[ids], scene.viewpoint[:2], slope)
+
+    def ground(self, scene: MarkerScene) -> tuple[np.ndarray, np.ndarray]:
+        """Ground blocks coloured by the map, alpha Kt, none in culled cells."""
+        lod, grid = scene.lod, scene.grid
+        fade = GroundFade(scene.viewpoint[:2], lod.ground_near, lod.ground_far,
+                          scene.levels.cell_visible, tuple(self.field.origin),
+                          self.field.cell_size)
+        return ground(grid.data, grid.origin, grid.resolution, fade=fade)
