@@ -21,7 +21,7 @@ from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.control import VehicleControl, VehiclePose
 from grass_sim.errors import ParameterError
 from grass_sim.lod import LodConfig, LodController, PatchLevels
-from grass_sim.model import GrassModel, build_model
+from grass_sim.model import GrassModel, build_model, check_field_fits
 from grass_sim.solver import SolverTrample, StepStats
 from grass_sim.state import GrassState, new_state, reset_state
 from grass_sim.trampling_map import MapSampler, TramplingMap
@@ -115,6 +115,7 @@ class Simulation:
         if len(set(names)) != len(names):
             raise ParameterError(f'vehicle names must be unique, got {names}')
         self.device = resolve_device(device)
+        check_field_fits(field, self.device)        # before anything allocates for the field
         self._sampler = MapSampler(field, map_resolution)
         with wp.ScopedDevice(self.device):
             self.model: GrassModel = build_model(field, vehicles, self.device)
@@ -185,6 +186,10 @@ class Simulation:
                 continue
             self._poses[name] = pose
             controls.append(self._control(name, pose, dt))
+        used = {self.model.vehicles[c.index].name for c in controls}
+        for name, estimate in self._velocity.items():
+            if name not in used:       # time passes for a vehicle that sits out a step too
+                estimate.elapsed += dt
         with wp.ScopedDevice(self.device):
             if self.lod is not None:
                 self.lod.begin_step(controls)

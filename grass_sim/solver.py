@@ -393,7 +393,9 @@ class SolverTrample:
         if accumulate:
             self.clear(state, contact_wp, contact_ids.size)
         for c in moving:
-            self.collide(state, c, contact_wp, contact_ids.size, accumulate=accumulate)
+            self.place(c)
+            self.collide(state, c, contact_wp, contact_ids.size, accumulate=accumulate,
+                         placed=True)
 
     def clear(self, state: GrassState, patches: wp.array, count: int,
               gate: wp.array | None = None) -> None:
@@ -406,20 +408,20 @@ class SolverTrample:
         return [self._no_gate, 0] if gate is None else [gate, 1]
 
     def write_controls(self, active: list[VehicleControl], dt: float) -> None:
-        """Put this step's vehicle inputs and dt into the device control arrays."""
+        """Put this step's vehicle inputs and dt into the device control array."""
         rows = self._control_rows
         rows[:] = 0.0
         for c in active:
-            vel = np.asarray(c.velocity, dtype=np.float64)
-            flat = np.array([vel[0], vel[1], 0.0])
-            norm = np.linalg.norm(flat)
-            rows[c.index, 0:9] = c.rotation.ravel()
-            rows[c.index, 9:12] = c.position
-            rows[c.index, 12:19] = world_to_vehicle(c)
-            rows[c.index, 19] = np.linalg.norm(vel)
-            rows[c.index, 20:23] = flat / norm if norm > 1e-9 else 0.0
-            rows[c.index, 23] = 1.0
+            rows[c.index] = _control_row(c)
         rows[-1, 0] = 1.0 - math.exp(-dt / self.config.spring_tau)
+        self._copy_controls()
+
+    def _set_row(self, control: VehicleControl) -> None:
+        """Write one vehicle's control row, the others as they were."""
+        self._control_rows[control.index] = _control_row(control)
+        self._copy_controls()
+
+    def _copy_controls(self) -> None:
         if self._control_host is not self._control:
             wp.copy(self._control, self._control_host)
 
@@ -443,7 +445,8 @@ class SolverTrample:
         veh = model.vehicles[control.index]
         a = veh.arrays
         exact = cfg.precision >= EXACT_DEPTH
-        if not placed:
+        if not placed:                  # called as a stage on its own: use this control
+            self._set_row(control)
             self.place(control)
         self._launch(collide_segments, patches, count, [
             state.nodes, model.segments, self._control, control.index,
@@ -495,6 +498,15 @@ class SolverTrample:
             self._mesh_ids, self._control, self._mesh_lo, self._mesh_hi,
             1.5 * model.max_length, SETTLE_EPS,
             self._moving, *self._gate_args(gate)])
+
+
+def _control_row(c: VehicleControl) -> np.ndarray:
+    """A vehicle's row of the control array (layout: kernels.collide.CONTROL_WIDTH)."""
+    vel = np.asarray(c.velocity, dtype=np.float64)
+    flat = np.array([vel[0], vel[1], 0.0])
+    norm = np.linalg.norm(flat)
+    return np.concatenate([c.rotation.ravel(), c.position, world_to_vehicle(c),
+                           [np.linalg.norm(vel)], flat / norm if norm > 1e-9 else flat, [1.0]])
 
 
 def _cpu_affinity() -> set:

@@ -55,15 +55,34 @@ NAMESPACES = ('blades', 'billboards', 'ground', 'vehicles')
 
 _QUAD_ORDER = np.array([0, 1, 2, 0, 2, 3])
 """Two triangles (bl, br, tr) and (bl, tr, tl) per quad of corners (bl, br, tr, tl)."""
+_QUAD_EDGE = np.array([0, 0, 1, 0, 1, 1])
+"""Bottom (0) or top (1) edge of each vertex of `_QUAD_ORDER`."""
 _EMPTY = (np.zeros((0, 3), np.float64), np.zeros((0, 4), np.float32))
 
 
 # ---- colours and primitives ------------------------------------------------------------------
 
+def _tip_colors() -> np.ndarray:
+    f = np.linspace(0.0, 1.0, COLOR_LEVELS, dtype=np.float32)[:, None]
+    table = (1.0 - f) * UPRIGHT_COLOR + f * FLATTENED_COLOR
+    table.flags.writeable = False
+    return table
+
+
+_TIP_COLORS = _tip_colors()
+"""(COLOR_LEVELS, 4) float32 tip colours from upright to flattened."""
+
+
+def color_level(flattened: np.ndarray) -> np.ndarray:
+    """Index into the COLOR_LEVELS colour steps of flattened fractions in [0, 1] (intp)."""
+    f = np.clip(np.asarray(flattened, np.float32), 0.0, 1.0)
+    return (f * (COLOR_LEVELS - 1) + 0.5).astype(np.intp)
+
+
 def grass_color(flattened: np.ndarray) -> np.ndarray:
-    """Tip colour of grass by flattened fraction: (..., 4) float32 from (...,) in [0, 1]."""
-    f = np.clip(np.asarray(flattened, np.float32), 0.0, 1.0)[..., None]
-    return (1.0 - f) * UPRIGHT_COLOR + f * FLATTENED_COLOR
+    """Tip colour of grass by flattened fraction: (..., 4) float32 from (...,) in [0, 1],
+    in COLOR_LEVELS steps (a table look-up: much faster than blending per element)."""
+    return np.take(_TIP_COLORS, color_level(flattened), axis=0)
 
 
 @functools.lru_cache(maxsize=4)
@@ -72,8 +91,7 @@ def _blade_color_table(nodes: int) -> np.ndarray:
     shading from the root colour to the level's tip colour."""
     order = np.repeat(np.arange(nodes), 2)[1:-1]
     s = np.linspace(0.0, 1.0, nodes, dtype=np.float32)[None, :, None]
-    tips = grass_color(np.linspace(0.0, 1.0, COLOR_LEVELS, dtype=np.float32))[:, None, :]
-    table = (1.0 - s) * ROOT_COLOR + s * tips
+    table = (1.0 - s) * ROOT_COLOR + s * _TIP_COLORS[:, None, :]
     table = np.ascontiguousarray(table[:, order], dtype=np.float32)
     table.flags.writeable = False
     return table
@@ -103,8 +121,7 @@ def blade_lines(points: np.ndarray, flattened: np.ndarray, alpha: np.ndarray | N
     pairs = np.empty((k, nodes - 1, 2, 3), np.float64)
     pairs[:, :, 0] = nodes_first[:-1].transpose(1, 0, 2)
     pairs[:, :, 1] = nodes_first[1:].transpose(1, 0, 2)
-    level = (np.clip(flattened, 0.0, 1.0) * (COLOR_LEVELS - 1) + 0.5).astype(np.intp)
-    colors = np.take(_blade_color_table(nodes), level, axis=0)
+    colors = np.take(_blade_color_table(nodes), color_level(flattened), axis=0)
     if alpha is not None:
         faded = np.flatnonzero(alpha < 1.0)
         colors[faded, :, 3] = alpha[faded, None]
@@ -143,7 +160,7 @@ def billboard_quads(centers: np.ndarray, size: float, heights: np.ndarray,
     cx = np.asarray(centers[:, 0], np.float64)
     cy = np.asarray(centers[:, 1], np.float64)
     ox, oy = cx - float(view_xy[0]), cy - float(view_xy[1])
-    distance = np.hypot(ox, oy)
+    distance = np.sqrt(ox * ox + oy * oy)       # np.hypot is several times slower
     at_view = distance <= 1e-9
     scale = 0.5 * size / np.where(at_view, 1.0, distance)
     hx, hy = -oy * scale, ox * scale           # half the bottom edge, across the view line
@@ -156,21 +173,17 @@ def billboard_quads(centers: np.ndarray, size: float, heights: np.ndarray,
     else:
         s = np.asarray(slope, np.float64)
         tx, ty, tz = h * s[:, 0], h * s[:, 1], h * s[:, 2]
-    points = np.empty((count, 6, 3), np.float64)    # bl, br, tr, bl, tr, tl
-    for axis, (c, half, t) in enumerate(((cx, hx, tx), (cy, hy, ty))):
-        left, right = c - half, c + half
-        points[:, 0, axis] = points[:, 3, axis] = left
-        points[:, 1, axis] = right
-        points[:, 2, axis] = points[:, 4, axis] = right + t
-        points[:, 5, axis] = left + t
-    points[:, 0:2, 2] = points[:, 3, 2] = 0.0
-    points[:, 2, 2] = points[:, 4, 2] = points[:, 5, 2] = tz
-    colors = np.empty((count, 6, 4), np.float32)
-    colors[:, 0:2] = colors[:, 3] = ROOT_COLOR
-    top = grass_color(f)
-    colors[:, 2] = colors[:, 4] = colors[:, 5] = top
-    colors[:, :, 3] = np.asarray(alpha, np.float32)[:, None]
-    return points.reshape(-1, 3), colors.reshape(-1, 4)
+    zero = np.zeros(count)
+    bottom_left = np.stack([cx - hx, cy - hy, zero], axis=1)
+    bottom_right = np.stack([cx + hx, cy + hy, zero], axis=1)
+    top = np.stack([tx, ty, tz], axis=1)
+    corners = np.stack([bottom_left, bottom_right, bottom_right + top, bottom_left + top], 1)
+    edges = np.empty((count, 2, 4), np.float32)    # bottom and top colour of each quad
+    edges[:, 0] = ROOT_COLOR
+    edges[:, 1] = grass_color(f)
+    edges[:, :, 3] = np.asarray(alpha, np.float32)[:, None]
+    return (np.take(corners, _QUAD_ORDER, axis=1).reshape(-1, 3),
+            np.take(edges, _QUAD_EDGE, axis=1).reshape(-1, 4))
 
 
 @dataclass(frozen=True)
@@ -244,7 +257,8 @@ def ground(data: np.ndarray, origin: Sequence[float], resolution: float,
     ys = np.stack([y0, y0, y1, y1], axis=1)
     alpha = np.ones(xs.shape, np.float32)
     if fade is not None:
-        distance = np.hypot(xs - fade.view_xy[0], ys - fade.view_xy[1])
+        dx, dy = xs - fade.view_xy[0], ys - fade.view_xy[1]
+        distance = np.sqrt(dx * dx + dy * dy)
         alpha = texture_weight(distance, fade.near, fade.far).astype(np.float32)
         keep = (alpha.max(axis=1) > 0.0) & fade.visible(0.5 * (x0 + x1), 0.5 * (y0 + y1))
         xs, ys, alpha, r, c = xs[keep], ys[keep], alpha[keep], r[keep], c[keep]
