@@ -33,8 +33,7 @@ def save_map_png(grid: TramplingMap, path: str | Path, *,
     x0, y0 = grid.origin
     extent = (x0, x0 + grid.width * grid.resolution, y0, y0 + grid.height * grid.resolution)
     fig, ax = plt.subplots(figsize=(7.5, 6.5), dpi=120)
-    cmap = matplotlib.colormaps['YlGn_r'].copy()
-    cmap.set_bad('#dddddd')
+    cmap = matplotlib.colormaps['YlGn_r'].with_extremes(bad='#dddddd')
     im = ax.imshow(data, origin='lower', extent=extent, cmap=cmap, vmin=0, vmax=100,
                    interpolation='nearest')
     fig.colorbar(im, ax=ax, label='flattened [%]', shrink=0.85)
