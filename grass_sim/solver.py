@@ -149,6 +149,7 @@ class SolverTrample:
         self._moving = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
         self._patch_hit = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
         self._frontier = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
+        self._lists: dict[str, wp.array] = {}
         self._no_gate = wp.zeros(1, dtype=wp.int32, device=d)
         rows = max(1, len(v))
         # Rows 0..V-1: vehicles (see CONTROL_WIDTH); last row: step scalars (spring factor).
@@ -190,8 +191,17 @@ class SolverTrample:
         for j in jobs:
             j.result()
 
-    def _upload(self, patch_ids: np.ndarray) -> wp.array:
-        return wp.array(patch_ids.astype(np.int32), dtype=wp.int32, device=self.model.device)
+    def _upload(self, patch_ids: np.ndarray, slot: str) -> wp.array:
+        """A device list of patch ids. On CPU it is written into a buffer kept per slot
+        (contact, domain, frontier, active: lists alive at the same time use different ones)."""
+        if self.model.device.startswith('cuda'):
+            return wp.array(patch_ids.astype(np.int32), dtype=wp.int32, device=self.model.device)
+        buf = self._lists.get(slot)
+        if buf is None:
+            buf = self._lists[slot] = wp.empty(self.model.layout.patch_count, dtype=wp.int32,
+                                               device=self.model.device)
+        buf.numpy()[:patch_ids.size] = patch_ids
+        return buf[:patch_ids.size]
 
     # -- culling -----------------------------------------------------------------------------
 
@@ -286,7 +296,7 @@ class SolverTrample:
             if self.blade_level is not None:
                 domain &= self.blade_level
             domain_ids = np.flatnonzero(domain.ravel())
-            domain_wp = self._upload(domain_ids)
+            domain_wp = self._upload(domain_ids, 'domain')
             self.propagate(state, domain_wp, domain_ids.size, stats.generations, domain=domain)
             state.last_contact[contact_ids] = state.time
             state.unsettled[domain_ids] = True
@@ -295,7 +305,7 @@ class SolverTrample:
         active_ids = np.flatnonzero(active)
         stats.active_blades = active_ids.size * bpp
         if active_ids.size:
-            active_wp = self._upload(active_ids)
+            active_wp = self._upload(active_ids, 'active')
             self.deform(state, active_wp, active_ids.size, dt)
             wp.launch(patch_flattened, dim=active_ids.size,
                       inputs=[active_wp, bpp, state.nodes, model.segments, model.rest_tip_z,
@@ -388,7 +398,7 @@ class SolverTrample:
     def _collide_all(self, state: GrassState, moving: list[VehicleControl],
                      contact_ids: np.ndarray) -> None:
         """Collide every moving vehicle; one vehicle overwrites, several accumulate forces."""
-        contact_wp = self._upload(contact_ids)
+        contact_wp = self._upload(contact_ids, 'contact')
         accumulate = len(moving) > 1
         if accumulate:
             self.clear(state, contact_wp, contact_ids.size)
@@ -480,7 +490,7 @@ class SolverTrample:
             ids = np.flatnonzero((_dilate(reached, 1) & domain).ravel())
             if ids.size == 0:
                 break
-            patches, count = self._upload(ids), ids.size
+            patches, count = self._upload(ids, 'frontier'), ids.size
         if domain is not None:
             self._frontier.zero_()
 
