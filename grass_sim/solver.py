@@ -34,6 +34,8 @@ CULL_DEPTH = 6
 precision, so culling stays conservative)."""
 SETTLE_EPS = 1.0e-3
 """A blade whose tip is this close to its lodged rest pose [m] snaps onto it and stops moving."""
+SPLIT_MIN = 16384
+"""Launches over fewer blades run on one CPU thread (splitting costs more than it saves)."""
 KERNEL_MODULES = ('grass_sim.kernels.collide', 'grass_sim.kernels.propagate',
                   'grass_sim.kernels.deform', 'grass_sim.kernels.trampling',
                   'grass_sim.kernels.resident')
@@ -179,7 +181,7 @@ class SolverTrample:
         dim = count * bpp
         if dim == 0:
             return
-        if self._pool is None or dim < 4096:
+        if self._pool is None or dim < SPLIT_MIN:
             wp.launch(kernel, dim=dim, inputs=[patches, 0, bpp] + inputs,
                       device=self.model.device)
             return
