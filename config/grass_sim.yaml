@@ -2,7 +2,8 @@
 # defaults. Installed to share/grass_sim/config/ and loaded when no --params-file is given.
 # Floats are written with a decimal point: rclpy rejects `1` for a double parameter.
 # Structural parameters (field.*, vehicles, vehicles.*, map.resolution, frame_id, device,
-# viewpoint.topic) are read-only; the others can change at run time (`ros2 param set`).
+# viewpoint.topic, lod.*, record.path) are read-only; the others can change at run time
+# (`ros2 param set`).
 grass_sim:
   ros__parameters:
     use_sim_time: false
@@ -49,11 +50,28 @@ grass_sim:
     frame_id: map
     device: auto                         # auto, cpu, cuda or cuda:N
 
-    # Level of detail of ~/markers around the viewpoint.
+    # Viewpoint of the level of detail (run time).
     viewpoint.mode: vehicle              # vehicle, point or topic
     viewpoint.vehicle: ''                # empty = the first vehicle
     viewpoint.point: [0.0, 0.0, 0.0]     # [m]
+    viewpoint.yaw: 0.0                   # [rad], point mode: centre of lod.fov
     viewpoint.topic: viewpoint           # geometry_msgs/PoseStamped, topic mode
-    markers.blade_radius: 3.0            # [m]
-    markers.max_blades: 25000
-    markers.billboard_radius: 12.0       # [m]
+
+    # Levels of detail (paper 2.2; read-only). Blades up to d1 = blade_far, thinned by eq. 3
+    # and fading into billboards up to d2 = billboard_far; billboards fading into the ground
+    # between d1' = ground_near and d2' = ground_far. With blades_near_vehicles the trampling
+    # map is the same as with lod.enabled false; the markers follow the levels either way.
+    lod.enabled: true
+    lod.blade_far: 10.0                  # [m]
+    lod.billboard_far: 15.0              # [m]
+    lod.ground_near: 30.0                # [m]
+    lod.ground_far: 40.0                 # [m]
+    lod.fov: 6.283185307179586           # [rad], 2 pi = no culling
+    lod.blades_near_vehicles: true
+    lod.vehicle_radius: 6.0              # [m]
+    markers.max_blades: 25000            # beyond: the nearest patches keep their blades
+
+    # Session recording to MCAP (rosbag2 layout); '' = off. record.path is read-only.
+    record.path: ''
+    record.markers: true
+    record.marker_rate_hz: 2.0           # [Hz] of log time; 0 = every published array

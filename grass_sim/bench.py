@@ -19,7 +19,8 @@ from grass_sim.control import VehiclePose
 
 SCENARIOS: dict[str, Callable[[str, bool], list[dict]]] = {}
 """Registered scenarios by name, in registration order."""
-EXTRA_SCENARIO_MODULES: tuple[str, ...] = ('grass_sim.bench_replay', 'grass_sim.bench_lod')
+EXTRA_SCENARIO_MODULES: tuple[str, ...] = (
+    'grass_sim.bench_replay', 'grass_sim.bench_lod', 'grass_sim.bench_node')
 """Modules that register more scenarios when imported (adapters: node, replay, LOD)."""
 
 

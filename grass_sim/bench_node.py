@@ -10,13 +10,15 @@ to map out p99 <= 25 ms at 50 Hz with the default field.
 * `markers`: the default node (default field, `markers.max_blades` 25,000 = 100,000 segments)
   after the tank drove 3 m into the field; `GrassSimNode._publish_markers` (capture under the
   simulation lock, numpy geometry, CDR, `publish(bytes)`) timed at 10 Hz with one raw
-  subscriber receiving them. `ms_per_step_*` holds the same figures as `ms_per_marker_*`.
-* `pose_to_map`: the default node spun by a 3-thread MultiThreadedExecutor (as `grass_node`
-  does), a probe node on its own executor thread publishing tank poses at 50 Hz (a 10 m circle
-  at 5 m/s) and receiving the maps. The latency of a pose is from its publication to the
-  reception of the first map published after a step that used it (the node logs which poses
-  each map follows, `GrassSimNode.latency_log`); poses superseded before a step, or followed by
-  a step that left the map unchanged, have no sample. Rows with the default markers (10 Hz)
+  subscriber in another process (as RViz would be) receiving them; also the median of each
+  phase. `ms_per_step_*` holds the same figures as `ms_per_marker_*`.
+* `pose_to_map`: the default node spun by a SingleThreadedExecutor with the thread switch
+  interval `grass_node` sets (as `grass_node` runs it), a probe node on its own executor
+  thread publishing tank poses at 50 Hz (a 10 m circle at 5 m/s) and receiving the maps.
+  The latency of a pose is from its publication to the reception of the first map published
+  after a step that used it (the node logs which poses each map follows,
+  `GrassSimNode.latency_log`); poses superseded before a step, or followed by a step that
+  left the map unchanged, have no sample. Rows with the default markers (10 Hz)
   and with markers off. `ms_per_step_*` holds the pose-to-map latency.
 
 Quick mode: a 12 m x 12 m field at 256 blades per cell, shorter runs.
@@ -28,6 +30,7 @@ import contextlib
 import math
 import os
 import struct
+import sys
 import threading
 import time
 from typing import Any, Iterator
@@ -67,6 +70,14 @@ def private_context() -> Iterator[Any]:
             os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = saved
 
 
+@contextlib.contextmanager
+def _restore_switch(interval: float) -> Iterator[None]:
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(interval)
+
+
 def node_overrides(device: str, quick: bool, **extra: Any) -> list:
     """Parameter overrides: the defaults, on `device`; quick: the small field."""
     from rclpy.parameter import Parameter
@@ -99,8 +110,11 @@ def _drive_in(node: Any, metres: float = 3.0) -> None:
 
 
 def _time_markers(node: Any, count: int) -> list[float]:
-    """Build and publish `count` MarkerArrays as the node's timer does, at MARKER_RATE_HZ;
-    the time of each [ms]."""
+    """Build and publish `count` MarkerArrays as the node does, at MARKER_RATE_HZ.
+
+    Returns:
+        The wall time of each [ms].
+    """
     times = []
     for _ in range(count):
         start = time.perf_counter()
@@ -132,31 +146,72 @@ def _time_phases(node: Any, count: int) -> dict[str, float]:
     return {f'ms_{key}_median': round(float(np.median(v)), 3) for key, v in phases.items()}
 
 
+LISTENER = """
+import signal, sys, rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from visualization_msgs.msg import MarkerArray
+rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+node = rclpy.create_node('markers_listener')
+sizes, stop = [], []
+node.create_subscription(MarkerArray, sys.argv[1], lambda data: sizes.append(len(data)),
+                         QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE), raw=True)
+signal.signal(signal.SIGINT, lambda *a: stop.append(1))
+while not stop:
+    rclpy.spin_once(node, timeout_sec=0.05)
+print(len(sizes), max(sizes, default=0), flush=True)
+"""
+"""A subscriber process (as RViz would be): counts the MarkerArrays, prints count and size."""
+
+
+@contextlib.contextmanager
+def listener_process(context: Any, topic: str) -> Iterator[dict]:
+    """Run LISTENER on `topic` in the context's domain; yields a dict filled at exit."""
+    import signal
+    import subprocess
+
+    env = dict(os.environ, ROS_DOMAIN_ID=str(context.get_domain_id()))
+    proc = subprocess.Popen([sys.executable, '-c', LISTENER, topic], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    result: dict = {}
+    try:
+        yield result
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            out, _ = proc.communicate(timeout=10)
+            count, size = (int(v) for v in out.split()[-2:])
+            result.update(received=count, message_bytes=size)
+        except (subprocess.TimeoutExpired, ValueError):
+            proc.kill()
+            proc.communicate()
+
+
 @scenario('markers')
 def bench_markers(device: str, quick: bool) -> list[dict]:
-    """MarkerArray of the default node after a drive: build + publish time and segments."""
-    from visualization_msgs.msg import MarkerArray
+    """Time the default node's MarkerArray after a drive: build + publish, and its size.
 
-    from grass_sim.ros.node import GrassSimNode, MARKER_QOS
+    A subscriber in another process receives them.
+    """
+    from grass_sim.ros.node import GrassSimNode
 
     with private_context() as context:
         node = GrassSimNode(context=context, parameter_overrides=node_overrides(
             device, quick, marker_rate_hz=0.0, map_rate_hz=0.0))
-        listener = _Listener(context, 'markers_listener')
-        sizes: list[int] = []
-        listener.node.create_subscription(
-            MarkerArray, node.get_fully_qualified_name() + '/markers',
-            lambda data: sizes.append(len(data)), MARKER_QOS, raw=True)
+        topic = node.get_fully_qualified_name() + '/markers'
         try:
-            _drive_in(node)
-            listener.wait_matched(node._marker_pub, 1)    # noqa: SLF001
-            _time_markers(node, 3)                          # warm-up
-            times = _time_markers(node, 20 if quick else 100)
-            phases = _time_phases(node, 10 if quick else 30)
-            specs = node.marker_specs()
-            time.sleep(0.3)
+            with listener_process(context, topic) as received:
+                _drive_in(node)
+                deadline = time.monotonic() + 20.0
+                while (node._marker_pub.get_subscription_count() < 1    # noqa: SLF001
+                       and time.monotonic() < deadline):
+                    time.sleep(0.05)
+                _time_markers(node, 3)                          # warm-up
+                times = _time_markers(node, 20 if quick else 100)
+                phases = _time_phases(node, 10 if quick else 30)
+                specs = node.marker_specs()
+                time.sleep(0.5)
         finally:
-            listener.close()
             node.destroy_node()
     blades = next((s for s in specs if s.ns == 'blades'), None)
     t = np.asarray(times)
@@ -165,9 +220,8 @@ def bench_markers(device: str, quick: bool) -> list[dict]:
                       ms_per_marker_median=round(float(np.median(t)), 3),
                       ms_per_marker_p99=round(float(np.percentile(t, 99)), 3),
                       blade_segments=0 if blades is None else len(blades.points) // 2,
-                      points=sum(len(s.points) for s in specs),
-                      message_bytes=max(sizes) if sizes else None, received=len(sizes),
-                      rate_hz=MARKER_RATE_HZ, **phases)]
+                      points=sum(len(s.points) for s in specs), rate_hz=MARKER_RATE_HZ,
+                      **received, **phases)]
 
 
 # ---- pose to map ----------------------------------------------------------------------------
@@ -249,16 +303,18 @@ class _PoseProbe(_Listener):
 
 def _run_pose_to_map(device: str, quick: bool, marker_hz: float) -> dict:
     """One run of the node with the probe; the row of the figures."""
-    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
 
-    from grass_sim.ros.node import _shutdown_executor, GrassSimNode
+    from grass_sim.ros.node import _shutdown_executor, GrassSimNode, SWITCH_INTERVAL_S
 
     duration = 3.0 if quick else 20.0
-    with private_context() as context:
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)           # as grass_node runs
+    with private_context() as context, _restore_switch(switch):
         node = GrassSimNode(context=context, parameter_overrides=node_overrides(
             device, quick, marker_rate_hz=marker_hz))
         node.latency_log = []
-        executor = MultiThreadedExecutor(num_threads=3, context=context)
+        executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         spinner = threading.Thread(target=executor.spin, daemon=True)
         spinner.start()

@@ -34,7 +34,7 @@ def _range(name: str, pair: tuple[float, float]) -> None:
 
 
 def parse_precision(value: Any) -> int:
-    """Return the tree depth for a precision value (int 0..8 or 'exact'); raise on anything else."""
+    """Return the tree depth for a precision value (int 0..8 or 'exact'); raise otherwise."""
     text = str(value).strip().lower()
     if text not in PRECISIONS:
         raise ParameterError(f'precision must be one of 0..8 or "exact", got {value!r}')

@@ -26,7 +26,7 @@ class VehiclePose:
     @classmethod
     def from_xy_yaw(cls, x: float, y: float, yaw: float, speed: float | None = None
                     ) -> 'VehiclePose':
-        """A pose on the ground at (x, y) [m] heading `yaw` [rad]; speed [m/s] along the heading."""
+        """A pose on the ground at (x, y) [m] heading `yaw` [rad]; speed [m/s] along it."""
         q = (0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw))
         v = None if speed is None else (speed * math.cos(yaw), speed * math.sin(yaw), 0.0)
         return cls((x, y, 0.0), q, v)

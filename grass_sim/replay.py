@@ -63,7 +63,7 @@ MESSAGE_TYPES = {'PoseStamped': 'geometry_msgs/msg/PoseStamped',
                  'Odometry': 'nav_msgs/msg/Odometry'}
 _TOPIC_SUFFIXES = ('pose', 'odom', 'odometry', 'pose_stamped', 'poses')
 _NODE_ONLY_KEYS = ('use_sim_time', 'device', 'viewpoint.', 'markers.', 'qos_overrides.',
-                   'record.', 'start_type_description_service')
+                   'record.', 'lod.', 'start_type_description_service')
 _SOLVER_KEYS = {'propagation.attenuation': 'attenuation',
                 'propagation.life_threshold': 'life_threshold',
                 'propagation.max_generations': 'max_generations', 'bending.gain': 'bend_gain',
@@ -443,45 +443,22 @@ def _round(value: float, digits: int = 3) -> float:
 # ---- outputs ---------------------------------------------------------------------------------
 
 
-def _ground(grid: TramplingMap, max_cells: int = 64) -> tuple[np.ndarray, np.ndarray]:
-    """TRIANGLE_LIST of the map as coarse ground quads at z = 0, coloured by flattening."""
-    rows, cols = grid.data.shape
-    block = max(1, math.ceil(max(rows, cols) / max_cells))
-    br, bc = math.ceil(rows / block), math.ceil(cols / block)
-    pad = np.full((br * block, bc * block), -1, np.int16)
-    pad[:rows, :cols] = grid.data
-    blocks = pad.reshape(br, block, bc, block).transpose(0, 2, 1, 3).reshape(br, bc, -1)
-    valid = blocks >= 0
-    mean = np.where(valid, blocks, 0).sum(axis=2) / np.maximum(valid.sum(axis=2), 1)
-    r, c = np.nonzero(valid.any(axis=2))
-    edge = block * grid.resolution
-    x0, y0 = grid.origin[0] + c * edge, grid.origin[1] + r * edge
-    xs = np.stack([x0, x0 + edge, x0 + edge, x0, x0 + edge, x0], axis=1)
-    ys = np.stack([y0, y0, y0 + edge, y0, y0 + edge, y0 + edge], axis=1)
-    points = np.stack([xs, ys, np.zeros_like(xs)], axis=2).reshape(-1, 3)
-    f = (mean[r, c] / 100.0)[:, None]
-    color = (1.0 - f) * np.array([0.26, 0.56, 0.15, 1.0]) + f * np.array([0.6, 0.54, 0.28, 1.0])
-    return points, np.repeat(color, 6, axis=0)
-
-
 def marker_array_bytes(sim: Any, grid: TramplingMap, stamp_ns: int, frame_id: str) -> bytes:
-    """CDR MarkerArray: DELETEALL, the ground coloured by the map, each placed vehicle."""
-    from grass_sim.ros import cdr
+    """CDR MarkerArray: DELETEALL, the ground coloured by the map, each placed vehicle.
+
+    The geometry is the node's (`grass_sim.ros.markers`, rclpy-free): the ground opaque
+    everywhere (no viewpoint offline), the vehicles' meshes at their last poses.
+    """
+    from grass_sim.ros import cdr, markers
 
     header = cdr.HeaderSpec.from_nanoseconds(stamp_ns, frame_id)
-    points, colors = _ground(grid)
+    points, colors = markers.ground(grid.data, grid.origin, grid.resolution)
     specs = [cdr.MarkerSpec(header=header, action=cdr.DELETEALL),
              cdr.MarkerSpec(header=header, ns='ground', type=cdr.TRIANGLE_LIST,
                             points=points, colors=colors)]
-    for index, name in enumerate(sim.vehicle_names):
-        pose = sim.vehicle_pose(name)
-        if pose is not None:
-            specs.append(cdr.MarkerSpec(
-                header=header, ns='vehicles', id=index, type=cdr.TRIANGLE_LIST,
-                pose=cdr.PoseSpec(tuple(map(float, pose.position)),
-                                  tuple(map(float, pose.orientation))),
-                color=(0.33, 0.38, 0.24, 1.0),
-                points=sim.vehicle_triangles(name).reshape(-1, 3)))
+    poses = {name: sim.vehicle_pose(name) for name in sim.vehicle_names}
+    vehicle_points = {name: sim.vehicle_triangles(name).reshape(-1, 3) for name in poses}
+    specs.extend(markers.vehicle_markers(header, poses, vehicle_points))
     return cdr.encode_marker_array(specs)
 
 

@@ -59,4 +59,3 @@ def drive_across(*, out_dir: Path, device: str = 'cpu', speed: float = 5.0,
     return {'blades': field.blade_count, 'steps': steps, 'device': sim.device,
             'ms_per_step_median': round(float(np.median(times)), 3),
             'trampled_area_m2': round(grid.trampled_area(), 3), 'png': str(png)}
-

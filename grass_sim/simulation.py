@@ -285,7 +285,7 @@ class Simulation:
         return np.ascontiguousarray(nodes.transpose(1, 0, 2)), flat.astype(np.float32)
 
     def patch_state(self) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
-        """(centres (P, 2) map frame [m], patch edge [m], flattened (P,), mean rest height (P,))."""
+        """(centres (P, 2) map frame [m], patch edge [m], flattened (P,), rest height (P,))."""
         if not hasattr(self, '_patch_heights'):
             bpp = self.model.layout.blades_per_patch
             tips = self.model.rest_tip_z.numpy().reshape(-1, bpp)

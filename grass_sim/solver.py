@@ -271,7 +271,7 @@ class SolverTrample:
         """Advance `state` in place by dt [s] with the vehicles in `controls` (map frame)."""
         if self.resident and self.blade_level is None and self.cull:
             return self.step_resident(state, controls, dt)
-        model, cfg = self.model, self.config
+        model = self.model
         stats = StepStats()
         contact = np.zeros(self._patch_shape, dtype=bool)
         moving = []
@@ -328,8 +328,6 @@ class SolverTrample:
         and no flag comes down, which is what a GPU needs. Blade counts are not reported (-1).
         """
         model, cfg = self.model, self.config
-        layout = model.layout
-        count, allp = layout.patch_count, self._all_patches
         stats = StepStats(contact_blades=-1, active_blades=-1)
         state.time += dt
         moving = [c for c in controls if self._root_reaches_field(c)]

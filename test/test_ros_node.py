@@ -32,6 +32,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from grass_sim.config import EXACT_DEPTH, FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.errors import ParameterError
+from grass_sim.lod import LodConfig
 from grass_sim.ros import params
 from grass_sim.ros.node import GrassSimNode, main, MAP_QOS
 
@@ -52,8 +53,12 @@ def P(name: str, value: Any) -> Parameter:
     return Parameter(name, value=value)
 
 
+BLADE_FAR, BILLBOARD_FAR = 2.0, 3.0  # small bands, so that every layer shows [m]
 BASE = [P('field.size', [12.0, 12.0]), P('field.blades_per_cell', 256), P('device', 'cpu'),
-        P('map_rate_hz', 5.0), P('marker_rate_hz', 5.0)]
+        P('map_rate_hz', 5.0), P('marker_rate_hz', 5.0), P('lod.blade_far', BLADE_FAR),
+        P('lod.billboard_far', BILLBOARD_FAR), P('lod.ground_near', 4.0),
+        P('lod.ground_far', 6.0)]
+DRAWN = BILLBOARD_FAR + 0.2          # blades are drawn within d2 of the viewpoint [m]
 TWO_VEHICLES = BASE + [
     P('vehicles', ['tank', 'rover']), P('vehicles.tank.scale', [0.5, 0.5, 0.5]),
     P('vehicles.rover.type', 'Odometry'), P('vehicles.rover.scale', [0.3, 0.3, 0.3])]
@@ -203,6 +208,8 @@ def test_defaults_equal_config_dataclasses() -> None:
     assert settings.rates == params.Rates(50.0, 2.0, 10.0)
     assert (settings.map_resolution, settings.frame_id, settings.device) == (0.25, 'map', 'auto')
     assert settings.viewpoint.vehicle == 'tank'
+    assert settings.lod == LodConfig() and settings.lod_enabled
+    assert settings.record == params.Recording('', True, 2.0)
 
 
 def test_parameter_file_lists_every_parameter_at_its_default() -> None:
@@ -244,6 +251,10 @@ def test_default_params_file_falls_back_to_sys_prefix(monkeypatch) -> None:
     (P('vehicles.tank.type', 'Twist'), ParameterError, 'vehicles.tank.type'),
     (P('vehicles', ['tank', 'bad name']), ParameterError, 'vehicles'),
     (P('device', 'tpu'), ParameterError, 'device'),
+    (P('lod.billboard_far', 1.0), ParameterError, 'lod.billboard_far'),
+    (P('lod.fov', 0.0), ParameterError, 'lod.fov'),
+    (P('lod.ground_far', -1.0), InvalidParameterValueException, 'lod.ground_far'),
+    (P('record.marker_rate_hz', -1.0), InvalidParameterValueException, 'record.marker_rate_hz'),
 ])
 def test_invalid_parameters_rejected_at_startup(context, override, error, needle) -> None:
     with pytest.raises(error, match=needle.replace('.', r'\.')):
@@ -260,7 +271,8 @@ def test_main_exits_1_with_a_clear_message(capfd) -> None:
 def test_help_lists_parameters(capsys) -> None:
     assert main(['grass_node', '--help']) == 0
     out = capsys.readouterr().out
-    for name in ('field.size', 'vehicles.tank.topic', 'precision', 'markers.blade_radius'):
+    for name in ('field.size', 'vehicles.tank.topic', 'precision', 'lod.blade_far',
+                 'record.path', 'markers.max_blades'):
         assert name in out
 
 
@@ -350,7 +362,7 @@ def test_blades_are_drawn_around_the_followed_vehicle(driven: Harness) -> None:
     blades = next(s for s in specs if s.ns == 'blades')
     roots = blades.points[0::8]
     distance = np.hypot(roots[:, 0] - driven.end, roots[:, 1] - TANK_Y)
-    assert distance.max() <= driven.node.settings.markers.blade_radius + 0.2
+    assert distance.max() <= DRAWN
 
 
 @pytest.mark.parametrize('mode', ['point', 'topic'])
@@ -370,7 +382,7 @@ def test_viewpoint_point_and_topic(driven: Harness, mode: str) -> None:
         blades = next(s for s in node.marker_specs() if s.ns == 'blades')
         roots = blades.points[0::8]
         distance = np.hypot(roots[:, 0] - target[0], roots[:, 1] - target[1])
-        assert distance.max() <= node.settings.markers.blade_radius + 0.2
+        assert distance.max() <= DRAWN
     finally:
         assert _set(node, 'viewpoint.mode', 'vehicle').successful
 
@@ -474,6 +486,11 @@ def _set(node: GrassSimNode, name: str, value: Any):
     ('device', 'cuda', 'read-only'),
     ('vehicles.tank.topic', 'other', 'read-only'),
     ('markers.max_blades', -1, 'out of range'),
+    ('lod.blade_far', 1.0, 'read-only'),
+    ('lod.enabled', False, 'read-only'),
+    ('record.path', 'x.mcap', 'read-only'),
+    ('record.marker_rate_hz', -2.0, 'out of range'),
+    ('viewpoint.yaw', 10.0, 'out of range'),
 ])
 def test_invalid_runtime_change_is_rejected_unchanged(driven: Harness, name, value,
                                                       needle) -> None:
@@ -537,6 +554,27 @@ def test_parameter_service_rejects_with_reason(driven: Harness) -> None:
     assert good.successful
     assert driven.node.simulation.solver_config.spring_tau == 0.5
     assert _set(driven.node, 'bending.spring_tau', SolverConfig().spring_tau).successful
+
+
+# ---- stepping on poses ---------------------------------------------------------------------
+
+def test_a_fresh_pose_steps_without_waiting_for_the_tick(context) -> None:
+    # 1 Hz ticks: a pose sent 0.8 s after a step is stepped at once, not at the next tick.
+    h = Harness(context, BASE + [P('sim_rate_hz', 1.0)], '/posestep')
+    try:
+        tank = h.probe.create_publisher(PoseStamped, '/posestep/tank/pose', 10)
+        assert h.spin_until(lambda: tank.get_subscription_count() > 0)
+        assert h.spin_until(lambda: h.node.stats()['steps'] >= 1, 3.0)
+        steps = h.node.stats()['steps']
+        assert h.spin_until(lambda: h.node.stats()['steps'] > steps, 3.0)   # a tick: t = 0
+        ticked = time.monotonic()
+        h.spin_for(0.8 - (time.monotonic() - ticked))
+        tank.publish(pose_msg(0.0, 0.0, 0.0, h.node.get_clock().now().to_msg()))
+        assert h.spin_until(lambda: h.node.simulation.vehicle_pose('tank') is not None,
+                            0.15), 'the pose waited for the tick'
+        assert time.monotonic() - ticked < 0.97
+    finally:
+        h.close()
 
 
 # ---- simulated time ------------------------------------------------------------------------

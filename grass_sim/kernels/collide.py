@@ -4,7 +4,8 @@ One thread per blade of the listed patches. Each skeleton segment descends the v
 from the root; a node is entered only if the segment meets its box, and the descent ends at the
 precision depth (or at a leaf). At `exact` precision the segment is tested against the mesh's
 triangles through Warp's mesh BVH (`mesh_query_ray` with the segment as a ray of length 1), which
-finds the same triangles as descending our tree to its leaves, at a fraction of the cost. The first terminal node (or triangle) a segment meets gives that segment's normal:
+finds the same triangles as descending our tree to its leaves, at a fraction of the cost.
+The first terminal node (or triangle) a segment meets gives that segment's normal:
 the node's equivalent normal (eq. 8), or, where the node's faces cancel (|EqN| < eqn_min, e.g.
 the closed root box), the outward normal of the box face nearest to the segment's midpoint.
 """

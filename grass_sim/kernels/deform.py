@@ -8,7 +8,8 @@ Blades reached this step (gen >= 0) bend under their force:
        travel of the vehicle that hit it. The offset is scaled by bend_gain / stiffness [s].
   (11-12) vertex k (top of segment k) moves by P(s) * base with s = k / n and the cubic weight
        P(s) = m s^3 / 6 + a s^2 + b s + c (constants are parameters).
-  (13) length preservation from the root up: V'_k = V'_{k-1} + L * normalize(V_k + off_k - V'_{k-1}).
+  (13) length preservation from the root up:
+       V'_k = V'_{k-1} + L * normalize(V_k + off_k - V'_{k-1}).
 Every other blade of the listed patches springs back toward its lodged rest pose (a straight
 blade along `lodge`) by the factor alpha = 1 - exp(-dt / tau), with the same length-preserving
 walk. A blade that was reached keeps `plasticity` of its tilt as lodging (`lodge` leans further,

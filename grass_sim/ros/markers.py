@@ -80,15 +80,20 @@ def color_level(flattened: np.ndarray) -> np.ndarray:
 
 
 def grass_color(flattened: np.ndarray) -> np.ndarray:
-    """Tip colour of grass by flattened fraction: (..., 4) float32 from (...,) in [0, 1],
-    in COLOR_LEVELS steps (a table look-up: much faster than blending per element)."""
+    """Tip colour of grass by flattened fraction: (..., 4) float32 from (...,) in [0, 1].
+
+    In COLOR_LEVELS steps: a table look-up is much faster than blending per element.
+    """
     return np.take(_TIP_COLORS, color_level(flattened), axis=0)
 
 
 @functools.lru_cache(maxsize=4)
 def _blade_color_table(nodes: int) -> np.ndarray:
-    """(COLOR_LEVELS, 2 (nodes - 1), 4) float32 LINE_LIST vertex colours per flattening level,
-    shading from the root colour to the level's tip colour."""
+    """LINE_LIST vertex colours per flattening level, root colour to the level's tip colour.
+
+    Returns:
+        (COLOR_LEVELS, 2 (nodes - 1), 4) float32, read-only.
+    """
     order = np.repeat(np.arange(nodes), 2)[1:-1]
     s = np.linspace(0.0, 1.0, nodes, dtype=np.float32)[None, :, None]
     table = (1.0 - s) * ROOT_COLOR + s * _TIP_COLORS[:, None, :]
@@ -129,8 +134,15 @@ def blade_lines(points: np.ndarray, flattened: np.ndarray, alpha: np.ndarray | N
 
 
 def quads(corners: np.ndarray, corner_colors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """TRIANGLE_LIST of quads: (q, 4, 3) corners (bl, br, tr, tl) and (q, 4, 4) colours in,
-    (6 q, 3) float64 vertices and (6 q, 4) float32 colours out."""
+    """TRIANGLE_LIST of quads, two triangles each.
+
+    Args:
+        corners: (q, 4, 3) corners (bottom left, bottom right, top right, top left) [m].
+        corner_colors: (q, 4, 4) their colours.
+
+    Returns:
+        (6 q, 3) float64 vertices and (6 q, 4) float32 colours.
+    """
     return (np.take(corners, _QUAD_ORDER, axis=1).reshape(-1, 3).astype(np.float64),
             np.take(corner_colors, _QUAD_ORDER, axis=1).reshape(-1, 4).astype(np.float32))
 
@@ -157,32 +169,36 @@ def billboard_quads(centers: np.ndarray, size: float, heights: np.ndarray,
     count = len(centers)
     if count == 0:
         return _EMPTY
-    cx = np.asarray(centers[:, 0], np.float64)
-    cy = np.asarray(centers[:, 1], np.float64)
-    ox, oy = cx - float(view_xy[0]), cy - float(view_xy[1])
-    distance = np.sqrt(ox * ox + oy * oy)       # np.hypot is several times slower
-    at_view = distance <= 1e-9
-    scale = 0.5 * size / np.where(at_view, 1.0, distance)
-    hx, hy = -oy * scale, ox * scale           # half the bottom edge, across the view line
-    hx[at_view], hy[at_view] = -0.5 * size, 0.0
-    h = np.asarray(heights, np.float64)
+    # float32 until the last copy (a few micrometres at 100 m): this runs at 10 Hz on
+    # ~20,000 quads, and every pass over the arrays counts.
+    c = np.asarray(centers, np.float32)
+    offset = c - np.asarray(view_xy[:2], np.float32)
+    d2 = np.einsum('ij,ij->i', offset, offset)
+    away = d2 > 1e-18
+    scale = np.where(away, 0.5 * size / np.sqrt(np.where(away, d2, 1.0)), 0.0)
+    half = np.zeros((count, 3), np.float32)    # half the bottom edge, across the view line
+    half[:, 0] = -offset[:, 1] * scale
+    half[:, 1] = offset[:, 0] * scale
+    half[~away, 0] = -0.5 * size
+    base = np.zeros((count, 3), np.float32)
+    base[:, :2] = c
+    h = np.asarray(heights, np.float32)
     f = np.clip(np.asarray(flattened, np.float32), 0.0, 1.0)
     if slope is None:
-        tx = ty = np.zeros(count)
-        tz = h * (1.0 - 0.9 * f)
+        top = np.zeros((count, 3), np.float32)
+        top[:, 2] = h * (1.0 - 0.9 * f)
     else:
-        s = np.asarray(slope, np.float64)
-        tx, ty, tz = h * s[:, 0], h * s[:, 1], h * s[:, 2]
-    zero = np.zeros(count)
-    bottom_left = np.stack([cx - hx, cy - hy, zero], axis=1)
-    bottom_right = np.stack([cx + hx, cy + hy, zero], axis=1)
-    top = np.stack([tx, ty, tz], axis=1)
-    corners = np.stack([bottom_left, bottom_right, bottom_right + top, bottom_left + top], 1)
+        top = np.asarray(slope, np.float32) * h[:, None]
+    corners = np.empty((count, 4, 3), np.float32)
+    np.subtract(base, half, out=corners[:, 0])
+    np.add(base, half, out=corners[:, 1])
+    np.add(corners[:, 1], top, out=corners[:, 2])
+    np.add(corners[:, 0], top, out=corners[:, 3])
     edges = np.empty((count, 2, 4), np.float32)    # bottom and top colour of each quad
     edges[:, 0] = ROOT_COLOR
     edges[:, 1] = grass_color(f)
     edges[:, :, 3] = np.asarray(alpha, np.float32)[:, None]
-    return (np.take(corners, _QUAD_ORDER, axis=1).reshape(-1, 3),
+    return (np.take(corners, _QUAD_ORDER, axis=1).reshape(-1, 3).astype(np.float64),
             np.take(edges, _QUAD_EDGE, axis=1).reshape(-1, 4))
 
 
@@ -313,9 +329,10 @@ class BladeSelection:
 
 def select_blades(levels: PatchLevels, blades_per_patch: int, draw_order: np.ndarray,
                   max_blades: int) -> BladeSelection:
-    """The blades to draw: patches at level 0 with K > 0 (eq. 3), nearest the viewpoint first,
-    as many as fit in `max_blades` (the last one possibly with fewer than its K: exactly
-    `max_blades` are drawn when the blade level holds more).
+    """The blades to draw: K of eq. 3 per level-0 patch, nearest patches first.
+
+    As many patches as fit in `max_blades` (the last one possibly with fewer than its K, so
+    that exactly `max_blades` are drawn when the blade level holds more).
 
     Args:
         levels: Levels and K per patch (K is 0 in culled cells).
@@ -420,7 +437,7 @@ class GrassMarkers:
 
     def levels(self, sim: Any, lod: LodConfig, viewpoint: Sequence[float]
                ) -> tuple[PatchLevels, tuple[float, float, float]]:
-        """The simulation's levels (and its viewpoint) if it has a lod, else computed here."""
+        """Return the simulation's levels and viewpoint if it has a lod, else compute them."""
         if sim.lod is not None:
             return sim.patch_levels(), tuple(float(v) for v in sim.lod.viewpoint)
         view = tuple(float(v) for v in viewpoint)
@@ -452,8 +469,10 @@ class GrassMarkers:
                            sim.trampling_map(), poses)
 
     def specs(self, scene: MarkerScene, header: cdr.HeaderSpec) -> list[cdr.MarkerSpec]:
-        """The markers: DELETEALL, then blades, billboards, ground (each left out when empty;
-        id 0) and vehicles (id = vehicle index)."""
+        """Return the markers: DELETEALL, blades, billboards, ground, vehicles.
+
+        Grass layers are left out when empty and have id 0; vehicles have their index as id.
+        """
         layers = [('blades', cdr.LINE_LIST, (self.line_width, 0.0, 0.0), self.blades(scene)),
                   ('billboards', cdr.TRIANGLE_LIST, (1.0, 1.0, 1.0), self.billboards(scene)),
                   ('ground', cdr.TRIANGLE_LIST, (1.0, 1.0, 1.0), self.ground(scene))]
@@ -472,8 +491,7 @@ class GrassMarkers:
         return blade_lines(scene.blade_nodes, scene.blade_flat, alpha, node_major=True)
 
     def billboards(self, scene: MarkerScene) -> tuple[np.ndarray, np.ndarray]:
-        """Billboards where their alpha is > 0, and opaque ones for the patches cut from the
-        blades by `max_blades`."""
+        """Billboards where their alpha is > 0, opaque ones where `max_blades` cut blades."""
         levels = scene.levels
         alpha = levels.billboard_alpha.ravel().copy()
         alpha[scene.selection.cut] = 1.0

@@ -8,10 +8,14 @@
   here; the latest pose per vehicle is kept, older stamps are dropped, poses in a frame other
   than `frame_id` are skipped (there is no tf2 here), non-finite poses and zero quaternions are
   rejected. Optionally a PoseStamped viewpoint.
-* a simulation timer at `sim_rate_hz` on the node clock (so `use_sim_time` and `/clock` work);
-  every step gets the latest pose of every vehicle seen so far, with the Odometry twist rotated
-  into the map frame as velocity, or no velocity for PoseStamped (the core derives it). A
-  backward time jump (a bag loop) resets the grass.
+* steps at `sim_rate_hz` on the node clock (so `use_sim_time` and `/clock` work), on a worker
+  thread: a fresh pose steps at once once 3/4 of a period has passed since the last step, and
+  the timer steps whenever poses do not come, so a pose does not wait for the next tick. Every
+  step gets the latest pose of every vehicle seen so far, with the Odometry twist rotated into
+  the map frame as velocity, or no velocity for PoseStamped (the core derives it). A backward
+  time jump (a bag loop) resets the grass. The outputs are built on a second worker thread;
+  the ROS callbacks only hand work over, so a SingleThreadedExecutor (what `grass_node` uses)
+  never waits on a step.
 * levels of detail (`lod.*`, on by default): the simulation is built with a
   `grass_sim.lod.LodConfig` and gets the viewpoint (x, y, heading) before every step. With
   `lod.blades_near_vehicles` (default) the trampling map is the same as without levels.
@@ -41,6 +45,7 @@ from dataclasses import dataclass, field
 import json
 import math
 from pathlib import Path
+import queue
 import signal
 import struct
 import sys
@@ -57,7 +62,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockChange, ClockType, JumpThreshold, TimeJump
 from rclpy.duration import Duration
 from rclpy.exceptions import NameValidationException, ParameterException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile,
@@ -92,6 +97,20 @@ ahead of the clock [ns] is a leftover from before the jump and is dropped."""
 STATS_WINDOW = 500
 """Steps (and poses) the timing statistics are taken over: 10 s at 50 Hz."""
 
+SWITCH_INTERVAL_S = 0.001
+"""Python thread switch interval `grass_node` runs with [s] (default 0.005): a step's kernel
+launches get the GIL back sooner while the output worker builds markers."""
+
+TICK_SLACK = 0.9
+"""A sim tick steps only if at least this share of a period passed since the last step."""
+
+POSE_STEP_AFTER = 0.75
+"""A fresh pose steps at once if at least this share of a period passed since the last step."""
+
+FLOWING_PERIODS = 1.5
+"""Poses flow while one came within this many sim periods; ticks then step only after as
+many periods without a step."""
+
 POSE_TIMEOUT_S = 0.5
 """After this long without a new pose [s] a vehicle is held still (velocity 0) where it is."""
 
@@ -111,6 +130,9 @@ STATS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 RELIABLE_INPUT_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST,
                                 reliability=ReliabilityPolicy.RELIABLE)
 """Input QoS for `vehicles.<name>.qos: reliable`."""
+
+RECORD_BACKLOG_BYTES = 512 * 1024 * 1024
+"""Most bytes of messages waiting for the recording's writer thread; beyond, new ones drop."""
 
 LATENCY_LOG_LIMIT = 1_000_000
 """Most (pose stamp, map stamp) pairs `GrassSimNode.latency_log` collects."""
@@ -201,7 +223,7 @@ def yaw_of(orientation: Sequence[float]) -> float:
 
 
 def offered_profiles(node: Node, topic: str) -> list[dict]:
-    """QoS offered by the publishers of `topic` now, as rosbag2 profile dicts (none: [])."""
+    """Return the QoS offered by the publishers of `topic` now, as rosbag2 profile dicts."""
     profiles = []
     for info in node.get_publishers_info_by_topic(topic):
         q = info.qos_profile
@@ -224,7 +246,9 @@ class NodeRecording:
     Log times are the node clock (ROS time, so sim time under `use_sim_time`), except that
     inputs under wall time are logged at their rmw receive time; nothing is written while the
     clock reads 0. The parameters in effect at start are written before the first message.
-    Thread-safe.
+    The writes (and the chunk compression they trigger: some 25 ms for a default MarkerArray)
+    happen on a writer thread of their own, in call order, so neither the executor nor the
+    step waits for them. Thread-safe.
     """
 
     def __init__(self, node: Node, settings: params.Recording, parameters_yaml: str) -> None:
@@ -244,11 +268,19 @@ class NodeRecording:
             marker_period_s=0.0)
         self.settings = settings
         """Current recording settings (`markers` and `marker_rate_hz` change at run time)."""
+        self.errors = 0
+        """Writes that failed (logged) or were dropped because the writer fell behind."""
         self._node = node
         self._parameters: str | None = parameters_yaml
         self._lock = threading.Lock()
         self._inputs: set[str] = set()
         self._last_marker_ns: int | None = None
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._queued_bytes = 0
+        self._closed = False
+        self._writer = threading.Thread(target=self._drain, name='grass_sim recorder',
+                                        daemon=True)
+        self._writer.start()
 
     @property
     def path(self) -> Path:
@@ -256,18 +288,43 @@ class NodeRecording:
         return self.recorder.path
 
     def now(self) -> int | None:
-        """Node-clock time [ns] to log at, or None while it reads 0 (nothing is recorded).
-
-        The first call with a non-zero time writes the start parameters first.
-        """
+        """Node-clock time [ns], or None while it reads 0 (then nothing is recorded)."""
         now = self._node.get_clock().now().nanoseconds
-        if now <= 0 or self.recorder.finished:
-            return None
+        return now if now > 0 and not self._closed else None
+
+    def _submit(self, log_ns: int, write: Callable[..., Any], *args: Any, size: int = 0) -> None:
+        """Queue a recorder call for a message logged at `log_ns` [ns].
+
+        The start parameters are queued first, logged at the first message's time. A message
+        is dropped (and counted in `errors`) while RECORD_BACKLOG_BYTES wait to be written.
+        """
         with self._lock:
-            text, self._parameters = self._parameters, None
-        if text is not None:
-            self.recorder.record_parameters(text, now)
-        return now
+            if self._closed:
+                return
+            if size and self._queued_bytes + size > RECORD_BACKLOG_BYTES:
+                self.errors += 1
+                self._node.get_logger().warning(
+                    'recording: the writer is behind; a message was dropped',
+                    throttle_duration_sec=5.0)
+                return
+            self._queued_bytes += size
+            if self._parameters is not None:
+                self._queue.put((self.recorder.record_parameters, (self._parameters, log_ns), 0))
+                self._parameters = None
+            self._queue.put((write, args, size))
+
+    def _drain(self) -> None:
+        while True:
+            write, args, size = self._queue.get()
+            if write is None:
+                return
+            try:
+                write(*args)
+            except (GrassSimError, OSError, ValueError) as exc:
+                self.errors += 1
+                self._node.get_logger().error(f'recording: {exc}', throttle_duration_sec=5.0)
+            with self._lock:
+                self._queued_bytes -= size
 
     def input(self, topic: str, type_name: str, data: bytes, info: dict) -> None:
         """Record one vehicle input as received (raw CDR, rmw message info)."""
@@ -279,9 +336,11 @@ class NodeRecording:
         log = now if sim_time or received <= 0 else received
         source = int(info.get('source_timestamp') or 0)
         if topic not in self._inputs:
-            self.recorder.add_input(topic, type_name, offered_profiles(self._node, topic))
             self._inputs.add(topic)
-        self.recorder.record_input(topic, data, log, source if source > 0 else None)
+            self._submit(log, self.recorder.add_input, topic, type_name,
+                         offered_profiles(self._node, topic))
+        self._submit(log, self.recorder.record_input, topic, data, log,
+                     source if source > 0 else None, size=len(data))
 
     def clock(self, data: bytes) -> None:
         """Record a received `/clock` message (only while the node runs on sim time)."""
@@ -290,45 +349,87 @@ class NodeRecording:
         sec, nanosec = struct.unpack_from('<iI', data, 4)
         stamp = sec * 1_000_000_000 + nanosec
         if stamp > 0 and self.now() is not None:
-            self.recorder.record_clock(stamp)
+            self._submit(stamp, self.recorder.record_clock, stamp, size=len(data))
 
     def map(self, data: bytes, stamp: int) -> None:
         """Record a published OccupancyGrid (its CDR) stamped `stamp` [ns]."""
         if stamp > 0 and self.now() is not None:
-            self.recorder.record_map(data, stamp)
+            self._submit(stamp, self.recorder.record_map, data, stamp, size=len(data))
 
     def markers_due(self) -> bool:
         """Whether a MarkerArray published now would be recorded."""
-        if not self.settings.markers:
+        now = self.now()
+        if not self.settings.markers or now is None:
             return False
-        now = self._node.get_clock().now().nanoseconds
-        rate = self.settings.marker_rate_hz
-        last = self._last_marker_ns
-        if now <= 0:
-            return False
+        rate, last = self.settings.marker_rate_hz, self._last_marker_ns
         # 10 % slack, so that publishing at exactly the recording rate records every one.
-        return (rate <= 0.0 or last is None or now < last
-                or now - last >= 0.9e9 / rate)
+        return rate <= 0.0 or last is None or now < last or now - last >= 0.9e9 / rate
 
     def markers(self, data: bytes) -> bool:
-        """Record a published MarkerArray if due; returns whether it was."""
-        if not self.markers_due():
-            return False
+        """Record a published MarkerArray if due; returns whether it was queued."""
         now = self.now()
-        if now is None:
+        if now is None or not self.markers_due():
             return False
         self._last_marker_ns = now
-        return self.recorder.record_markers(data, now)
+        self._submit(now, self.recorder.record_markers, data, now, size=len(data))
+        return True
 
     def stats(self, text: str) -> None:
         """Record the stats JSON."""
         now = self.now()
         if now is not None:
-            self.recorder.record_stats(text, now)
+            self._submit(now, self.recorder.record_stats, text, now, size=len(text))
 
-    def finish(self) -> None:
-        """Write the summary and close the file (idempotent)."""
+    def finish(self, timeout_s: float = 30.0) -> None:
+        """Write what is queued, then the summary, and close the file (idempotent)."""
+        with self._lock:
+            self._closed = True
+        self._queue.put((None, (), 0))
+        self._writer.join(timeout_s)
         self.recorder.finish()
+
+
+# ---- worker threads -------------------------------------------------------------------------
+
+class Worker:
+    """A daemon thread that runs `job()` after `wake()` (wake-ups while it runs coalesce).
+
+    The node's timers and subscriptions only set flags and wake a worker, so no executor
+    callback runs long. (A long callback makes rclpy 7.1.6's executors spin on the ready
+    timers of its busy callback group, holding the GIL, which stretched 5 ms steps to hundreds
+    of milliseconds.)
+    """
+
+    def __init__(self, name: str, job: Callable[[], None],
+                 on_error: Callable[[Exception], None]) -> None:
+        """Start the thread `name`; it runs `job`, passing its exceptions to `on_error`."""
+        self._job, self._on_error = job, on_error
+        self._event = threading.Event()
+        self._stopping = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def wake(self) -> None:
+        """Run the job (again) as soon as the thread is free."""
+        self._event.set()
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """Let the running job finish, then end the thread."""
+        self._stopping = True
+        self._event.set()
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        while True:
+            self._event.wait()
+            self._event.clear()
+            if self._stopping:
+                return
+            try:
+                self._job()
+            except Exception as exc:  # noqa: BLE001 - a worker must survive and report
+                self._on_error(exc)
 
 
 # ---- the node -------------------------------------------------------------------------------
@@ -361,9 +462,8 @@ class GrassSimNode(Node):
         self._sim_lock = threading.Lock()
         self._map_lock = threading.Lock()
         self._input_lock = threading.Lock()
-        # One group for the simulation step, one for the outputs (they read the simulation
-        # under `_sim_lock`) and one for the inputs, so that a slow step starves neither the
-        # outputs nor the pose intake under a MultiThreadedExecutor.
+        # The step and the outputs run on worker threads (see `Worker`); the callbacks only
+        # hand work over. Separate groups keep that true under a MultiThreadedExecutor too.
         self._sim_group = MutuallyExclusiveCallbackGroup()
         self._output_group = MutuallyExclusiveCallbackGroup()
         self._input_group = MutuallyExclusiveCallbackGroup()
@@ -374,8 +474,12 @@ class GrassSimNode(Node):
         self._create_publishers()
         self._create_inputs()
         self._gs_timers: dict[str, Timer | None] = {'sim': None, 'map': None, 'markers': None}
+        self._pending: set[str] = set()
+        self._sim_worker = Worker('grass_sim step', self._sim_job, self._worker_error)
+        self._output_worker = Worker('grass_sim outputs', self._output_job, self._worker_error)
         self._make_timers(s.rates, None)
-        self.create_timer(1.0, self._publish_stats, self._output_group, clock=self._steady)
+        self.create_timer(1.0, self._output_tick('stats'), self._output_group,
+                          clock=self._steady)
         self._jump_handle = self.get_clock().create_jump_callback(
             JumpThreshold(min_forward=None, min_backward=BACKWARD_JUMP, on_clock_change=True),
             post_callback=self._on_time_jump)
@@ -388,6 +492,7 @@ class GrassSimNode(Node):
 
     def _init_state(self) -> None:
         self._last_step_ns: int | None = None
+        self._sim_tick = False
         self._reset_pending = False
         self._leftover_until_ns: int | None = None
         self._resets = 0
@@ -435,9 +540,9 @@ class GrassSimNode(Node):
     def _make_timers(self, rates: params.Rates, old: params.Rates | None) -> None:
         """(Re)create the timers whose rate changed; a rate of 0 leaves that timer off."""
         specs: dict[str, tuple[float, Callable[[], None], Clock | None, Any]] = {
-            'sim': (rates.sim_hz, self._on_sim_timer, None, self._sim_group),
-            'map': (rates.map_hz, self._publish_map, self._steady, self._output_group),
-            'markers': (rates.marker_hz, self._publish_markers, self._steady,
+            'sim': (rates.sim_hz, self._on_sim_tick, None, self._sim_group),
+            'map': (rates.map_hz, self._output_tick('map'), self._steady, self._output_group),
+            'markers': (rates.marker_hz, self._output_tick('markers'), self._steady,
                         self._output_group)}
         old_hz = {'sim': old.sim_hz, 'map': old.map_hz, 'markers': old.marker_hz} if old else {}
         for key, (hz, callback, clock, group) in specs.items():
@@ -575,6 +680,8 @@ class GrassSimNode(Node):
                     state.pose, state.stamp_ns, state.fresh = pose, stamp, True
                     state.received_at_ns = self.get_clock().now().nanoseconds
                     state.arrived_s = time.monotonic()
+        if reason is None:
+            self._sim_worker.wake()
         self._log_input_problem(name, frame, reason)
 
     def _is_leftover(self, stamp: int) -> bool:
@@ -633,22 +740,74 @@ class GrassSimNode(Node):
 
     # -- simulation ---------------------------------------------------------------------------
 
-    def _on_sim_timer(self) -> None:
-        """Step the simulation by the node-clock time since the last step."""
+    def _on_sim_tick(self) -> None:
+        """Sim timer (node clock): have the step worker step."""
+        self._sim_tick = True
+        self._sim_worker.wake()
+
+    def _output_tick(self, job: str) -> Callable[[], None]:
+        """Timer callback that has the output worker run `job` (map, markers or stats)."""
+        def tick() -> None:
+            with self._input_lock:
+                self._pending.add(job)
+            self._output_worker.wake()
+        return tick
+
+    def _output_job(self) -> None:
+        with self._input_lock:
+            jobs, self._pending = self._pending, set()
+        for name, run in (('map', self._publish_map), ('markers', self._publish_markers),
+                          ('stats', self._publish_stats)):
+            if name in jobs:
+                run()
+
+    def _worker_error(self, exc: Exception) -> None:
+        self.get_logger().error(f'{type(exc).__name__}: {exc}', throttle_duration_sec=5.0)
+
+    def _sim_job(self) -> None:
+        """Step by the node-clock time since the last step (see `_due`)."""
+        tick, self._sim_tick = self._sim_tick, False
         now = self.get_clock().now().nanoseconds
         if now == 0:                       # use_sim_time before the first /clock
             return
-        if self._last_step_ns is not None and now - self._last_step_ns < BACKWARD_JUMP.nanoseconds:
-            self._reset('clock went back by '
-                        f'{(self._last_step_ns - now) * 1e-9:.3f} s', self._last_step_ns)
+        last = self._last_step_ns
+        if last is not None and now - last < BACKWARD_JUMP.nanoseconds:
+            self._reset(f'clock went back by {(last - now) * 1e-9:.3f} s', last)
         if self._reset_pending:
             with self._sim_lock:
                 self._reset_now()
-        period = 1.0 / self._settings.rates.sim_hz
-        if self._last_step_ns is None:
-            dt = period
-        else:
-            dt = min((now - self._last_step_ns) * 1e-9, max(0.1, 2.0 * period))
+        period_ns = 1e9 / self._settings.rates.sim_hz
+        if self._due(now, period_ns, tick):
+            self._step(now, period_ns * 1e-9)
+
+    def _due(self, now: int, period_ns: float, tick: bool) -> bool:
+        """Whether to step at node-clock time `now` [ns]: on poses as they come, else on ticks.
+
+        A fresh pose steps once POSE_STEP_AFTER of a period has passed since the last step,
+        so it need not wait for the next tick. While poses flow (one came within
+        FLOWING_PERIODS periods), a tick steps only if no step happened for that long; else
+        a tick steps after TICK_SLACK of a period. With poses at the sim rate, the steps
+        follow the poses instead of beating against the timer.
+        """
+        last = self._last_step_ns
+        if last is None or self._reset_pending:
+            return True
+        since = now - last
+        with self._input_lock:
+            fresh = any(state.fresh for state in self._inputs.values())
+            newest = max((state.received_at_ns for state in self._inputs.values()
+                          if state.pose is not None), default=None)
+        if fresh and since >= POSE_STEP_AFTER * period_ns:
+            return True
+        if not tick:
+            return False
+        flowing = newest is not None and now - newest < FLOWING_PERIODS * period_ns
+        return since >= (FLOWING_PERIODS if flowing else TICK_SLACK) * period_ns
+
+    def _step(self, now: int, period: float) -> None:
+        """One simulation step to node-clock time `now` [ns], then the map if it changed."""
+        last = self._last_step_ns
+        dt = period if last is None else min((now - last) * 1e-9, max(0.1, 2.0 * period))
         if dt <= 0.0:
             return
         self._last_step_ns = now
@@ -830,7 +989,8 @@ class GrassSimNode(Node):
             'lod': self._settings.lod_enabled,
             'recorded': (dict(self._recording.recorder.counts) if self._recording is not None
                          else None),
-            'record_errors': self._record_errors,
+            'record_errors': self._record_errors + (self._recording.errors
+                                                    if self._recording is not None else 0),
         }
 
     def _publish_stats(self) -> None:
@@ -862,7 +1022,10 @@ class GrassSimNode(Node):
             self.get_logger().error(f'recording: {exc}', throttle_duration_sec=5.0)
 
     def destroy_node(self) -> None:
-        """Close the recording, remove the clock jump callback, then destroy the node."""
+        """Stop the workers, close the recording, drop the jump callback, destroy the node."""
+        for worker in (getattr(self, '_sim_worker', None), getattr(self, '_output_worker', None)):
+            if worker is not None:
+                worker.stop()
         recording = getattr(self, '_recording', None)
         if recording is not None and not recording.recorder.finished:
             try:
@@ -907,7 +1070,7 @@ def _interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
-def _shutdown_executor(executor: MultiThreadedExecutor) -> None:
+def _shutdown_executor(executor: Executor) -> None:
     """Stop the executor and wait until no callback runs any more.
 
     rclpy 7.1.6's `Executor.shutdown` returns without waiting for running callbacks, so the
@@ -957,6 +1120,7 @@ def main(args: list[str] | None = None) -> int:
     # still running on the executor's threads. Instead, SIGINT and SIGTERM raise
     # KeyboardInterrupt here, and the executor, node and context are shut down in order.
     rclpy.init(args=full_argv, signal_handler_options=SignalHandlerOptions.NO)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     signal.signal(signal.SIGINT, _interrupt)       # also when started with SIGINT ignored
     signal.signal(signal.SIGTERM, _interrupt)
     node, executor = None, None
@@ -965,7 +1129,7 @@ def main(args: list[str] | None = None) -> int:
             rclpy.logging.get_logger(NODE_NAME).info(
                 f'using the default parameter file {full_argv[3]}')
         node = GrassSimNode()
-        executor = MultiThreadedExecutor(num_threads=3)
+        executor = SingleThreadedExecutor()   # every callback is short: see `Worker`
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
