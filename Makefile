@@ -1,29 +1,17 @@
-# grass_sim: everything a fresh Debian machine needs comes from PyPI into .venv.
-PYTHON ?= $(shell scripts/bootstrap-python.sh)
-VENV := .venv
-BIN := $(VENV)/bin
-STAMP := $(VENV)/.installed
-
+# Shortcuts for developers; the scripts need only bash (no make on a fresh Debian).
 .PHONY: venv demo test bench clean
 
-$(STAMP): requirements.txt requirements-test.txt setup.py
-	test -n "$(PYTHON)"
-	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -r requirements-test.txt
-	$(BIN)/pip install -q --no-deps -e .
-	touch $(STAMP)
+venv:
+	scripts/venv.sh
 
-venv: $(STAMP)
+demo:
+	scripts/demo.sh
 
-demo: $(STAMP)
-	$(BIN)/grass-sim demo
+test:
+	scripts/test.sh
 
-test: $(STAMP)
-	$(BIN)/python -m pytest -q test
-
-bench: $(STAMP)
-	$(BIN)/grass-sim bench
+bench: venv
+	.venv/bin/grass-sim bench
 
 clean:
-	rm -rf $(VENV) build out *.egg-info
+	rm -rf .venv build out *.egg-info
