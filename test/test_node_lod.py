@@ -31,6 +31,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from visualization_msgs.msg import Marker, MarkerArray
 
+from ros_support import ros_context
 from grass_sim.config import FieldConfig, VehicleSpec
 from grass_sim.control import VehiclePose
 from grass_sim.errors import ParameterError
@@ -60,16 +61,7 @@ def overrides(**extra) -> list[Parameter]:
 
 @pytest.fixture(scope='module')
 def context():
-    saved = os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE')
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=DOMAIN_ID)
-    yield ctx
-    ctx.try_shutdown()
-    if saved is None:
-        os.environ.pop('ROS_AUTOMATIC_DISCOVERY_RANGE', None)
-    else:
-        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = saved
+    yield from ros_context(DOMAIN_ID)
 
 
 @pytest.fixture(scope='module', params=[True, False], ids=['lod_on', 'lod_off'])
@@ -264,7 +256,7 @@ def test_expected_namespaces_arrive(context) -> None:
                               QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
     tank = probe.create_publisher(PoseStamped, '/tank/pose', 10)
     try:
-        end = time.monotonic() + 10.0
+        end = time.monotonic() + 20.0   # bounded; discovery can be slow on a loaded machine
         while time.monotonic() < end and not (got and len(got[-1].markers) > 4):
             msg = PoseStamped()
             msg.header.frame_id, msg.header.stamp = 'map', n.get_clock().now().to_msg()

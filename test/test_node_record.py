@@ -37,6 +37,7 @@ from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
 import yaml
 
+from ros_support import ros_context
 from grass_sim.io import qos, ros_types
 from grass_sim.io.bag_reader import open_bag
 from grass_sim.io.recorder import PARAMETERS_METADATA
@@ -58,16 +59,7 @@ def overrides(**extra: Any) -> list[Parameter]:
 
 @pytest.fixture(scope='module')
 def context():
-    saved = os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE')
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=DOMAIN_ID)
-    yield ctx
-    ctx.try_shutdown()
-    if saved is None:
-        os.environ.pop('ROS_AUTOMATIC_DISCOVERY_RANGE', None)
-    else:
-        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = saved
+    yield from ros_context(DOMAIN_ID)
 
 
 class Spinner:

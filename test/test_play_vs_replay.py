@@ -20,10 +20,10 @@ import time
 
 import numpy as np
 import pytest
-import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
+from ros_support import ros_context
 from grass_sim.replay import read_param_file, replay_bag
 from grass_sim.ros.node import GrassSimNode
 from grass_sim.ros.play import BagPlayer
@@ -45,16 +45,7 @@ OVERLAP = 0.90       # intersection over union of the trampled cells
 
 @pytest.fixture(scope='module')
 def context():
-    saved = os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE')
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=DOMAIN_ID)
-    yield ctx
-    ctx.try_shutdown()
-    if saved is None:
-        os.environ.pop('ROS_AUTOMATIC_DISCOVERY_RANGE', None)
-    else:
-        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = saved
+    yield from ros_context(DOMAIN_ID)
 
 
 @pytest.fixture(scope='module')
