@@ -78,17 +78,21 @@ def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
     return out
 
 
-def _footprint(axes: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A rectangle holding a box's shadow on the ground: (unit direction u, half extents).
+def _footprints(axes: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rectangles holding boxes' shadows on the ground: unit directions u (K, 2), extents (K, 2).
 
-    u is the horizontal direction of the box axis with the longest horizontal part; the extents
-    along u and its perpendicular sum the axes' projections (the shadow is their Minkowski sum).
+    u is the horizontal direction of each box's axis with the longest horizontal part; the
+    extents along u and its perpendicular sum the axes' projections (the shadow is their
+    Minkowski sum). axes: (K, 3, 3) rows u v w in the map frame; half: (K, 3) [m].
     """
-    flat = axes[:, :2]
-    i = int(np.argmax(np.linalg.norm(flat, axis=1)))
-    u = flat[i] / max(np.linalg.norm(flat[i]), 1e-12)
-    v = np.array([-u[1], u[0]])
-    return u, np.array([np.sum(half * np.abs(flat @ u)), np.sum(half * np.abs(flat @ v))])
+    flat = axes[:, :, :2]                                               # (K, 3, 2)
+    pick = np.argmax(np.linalg.norm(flat, axis=2), axis=1)
+    u = flat[np.arange(len(flat)), pick]
+    u = u / np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
+    v = np.stack([-u[:, 1], u[:, 0]], axis=1)
+    ext_u = np.sum(half * np.abs(np.einsum('kij,kj->ki', flat, u)), axis=1)
+    ext_v = np.sum(half * np.abs(np.einsum('kij,kj->ki', flat, v)), axis=1)
+    return u, np.stack([ext_u, ext_v], axis=1)
 
 
 def quat_from_rotation(r: np.ndarray) -> np.ndarray:
@@ -238,19 +242,27 @@ class SolverTrample:
         corners = _box_corners(tree, nodes) @ control.rotation.T + control.position
         nlo, nhi = corners.min(axis=1), corners.max(axis=1)
         keep = np.flatnonzero((nlo[:, 2] <= reach) & (nhi[:, 2] >= 0.0))
-        world_axes = tree.axes[nodes].astype(np.float64) @ control.rotation.T   # rows: u v w
-        centers = corners.mean(axis=1)
-        margin = reach + cfg.patch_size * math.sqrt(0.5)
-        for k in keep:
-            x0, x1, y0, y1 = model.layout.patch_range(nlo[k, :2] - reach, nhi[k, :2] + reach)
-            if x0 >= x1 or y0 >= y1:
-                continue
-            u, ext = _footprint(world_axes[k], tree.half[nodes[k]].astype(np.float64))
-            px = ox + (np.arange(x0, x1) + 0.5) * cfg.patch_size - centers[k, 0]
-            py = oy + (np.arange(y0, y1) + 0.5) * cfg.patch_size - centers[k, 1]
-            du = np.abs(px[None, :] * u[0] + py[:, None] * u[1])
-            dv = np.abs(-px[None, :] * u[1] + py[:, None] * u[0])
-            mask[y0:y1, x0:x1] |= (du <= ext[0] + margin) & (dv <= ext[1] + margin)
+        if keep.size == 0:
+            return mask, cells
+        lo, hi = nlo[keep, :2] - reach, nhi[keep, :2] + reach           # (K, 2) each
+        x0, x1, y0, y1 = model.layout.patch_range(lo.min(axis=0), hi.max(axis=0))
+        if x0 >= x1 or y0 >= y1:
+            return mask, cells
+        u, ext = _footprints(tree.axes[nodes[keep]].astype(np.float64) @ control.rotation.T,
+                             tree.half[nodes[keep]].astype(np.float64))
+        ps = cfg.patch_size
+        px0 = ox + np.arange(x0, x1) * ps                                  # patch corners
+        py0 = oy + np.arange(y0, y1) * ps
+        near_x = (px0[None, :] <= hi[:, 0:1]) & (px0[None, :] + ps >= lo[:, 0:1])   # (K, W)
+        near_y = (py0[None, :] <= hi[:, 1:2]) & (py0[None, :] + ps >= lo[:, 1:2])   # (K, H)
+        center = corners[keep].mean(axis=1)
+        dx = (px0 + 0.5 * ps)[None, None, :] - center[:, 0, None, None]   # (K, 1, W)
+        dy = (py0 + 0.5 * ps)[None, :, None] - center[:, 1, None, None]   # (K, H, 1)
+        ux, uy = u[:, 0, None, None], u[:, 1, None, None]
+        margin = reach + ps * math.sqrt(0.5)
+        shadow = ((np.abs(dx * ux + dy * uy) <= ext[:, 0, None, None] + margin)
+                  & (np.abs(dy * ux - dx * uy) <= ext[:, 1, None, None] + margin))
+        mask[y0:y1, x0:x1] = (shadow & near_x[:, None, :] & near_y[:, :, None]).any(axis=0)
         return mask, cells
 
     def generations(self, speeds: list[float]) -> int:
