@@ -56,21 +56,14 @@ def _mesh_and_tree(spec: VehicleSpec) -> tuple:
 def _vehicle_model(spec: VehicleSpec, device: str) -> VehicleModel:
     mesh, tree = _mesh_and_tree(spec)
     axes = np.ascontiguousarray(tree.axes, dtype=np.float32)
-    corners = tree.node_corners()                  # (N, 8, 3) vehicle frame
     arrays = {
         'center': wp.array(tree.center, dtype=wp.vec3, device=device),
         'axes': wp.array(axes, dtype=wp.mat33, device=device),
         'half': wp.array(tree.half, dtype=wp.vec3, device=device),
         'eqn': wp.array(tree.eqn, dtype=wp.vec3, device=device),
-        'box_lo': wp.array(corners.min(axis=1) - 1e-5, dtype=wp.vec3, device=device),
-        'box_hi': wp.array(corners.max(axis=1) + 1e-5, dtype=wp.vec3, device=device),
         'left': wp.array(tree.left, dtype=wp.int32, device=device),
         'right': wp.array(tree.right, dtype=wp.int32, device=device),
         'depth': wp.array(tree.depth, dtype=wp.int32, device=device),
-        'tri_start': wp.array(tree.tri_start, dtype=wp.int32, device=device),
-        'tri_count': wp.array(tree.tri_count, dtype=wp.int32, device=device),
-        'tri_verts': wp.array(tree.triangles.reshape(-1, 3), dtype=wp.vec3, device=device),
-        'tri_normals': wp.array(tree.tri_normals, dtype=wp.vec3, device=device),
     }
     count = tree.node_count
     for name, dtype in (('world_center', wp.vec3), ('world_axes', wp.mat33),

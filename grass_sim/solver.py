@@ -225,8 +225,8 @@ class SolverTrample:
         if not self.cull:
             cx, cy = model.config.cells
             return ~mask, cx * cy
-        root = _box_corners(tree, np.array([0])) @ control.rotation.T + control.position
-        lo, hi = root[0].min(axis=0), root[0].max(axis=0)
+        root = self._root_corners[control.index] @ control.rotation.T + control.position
+        lo, hi = root.min(axis=0), root.max(axis=0)
         if lo[2] > reach or hi[2] < 0.0:
             return mask, 0
         cfg = model.config
@@ -312,7 +312,6 @@ class SolverTrample:
             domain_ids = np.flatnonzero(domain.ravel())
             domain_wp = self._upload(domain_ids, 'domain')
             self.propagate(state, domain_wp, domain_ids.size, stats.generations, domain=domain)
-            state.last_contact[contact_ids] = state.time
             state.unsettled[domain_ids] = True
         active = state.unsettled if self.blade_level is None else (
             state.unsettled & self.blade_level.ravel())

@@ -40,8 +40,6 @@ class GrassState:
     """Unit horizontal direction of travel of that vehicle, vec3."""
     patch_flat: wp.array
     """Mean flattened fraction per patch, float32 [0, 1]."""
-    last_contact: np.ndarray
-    """Host: simulation time a patch last had blades near a vehicle [s], -inf never."""
     unsettled: np.ndarray
     """Host: patches with blades still moving (springing back or in contact), bool (P,)."""
     unsettled_dev: wp.array | None = None
@@ -64,7 +62,6 @@ def new_state(model: GrassModel) -> GrassState:
         hit_vehicle=wp.full(n, -1, dtype=wp.int32, device=d),
         travel_dir=wp.zeros(n, dtype=wp.vec3, device=d),
         patch_flat=wp.zeros(model.layout.patch_count, dtype=wp.float32, device=d),
-        last_contact=np.full(model.layout.patch_count, -np.inf),
         unsettled=np.zeros(model.layout.patch_count, dtype=bool),
         unsettled_dev=wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d),
     )
@@ -79,7 +76,6 @@ def reset_state(model: GrassModel, state: GrassState) -> None:
               outputs=[state.nodes, state.lodge, state.gen, state.force, state.num],
               device=model.device)
     state.patch_flat.zero_()
-    state.last_contact[:] = -np.inf
     state.unsettled[:] = False
     state.unsettled_dev.zero_()
     state.time = 0.0
