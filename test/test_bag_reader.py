@@ -1,7 +1,6 @@
 # SPDX-License-Identifier: Apache-2.0
 """grass_sim.io.bag_reader: pose tracks from good bags, and every kind of bad bag."""
 
-import importlib.util
 import io
 import math
 from pathlib import Path
@@ -14,6 +13,7 @@ from mcap.writer import Writer
 import numpy as np
 import pytest
 
+from bag_support import load_make_bags
 from grass_sim.errors import BagError
 from grass_sim.io import bag_reader, qos
 from grass_sim.io.bag_reader import iter_messages, open_bag, read_pose_tracks
@@ -27,14 +27,7 @@ POSE = 'geometry_msgs/msg/PoseStamped'
 ODOM = 'nav_msgs/msg/Odometry'
 
 
-def _load_make_bags():
-    spec = importlib.util.spec_from_file_location('make_bags', BAGS / 'make_bags.py')
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-make_bags = _load_make_bags()
+make_bags = load_make_bags()
 encode_pose = make_bags.encoder(POSE)
 encode_odom = make_bags.encoder(ODOM)
 

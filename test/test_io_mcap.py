@@ -5,7 +5,6 @@ rclpy (`rclpy.serialization`, the message classes) and rosbags serve as independ
 and hashers; grass_sim.io itself uses neither.
 """
 
-import importlib.util
 import os
 from pathlib import Path
 import signal
@@ -37,6 +36,7 @@ from rosbags.rosbag2 import Reader as RosbagsReader  # noqa: E402
 from rosbags.rosbag2.metadata import parse_qos as rosbags_parse_qos  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 
+from bag_support import load_make_bags  # noqa: E402
 from grass_sim.errors import GrassSimError  # noqa: E402
 from grass_sim.io import bag_reader, qos, ros_types  # noqa: E402
 from grass_sim.io.mcap_writer import LIBRARY, SessionWriter, write_metadata_yaml  # noqa: E402
@@ -48,13 +48,6 @@ T0 = 1_700_000_000 * 10**9
 DELIM = '\n' + '=' * 80 + '\n'
 POSE = 'geometry_msgs/msg/PoseStamped'
 ODOM = 'nav_msgs/msg/Odometry'
-
-
-def _make_bags_module():
-    spec = importlib.util.spec_from_file_location('make_bags', REPO / 'bags' / 'make_bags.py')
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _share_text(type_name: str) -> str:
@@ -491,7 +484,7 @@ def test_concurrent_writers_are_serialised(tmp_path):
 
 
 def test_make_bags_encoder_matches_rclpy():
-    make_bags = _make_bags_module()
+    make_bags = load_make_bags()
     data = make_bags.encoder(ODOM)(make_bags.odometry(
         T0 + 5, 'map', 'rover/base_link', (1.0, 2.0, 0.0), 0.3, (1.5, 0.0, 0.0), 0.2))
     msg = deserialize_message(data, Odometry)

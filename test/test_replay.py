@@ -5,7 +5,6 @@ Small fields only (12 m x 12 m, 256 blades per cell) so the whole file runs in w
 minute on two cores; speed is measured by `grass-sim bench`, not here.
 """
 
-import importlib.util
 import json
 from pathlib import Path
 import struct
@@ -16,6 +15,7 @@ from mcap_ros2.decoder import DecoderFactory
 import numpy as np
 import pytest
 
+from bag_support import load_make_bags
 from grass_sim import cli
 from grass_sim.errors import BagError, ParameterError
 from grass_sim.io import qos
@@ -42,14 +42,7 @@ SUMMARY_KEYS = {'bag', 'device', 'blades', 'steps', 'dt_s', 'bag_duration_s', 'w
                 'mcap', 'png', 'warnings'}
 
 
-def _load_make_bags():
-    spec = importlib.util.spec_from_file_location('make_bags', BAGS / 'make_bags.py')
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-make_bags = _load_make_bags()
+make_bags = load_make_bags()
 encode_pose = make_bags.encoder(POSE)
 
 
