@@ -64,6 +64,8 @@ def _vehicle_model(spec: VehicleSpec, device: str) -> VehicleModel:
         'left': wp.array(tree.left, dtype=wp.int32, device=device),
         'right': wp.array(tree.right, dtype=wp.int32, device=device),
         'depth': wp.array(tree.depth, dtype=wp.int32, device=device),
+        'children_inside': wp.array(tree.children_inside().astype(np.int32), dtype=wp.int32,
+                                    device=device),
     }
     count = tree.node_count
     for name, dtype in (('world_center', wp.vec3), ('world_axes', wp.mat33),

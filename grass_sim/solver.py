@@ -23,7 +23,7 @@ from grass_sim.control import VehicleControl
 from grass_sim.kernels.collide import (CONTROL_WIDTH, clear_contacts, collide_segments,
                                        place_boxes)
 from grass_sim.kernels.deform import deform_blades
-from grass_sim.kernels.propagate import end_contacts, propagate_generation
+from grass_sim.kernels.propagate import propagate_generation, propagate_serial
 from grass_sim.kernels.resident import finish_patches, gate_vehicle, mark_domain
 from grass_sim.kernels.trampling import patch_flattened
 from grass_sim.model import GrassModel
@@ -155,6 +155,7 @@ class SolverTrample:
         self._moving = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
         self._patch_hit = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
         self._frontier = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
+        self._reached = wp.zeros((2, model.layout.patch_count), dtype=wp.int32, device=d)
         self._lists: dict[str, wp.array] = {}
         self._no_gate = wp.zeros(1, dtype=wp.int32, device=d)
         rows = max(1, len(v))
@@ -286,7 +287,7 @@ class SolverTrample:
         model = self.model
         stats = StepStats()
         contact = np.zeros(self._patch_shape, dtype=bool)
-        moving = []
+        moving, masks = [], []
         for c in controls:
             mask, cells = self.contact_mask(c)
             stats.cells += cells
@@ -295,6 +296,7 @@ class SolverTrample:
             if mask.any():
                 contact |= mask
                 moving.append(c)
+                masks.append(mask)
         state.time += dt
         stats.generations = self.generations([float(np.linalg.norm(c.velocity))
                                               for c in moving])
@@ -303,7 +305,7 @@ class SolverTrample:
         contact_ids = np.flatnonzero(contact.ravel())
         stats.contact_blades = contact_ids.size * bpp
         if contact_ids.size:
-            self._collide_all(state, moving, contact_ids)
+            self._collide_all(state, moving, masks, contact_ids)
             hit = self._patch_hit.numpy().reshape(self._patch_shape) != 0
             self._patch_hit.zero_()
             domain = _dilate(hit, math.ceil(stats.generations / model.layout.side))
@@ -323,9 +325,6 @@ class SolverTrample:
             wp.launch(patch_flattened, dim=active_ids.size,
                       inputs=[active_wp, bpp, state.nodes, model.segments, model.rest_tip_z,
                               state.patch_flat, self._no_gate, 0], device=model.device)
-            if contact_ids.size:
-                self._launch(end_contacts, domain_wp, domain_ids.size,
-                             [state.gen, self._no_gate, 0])
             state.unsettled[active_ids] = self._moving.numpy()[active_ids] != 0
         self.last_stats = stats
         return stats
@@ -389,7 +388,6 @@ class SolverTrample:
         wp.launch(patch_flattened, dim=count, inputs=[
             allp, layout.blades_per_patch, state.nodes, model.segments, model.rest_tip_z,
             state.patch_flat, self._active, 1], device=model.device)
-        self._launch(end_contacts, allp, count, [state.gen, self._domain, 1])
         wp.launch(finish_patches, dim=count, inputs=[self._moving, self._active,
                                                      state.unsettled_dev, self._patch_hit,
                                                      self._gate], device=model.device)
@@ -407,16 +405,17 @@ class SolverTrample:
                     and lo[1] <= oy + cy * cfg.cell_size + reach)
 
     def _collide_all(self, state: GrassState, moving: list[VehicleControl],
-                     contact_ids: np.ndarray) -> None:
-        """Collide every moving vehicle; one vehicle overwrites, several accumulate forces."""
-        contact_wp = self._upload(contact_ids, 'contact')
+                     masks: list[np.ndarray], contact_ids: np.ndarray) -> None:
+        """Collide every moving vehicle over its own patches (`masks`); one vehicle
+        overwrites, several clear the union (`contact_ids`) first and accumulate forces."""
         accumulate = len(moving) > 1
         if accumulate:
-            self.clear(state, contact_wp, contact_ids.size)
-        for c in moving:
+            self.clear(state, self._upload(contact_ids, 'contact'), contact_ids.size)
+        for k, (c, mask) in enumerate(zip(moving, masks)):
+            ids = contact_ids if not accumulate else np.flatnonzero(mask.ravel())
             self.place(c)
-            self.collide(state, c, contact_wp, contact_ids.size, accumulate=accumulate,
-                         placed=True)
+            self.collide(state, c, self._upload(ids, f'vehicle{k}'), ids.size,
+                         accumulate=accumulate, placed=True)
 
     def clear(self, state: GrassState, patches: wp.array, count: int,
               gate: wp.array | None = None) -> None:
@@ -448,11 +447,19 @@ class SolverTrample:
 
     def place(self, control: VehicleControl) -> None:
         """Move the vehicle's tree boxes into the map frame for this step."""
-        a = self.model.vehicles[control.index].arrays
-        wp.launch(place_boxes, dim=self.model.vehicles[control.index].tree.node_count, inputs=[
+        veh = self.model.vehicles[control.index]
+        a = veh.arrays
+        wp.launch(place_boxes, dim=self._placed_nodes(veh.tree), inputs=[
             a['center'], a['axes'], a['half'], a['eqn'], self._control, control.index],
             outputs=[a['world_center'], a['world_axes'], a['world_eqn'], a['world_lo'],
                      a['world_hi']], device=self.model.device)
+
+    def _placed_nodes(self, tree) -> int:
+        """Nodes a descent to this precision can visit: those of depth <= precision, a prefix
+        of the breadth-first node order (exact precision tests only the root box)."""
+        if self.config.precision >= EXACT_DEPTH:
+            return 1
+        return int(np.searchsorted(tree.depth, self.config.precision, side='right'))
 
     def collide(self, state: GrassState, control: VehicleControl, patches: wp.array,
                 count: int, *, accumulate: bool = False, gate: wp.array | None = None,
@@ -472,7 +479,7 @@ class SolverTrample:
         self._launch(collide_segments, patches, count, [
             state.nodes, model.segments, self._control, control.index,
             a['world_center'], a['world_axes'], a['half'], a['world_eqn'], a['world_lo'],
-            a['world_hi'], a['left'], a['right'], a['depth'],
+            a['world_hi'], a['left'], a['right'], a['depth'], a['children_inside'],
             veh.mesh.id, min(cfg.precision, EXACT_DEPTH), int(exact), cfg.eqn_min,
             int(accumulate),
             state.force, state.gen, state.num, state.normal, state.hit_vehicle,
@@ -485,10 +492,18 @@ class SolverTrample:
 
         With `domain` (the listed patches as a (patches_y, patches_x) mask, host path), each
         generation after the first runs only on the patches next to those the previous one
-        reached, and propagation stops as soon as a generation reaches nothing.
+        reached, and propagation stops as soon as a generation reaches nothing; on CPU all
+        generations then run in one launch (`propagate_serial`), with the same result.
         """
         model, cfg = self.model, self.config
         px, py = model.layout.patches
+        if domain is not None and not model.device.startswith('cuda'):
+            if generations > 0:
+                wp.launch(propagate_serial, dim=1, inputs=[
+                    patches, count, model.layout.blades_per_patch, model.layout.side, px, py,
+                    generations, cfg.attenuation, cfg.life_threshold, state.gen, state.force,
+                    state.num, state.travel_dir, self._reached], device=model.device)
+            return
         for g in range(1, generations + 1):
             self._launch(propagate_generation, patches, count, [
                 model.layout.side, px, py, g, cfg.attenuation, cfg.life_threshold,

@@ -283,6 +283,24 @@ def test_collide_is_identical_with_one_and_two_threads(tank_model, depth):
         assert np.array_equal(getattr(one, name).numpy(), getattr(two, name).numpy()), name
 
 
+@pytest.mark.parametrize('depth', [1, 2, 3, 5, 8])
+def test_skipping_boxes_that_hold_their_children_changes_no_hit(depth):
+    """The descent goes straight to the children of a box that holds both (`children_inside`);
+    with that shortcut switched off (every box tested) the hits and normals are the same."""
+    model = build_model(FIELD, [VehicleSpec()], 'cpu')
+    flags = model.vehicles[0].arrays['children_inside']
+    assert flags.numpy()[0] == 1 and flags.numpy().sum() > 10      # the root holds its halves
+    for pose in (TANK_POSE, VehiclePose.from_xy_yaw(0.4, -0.8, 2.0, speed=4.0)):
+        control = control_of(pose)
+        fast = collide_once(model, depth, control)
+        flags.zero_()
+        slow = collide_once(model, depth, control)
+        flags.assign(model.vehicles[0].tree.children_inside().astype(np.int32))
+        for name in ('num', 'force', 'normal'):
+            assert np.array_equal(getattr(fast, name).numpy(), getattr(slow, name).numpy()), name
+        assert np.count_nonzero(fast.num.numpy()) > 50
+
+
 # -- (d) no blade vertex inside the mesh after exact steps ----------------------------------------
 
 def _vertices_inside(points: np.ndarray, tol: float = 1e-4) -> np.ndarray:

@@ -372,3 +372,23 @@ def test_bad_cut_depth(depth):
     tree = ObbTree.build(vertices, faces)
     with pytest.raises(ParameterError, match='depth'):
         tree.cut(depth)
+
+
+@pytest.mark.parametrize('split', ('ground', 'sah'))
+def test_children_inside_flags_boxes_whose_sampled_children_stay_inside(tank, split):
+    """Points sampled in a flagged node's children lie in the node's box; every unflagged inner
+    node has a child with a sampled point (a corner) outside it."""
+    tree = ObbTree.build(tank.vertices, tank.faces, leaf_size=4, split=split)
+    flags = tree.children_inside()
+    rng = np.random.default_rng(3)
+    unit = np.concatenate([rng.uniform(-1, 1, (200, 3)),
+                           np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1)
+                                     for z in (-1, 1)], float)])
+    assert flags[0] and not flags[tree.is_leaf].any()
+    for node in np.flatnonzero(~tree.is_leaf)[:400]:
+        worst = 0.0
+        for child in (tree.left[node], tree.right[node]):
+            pts = tree.center[child] + (unit * tree.half[child]) @ tree.axes[child]
+            q = (pts - tree.center[node]) @ tree.axes[node].T
+            worst = max(worst, float((np.abs(q) - tree.half[node]).max()))
+        assert (worst <= 1e-5) == bool(flags[node]), (node, worst)

@@ -40,7 +40,22 @@ def grids(model, state):
     return state.gen.numpy()[idx], state.force.numpy()[idx]
 
 
-def run(model, ancestors, *, att=0.5, life=0.5, generations=16, threads=1, patches=None):
+SERIAL = False
+"""Which schedule `run` uses; the autouse fixture below runs every test with both."""
+
+
+@pytest.fixture(autouse=True, params=['per-generation launches', 'one serial launch'])
+def schedule(request):
+    """Run each test with the parallel per-generation launches and with `propagate_serial`
+    (the CPU host step's schedule, chosen by passing the listed patches as a domain mask)."""
+    global SERIAL
+    SERIAL = request.param == 'one serial launch'
+    yield
+    SERIAL = False
+
+
+def run(model, ancestors, *, att=0.5, life=0.5, generations=16, threads=1, patches=None,
+        serial=None):
     """Propagate from {(gx, gy): force} over the listed patches (default all); (gen, force)."""
     solver = SolverTrample(model, SolverConfig(attenuation=att, life_threshold=life),
                            threads=threads)
@@ -53,8 +68,14 @@ def run(model, ancestors, *, att=0.5, life=0.5, generations=16, threads=1, patch
     state.gen.assign(gen)
     state.force.assign(force)
     ids = np.arange(model.layout.patch_count) if patches is None else np.asarray(patches)
+    domain = None
+    if SERIAL if serial is None else serial:
+        px, py = model.layout.patches
+        domain = np.zeros(py * px, bool)
+        domain[ids] = True
+        domain = domain.reshape(py, px)
     solver.propagate(state, wp.array(ids.astype(np.int32), dtype=wp.int32, device='cpu'),
-                     len(ids), generations)
+                     len(ids), generations, domain=domain)
     return grids(model, state)
 
 
@@ -211,6 +232,17 @@ def test_propagation_is_identical_run_to_run_and_across_threads(model, random_an
     for x, y in ((a, b), (a, c)):
         assert np.array_equal(x[0], y[0])
         assert np.array_equal(x[1], y[1])      # bit-identical forces
+
+
+def test_serial_and_parallel_schedules_are_bit_identical(model, random_ancestors):
+    cell0 = [p for p in range(model.layout.patch_count) if p % 24 < 12]
+    for patches in (None, cell0):
+        a = run(model, random_ancestors, att=0.7, life=0.3, generations=12, serial=False,
+                patches=patches)
+        b = run(model, random_ancestors, att=0.7, life=0.3, generations=12, serial=True,
+                patches=patches)
+        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+        assert (a[0] > 0).sum() > 100
 
 
 @pytest.mark.parametrize('att, life, speed', [(0.5, 0.5, 5.0), (0.5, 0.625, 5.0),

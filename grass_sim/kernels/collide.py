@@ -12,7 +12,7 @@ the closed root box), the outward normal of the box face nearest to the segment'
 
 import warp as wp
 
-from grass_sim.kernels.geometry import obb_face_normal, patch_blade, segment_hits_obb
+from grass_sim.kernels.geometry import obb_face_normal, patch_blade, slab_hits
 
 wp.set_module_options({'enable_backward': False})
 
@@ -85,7 +85,8 @@ def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp
                  half: wp.array(dtype=wp.vec3), eqn: wp.array(dtype=wp.vec3),
                  box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
                  left: wp.array(dtype=wp.int32), right: wp.array(dtype=wp.int32),
-                 depth: wp.array(dtype=wp.int32), max_depth: int, eqn_min: float) -> wp.vec4:
+                 depth: wp.array(dtype=wp.int32), children_inside: wp.array(dtype=wp.int32),
+                 max_depth: int, eqn_min: float) -> wp.vec4:
     """All segments of blade b down the tree at once; returns (sum of normals, hit count).
 
     A segment enters a node only if it met the parent's box; its descent ends at the first
@@ -110,14 +111,27 @@ def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp
         mask = stack_mask[sp] & open_mask
         if mask == 0 or not boxes_overlap(lo, hi, box_lo[node], box_hi[node]):
             continue
+        if left[node] >= 0 and depth[node] < max_depth and children_inside[node] != 0:
+            # Inner node holding both children: testing it could only prune, and under the
+            # vehicle it is nearly always met (the root), so go straight to the children.
+            if sp + 2 <= STACK_SIZE:
+                stack_node[sp] = right[node]
+                stack_mask[sp] = mask
+                stack_node[sp + 1] = left[node]
+                stack_mask[sp + 1] = mask
+                sp += 2
+            continue
         c = center[node]
         m = axes[node]
         h = half[node]
         hit = int(0)
+        la = m * (nodes[0, b] - c)          # each vertex into box coordinates once
         for s in range(segments):
+            lb = m * (nodes[s + 1, b] - c)
             if (mask >> s) & 1 != 0:
-                if segment_hits_obb(nodes[s, b], nodes[s + 1, b], c, m, h):
+                if slab_hits(la, lb, h):
                     hit = hit | (1 << s)
+            la = lb
         if hit == 0:
             continue
         if left[node] < 0 or depth[node] >= max_depth:
@@ -167,7 +181,8 @@ def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_pe
                      half: wp.array(dtype=wp.vec3), eqn: wp.array(dtype=wp.vec3),
                      box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
                      left: wp.array(dtype=wp.int32), right: wp.array(dtype=wp.int32),
-                     depth: wp.array(dtype=wp.int32), mesh: wp.uint64, max_depth: int,
+                     depth: wp.array(dtype=wp.int32), children_inside: wp.array(dtype=wp.int32),
+                     mesh: wp.uint64, max_depth: int,
                      exact: int, eqn_min: float, accumulate: int,
                      force: wp.array(dtype=wp.vec3), gen: wp.array(dtype=wp.int32),
                      num: wp.array(dtype=wp.int32), normal: wp.array(dtype=wp.vec3),
@@ -188,8 +203,6 @@ def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_pe
     if use_gate != 0:
         if gate[b // blades_per_patch] == 0:
             return
-    world_to_vehicle = control_to_vehicle(control, vehicle)
-    vehicle_rot = wp.quat_inverse(world_to_vehicle.q)
     speed = control[vehicle, 19]
     travel = wp.vec3(control[vehicle, 20], control[vehicle, 21], control[vehicle, 22])
     if accumulate == 0:
@@ -205,10 +218,12 @@ def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_pe
         return
     hits = wp.vec4(0.0, 0.0, 0.0, 0.0)
     if exact != 0:
-        hits = exact_hits(nodes, b, segments, world_to_vehicle, vehicle_rot, mesh)
+        world_to_vehicle = control_to_vehicle(control, vehicle)
+        hits = exact_hits(nodes, b, segments, world_to_vehicle,
+                          wp.quat_inverse(world_to_vehicle.q), mesh)
     else:
         hits = descend_tree(nodes, b, segments, lo, hi, center, axes, half, eqn, box_lo, box_hi,
-                            left, right, depth, max_depth, eqn_min)
+                            left, right, depth, children_inside, max_depth, eqn_min)
     count = int(hits[3])
     if count > 0:
         n_world = wp.vec3(hits[0], hits[1], hits[2]) / float(count)

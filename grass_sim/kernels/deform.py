@@ -116,6 +116,8 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
                   gate: wp.array(dtype=wp.int32), use_gate: int):
     """Bend reached blades (eqs. 10-13), spring the others back, update lodging.
 
+    Reached blades leave with gen = -1 (unreached again), so the next step starts clean.
+
     A blade springing back whose tip is within settle_eps [m] of its lodged rest pose snaps onto
     it; every other blade marks its patch as still moving (`moving[patch] = 1`).
     """
@@ -126,6 +128,8 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
     alpha = step_scalars[0]
     root = nodes[0, b]
     reached = gen[b] >= 0
+    if reached:
+        gen[b] = -1     # the contact ends with this step: no generation leaks into the next
     rest = lodge[b]
     seg = length[b] / float(segments)
     if not reached:

@@ -8,11 +8,20 @@ EPS = wp.constant(1.0e-9)
 
 
 @wp.func
-def segment_hits_obb(a: wp.vec3, b: wp.vec3, center: wp.vec3, axes: wp.mat33,
-                     half: wp.vec3) -> bool:
-    """Slab test: does segment a-b (vehicle frame) meet the box (centre, rows u v w, half)?"""
-    la = axes * (a - center)
-    d = axes * (b - a)
+def slab_hits(la: wp.vec3, lb: wp.vec3, half: wp.vec3) -> bool:
+    """Does segment la-lb, given in box coordinates, meet the box [-half, half]?
+
+    Cheap outcome first: both ends beyond the same face (miss) or an end inside (hit); only
+    the remaining segments run the slab test, the same answer at a fraction of the divisions.
+    """
+    for i in range(3):
+        if (la[i] > half[i] and lb[i] > half[i]) or (la[i] < -half[i] and lb[i] < -half[i]):
+            return False
+    if wp.abs(la[0]) <= half[0] and wp.abs(la[1]) <= half[1] and wp.abs(la[2]) <= half[2]:
+        return True
+    if wp.abs(lb[0]) <= half[0] and wp.abs(lb[1]) <= half[1] and wp.abs(lb[2]) <= half[2]:
+        return True
+    d = lb - la
     t0 = float(0.0)
     t1 = float(1.0)
     for i in range(3):
@@ -28,6 +37,13 @@ def segment_hits_obb(a: wp.vec3, b: wp.vec3, center: wp.vec3, axes: wp.mat33,
             if t0 > t1:
                 return False
     return True
+
+
+@wp.func
+def segment_hits_obb(a: wp.vec3, b: wp.vec3, center: wp.vec3, axes: wp.mat33,
+                     half: wp.vec3) -> bool:
+    """Slab test: does segment a-b meet the box (centre, rows u v w, half)? One frame for all."""
+    return slab_hits(axes * (a - center), axes * (b - center), half)
 
 
 @wp.func

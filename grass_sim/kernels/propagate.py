@@ -29,31 +29,19 @@ def parent_push(nb: int, g: int, life: float, gen: wp.array(dtype=wp.int32),
     return f
 
 
-@wp.kernel
-def propagate_generation(patch_list: wp.array(dtype=wp.int32), start: int,
-                         blades_per_patch: int, side: int, patches_x: int, patches_y: int,
-                         g: int, att: float, life: float,
-                         gen: wp.array(dtype=wp.int32), force: wp.array(dtype=wp.vec3),
-                         num: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3),
-                         gate: wp.array(dtype=wp.int32), use_gate: int,
-                         frontier: wp.array(dtype=wp.int32)):
-    """Give generation g to every unreached blade that an alive generation g - 1 pushes at.
+@wp.func
+def gather_blade(b: int, lx: int, ly: int, px: int, py: int, side: int, blades_per_patch: int,
+                 patches_x: int, patches_y: int, g: int, att: float, life: float,
+                 gen: wp.array(dtype=wp.int32), force: wp.array(dtype=wp.vec3),
+                 num: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3)) -> int:
+    """Give blade b (slot lx, ly of patch px, py) generation g if an alive parent pushes at it.
 
     Neighbours inside the patch are b -+ 1 (x) and b -+ side (y); across a patch edge they are
-    the matching blade of the next patch, so no grid-to-storage division is needed per neighbour.
+    the matching blade of the next patch, so no grid-to-storage division is needed per
+    neighbour. Returns 1 if the blade was reached.
     """
-    b = patch_blade(wp.tid() + start, patch_list, blades_per_patch)
-    if use_gate != 0:
-        if gate[b // blades_per_patch] == 0:
-            return
     if gen[b] != -1:
-        return
-    patch = b // blades_per_patch
-    local = b - patch * blades_per_patch
-    ly = local // side
-    lx = local - ly * side
-    py = patch // patches_x
-    px = patch - py * patches_x
+        return 0
     row = patches_x * blades_per_patch
     edge = (side - 1) * side
     fx = float(0.0)
@@ -88,15 +76,83 @@ def propagate_generation(patch_list: wp.array(dtype=wp.int32), start: int,
         gen[b] = g
         num[b] = 0
         travel_dir[b] = wp.vec3(0.0, 0.0, 0.0)
-        frontier[patch] = 1     # the next generation can only reach this patch's neighbours
+    return reached
 
 
 @wp.kernel
-def end_contacts(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_patch: int,
-                 gen: wp.array(dtype=wp.int32), gate: wp.array(dtype=wp.int32), use_gate: int):
-    """Mark the listed blades unreached again, so stale generations never leak into a step."""
+def propagate_generation(patch_list: wp.array(dtype=wp.int32), start: int,
+                         blades_per_patch: int, side: int, patches_x: int, patches_y: int,
+                         g: int, att: float, life: float,
+                         gen: wp.array(dtype=wp.int32), force: wp.array(dtype=wp.vec3),
+                         num: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3),
+                         gate: wp.array(dtype=wp.int32), use_gate: int,
+                         frontier: wp.array(dtype=wp.int32)):
+    """Give generation g to every unreached blade of the listed patches that an alive
+    generation g - 1 pushes at; one thread per blade. A reached blade's patch gets
+    frontier = 1 (the next generation can only reach that patch's neighbours)."""
     b = patch_blade(wp.tid() + start, patch_list, blades_per_patch)
     if use_gate != 0:
         if gate[b // blades_per_patch] == 0:
             return
-    gen[b] = -1
+    if gen[b] != -1:
+        return
+    patch = b // blades_per_patch
+    local = b - patch * blades_per_patch
+    ly = local // side
+    py = patch // patches_x
+    if gather_blade(b, local - ly * side, ly, patch - py * patches_x, py, side,
+                    blades_per_patch, patches_x, patches_y, g, att, life, gen, force, num,
+                    travel_dir) != 0:
+        frontier[patch] = 1
+
+
+@wp.kernel
+def propagate_serial(patch_list: wp.array(dtype=wp.int32), count: int, blades_per_patch: int,
+                     side: int, patches_x: int, patches_y: int, generations: int, att: float,
+                     life: float, gen: wp.array(dtype=wp.int32), force: wp.array(dtype=wp.vec3),
+                     num: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3),
+                     reached: wp.array2d(dtype=wp.int32)):
+    """Every generation over the listed patches in one launch of one thread (CPU).
+
+    Warp's CPU kernels run on one thread anyway; here the launches, the host's frontier
+    read-back and the per-blade index divisions of `propagate_generation` go away. Generation 1
+    visits every listed patch; generation g > 1 only those next to a patch that generation
+    g - 1 reached (`reached[g % 2]`, ping-pong flags, left zero on return). The gather reads
+    only generation g - 1 and writes only unreached blades, so the result is the same as the
+    parallel launches'.
+    """
+    for g in range(1, generations + 1):
+        cur = g % 2
+        prev = 1 - cur
+        for i in range(count):
+            reached[cur, patch_list[i]] = 0
+        hits = int(0)
+        for i in range(count):
+            p = patch_list[i]
+            py = p // patches_x
+            px = p - py * patches_x
+            near = int(0)
+            if g == 1:
+                near = 1
+            else:
+                for qy in range(wp.max(py - 1, 0), wp.min(py + 2, patches_y)):
+                    for qx in range(wp.max(px - 1, 0), wp.min(px + 2, patches_x)):
+                        if reached[prev, qy * patches_x + qx] != 0:
+                            near = 1
+            if near != 0:
+                b = p * blades_per_patch
+                got = int(0)
+                for ly in range(side):
+                    for lx in range(side):
+                        got = got | gather_blade(b, lx, ly, px, py, side, blades_per_patch,
+                                                 patches_x, patches_y, g, att, life, gen,
+                                                 force, num, travel_dir)
+                        b += 1
+                if got != 0:
+                    reached[cur, p] = 1
+                    hits += 1
+        if hits == 0:
+            break
+    for i in range(count):
+        reached[0, patch_list[i]] = 0
+        reached[1, patch_list[i]] = 0

@@ -428,6 +428,23 @@ class ObbTree:
         mask = (self.depth == depth) | (self.is_leaf & (self.depth < depth))
         return np.flatnonzero(mask).astype(np.int32)
 
+    def children_inside(self, tol: float = 1.0e-5) -> np.ndarray:
+        """(N,) bool: True where both children's boxes lie inside the node's own box.
+
+        A segment that meets such a child meets the node too, so a descent may test the
+        children without testing the node first and finds the same hits (up to `tol` [m], the
+        margin allowed for boxes that share a face with their parent). Leaves are False.
+        """
+        corners = self.node_corners()
+        out = np.zeros(self.node_count, dtype=bool)
+        inner = np.flatnonzero(~self.is_leaf)
+        out[inner] = True
+        for child in (self.left[inner], self.right[inner]):
+            q = np.einsum('kcj,kij->kci', corners[child] - self.center[inner, None, :],
+                          self.axes[inner].astype(np.float64))
+            out[inner] &= np.all(np.abs(q) <= self.half[inner, None, :] + tol, axis=(1, 2))
+        return out
+
     def node_corners(self) -> np.ndarray:
         """(N, 8, 3) float64 corners of every node's box, vehicle frame [m]."""
         signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
