@@ -406,13 +406,14 @@ class SolverTrample:
 
     def _collide_all(self, state: GrassState, moving: list[VehicleControl],
                      masks: list[np.ndarray], contact_ids: np.ndarray) -> None:
-        """Collide every moving vehicle over its own patches (`masks`); one vehicle
-        overwrites, several clear the union (`contact_ids`) first and accumulate forces."""
-        accumulate = len(moving) > 1
+        """Collide every moving vehicle over its own patches (`masks`). Vehicles whose patches
+        do not overlap each overwrite their own; overlapping ones clear the union
+        (`contact_ids`) first and accumulate forces."""
+        accumulate = sum(int(np.count_nonzero(m)) for m in masks) > contact_ids.size
         if accumulate:
             self.clear(state, self._upload(contact_ids, 'contact'), contact_ids.size)
         for k, (c, mask) in enumerate(zip(moving, masks)):
-            ids = contact_ids if not accumulate else np.flatnonzero(mask.ravel())
+            ids = contact_ids if len(moving) == 1 else np.flatnonzero(mask.ravel())
             self.place(c)
             self.collide(state, c, self._upload(ids, f'vehicle{k}'), ids.size,
                          accumulate=accumulate, placed=True)

@@ -262,6 +262,27 @@ def test_culled_and_dense_simulations_step_alike(depth):
     assert np.array_equal(sims[0].patch_flattened(), sims[1].patch_flattened())
 
 
+def test_two_vehicles_on_separate_patches_step_as_the_dense_solver():
+    """Culled, each vehicle collides over its own patches and overwrites (no clear); dense,
+    both share every patch and accumulate. The whole steps must come out the same."""
+    field = FieldConfig(size=(12.0, 9.0), blades_per_cell=64)
+    specs = [VehicleSpec(name='a'), VehicleSpec(name='b')]
+    sims = [Simulation(field, specs, SolverConfig(precision=3), device='cpu', threads=1,
+                       cull=cull) for cull in (True, False)]
+    for i in range(10):
+        poses = {'a': VehiclePose.from_xy_yaw(-4.0 + 0.25 * i, -2.6, 0.1, speed=5.0),
+                 'b': VehiclePose.from_xy_yaw(3.0 - 0.2 * i, 2.6, math.pi - 0.2, speed=4.0)}
+        for sim in sims:
+            sim.step(poses, 0.05)
+    solver = sims[0].solver
+    masks = [solver.contact_mask(control_of(p, k))[0] for k, p in enumerate(poses.values())]
+    assert masks[0].any() and masks[1].any() and not (masks[0] & masks[1]).any()
+    a, b = (sim.state for sim in sims)
+    assert np.abs(a.nodes.numpy() - new_state(sims[0].model).nodes.numpy()).max() > 0.05
+    assert np.array_equal(a.nodes.numpy(), b.nodes.numpy())
+    assert np.array_equal(a.lodge.numpy(), b.lodge.numpy())
+
+
 def test_culling_skips_a_vehicle_off_the_field(tank_model):
     solver = SolverTrample(tank_model, SolverConfig(precision=3), threads=1)
     far = control_of(VehiclePose.from_xy_yaw(20.0, 0.0, 0.0, speed=5.0))

@@ -97,6 +97,8 @@ def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp
     node's faces cancel (|EqN| < eqn_min) the outward normal of the box face nearest to the
     segment's midpoint. Map frame throughout.
     """
+    mid = 0.5 * (lo + hi)
+    radius = 0.5 * wp.length(hi - lo)
     stack_node = Stack()
     stack_mask = Stack()
     stack_node[0] = 0
@@ -124,6 +126,12 @@ def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp
         c = center[node]
         m = axes[node]
         h = half[node]
+        # The blade's bounding sphere against the box: one transform rejects what a turned
+        # box's loose map-frame AABB let through, before the five of the segment tests.
+        q = m * (mid - c)
+        if wp.abs(q[0]) > h[0] + radius or wp.abs(q[1]) > h[1] + radius or \
+                wp.abs(q[2]) > h[2] + radius:
+            continue
         hit = int(0)
         la = m * (nodes[0, b] - c)          # each vertex into box coordinates once
         for s in range(segments):
@@ -205,9 +213,11 @@ def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_pe
             return
     speed = control[vehicle, 19]
     travel = wp.vec3(control[vehicle, 20], control[vehicle, 21], control[vehicle, 22])
-    if accumulate == 0:
+    if accumulate == 0:         # what clear_contacts would do (gen is -1 between steps)
         force[b] = wp.vec3(0.0, 0.0, 0.0)
         num[b] = 0
+        hit_vehicle[b] = -1
+        travel_dir[b] = wp.vec3(0.0, 0.0, 0.0)
     lo = nodes[0, b]
     hi = lo
     for k in range(1, segments + 1):
