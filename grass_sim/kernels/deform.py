@@ -133,7 +133,7 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
     rest = lodge[b]
     seg = length[b] / float(segments)
     if not reached:
-        if wp.length(nodes[segments, b] - (root + (float(segments) * seg) * rest)) == 0.0:
+        if nodes[segments, b] == root + (float(segments) * seg) * rest:
             return  # settled on its lodged pose: the common case in an active patch
     travel = travel_dir[b]
     base = wp.vec3(0.0, 0.0, 0.0)
@@ -142,7 +142,9 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
                          bend_gain / stiffness[b])
     prev = root
     flat = int(0)
-    fall = horizontal_dir(nodes[segments, b] - root, travel)
+    fall = wp.vec3(1.0, 0.0, 0.0)
+    if exact != 0:      # only a blade laid flat inside a vehicle (exact mode) falls this way
+        fall = horizontal_dir(nodes[segments, b] - root, travel)
     for k in range(1, segments + 1):
         v = nodes[k, b]
         target = v
