@@ -551,7 +551,8 @@ def _run_steps(sim: Any, drivers: list[_Driver], times: np.ndarray, params: Repl
         for k, t in enumerate(times.tolist()):
             outputs.inputs_until(t)
             poses = {d.name: p for d in drivers if (p := d.pose(k, t)) is not None}
-            step_ms.append(sim.step(poses, dt).step_ms)
+            # On a GPU the steps queue up; the maps read back (and the final one) wait for them.
+            step_ms.append(sim.step(poses, dt, wait=False).step_ms)
             if map_period is not None and t >= next_map:
                 outputs.map(sim.trampling_map(), t, int(times[0]))
                 next_map, last_map = next_map + map_period, t
@@ -560,6 +561,7 @@ def _run_steps(sim: Any, drivers: list[_Driver], times: np.ndarray, params: Repl
             bar.update(1)
     if last_map != int(times[-1]):
         outputs.map(sim.trampling_map(), int(times[-1]), int(times[0]))
+    sim.wait()
     return step_ms
 
 

@@ -34,7 +34,7 @@ class StepReport:
     """What one `Simulation.step` did."""
 
     step_ms: float
-    """Wall time of the step [ms] (kernels finished)."""
+    """Wall time of the step [ms] (kernels finished, unless stepped with wait=False)."""
     active_blades: int
     """Blades deformed or springing back."""
     contact_blades: int
@@ -165,11 +165,14 @@ class Simulation:
         return VehicleControl(self.model.vehicle_index(name), pose.rotation(), position,
                               velocity)
 
-    def step(self, poses: Mapping[str, VehiclePose], dt: float) -> StepReport:
+    def step(self, poses: Mapping[str, VehiclePose], dt: float, *,
+             wait: bool = True) -> StepReport:
         """Advance by dt [s] with the given vehicle poses (map frame); others sit out.
 
         A vehicle with a non-finite pose or velocity, or a zero quaternion, is skipped for this
-        step with a warning; the grass it would have touched is left as it was.
+        step with a warning; the grass it would have touched is left as it was. With
+        wait=False the step returns once its work is queued on a GPU (reading any output
+        waits for it); `step_ms` is then the host's share only. On CPU the work is done either way.
         """
         if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
             raise ParameterError(f'dt must be a finite number > 0 s, got {dt!r}')
@@ -196,9 +199,14 @@ class Simulation:
             stats: StepStats = self.solver.step(self.state, controls, float(dt))
             if self.lod is not None:
                 self.lod.end_step(controls)
-            wp.synchronize_device(self.device)
+            if wait:
+                wp.synchronize_device(self.device)
         return StepReport((time.perf_counter() - t0) * 1e3, stats.active_blades,
                           stats.contact_blades, skipped)
+
+    def wait(self) -> None:
+        """Block until every queued step has finished (see `step(..., wait=False)`)."""
+        wp.synchronize_device(self.device)
 
     def reset(self) -> None:
         """All grass back to rest, the map cleared, time 0, velocity estimates forgotten."""
