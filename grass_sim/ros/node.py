@@ -9,8 +9,9 @@
   than `frame_id` are skipped (there is no tf2 here), non-finite poses and zero quaternions are
   rejected. Optionally a PoseStamped viewpoint.
 * steps at `sim_rate_hz` on the node clock (so `use_sim_time` and `/clock` work), on a worker
-  thread: a fresh pose steps at once once 3/4 of a period has passed since the last step, and
-  the timer steps whenever poses do not come, so a pose does not wait for the next tick. Every
+  thread: a fresh pose steps at once once 3/4 of a period has passed since the last step (one
+  that comes sooner steps when that much has passed), and the timer steps whenever poses do
+  not come, so a pose does not wait for the next tick. Every
   step gets the latest pose of every vehicle seen so far, with the Odometry twist rotated into
   the map frame as velocity, or no velocity for PoseStamped (the core derives it). A backward
   time jump (a bag loop) resets the grass. The outputs are built on a second worker thread;
@@ -779,6 +780,14 @@ class GrassSimNode(Node):
         period_ns = 1e9 / self._settings.rates.sim_hz
         if self._due(now, period_ns, tick):
             self._step(now, period_ns * 1e-9)
+            return
+        early = self._early_pose_s(now, period_ns)
+        if early is not None:
+            # A fresh pose came too soon after the last step for the sim rate: step it as soon
+            # as the rate allows instead of at the next tick. The steps then move to the poses'
+            # phase (each wait is shorter than the last) instead of locking onto the timer's.
+            time.sleep(early)
+            self._sim_worker.wake()
 
     def _due(self, now: int, period_ns: float, tick: bool) -> bool:
         """Whether to step at node-clock time `now` [ns]: on poses as they come, else on ticks.
@@ -803,6 +812,17 @@ class GrassSimNode(Node):
             return False
         flowing = newest is not None and now - newest < FLOWING_PERIODS * period_ns
         return since >= (FLOWING_PERIODS if flowing else TICK_SLACK) * period_ns
+
+    def _early_pose_s(self, now: int, period_ns: float) -> float | None:
+        """Seconds until a fresh pose may step (POSE_STEP_AFTER of a period after the last
+        step, on the node clock, slept as wall time), or None when no pose waits."""
+        last = self._last_step_ns
+        with self._input_lock:
+            fresh = any(state.fresh for state in self._inputs.values())
+        if not fresh or last is None:
+            return None
+        wait_ns = last + POSE_STEP_AFTER * period_ns - now
+        return min(max(wait_ns, 0.0), period_ns) * 1e-9
 
     def _step(self, now: int, period: float) -> None:
         """One simulation step to node-clock time `now` [ns], then the map if it changed."""
