@@ -53,21 +53,27 @@ WARMUP_S = 1.0
 
 @contextlib.contextmanager
 def private_context() -> Iterator[Any]:
-    """An initialised rclpy context on a domain of its own, localhost-only discovery."""
+    """An initialised rclpy context on a domain of its own, localhost-only discovery, with the
+    Fast DDS publication mode `grass_node` uses (`use_async_publication`)."""
     import rclpy
 
-    saved = os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE')
+    from grass_sim.ros.node import PUBLICATION_MODE_ENV, use_async_publication
+
+    names = ('ROS_AUTOMATIC_DISCOVERY_RANGE', PUBLICATION_MODE_ENV)
+    saved = {name: os.environ.get(name) for name in names}
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    use_async_publication()
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=120 + os.getpid() % 90)
     try:
         yield context
     finally:
         context.try_shutdown()
-        if saved is None:
-            os.environ.pop('ROS_AUTOMATIC_DISCOVERY_RANGE', None)
-        else:
-            os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = saved
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
 
 
 @contextlib.contextmanager

@@ -45,6 +45,7 @@ import collections
 from dataclasses import dataclass, field
 import json
 import math
+import os
 from pathlib import Path
 import queue
 import signal
@@ -104,6 +105,9 @@ launches get the GIL back sooner while the output worker builds markers."""
 
 TICK_SLACK = 0.9
 """A sim tick steps only if at least this share of a period passed since the last step."""
+
+PUBLICATION_MODE_ENV = 'RMW_FASTRTPS_PUBLICATION_MODE'
+"""Fast DDS publication mode variable; `grass_node` sets it to ASYNCHRONOUS unless it is set."""
 
 POSE_STEP_AFTER = 0.75
 """A fresh pose steps at once if at least this share of a period passed since the last step."""
@@ -1122,6 +1126,13 @@ def with_default_params_file(argv: Sequence[str]) -> list[str]:
     return argv[:1] + ['--ros-args', '--params-file', str(path), '--'] + argv[1:]
 
 
+def use_async_publication() -> None:
+    """Have Fast DDS deliver from its own thread unless the user chose a mode (call before
+    `rclpy.init`). Jazzy's default is synchronous: `publish` of a 12 MB MarkerArray then waits
+    for the delivery to every subscriber (about 5 ms here) instead of one copy (2-3 ms)."""
+    os.environ.setdefault(PUBLICATION_MODE_ENV, 'ASYNCHRONOUS')
+
+
 def main(args: list[str] | None = None) -> int:
     """Run the node until Ctrl-C or an external shutdown.
 
@@ -1139,6 +1150,7 @@ def main(args: list[str] | None = None) -> int:
     # rclpy's own handlers shut the context down inside the signal handler, under callbacks
     # still running on the executor's threads. Instead, SIGINT and SIGTERM raise
     # KeyboardInterrupt here, and the executor, node and context are shut down in order.
+    use_async_publication()
     rclpy.init(args=full_argv, signal_handler_options=SignalHandlerOptions.NO)
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     signal.signal(signal.SIGINT, _interrupt)       # also when started with SIGINT ignored
