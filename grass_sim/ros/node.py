@@ -480,6 +480,8 @@ class GrassSimNode(Node):
         self._create_inputs()
         self._gs_timers: dict[str, Timer | None] = {'sim': None, 'map': None, 'markers': None}
         self._pending: set[str] = set()
+        self._markers_after_step = False
+        self._last_step_mono = 0.0
         self._sim_worker = Worker('grass_sim step', self._sim_job, self._worker_error)
         self._output_worker = Worker('grass_sim outputs', self._output_job, self._worker_error)
         self._make_timers(s.rates, None)
@@ -547,7 +549,7 @@ class GrassSimNode(Node):
         specs: dict[str, tuple[float, Callable[[], None], Clock | None, Any]] = {
             'sim': (rates.sim_hz, self._on_sim_tick, None, self._sim_group),
             'map': (rates.map_hz, self._output_tick('map'), self._steady, self._output_group),
-            'markers': (rates.marker_hz, self._output_tick('markers'), self._steady,
+            'markers': (rates.marker_hz, self._on_markers_tick, self._steady,
                         self._output_group)}
         old_hz = {'sim': old.sim_hz, 'map': old.map_hz, 'markers': old.marker_hz} if old else {}
         for key, (hz, callback, clock, group) in specs.items():
@@ -758,6 +760,21 @@ class GrassSimNode(Node):
             self._output_worker.wake()
         return tick
 
+    def _on_markers_tick(self) -> None:
+        """Markers timer: build them right after the next step, so that the build shares the
+        cores with a step as little as possible; at once when steps have stopped."""
+        period = 1.0 / self._settings.rates.sim_hz
+        if time.monotonic() - self._last_step_mono > 2.0 * period:
+            self._output_tick('markers')()
+        else:
+            self._markers_after_step = True
+
+    def _hand_over_markers(self) -> None:
+        """After a step: give the output worker the markers a tick asked for."""
+        if self._markers_after_step:
+            self._markers_after_step = False
+            self._output_tick('markers')()
+
     def _output_job(self) -> None:
         with self._input_lock:
             jobs, self._pending = self._pending, set()
@@ -841,6 +858,8 @@ class GrassSimNode(Node):
             report = self._sim.step(poses, dt)
             grid = self._sim.trampling_map()
         published = self._publish_map(grid, if_changed=True)
+        self._last_step_mono = time.monotonic()
+        self._hand_over_markers()
         if published is not None:
             done = time.monotonic()
             self._latencies.extend((done - a) * 1e3 for a, _ in arrivals)
