@@ -636,3 +636,38 @@ def test_sim_time_clock_and_backward_jump_reset(context) -> None:
         assert sim.vehicle_pose('tank').position[1] == pytest.approx(-3.0)
     finally:
         h.close()
+
+
+def test_a_pose_that_comes_early_steps_when_the_rate_allows(driven: Harness, monkeypatch) -> None:
+    """A fresh pose within 3/4 of a period of the last step is not left for the next sim tick:
+    the step worker sleeps until 3/4 of a period has passed, then steps it."""
+    import grass_sim.ros.node as node_module
+
+    node = driven.node
+    period_ns = 1e9 / node.settings.rates.sim_hz
+    slept, woken = [], []
+    monkeypatch.setattr(node_module.time, 'sleep', slept.append)
+    monkeypatch.setattr(node._sim_worker, 'wake', lambda: woken.append(1))
+    now = node.get_clock().now().nanoseconds
+    saved = node._last_step_ns, node._sim_tick
+    state = node._inputs['tank']
+    was_fresh = state.fresh
+    try:
+        with node._input_lock:
+            state.fresh = True
+        node._last_step_ns = now - int(0.05 * period_ns)     # just now
+        node._sim_tick = False
+        steps = node.stats()['steps']
+        node._sim_job()
+        assert node.stats()['steps'] == steps                 # not yet ...
+        assert woken == [1] and len(slept) == 1               # ... but it will step soon
+        assert 0.3 * period_ns * 1e-9 <= slept[0] <= 0.7 * period_ns * 1e-9   # 3/4 - 1/20
+        with node._input_lock:
+            state.fresh = False
+        slept.clear(), woken.clear()
+        node._sim_job()                                       # no fresh pose: nothing to wait for
+        assert not slept and not woken
+    finally:
+        node._last_step_ns, node._sim_tick = saved
+        with node._input_lock:
+            state.fresh = was_fresh
