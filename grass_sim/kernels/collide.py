@@ -91,7 +91,9 @@ def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp
 
     A segment enters a node only if it met the parent's box; its descent ends at the first
     terminal node (precision depth or leaf) it meets, in depth-first left-to-right order. The
-    blade's AABB [lo, hi] against each node's AABB rejects whole subtrees cheaply. The normal
+    blade's AABB [lo, hi] against each node's AABB rejects whole subtrees cheaply. An inner
+    node whose box holds both children's (`children_inside`) is passed through untested: a
+    segment meeting a child meets it too, so the hits are the same (tested). The normal
     of a terminal node is the direction of its EqN (eq. 8: the node acts as a single face, and
     a face's normal is a unit vector, so |EqF| = |V| whatever the node's size), or where the
     node's faces cancel (|EqN| < eqn_min) the outward normal of the box face nearest to the
@@ -113,50 +115,47 @@ def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp
         mask = stack_mask[sp] & open_mask
         if mask == 0 or not boxes_overlap(lo, hi, box_lo[node], box_hi[node]):
             continue
-        if left[node] >= 0 and depth[node] < max_depth and children_inside[node] != 0:
-            # Inner node holding both children: testing it could only prune, and under the
-            # vehicle it is nearly always met (the root), so go straight to the children.
-            if sp + 2 <= STACK_SIZE:
-                stack_node[sp] = right[node]
-                stack_mask[sp] = mask
-                stack_node[sp + 1] = left[node]
-                stack_mask[sp + 1] = mask
-                sp += 2
-            continue
-        c = center[node]
-        m = axes[node]
-        h = half[node]
-        # The blade's bounding sphere against the box: one transform rejects what a turned
-        # box's loose map-frame AABB let through, before the five of the segment tests.
-        q = m * (mid - c)
-        if wp.abs(q[0]) > h[0] + radius or wp.abs(q[1]) > h[1] + radius or \
-                wp.abs(q[2]) > h[2] + radius:
-            continue
-        hit = int(0)
-        la = m * (nodes[0, b] - c)          # each vertex into box coordinates once
-        for s in range(segments):
-            lb = m * (nodes[s + 1, b] - c)
-            if (mask >> s) & 1 != 0:
-                if slab_hits(la, lb, h):
-                    hit = hit | (1 << s)
-            la = lb
-        if hit == 0:
-            continue
-        if left[node] < 0 or depth[node] >= max_depth:
-            n = eqn[node]
+        push = mask
+        if left[node] < 0 or depth[node] >= max_depth or children_inside[node] == 0:
+            # (An inner node holding both children is not tested: that could only prune, and
+            # under the vehicle it is nearly always met, the root above all.)
+            c = center[node]
+            m = axes[node]
+            h = half[node]
+            # The blade's bounding sphere against the box: one transform rejects what a
+            # turned box's loose map-frame AABB let through, before the segment tests' five.
+            q = m * (mid - c)
+            if wp.abs(q[0]) > h[0] + radius or wp.abs(q[1]) > h[1] + radius or \
+                    wp.abs(q[2]) > h[2] + radius:
+                continue
+            hit = int(0)
+            la = m * (nodes[0, b] - c)          # each vertex into box coordinates once
             for s in range(segments):
-                if (hit >> s) & 1 != 0:
-                    if wp.length(n) < eqn_min:
-                        acc += obb_face_normal(0.5 * (nodes[s, b] + nodes[s + 1, b]), c, m, h)
-                    else:
-                        acc += wp.normalize(n)
-                    count += 1
-            open_mask = open_mask & ~hit
-        elif sp + 2 <= STACK_SIZE:
+                lb = m * (nodes[s + 1, b] - c)
+                if (mask >> s) & 1 != 0:
+                    if slab_hits(la, lb, h):
+                        hit = hit | (1 << s)
+                la = lb
+            if hit == 0:
+                continue
+            if left[node] < 0 or depth[node] >= max_depth:
+                n = eqn[node]
+                for s in range(segments):
+                    if (hit >> s) & 1 != 0:
+                        if wp.length(n) < eqn_min:
+                            acc += obb_face_normal(0.5 * (nodes[s, b] + nodes[s + 1, b]), c, m,
+                                                   h)
+                        else:
+                            acc += wp.normalize(n)
+                        count += 1
+                open_mask = open_mask & ~hit
+                continue
+            push = hit
+        if sp + 2 <= STACK_SIZE:
             stack_node[sp] = right[node]
-            stack_mask[sp] = hit
+            stack_mask[sp] = push
             stack_node[sp + 1] = left[node]
-            stack_mask[sp + 1] = hit
+            stack_mask[sp + 1] = push
             sp += 2
     return wp.vec4(acc[0], acc[1], acc[2], float(count))
 
