@@ -154,10 +154,12 @@ def session(context, tmp_path_factory):
             sent[topic].append(data)
         h.spin_for(0.02)
     h.spin_for(1.2)                                       # stats at 1 Hz, the last map
-    t_end = time.time_ns()
     stats = node.stats()
     h.close()
     node.destroy_node()
+    # The end of the session is when the node is gone: a step queued for the last pose may
+    # still publish (and record) a map while it shuts down.
+    t_end = time.time_ns()
     assert node.recording.recorder.finished
     return path, sent, (t_start, t_end), stats
 
