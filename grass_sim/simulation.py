@@ -200,7 +200,7 @@ class Simulation:
             if self.lod is not None:
                 self.lod.end_step(controls)
             if wait:
-                wp.synchronize_device(self.device)
+                self.wait()
         return StepReport((time.perf_counter() - t0) * 1e3, stats.active_blades,
                           stats.contact_blades, skipped)
 
