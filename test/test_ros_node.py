@@ -612,7 +612,12 @@ def test_sim_time_clock_and_backward_jump_reset(context) -> None:
         assert sim.trampling_map().data.max() >= CLEARLY
         maps = h.node.stats()['maps_published']
 
-        publish_clock(50.0)                                # a bag loop
+        # A bag loop, arriving while the simulation is busy (held here, as by a running
+        # step): the reset waits for it, then happens although no further /clock comes.
+        with h.node._sim_lock:
+            publish_clock(50.0)
+            assert h.spin_until(lambda: h.node._reset_pending, 3.0)
+            assert h.node.stats()['resets'] == 0
         assert h.spin_until(lambda: h.node.stats()['resets'] == 1, 3.0)
         msg = h.receive(OccupancyGrid, '/simtime/grass_sim/trampling_map', MAP_QOS)
         assert grid_array(msg).max() == 0

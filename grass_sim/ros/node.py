@@ -905,6 +905,10 @@ class GrassSimNode(Node):
                 self._reset_now()
             finally:
                 self._sim_lock.release()
+        else:
+            # A step is running: the worker resets after it. Wake it, since under sim time
+            # no tick may come (the clock can stop right after the jump).
+            self._sim_worker.wake()
 
     def _reset_now(self) -> None:
         """Reset the simulation and input stamps (caller holds the sim lock or is the step)."""
