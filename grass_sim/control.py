@@ -33,26 +33,30 @@ class VehiclePose:
 
     def problem(self) -> str | None:
         """Why this pose cannot be used (non-finite values, zero quaternion), or None."""
-        p = np.asarray(self.position, dtype=np.float64)
-        q = np.asarray(self.orientation, dtype=np.float64)
-        if p.shape != (3,) or q.shape != (4,):
+        # Plain floats, not NumPy: this runs per vehicle per step, on the host's critical path.
+        try:
+            p = tuple(float(v) for v in self.position)
+            q = tuple(float(v) for v in self.orientation)
+            v = None if self.velocity is None else tuple(float(c) for c in self.velocity)
+        except (TypeError, ValueError):
+            return 'position, orientation and velocity must be numbers'
+        if len(p) != 3 or len(q) != 4:
             return 'position must have 3 and orientation 4 components'
-        if not np.all(np.isfinite(p)):
-            return f'non-finite position {tuple(p)}'
-        if not np.all(np.isfinite(q)):
-            return f'non-finite orientation {tuple(q)}'
-        if np.linalg.norm(q) < 1e-6:
+        if not all(map(math.isfinite, p)):
+            return f'non-finite position {p}'
+        if not all(map(math.isfinite, q)):
+            return f'non-finite orientation {q}'
+        if math.sqrt(sum(c * c for c in q)) < 1e-6:
             return 'zero quaternion'
-        if self.velocity is not None:
-            v = np.asarray(self.velocity, dtype=np.float64)
-            if v.shape != (3,) or not np.all(np.isfinite(v)):
-                return f'non-finite velocity {tuple(np.ravel(v))}'
+        if v is not None and (len(v) != 3 or not all(map(math.isfinite, v))):
+            return f'non-finite velocity {v}'
         return None
 
     def rotation(self) -> np.ndarray:
         """Rotation matrix vehicle frame -> map frame, (3, 3) float64 (quaternion normalised)."""
-        x, y, z, w = np.asarray(self.orientation, dtype=np.float64) / np.linalg.norm(
-            self.orientation)
+        x, y, z, w = (float(c) for c in self.orientation)
+        n = math.sqrt(x * x + y * y + z * z + w * w)
+        x, y, z, w = x / n, y / n, z / n, w / n
         return np.array([
             [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
             [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],

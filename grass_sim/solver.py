@@ -95,29 +95,36 @@ def _footprints(axes: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndar
     return u, np.stack([ext_u, ext_v], axis=1)
 
 
-def quat_from_rotation(r: np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) of a rotation matrix (3, 3)."""
-    m = np.asarray(r, dtype=np.float64)
-    tr = np.trace(m)
+def quat_from_rotation(r) -> tuple[float, float, float, float]:
+    """Unit quaternion (x, y, z, w) of a rotation matrix (3 x 3, nested sequences or array)."""
+    # Plain floats: this runs per vehicle per step on the host (NumPy on 3 x 3 costs more).
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = (
+        (float(a), float(b), float(c)) for a, b, c in r)
+    tr = m00 + m11 + m22
     if tr > 0.0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [(m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s]
     else:
-        i = int(np.argmax(np.diag(m)))
+        m = ((m00, m01, m02), (m10, m11, m12), (m20, m21, m22))
+        diag = (m00, m11, m22)
+        i = diag.index(max(diag))
         j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
-        q = [0.0, 0.0, 0.0, (m[k, j] - m[j, k]) / s]
+        s = 2.0 * math.sqrt(1.0 + m[i][i] - m[j][j] - m[k][k])
+        q = [0.0, 0.0, 0.0, (m[k][j] - m[j][k]) / s]
         q[i] = 0.25 * s
-        q[j] = (m[j, i] + m[i, j]) / s
-        q[k] = (m[k, i] + m[i, k]) / s
-    q = np.asarray(q)
-    return q / np.linalg.norm(q)
+        q[j] = (m[j][i] + m[i][j]) / s
+        q[k] = (m[k][i] + m[i][k]) / s
+    n = math.sqrt(sum(c * c for c in q))
+    return q[0] / n, q[1] / n, q[2] / n, q[3] / n
 
 
-def world_to_vehicle(control: VehicleControl) -> np.ndarray:
+def world_to_vehicle(control: VehicleControl) -> list[float]:
     """The inverse of the vehicle's pose as Warp transform components (px py pz qx qy qz qw)."""
-    rt = control.rotation.T
-    return np.concatenate([-rt @ control.position, quat_from_rotation(rt)])
+    r = control.rotation.tolist()
+    p = control.position.tolist()
+    rt = [[r[0][i], r[1][i], r[2][i]] for i in range(3)]
+    t = [-(rt[i][0] * p[0] + rt[i][1] * p[1] + rt[i][2] * p[2]) for i in range(3)]
+    return t + list(quat_from_rotation(rt))
 
 
 class SolverTrample:
@@ -298,7 +305,7 @@ class SolverTrample:
                 moving.append(c)
                 masks.append(mask)
         state.time += dt
-        stats.generations = self.generations([float(np.linalg.norm(c.velocity))
+        stats.generations = self.generations([math.hypot(*c.velocity.tolist())
                                               for c in moving])
         self.write_controls(moving, dt)
         bpp = model.layout.blades_per_patch
@@ -341,7 +348,7 @@ class SolverTrample:
         stats = StepStats(contact_blades=-1, active_blades=-1)
         state.time += dt
         moving = [c for c in controls if self._root_reaches_field(c)]
-        stats.generations = self.generations([float(np.linalg.norm(c.velocity))
+        stats.generations = self.generations([math.hypot(*c.velocity.tolist())
                                               for c in moving])
         self.write_controls(moving, dt)
         if not model.device.startswith('cuda'):
@@ -395,7 +402,7 @@ class SolverTrample:
     def _root_reaches_field(self, control: VehicleControl) -> bool:
         """Can the vehicle's root box meet any blade (a few host flops, no device work)?"""
         corners = self._root_corners[control.index] @ control.rotation.T + control.position
-        lo, hi = corners.min(axis=0), corners.max(axis=0)
+        lo, hi = corners.min(axis=0).tolist(), corners.max(axis=0).tolist()
         reach = self.model.max_length
         cfg = self.model.config
         ox, oy = cfg.origin
@@ -537,13 +544,13 @@ class SolverTrample:
             self._moving, *self._gate_args(gate)])
 
 
-def _control_row(c: VehicleControl) -> np.ndarray:
+def _control_row(c: VehicleControl) -> list[float]:
     """A vehicle's row of the control array (layout: kernels.collide.CONTROL_WIDTH)."""
-    vel = np.asarray(c.velocity, dtype=np.float64)
-    flat = np.array([vel[0], vel[1], 0.0])
-    norm = np.linalg.norm(flat)
-    return np.concatenate([c.rotation.ravel(), c.position, world_to_vehicle(c),
-                           [np.linalg.norm(vel)], flat / norm if norm > 1e-9 else flat, [1.0]])
+    vx, vy, vz = (float(v) for v in c.velocity)
+    norm = math.hypot(vx, vy)
+    flat = [vx / norm, vy / norm, 0.0] if norm > 1e-9 else [vx, vy, 0.0]
+    return (c.rotation.ravel().tolist() + c.position.tolist() + world_to_vehicle(c)
+            + [math.sqrt(vx * vx + vy * vy + vz * vz)] + flat + [1.0])
 
 
 def _cpu_affinity() -> set:
