@@ -23,6 +23,7 @@ from grass_sim.control import VehicleControl
 from grass_sim.kernels.collide import (CONTROL_WIDTH, clear_contacts, collide_segments,
                                        place_boxes)
 from grass_sim.kernels.deform import deform_blades
+from grass_sim.kernels.geometry import GATE_COUNT, GATE_MASK, GATE_NONE
 from grass_sim.kernels.propagate import propagate_generation, propagate_serial
 from grass_sim.kernels.resident import finish_patches, gate_vehicle, mark_domain
 from grass_sim.kernels.trampling import patch_flattened
@@ -34,6 +35,10 @@ CULL_DEPTH = 6
 precision, so culling stays conservative)."""
 SETTLE_EPS = 1.0e-3
 """A blade whose tip is this close to its lodged rest pose [m] snaps onto it and stops moving."""
+Gate = wp.array | tuple[wp.array, int] | None
+"""Which listed patches a launch covers: all (None), those of a per-patch mask, or the first
+n of a device-built list (`SolverTrample._listed`)."""
+
 SPLIT_MIN = 16384
 """Launches over fewer blades run on one CPU thread (splitting costs more than it saves)."""
 KERNEL_MODULES = ('grass_sim.kernels.collide', 'grass_sim.kernels.propagate',
@@ -177,9 +182,14 @@ class SolverTrample:
         self._graphs: dict[tuple, object] = {}
         count = model.layout.patch_count
         self._all_patches = wp.array(np.arange(count, dtype=np.int32), device=d)
-        self._gate = wp.zeros(count, dtype=wp.int32, device=d)
-        self._domain = wp.zeros(count, dtype=wp.int32, device=d)
+        # Resident step: per-step patch lists built on the device (one per vehicle, the
+        # propagation domain, the active patches) and their lengths (vehicles, domain, active).
+        self._lists_dev = wp.zeros((len(v) + 2, count), dtype=wp.int32, device=d)
+        self._counts = wp.zeros(len(v) + 2, dtype=wp.int32, device=d)
         self._active = wp.zeros(count, dtype=wp.int32, device=d)
+        # Launches over a device list's capacity run as this many blocks striding over it
+        # (idle past the list's length), not one thread per listed blade (0: no cap).
+        self._max_blocks = 4 * wp.get_device(d).sm_count if cuda else 0
         self.blade_level: np.ndarray | None = None
         """Optional (patches_y, patches_x) bool mask of patches simulated as blades; None = all.
         Patches outside it are left to the level-of-detail layer (billboards)."""
@@ -187,15 +197,21 @@ class SolverTrample:
 
     # -- launching ---------------------------------------------------------------------------
 
-    def _launch(self, kernel, patches: wp.array, count: int, inputs: list) -> None:
-        """Launch `kernel` over the blades of `count` listed patches, split over CPU threads."""
+    def _launch(self, kernel, patches: wp.array, count: int, inputs: list,
+                gate: Gate = None) -> None:
+        """Launch `kernel` over the blades of `count` listed patches, split over CPU threads.
+
+        With a device-list gate (`_listed`) the launch is mostly idle capacity: on a GPU it
+        runs as a capped number of blocks striding over it.
+        """
         bpp = self.model.layout.blades_per_patch
         dim = count * bpp
         if dim == 0:
             return
         if self._pool is None or dim < SPLIT_MIN:
+            strided = self._max_blocks if isinstance(gate, tuple) else 0
             wp.launch(kernel, dim=dim, inputs=[patches, 0, bpp] + inputs,
-                      device=self.model.device)
+                      device=self.model.device, max_blocks=strided)
             return
         bounds = np.linspace(0, dim, self._threads + 1).astype(int)
         jobs = [self._pool.submit(wp.launch, kernel, dim=int(b - a),
@@ -338,11 +354,12 @@ class SolverTrample:
 
     def step_resident(self, state: GrassState, controls: list[VehicleControl],
                       dt: float) -> StepStats:
-        """The step with culling on the device: every launch covers all patches, gated.
+        """The step with culling on the device (`_resident_launches`).
 
-        Gates reproduce the host step's patch sets (root box reach, hit patches dilated by the
-        propagation reach, unsettled patches), so results are the same; no patch list goes up
-        and no flag comes down, which is what a GPU needs. Blade counts are not reported (-1).
+        The device-built lists hold the host step's patch sets (root box reach, hit patches
+        dilated by the propagation reach, unsettled patches), so results are the same; no patch
+        list goes up and no flag comes down, which is what a GPU needs. Blade counts are not
+        reported (-1).
         """
         model, cfg = self.model, self.config
         stats = StepStats(contact_blades=-1, active_blades=-1)
@@ -367,37 +384,52 @@ class SolverTrample:
         return stats
 
     def _resident_launches(self, state: GrassState, generations: int) -> None:
-        """The resident step's launches, all over every patch, gated on the device."""
+        """The resident step's launches: patch lists built and used on the device.
+
+        Each vehicle lists the patches its root box can reach (`gate_vehicle`), collides over
+        them; the hit patches give the propagation domain and, with the unsettled ones, the
+        active patches (`mark_domain`). The per-blade launches cover a list's capacity and
+        idle past its length, so one captured graph serves every step.
+        """
         model, layout = self.model, self.model.layout
-        count, allp = layout.patch_count, self._all_patches
+        count = layout.patch_count
         ox, oy = model.config.origin
         px, py = layout.patches
-        vehicles = [VehicleControl(i, np.eye(3), np.zeros(3), np.zeros(3))
-                    for i in range(len(model.vehicles))]
+        nveh = len(model.vehicles)
+        lists, counts = self._lists_dev, self._counts
+        counts.zero_()
+        vehicles = [VehicleControl(i, np.eye(3), np.zeros(3), np.zeros(3)) for i in range(nveh)]
         for c in vehicles:          # inactive vehicles return at once (control flag 0)
             self.place(c)
             a = model.vehicles[c.index].arrays
             wp.launch(gate_vehicle, dim=count, inputs=[
                 a['world_lo'], a['world_hi'], ox, oy, model.config.patch_size, px,
-                model.max_length, self._control, c.index, self._gate], device=model.device)
-        accumulate = len(vehicles) > 1
-        if accumulate:
-            self.clear(state, allp, count, gate=self._gate)
+                model.max_length, self._control, c.index, counts, lists[c.index]],
+                device=model.device)
+        accumulate = nveh > 1
+        if accumulate:              # clearing a patch listed twice is harmless
+            for c in vehicles:
+                self.clear(state, lists[c.index], count, gate=self._listed(c.index))
         for c in vehicles:
-            self.collide(state, c, allp, count, accumulate=accumulate, gate=self._gate,
-                         placed=True)
+            self.collide(state, c, lists[c.index], count, accumulate=accumulate,
+                         gate=self._listed(c.index), placed=True)
         radius = math.ceil(generations / layout.side)
-        wp.launch(mark_domain, dim=count, inputs=[self._patch_hit, radius, px, py,
-                                                  state.unsettled_dev, self._domain,
-                                                  self._active], device=model.device)
-        self.propagate(state, allp, count, generations, gate=self._domain)
-        self.deform(state, allp, count, 0.0, gate=self._active)
+        domain, active = lists[nveh], lists[nveh + 1]
+        wp.launch(mark_domain, dim=count, inputs=[
+            self._patch_hit, radius, px, py, state.unsettled_dev, self._active, counts, nveh,
+            domain, active], device=model.device)
+        self.propagate(state, domain, count, generations, gate=self._listed(nveh))
+        self.deform(state, active, count, 0.0, gate=self._listed(nveh + 1))
         wp.launch(patch_flattened, dim=count, inputs=[
-            allp, layout.blades_per_patch, state.nodes, model.segments, model.rest_tip_z,
-            state.patch_flat, self._active, 1], device=model.device)
+            active, layout.blades_per_patch, state.nodes, model.segments, model.rest_tip_z,
+            state.patch_flat, counts[nveh + 1:nveh + 2], GATE_COUNT], device=model.device)
         wp.launch(finish_patches, dim=count, inputs=[self._moving, self._active,
-                                                     state.unsettled_dev, self._patch_hit,
-                                                     self._gate], device=model.device)
+                                                     state.unsettled_dev, self._patch_hit],
+                  device=model.device)
+
+    def _listed(self, slot: int) -> tuple[wp.array, int]:
+        """Gate for a launch over device list `slot`: its length on the device."""
+        return self._counts[slot:slot + 1], GATE_COUNT
 
     def _root_reaches_field(self, control: VehicleControl) -> bool:
         """Can the vehicle's root box meet any blade (a few host flops, no device work)?"""
@@ -426,14 +458,19 @@ class SolverTrample:
                          accumulate=accumulate, placed=True)
 
     def clear(self, state: GrassState, patches: wp.array, count: int,
-              gate: wp.array | None = None) -> None:
+              gate: Gate = None) -> None:
         """Reset the contact buffers of the listed patches (only gated ones, with a gate)."""
         self._launch(clear_contacts, patches, count,
                      [state.force, state.gen, state.num, state.hit_vehicle, state.travel_dir,
-                      *self._gate_args(gate)])
+                      *self._gate_args(gate)], gate)
 
-    def _gate_args(self, gate: wp.array | None) -> list:
-        return [self._no_gate, 0] if gate is None else [gate, 1]
+    def _gate_args(self, gate: Gate) -> list:
+        """Kernel gate inputs: none, a per-patch mask, or (array, mode) as from `_listed`."""
+        if gate is None:
+            return [self._no_gate, GATE_NONE]
+        if isinstance(gate, tuple):
+            return list(gate)
+        return [gate, GATE_MASK]
 
     def write_controls(self, active: list[VehicleControl], dt: float) -> None:
         """Put this step's vehicle inputs and dt into the device control array."""
@@ -470,7 +507,7 @@ class SolverTrample:
         return int(np.searchsorted(tree.depth, self.config.precision, side='right'))
 
     def collide(self, state: GrassState, control: VehicleControl, patches: wp.array,
-                count: int, *, accumulate: bool = False, gate: wp.array | None = None,
+                count: int, *, accumulate: bool = False, gate: Gate = None,
                 placed: bool = False) -> None:
         """Collision and direct force (eq. 7) of one vehicle over the listed patches.
 
@@ -491,10 +528,10 @@ class SolverTrample:
             veh.mesh.id, min(cfg.precision, EXACT_DEPTH), int(exact), cfg.eqn_min,
             int(accumulate),
             state.force, state.gen, state.num, state.normal, state.hit_vehicle,
-            state.travel_dir, self._patch_hit, *self._gate_args(gate)])
+            state.travel_dir, self._patch_hit, *self._gate_args(gate)], gate)
 
     def propagate(self, state: GrassState, patches: wp.array, count: int,
-                  generations: int, gate: wp.array | None = None,
+                  generations: int, gate: Gate = None,
                   domain: np.ndarray | None = None) -> None:
         """Spread the direct forces for `generations` generations over the listed patches.
 
@@ -516,7 +553,7 @@ class SolverTrample:
             self._launch(propagate_generation, patches, count, [
                 model.layout.side, px, py, g, cfg.attenuation, cfg.life_threshold,
                 state.gen, state.force, state.num, state.travel_dir, *self._gate_args(gate),
-                self._frontier])
+                self._frontier], gate)
             if domain is None or g == generations:
                 continue
             reached = self._frontier.numpy().reshape(self._patch_shape) != 0
@@ -529,7 +566,7 @@ class SolverTrample:
             self._frontier.zero_()
 
     def deform(self, state: GrassState, patches: wp.array, count: int, dt: float,
-               gate: wp.array | None = None) -> None:
+               gate: Gate = None) -> None:
         """Bend, spring back and lodge the listed patches' blades (eqs. 10-13)."""
         model, cfg = self.model, self.config
         exact = cfg.precision >= EXACT_DEPTH
@@ -541,7 +578,7 @@ class SolverTrample:
             cfg.plasticity, cfg.ground_clearance, int(exact), len(model.vehicles),
             self._mesh_ids, self._control, self._mesh_lo, self._mesh_hi,
             1.5 * model.max_length, SETTLE_EPS,
-            self._moving, *self._gate_args(gate)])
+            self._moving, *self._gate_args(gate)], gate)
 
 
 def _control_row(c: VehicleControl) -> list[float]:

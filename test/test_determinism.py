@@ -144,3 +144,29 @@ def test_planting(config):
         # Uniform in the range: both ends are approached.
         assert height.min() < lo + 0.05 * (hi - lo) and height.max() > hi - 0.05 * (hi - lo)
     assert layout.blade_grid[0] * layout.blade_grid[1] == n
+
+
+@pytest.mark.parametrize('precision', [3, EXACT_DEPTH])
+def test_device_resident_step_equals_host_culled_step(precision):
+    """The GPU's step (patch lists built on the device, launches over their capacity) run on
+    the CPU gives bit-for-bit the host-culled step's state: two vehicles, their paths crossing
+    (accumulated forces), then both gone while the grass springs back."""
+    from grass_sim.solver import SolverTrample
+
+    host, resident = make(precision=precision), make(precision=precision)
+    resident.solver = SolverTrample(resident.model, resident.solver_config, threads=1,
+                                    resident=True)
+    for sim in (host, resident):
+        drive(sim, steps=24)
+    mid = snapshot(host)
+    assert np.abs(mid['nodes'] - new_state(host.model).nodes.numpy()).max() > 0.1
+    for key, value in snapshot(resident).items():
+        assert np.array_equal(mid[key], value), key
+    for _ in range(6):                     # nobody on the field: spring-back only
+        for sim in (host, resident):
+            sim.step({}, 0.05)
+    end = snapshot(host)
+    assert not np.array_equal(end['nodes'], mid['nodes'])
+    for key, value in snapshot(resident).items():
+        assert np.array_equal(end[key], value), key
+    assert np.array_equal(host.state.unsettled, resident.state.unsettled_dev.numpy() != 0)

@@ -12,7 +12,7 @@ the closed root box), the outward normal of the box face nearest to the segment'
 
 import warp as wp
 
-from grass_sim.kernels.geometry import obb_face_normal, patch_blade, slab_hits
+from grass_sim.kernels.geometry import gated_blade, obb_face_normal, slab_hits
 
 wp.set_module_options({'enable_backward': False})
 
@@ -202,14 +202,13 @@ def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_pe
     with EqN the mean over the blade's collided segments of their normals, its upward part
     dropped. A blade hit by several vehicles sums their forces (accumulate = 1, after
     `clear_contacts`); with accumulate = 0 the buffers of every listed blade are overwritten.
-    A patch with a hit gets patch_hit = 1. With use_gate, patches whose gate is 0 are skipped.
+    A patch with a hit gets patch_hit = 1. Gated as `geometry.gated_blade` says.
     """
-    b = patch_blade(wp.tid() + start, patch_list, blades_per_patch)
     if control[vehicle, 23] == 0.0:
         return
-    if use_gate != 0:
-        if gate[b // blades_per_patch] == 0:
-            return
+    b = gated_blade(wp.tid() + start, patch_list, blades_per_patch, gate, use_gate)
+    if b < 0:
+        return
     speed = control[vehicle, 19]
     travel = wp.vec3(control[vehicle, 20], control[vehicle, 21], control[vehicle, 22])
     if accumulate == 0:         # what clear_contacts would do (gen is -1 between steps)
@@ -255,10 +254,9 @@ def clear_contacts(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_
                    travel_dir: wp.array(dtype=wp.vec3), gate: wp.array(dtype=wp.int32),
                    use_gate: int):
     """Reset the per-step contact buffers of the listed patches' blades (gated like collide)."""
-    b = patch_blade(wp.tid() + start, patch_list, blades_per_patch)
-    if use_gate != 0:
-        if gate[b // blades_per_patch] == 0:
-            return
+    b = gated_blade(wp.tid() + start, patch_list, blades_per_patch, gate, use_gate)
+    if b < 0:
+        return
     force[b] = wp.vec3(0.0, 0.0, 0.0)
     gen[b] = -1
     num[b] = 0

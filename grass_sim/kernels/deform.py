@@ -20,7 +20,7 @@ vertex found inside a vehicle mesh lays the rest of the blade flat on the ground
 import warp as wp
 
 from grass_sim.kernels.collide import control_to_vehicle
-from grass_sim.kernels.geometry import patch_blade
+from grass_sim.kernels.geometry import gated_blade
 
 wp.set_module_options({'enable_backward': False})
 
@@ -121,10 +121,9 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
     A blade springing back whose tip is within settle_eps [m] of its lodged rest pose snaps onto
     it; every other blade marks its patch as still moving (`moving[patch] = 1`).
     """
-    b = patch_blade(wp.tid() + start, patch_list, blades_per_patch)
-    if use_gate != 0:
-        if gate[b // blades_per_patch] == 0:
-            return
+    b = gated_blade(wp.tid() + start, patch_list, blades_per_patch, gate, use_gate)
+    if b < 0:
+        return
     alpha = step_scalars[0]
     root = nodes[0, b]
     reached = gen[b] >= 0

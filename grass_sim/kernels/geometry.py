@@ -92,3 +92,27 @@ def patch_blade(tid: int, patch_list: wp.array(dtype=wp.int32), blades_per_patch
     """Blade index of thread tid in a launch over the listed patches."""
     q = tid // blades_per_patch
     return patch_list[q] * blades_per_patch + (tid - q * blades_per_patch)
+
+
+GATE_NONE, GATE_MASK, GATE_COUNT = 0, 1, 2
+"""`use_gate` modes of the per-blade kernels: every listed blade; only blades whose patch has
+gate[patch] != 0; only the first gate[0] listed patches (a list built on the device)."""
+
+
+@wp.func
+def gated_blade(i: int, patch_list: wp.array(dtype=wp.int32), blades_per_patch: int,
+                gate: wp.array(dtype=wp.int32), use_gate: int) -> int:
+    """Blade index of launch index i over the listed patches, or -1 where the gate skips it.
+
+    With GATE_COUNT the launch covers a list's capacity and indices past its device-side length
+    gate[0] (patches) are idle, so a captured graph launches fixed dimensions over lists whose
+    lengths change every step.
+    """
+    if use_gate == 2:
+        if i >= gate[0] * blades_per_patch:
+            return -1
+    b = patch_blade(i, patch_list, blades_per_patch)
+    if use_gate == 1:
+        if gate[b // blades_per_patch] == 0:
+            return -1
+    return b

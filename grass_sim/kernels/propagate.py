@@ -12,7 +12,7 @@ generation -1, so the result does not depend on thread order.
 
 import warp as wp
 
-from grass_sim.kernels.geometry import patch_blade
+from grass_sim.kernels.geometry import gated_blade
 
 wp.set_module_options({'enable_backward': False})
 
@@ -90,10 +90,9 @@ def propagate_generation(patch_list: wp.array(dtype=wp.int32), start: int,
     """Give generation g to every unreached blade of the listed patches that an alive
     generation g - 1 pushes at; one thread per blade. A reached blade's patch gets
     frontier = 1 (the next generation can only reach that patch's neighbours)."""
-    b = patch_blade(wp.tid() + start, patch_list, blades_per_patch)
-    if use_gate != 0:
-        if gate[b // blades_per_patch] == 0:
-            return
+    b = gated_blade(wp.tid() + start, patch_list, blades_per_patch, gate, use_gate)
+    if b < 0:
+        return
     if gen[b] != -1:
         return
     patch = b // blades_per_patch

@@ -1,9 +1,11 @@
 """Per-patch bookkeeping kernels of the device-resident step (no host culling, no readbacks).
 
 On a GPU the host round trips of the culled step (patch lists up, hit flags down) cost more
-than the work they save; the resident step launches over every patch and lets these small
-kernels decide, on the device, which patches each stage touches. Same results as the culled
-step: the gates reproduce its patch sets exactly.
+than the work they save; in the resident step these small kernels build, on the device, the
+list of patches each stage touches (appended with an atomic counter, so in no fixed order:
+no stage's result depends on the order of its blades). The per-blade stages then launch over
+the lists' capacity, idle past their lengths (`geometry.gated_blade`). Same results as the
+culled step: the lists hold exactly its patch sets.
 """
 
 import warp as wp
@@ -15,8 +17,9 @@ wp.set_module_options({'enable_backward': False})
 def gate_vehicle(box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
                  origin_x: float, origin_y: float, patch_size: float, patches_x: int,
                  reach: float, control: wp.array2d(dtype=wp.float32), vehicle: int,
-                 gate: wp.array(dtype=wp.int32)):
-    """gate[p] = 1 where a blade of patch p can reach the vehicle's root box (map frame)."""
+                 counts: wp.array(dtype=wp.int32), patch_list: wp.array(dtype=wp.int32)):
+    """List the patches with a blade that can reach the vehicle's root box (map frame):
+    appended to patch_list, counted in counts[vehicle]."""
     p = wp.tid()
     if control[vehicle, 23] == 0.0:
         return
@@ -30,14 +33,18 @@ def gate_vehicle(box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3
     y0 = origin_y + float(py) * patch_size
     if x0 + patch_size >= lo[0] - reach and x0 <= hi[0] + reach and \
             y0 + patch_size >= lo[1] - reach and y0 <= hi[1] + reach:
-        gate[p] = 1
+        patch_list[wp.atomic_add(counts, vehicle, 1)] = p
 
 
 @wp.kernel
 def mark_domain(patch_hit: wp.array(dtype=wp.int32), radius: int, patches_x: int,
                 patches_y: int, unsettled: wp.array(dtype=wp.int32),
-                domain: wp.array(dtype=wp.int32), active: wp.array(dtype=wp.int32)):
-    """domain = patches within `radius` patches of a hit; active = domain or still moving."""
+                active: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32),
+                domain_slot: int, domain_list: wp.array(dtype=wp.int32),
+                active_list: wp.array(dtype=wp.int32)):
+    """List the domain (patches within `radius` patches of a hit) in domain_list and the active
+    patches (domain or still moving) in active_list, counted in counts[domain_slot] and
+    counts[domain_slot + 1]; active[p] = 1 marks the active ones."""
     p = wp.tid()
     py = p // patches_x
     px = p - py * patches_x
@@ -49,16 +56,19 @@ def mark_domain(patch_hit: wp.array(dtype=wp.int32), radius: int, patches_x: int
             if qx >= 0 and qy >= 0 and qx < patches_x and qy < patches_y:
                 if patch_hit[qy * patches_x + qx] != 0:
                     near = 1
-    domain[p] = near
-    active[p] = wp.where(near != 0 or unsettled[p] != 0, 1, 0)
+    if near != 0:
+        domain_list[wp.atomic_add(counts, domain_slot, 1)] = p
+    if near != 0 or unsettled[p] != 0:
+        active[p] = 1
+        active_list[wp.atomic_add(counts, domain_slot + 1, 1)] = p
+    else:
+        active[p] = 0
 
 
 @wp.kernel
 def finish_patches(moving: wp.array(dtype=wp.int32), active: wp.array(dtype=wp.int32),
-                   unsettled: wp.array(dtype=wp.int32), patch_hit: wp.array(dtype=wp.int32),
-                   gate: wp.array(dtype=wp.int32)):
+                   unsettled: wp.array(dtype=wp.int32), patch_hit: wp.array(dtype=wp.int32)):
     """End of step: a patch stays unsettled only if its blades still moved; flags cleared."""
     p = wp.tid()
     unsettled[p] = wp.where(active[p] != 0 and moving[p] != 0, 1, 0)
     patch_hit[p] = 0
-    gate[p] = 0

@@ -16,9 +16,14 @@ def patch_flattened(patch_list: wp.array(dtype=wp.int32), blades_per_patch: int,
                     nodes: wp.array2d(dtype=wp.vec3), segments: int,
                     rest_tip_z: wp.array(dtype=wp.float32), flattened: wp.array(dtype=wp.float32),
                     gate: wp.array(dtype=wp.int32), use_gate: int):
-    """Mean flattened fraction of the blades of each listed patch (gated: gate[p] != 0)."""
-    p = patch_list[wp.tid()]
-    if use_gate != 0:
+    """Mean flattened fraction of the blades of each listed patch (use_gate 1: only where
+    gate[p] != 0; 2: only the first gate[0] listed patches, see `geometry.gated_blade`)."""
+    i = wp.tid()
+    if use_gate == 2:
+        if i >= gate[0]:
+            return
+    p = patch_list[i]
+    if use_gate == 1:
         if gate[p] == 0:
             return
     total = float(0.0)
