@@ -12,8 +12,11 @@ Nothing per step loops over blades in Python.
 from __future__ import annotations
 
 import math
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import partial
+from typing import Callable
 
 import numpy as np
 import warp as wp
@@ -38,6 +41,9 @@ SETTLE_EPS = 1.0e-3
 Gate = wp.array | tuple[wp.array, int] | None
 """Which listed patches a launch covers: all (None), those of a per-patch mask, or the first
 n of a device-built list (`SolverTrample._listed`)."""
+
+RECORDED_LAUNCHES = 256
+"""Recorded launches kept (`SolverTrample._replay_launch`); more are dropped and re-recorded."""
 
 SPLIT_MIN = 16384
 """Launches over fewer blades run on one CPU thread (splitting costs more than it saves)."""
@@ -154,7 +160,9 @@ class SolverTrample:
         self.config = config or SolverConfig()
         cores = threads or min(4, max(1, len(_cpu_affinity())))
         self._threads = 1 if model.device.startswith('cuda') else cores
-        self._pool = ThreadPoolExecutor(self._threads) if self._threads > 1 else None
+        # The calling thread runs one share of every split launch: a pool thread needs ~0.1 ms
+        # to wake up, so a share handed to it starts late.
+        self._pool = ThreadPoolExecutor(self._threads - 1) if self._threads > 1 else None
         for name in KERNEL_MODULES:
             wp.load_module(name, device=model.device)
         px, py = model.layout.patches
@@ -169,6 +177,8 @@ class SolverTrample:
         self._frontier = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
         self._reached = wp.zeros((2, model.layout.patch_count), dtype=wp.int32, device=d)
         self._lists: dict[str, wp.array] = {}
+        self._recorded: dict[tuple, tuple] = {}
+        self._masks: dict[int, tuple] = {}
         self._no_gate = wp.zeros(1, dtype=wp.int32, device=d)
         rows = max(1, len(v))
         # Rows 0..V-1: vehicles (see CONTROL_WIDTH); last row: step scalars (spring factor).
@@ -217,13 +227,69 @@ class SolverTrample:
         jobs = [self._pool.submit(wp.launch, kernel, dim=int(b - a),
                                   inputs=[patches, int(a), bpp] + inputs,
                                   device=self.model.device)
-                for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+                for a, b in zip(bounds[1:-1], bounds[2:]) if b > a]
+        wp.launch(kernel, dim=int(bounds[1]), inputs=[patches, 0, bpp] + inputs,
+                  device=self.model.device)
         for j in jobs:
             j.result()
 
+    def _jobs(self, kernel, ids: np.ndarray, slot: str, inputs: list, shares: int,
+              flatten: list | None = None) -> list[Callable[[], None]]:
+        """Launches over the blades of the listed patches, in up to `shares` interleaved shares
+        (patches alternate between shares, so their costs match; small lists stay whole).
+        With `flatten` (`patch_flattened`'s inputs after the list), each share then updates
+        its patches' flattened fractions."""
+        bpp = self.model.layout.blades_per_patch
+        shares = max(1, min(shares, ids.size * bpp // (SPLIT_MIN // 4)))
+        jobs = []
+        for i in range(shares):
+            part = ids[i::shares]
+            if part.size:
+                patches = self._upload(part, f'{slot}.{i}')
+                job = partial(self._replay_launch, kernel, f'{slot}.{i}', part.size * bpp,
+                              [patches, 0, bpp], inputs)
+                if flatten is not None:
+                    job = partial(_in_turn, job, partial(
+                        self._replay_launch, patch_flattened, f'{slot}.{i}', part.size,
+                        [patches, bpp], flatten))
+                jobs.append(job)
+        return jobs
+
+    def _replay_launch(self, kernel, slot: str, dim: int, head: list, inputs: list) -> None:
+        """`wp.launch(kernel, dim, head + inputs)` from a recorded launch: packing a kernel's
+        thirty arguments costs ~40 us of Python (holding the GIL) per launch, updating the
+        changed ones ~10. One record per kernel, slot (so threads never share one) and inputs."""
+        key = (kernel.key, slot, tuple(id(x) if isinstance(x, wp.array) else x for x in inputs))
+        entry = self._recorded.get(key)
+        if entry is None:
+            if len(self._recorded) > RECORDED_LAUNCHES:
+                self._recorded.clear()
+            cmd = wp.launch(kernel, dim=dim, inputs=head + inputs, device=self.model.device,
+                            record_cmd=True)
+            # The inputs stay referenced, so no array in the key is freed and its id reused.
+            self._recorded[key] = (cmd, inputs, list(head))
+        else:
+            cmd, last = entry[0], entry[2]
+            for i, value in enumerate(head):
+                if value is not last[i]:
+                    cmd.set_param_at_index(i, value)
+                    last[i] = value
+            cmd.set_dim(dim)
+        cmd.launch()
+
+    def _share(self, jobs: list[Callable[[], None]]) -> tuple[list, list]:
+        """Hand all but every n-th job (n threads) to the pool: (jobs left to run here, futures)."""
+        if self._pool is None:
+            return jobs, []
+        n = self._threads
+        return jobs[::n], [self._pool.submit(j) for k, j in enumerate(jobs) if k % n]
+
     def _upload(self, patch_ids: np.ndarray, slot: str) -> wp.array:
-        """A device list of patch ids. On CPU it is written into a buffer kept per slot
-        (contact, domain, frontier, active: lists alive at the same time use different ones)."""
+        """A device list of patch ids (at least patch_ids.size long: pass the count along).
+
+        On CPU it is written into a buffer kept per slot (lists alive at the same time use
+        different slots).
+        """
         if self.model.device.startswith('cuda'):
             return wp.array(patch_ids.astype(np.int32), dtype=wp.int32, device=self.model.device)
         buf = self._lists.get(slot)
@@ -231,17 +297,30 @@ class SolverTrample:
             buf = self._lists[slot] = wp.empty(self.model.layout.patch_count, dtype=wp.int32,
                                                device=self.model.device)
         buf.numpy()[:patch_ids.size] = patch_ids
-        return buf[:patch_ids.size]
+        return buf          # the whole buffer: launches take the count (a slice costs ~20 us)
 
     # -- culling -----------------------------------------------------------------------------
 
     def contact_mask(self, control: VehicleControl) -> tuple[np.ndarray, int]:
         """Patches whose blades can reach the vehicle, and the count of cells culled in.
 
+        A vehicle standing still gets its last mask again (it depends on the pose alone).
+
         Returns:
-            (mask, cells): mask is a (patches_y, patches_x) bool array; cells counts the cells
-            whose blade bounding box overlaps the vehicle's root box (paper §3.2 step 2).
+            (mask, cells): mask is a read-only (patches_y, patches_x) bool array; cells counts
+            the cells whose blade bounding box overlaps the vehicle's root box (§3.2 step 2).
         """
+        key = (control.rotation.tobytes(), control.position.tobytes(), self.config.precision,
+               self.cull)
+        last = self._masks.get(control.index)
+        if last is not None and last[0] == key:
+            return last[1], last[2]
+        mask, cells = self._contact_mask(control)
+        mask.flags.writeable = False
+        self._masks[control.index] = (key, mask, cells)
+        return mask, cells
+
+    def _contact_mask(self, control: VehicleControl) -> tuple[np.ndarray, int]:
         model = self.model
         tree = model.vehicles[control.index].tree
         reach = model.max_length
@@ -307,7 +386,6 @@ class SolverTrample:
         """Advance `state` in place by dt [s] with the vehicles in `controls` (map frame)."""
         if self.resident and self.blade_level is None and self.cull:
             return self.step_resident(state, controls, dt)
-        model = self.model
         stats = StepStats()
         contact = np.zeros(self._patch_shape, dtype=bool)
         moving, masks = [], []
@@ -315,7 +393,7 @@ class SolverTrample:
             mask, cells = self.contact_mask(c)
             stats.cells += cells
             if self.blade_level is not None:
-                mask &= self.blade_level
+                mask = mask & self.blade_level
             if mask.any():
                 contact |= mask
                 moving.append(c)
@@ -324,33 +402,89 @@ class SolverTrample:
         stats.generations = self.generations([math.hypot(*c.velocity.tolist())
                                               for c in moving])
         self.write_controls(moving, dt)
-        bpp = model.layout.blades_per_patch
+        self._host_stages(state, moving, masks, contact, stats)
+        self.last_stats = stats
+        return stats
+
+    def _host_stages(self, state: GrassState, moving: list[VehicleControl],
+                     masks: list[np.ndarray], contact: np.ndarray, stats: StepStats) -> None:
+        """Collide, propagate and deform over host-culled patch lists, on all CPU threads.
+
+        Patches out of the vehicles' reach this step (further than the propagation can carry
+        from any contact patch) only spring back: a pool thread deforms them while this one
+        collides and propagates (serial), so no core idles. Every blade's result is its own,
+        so the schedule changes no bit of the state.
+        """
+        model, bpp = self.model, self.model.layout.blades_per_patch
+        level = None if self.blade_level is None else self.blade_level.ravel()
         contact_ids = np.flatnonzero(contact.ravel())
         stats.contact_blades = contact_ids.size * bpp
+        active = state.unsettled if level is None else state.unsettled & level
+        near = None
         if contact_ids.size:
-            self._collide_all(state, moving, masks, contact_ids)
+            near = _dilate(contact, math.ceil(stats.generations / model.layout.side)).ravel()
+        self._moving.zero_()
+        inputs = self._deform_inputs(state)
+        flatten = [state.nodes, model.segments, model.rest_tip_z, state.patch_flat,
+                   self._no_gate, 0]
+        far = deque(self._jobs(deform_blades, np.flatnonzero(active & ~near), 'far', inputs,
+                               2 * self._threads, flatten) if near is not None else [])
+        here, futures = self._share(self._collide_jobs(state, moving, masks, contact_ids))
+        far_done = self._pool.submit(_drain, far) if far and self._pool is not None else None
+        for job in here:
+            job()
+        for f in futures:
+            f.result()
+        if near is not None:
             hit = self._patch_hit.numpy().reshape(self._patch_shape) != 0
             self._patch_hit.zero_()
             domain = _dilate(hit, math.ceil(stats.generations / model.layout.side))
             if self.blade_level is not None:
                 domain &= self.blade_level
             domain_ids = np.flatnonzero(domain.ravel())
-            domain_wp = self._upload(domain_ids, 'domain')
-            self.propagate(state, domain_wp, domain_ids.size, stats.generations, domain=domain)
+            self.propagate(state, self._upload(domain_ids, 'domain'), domain_ids.size,
+                           stats.generations, domain=domain)
             state.unsettled[domain_ids] = True
-        active = state.unsettled if self.blade_level is None else (
-            state.unsettled & self.blade_level.ravel())
+            active = state.unsettled if level is None else state.unsettled & level
+        _drain(far)                     # what the pool thread has not taken yet
+        rest = np.flatnonzero(active if near is None else active & near)
+        here, futures = self._share(self._jobs(deform_blades, rest, 'near', inputs,
+                                               self._threads, flatten))
+        for job in here:
+            job()
+        for f in futures + ([far_done] if far_done is not None else []):
+            f.result()
         active_ids = np.flatnonzero(active)
         stats.active_blades = active_ids.size * bpp
         if active_ids.size:
-            active_wp = self._upload(active_ids, 'active')
-            self.deform(state, active_wp, active_ids.size, dt)
-            wp.launch(patch_flattened, dim=active_ids.size,
-                      inputs=[active_wp, bpp, state.nodes, model.segments, model.rest_tip_z,
-                              state.patch_flat, self._no_gate, 0], device=model.device)
             state.unsettled[active_ids] = self._moving.numpy()[active_ids] != 0
-        self.last_stats = stats
-        return stats
+
+    def _collide_jobs(self, state: GrassState, moving: list[VehicleControl],
+                      masks: list[np.ndarray], contact_ids: np.ndarray
+                      ) -> list[Callable[[], None]]:
+        """The collision launches, each vehicle over its own patches (`masks`), in shares.
+
+        Vehicles whose patches do not overlap each overwrite their own blades' contacts and run
+        in any order. Overlapping ones clear the union first and add their forces in vehicle
+        order (a float sum's bits depend on it), so they are run here, not returned.
+        """
+        if contact_ids.size == 0:
+            return []
+        for c in moving:
+            self.place(c)
+        if sum(int(np.count_nonzero(m)) for m in masks) > contact_ids.size:
+            self.clear(state, self._upload(contact_ids, 'contact'), contact_ids.size)
+            for k, (c, mask) in enumerate(zip(moving, masks)):
+                ids = np.flatnonzero(mask.ravel())
+                self.collide(state, c, self._upload(ids, f'vehicle{k}'), ids.size,
+                             accumulate=True, placed=True)
+            return []
+        jobs = []
+        for k, (c, mask) in enumerate(zip(moving, masks)):
+            ids = contact_ids if len(moving) == 1 else np.flatnonzero(mask.ravel())
+            jobs += self._jobs(collide_segments, ids, f'vehicle{k}',
+                               self._collide_inputs(state, c.index, False), self._threads)
+        return jobs
 
     def step_resident(self, state: GrassState, controls: list[VehicleControl],
                       dt: float) -> StepStats:
@@ -443,20 +577,6 @@ class SolverTrample:
                     and lo[0] <= ox + cx * cfg.cell_size + reach and hi[1] >= oy - reach
                     and lo[1] <= oy + cy * cfg.cell_size + reach)
 
-    def _collide_all(self, state: GrassState, moving: list[VehicleControl],
-                     masks: list[np.ndarray], contact_ids: np.ndarray) -> None:
-        """Collide every moving vehicle over its own patches (`masks`). Vehicles whose patches
-        do not overlap each overwrite their own; overlapping ones clear the union
-        (`contact_ids`) first and accumulate forces."""
-        accumulate = sum(int(np.count_nonzero(m)) for m in masks) > contact_ids.size
-        if accumulate:
-            self.clear(state, self._upload(contact_ids, 'contact'), contact_ids.size)
-        for k, (c, mask) in enumerate(zip(moving, masks)):
-            ids = contact_ids if len(moving) == 1 else np.flatnonzero(mask.ravel())
-            self.place(c)
-            self.collide(state, c, self._upload(ids, f'vehicle{k}'), ids.size,
-                         accumulate=accumulate, placed=True)
-
     def clear(self, state: GrassState, patches: wp.array, count: int,
               gate: Gate = None) -> None:
         """Reset the contact buffers of the listed patches (only gated ones, with a gate)."""
@@ -514,21 +634,25 @@ class SolverTrample:
         Without `accumulate` every listed blade's contact buffers are overwritten (no clear
         needed); with it, hits add to what earlier vehicles wrote (after `clear`).
         """
-        model, cfg = self.model, self.config
-        veh = model.vehicles[control.index]
-        a = veh.arrays
-        exact = cfg.precision >= EXACT_DEPTH
         if not placed:                  # called as a stage on its own: use this control
             self._set_row(control)
             self.place(control)
-        self._launch(collide_segments, patches, count, [
-            state.nodes, model.segments, self._control, control.index,
-            a['world_center'], a['world_axes'], a['half'], a['world_eqn'], a['world_lo'],
-            a['world_hi'], a['left'], a['right'], a['depth'], a['children_inside'],
-            veh.mesh.id, min(cfg.precision, EXACT_DEPTH), int(exact), cfg.eqn_min,
-            int(accumulate),
-            state.force, state.gen, state.num, state.normal, state.hit_vehicle,
-            state.travel_dir, self._patch_hit, *self._gate_args(gate)], gate)
+        self._launch(collide_segments, patches, count,
+                     self._collide_inputs(state, control.index, accumulate, gate), gate)
+
+    def _collide_inputs(self, state: GrassState, index: int, accumulate: bool,
+                        gate: Gate = None) -> list:
+        """`collide_segments` inputs after the patch list (see `collide`)."""
+        model, cfg = self.model, self.config
+        veh = model.vehicles[index]
+        a = veh.arrays
+        return [state.nodes, model.segments, self._control, index,
+                a['world_center'], a['world_axes'], a['half'], a['world_eqn'], a['world_lo'],
+                a['world_hi'], a['left'], a['right'], a['depth'], a['children_inside'],
+                veh.mesh.id, min(cfg.precision, EXACT_DEPTH), int(cfg.precision >= EXACT_DEPTH),
+                cfg.eqn_min, int(accumulate),
+                state.force, state.gen, state.num, state.normal, state.hit_vehicle,
+                state.travel_dir, self._patch_hit, *self._gate_args(gate)]
 
     def propagate(self, state: GrassState, patches: wp.array, count: int,
                   generations: int, gate: Gate = None,
@@ -568,17 +692,34 @@ class SolverTrample:
     def deform(self, state: GrassState, patches: wp.array, count: int, dt: float,
                gate: Gate = None) -> None:
         """Bend, spring back and lodge the listed patches' blades (eqs. 10-13)."""
-        model, cfg = self.model, self.config
-        exact = cfg.precision >= EXACT_DEPTH
         self._moving.zero_()
-        self._launch(deform_blades, patches, count, [
-            state.nodes, model.segments, model.length, model.rest_dir, model.stiffness,
-            state.gen, state.force, state.num, state.travel_dir, state.lodge,
-            cfg.bend_gain, cfg.weight_m, cfg.weight_a, cfg.weight_b, cfg.weight_c, self._scalars,
-            cfg.plasticity, cfg.ground_clearance, int(exact), len(model.vehicles),
-            self._mesh_ids, self._control, self._mesh_lo, self._mesh_hi,
-            1.5 * model.max_length, SETTLE_EPS,
-            self._moving, *self._gate_args(gate)], gate)
+        self._launch(deform_blades, patches, count, self._deform_inputs(state, gate), gate)
+
+    def _deform_inputs(self, state: GrassState, gate: Gate = None) -> list:
+        """`deform_blades` inputs after the patch list (see `deform`)."""
+        model, cfg = self.model, self.config
+        return [state.nodes, model.segments, model.length, model.rest_dir, model.stiffness,
+                state.gen, state.force, state.num, state.travel_dir, state.lodge,
+                cfg.bend_gain, cfg.weight_m, cfg.weight_a, cfg.weight_b, cfg.weight_c,
+                self._scalars, cfg.plasticity, cfg.ground_clearance,
+                int(cfg.precision >= EXACT_DEPTH), len(model.vehicles),
+                self._mesh_ids, self._control, self._mesh_lo, self._mesh_hi,
+                1.5 * model.max_length, SETTLE_EPS, self._moving, *self._gate_args(gate)]
+
+
+def _in_turn(*jobs: Callable[[], None]) -> None:
+    for job in jobs:
+        job()
+
+
+def _drain(jobs: deque) -> None:
+    """Run jobs from the left of a deque until none is left (several threads may drain it)."""
+    while True:
+        try:
+            job = jobs.popleft()
+        except IndexError:
+            return
+        job()
 
 
 def _control_row(c: VehicleControl) -> list[float]:
