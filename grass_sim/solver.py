@@ -240,7 +240,7 @@ class SolverTrample:
         With `flatten` (`patch_flattened`'s inputs after the list), each share then updates
         its patches' flattened fractions."""
         bpp = self.model.layout.blades_per_patch
-        shares = max(1, min(shares, ids.size * bpp // (SPLIT_MIN // 4)))
+        shares = max(1, min(shares, ids.size * bpp // 1024))
         jobs = []
         for i in range(shares):
             part = ids[i::shares]
@@ -471,7 +471,7 @@ class SolverTrample:
         if contact_ids.size == 0:
             return []
         for c in moving:
-            self.place(c)
+            self.place(c, recorded=True)
         if sum(int(np.count_nonzero(m)) for m in masks) > contact_ids.size:
             self.clear(state, self._upload(contact_ids, 'contact'), contact_ids.size)
             for k, (c, mask) in enumerate(zip(moving, masks)):
@@ -610,14 +610,19 @@ class SolverTrample:
         if self._control_host is not self._control:
             wp.copy(self._control, self._control_host)
 
-    def place(self, control: VehicleControl) -> None:
-        """Move the vehicle's tree boxes into the map frame for this step."""
+    def place(self, control: VehicleControl, recorded: bool = False) -> None:
+        """Move the vehicle's tree boxes into the map frame for this step (with `recorded`,
+        by a recorded launch: not while a CUDA graph is being captured)."""
         veh = self.model.vehicles[control.index]
         a = veh.arrays
-        wp.launch(place_boxes, dim=self._placed_nodes(veh.tree), inputs=[
-            a['center'], a['axes'], a['half'], a['eqn'], self._control, control.index],
-            outputs=[a['world_center'], a['world_axes'], a['world_eqn'], a['world_lo'],
-                     a['world_hi']], device=self.model.device)
+        params = [a['center'], a['axes'], a['half'], a['eqn'], self._control, control.index,
+                  a['world_center'], a['world_axes'], a['world_eqn'], a['world_lo'],
+                  a['world_hi']]
+        dim = self._placed_nodes(veh.tree)
+        if recorded:
+            self._replay_launch(place_boxes, 'place', dim, [], params)
+        else:
+            wp.launch(place_boxes, dim=dim, inputs=params, device=self.model.device)
 
     def _placed_nodes(self, tree) -> int:
         """Nodes a descent to this precision can visit: those of depth <= precision, a prefix
@@ -668,10 +673,10 @@ class SolverTrample:
         px, py = model.layout.patches
         if domain is not None and not model.device.startswith('cuda'):
             if generations > 0:
-                wp.launch(propagate_serial, dim=1, inputs=[
-                    patches, count, model.layout.blades_per_patch, model.layout.side, px, py,
+                self._replay_launch(propagate_serial, 'propagate', 1, [patches, count], [
+                    model.layout.blades_per_patch, model.layout.side, px, py,
                     generations, cfg.attenuation, cfg.life_threshold, state.gen, state.force,
-                    state.num, state.travel_dir, self._reached], device=model.device)
+                    state.num, state.travel_dir, self._reached])
             return
         for g in range(1, generations + 1):
             self._launch(propagate_generation, patches, count, [
