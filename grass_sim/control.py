@@ -76,3 +76,44 @@ class VehicleControl:
     """Vehicle origin in the map frame, (3,) float64 [m]."""
     velocity: np.ndarray
     """Velocity in the map frame, (3,) float64 [m/s]."""
+
+
+def quat_from_rotation(r) -> tuple[float, float, float, float]:
+    """Unit quaternion (x, y, z, w) of a rotation matrix (3 x 3, nested sequences or array)."""
+    # Plain floats: this runs per vehicle per step on the host (NumPy on 3 x 3 costs more).
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = (
+        (float(a), float(b), float(c)) for a, b, c in r)
+    tr = m00 + m11 + m22
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [(m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s]
+    else:
+        m = ((m00, m01, m02), (m10, m11, m12), (m20, m21, m22))
+        diag = (m00, m11, m22)
+        i = diag.index(max(diag))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * math.sqrt(1.0 + m[i][i] - m[j][j] - m[k][k])
+        q = [0.0, 0.0, 0.0, (m[k][j] - m[j][k]) / s]
+        q[i] = 0.25 * s
+        q[j] = (m[j][i] + m[i][j]) / s
+        q[k] = (m[k][i] + m[i][k]) / s
+    n = math.sqrt(sum(c * c for c in q))
+    return q[0] / n, q[1] / n, q[2] / n, q[3] / n
+
+
+def world_to_vehicle(control: VehicleControl) -> list[float]:
+    """The inverse of the vehicle's pose as Warp transform components (px py pz qx qy qz qw)."""
+    r = control.rotation.tolist()
+    p = control.position.tolist()
+    rt = [[r[0][i], r[1][i], r[2][i]] for i in range(3)]
+    t = [-(rt[i][0] * p[0] + rt[i][1] * p[1] + rt[i][2] * p[2]) for i in range(3)]
+    return t + list(quat_from_rotation(rt))
+
+
+def control_row(c: VehicleControl) -> list[float]:
+    """A vehicle's row of the control array (layout: kernels.collide.CONTROL_WIDTH)."""
+    vx, vy, vz = (float(v) for v in c.velocity)
+    norm = math.hypot(vx, vy)
+    flat = [vx / norm, vy / norm, 0.0] if norm > 1e-9 else [vx, vy, 0.0]
+    return (c.rotation.ravel().tolist() + c.position.tolist() + world_to_vehicle(c)
+            + [math.sqrt(vx * vx + vy * vy + vz * vz)] + flat + [1.0])

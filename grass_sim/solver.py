@@ -1,12 +1,12 @@
 """SolverTrample: one step of collision, propagation and deformation (paper §3).
 
-`step(state, controls, dt)` culls on the host (a few small NumPy operations on the patch grid),
-then launches kernels only over the patches that can be touched:
-  1. cells whose blades can reach the vehicle's root box (paper §3.2 step 2), refined to patches
-     that can reach a node of the tree cut at depth <= CULL_DEPTH that comes down to grass height;
-  2. those patches dilated by the propagation reach, for propagation;
-  3. plus patches still springing back from an earlier contact, for deformation.
-Nothing per step loops over blades in Python.
+`step(state, controls, dt)` culls on the host (`grass_sim.culling`), then launches kernels only
+over the patches that can be touched:
+  1. the patches whose blades can reach a vehicle, for collision;
+  2. the patches hit, dilated by the propagation reach, for propagation;
+  3. those plus the patches still springing back from an earlier contact, for deformation.
+On a GPU the same patch sets are built on the device instead (`step_resident`). Nothing per
+step loops over blades in Python.
 """
 
 from __future__ import annotations
@@ -22,7 +22,8 @@ import numpy as np
 import warp as wp
 
 from grass_sim.config import EXACT_DEPTH, SolverConfig
-from grass_sim.control import VehicleControl
+from grass_sim.control import VehicleControl, control_row
+from grass_sim.culling import ContactCuller, dilate
 from grass_sim.kernels.collide import (CONTROL_WIDTH, clear_contacts, collide_segments,
                                        place_boxes)
 from grass_sim.kernels.deform import deform_blades
@@ -30,21 +31,18 @@ from grass_sim.kernels.geometry import GATE_COUNT, GATE_MASK, GATE_NONE
 from grass_sim.kernels.propagate import propagate_generation, propagate_serial
 from grass_sim.kernels.resident import finish_patches, gate_vehicle, mark_domain
 from grass_sim.kernels.trampling import patch_flattened
+from grass_sim.launching import RecordedLaunches, drain, in_turn
 from grass_sim.model import GrassModel
 from grass_sim.state import GrassState
 
-CULL_DEPTH = 6
-"""Deepest tree cut whose boxes refine the cell culling to patches (never deeper than the
-precision, so culling stays conservative)."""
 SETTLE_EPS = 1.0e-3
 """A blade whose tip is this close to its lodged rest pose [m] snaps onto it and stops moving."""
 Gate = wp.array | tuple[wp.array, int] | None
 """Which listed patches a launch covers: all (None), those of a per-patch mask, or the first
 n of a device-built list (`SolverTrample._listed`)."""
 
-RECORDED_LAUNCHES = 256
-"""Recorded launches kept (`SolverTrample._replay_launch`); more are dropped and re-recorded."""
-
+SHARE_MIN = 1024
+"""Fewest blades in one share of a host step's launch (`SolverTrample._jobs`)."""
 SPLIT_MIN = 16384
 """Launches over fewer blades run on one CPU thread (splitting costs more than it saves)."""
 KERNEL_MODULES = ('grass_sim.kernels.collide', 'grass_sim.kernels.propagate',
@@ -64,78 +62,6 @@ class StepStats:
     """Blades deformed or springing back."""
     generations: int = 0
     """Propagation generations launched."""
-
-
-def _box_corners(tree, nodes: np.ndarray) -> np.ndarray:
-    """Corners of the tree's boxes `nodes`, (K, 8, 3) vehicle frame [m]."""
-    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
-                     dtype=np.float64)
-    half = tree.half[nodes].astype(np.float64)            # (K, 3)
-    axes = tree.axes[nodes].astype(np.float64)            # (K, 3, 3) rows u v w
-    offs = np.einsum('ci,ki,kij->kcj', signs, half, axes)
-    return tree.center[nodes][:, None, :].astype(np.float64) + offs
-
-
-def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
-    """Boolean (rows, cols) mask grown by r cells in x and y (a square structuring element)."""
-    out = mask
-    for _ in range(max(0, r) if mask.any() else 0):
-        rows = out.copy()
-        rows[1:, :] |= out[:-1, :]
-        rows[:-1, :] |= out[1:, :]
-        out = rows.copy()
-        out[:, 1:] |= rows[:, :-1]
-        out[:, :-1] |= rows[:, 1:]
-    return out
-
-
-def _footprints(axes: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rectangles holding boxes' shadows on the ground: unit directions u (K, 2), extents (K, 2).
-
-    u is the horizontal direction of each box's axis with the longest horizontal part; the
-    extents along u and its perpendicular sum the axes' projections (the shadow is their
-    Minkowski sum). axes: (K, 3, 3) rows u v w in the map frame; half: (K, 3) [m].
-    """
-    flat = axes[:, :, :2]                                               # (K, 3, 2)
-    pick = np.argmax(np.linalg.norm(flat, axis=2), axis=1)
-    u = flat[np.arange(len(flat)), pick]
-    u = u / np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
-    v = np.stack([-u[:, 1], u[:, 0]], axis=1)
-    ext_u = np.sum(half * np.abs(np.einsum('kij,kj->ki', flat, u)), axis=1)
-    ext_v = np.sum(half * np.abs(np.einsum('kij,kj->ki', flat, v)), axis=1)
-    return u, np.stack([ext_u, ext_v], axis=1)
-
-
-def quat_from_rotation(r) -> tuple[float, float, float, float]:
-    """Unit quaternion (x, y, z, w) of a rotation matrix (3 x 3, nested sequences or array)."""
-    # Plain floats: this runs per vehicle per step on the host (NumPy on 3 x 3 costs more).
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = (
-        (float(a), float(b), float(c)) for a, b, c in r)
-    tr = m00 + m11 + m22
-    if tr > 0.0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = [(m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s]
-    else:
-        m = ((m00, m01, m02), (m10, m11, m12), (m20, m21, m22))
-        diag = (m00, m11, m22)
-        i = diag.index(max(diag))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(1.0 + m[i][i] - m[j][j] - m[k][k])
-        q = [0.0, 0.0, 0.0, (m[k][j] - m[j][k]) / s]
-        q[i] = 0.25 * s
-        q[j] = (m[j][i] + m[i][j]) / s
-        q[k] = (m[k][i] + m[i][k]) / s
-    n = math.sqrt(sum(c * c for c in q))
-    return q[0] / n, q[1] / n, q[2] / n, q[3] / n
-
-
-def world_to_vehicle(control: VehicleControl) -> list[float]:
-    """The inverse of the vehicle's pose as Warp transform components (px py pz qx qy qz qw)."""
-    r = control.rotation.tolist()
-    p = control.position.tolist()
-    rt = [[r[0][i], r[1][i], r[2][i]] for i in range(3)]
-    t = [-(rt[i][0] * p[0] + rt[i][1] * p[1] + rt[i][2] * p[2]) for i in range(3)]
-    return t + list(quat_from_rotation(rt))
 
 
 class SolverTrample:
@@ -177,8 +103,8 @@ class SolverTrample:
         self._frontier = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
         self._reached = wp.zeros((2, model.layout.patch_count), dtype=wp.int32, device=d)
         self._lists: dict[str, wp.array] = {}
-        self._recorded: dict[tuple, tuple] = {}
-        self._masks: dict[int, tuple] = {}
+        self._launches = RecordedLaunches(d)
+        self._culler = ContactCuller(model, cull)
         self._no_gate = wp.zeros(1, dtype=wp.int32, device=d)
         rows = max(1, len(v))
         # Rows 0..V-1: vehicles (see CONTROL_WIDTH); last row: step scalars (spring factor).
@@ -188,7 +114,6 @@ class SolverTrample:
                                       device='cpu', pinned=True) if cuda else self._control
         self._control_rows = self._control_host.numpy()
         self._scalars = self._control[rows]
-        self._root_corners = [_box_corners(m.tree, np.array([0]))[0] for m in v]
         self._graphs: dict[tuple, object] = {}
         count = model.layout.patch_count
         self._all_patches = wp.array(np.arange(count, dtype=np.int32), device=d)
@@ -240,45 +165,27 @@ class SolverTrample:
         With `flatten` (`patch_flattened`'s inputs after the list), each share then updates
         its patches' flattened fractions."""
         bpp = self.model.layout.blades_per_patch
-        shares = max(1, min(shares, ids.size * bpp // 1024))
+        shares = max(1, min(shares, ids.size * bpp // SHARE_MIN))
         jobs = []
         for i in range(shares):
             part = ids[i::shares]
             if part.size:
                 patches = self._upload(part, f'{slot}.{i}')
-                job = partial(self._replay_launch, kernel, f'{slot}.{i}', part.size * bpp,
+                job = partial(self._launches.launch, kernel, f'{slot}.{i}', part.size * bpp,
                               [patches, 0, bpp], inputs)
                 if flatten is not None:
-                    job = partial(_in_turn, job, partial(
-                        self._replay_launch, patch_flattened, f'{slot}.{i}', part.size,
+                    job = partial(in_turn, job, partial(
+                        self._launches.launch, patch_flattened, f'{slot}.{i}', part.size,
                         [patches, bpp], flatten))
                 jobs.append(job)
         return jobs
 
-    def _replay_launch(self, kernel, slot: str, dim: int, head: list, inputs: list) -> None:
-        """`wp.launch(kernel, dim, head + inputs)` from a recorded launch: packing a kernel's
-        thirty arguments costs ~40 us of Python (holding the GIL) per launch, updating the
-        changed ones ~10. One record per kernel, slot (so threads never share one) and inputs."""
-        key = (kernel.key, slot, tuple(id(x) if isinstance(x, wp.array) else x for x in inputs))
-        entry = self._recorded.get(key)
-        if entry is None:
-            if len(self._recorded) > RECORDED_LAUNCHES:
-                self._recorded.clear()
-            cmd = wp.launch(kernel, dim=dim, inputs=head + inputs, device=self.model.device,
-                            record_cmd=True)
-            # The inputs stay referenced, so no array in the key is freed and its id reused.
-            self._recorded[key] = (cmd, inputs, list(head))
-        else:
-            cmd, last = entry[0], entry[2]
-            for i, value in enumerate(head):
-                if value is not last[i]:
-                    cmd.set_param_at_index(i, value)
-                    last[i] = value
-            cmd.set_dim(dim)
-        cmd.launch()
-
     def _share(self, jobs: list[Callable[[], None]]) -> tuple[list, list]:
-        """Hand all but every n-th job (n threads) to the pool: (jobs left to run here, futures)."""
+        """Keep every n-th job (n threads) to run here, hand the rest to the pool.
+
+        Returns:
+            (jobs to run on this thread, futures of the pool's).
+        """
         if self._pool is None:
             return jobs, []
         n = self._threads
@@ -302,71 +209,9 @@ class SolverTrample:
     # -- culling -----------------------------------------------------------------------------
 
     def contact_mask(self, control: VehicleControl) -> tuple[np.ndarray, int]:
-        """Patches whose blades can reach the vehicle, and the count of cells culled in.
-
-        A vehicle standing still gets its last mask again (it depends on the pose alone).
-
-        Returns:
-            (mask, cells): mask is a read-only (patches_y, patches_x) bool array; cells counts
-            the cells whose blade bounding box overlaps the vehicle's root box (§3.2 step 2).
-        """
-        key = (control.rotation.tobytes(), control.position.tobytes(), self.config.precision,
-               self.cull)
-        last = self._masks.get(control.index)
-        if last is not None and last[0] == key:
-            return last[1], last[2]
-        mask, cells = self._contact_mask(control)
-        mask.flags.writeable = False
-        self._masks[control.index] = (key, mask, cells)
-        return mask, cells
-
-    def _contact_mask(self, control: VehicleControl) -> tuple[np.ndarray, int]:
-        model = self.model
-        tree = model.vehicles[control.index].tree
-        reach = model.max_length
-        mask = np.zeros(self._patch_shape, dtype=bool)
-        if not self.cull:
-            cx, cy = model.config.cells
-            return ~mask, cx * cy
-        root = self._root_corners[control.index] @ control.rotation.T + control.position
-        lo, hi = root.min(axis=0), root.max(axis=0)
-        if lo[2] > reach or hi[2] < 0.0:
-            return mask, 0
-        cfg = model.config
-        ox, oy = cfg.origin
-        cx, cy = cfg.cells
-        c0 = np.clip(np.floor((lo[:2] - reach - (ox, oy)) / cfg.cell_size), 0, (cx, cy))
-        c1 = np.clip(np.floor((hi[:2] + reach - (ox, oy)) / cfg.cell_size) + 1, 0, (cx, cy))
-        cells = int(max(0, c1[0] - c0[0]) * max(0, c1[1] - c0[1]))
-        if cells == 0:
-            return mask, 0
-        depth = min(self.config.precision, CULL_DEPTH)
-        nodes = tree.cut(depth)
-        corners = _box_corners(tree, nodes) @ control.rotation.T + control.position
-        nlo, nhi = corners.min(axis=1), corners.max(axis=1)
-        keep = np.flatnonzero((nlo[:, 2] <= reach) & (nhi[:, 2] >= 0.0))
-        if keep.size == 0:
-            return mask, cells
-        lo, hi = nlo[keep, :2] - reach, nhi[keep, :2] + reach           # (K, 2) each
-        x0, x1, y0, y1 = model.layout.patch_range(lo.min(axis=0), hi.max(axis=0))
-        if x0 >= x1 or y0 >= y1:
-            return mask, cells
-        u, ext = _footprints(tree.axes[nodes[keep]].astype(np.float64) @ control.rotation.T,
-                             tree.half[nodes[keep]].astype(np.float64))
-        ps = cfg.patch_size
-        px0 = ox + np.arange(x0, x1) * ps                                  # patch corners
-        py0 = oy + np.arange(y0, y1) * ps
-        near_x = (px0[None, :] <= hi[:, 0:1]) & (px0[None, :] + ps >= lo[:, 0:1])   # (K, W)
-        near_y = (py0[None, :] <= hi[:, 1:2]) & (py0[None, :] + ps >= lo[:, 1:2])   # (K, H)
-        center = corners[keep].mean(axis=1)
-        dx = (px0 + 0.5 * ps)[None, None, :] - center[:, 0, None, None]   # (K, 1, W)
-        dy = (py0 + 0.5 * ps)[None, :, None] - center[:, 1, None, None]   # (K, H, 1)
-        ux, uy = u[:, 0, None, None], u[:, 1, None, None]
-        margin = reach + ps * math.sqrt(0.5)
-        shadow = ((np.abs(dx * ux + dy * uy) <= ext[:, 0, None, None] + margin)
-                  & (np.abs(dy * ux - dx * uy) <= ext[:, 1, None, None] + margin))
-        mask[y0:y1, x0:x1] = (shadow & near_x[:, None, :] & near_y[:, :, None]).any(axis=0)
-        return mask, cells
+        """Patches whose blades can reach the vehicle, and the cells culled in
+        (`ContactCuller.contact_mask` at the current precision)."""
+        return self._culler.contact_mask(control, self.config.precision)
 
     def generations(self, speeds: list[float]) -> int:
         """Generations the force can live: att^g * F_max > L bounds g (|EqN| <= 1)."""
@@ -422,7 +267,7 @@ class SolverTrample:
         active = state.unsettled if level is None else state.unsettled & level
         near = None
         if contact_ids.size:
-            near = _dilate(contact, math.ceil(stats.generations / model.layout.side)).ravel()
+            near = dilate(contact, math.ceil(stats.generations / model.layout.side)).ravel()
         self._moving.zero_()
         inputs = self._deform_inputs(state)
         flatten = [state.nodes, model.segments, model.rest_tip_z, state.patch_flat,
@@ -430,7 +275,7 @@ class SolverTrample:
         far = deque(self._jobs(deform_blades, np.flatnonzero(active & ~near), 'far', inputs,
                                2 * self._threads, flatten) if near is not None else [])
         here, futures = self._share(self._collide_jobs(state, moving, masks, contact_ids))
-        far_done = self._pool.submit(_drain, far) if far and self._pool is not None else None
+        far_done = self._pool.submit(drain, far) if far and self._pool is not None else None
         for job in here:
             job()
         for f in futures:
@@ -438,7 +283,7 @@ class SolverTrample:
         if near is not None:
             hit = self._patch_hit.numpy().reshape(self._patch_shape) != 0
             self._patch_hit.zero_()
-            domain = _dilate(hit, math.ceil(stats.generations / model.layout.side))
+            domain = dilate(hit, math.ceil(stats.generations / model.layout.side))
             if self.blade_level is not None:
                 domain &= self.blade_level
             domain_ids = np.flatnonzero(domain.ravel())
@@ -446,7 +291,7 @@ class SolverTrample:
                            stats.generations, domain=domain)
             state.unsettled[domain_ids] = True
             active = state.unsettled if level is None else state.unsettled & level
-        _drain(far)                     # what the pool thread has not taken yet
+        drain(far)                     # what the pool thread has not taken yet
         rest = np.flatnonzero(active if near is None else active & near)
         here, futures = self._share(self._jobs(deform_blades, rest, 'near', inputs,
                                                self._threads, flatten))
@@ -498,7 +343,7 @@ class SolverTrample:
         model, cfg = self.model, self.config
         stats = StepStats(contact_blades=-1, active_blades=-1)
         state.time += dt
-        moving = [c for c in controls if self._root_reaches_field(c)]
+        moving = [c for c in controls if self._culler.root_reaches_field(c)]
         stats.generations = self.generations([math.hypot(*c.velocity.tolist())
                                               for c in moving])
         self.write_controls(moving, dt)
@@ -565,18 +410,6 @@ class SolverTrample:
         """Gate for a launch over device list `slot`: its length on the device."""
         return self._counts[slot:slot + 1], GATE_COUNT
 
-    def _root_reaches_field(self, control: VehicleControl) -> bool:
-        """Can the vehicle's root box meet any blade (a few host flops, no device work)?"""
-        corners = self._root_corners[control.index] @ control.rotation.T + control.position
-        lo, hi = corners.min(axis=0).tolist(), corners.max(axis=0).tolist()
-        reach = self.model.max_length
-        cfg = self.model.config
-        ox, oy = cfg.origin
-        cx, cy = cfg.cells
-        return bool(lo[2] <= reach and hi[2] >= 0.0 and hi[0] >= ox - reach
-                    and lo[0] <= ox + cx * cfg.cell_size + reach and hi[1] >= oy - reach
-                    and lo[1] <= oy + cy * cfg.cell_size + reach)
-
     def clear(self, state: GrassState, patches: wp.array, count: int,
               gate: Gate = None) -> None:
         """Reset the contact buffers of the listed patches (only gated ones, with a gate)."""
@@ -597,13 +430,13 @@ class SolverTrample:
         rows = self._control_rows
         rows[:] = 0.0
         for c in active:
-            rows[c.index] = _control_row(c)
+            rows[c.index] = control_row(c)
         rows[-1, 0] = 1.0 - math.exp(-dt / self.config.spring_tau)
         self._copy_controls()
 
     def _set_row(self, control: VehicleControl) -> None:
         """Write one vehicle's control row, the others as they were."""
-        self._control_rows[control.index] = _control_row(control)
+        self._control_rows[control.index] = control_row(control)
         self._copy_controls()
 
     def _copy_controls(self) -> None:
@@ -620,7 +453,7 @@ class SolverTrample:
                   a['world_hi']]
         dim = self._placed_nodes(veh.tree)
         if recorded:
-            self._replay_launch(place_boxes, 'place', dim, [], params)
+            self._launches.launch(place_boxes, 'place', dim, [], params)
         else:
             wp.launch(place_boxes, dim=dim, inputs=params, device=self.model.device)
 
@@ -673,7 +506,7 @@ class SolverTrample:
         px, py = model.layout.patches
         if domain is not None and not model.device.startswith('cuda'):
             if generations > 0:
-                self._replay_launch(propagate_serial, 'propagate', 1, [patches, count], [
+                self._launches.launch(propagate_serial, 'propagate', 1, [patches, count], [
                     model.layout.blades_per_patch, model.layout.side, px, py,
                     generations, cfg.attenuation, cfg.life_threshold, state.gen, state.force,
                     state.num, state.travel_dir, self._reached])
@@ -687,7 +520,7 @@ class SolverTrample:
                 continue
             reached = self._frontier.numpy().reshape(self._patch_shape) != 0
             self._frontier.zero_()
-            ids = np.flatnonzero((_dilate(reached, 1) & domain).ravel())
+            ids = np.flatnonzero((dilate(reached, 1) & domain).ravel())
             if ids.size == 0:
                 break
             patches, count = self._upload(ids, 'frontier'), ids.size
@@ -710,30 +543,6 @@ class SolverTrample:
                 int(cfg.precision >= EXACT_DEPTH), len(model.vehicles),
                 self._mesh_ids, self._control, self._mesh_lo, self._mesh_hi,
                 1.5 * model.max_length, SETTLE_EPS, self._moving, *self._gate_args(gate)]
-
-
-def _in_turn(*jobs: Callable[[], None]) -> None:
-    for job in jobs:
-        job()
-
-
-def _drain(jobs: deque) -> None:
-    """Run jobs from the left of a deque until none is left (several threads may drain it)."""
-    while True:
-        try:
-            job = jobs.popleft()
-        except IndexError:
-            return
-        job()
-
-
-def _control_row(c: VehicleControl) -> list[float]:
-    """A vehicle's row of the control array (layout: kernels.collide.CONTROL_WIDTH)."""
-    vx, vy, vz = (float(v) for v in c.velocity)
-    norm = math.hypot(vx, vy)
-    flat = [vx / norm, vy / norm, 0.0] if norm > 1e-9 else [vx, vy, 0.0]
-    return (c.rotation.ravel().tolist() + c.position.tolist() + world_to_vehicle(c)
-            + [math.sqrt(vx * vx + vy * vy + vz * vz)] + flat + [1.0])
 
 
 def _cpu_affinity() -> set:

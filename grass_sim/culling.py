@@ -1,0 +1,151 @@
+"""Host culling (paper §3.2 step 2): which patches' blades can reach a vehicle this step.
+
+A few small NumPy operations on the patch grid per vehicle: the cells whose blades can reach
+the vehicle's root box, refined to the patches that can reach a node of the tree cut at depth
+<= CULL_DEPTH that comes down to grass height. Conservative: a blade that a vehicle can touch
+is always in its mask.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from grass_sim.control import VehicleControl
+from grass_sim.model import GrassModel
+
+CULL_DEPTH = 6
+"""Deepest tree cut whose boxes refine the cell culling to patches (never deeper than the
+precision, so culling stays conservative)."""
+
+
+def box_corners(tree, nodes: np.ndarray) -> np.ndarray:
+    """Corners of the tree's boxes `nodes`, (K, 8, 3) vehicle frame [m]."""
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
+                     dtype=np.float64)
+    half = tree.half[nodes].astype(np.float64)            # (K, 3)
+    axes = tree.axes[nodes].astype(np.float64)            # (K, 3, 3) rows u v w
+    offs = np.einsum('ci,ki,kij->kcj', signs, half, axes)
+    return tree.center[nodes][:, None, :].astype(np.float64) + offs
+
+
+def dilate(mask: np.ndarray, r: int) -> np.ndarray:
+    """Boolean (rows, cols) mask grown by r cells in x and y (a square structuring element)."""
+    out = mask
+    for _ in range(max(0, r) if mask.any() else 0):
+        rows = out.copy()
+        rows[1:, :] |= out[:-1, :]
+        rows[:-1, :] |= out[1:, :]
+        out = rows.copy()
+        out[:, 1:] |= rows[:, :-1]
+        out[:, :-1] |= rows[:, 1:]
+    return out
+
+
+def footprints(axes: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rectangles holding boxes' shadows on the ground: unit directions u (K, 2), extents (K, 2).
+
+    u is the horizontal direction of each box's axis with the longest horizontal part; the
+    extents along u and its perpendicular sum the axes' projections (the shadow is their
+    Minkowski sum). axes: (K, 3, 3) rows u v w in the map frame; half: (K, 3) [m].
+    """
+    flat = axes[:, :, :2]                                               # (K, 3, 2)
+    pick = np.argmax(np.linalg.norm(flat, axis=2), axis=1)
+    u = flat[np.arange(len(flat)), pick]
+    u = u / np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
+    v = np.stack([-u[:, 1], u[:, 0]], axis=1)
+    ext_u = np.sum(half * np.abs(np.einsum('kij,kj->ki', flat, u)), axis=1)
+    ext_v = np.sum(half * np.abs(np.einsum('kij,kj->ki', flat, v)), axis=1)
+    return u, np.stack([ext_u, ext_v], axis=1)
+
+
+class ContactCuller:
+    """Per vehicle, the patches whose blades can reach it (map frame)."""
+
+    def __init__(self, model: GrassModel, cull: bool = True) -> None:
+        """Culling for `model`'s field and vehicles; cull=False lets every patch through."""
+        self.model = model
+        self.cull = cull
+        self._root_corners = [box_corners(m.tree, np.array([0]))[0] for m in model.vehicles]
+        self._masks: dict[int, tuple] = {}
+
+    def contact_mask(self, control: VehicleControl, precision: int) -> tuple[np.ndarray, int]:
+        """Patches whose blades can reach the vehicle at `precision`, and the cells culled in.
+
+        A vehicle standing still gets its last mask again (it depends on the pose alone).
+
+        Returns:
+            (mask, cells): mask is a read-only (patches_y, patches_x) bool array; cells counts
+            the cells whose blade bounding box overlaps the vehicle's root box (§3.2 step 2).
+        """
+        key = (control.rotation.tobytes(), control.position.tobytes(), precision, self.cull)
+        last = self._masks.get(control.index)
+        if last is not None and last[0] == key:
+            return last[1], last[2]
+        mask, cells = self._contact_mask(control, precision)
+        mask.flags.writeable = False
+        self._masks[control.index] = (key, mask, cells)
+        return mask, cells
+
+    def _contact_mask(self, control: VehicleControl, precision: int) -> tuple[np.ndarray, int]:
+        """`contact_mask` computed afresh (a writable mask)."""
+        model = self.model
+        tree = model.vehicles[control.index].tree
+        reach = model.max_length
+        px, py = model.layout.patches
+        mask = np.zeros((py, px), dtype=bool)
+        if not self.cull:
+            cx, cy = model.config.cells
+            return ~mask, cx * cy
+        root = self._root_corners[control.index] @ control.rotation.T + control.position
+        lo, hi = root.min(axis=0), root.max(axis=0)
+        if lo[2] > reach or hi[2] < 0.0:
+            return mask, 0
+        cfg = model.config
+        ox, oy = cfg.origin
+        cx, cy = cfg.cells
+        c0 = np.clip(np.floor((lo[:2] - reach - (ox, oy)) / cfg.cell_size), 0, (cx, cy))
+        c1 = np.clip(np.floor((hi[:2] + reach - (ox, oy)) / cfg.cell_size) + 1, 0, (cx, cy))
+        cells = int(max(0, c1[0] - c0[0]) * max(0, c1[1] - c0[1]))
+        if cells == 0:
+            return mask, 0
+        depth = min(precision, CULL_DEPTH)
+        nodes = tree.cut(depth)
+        corners = box_corners(tree, nodes) @ control.rotation.T + control.position
+        nlo, nhi = corners.min(axis=1), corners.max(axis=1)
+        keep = np.flatnonzero((nlo[:, 2] <= reach) & (nhi[:, 2] >= 0.0))
+        if keep.size == 0:
+            return mask, cells
+        lo, hi = nlo[keep, :2] - reach, nhi[keep, :2] + reach           # (K, 2) each
+        x0, x1, y0, y1 = model.layout.patch_range(lo.min(axis=0), hi.max(axis=0))
+        if x0 >= x1 or y0 >= y1:
+            return mask, cells
+        u, ext = footprints(tree.axes[nodes[keep]].astype(np.float64) @ control.rotation.T,
+                            tree.half[nodes[keep]].astype(np.float64))
+        ps = cfg.patch_size
+        px0 = ox + np.arange(x0, x1) * ps                                  # patch corners
+        py0 = oy + np.arange(y0, y1) * ps
+        near_x = (px0[None, :] <= hi[:, 0:1]) & (px0[None, :] + ps >= lo[:, 0:1])   # (K, W)
+        near_y = (py0[None, :] <= hi[:, 1:2]) & (py0[None, :] + ps >= lo[:, 1:2])   # (K, H)
+        center = corners[keep].mean(axis=1)
+        dx = (px0 + 0.5 * ps)[None, None, :] - center[:, 0, None, None]   # (K, 1, W)
+        dy = (py0 + 0.5 * ps)[None, :, None] - center[:, 1, None, None]   # (K, H, 1)
+        ux, uy = u[:, 0, None, None], u[:, 1, None, None]
+        margin = reach + ps * math.sqrt(0.5)
+        shadow = ((np.abs(dx * ux + dy * uy) <= ext[:, 0, None, None] + margin)
+                  & (np.abs(dy * ux - dx * uy) <= ext[:, 1, None, None] + margin))
+        mask[y0:y1, x0:x1] = (shadow & near_x[:, None, :] & near_y[:, :, None]).any(axis=0)
+        return mask, cells
+
+    def root_reaches_field(self, control: VehicleControl) -> bool:
+        """Can the vehicle's root box meet any blade (a few host flops, no device work)?"""
+        corners = self._root_corners[control.index] @ control.rotation.T + control.position
+        lo, hi = corners.min(axis=0).tolist(), corners.max(axis=0).tolist()
+        reach = self.model.max_length
+        cfg = self.model.config
+        ox, oy = cfg.origin
+        cx, cy = cfg.cells
+        return bool(lo[2] <= reach and hi[2] >= 0.0 and hi[0] >= ox - reach
+                    and lo[0] <= ox + cx * cfg.cell_size + reach and hi[1] >= oy - reach
+                    and lo[1] <= oy + cy * cfg.cell_size + reach)

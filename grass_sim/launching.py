@@ -1,0 +1,59 @@
+"""Launch helpers for the host step: recorded Warp launches and job queues for CPU threads."""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Callable
+
+import warp as wp
+
+RECORDED_LAUNCHES = 256
+"""Recorded launches kept by default; more are dropped and re-recorded."""
+
+
+class RecordedLaunches:
+    """Warp launches recorded once and replayed with new leading arguments and dimension."""
+
+    def __init__(self, device: str, limit: int = RECORDED_LAUNCHES) -> None:
+        """Launches on `device`; at most `limit` records are kept."""
+        self.device = device
+        self.limit = limit
+        self._recorded: dict[tuple, tuple] = {}
+
+    def launch(self, kernel, slot: str, dim: int, head: list, inputs: list) -> None:
+        """`wp.launch(kernel, dim, head + inputs)` from a recorded launch: packing a kernel's
+        thirty arguments costs ~40 us of Python (holding the GIL) per launch, updating the
+        changed ones ~10. One record per kernel, slot (so threads never share one) and inputs."""
+        key = (kernel.key, slot, tuple(id(x) if isinstance(x, wp.array) else x for x in inputs))
+        entry = self._recorded.get(key)
+        if entry is None:
+            if len(self._recorded) > self.limit:
+                self._recorded.clear()
+            cmd = wp.launch(kernel, dim=dim, inputs=head + inputs, device=self.device,
+                            record_cmd=True)
+            # The inputs stay referenced, so no array in the key is freed and its id reused.
+            self._recorded[key] = (cmd, inputs, list(head))
+        else:
+            cmd, last = entry[0], entry[2]
+            for i, value in enumerate(head):
+                if value is not last[i]:
+                    cmd.set_param_at_index(i, value)
+                    last[i] = value
+            cmd.set_dim(dim)
+        cmd.launch()
+
+
+def in_turn(*jobs: Callable[[], None]) -> None:
+    """Run jobs one after the other (one job made of several)."""
+    for job in jobs:
+        job()
+
+
+def drain(jobs: deque) -> None:
+    """Run jobs from the left of a deque until none is left (several threads may drain it)."""
+    while True:
+        try:
+            job = jobs.popleft()
+        except IndexError:
+            return
+        job()

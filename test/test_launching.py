@@ -1,0 +1,60 @@
+"""Host-step helpers: recorded launches replay like fresh ones; the contact-mask reuse."""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from grass_sim.config import FieldConfig, VehicleSpec
+from grass_sim.control import VehicleControl, VehiclePose
+from grass_sim.culling import ContactCuller
+from grass_sim.launching import RecordedLaunches
+from grass_sim.model import build_model
+
+
+@wp.kernel
+def _scaled_pick(ids: wp.array(dtype=wp.int32), scale: float, src: wp.array(dtype=wp.float32),
+                 out: wp.array(dtype=wp.float32)):
+    i = wp.tid()
+    out[ids[i]] = scale * src[ids[i]]
+
+
+def test_a_recorded_launch_replays_with_new_leading_arguments_and_dimension():
+    src = wp.array(np.arange(10, dtype=np.float32) + 1.0, device='cpu')
+    out = wp.zeros(10, dtype=wp.float32, device='cpu')
+    launches = RecordedLaunches('cpu')
+    lists = [wp.array(np.array(ids, dtype=np.int32), device='cpu')
+             for ids in ([1, 2, 3], [7, 0], [4, 5, 6, 8, 9])]
+    expect = np.zeros(10, np.float32)
+    for k, ids in enumerate(lists):
+        scale = 2.0 if k < 2 else 3.0            # leading arguments: replayed with new values
+        launches.launch(_scaled_pick, 'slot', ids.shape[0], [ids, scale], [src, out])
+        picked = ids.numpy()
+        expect[picked] = scale * (picked + 1.0)
+        assert np.array_equal(out.numpy(), expect)
+    assert len(launches._recorded) == 1
+    other = wp.zeros(10, dtype=wp.float32, device='cpu')   # another input: another record
+    launches.launch(_scaled_pick, 'slot', 2, [lists[0], 5.0], [src, other])
+    assert len(launches._recorded) == 2
+    assert np.array_equal(other.numpy()[:4], [0.0, 10.0, 15.0, 0.0])   # dim 2: ids 1, 2 only
+    assert np.array_equal(out.numpy(), expect)
+
+
+def _control(x: float, yaw: float) -> VehicleControl:
+    pose = VehiclePose.from_xy_yaw(x, 0.5, yaw, speed=2.0)
+    return VehicleControl(0, pose.rotation(), np.asarray(pose.position, float),
+                          np.asarray(pose.velocity, float))
+
+
+def test_the_contact_mask_is_reused_only_for_the_same_pose_and_precision():
+    model = build_model(FieldConfig(size=(8.0, 6.0), blades_per_cell=64), [VehicleSpec()], 'cpu')
+    culler = ContactCuller(model)
+    a, cells = culler.contact_mask(_control(-1.0, 0.3), 3)
+    again, _ = culler.contact_mask(_control(-1.0, 0.3), 3)
+    assert again is a and not a.flags.writeable and cells > 0
+    moved, _ = culler.contact_mask(_control(1.5, 0.3), 3)
+    fresh, _ = ContactCuller(model)._contact_mask(_control(1.5, 0.3), 3)
+    assert moved is not a and np.array_equal(moved, fresh) and not np.array_equal(moved, a)
+    coarse, _ = culler.contact_mask(_control(1.5, 0.3), 0)
+    assert np.array_equal(coarse, ContactCuller(model)._contact_mask(_control(1.5, 0.3), 0)[0])
+    assert coarse.sum() >= moved.sum()          # the root box's shadow holds every node's
