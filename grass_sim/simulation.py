@@ -212,6 +212,7 @@ class Simulation:
         """All grass back to rest, the map cleared, time 0, velocity estimates forgotten."""
         with wp.ScopedDevice(self.device):
             reset_state(self.model, self.state)
+            self.solver.forget()
             if self.lod is not None:
                 self.lod.reset()
         for name in self._velocity:

@@ -25,7 +25,7 @@ from grass_sim.config import EXACT_DEPTH, SolverConfig
 from grass_sim.control import VehicleControl, control_row
 from grass_sim.culling import ContactCuller, dilate
 from grass_sim.kernels.collide import (CONTROL_WIDTH, clear_contacts, collide_segments,
-                                       place_boxes)
+                                       place_boxes, rearm_contacts)
 from grass_sim.kernels.deform import deform_blades
 from grass_sim.kernels.geometry import GATE_COUNT, GATE_MASK, GATE_NONE
 from grass_sim.kernels.propagate import propagate_generation, propagate_serial
@@ -104,6 +104,9 @@ class SolverTrample:
         self._reached = wp.zeros((2, model.layout.patch_count), dtype=wp.int32, device=d)
         self._lists: dict[str, wp.array] = {}
         self._launches = RecordedLaunches(d)
+        self._host_steps = 0
+        self._collided: dict[int, tuple] = {}
+        """Per vehicle: (control row bytes, host step, solver config) of its last collision."""
         self._culler = ContactCuller(model, cull)
         self._no_gate = wp.zeros(1, dtype=wp.int32, device=d)
         rows = max(1, len(v))
@@ -247,6 +250,7 @@ class SolverTrample:
         stats.generations = self.generations([math.hypot(*c.velocity.tolist())
                                               for c in moving])
         self.write_controls(moving, dt)
+        self._host_steps += 1
         self._host_stages(state, moving, masks, contact, stats)
         self.last_stats = stats
         return stats
@@ -318,6 +322,7 @@ class SolverTrample:
         for c in moving:
             self.place(c, recorded=True)
         if sum(int(np.count_nonzero(m)) for m in masks) > contact_ids.size:
+            self._collided.clear()
             self.clear(state, self._upload(contact_ids, 'contact'), contact_ids.size)
             for k, (c, mask) in enumerate(zip(moving, masks)):
                 ids = np.flatnonzero(mask.ravel())
@@ -327,9 +332,37 @@ class SolverTrample:
         jobs = []
         for k, (c, mask) in enumerate(zip(moving, masks)):
             ids = contact_ids if len(moving) == 1 else np.flatnonzero(mask.ravel())
-            jobs += self._jobs(collide_segments, ids, f'vehicle{k}',
-                               self._collide_inputs(state, c.index, False), self._threads)
+            if self._holds_still(state, c, ids):
+                jobs += self._jobs(rearm_contacts, ids, f'vehicle{k}', [
+                    c.index, state.num, state.hit_vehicle, state.gen, self._patch_hit,
+                    self._no_gate, GATE_NONE], self._threads)
+            else:
+                jobs += self._jobs(collide_segments, ids, f'vehicle{k}',
+                                   self._collide_inputs(state, c.index, False), self._threads)
         return jobs
+
+    def _holds_still(self, state: GrassState, control: VehicleControl,
+                     ids: np.ndarray) -> bool:
+        """Would this vehicle's collision write exactly what its last one did? Then it need not
+        run again (`rearm_contacts` restores its hits), and it is recorded as run now.
+
+        True when the vehicle stands still (zero velocity: its contacts are held, see
+        `deform_blades`, not exact precision), it collided in the last step alone on its
+        patches from the same pose with the same tuning, and no blade of its patches has
+        moved since (none of them is unsettled: a patch is unsettled after a step in which any
+        of its blades changed). The collision reads only those blades and the pose.
+        """
+        key = (self._control_rows[control.index].tobytes(), self._host_steps, self.config)
+        last = self._collided.get(control.index)
+        self._collided[control.index] = key
+        return bool(last is not None and last[0] == key[0] and last[1] == key[1] - 1
+                    and last[2] == self.config and self.config.precision < EXACT_DEPTH
+                    and self.blade_level is None and not np.any(control.velocity)
+                    and not state.unsettled[ids].any())
+
+    def forget(self) -> None:
+        """Forget what earlier steps did (call after the state was reset or written)."""
+        self._collided.clear()
 
     def step_resident(self, state: GrassState, controls: list[VehicleControl],
                       dt: float) -> StepStats:

@@ -170,3 +170,48 @@ def test_device_resident_step_equals_host_culled_step(precision):
     for key, value in snapshot(resident).items():
         assert np.array_equal(end[key], value), key
     assert np.array_equal(host.state.unsettled, resident.state.unsettled_dev.numpy() != 0)
+
+
+def test_a_vehicle_standing_still_holds_its_grass_and_needs_no_new_collision():
+    """The tank drives, stands on the grass, drives on; the other vehicle stands all along.
+
+    Under a standing vehicle (EqF = 0) the blades it touches keep their pose to the bit; its
+    collision is then reused instead of run again, and that gives bit-for-bit the state of
+    colliding every step, as does the GPU's step (run here on the CPU)."""
+    from grass_sim.solver import SolverTrample
+
+    def wide(threads: int) -> Simulation:
+        return Simulation(FIELD.replace(size=(16.0, 5.0)),
+                          [VehicleSpec(name='tank'), VehicleSpec(name='other')],
+                          SolverConfig(precision=3), device='cpu', threads=threads)
+
+    reuse, full, resident = wide(2), wide(2), wide(1)
+    full.solver._holds_still = lambda state, control, ids: False
+    resident.solver = SolverTrample(resident.model, resident.solver_config, threads=1,
+                                    resident=True)
+    reused = []
+    holds = reuse.solver._holds_still
+    reuse.solver._holds_still = lambda *a: reused.append(holds(*a)) or reused[-1]
+
+    def poses(i: int) -> dict:
+        x = -5.0 + 0.1 * min(i, 10) + 0.1 * max(0, i - 40)
+        speed = 0.0 if 10 <= i < 40 else 2.0
+        return {'tank': VehiclePose.from_xy_yaw(x, -0.4, 0.2, speed=speed),
+                'other': VehiclePose.from_xy_yaw(4.5, 0.5, 0.1, speed=0.0)}
+
+    held_nodes = []
+    for i in range(50):
+        for sim in (reuse, full, resident):
+            sim.step(poses(i), 0.05)
+        if i in (36, 38):
+            held_nodes.append(reuse.state.nodes.numpy().copy())
+        if i == 38:
+            hit = (reuse.state.num.numpy() > 0) & (reuse.state.hit_vehicle.numpy() == 0)
+    assert sum(reused) >= 40, 'both standing vehicles reuse their collisions'
+    assert hit.sum() > 500
+    assert np.array_equal(held_nodes[0][:, hit], held_nodes[1][:, hit])
+    assert np.abs(held_nodes[1][:, hit] - new_state(reuse.model).nodes.numpy()[:, hit]).max() > 0.05
+    want = snapshot(full)
+    for sim in (reuse, resident):
+        for key, value in snapshot(sim).items():
+            assert np.array_equal(want[key], value), key

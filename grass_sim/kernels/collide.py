@@ -262,3 +262,20 @@ def clear_contacts(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_
     num[b] = 0
     hit_vehicle[b] = -1
     travel_dir[b] = wp.vec3(0.0, 0.0, 0.0)
+
+
+@wp.kernel
+def rearm_contacts(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_patch: int,
+                   vehicle: int, num: wp.array(dtype=wp.int32),
+                   hit_vehicle: wp.array(dtype=wp.int32), gen: wp.array(dtype=wp.int32),
+                   patch_hit: wp.array(dtype=wp.int32), gate: wp.array(dtype=wp.int32),
+                   use_gate: int):
+    """What `collide_segments` (overwrite mode) writes again when nothing changed since it
+    last ran for this vehicle: its contact buffers still hold that run's hits (only `gen` was
+    reset by the bending), so the hit blades get gen = 0 and their patches patch_hit = 1."""
+    b = gated_blade(wp.tid() + start, patch_list, blades_per_patch, gate, use_gate)
+    if b < 0:
+        return
+    if hit_vehicle[b] == vehicle and num[b] > 0:
+        gen[b] = 0
+        patch_hit[b // blades_per_patch] = 1

@@ -118,17 +118,27 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
 
     Reached blades leave with gen = -1 (unreached again), so the next step starts clean.
 
+    A blade in contact under zero force (hit by a vehicle standing still: EqF = |V| EqN = 0,
+    eq. 7) is held: eq. 10 moves it by nothing, so it keeps its pose and lodging to the bit
+    (not re-projected by eq. 13 each step). Exact precision excepted, where a blade inside the
+    mesh still falls flat.
+
     A blade springing back whose tip is within settle_eps [m] of its lodged rest pose snaps onto
-    it; every other blade marks its patch as still moving (`moving[patch] = 1`).
+    it. Every blade whose pose changed marks its patch as moving (`moving[patch] = 1`): a patch
+    left unmarked is exactly as it was, and stays so until something touches it.
     """
     b = gated_blade(wp.tid() + start, patch_list, blades_per_patch, gate, use_gate)
     if b < 0:
         return
     alpha = step_scalars[0]
     root = nodes[0, b]
-    reached = gen[b] >= 0
+    g0 = gen[b]
+    reached = g0 >= 0
     if reached:
         gen[b] = -1     # the contact ends with this step: no generation leaks into the next
+        if g0 == 0 and exact == 0:
+            if wp.length_sq(force[b]) == 0.0:
+                return  # held by a vehicle standing still
     rest = lodge[b]
     seg = length[b] / float(segments)
     if not reached:
@@ -170,10 +180,10 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
         if cand[2] < rest[2]:
             lodge[b] = cand
         moving[b // blades_per_patch] = 1
-    elif wp.length(prev - (root + (float(segments) * seg) * rest)) < settle_eps:
-        for k in range(1, segments + 1):
-            nodes[k, b] = root + (float(k) * seg) * rest
     else:
+        if wp.length(prev - (root + (float(segments) * seg) * rest)) < settle_eps:
+            for k in range(1, segments + 1):
+                nodes[k, b] = root + (float(k) * seg) * rest
         moving[b // blades_per_patch] = 1
 
 
