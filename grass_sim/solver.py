@@ -287,13 +287,15 @@ class SolverTrample:
         if near is not None:
             hit = self._patch_hit.numpy().reshape(self._patch_shape) != 0
             self._patch_hit.zero_()
-            domain = dilate(hit, math.ceil(stats.generations / model.layout.side))
+            domain = dilate(_pushing(hit, moving, masks),
+                            math.ceil(stats.generations / model.layout.side))
             if self.blade_level is not None:
                 domain &= self.blade_level
             domain_ids = np.flatnonzero(domain.ravel())
             self.propagate(state, self._upload(domain_ids, 'domain'), domain_ids.size,
                            stats.generations, domain=domain)
             state.unsettled[domain_ids] = True
+            state.unsettled[hit.ravel() if level is None else hit.ravel() & level] = True
             active = state.unsettled if level is None else state.unsettled & level
         drain(far)                     # what the pool thread has not taken yet
         rest = np.flatnonzero(active if near is None else active & near)
@@ -576,6 +578,21 @@ class SolverTrample:
                 int(cfg.precision >= EXACT_DEPTH), len(model.vehicles),
                 self._mesh_ids, self._control, self._mesh_lo, self._mesh_hi,
                 1.5 * model.max_length, SETTLE_EPS, self._moving, *self._gate_args(gate)]
+
+
+def _pushing(hit: np.ndarray, moving: list[VehicleControl], masks: list[np.ndarray]
+             ) -> np.ndarray:
+    """The hit patches whose blades can push their neighbours (§3.3.1): not those of a
+    vehicle standing still, whose contacts have zero force (below any life threshold), unless
+    vehicles' patches overlap (their forces add up there)."""
+    still = [m for c, m in zip(moving, masks) if not np.any(c.velocity)]
+    if not still or sum(int(np.count_nonzero(m)) for m in masks) > int(
+            np.count_nonzero(np.logical_or.reduce(masks))):
+        return hit
+    out = hit.copy()
+    for m in still:
+        out &= ~m
+    return out
 
 
 def _cpu_affinity() -> set:
