@@ -297,14 +297,17 @@ class SolverTrample:
             state.unsettled[domain_ids] = True
             state.unsettled[hit.ravel() if level is None else hit.ravel() & level] = True
             active = state.unsettled if level is None else state.unsettled & level
+        # The rest in a queue too: each thread takes the next chunk when free, so neither
+        # waits long for the other at the end.
+        rest = deque(self._jobs(deform_blades,
+                                np.flatnonzero(active if near is None else active & near),
+                                'near', inputs, 2 * self._threads, flatten))
+        rest_done = self._pool.submit(drain, rest) if self._pool is not None else None
         drain(far)                     # what the pool thread has not taken yet
-        rest = np.flatnonzero(active if near is None else active & near)
-        here, futures = self._share(self._jobs(deform_blades, rest, 'near', inputs,
-                                               self._threads, flatten))
-        for job in here:
-            job()
-        for f in futures + ([far_done] if far_done is not None else []):
-            f.result()
+        drain(rest)
+        for f in (far_done, rest_done):
+            if f is not None:
+                f.result()
         active_ids = np.flatnonzero(active)
         stats.active_blades = active_ids.size * bpp
         if active_ids.size:
