@@ -116,9 +116,20 @@ def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp
         if mask == 0 or not boxes_overlap(lo, hi, box_lo[node], box_hi[node]):
             continue
         push = mask
-        if left[node] < 0 or depth[node] >= max_depth or children_inside[node] == 0:
+        terminal = left[node] < 0 or depth[node] >= max_depth
+        if node == 0 and not terminal and children_inside[0] != 0:
+            # The root is passed through (below), but one transform of the blade's bounding
+            # sphere still rejects the whole tree for the grass beside the vehicle: inside its
+            # loose map-frame AABB and the culled patches, yet clear of the box (5 % of the
+            # collision time under a turned tank, measured).
+            q = axes[0] * (mid - center[0])
+            h = half[0]
+            if wp.abs(q[0]) > h[0] + radius or wp.abs(q[1]) > h[1] + radius or \
+                    wp.abs(q[2]) > h[2] + radius:
+                continue
+        if terminal or children_inside[node] == 0:
             # (An inner node holding both children is not tested: that could only prune, and
-            # under the vehicle it is nearly always met, the root above all.)
+            # under the vehicle it is nearly always met.)
             c = center[node]
             m = axes[node]
             h = half[node]
