@@ -42,9 +42,11 @@ def place_vertex(prev: wp.vec3, target: wp.vec3, seg: float, clearance: float,
                  fallback: wp.vec3) -> wp.vec3:
     """Eq. 13 step: the vertex at distance seg from prev toward target, kept above clearance."""
     d = target - prev
-    if wp.length(d) < 1.0e-9:
+    n = wp.length(d)
+    if n < 1.0e-9:
         d = wp.vec3(0.0, 0.0, 1.0)
-    v = prev + seg * wp.normalize(d)
+        n = 1.0
+    v = prev + seg * (d / n)        # wp.normalize(d), without taking the length twice
     if v[2] < clearance:
         dz = clearance - prev[2]
         h = horizontal_dir(d, fallback)
