@@ -36,7 +36,8 @@ from grass_sim.model import GrassModel
 from grass_sim.state import GrassState
 
 SETTLE_EPS = 1.0e-3
-"""A blade whose tip is this close to its lodged rest pose [m] snaps onto it and stops moving."""
+"""A blade whose tip is this close to its lodged rest pose [m] snaps onto it (and is settled
+from the next step on)."""
 Gate = wp.array | tuple[wp.array, int] | None
 """Which listed patches a launch covers: all (None), those of a per-patch mask, or the first
 n of a device-built list (`SolverTrample._listed`)."""
@@ -119,7 +120,6 @@ class SolverTrample:
         self._scalars = self._control[rows]
         self._graphs: dict[tuple, object] = {}
         count = model.layout.patch_count
-        self._all_patches = wp.array(np.arange(count, dtype=np.int32), device=d)
         # Resident step: per-step patch lists built on the device (one per vehicle, the
         # propagation domain, the active patches) and their lengths (vehicles, domain, active).
         self._lists_dev = wp.zeros((len(v) + 2, count), dtype=wp.int32, device=d)
@@ -269,16 +269,18 @@ class SolverTrample:
         contact_ids = np.flatnonzero(contact.ravel())
         stats.contact_blades = contact_ids.size * bpp
         active = state.unsettled if level is None else state.unsettled & level
-        near = None
-        if contact_ids.size:
-            near = dilate(contact, math.ceil(stats.generations / model.layout.side)).ravel()
+        reach = math.ceil(stats.generations / model.layout.side)
+        # Vehicles whose patches overlap add up their forces there (see `_collide_jobs`).
+        overlap = sum(int(np.count_nonzero(m)) for m in masks) > contact_ids.size
+        near = dilate(contact, reach).ravel() if contact_ids.size else None
         self._moving.zero_()
         inputs = self._deform_inputs(state)
         flatten = [state.nodes, model.segments, model.rest_tip_z, state.patch_flat,
                    self._no_gate, 0]
         far = deque(self._jobs(deform_blades, np.flatnonzero(active & ~near), 'far', inputs,
                                2 * self._threads, flatten) if near is not None else [])
-        here, futures = self._share(self._collide_jobs(state, moving, masks, contact_ids))
+        here, futures = self._share(self._collide_jobs(state, moving, masks, contact_ids,
+                                                       overlap))
         far_done = self._pool.submit(drain, far) if far and self._pool is not None else None
         for job in here:
             job()
@@ -287,8 +289,7 @@ class SolverTrample:
         if near is not None:
             hit = self._patch_hit.numpy().reshape(self._patch_shape) != 0
             self._patch_hit.zero_()
-            domain = dilate(_pushing(hit, moving, masks),
-                            math.ceil(stats.generations / model.layout.side))
+            domain = dilate(hit if overlap else _pushing(hit, moving, masks), reach)
             if self.blade_level is not None:
                 domain &= self.blade_level
             domain_ids = np.flatnonzero(domain.ravel())
@@ -314,19 +315,20 @@ class SolverTrample:
             state.unsettled[active_ids] = self._moving.numpy()[active_ids] != 0
 
     def _collide_jobs(self, state: GrassState, moving: list[VehicleControl],
-                      masks: list[np.ndarray], contact_ids: np.ndarray
+                      masks: list[np.ndarray], contact_ids: np.ndarray, overlap: bool
                       ) -> list[Callable[[], None]]:
         """The collision launches, each vehicle over its own patches (`masks`), in shares.
 
         Vehicles whose patches do not overlap each overwrite their own blades' contacts and run
-        in any order. Overlapping ones clear the union first and add their forces in vehicle
-        order (a float sum's bits depend on it), so they are run here, not returned.
+        in any order. Where they `overlap`, they clear the union (`contact_ids`) first and add
+        their forces in vehicle order (a float sum's bits depend on it), so they are run here,
+        not returned.
         """
         if contact_ids.size == 0:
             return []
         for c in moving:
             self.place(c, recorded=True)
-        if sum(int(np.count_nonzero(m)) for m in masks) > contact_ids.size:
+        if overlap:
             self._collided.clear()
             self.clear(state, self._upload(contact_ids, 'contact'), contact_ids.size)
             for k, (c, mask) in enumerate(zip(moving, masks)):
@@ -357,13 +359,12 @@ class SolverTrample:
         moved since (none of them is unsettled: a patch is unsettled after a step in which any
         of its blades changed). The collision reads only those blades and the pose.
         """
-        key = (self._control_rows[control.index].tobytes(), self._host_steps, self.config)
+        row = self._control_rows[control.index].tobytes()
         last = self._collided.get(control.index)
-        self._collided[control.index] = key
-        return bool(last is not None and last[0] == key[0] and last[1] == key[1] - 1
-                    and last[2] == self.config and self.config.precision < EXACT_DEPTH
-                    and self.blade_level is None and not np.any(control.velocity)
-                    and not state.unsettled[ids].any())
+        self._collided[control.index] = (row, self._host_steps, self.config)
+        return bool(last == (row, self._host_steps - 1, self.config)
+                    and self.config.precision < EXACT_DEPTH and self.blade_level is None
+                    and not np.any(control.velocity) and not state.unsettled[ids].any())
 
     def forget(self) -> None:
         """Forget what earlier steps did (call after the state was reset or written)."""
@@ -586,15 +587,12 @@ class SolverTrample:
 def _pushing(hit: np.ndarray, moving: list[VehicleControl], masks: list[np.ndarray]
              ) -> np.ndarray:
     """The hit patches whose blades can push their neighbours (§3.3.1): not those of a
-    vehicle standing still, whose contacts have zero force (below any life threshold), unless
-    vehicles' patches overlap (their forces add up there)."""
-    still = [m for c, m in zip(moving, masks) if not np.any(c.velocity)]
-    if not still or sum(int(np.count_nonzero(m)) for m in masks) > int(
-            np.count_nonzero(np.logical_or.reduce(masks))):
-        return hit
-    out = hit.copy()
-    for m in still:
-        out &= ~m
+    vehicle standing still, whose contacts have zero force (below any life threshold). For
+    vehicles on patches of their own (where they overlap, their forces add up)."""
+    out = hit
+    for c, m in zip(moving, masks):
+        if not np.any(c.velocity):
+            out = out & ~m
     return out
 
 
