@@ -20,16 +20,6 @@ CULL_DEPTH = 6
 precision, so culling stays conservative)."""
 
 
-def box_corners(tree, nodes: np.ndarray) -> np.ndarray:
-    """Corners of the tree's boxes `nodes`, (K, 8, 3) vehicle frame [m]."""
-    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
-                     dtype=np.float64)
-    half = tree.half[nodes].astype(np.float64)            # (K, 3)
-    axes = tree.axes[nodes].astype(np.float64)            # (K, 3, 3) rows u v w
-    offs = np.einsum('ci,ki,kij->kcj', signs, half, axes)
-    return tree.center[nodes][:, None, :].astype(np.float64) + offs
-
-
 def dilate(mask: np.ndarray, r: int) -> np.ndarray:
     """Boolean (rows, cols) mask grown by r cells in x and y (a square structuring element)."""
     out = mask
@@ -67,7 +57,8 @@ class ContactCuller:
         """Culling for `model`'s field and vehicles; cull=False lets every patch through."""
         self.model = model
         self.cull = cull
-        self._root_corners = [box_corners(m.tree, np.array([0]))[0] for m in model.vehicles]
+        # Every box's corners (vehicle frame), computed once: the poses only move them.
+        self._corners = [m.tree.node_corners() for m in model.vehicles]
         self._masks: dict[int, tuple] = {}
 
     def contact_mask(self, control: VehicleControl, precision: int) -> tuple[np.ndarray, int]:
@@ -98,7 +89,7 @@ class ContactCuller:
         if not self.cull:
             cx, cy = model.config.cells
             return ~mask, cx * cy
-        root = self._root_corners[control.index] @ control.rotation.T + control.position
+        root = self._corners[control.index][0] @ control.rotation.T + control.position
         lo, hi = root.min(axis=0), root.max(axis=0)
         if lo[2] > reach or hi[2] < 0.0:
             return mask, 0
@@ -112,7 +103,7 @@ class ContactCuller:
             return mask, 0
         depth = min(precision, CULL_DEPTH)
         nodes = tree.cut(depth)
-        corners = box_corners(tree, nodes) @ control.rotation.T + control.position
+        corners = self._corners[control.index][nodes] @ control.rotation.T + control.position
         nlo, nhi = corners.min(axis=1), corners.max(axis=1)
         keep = np.flatnonzero((nlo[:, 2] <= reach) & (nhi[:, 2] >= 0.0))
         if keep.size == 0:
@@ -140,7 +131,7 @@ class ContactCuller:
 
     def root_reaches_field(self, control: VehicleControl) -> bool:
         """Can the vehicle's root box meet any blade (a few host flops, no device work)?"""
-        corners = self._root_corners[control.index] @ control.rotation.T + control.position
+        corners = self._corners[control.index][0] @ control.rotation.T + control.position
         lo, hi = corners.min(axis=0).tolist(), corners.max(axis=0).tolist()
         reach = self.model.max_length
         cfg = self.model.config
