@@ -80,6 +80,16 @@ def boxes_overlap(lo: wp.vec3, hi: wp.vec3, a: wp.vec3, b: wp.vec3) -> bool:
 
 
 @wp.func
+def sphere_misses_box(mid: wp.vec3, radius: float, center: wp.vec3, axes: wp.mat33,
+                      half: wp.vec3) -> bool:
+    """Is the sphere (mid, radius) clear of the box (centre, rows u v w, half) along one of the
+    box's axes? Then nothing inside the sphere meets the box. Map frame."""
+    q = axes * (mid - center)
+    return wp.abs(q[0]) > half[0] + radius or wp.abs(q[1]) > half[1] + radius or \
+        wp.abs(q[2]) > half[2] + radius
+
+
+@wp.func
 def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp.vec3,
                  hi: wp.vec3, center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
                  half: wp.array(dtype=wp.vec3), eqn: wp.array(dtype=wp.vec3),
@@ -122,10 +132,7 @@ def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp
             # sphere still rejects the whole tree for the grass beside the vehicle: inside its
             # loose map-frame AABB and the culled patches, yet clear of the box (5 % of the
             # collision time under a turned tank, measured).
-            q = axes[0] * (mid - center[0])
-            h = half[0]
-            if wp.abs(q[0]) > h[0] + radius or wp.abs(q[1]) > h[1] + radius or \
-                    wp.abs(q[2]) > h[2] + radius:
+            if sphere_misses_box(mid, radius, center[0], axes[0], half[0]):
                 continue
         if terminal or children_inside[node] == 0:
             # (An inner node holding both children is not tested: that could only prune, and
@@ -135,9 +142,7 @@ def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp
             h = half[node]
             # The blade's bounding sphere against the box: one transform rejects what a
             # turned box's loose map-frame AABB let through, before the segment tests' five.
-            q = m * (mid - c)
-            if wp.abs(q[0]) > h[0] + radius or wp.abs(q[1]) > h[1] + radius or \
-                    wp.abs(q[2]) > h[2] + radius:
+            if sphere_misses_box(mid, radius, c, m, h):
                 continue
             hit = int(0)
             la = m * (nodes[0, b] - c)          # each vertex into box coordinates once

@@ -94,7 +94,9 @@ def patch_blade(tid: int, patch_list: wp.array(dtype=wp.int32), blades_per_patch
     return patch_list[q] * blades_per_patch + (tid - q * blades_per_patch)
 
 
-GATE_NONE, GATE_MASK, GATE_COUNT = 0, 1, 2
+GATE_NONE = wp.constant(0)
+GATE_MASK = wp.constant(1)
+GATE_COUNT = wp.constant(2)
 """`use_gate` modes of the per-blade kernels: every listed blade; only blades whose patch has
 gate[patch] != 0; only the first gate[0] listed patches (a list built on the device)."""
 
@@ -108,11 +110,11 @@ def gated_blade(i: int, patch_list: wp.array(dtype=wp.int32), blades_per_patch: 
     gate[0] (patches) are idle, so a captured graph launches fixed dimensions over lists whose
     lengths change every step.
     """
-    if use_gate == 2:
+    if use_gate == GATE_COUNT:
         if i >= gate[0] * blades_per_patch:
             return -1
     b = patch_blade(i, patch_list, blades_per_patch)
-    if use_gate == 1:
+    if use_gate == GATE_MASK:
         if gate[b // blades_per_patch] == 0:
             return -1
     return b

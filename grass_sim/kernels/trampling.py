@@ -2,6 +2,8 @@
 
 import warp as wp
 
+from grass_sim.kernels.geometry import GATE_COUNT, GATE_MASK
+
 wp.set_module_options({'enable_backward': False})
 
 
@@ -16,14 +18,14 @@ def patch_flattened(patch_list: wp.array(dtype=wp.int32), blades_per_patch: int,
                     nodes: wp.array2d(dtype=wp.vec3), segments: int,
                     rest_tip_z: wp.array(dtype=wp.float32), flattened: wp.array(dtype=wp.float32),
                     gate: wp.array(dtype=wp.int32), use_gate: int):
-    """Mean flattened fraction of the blades of each listed patch (use_gate 1: only where
-    gate[p] != 0; 2: only the first gate[0] listed patches, see `geometry.gated_blade`)."""
+    """Mean flattened fraction of the blades of each listed patch (gated per patch as
+    `geometry.gated_blade` gates blades: GATE_MASK, or GATE_COUNT)."""
     i = wp.tid()
-    if use_gate == 2:
+    if use_gate == GATE_COUNT:
         if i >= gate[0]:
             return
     p = patch_list[i]
-    if use_gate == 1:
+    if use_gate == GATE_MASK:
         if gate[p] == 0:
             return
     total = float(0.0)
