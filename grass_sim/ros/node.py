@@ -823,10 +823,7 @@ class GrassSimNode(Node):
         if last is None or self._reset_pending:
             return True
         since = now - last
-        with self._input_lock:
-            fresh = any(state.fresh for state in self._inputs.values())
-            newest = max((state.received_at_ns for state in self._inputs.values()
-                          if state.pose is not None), default=None)
+        fresh, newest = self._pose_flow()
         if fresh and since >= POSE_STEP_AFTER * period_ns:
             return True
         if not tick:
@@ -834,13 +831,19 @@ class GrassSimNode(Node):
         flowing = newest is not None and now - newest < FLOWING_PERIODS * period_ns
         return since >= (FLOWING_PERIODS if flowing else TICK_SLACK) * period_ns
 
+    def _pose_flow(self) -> tuple[bool, int | None]:
+        """(whether a pose not stepped yet waits, node-clock time [ns] the newest pose came)."""
+        with self._input_lock:
+            states = list(self._inputs.values())
+            return (any(state.fresh for state in states),
+                    max((state.received_at_ns for state in states if state.pose is not None),
+                        default=None))
+
     def _early_pose_s(self, now: int, period_ns: float) -> float | None:
         """Seconds until a fresh pose may step (POSE_STEP_AFTER of a period after the last
         step, on the node clock, slept as wall time), or None when no pose waits."""
         last = self._last_step_ns
-        with self._input_lock:
-            fresh = any(state.fresh for state in self._inputs.values())
-        if not fresh or last is None:
+        if last is None or not self._pose_flow()[0]:
             return None
         wait_ns = last + POSE_STEP_AFTER * period_ns - now
         return min(max(wait_ns, 0.0), period_ns) * 1e-9
