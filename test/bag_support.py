@@ -1,7 +1,11 @@
-"""Shared helper for the tests that build bags: the `bags/make_bags.py` script as a module."""
+"""Shared helpers for the tests that build or read bags: the `bags/make_bags.py` script as a
+module, and an MCAP file read back with the `mcap` reader and the `mcap_ros2` decoder."""
 
 import importlib.util
 from pathlib import Path
+
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
 
 MAKE_BAGS = Path(__file__).resolve().parent.parent / 'bags' / 'make_bags.py'
 
@@ -12,3 +16,14 @@ def load_make_bags():
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def read_mcap(path: Path):
+    """(header, summary, metadata records by name, [(schema, channel, message, decoded)]) of an
+    MCAP file, messages in log-time order."""
+    with open(path, 'rb') as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        header, summary = reader.get_header(), reader.get_summary()
+        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        decoded = list(reader.iter_decoded_messages(log_time_order=True))
+    return header, summary, metadata, decoded

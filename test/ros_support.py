@@ -1,6 +1,8 @@
 """Shared helpers for the in-process ROS tests (one rclpy context per test module)."""
 
 import os
+import time
+from typing import Callable
 
 import rclpy
 
@@ -21,3 +23,20 @@ def ros_context(domain_id: int):
         os.environ.pop('ROS_AUTOMATIC_DISCOVERY_RANGE', None)
     else:
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = saved
+
+
+def spin_for(executor, seconds: float) -> None:
+    """Spin `executor` for `seconds` of wall time."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        executor.spin_once(timeout_sec=0.005)
+
+
+def spin_until(executor, done: Callable[[], bool], timeout: float) -> bool:
+    """Spin `executor` until `done()` or `timeout` [s] passed; returns `done()`."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if done():
+            return True
+        executor.spin_once(timeout_sec=0.01)
+    return done()

@@ -210,7 +210,8 @@ def test_a_vehicle_standing_still_holds_its_grass_and_needs_no_new_collision():
     assert sum(reused) >= 40, 'both standing vehicles reuse their collisions'
     assert hit.sum() > 500
     assert np.array_equal(held_nodes[0][:, hit], held_nodes[1][:, hit])
-    assert np.abs(held_nodes[1][:, hit] - new_state(reuse.model).nodes.numpy()[:, hit]).max() > 0.05
+    rest = new_state(reuse.model).nodes.numpy()
+    assert np.abs(held_nodes[1][:, hit] - rest[:, hit]).max() > 0.05
     want = snapshot(full)
     for sim in (reuse, resident):
         for key, value in snapshot(sim).items():

@@ -25,8 +25,6 @@ from typing import Any, Callable
 
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseStamped
-from mcap.reader import make_reader
-from mcap_ros2.decoder import DecoderFactory
 from nav_msgs.msg import OccupancyGrid, Odometry
 import numpy as np
 import pytest
@@ -37,7 +35,8 @@ from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
 import yaml
 
-from ros_support import ros_context
+from bag_support import read_mcap
+from ros_support import ros_context, spin_for, spin_until
 from grass_sim.io import qos, ros_types
 from grass_sim.io.bag_reader import open_bag
 from grass_sim.io.recorder import PARAMETERS_METADATA
@@ -76,17 +75,10 @@ class Spinner:
             self.executor.add_node(node)
 
     def spin_for(self, seconds: float) -> None:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.005)
+        spin_for(self.executor, seconds)
 
     def spin_until(self, done: Callable[[], bool], timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if done():
-                return True
-            self.executor.spin_once(timeout_sec=0.01)
-        return done()
+        return spin_until(self.executor, done, timeout)
 
     def close(self) -> None:
         self.executor.shutdown()
@@ -110,20 +102,9 @@ def odom_msg(x: float, y: float, stamp: Time) -> Odometry:
     return msg
 
 
-def read_mcap(path: Path):
-    """(header, summary, metadata records, [(channel, message, decoded)]) of an MCAP file."""
-    with open(path, 'rb') as stream:
-        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
-        header, summary = reader.get_header(), reader.get_summary()
-        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-        decoded = [(c, m, d) for _, c, m, d in reader.iter_decoded_messages(
-            log_time_order=True)]
-    return header, summary, metadata, decoded
-
-
 def by_topic(decoded) -> dict[str, list]:
     topics: dict[str, list] = {}
-    for channel, message, msg in decoded:
+    for _, channel, message, msg in decoded:
         topics.setdefault(channel.topic, []).append((message, msg))
     return topics
 
@@ -279,7 +260,7 @@ def test_sim_time_recording_logs_sim_time_and_clock(context, tmp_path) -> None:
     _, summary, _, decoded = read_mcap(path)
     topics = by_topic(decoded)
     assert summary.statistics is not None
-    assert all(m.log_time >= t0 for _, m, _ in decoded)        # nothing at clock 0
+    assert all(m.log_time >= t0 for _, _, m, _ in decoded)        # nothing at clock 0
     clocks = [msg.clock.sec * 10**9 + msg.clock.nanosec for _, msg in topics['/clock']]
     assert len(clocks) >= 30 and clocks == [m.log_time for m, _ in topics['/clock']]
     inputs = topics['/simrec/tank/pose']

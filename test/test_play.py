@@ -36,6 +36,7 @@ from grass_sim import cli  # noqa: E402
 from grass_sim.io import qos  # noqa: E402
 from grass_sim.io.mcap_writer import SessionWriter  # noqa: E402
 from grass_sim.ros.play import BagPlayer  # noqa: E402
+from ros_support import spin_until  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 T0 = 1_700_000_000 * 10**9
@@ -120,12 +121,7 @@ class _Listener:
         self.clock.append((time.monotonic(), msg.clock.sec * 10**9 + msg.clock.nanosec))
 
     def spin_until(self, done, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if done():
-                return True
-            self.executor.spin_once(timeout_sec=0.01)
-        return done()
+        return spin_until(self.executor, done, timeout_s)
 
     def close(self) -> None:
         self.executor.remove_node(self.node)

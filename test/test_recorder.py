@@ -15,7 +15,6 @@ import sys
 import textwrap
 
 from mcap.reader import make_reader
-from mcap_ros2.decoder import DecoderFactory
 import numpy as np
 import pytest
 import yaml
@@ -30,6 +29,7 @@ from rosbags.interfaces import QosDurability, QosReliability  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 
+from bag_support import read_mcap  # noqa: E402
 from grass_sim.errors import GrassSimError  # noqa: E402
 from grass_sim.io import bag_reader, qos, ros_types  # noqa: E402
 from grass_sim.io.recorder import (  # noqa: E402
@@ -90,19 +90,10 @@ def _record(path: Path, steps: int = 10) -> dict:
     return written
 
 
-def _read(path: Path):
-    with open(path, 'rb') as stream:
-        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
-        header, summary = reader.get_header(), reader.get_summary()
-        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-        decoded = list(reader.iter_decoded_messages(log_time_order=True))
-    return header, summary, metadata, decoded
-
-
 def test_file_follows_rosbag2_rules(tmp_path):
     path = tmp_path / 'session.mcap'
     _record(path)
-    header, summary, metadata, _ = _read(path)
+    header, summary, metadata, _ = read_mcap(path)
     assert header.profile == 'ros2'
     assert summary.statistics is not None
     assert summary.statistics.message_count == 10 + 10 + 2 + 10 + 1 + 1  # 34
@@ -133,7 +124,7 @@ def test_file_follows_rosbag2_rules(tmp_path):
 def test_messages_round_trip_with_mcap_ros2(tmp_path):
     path = tmp_path / 'session.mcap'
     written = _record(path)
-    _, _, _, decoded = _read(path)
+    _, _, _, decoded = read_mcap(path)
     by_topic: dict[str, list] = {}
     for _, channel, message, msg in decoded:
         by_topic.setdefault(channel.topic, []).append((message, msg))

@@ -11,11 +11,10 @@ import struct
 
 from mcap.reader import make_reader
 from mcap.writer import Writer
-from mcap_ros2.decoder import DecoderFactory
 import numpy as np
 import pytest
 
-from bag_support import load_make_bags
+from bag_support import load_make_bags, read_mcap
 from grass_sim import cli
 from grass_sim.errors import BagError, ParameterError
 from grass_sim.io import qos
@@ -77,9 +76,7 @@ def _replay_cli(capsys, bag: Path, small: Path, tmp_path: Path, *extra):
 
 
 def _read_out(path: Path):
-    with open(path, 'rb') as stream:
-        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
-        return list(reader.iter_decoded_messages(log_time_order=True))
+    return read_mcap(path)[3]
 
 
 # -- core behaviour ----------------------------------------------------------------------------

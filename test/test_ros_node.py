@@ -35,6 +35,7 @@ from grass_sim.errors import ParameterError
 from grass_sim.lod import LodConfig
 from grass_sim.ros import params
 from grass_sim.ros.node import GrassSimNode, main, MAP_QOS
+from ros_support import spin_for, spin_until
 
 REPO = Path(__file__).resolve().parents[1]
 DOMAIN_ID = str(1 + os.getpid() % 100)
@@ -102,17 +103,10 @@ class Harness:
             RELIABLE)
 
     def spin_for(self, seconds: float) -> None:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.005)
+        spin_for(self.executor, seconds)
 
     def spin_until(self, done: Callable[[], bool], timeout: float = 5.0) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if done():
-                return True
-            self.executor.spin_once(timeout_sec=0.01)
-        return done()
+        return spin_until(self.executor, done, timeout)
 
     def receive(self, msg_type, topic: str, qos, done=lambda m: True, timeout: float = 5.0):
         """Subscribe (now), spin until a message satisfying `done` arrives, return it."""
