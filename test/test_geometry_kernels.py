@@ -377,6 +377,31 @@ def _report(kind, bad):
     return dict(zip(names.tolist(), counts.tolist()))
 
 
+def _assert_decisive_and_balanced(kind, clr, hit_share: tuple[float, float]) -> None:
+    """Most cases clear of the float band, hits among them within `hit_share`, many near the
+    boundary, and the 'touching' kind inside the band."""
+    assert len(clr) >= 2000
+    clear = np.abs(clr) > BAND
+    assert clear.mean() > 0.85
+    hits = clr < -BAND
+    assert hit_share[0] < hits.sum() / clear.sum() < hit_share[1]
+    near = clear & (np.abs(clr) < 1e-2)
+    assert near.sum() >= 400, 'too few near-boundary cases'
+    assert np.all(np.abs(clr[kind == 'touching']) <= BAND)
+
+
+def _assert_agrees_outside_band(got, kind, clr, kinds) -> None:
+    """The predicate matches the reference wherever the reference is clear of the float band;
+    each of `kinds` shows both outcomes."""
+    clear = np.abs(clr) > BAND
+    wrong = clear & (got != (clr < 0.0))
+    assert not wrong.any(), (f'{wrong.sum()} disagreements outside the band: '
+                             f'{_report(kind, wrong)}; first {np.flatnonzero(wrong)[:5]}')
+    for k in kinds:
+        sel = (kind == k) & clear
+        assert got[sel].any() and (~got[sel]).any(), k   # both outcomes exercised
+
+
 def test_sat_reference_matches_dense_sampling(obb):
     """The SAT reference agrees with sampling wherever the sample spacing can resolve it."""
     a, b, c, ax, h, kind, clr = obb
@@ -391,26 +416,14 @@ def test_sat_reference_matches_dense_sampling(obb):
 
 def test_obb_cases_are_mostly_decisive_and_balanced(obb):
     a, b, c, ax, h, kind, clr = obb
-    assert len(a) >= 2000
-    clear = np.abs(clr) > BAND
-    assert clear.mean() > 0.85
-    hits = clr < -BAND
-    assert 0.25 < hits.sum() / clear.sum() < 0.75
-    near = clear & (np.abs(clr) < 1e-2)
-    assert near.sum() >= 400, 'too few near-boundary cases'
-    assert np.all(np.abs(clr[kind == 'touching']) <= BAND)
+    assert len(a) == len(clr)
+    _assert_decisive_and_balanced(kind, clr, (0.25, 0.75))
 
 
 def test_segment_hits_obb_agrees_with_separating_axis_reference(obb):
     a, b, c, ax, h, kind, clr = obb
-    got = warp_obb(a, b, c, ax, h)
-    clear = np.abs(clr) > BAND
-    wrong = clear & (got != (clr < 0.0))
-    assert not wrong.any(), (f'{wrong.sum()} disagreements outside the band: '
-                             f'{_report(kind, wrong)}; first {np.flatnonzero(wrong)[:5]}')
-    for k in ('face-parallel', 'edge-corner', 'axis-parallel', 'point'):
-        sel = (kind == k) & clear
-        assert got[sel].any() and (~got[sel]).any(), k   # both outcomes exercised
+    _assert_agrees_outside_band(warp_obb(a, b, c, ax, h), kind, clr,
+                                ('face-parallel', 'edge-corner', 'axis-parallel', 'point'))
 
 
 def test_segment_hits_obb_known_cases():
@@ -439,27 +452,15 @@ def test_segment_hits_obb_known_cases():
 
 def test_triangle_cases_are_mostly_decisive_and_balanced(tri):
     a, b, p0, p1, p2, kind, clr = tri
-    assert len(a) >= 2000
-    clear = np.abs(clr) > BAND
-    assert clear.mean() > 0.85
-    hits = clr < -BAND
-    assert 0.2 < hits.sum() / clear.sum() < 0.8
-    near = clear & (np.abs(clr) < 1e-2)
-    assert near.sum() >= 400, 'too few near-boundary cases'
-    assert np.all(np.abs(clr[kind == 'touching']) <= BAND)
+    assert len(a) == len(clr)
+    _assert_decisive_and_balanced(kind, clr, (0.2, 0.8))
 
 
 def test_segment_hits_triangle_agrees_with_plane_barycentric_reference(tri):
     a, b, p0, p1, p2, kind, clr = tri
     got = warp_tri(a, b, p0, p1, p2)
-    clear = np.abs(clr) > BAND
-    wrong = clear & (got != (clr < 0.0))
-    assert not wrong.any(), (f'{wrong.sum()} disagreements outside the band: '
-                             f'{_report(kind, wrong)}; first {np.flatnonzero(wrong)[:5]}')
-    for k in ('edge', 'endpoint', 'random'):
-        sel = (kind == k) & clear
-        assert got[sel].any() and (~got[sel]).any(), k
-    assert not got[(kind == 'parallel') & clear].any()
+    _assert_agrees_outside_band(got, kind, clr, ('edge', 'endpoint', 'random'))
+    assert not got[(kind == 'parallel') & (np.abs(clr) > BAND)].any()
 
 
 def test_segment_hits_triangle_known_cases():
