@@ -235,6 +235,52 @@ def test_rosbags_opens_the_recording(session) -> None:
 
 # ---- in process, sim time -------------------------------------------------------------------
 
+def test_write_errors_and_a_full_backlog_are_counted_and_the_file_stays_readable(
+        context, tmp_path, monkeypatch) -> None:
+    """A failing write (disk full) and a writer too far behind drop those messages only: they
+    are counted in the stats' `record_errors`, the node goes on, the file closes readable."""
+    import grass_sim.ros.node as node_module
+
+    path = tmp_path / 'errors.mcap'
+    node = GrassSimNode(context=context, namespace='/recerr', parameter_overrides=overrides(
+        **{'record.path': str(path), 'record.markers': False}))
+    h = Spinner(context, node)
+    rec = node.recording
+
+    def disk_full(*args, **kwargs):
+        raise OSError(28, 'No space left on device')
+
+    try:
+        tank = h.probe.create_publisher(PoseStamped, '/recerr/tank/pose', 10)
+        assert h.spin_until(lambda: tank.get_subscription_count() > 0, 5.0)
+        with monkeypatch.context() as patch:
+            patch.setattr(rec.recorder, 'record_map', disk_full)
+            for k in range(25):
+                tank.publish(pose_msg(-4.0 + 0.1 * k, 0.0, 0.0,
+                                      node.get_clock().now().to_msg()))
+                h.spin_for(0.02)
+            assert h.spin_until(lambda: rec.errors >= 1, 5.0)
+        failed = rec.errors
+        with monkeypatch.context() as patch:
+            patch.setattr(node_module, 'RECORD_BACKLOG_BYTES', 0)
+            rec.stats('{"backlog_probe": 1}')
+        assert rec.errors == failed + 1
+        for k in range(25):
+            tank.publish(pose_msg(-1.5 + 0.1 * k, 0.0, 0.0, node.get_clock().now().to_msg()))
+            h.spin_for(0.02)
+        assert h.spin_until(lambda: node.stats()['record_errors'] >= failed + 1, 5.0)
+    finally:
+        h.close()
+        node.destroy_node()
+    _, summary, _, decoded = read_mcap(path)
+    topics = by_topic(decoded)
+    assert summary.statistics is not None
+    assert len(topics['/recerr/tank/pose']) >= 40                 # inputs kept all along
+    assert topics.get('/recerr/grass_sim/trampling_map'), 'maps after the disk came back'
+    assert not any(b'backlog_probe' in bytes(m.data) for m, _ in topics.get(
+        '/recerr/grass_sim/stats', []))
+
+
 def test_sim_time_recording_logs_sim_time_and_clock(context, tmp_path) -> None:
     path = tmp_path / 'sim.mcap'
     node = GrassSimNode(context=context, namespace='/simrec', parameter_overrides=overrides(
