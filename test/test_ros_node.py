@@ -670,3 +670,14 @@ def test_a_pose_that_comes_early_steps_when_the_rate_allows(driven: Harness, mon
         node._last_step_ns, node._sim_tick = saved
         with node._input_lock:
             state.fresh = was_fresh
+
+
+def test_async_publication_is_the_default_but_a_chosen_mode_is_kept(monkeypatch) -> None:
+    from grass_sim.ros.node import PUBLICATION_MODE_ENV, use_async_publication
+
+    monkeypatch.delenv(PUBLICATION_MODE_ENV, raising=False)
+    use_async_publication()
+    assert os.environ[PUBLICATION_MODE_ENV] == 'ASYNCHRONOUS'
+    monkeypatch.setenv(PUBLICATION_MODE_ENV, 'SYNCHRONOUS')
+    use_async_publication()
+    assert os.environ[PUBLICATION_MODE_ENV] == 'SYNCHRONOUS'
