@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from collections import deque
-from typing import Callable
 
 import warp as wp
 
@@ -41,12 +40,6 @@ class RecordedLaunches:
                     last[i] = value
             cmd.set_dim(dim)
         cmd.launch()
-
-
-def in_turn(*jobs: Callable[[], None]) -> None:
-    """Run jobs one after the other (one job made of several)."""
-    for job in jobs:
-        job()
 
 
 def drain(jobs: deque) -> None:

@@ -121,7 +121,7 @@ class Simulation:
             self.model: GrassModel = build_model(field, vehicles, self.device)
             self.solver = SolverTrample(self.model, solver or SolverConfig(), threads=threads,
                                         cull=cull)
-            self.state: GrassState = new_state(self.model)
+            self._state: GrassState = new_state(self.model)
             self.lod: LodController | None = None if lod is None else LodController(self, lod)
         self._velocity = {n: _VelocityEstimate() for n in names}
         self._poses: dict[str, VehiclePose] = {}
@@ -196,7 +196,7 @@ class Simulation:
         with wp.ScopedDevice(self.device):
             if self.lod is not None:
                 self.lod.begin_step(controls)
-            stats: StepStats = self.solver.step(self.state, controls, float(dt))
+            stats: StepStats = self.solver.step(self._state, controls, float(dt))
             if self.lod is not None:
                 self.lod.end_step(controls)
             if wait:
@@ -207,6 +207,13 @@ class Simulation:
     def wait(self) -> None:
         """Block until every queued step has finished (see `step(..., wait=False)`)."""
         wp.synchronize_device(self.device)
+
+    @property
+    def state(self) -> GrassState:
+        """The grass state (time-varying arrays), its per-patch flattened fractions brought up
+        to date (`SolverTrample.refresh`)."""
+        self.solver.refresh(self._state)
+        return self._state
 
     def reset(self) -> None:
         """All grass back to rest, the map cleared, time 0, velocity estimates forgotten."""

@@ -24,14 +24,14 @@ import warp as wp
 from grass_sim.config import EXACT_DEPTH, SolverConfig
 from grass_sim.control import VehicleControl, control_row
 from grass_sim.culling import ContactCuller, dilate
-from grass_sim.kernels.collide import (CONTROL_WIDTH, clear_contacts, collide_segments,
-                                       place_boxes, rearm_contacts)
+from grass_sim.kernels.collide import (CONTROL_WIDTH, clear_contacts, collide_patches,
+                                       collide_segments, place_boxes, rearm_contacts)
 from grass_sim.kernels.deform import deform_blades
 from grass_sim.kernels.geometry import GATE_COUNT, GATE_MASK, GATE_NONE
 from grass_sim.kernels.propagate import propagate_generation, propagate_serial
 from grass_sim.kernels.resident import finish_patches, gate_vehicle, mark_domain
 from grass_sim.kernels.trampling import patch_flattened
-from grass_sim.launching import RecordedLaunches, drain, in_turn
+from grass_sim.launching import RecordedLaunches, drain
 from grass_sim.model import GrassModel
 from grass_sim.state import GrassState
 
@@ -125,6 +125,12 @@ class SolverTrample:
         self._lists_dev = wp.zeros((len(v) + 2, count), dtype=wp.int32, device=d)
         self._counts = wp.zeros(len(v) + 2, dtype=wp.int32, device=d)
         self._active = wp.zeros(count, dtype=wp.int32, device=d)
+        self._keep = wp.zeros(count, dtype=wp.int32, device=d)
+        # Per patch: the box around its blades' vertices (`collide_patches`), valid until a
+        # blade of it moves.
+        self._bounds_lo = wp.zeros(count, dtype=wp.vec3, device=d)
+        self._bounds_hi = wp.zeros(count, dtype=wp.vec3, device=d)
+        self._bounds_valid = wp.zeros(count, dtype=wp.int32, device=d)
         # Launches over a device list's capacity run as this many blocks striding over it
         # (idle past the list's length), not one thread per listed blade (0: no cap).
         self._max_blocks = 4 * wp.get_device(d).sm_count if cuda else 0
@@ -132,6 +138,9 @@ class SolverTrample:
         """Optional (patches_y, patches_x) bool mask of patches simulated as blades; None = all.
         Patches outside it are left to the level-of-detail layer (billboards)."""
         self.last_stats = StepStats()
+        self._stale_flat = np.zeros(count, dtype=bool)
+        """Patches whose `patch_flat` waits for `refresh` (host step), of `_stale_flat_state`."""
+        self._stale_flat_state: GrassState | None = None
 
     # -- launching ---------------------------------------------------------------------------
 
@@ -162,11 +171,10 @@ class SolverTrample:
             j.result()
 
     def _jobs(self, kernel, ids: np.ndarray, slot: str, inputs: list, shares: int,
-              flatten: list | None = None) -> list[Callable[[], None]]:
+              per_patch: bool = False) -> list[Callable[[], None]]:
         """Launches over the blades of the listed patches, in up to `shares` interleaved shares
         (patches alternate between shares, so their costs match; small lists stay whole).
-        With `flatten` (`patch_flattened`'s inputs after the list), each share then updates
-        its patches' flattened fractions."""
+        A `per_patch` kernel runs a thread per patch."""
         bpp = self.model.layout.blades_per_patch
         shares = max(1, min(shares, ids.size * bpp // SHARE_MIN))
         jobs = []
@@ -174,12 +182,9 @@ class SolverTrample:
             part = ids[i::shares]
             if part.size:
                 patches = self._upload(part, f'{slot}.{i}')
-                job = partial(self._launches.launch, kernel, f'{slot}.{i}', part.size * bpp,
+                dim = part.size if per_patch else part.size * bpp
+                job = partial(self._launches.launch, kernel, f'{slot}.{i}', dim,
                               [patches, 0, bpp], inputs)
-                if flatten is not None:
-                    job = partial(in_turn, job, partial(
-                        self._launches.launch, patch_flattened, f'{slot}.{i}', part.size,
-                        [patches, bpp], flatten))
                 jobs.append(job)
         return jobs
 
@@ -231,8 +236,13 @@ class SolverTrample:
     # -- the step ----------------------------------------------------------------------------
 
     def step(self, state: GrassState, controls: list[VehicleControl], dt: float) -> StepStats:
-        """Advance `state` in place by dt [s] with the vehicles in `controls` (map frame)."""
+        """Advance `state` in place by dt [s] with the vehicles in `controls` (map frame).
+
+        On the host path the flattened fractions (`state.patch_flat`) of the patches that moved
+        are brought up to date by `refresh`, not here (`Simulation.state` calls it).
+        """
         if self.resident and self.blade_level is None and self.cull:
+            self.refresh(state)
             return self.step_resident(state, controls, dt)
         stats = StepStats()
         contact = np.zeros(self._patch_shape, dtype=bool)
@@ -275,10 +285,8 @@ class SolverTrample:
         near = dilate(contact, reach).ravel() if contact_ids.size else None
         self._moving.zero_()
         inputs = self._deform_inputs(state)
-        flatten = [state.nodes, model.segments, model.rest_tip_z, state.patch_flat,
-                   self._no_gate, 0]
         far = deque(self._jobs(deform_blades, np.flatnonzero(active & ~near), 'far', inputs,
-                               2 * self._threads, flatten) if near is not None else [])
+                               2 * self._threads) if near is not None else [])
         here, futures = self._share(self._collide_jobs(state, moving, masks, contact_ids,
                                                        overlap))
         far_done = self._pool.submit(drain, far) if far and self._pool is not None else None
@@ -302,7 +310,7 @@ class SolverTrample:
         # waits long for the other at the end.
         rest = deque(self._jobs(deform_blades,
                                 np.flatnonzero(active if near is None else active & near),
-                                'near', inputs, 2 * self._threads, flatten))
+                                'near', inputs, 2 * self._threads))
         rest_done = self._pool.submit(drain, rest) if self._pool is not None else None
         drain(far)                     # what the pool thread has not taken yet
         drain(rest)
@@ -312,7 +320,31 @@ class SolverTrample:
         active_ids = np.flatnonzero(active)
         stats.active_blades = active_ids.size * bpp
         if active_ids.size:
-            state.unsettled[active_ids] = self._moving.numpy()[active_ids] != 0
+            moved = active_ids[self._moving.numpy()[active_ids] != 0]
+            state.unsettled[active_ids] = False
+            state.unsettled[moved] = True
+            if self._stale_flat_state is not state:
+                self.refresh(self._stale_flat_state)
+                self._stale_flat_state = state
+            self._stale_flat[active_ids] = True
+            if not model.device.startswith('cuda'):
+                self._bounds_valid.numpy()[moved] = 0
+
+    def refresh(self, state: GrassState | None) -> None:
+        """Bring `state.patch_flat` up to date: the host step leaves the flattened fractions of
+        the patches it deformed to this call (the map is read at a few hertz, the blades move
+        at 50), so a patch is summed once however many steps it moved in."""
+        if state is None or state is not self._stale_flat_state:
+            return                          # nothing of it is stale
+        ids = np.flatnonzero(self._stale_flat)
+        if ids.size == 0:
+            return
+        self._stale_flat[:] = False
+        model = self.model
+        wp.launch(patch_flattened, dim=ids.size, inputs=[
+            self._upload(ids, 'refresh'), model.layout.blades_per_patch, state.nodes,
+            model.segments, model.rest_tip_z, state.patch_flat, self._no_gate, 0],
+            device=model.device)
 
     def _collide_jobs(self, state: GrassState, moving: list[VehicleControl],
                       masks: list[np.ndarray], contact_ids: np.ndarray, overlap: bool
@@ -328,6 +360,9 @@ class SolverTrample:
             return []
         for c in moving:
             self.place(c, recorded=True)
+        cpu = not self.model.device.startswith('cuda')
+        if cpu:             # boxes of patches that may have moved are computed afresh
+            self._bounds_valid.numpy()[contact_ids[state.unsettled[contact_ids]]] = 0
         if overlap:
             self._collided.clear()
             self.clear(state, self._upload(contact_ids, 'contact'), contact_ids.size)
@@ -343,6 +378,11 @@ class SolverTrample:
                 jobs += self._jobs(rearm_contacts, ids, f'vehicle{k}', [
                     c.index, state.num, state.hit_vehicle, state.gen, self._patch_hit,
                     self._no_gate, GATE_NONE], self._threads)
+            elif cpu:
+                jobs += self._jobs(collide_patches, ids, f'vehicle{k}',
+                                   self._collide_inputs(state, c.index, False)[:-2] + [
+                                       self._bounds_lo, self._bounds_hi, self._bounds_valid],
+                                   self._threads, per_patch=True)
             else:
                 jobs += self._jobs(collide_segments, ids, f'vehicle{k}',
                                    self._collide_inputs(state, c.index, False), self._threads)
@@ -368,6 +408,7 @@ class SolverTrample:
 
     def forget(self) -> None:
         """Forget what earlier steps did (call after the state was reset or written)."""
+        self._bounds_valid.zero_()
         self._collided.clear()
 
     def step_resident(self, state: GrassState, controls: list[VehicleControl],

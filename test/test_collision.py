@@ -18,6 +18,7 @@ import warp as wp
 
 from grass_sim.config import EXACT_DEPTH, FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.control import VehicleControl, VehiclePose
+from grass_sim.kernels.collide import collide_patches
 from grass_sim.model import build_model
 from grass_sim.simulation import Simulation
 from grass_sim.solver import SolverTrample
@@ -293,6 +294,93 @@ def test_culling_skips_a_vehicle_off_the_field(tank_model):
     dense = collide_once(tank_model, 3, control_of(lifted), cull=False)
     assert not dense.num.numpy().any()
     assert mask.sum() < 0.5 * mask.size
+
+
+def lean(model, state, toward: np.ndarray, angle: float) -> None:
+    """Put every blade straight, tilted by `angle` [rad] from upright toward the horizontal
+    direction `toward` (map frame), and make that its lodged rest pose."""
+    toward = np.array([toward[0], toward[1], 0.0]) / np.hypot(toward[0], toward[1])
+    u = math.cos(angle) * np.array([0.0, 0.0, 1.0]) + math.sin(angle) * toward
+    seg = model.length.numpy().astype(np.float64) / model.segments
+    k = np.arange(model.segments + 1, dtype=np.float64)
+    nodes = model.host_root[None] + k[:, None, None] * seg[None, :, None] * u[None, None]
+    state.nodes.assign(nodes.astype(np.float32))
+    state.lodge.assign(np.tile(u, (model.blade_count, 1)).astype(np.float32))
+    state.unsettled[:] = True
+
+
+def collide_per_patch(model, precision, control, state):
+    """The CPU step's collision (`collide_patches`, a thread per patch with the patch's box
+    tested first) over every patch, overwriting the contact buffers."""
+    solver = SolverTrample(model, SolverConfig(precision=precision), threads=1)
+    ids = np.arange(model.layout.patch_count, dtype=np.int32)
+    solver.write_controls([control], 0.05)
+    solver.place(control)
+    inputs = solver._collide_inputs(state, control.index, False)[:-2]
+    wp.launch(collide_patches, dim=ids.size, device=model.device, inputs=[
+        wp.array(ids, dtype=wp.int32, device=model.device), 0, model.layout.blades_per_patch,
+        *inputs, solver._bounds_lo, solver._bounds_hi, solver._bounds_valid])
+    return state
+
+
+@pytest.mark.parametrize('depth', DEPTHS)
+def test_patch_kernel_hits_what_the_blade_kernel_hits(tank_model, depth):
+    """The CPU's per-patch collision skips the blades of patches whose box cannot meet the
+    tree; the contact buffers must be those of the per-blade kernel (itself checked against
+    the brute-force references above): upright, with every blade leaning 1 rad sideways, and
+    bent by a tank that drove by."""
+    driven = Simulation(FIELD, [VehicleSpec()], SolverConfig(precision=3), device='cpu')
+    for i in range(8):
+        driven.step({'tank': VehiclePose.from_xy_yaw(-3.0 + 0.3 * i, -0.4, 0.1, speed=6.0)},
+                    0.05)
+    bent = driven.state.nodes.numpy()
+    for x, y, yaw in ((-1.6, 0.35, 0.3), (2.9, -1.9, 2.2)):
+        pose = VehiclePose.from_xy_yaw(x, y, yaw, speed=3.0)
+        control = control_of(pose)
+        for tilt in (None, (-math.sin(yaw), math.cos(yaw)), 'bent'):
+            states = [new_state(tank_model) for _ in range(2)]
+            for st in states:
+                if tilt == 'bent':
+                    st.nodes.assign(bent)
+                elif tilt is not None:
+                    lean(tank_model, st, np.array(tilt), 1.0)
+            blade = collide_once(tank_model, depth, control, cull=False, state=states[0])
+            patch = collide_per_patch(tank_model, depth, control, states[1])
+            for name in ('num', 'force', 'normal', 'gen', 'hit_vehicle', 'travel_dir'):
+                assert np.array_equal(getattr(blade, name).numpy(),
+                                      getattr(patch, name).numpy()), (pose, tilt, name)
+            assert np.count_nonzero(blade.num.numpy()) > 50
+
+
+def test_patch_boxes_follow_blades_that_moved_out_of_contact():
+    """The per-patch box is kept while a patch's blades stand still. Blades that lean over
+    into the tank's tracks while it is away (springing back toward a lodged pose that leans
+    1 rad sideways) must be hit when it comes back, as by a simulation that never saw the
+    upright field: the boxes of the first step must not be reused."""
+    pose, yaw = TANK_POSE, 0.3
+    sim = Simulation(FIELD, [VehicleSpec()], SolverConfig(precision=3), device='cpu',
+                     threads=1)
+    sim.step({'tank': pose}, 0.05)                 # the boxes of the upright patches kept
+    state = sim.state
+    nodes0 = state.nodes.numpy().copy()
+    left = np.array([-math.sin(yaw), math.cos(yaw)])
+    lean(sim.model, state, left, 1.0)
+    lodge = state.lodge.numpy().copy()
+    state.nodes.assign(nodes0)                     # as they were; they spring over to `lodge`
+    for _ in range(80):                            # 16 tau: every blade settles on it
+        sim.step({}, 0.05)
+    assert not sim.state.unsettled.any()
+    fresh = Simulation(FIELD, [VehicleSpec()], SolverConfig(precision=3), device='cpu',
+                       threads=1)
+    fresh.state.nodes.assign(sim.state.nodes.numpy())
+    fresh.state.lodge.assign(lodge)
+    hits = []
+    for s in (sim, fresh):
+        s.step({'tank': pose}, 0.05)
+        hits.append(s.state.num.numpy() > 0)
+    assert hits[1].sum() > 200
+    assert np.array_equal(hits[0], hits[1])
+    assert np.array_equal(sim.state.nodes.numpy(), fresh.state.nodes.numpy())
 
 
 @pytest.mark.parametrize('depth', [3, EXACT_DEPTH])

@@ -177,6 +177,52 @@ def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp
 
 
 @wp.func
+def box_misses_obb(mid: wp.vec3, ext: wp.vec3, center: wp.vec3, axes: wp.mat33,
+                   half: wp.vec3) -> bool:
+    """Is the axis-aligned box (centre mid, half-extents ext) clear of the box (centre, rows
+    u v w, half) along one of that box's axes? Map frame."""
+    q = axes * (mid - center)
+    for i in range(3):
+        r = ext[0] * wp.abs(axes[i, 0]) + ext[1] * wp.abs(axes[i, 1]) + ext[2] * wp.abs(axes[i, 2])
+        if wp.abs(q[i]) > half[i] + r:
+            return True
+    return False
+
+
+@wp.func
+def tree_may_touch(lo: wp.vec3, hi: wp.vec3, center: wp.array(dtype=wp.vec3),
+                   axes: wp.array(dtype=wp.mat33), half: wp.array(dtype=wp.vec3),
+                   box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
+                   left: wp.array(dtype=wp.int32), right: wp.array(dtype=wp.int32),
+                   depth: wp.array(dtype=wp.int32), max_depth: int) -> bool:
+    """Can a segment inside the map-frame box [lo, hi] meet a terminal node of the descent
+    (`descend_tree`) at max_depth? False only if every path from the root to such a node has a
+    box that [lo, hi] misses: a segment meets every box on its path that the descent tests,
+    and a box that holds its children (`children_inside`) holds whatever a segment meets in
+    them, so testing it too only prunes what the descent could never hit."""
+    ext = 0.5 * (hi - lo)
+    mid = lo + ext
+    stack = Stack()
+    stack[0] = 0
+    sp = int(1)
+    while sp > 0:
+        sp -= 1
+        node = stack[sp]
+        if not boxes_overlap(lo, hi, box_lo[node], box_hi[node]):
+            continue
+        if box_misses_obb(mid, ext, center[node], axes[node], half[node]):
+            continue
+        if left[node] < 0 or depth[node] >= max_depth:
+            return True
+        if sp + 2 > STACK_SIZE:
+            return True
+        stack[sp] = right[node]
+        stack[sp + 1] = left[node]
+        sp += 2
+    return False
+
+
+@wp.func
 def exact_hits(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int,
                world_to_vehicle: wp.transform, vehicle_rot: wp.quat, mesh: wp.uint64) -> wp.vec4:
     """Exact precision: each segment against the triangles (Warp's mesh BVH, ray of length 1).
@@ -196,35 +242,20 @@ def exact_hits(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int,
     return wp.vec4(acc[0], acc[1], acc[2], float(count))
 
 
-@wp.kernel
-def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_patch: int,
-                     nodes: wp.array2d(dtype=wp.vec3), segments: int,
-                     control: wp.array2d(dtype=wp.float32), vehicle: int,
-                     center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
-                     half: wp.array(dtype=wp.vec3), eqn: wp.array(dtype=wp.vec3),
-                     box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
-                     left: wp.array(dtype=wp.int32), right: wp.array(dtype=wp.int32),
-                     depth: wp.array(dtype=wp.int32), children_inside: wp.array(dtype=wp.int32),
-                     mesh: wp.uint64, max_depth: int,
-                     exact: int, eqn_min: float, accumulate: int,
-                     force: wp.array(dtype=wp.vec3), gen: wp.array(dtype=wp.int32),
-                     num: wp.array(dtype=wp.int32), normal: wp.array(dtype=wp.vec3),
-                     hit_vehicle: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3),
-                     patch_hit: wp.array(dtype=wp.int32), gate: wp.array(dtype=wp.int32),
-                     use_gate: int):
-    """Test every segment of a blade against one vehicle; on a hit write eq. 7's force.
-
-    The tree arrays are this step's map-frame boxes (`place_boxes`). EqF = |V| * EqN (eq. 7)
-    with EqN the mean over the blade's collided segments of their normals, its upward part
-    dropped. A blade hit by several vehicles sums their forces (accumulate = 1, after
-    `clear_contacts`); with accumulate = 0 the buffers of every listed blade are overwritten.
-    A patch with a hit gets patch_hit = 1. Gated as `geometry.gated_blade` says.
-    """
-    if control[vehicle, 23] == 0.0:
-        return
-    b = gated_blade(wp.tid() + start, patch_list, blades_per_patch, gate, use_gate)
-    if b < 0:
-        return
+@wp.func
+def collide_blade(b: int, blades_per_patch: int, nodes: wp.array2d(dtype=wp.vec3),
+                  segments: int, control: wp.array2d(dtype=wp.float32), vehicle: int,
+                  center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
+                  half: wp.array(dtype=wp.vec3), eqn: wp.array(dtype=wp.vec3),
+                  box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
+                  left: wp.array(dtype=wp.int32), right: wp.array(dtype=wp.int32),
+                  depth: wp.array(dtype=wp.int32), children_inside: wp.array(dtype=wp.int32),
+                  mesh: wp.uint64, max_depth: int, exact: int, eqn_min: float,
+                  accumulate: int, force: wp.array(dtype=wp.vec3),
+                  gen: wp.array(dtype=wp.int32), num: wp.array(dtype=wp.int32),
+                  normal: wp.array(dtype=wp.vec3), hit_vehicle: wp.array(dtype=wp.int32),
+                  travel_dir: wp.array(dtype=wp.vec3), patch_hit: wp.array(dtype=wp.int32)):
+    """Blade b against one vehicle (see `collide_segments`)."""
     speed = control[vehicle, 19]
     travel = wp.vec3(control[vehicle, 20], control[vehicle, 21], control[vehicle, 22])
     if accumulate == 0:         # what clear_contacts would do (gen is -1 between steps)
@@ -261,6 +292,103 @@ def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_pe
         hit_vehicle[b] = vehicle
         travel_dir[b] = travel
         patch_hit[b // blades_per_patch] = 1
+
+
+@wp.kernel
+def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_patch: int,
+                     nodes: wp.array2d(dtype=wp.vec3), segments: int,
+                     control: wp.array2d(dtype=wp.float32), vehicle: int,
+                     center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
+                     half: wp.array(dtype=wp.vec3), eqn: wp.array(dtype=wp.vec3),
+                     box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
+                     left: wp.array(dtype=wp.int32), right: wp.array(dtype=wp.int32),
+                     depth: wp.array(dtype=wp.int32), children_inside: wp.array(dtype=wp.int32),
+                     mesh: wp.uint64, max_depth: int,
+                     exact: int, eqn_min: float, accumulate: int,
+                     force: wp.array(dtype=wp.vec3), gen: wp.array(dtype=wp.int32),
+                     num: wp.array(dtype=wp.int32), normal: wp.array(dtype=wp.vec3),
+                     hit_vehicle: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3),
+                     patch_hit: wp.array(dtype=wp.int32), gate: wp.array(dtype=wp.int32),
+                     use_gate: int):
+    """Test every segment of a blade against one vehicle; on a hit write eq. 7's force.
+
+    The tree arrays are this step's map-frame boxes (`place_boxes`). EqF = |V| * EqN (eq. 7)
+    with EqN the mean over the blade's collided segments of their normals, its upward part
+    dropped. A blade hit by several vehicles sums their forces (accumulate = 1, after
+    `clear_contacts`); with accumulate = 0 the buffers of every listed blade are overwritten.
+    A patch with a hit gets patch_hit = 1. Gated as `geometry.gated_blade` says. One thread
+    per blade (a GPU's launch); `collide_patches` is the CPU's.
+    """
+    if control[vehicle, 23] == 0.0:
+        return
+    b = gated_blade(wp.tid() + start, patch_list, blades_per_patch, gate, use_gate)
+    if b < 0:
+        return
+    collide_blade(b, blades_per_patch, nodes, segments, control, vehicle, center, axes, half,
+                  eqn, box_lo, box_hi, left, right, depth, children_inside, mesh, max_depth,
+                  exact, eqn_min, accumulate, force, gen, num, normal, hit_vehicle, travel_dir,
+                  patch_hit)
+
+
+@wp.kernel
+def collide_patches(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_patch: int,
+                    nodes: wp.array2d(dtype=wp.vec3), segments: int,
+                    control: wp.array2d(dtype=wp.float32), vehicle: int,
+                    center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
+                    half: wp.array(dtype=wp.vec3), eqn: wp.array(dtype=wp.vec3),
+                    box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
+                    left: wp.array(dtype=wp.int32), right: wp.array(dtype=wp.int32),
+                    depth: wp.array(dtype=wp.int32), children_inside: wp.array(dtype=wp.int32),
+                    mesh: wp.uint64, max_depth: int,
+                    exact: int, eqn_min: float, accumulate: int,
+                    force: wp.array(dtype=wp.vec3), gen: wp.array(dtype=wp.int32),
+                    num: wp.array(dtype=wp.int32), normal: wp.array(dtype=wp.vec3),
+                    hit_vehicle: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3),
+                    patch_hit: wp.array(dtype=wp.int32), bounds_lo: wp.array(dtype=wp.vec3),
+                    bounds_hi: wp.array(dtype=wp.vec3), bounds_valid: wp.array(dtype=wp.int32)):
+    """`collide_segments` with one thread per listed patch (CPU: Warp runs a CPU launch on one
+    thread, so a thread per blade buys nothing there).
+
+    The box around the patch's vertices is tested against the tree first (`tree_may_touch`):
+    beside a track, about half of the patches the host culling lets through cannot be hit,
+    and their blades skip the per-blade descent (their buffers are overwritten all the same,
+    as `collide_segments` does for a blade it misses). The box is kept in bounds_lo/hi[p] and
+    reused while bounds_valid[p] != 0; the caller clears it for every patch whose blades may
+    have moved since (the box is the exact min/max of the vertices, so reuse changes nothing).
+    """
+    if control[vehicle, 23] == 0.0:
+        return
+    p = patch_list[wp.tid() + start]
+    b0 = p * blades_per_patch
+    lo = bounds_lo[p]
+    hi = bounds_hi[p]
+    if bounds_valid[p] == 0:
+        lo = nodes[0, b0]
+        hi = lo
+        for b in range(b0, b0 + blades_per_patch):
+            for k in range(segments + 1):
+                q = nodes[k, b]
+                lo = wp.min(lo, q)
+                hi = wp.max(hi, q)
+        bounds_lo[p] = lo
+        bounds_hi[p] = hi
+        bounds_valid[p] = 1
+    terminal_depth = max_depth
+    if exact != 0:
+        terminal_depth = 0          # only the root box is placed; it holds every triangle
+    if tree_may_touch(lo, hi, center, axes, half, box_lo, box_hi, left, right, depth,
+                      terminal_depth):
+        for b in range(b0, b0 + blades_per_patch):
+            collide_blade(b, blades_per_patch, nodes, segments, control, vehicle, center, axes,
+                          half, eqn, box_lo, box_hi, left, right, depth, children_inside, mesh,
+                          max_depth, exact, eqn_min, accumulate, force, gen, num, normal,
+                          hit_vehicle, travel_dir, patch_hit)
+    elif accumulate == 0:
+        for b in range(b0, b0 + blades_per_patch):
+            force[b] = wp.vec3(0.0, 0.0, 0.0)
+            num[b] = 0
+            hit_vehicle[b] = -1
+            travel_dir[b] = wp.vec3(0.0, 0.0, 0.0)
 
 
 @wp.kernel
