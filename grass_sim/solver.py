@@ -28,7 +28,7 @@ from grass_sim.kernels.collide import (CONTROL_WIDTH, clear_contacts, collide_pa
                                        collide_segments, place_boxes, rearm_contacts)
 from grass_sim.kernels.deform import deform_blades
 from grass_sim.kernels.geometry import GATE_COUNT, GATE_MASK, GATE_NONE
-from grass_sim.kernels.propagate import propagate_generation, propagate_serial
+from grass_sim.kernels.propagate import propagate_frontier, propagate_generation
 from grass_sim.kernels.resident import finish_patches, gate_vehicle, mark_domain
 from grass_sim.kernels.trampling import patch_flattened
 from grass_sim.launching import RecordedLaunches, drain
@@ -102,7 +102,12 @@ class SolverTrample:
         self._moving = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
         self._patch_hit = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
         self._frontier = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
-        self._reached = wp.zeros((2, model.layout.patch_count), dtype=wp.int32, device=d)
+        # CPU propagation (`propagate_frontier`): the domain's patches, the blade frontiers.
+        cpu = not d.startswith('cuda')
+        self._in_domain = wp.zeros(model.layout.patch_count if cpu else 1, dtype=wp.int32,
+                                   device=d)
+        self._frontier_blades = wp.zeros((2, model.blade_count if cpu else 1),
+                                         dtype=wp.int32, device=d)
         self._lists: dict[str, wp.array] = {}
         self._launches = RecordedLaunches(d)
         self._host_steps = 0
@@ -580,16 +585,21 @@ class SolverTrample:
         With `domain` (the listed patches as a (patches_y, patches_x) mask, host path), each
         generation after the first runs only on the patches next to those the previous one
         reached, and propagation stops as soon as a generation reaches nothing; on CPU all
-        generations then run in one launch (`propagate_serial`), with the same result.
+        generations then run in one launch that visits only the neighbours of the blades the
+        previous generation reached (`propagate_frontier`), with the same result.
         """
         model, cfg = self.model, self.config
         px, py = model.layout.patches
         if domain is not None and not model.device.startswith('cuda'):
             if generations > 0:
-                self._launches.launch(propagate_serial, 'propagate', 1, [patches, count], [
+                flags = self._in_domain.numpy()
+                ids = np.flatnonzero(domain.ravel())
+                flags[ids] = 1
+                self._launches.launch(propagate_frontier, 'propagate', 1, [patches, count], [
                     model.layout.blades_per_patch, model.layout.side, px, py,
                     generations, cfg.attenuation, cfg.life_threshold, state.gen, state.force,
-                    state.num, state.travel_dir, self._reached])
+                    state.num, state.travel_dir, self._in_domain, self._frontier_blades])
+                flags[ids] = 0
             return
         for g in range(1, generations + 1):
             self._launch(propagate_generation, patches, count, [

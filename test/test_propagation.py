@@ -46,7 +46,7 @@ SERIAL = False
 
 @pytest.fixture(autouse=True, params=['per-generation launches', 'one serial launch'])
 def schedule(request):
-    """Run each test with the parallel per-generation launches and with `propagate_serial`
+    """Run each test with the parallel per-generation launches and with `propagate_frontier`
     (the CPU host step's schedule, chosen by passing the listed patches as a domain mask)."""
     global SERIAL
     SERIAL = request.param == 'one serial launch'

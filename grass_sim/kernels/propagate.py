@@ -105,53 +105,105 @@ def propagate_generation(patch_list: wp.array(dtype=wp.int32), start: int,
         frontier[patch] = 1
 
 
-@wp.kernel
-def propagate_serial(patch_list: wp.array(dtype=wp.int32), count: int, blades_per_patch: int,
-                     side: int, patches_x: int, patches_y: int, generations: int, att: float,
-                     life: float, gen: wp.array(dtype=wp.int32), force: wp.array(dtype=wp.vec3),
-                     num: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3),
-                     reached: wp.array2d(dtype=wp.int32)):
-    """Every generation over the listed patches in one launch of one thread (CPU).
+@wp.func
+def gather_at(b: int, blades_per_patch: int, side: int, patches_x: int, patches_y: int,
+              g: int, att: float, life: float, gen: wp.array(dtype=wp.int32),
+              force: wp.array(dtype=wp.vec3), num: wp.array(dtype=wp.int32),
+              travel_dir: wp.array(dtype=wp.vec3)) -> int:
+    """`gather_blade` for blade b given by its index alone."""
+    patch = b // blades_per_patch
+    local = b - patch * blades_per_patch
+    ly = local // side
+    py = patch // patches_x
+    return gather_blade(b, local - ly * side, ly, patch - py * patches_x, py, side,
+                        blades_per_patch, patches_x, patches_y, g, att, life, gen, force, num,
+                        travel_dir)
 
-    Warp's CPU kernels run on one thread anyway; here the launches, the host's frontier
-    read-back and the per-blade index divisions of `propagate_generation` go away. Generation 1
-    visits every listed patch; generation g > 1 only those next to a patch that generation
-    g - 1 reached (`reached[g % 2]`, ping-pong flags, left zero on return). The gather reads
-    only generation g - 1 and writes only unreached blades, so the result is the same as the
-    parallel launches'.
+
+@wp.func
+def visit(nb: int, blades_per_patch: int, side: int, patches_x: int, patches_y: int, g: int,
+          att: float, life: float, gen: wp.array(dtype=wp.int32),
+          force: wp.array(dtype=wp.vec3), num: wp.array(dtype=wp.int32),
+          travel_dir: wp.array(dtype=wp.vec3), in_domain: wp.array(dtype=wp.int32),
+          out: wp.array2d(dtype=wp.int32), slot: int, n: int) -> int:
+    """Gather at candidate nb (if unreached and in the domain); append it to out[slot] if it
+    was reached. Returns the new length n."""
+    if gen[nb] != -1:
+        return n
+    if in_domain[nb // blades_per_patch] == 0:
+        return n
+    if gather_at(nb, blades_per_patch, side, patches_x, patches_y, g, att, life, gen, force,
+                 num, travel_dir) != 0:
+        out[slot, n] = nb
+        return n + 1
+    return n
+
+
+@wp.kernel
+def propagate_frontier(patch_list: wp.array(dtype=wp.int32), count: int,
+                       blades_per_patch: int, side: int, patches_x: int, patches_y: int,
+                       generations: int, att: float, life: float,
+                       gen: wp.array(dtype=wp.int32), force: wp.array(dtype=wp.vec3),
+                       num: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3),
+                       in_domain: wp.array(dtype=wp.int32),
+                       frontier: wp.array2d(dtype=wp.int32)):
+    """Every generation over the listed patches (the domain, in_domain[p] = 1 for them) in one
+    launch of one thread (CPU), visiting only the grid neighbours of the blades the previous
+    generation reached.
+
+    Generation g can only reach an unreached neighbour of an alive blade of generation g - 1
+    (gather_blade reads nothing else), so gathering at those neighbours alone, in any order,
+    gives what gathering at every blade of the domain gives (`propagate_generation`): the
+    same blades, the same forces to the bit. The frontier of generation 0 is the hit blades of
+    the domain whose force is alive (the caller's domain holds every alive hit blade);
+    `frontier` holds two lists (ping-pong) of capacity >= the domain's blades. Warp's CPU
+    kernels run on one thread anyway; here the per-generation launches and the blades that
+    no parent borders cost nothing (0.74 -> 0.35 ms a step in the demo replay).
     """
-    for g in range(1, generations + 1):
-        cur = g % 2
-        prev = 1 - cur
-        for i in range(count):
-            reached[cur, patch_list[i]] = 0
-        hits = int(0)
-        for i in range(count):
-            p = patch_list[i]
-            py = p // patches_x
-            px = p - py * patches_x
-            near = int(0)
-            if g == 1:
-                near = 1
-            else:
-                for qy in range(wp.max(py - 1, 0), wp.min(py + 2, patches_y)):
-                    for qx in range(wp.max(px - 1, 0), wp.min(px + 2, patches_x)):
-                        if reached[prev, qy * patches_x + qx] != 0:
-                            near = 1
-            if near != 0:
-                b = p * blades_per_patch
-                got = int(0)
-                for ly in range(side):
-                    for lx in range(side):
-                        got = got | gather_blade(b, lx, ly, px, py, side, blades_per_patch,
-                                                 patches_x, patches_y, g, att, life, gen,
-                                                 force, num, travel_dir)
-                        b += 1
-                if got != 0:
-                    reached[cur, p] = 1
-                    hits += 1
-        if hits == 0:
-            break
+    n = int(0)
     for i in range(count):
-        reached[0, patch_list[i]] = 0
-        reached[1, patch_list[i]] = 0
+        b0 = patch_list[i] * blades_per_patch
+        for b in range(b0, b0 + blades_per_patch):
+            if gen[b] == 0:
+                if wp.length(force[b]) > life:
+                    frontier[0, n] = b
+                    n += 1
+    row = patches_x * blades_per_patch
+    edge = (side - 1) * side
+    for g in range(1, generations + 1):
+        cur = (g - 1) % 2
+        nxt = g % 2
+        m = int(0)
+        for i in range(n):
+            f = frontier[cur, i]
+            patch = f // blades_per_patch
+            local = f - patch * blades_per_patch
+            ly = local // side
+            lx = local - ly * side
+            py = patch // patches_x
+            px = patch - py * patches_x
+            if lx > 0 or px > 0:
+                nb = wp.where(lx > 0, f - 1, f - blades_per_patch + side - 1)
+                m = visit(nb, blades_per_patch, side, patches_x, patches_y, g, att, life, gen,
+                          force, num, travel_dir, in_domain, frontier, nxt, m)
+            if lx < side - 1 or px < patches_x - 1:
+                nb = wp.where(lx < side - 1, f + 1, f + blades_per_patch - side + 1)
+                m = visit(nb, blades_per_patch, side, patches_x, patches_y, g, att, life, gen,
+                          force, num, travel_dir, in_domain, frontier, nxt, m)
+            if ly > 0 or py > 0:
+                nb = wp.where(ly > 0, f - side, f - row + edge)
+                m = visit(nb, blades_per_patch, side, patches_x, patches_y, g, att, life, gen,
+                          force, num, travel_dir, in_domain, frontier, nxt, m)
+            if ly < side - 1 or py < patches_y - 1:
+                nb = wp.where(ly < side - 1, f + side, f + row - edge)
+                m = visit(nb, blades_per_patch, side, patches_x, patches_y, g, att, life, gen,
+                          force, num, travel_dir, in_domain, frontier, nxt, m)
+        if m == 0:
+            break
+        # Only alive blades push on (parent_push): the dead ones need no visit.
+        n = int(0)
+        for i in range(m):
+            b = frontier[nxt, i]
+            if wp.length(force[b]) > life:
+                frontier[nxt, n] = b
+                n += 1
