@@ -59,6 +59,7 @@ class ContactCuller:
         self.cull = cull
         # Every box's corners (vehicle frame), computed once: the poses only move them.
         self._corners = [m.tree.node_corners() for m in model.vehicles]
+        self._reach_corners = [_box_corners(*m.tree.all_boxes_aabb()) for m in model.vehicles]
         self._masks: dict[int, tuple] = {}
 
     def contact_mask(self, control: VehicleControl, precision: int) -> tuple[np.ndarray, int]:
@@ -70,14 +71,71 @@ class ContactCuller:
             (mask, cells): mask is a read-only (patches_y, patches_x) bool array; cells counts
             the cells whose blade bounding box overlaps the vehicle's root box (§3.2 step 2).
         """
-        key = (control.rotation.tobytes(), control.position.tobytes(), precision, self.cull)
-        last = self._masks.get(control.index)
-        if last is not None and last[0] == key:
-            return last[1], last[2]
+        last = self.cached(control, precision)
+        if last is not None:
+            return last
         mask, cells = self._contact_mask(control, precision)
-        mask.flags.writeable = False
-        self._masks[control.index] = (key, mask, cells)
+        self.remember(control, precision, mask, cells)
         return mask, cells
+
+    def cached(self, control: VehicleControl, precision: int) -> tuple[np.ndarray, int] | None:
+        """The mask `contact_mask` gave for this very pose and precision last, else None."""
+        last = self._masks.get(control.index)
+        if last is not None and last[0] == self._key(control, precision):
+            return last[1], last[2]
+        return None
+
+    def remember(self, control: VehicleControl, precision: int, mask: np.ndarray,
+                 cells: int) -> None:
+        """Keep a mask computed elsewhere (`contact_window`) as this pose's (made read-only)."""
+        mask.flags.writeable = False
+        self._masks[control.index] = (self._key(control, precision), mask, cells)
+
+    def _key(self, control: VehicleControl, precision: int) -> tuple:
+        return (control.rotation.tobytes(), control.position.tobytes(), precision, self.cull)
+
+    def contact_window(self, control: VehicleControl, precision: int
+                       ) -> tuple[int, tuple[int, int, int, int] | None, np.ndarray]:
+        """What a kernel needs to compute `contact_mask` (`kernels.culling.cull_window`).
+
+        Returns:
+            (cells, window, cut): the cells count of `contact_mask`; the patch window
+            [x0, x1) x [y0, y1) holding the mask, or None where it is empty; the tree nodes
+            whose boxes decide it (the cut at min(precision, CULL_DEPTH)).
+        """
+        model = self.model
+        tree = model.vehicles[control.index].tree
+        reach = model.max_length
+        root = self._corners[control.index][0] @ control.rotation.T + control.position
+        lo, hi = root.min(axis=0).tolist(), root.max(axis=0).tolist()
+        cut = tree.cut(min(precision, CULL_DEPTH))
+        if lo[2] > reach or hi[2] < 0.0:
+            return 0, None, cut
+        cfg = model.config
+        ox, oy = cfg.origin
+        cx, cy = cfg.cells
+        size = cfg.cell_size
+        c0 = [min(max(math.floor((lo[k] - reach - o) / size), 0), n)
+              for k, o, n in ((0, ox, cx), (1, oy, cy))]
+        c1 = [min(max(math.floor((hi[k] + reach - o) / size) + 1, 0), n)
+              for k, o, n in ((0, ox, cx), (1, oy, cy))]
+        cells = max(0, c1[0] - c0[0]) * max(0, c1[1] - c0[1])
+        if cells == 0:
+            return 0, None, cut
+        x0, x1, y0, y1 = self.reach_window(control, 0)
+        return cells, ((x0, x1, y0, y1) if x0 < x1 and y0 < y1 else None), cut
+
+    def reach_window(self, control: VehicleControl, margin: int) -> tuple[int, int, int, int]:
+        """Patch window [x0, x1) x [y0, y1) holding every patch of `contact_mask` (at any
+        precision) grown by `margin` patches: the patches near the box around all of the
+        tree's boxes (a few host flops)."""
+        corners = self._reach_corners[control.index] @ control.rotation.T + control.position
+        reach = self.model.max_length
+        x0, x1, y0, y1 = self.model.layout.patch_range(corners.min(axis=0)[:2] - reach,
+                                                        corners.max(axis=0)[:2] + reach)
+        px, py = self.model.layout.patches
+        return (max(0, x0 - margin), min(px, x1 + margin), max(0, y0 - margin),
+                min(py, y1 + margin))
 
     def _contact_mask(self, control: VehicleControl, precision: int) -> tuple[np.ndarray, int]:
         """`contact_mask` computed afresh (a writable mask)."""
@@ -140,3 +198,9 @@ class ContactCuller:
         return bool(lo[2] <= reach and hi[2] >= 0.0 and hi[0] >= ox - reach
                     and lo[0] <= ox + cx * cfg.cell_size + reach and hi[1] >= oy - reach
                     and lo[1] <= oy + cy * cfg.cell_size + reach)
+
+
+def _box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(8, 3) corners of the axis-aligned box [lo, hi]."""
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                     for z in (lo[2], hi[2])], dtype=np.float64)

@@ -23,9 +23,10 @@ import warp as wp
 
 from grass_sim.config import EXACT_DEPTH, SolverConfig
 from grass_sim.control import VehicleControl, control_row
-from grass_sim.culling import ContactCuller, dilate
+from grass_sim.culling import CULL_DEPTH, ContactCuller, dilate
 from grass_sim.kernels.collide import (CONTROL_WIDTH, clear_contacts, collide_patches,
                                        collide_segments, place_boxes, rearm_contacts)
+from grass_sim.kernels.culling import cull_window
 from grass_sim.kernels.deform import deform_blades
 from grass_sim.kernels.geometry import GATE_COUNT, GATE_MASK, GATE_NONE
 from grass_sim.kernels.propagate import propagate_frontier, propagate_generation
@@ -42,13 +43,16 @@ Gate = wp.array | tuple[wp.array, int] | None
 """Which listed patches a launch covers: all (None), those of a per-patch mask, or the first
 n of a device-built list (`SolverTrample._listed`)."""
 
+CULL_SLACK = 1.0e-4
+"""Added to the kernel contact mask's margin [m]: float32 rounding never drops a patch that
+the float64 reference (`ContactCuller.contact_mask`) keeps."""
 SHARE_MIN = 1024
 """Fewest blades in one share of a host step's launch (`SolverTrample._jobs`)."""
 SPLIT_MIN = 16384
 """Launches over fewer blades run on one CPU thread (splitting costs more than it saves)."""
-KERNEL_MODULES = ('grass_sim.kernels.collide', 'grass_sim.kernels.propagate',
-                  'grass_sim.kernels.deform', 'grass_sim.kernels.trampling',
-                  'grass_sim.kernels.resident')
+KERNEL_MODULES = ('grass_sim.kernels.collide', 'grass_sim.kernels.culling',
+                  'grass_sim.kernels.propagate', 'grass_sim.kernels.deform',
+                  'grass_sim.kernels.trampling', 'grass_sim.kernels.resident')
 
 
 @dataclass
@@ -130,7 +134,10 @@ class SolverTrample:
         self._lists_dev = wp.zeros((len(v) + 2, count), dtype=wp.int32, device=d)
         self._counts = wp.zeros(len(v) + 2, dtype=wp.int32, device=d)
         self._active = wp.zeros(count, dtype=wp.int32, device=d)
-        self._keep = wp.zeros(count, dtype=wp.int32, device=d)
+        self._mask_flags = wp.zeros(count, dtype=wp.int32, device=d)
+        self._cuts: dict[tuple, wp.array] = {}
+        self._placed: set[int] = set()
+        """Vehicles whose boxes this host step has placed already."""
         # Per patch: the box around its blades' vertices (`collide_patches`), valid until a
         # blade of it moves.
         self._bounds_lo = wp.zeros(count, dtype=wp.vec3, device=d)
@@ -226,6 +233,41 @@ class SolverTrample:
         (`ContactCuller.contact_mask` at the current precision)."""
         return self._culler.contact_mask(control, self.config.precision)
 
+    def _step_mask(self, control: VehicleControl) -> tuple[np.ndarray, int]:
+        """`contact_mask` for the host step: on CPU from this step's placed boxes by a kernel
+        (`cull_window`, ~0.2 ms less NumPy per driving vehicle), the same test; the control
+        row must be written. A vehicle standing still gets its last mask."""
+        culler, precision = self._culler, self.config.precision
+        last = culler.cached(control, precision)
+        if last is not None:
+            return last
+        if not self.cull or self.model.device.startswith('cuda'):
+            return self.contact_mask(control)
+        self.place(control, recorded=True)
+        self._placed.add(control.index)
+        cells, window, cut = culler.contact_window(control, precision)
+        mask = np.zeros(self._patch_shape, dtype=bool)
+        if window is not None:
+            x0, x1, y0, y1 = window
+            key = (control.index, cut.tobytes())
+            cut_dev = self._cuts.get(key)
+            if cut_dev is None:
+                cut_dev = self._cuts[key] = wp.array(cut, dtype=wp.int32,
+                                                     device=self.model.device)
+            a = self.model.vehicles[control.index].arrays
+            cfg, ps = self.model.config, self.model.config.patch_size
+            px = self.model.layout.patches[0]
+            self._launches.launch(cull_window, f'mask{control.index}',
+                                  (x1 - x0) * (y1 - y0), [x0, y0, x1 - x0], [
+                px, cfg.origin[0], cfg.origin[1], ps, self.model.max_length,
+                self.model.max_length + ps * math.sqrt(0.5) + CULL_SLACK, cut_dev, cut.size,
+                a['world_center'], a['world_axes'], a['half'], a['world_lo'], a['world_hi'],
+                self._mask_flags])
+            flags = self._mask_flags.numpy().reshape(self._patch_shape)
+            mask[y0:y1, x0:x1] = flags[y0:y1, x0:x1] != 0
+        culler.remember(control, precision, mask, cells)
+        return mask, cells
+
     def generations(self, speeds: list[float]) -> int:
         """Generations the force can live: att^g * F_max > L bounds g (|EqN| <= 1)."""
         cfg = self.config
@@ -250,10 +292,15 @@ class SolverTrample:
             self.refresh(state)
             return self.step_resident(state, controls, dt)
         stats = StepStats()
+        # Rows for every vehicle that can reach the grass (a vehicle whose mask turns out
+        # empty touches no blade either), so the masks can come from the placed boxes.
+        reaching = [c for c in controls if self._culler.root_reaches_field(c)]
+        self.write_controls(reaching, dt)
+        self._placed.clear()
         contact = np.zeros(self._patch_shape, dtype=bool)
         moving, masks = [], []
-        for c in controls:
-            mask, cells = self.contact_mask(c)
+        for c in reaching:
+            mask, cells = self._step_mask(c)
             stats.cells += cells
             if self.blade_level is not None:
                 mask = mask & self.blade_level
@@ -264,7 +311,6 @@ class SolverTrample:
         state.time += dt
         stats.generations = self.generations([math.hypot(*c.velocity.tolist())
                                               for c in moving])
-        self.write_controls(moving, dt)
         self._host_steps += 1
         self._host_stages(state, moving, masks, contact, stats)
         self.last_stats = stats
@@ -364,7 +410,8 @@ class SolverTrample:
         if contact_ids.size == 0:
             return []
         for c in moving:
-            self.place(c, recorded=True)
+            if c.index not in self._placed:
+                self.place(c, recorded=True)
         cpu = not self.model.device.startswith('cuda')
         if cpu:             # boxes of patches that may have moved are computed afresh
             self._bounds_valid.numpy()[contact_ids[state.unsettled[contact_ids]]] = 0
@@ -544,10 +591,10 @@ class SolverTrample:
 
     def _placed_nodes(self, tree) -> int:
         """Nodes a descent to this precision can visit: those of depth <= precision, a prefix
-        of the breadth-first node order (exact precision tests only the root box)."""
-        if self.config.precision >= EXACT_DEPTH:
-            return 1
-        return int(np.searchsorted(tree.depth, self.config.precision, side='right'))
+        of the breadth-first node order (exact precision tests only the root box, and the
+        contact mask's cut, `_step_mask`, goes to CULL_DEPTH)."""
+        depth = CULL_DEPTH if self.config.precision >= EXACT_DEPTH else self.config.precision
+        return int(np.searchsorted(tree.depth, depth, side='right'))
 
     def collide(self, state: GrassState, control: VehicleControl, patches: wp.array,
                 count: int, *, accumulate: bool = False, gate: Gate = None,

@@ -247,6 +247,31 @@ def test_culled_and_dense_solvers_agree(tank_model, depth):
         assert np.count_nonzero(dense.num.numpy()) > 50, pose
 
 
+@pytest.mark.parametrize('depth', [0, 3, 8, EXACT_DEPTH])
+def test_step_mask_kernel_keeps_every_patch_of_the_numpy_mask(tank_model, depth):
+    """The host step computes the contact mask with a kernel from the placed boxes
+    (`cull_window`); it must hold every patch of the float64 NumPy reference and differ from
+    it only where float32 rounding and the slack of 0.1 mm decide (a few border patches)."""
+    rng = np.random.default_rng(7)
+    poses = [TANK_POSE, VehiclePose.from_xy_yaw(2.9, -1.9, 2.2, speed=3.0),
+             VehiclePose((0.0, 0.0, 0.5), velocity=(5.0, 0.0, 0.0))]
+    poses += [VehiclePose.from_xy_yaw(*rng.uniform([-4, -3, -math.pi], [4, 3, math.pi]),
+                                      speed=2.0) for _ in range(20)]
+    kept = 0
+    for pose in poses:
+        control = control_of(pose)
+        solver = SolverTrample(tank_model, SolverConfig(precision=depth), threads=1)
+        reference, cells = solver.contact_mask(control)
+        solver = SolverTrample(tank_model, SolverConfig(precision=depth), threads=1)
+        solver.write_controls([control], 0.05)
+        mask, kernel_cells = solver._step_mask(control)
+        assert kernel_cells == cells
+        assert not (reference & ~mask).any(), pose
+        assert (mask & ~reference).sum() <= 2, pose
+        kept += int(reference.sum())
+    assert kept > 1000
+
+
 @pytest.mark.parametrize('depth', [3, EXACT_DEPTH])
 def test_culled_and_dense_simulations_step_alike(depth):
     """Whole steps (collision, propagation, bending): culling changes nothing."""
