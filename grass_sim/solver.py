@@ -153,6 +153,10 @@ class SolverTrample:
         self._stale_flat = np.zeros(count, dtype=bool)
         """Patches whose `patch_flat` waits for `refresh` (host step), of `_stale_flat_state`."""
         self._stale_flat_state: GrassState | None = None
+        # Resident step: per patch, 1 while its flattened fraction waits for `refresh`.
+        self._stale_dev = wp.zeros(count, dtype=wp.int32, device=d)
+        self._stale_dev_state: GrassState | None = None
+        self._all_patches = wp.array(np.arange(count, dtype=np.int32), device=d)
 
     # -- launching ---------------------------------------------------------------------------
 
@@ -285,11 +289,11 @@ class SolverTrample:
     def step(self, state: GrassState, controls: list[VehicleControl], dt: float) -> StepStats:
         """Advance `state` in place by dt [s] with the vehicles in `controls` (map frame).
 
-        On the host path the flattened fractions (`state.patch_flat`) of the patches that moved
-        are brought up to date by `refresh`, not here (`Simulation.state` calls it).
+        The flattened fractions (`state.patch_flat`) of the patches it moved are brought up to
+        date by `refresh`, not here (`Simulation.state` calls it).
         """
         if self.resident and self.blade_level is None and self.cull:
-            self.refresh(state)
+            self._refresh_host(state)   # what host steps left stale (LOD, no culling)
             return self.step_resident(state, controls, dt)
         stats = StepStats()
         # Rows for every vehicle that can reach the grass (a vehicle whose mask turns out
@@ -375,17 +379,33 @@ class SolverTrample:
             state.unsettled[active_ids] = False
             state.unsettled[moved] = True
             if self._stale_flat_state is not state:
-                self.refresh(self._stale_flat_state)
+                self._refresh_host(self._stale_flat_state)
                 self._stale_flat_state = state
             self._stale_flat[active_ids] = True
             if not model.device.startswith('cuda'):
                 self._bounds_valid.numpy()[moved] = 0
 
     def refresh(self, state: GrassState | None) -> None:
-        """Bring `state.patch_flat` up to date: the host step leaves the flattened fractions of
-        the patches it deformed to this call (the map is read at a few hertz, the blades move
-        at 50), so a patch is summed once however many steps it moved in."""
-        if state is None or state is not self._stale_flat_state:
+        """Bring `state.patch_flat` up to date: the steps leave the flattened fractions of the
+        patches they deformed to this call (the map is read at a few hertz, the blades move at
+        50), so a patch is summed once however many steps it moved in. The host step marks
+        them on the host, the resident step on the device (`finish_patches`; on the GPU the
+        per-step sum had cost 25 us of the 136 us of a step's kernels, H200)."""
+        if state is None:
+            return
+        model = self.model
+        if state is self._stale_dev_state:   # resident steps: the stale flags on the device
+            self._stale_dev_state = None
+            wp.launch(patch_flattened, dim=model.layout.patch_count, inputs=[
+                self._all_patches, model.layout.blades_per_patch, state.nodes,
+                model.segments, model.rest_tip_z, state.patch_flat, self._stale_dev,
+                GATE_MASK], device=model.device)
+            self._stale_dev.zero_()
+        self._refresh_host(state)
+
+    def _refresh_host(self, state: GrassState) -> None:
+        """`refresh` for the patches the host step left stale."""
+        if state is not self._stale_flat_state:
             return                          # nothing of it is stale
         ids = np.flatnonzero(self._stale_flat)
         if ids.size == 0:
@@ -474,6 +494,9 @@ class SolverTrample:
         """
         model, cfg = self.model, self.config
         stats = StepStats(contact_blades=-1, active_blades=-1)
+        if self._stale_dev_state is not None and self._stale_dev_state is not state:
+            self.refresh(self._stale_dev_state)
+        self._stale_dev_state = state
         state.time += dt
         moving = [c for c in controls if self._culler.root_reaches_field(c)]
         stats.generations = self.generations([math.hypot(*c.velocity.tolist())
@@ -531,12 +554,9 @@ class SolverTrample:
             domain, active], device=model.device)
         self.propagate(state, domain, count, generations, gate=self._listed(nveh))
         self.deform(state, active, count, 0.0, gate=self._listed(nveh + 1))
-        wp.launch(patch_flattened, dim=count, inputs=[
-            active, layout.blades_per_patch, state.nodes, model.segments, model.rest_tip_z,
-            state.patch_flat, counts[nveh + 1:nveh + 2], GATE_COUNT], device=model.device)
         wp.launch(finish_patches, dim=count, inputs=[self._moving, self._active,
-                                                     state.unsettled_dev, self._patch_hit],
-                  device=model.device)
+                                                     state.unsettled_dev, self._patch_hit,
+                                                     self._stale_dev], device=model.device)
 
     def _listed(self, slot: int) -> tuple[wp.array, int]:
         """Gate for a launch over device list `slot`: its length on the device."""

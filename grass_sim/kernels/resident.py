@@ -67,8 +67,12 @@ def mark_domain(patch_hit: wp.array(dtype=wp.int32), radius: int, patches_x: int
 
 @wp.kernel
 def finish_patches(moving: wp.array(dtype=wp.int32), active: wp.array(dtype=wp.int32),
-                   unsettled: wp.array(dtype=wp.int32), patch_hit: wp.array(dtype=wp.int32)):
-    """End of step: a patch stays unsettled only if its blades still moved; flags cleared."""
+                   unsettled: wp.array(dtype=wp.int32), patch_hit: wp.array(dtype=wp.int32),
+                   stale: wp.array(dtype=wp.int32)):
+    """End of step: a patch stays unsettled only if its blades still moved; flags cleared;
+    an active patch's flattened fraction is stale (`SolverTrample.refresh` sums it)."""
     p = wp.tid()
     unsettled[p] = wp.where(active[p] != 0 and moving[p] != 0, 1, 0)
     patch_hit[p] = 0
+    if active[p] != 0:
+        stale[p] = 1
