@@ -215,6 +215,13 @@ class Simulation:
         self.solver.refresh(self._state)
         return self._state
 
+    @state.setter
+    def state(self, state: GrassState) -> None:
+        """Replace the grass state (e.g. one restored from a copy); the solver forgets what
+        it kept of the old one."""
+        self._state = state
+        self.solver.forget()
+
     def reset(self) -> None:
         """All grass back to rest, the map cleared, time 0, velocity estimates forgotten."""
         with wp.ScopedDevice(self.device):

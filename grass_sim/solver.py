@@ -143,6 +143,8 @@ class SolverTrample:
         self._bounds_lo = wp.zeros(count, dtype=wp.vec3, device=d)
         self._bounds_hi = wp.zeros(count, dtype=wp.vec3, device=d)
         self._bounds_valid = wp.zeros(count, dtype=wp.int32, device=d)
+        self._bounds_state: GrassState | None = None
+        """The state whose blades the kept boxes hold (`_keep_bounds`)."""
         # Launches over a device list's capacity run as this many blocks striding over it
         # (idle past the list's length), not one thread per listed blade (0: no cap).
         self._max_blocks = 4 * wp.get_device(d).sm_count if cuda else 0
@@ -237,6 +239,18 @@ class SolverTrample:
         (`ContactCuller.contact_mask` at the current precision)."""
         return self._culler.contact_mask(control, self.config.precision)
 
+    def _keep_bounds(self, state: GrassState) -> None:
+        """Drop the kept patch boxes (`collide_patches`) that may no longer hold their blades:
+        all of them for a state other than the one they were taken of, else those of every
+        unsettled patch (whatever moved its blades: the last step, a level-of-detail
+        transfer, a caller that wrote the state and marked it unsettled). The host step drops
+        those of the patches it moved too (`_host_stages`)."""
+        if state is not self._bounds_state:
+            self._bounds_state = state
+            self._bounds_valid.zero_()
+        elif not self.model.device.startswith('cuda'):
+            self._bounds_valid.numpy()[state.unsettled] = 0
+
     def _step_mask(self, control: VehicleControl) -> tuple[np.ndarray, int]:
         """`contact_mask` for the host step: on CPU from this step's placed boxes by a kernel
         (`cull_window`, ~0.2 ms less NumPy per driving vehicle), the same test; the control
@@ -298,9 +312,11 @@ class SolverTrample:
         stats = StepStats()
         # Rows for every vehicle that can reach the grass (a vehicle whose mask turns out
         # empty touches no blade either), so the masks can come from the placed boxes.
-        reaching = [c for c in controls if self._culler.root_reaches_field(c)]
+        reaching = [c for c in controls
+                    if not self.cull or self._culler.root_reaches_field(c)]
         self.write_controls(reaching, dt)
         self._placed.clear()
+        self._keep_bounds(state)
         contact = np.zeros(self._patch_shape, dtype=bool)
         moving, masks = [], []
         for c in reaching:
@@ -433,8 +449,6 @@ class SolverTrample:
             if c.index not in self._placed:
                 self.place(c, recorded=True)
         cpu = not self.model.device.startswith('cuda')
-        if cpu:             # boxes of patches that may have moved are computed afresh
-            self._bounds_valid.numpy()[contact_ids[state.unsettled[contact_ids]]] = 0
         if overlap:
             self._collided.clear()
             self.clear(state, self._upload(contact_ids, 'contact'), contact_ids.size)
@@ -497,6 +511,7 @@ class SolverTrample:
         if self._stale_dev_state is not None and self._stale_dev_state is not state:
             self.refresh(self._stale_dev_state)
         self._stale_dev_state = state
+        self._bounds_state = None       # it moves blades without keeping the host step's boxes
         state.time += dt
         moving = [c for c in controls if self._culler.root_reaches_field(c)]
         stats.generations = self.generations([math.hypot(*c.velocity.tolist())

@@ -18,6 +18,7 @@ import warp as wp
 
 from grass_sim.config import EXACT_DEPTH, FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.control import VehicleControl, VehiclePose
+from grass_sim.kernels.billboard import billboard_to_blades
 from grass_sim.kernels.collide import collide_patches
 from grass_sim.model import build_model
 from grass_sim.simulation import Simulation
@@ -406,6 +407,77 @@ def test_patch_boxes_follow_blades_that_moved_out_of_contact():
     assert hits[1].sum() > 200
     assert np.array_equal(hits[0], hits[1])
     assert np.array_equal(sim.state.nodes.numpy(), fresh.state.nodes.numpy())
+
+
+def test_patch_boxes_follow_blades_laid_on_a_new_pose_without_moving():
+    """A patch coming back from a billboard (eq. 19, `billboard_to_blades`) gets its blades
+    laid straight onto a new lodged pose and is marked unsettled; the bending then finds
+    them settled and moves nothing. The box kept from before must not be used when the tank
+    comes: the hits are those of a simulation that never saw the upright field."""
+    yaw = 0.3
+    sim = Simulation(FIELD, [VehicleSpec()], SolverConfig(precision=3), device='cpu',
+                     threads=1)
+    sim.step({'tank': TANK_POSE}, 0.05)            # the boxes of the upright patches kept
+    model, state = sim.model, sim.state
+    count, bpp = model.layout.patch_count, model.layout.blades_per_patch
+    up = np.tile(np.float32([0.0, 0.0, 1.0]), (count, 1))
+    slope = up + np.float32(0.9) * np.float32([-math.sin(yaw), math.cos(yaw), 0.0])
+    slope[:, 2] = 0.55                              # every patch tilted toward the tank's left
+    wp.launch(billboard_to_blades, dim=count * bpp, device='cpu', inputs=[
+        wp.array(np.arange(count, dtype=np.int32)), 0, bpp, state.nodes, model.segments,
+        model.length, state.lodge, wp.array(slope, dtype=wp.vec3),
+        wp.array(up, dtype=wp.vec3), 0.02])
+    state.unsettled[:] = True                       # what LodController._transfer does
+    nodes, lodge = state.nodes.numpy().copy(), state.lodge.numpy().copy()
+    sim.step({}, 0.05)
+    assert np.array_equal(sim.state.nodes.numpy(), nodes), 'laid exactly on the lodged pose'
+    fresh = Simulation(FIELD, [VehicleSpec()], SolverConfig(precision=3), device='cpu',
+                       threads=1)
+    fresh.state.nodes.assign(nodes)
+    fresh.state.lodge.assign(lodge)
+    hits = []
+    for s in (sim, fresh):
+        s.step({'tank': TANK_POSE}, 0.05)
+        hits.append(s.state.num.numpy() > 0)
+    assert hits[1].sum() > 200
+    assert np.array_equal(hits[0], hits[1])
+
+
+def test_patch_boxes_are_kept_per_state(tank_model):
+    """One solver stepping two states collides each state with boxes of its own blades, as a
+    solver that only ever saw that state; after resident steps (CPU) no kept box is stale."""
+    control = control_of(TANK_POSE)
+    left = np.array([-math.sin(0.3), math.cos(0.3)])
+
+    def leaning():
+        st = new_state(tank_model)
+        lean(tank_model, st, left, 1.0)
+        st.unsettled[:] = False                     # settled on its lodged pose
+        return st
+    shared = SolverTrample(tank_model, SolverConfig(precision=3), threads=1)
+    upright, other = new_state(tank_model), leaning()
+    shared.step(upright, [control], 0.05)
+    shared.step(other, [control], 0.05)
+    reference = leaning()
+    SolverTrample(tank_model, SolverConfig(precision=3), threads=1).step(reference, [control],
+                                                                       0.05)
+    assert np.count_nonzero(reference.num.numpy()) > 200
+    assert np.array_equal(other.num.numpy(), reference.num.numpy())
+    assert np.array_equal(other.nodes.numpy(), reference.nodes.numpy())
+    # The resident step moves blades without keeping boxes: every box the next host step
+    # would use must still be the box of its patch's vertices.
+    shared.step(upright, [control], 0.05)
+    shared.resident = True
+    for i in range(6):
+        pose = VehiclePose.from_xy_yaw(-1.6 + 0.25 * (i + 1), 0.35, 0.3, speed=5.0)
+        shared.step(upright, [control_of(pose)], 0.05)
+    shared._keep_bounds(upright)                    # what the host step does first
+    valid = shared._bounds_valid.numpy() != 0
+    nodes = upright.nodes.numpy().reshape(tank_model.segments + 1, -1,
+                                          tank_model.layout.blades_per_patch, 3)
+    lo, hi = nodes.min(axis=(0, 2)), nodes.max(axis=(0, 2))
+    assert np.array_equal(shared._bounds_lo.numpy()[valid], lo[valid])
+    assert np.array_equal(shared._bounds_hi.numpy()[valid], hi[valid])
 
 
 @pytest.mark.parametrize('depth', [3, EXACT_DEPTH])
