@@ -3,7 +3,9 @@
 A few small NumPy operations on the patch grid per vehicle: the cells whose blades can reach
 the vehicle's root box, refined to the patches that can reach a node of the tree cut at depth
 <= CULL_DEPTH that comes down to grass height. Conservative: a blade that a vehicle can touch
-is always in its mask.
+is always in its mask. The CPU host step computes the same mask with a kernel from the boxes
+it has placed (`kernels.culling.cull_window`, `SolverTrample._step_mask`); this NumPy
+statement is its reference and serves every other caller.
 """
 
 from __future__ import annotations
