@@ -102,18 +102,35 @@ class ContactCuller:
 
         Returns:
             (cells, window, cut): the cells count of `contact_mask`; the patch window
-            [x0, x1) x [y0, y1) holding the mask, or None where it is empty; the tree nodes
-            whose boxes decide it (the cut at min(precision, CULL_DEPTH)).
+            [x0, x1) x [y0, y1) holding the mask (the patches near the box around all of the
+            tree's boxes), or None where it is empty; the tree nodes whose boxes decide it (the
+            cut at min(precision, CULL_DEPTH)).
         """
-        model = self.model
-        tree = model.vehicles[control.index].tree
-        reach = model.max_length
+        cut = self.model.vehicles[control.index].tree.cut(min(precision, CULL_DEPTH))
+        cells = self._root_cells(control)
+        if cells == 0:
+            return 0, None, cut
+        corners = self._reach_corners[control.index] @ control.rotation.T + control.position
+        reach = self.model.max_length
+        x0, x1, y0, y1 = self.model.layout.patch_range(corners.min(axis=0)[:2] - reach,
+                                                        corners.max(axis=0)[:2] + reach)
+        return cells, ((x0, x1, y0, y1) if x0 < x1 and y0 < y1 else None), cut
+
+    @property
+    def shadow_margin(self) -> float:
+        """How far [m] a patch's centre may lie outside a box's shadow rectangle with a blade
+        of it still reaching the box: the longest blade plus half the patch's diagonal."""
+        return self.model.max_length + self.model.config.patch_size * math.sqrt(0.5)
+
+    def _root_cells(self, control: VehicleControl) -> int:
+        """Cells whose blades' bounding box overlaps the vehicle's root box (§3.2 step 2); 0
+        for a root box above the grass or below the ground."""
+        reach = self.model.max_length
         root = self._corners[control.index][0] @ control.rotation.T + control.position
         lo, hi = root.min(axis=0).tolist(), root.max(axis=0).tolist()
-        cut = tree.cut(min(precision, CULL_DEPTH))
         if lo[2] > reach or hi[2] < 0.0:
-            return 0, None, cut
-        cfg = model.config
+            return 0
+        cfg = self.model.config
         ox, oy = cfg.origin
         cx, cy = cfg.cells
         size = cfg.cell_size
@@ -121,23 +138,7 @@ class ContactCuller:
               for k, o, n in ((0, ox, cx), (1, oy, cy))]
         c1 = [min(max(math.floor((hi[k] + reach - o) / size) + 1, 0), n)
               for k, o, n in ((0, ox, cx), (1, oy, cy))]
-        cells = max(0, c1[0] - c0[0]) * max(0, c1[1] - c0[1])
-        if cells == 0:
-            return 0, None, cut
-        x0, x1, y0, y1 = self.reach_window(control, 0)
-        return cells, ((x0, x1, y0, y1) if x0 < x1 and y0 < y1 else None), cut
-
-    def reach_window(self, control: VehicleControl, margin: int) -> tuple[int, int, int, int]:
-        """Patch window [x0, x1) x [y0, y1) holding every patch of `contact_mask` (at any
-        precision) grown by `margin` patches: the patches near the box around all of the
-        tree's boxes (a few host flops)."""
-        corners = self._reach_corners[control.index] @ control.rotation.T + control.position
-        reach = self.model.max_length
-        x0, x1, y0, y1 = self.model.layout.patch_range(corners.min(axis=0)[:2] - reach,
-                                                        corners.max(axis=0)[:2] + reach)
-        px, py = self.model.layout.patches
-        return (max(0, x0 - margin), min(px, x1 + margin), max(0, y0 - margin),
-                min(py, y1 + margin))
+        return max(0, c1[0] - c0[0]) * max(0, c1[1] - c0[1])
 
     def _contact_mask(self, control: VehicleControl, precision: int) -> tuple[np.ndarray, int]:
         """`contact_mask` computed afresh (a writable mask)."""
@@ -149,18 +150,11 @@ class ContactCuller:
         if not self.cull:
             cx, cy = model.config.cells
             return ~mask, cx * cy
-        root = self._corners[control.index][0] @ control.rotation.T + control.position
-        lo, hi = root.min(axis=0), root.max(axis=0)
-        if lo[2] > reach or hi[2] < 0.0:
+        cells = self._root_cells(control)
+        if cells == 0:
             return mask, 0
         cfg = model.config
         ox, oy = cfg.origin
-        cx, cy = cfg.cells
-        c0 = np.clip(np.floor((lo[:2] - reach - (ox, oy)) / cfg.cell_size), 0, (cx, cy))
-        c1 = np.clip(np.floor((hi[:2] + reach - (ox, oy)) / cfg.cell_size) + 1, 0, (cx, cy))
-        cells = int(max(0, c1[0] - c0[0]) * max(0, c1[1] - c0[1]))
-        if cells == 0:
-            return mask, 0
         depth = min(precision, CULL_DEPTH)
         nodes = tree.cut(depth)
         corners = self._corners[control.index][nodes] @ control.rotation.T + control.position
@@ -183,7 +177,7 @@ class ContactCuller:
         dx = (px0 + 0.5 * ps)[None, None, :] - center[:, 0, None, None]   # (K, 1, W)
         dy = (py0 + 0.5 * ps)[None, :, None] - center[:, 1, None, None]   # (K, H, 1)
         ux, uy = u[:, 0, None, None], u[:, 1, None, None]
-        margin = reach + ps * math.sqrt(0.5)
+        margin = self.shadow_margin
         shadow = ((np.abs(dx * ux + dy * uy) <= ext[:, 0, None, None] + margin)
                   & (np.abs(dy * ux - dx * uy) <= ext[:, 1, None, None] + margin))
         mask[y0:y1, x0:x1] = (shadow & near_x[:, None, :] & near_y[:, :, None]).any(axis=0)

@@ -278,7 +278,7 @@ class SolverTrample:
             self._launches.launch(cull_window, f'mask{control.index}',
                                   (x1 - x0) * (y1 - y0), [x0, y0, x1 - x0], [
                 px, cfg.origin[0], cfg.origin[1], ps, self.model.max_length,
-                self.model.max_length + ps * math.sqrt(0.5) + CULL_SLACK, cut_dev, cut.size,
+                culler.shadow_margin + CULL_SLACK, cut_dev, cut.size,
                 a['world_center'], a['world_axes'], a['half'], a['world_lo'], a['world_hi'],
                 self._mask_flags])
             flags = self._mask_flags.numpy().reshape(self._patch_shape)
