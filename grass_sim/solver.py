@@ -31,7 +31,7 @@ from grass_sim.kernels.deform import deform_blades
 from grass_sim.kernels.geometry import GATE_COUNT, GATE_MASK, GATE_NONE
 from grass_sim.kernels.propagate import propagate_frontier, propagate_generation
 from grass_sim.kernels.resident import finish_patches, gate_vehicle, mark_domain
-from grass_sim.kernels.trampling import patch_flattened
+from grass_sim.kernels.trampling import mark_listed, patch_flattened
 from grass_sim.launching import RecordedLaunches, drain
 from grass_sim.model import GrassModel
 from grass_sim.state import GrassState
@@ -107,7 +107,7 @@ class SolverTrample:
         self._patch_hit = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
         self._frontier = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
         # CPU propagation (`propagate_frontier`): the domain's patches, the blade frontiers.
-        cpu = not d.startswith('cuda')
+        cpu = self._cpu = not d.startswith('cuda')
         self._in_domain = wp.zeros(model.layout.patch_count if cpu else 1, dtype=wp.int32,
                                    device=d)
         self._frontier_blades = wp.zeros((2, model.blade_count if cpu else 1),
@@ -138,8 +138,8 @@ class SolverTrample:
         self._cuts: dict[tuple, wp.array] = {}
         self._placed: set[int] = set()
         """Vehicles whose boxes this host step has placed already."""
-        # Per patch: the box around its blades' vertices (`collide_patches`), valid until a
-        # blade of it moves.
+        # Per patch: the box around its blades' vertices (`collide_patches`), kept while the
+        # patch stays settled (`_keep_bounds`).
         self._bounds_lo = wp.zeros(count, dtype=wp.vec3, device=d)
         self._bounds_hi = wp.zeros(count, dtype=wp.vec3, device=d)
         self._bounds_valid = wp.zeros(count, dtype=wp.int32, device=d)
@@ -152,12 +152,10 @@ class SolverTrample:
         """Optional (patches_y, patches_x) bool mask of patches simulated as blades; None = all.
         Patches outside it are left to the level-of-detail layer (billboards)."""
         self.last_stats = StepStats()
-        self._stale_flat = np.zeros(count, dtype=bool)
-        """Patches whose `patch_flat` waits for `refresh` (host step), of `_stale_flat_state`."""
-        self._stale_flat_state: GrassState | None = None
-        # Resident step: per patch, 1 while its flattened fraction waits for `refresh`.
-        self._stale_dev = wp.zeros(count, dtype=wp.int32, device=d)
-        self._stale_dev_state: GrassState | None = None
+        # Per patch of `_stale_state`, 1 while its flattened fraction waits for `refresh`.
+        self._stale = wp.zeros(count, dtype=wp.int32, device=d)
+        self._stale_state: GrassState | None = None
+        self._stale_any = False
         self._all_patches = wp.array(np.arange(count, dtype=np.int32), device=d)
 
     # -- launching ---------------------------------------------------------------------------
@@ -242,13 +240,13 @@ class SolverTrample:
     def _keep_bounds(self, state: GrassState) -> None:
         """Drop the kept patch boxes (`collide_patches`) that may no longer hold their blades:
         all of them for a state other than the one they were taken of, else those of every
-        unsettled patch (whatever moved its blades: the last step, a level-of-detail
-        transfer, a caller that wrote the state and marked it unsettled). The host step drops
-        those of the patches it moved too (`_host_stages`)."""
+        unsettled patch (whatever moved its blades: the last step, which marks the patches it
+        moved unsettled, a level-of-detail transfer, a caller that wrote the state and marked
+        it unsettled)."""
         if state is not self._bounds_state:
             self._bounds_state = state
             self._bounds_valid.zero_()
-        elif not self.model.device.startswith('cuda'):
+        elif self._cpu:
             self._bounds_valid.numpy()[state.unsettled] = 0
 
     def _step_mask(self, control: VehicleControl) -> tuple[np.ndarray, int]:
@@ -259,7 +257,7 @@ class SolverTrample:
         last = culler.cached(control, precision)
         if last is not None:
             return last
-        if not self.cull or self.model.device.startswith('cuda'):
+        if not self.cull or not self._cpu:
             return self.contact_mask(control)
         self.place(control, recorded=True)
         self._placed.add(control.index)
@@ -307,7 +305,6 @@ class SolverTrample:
         date by `refresh`, not here (`Simulation.state` calls it).
         """
         if self.resident and self.blade_level is None and self.cull:
-            self._refresh_host(state)   # what host steps left stale (LOD, no culling)
             return self.step_resident(state, controls, dt)
         stats = StepStats()
         # Rows for every vehicle that can reach the grass (a vehicle whose mask turns out
@@ -391,47 +388,39 @@ class SolverTrample:
         active_ids = np.flatnonzero(active)
         stats.active_blades = active_ids.size * bpp
         if active_ids.size:
-            moved = active_ids[self._moving.numpy()[active_ids] != 0]
-            state.unsettled[active_ids] = False
-            state.unsettled[moved] = True
-            if self._stale_flat_state is not state:
-                self._refresh_host(self._stale_flat_state)
-                self._stale_flat_state = state
-            self._stale_flat[active_ids] = True
-            if not model.device.startswith('cuda'):
-                self._bounds_valid.numpy()[moved] = 0
+            state.unsettled[active_ids] = self._moving.numpy()[active_ids] != 0
+            self._mark_stale(state, active_ids)
 
     def refresh(self, state: GrassState | None) -> None:
         """Bring `state.patch_flat` up to date: the steps leave the flattened fractions of the
         patches they deformed to this call (the map is read at a few hertz, the blades move at
         50), so a patch is summed once however many steps it moved in. The host step marks
-        them on the host, the resident step on the device (`finish_patches`; on the GPU the
-        per-step sum had cost 25 us of the 136 us of a step's kernels, H200)."""
-        if state is None:
+        them (`_mark_stale`), the resident step on the device (`finish_patches`; on the GPU
+        the per-step sum had cost 25 us of the 136 us of a step's kernels, H200)."""
+        if state is None or state is not self._stale_state or not self._stale_any:
             return
+        self._stale_any = False
         model = self.model
-        if state is self._stale_dev_state:   # resident steps: the stale flags on the device
-            self._stale_dev_state = None
-            wp.launch(patch_flattened, dim=model.layout.patch_count, inputs=[
-                self._all_patches, model.layout.blades_per_patch, state.nodes,
-                model.segments, model.rest_tip_z, state.patch_flat, self._stale_dev,
-                GATE_MASK], device=model.device)
-            self._stale_dev.zero_()
-        self._refresh_host(state)
+        wp.launch(patch_flattened, dim=model.layout.patch_count, inputs=[
+            self._all_patches, model.layout.blades_per_patch, state.nodes, model.segments,
+            model.rest_tip_z, state.patch_flat, self._stale, GATE_MASK], device=model.device)
+        self._stale.zero_()
 
-    def _refresh_host(self, state: GrassState) -> None:
-        """`refresh` for the patches the host step left stale."""
-        if state is not self._stale_flat_state:
-            return                          # nothing of it is stale
-        ids = np.flatnonzero(self._stale_flat)
-        if ids.size == 0:
-            return
-        self._stale_flat[:] = False
-        model = self.model
-        wp.launch(patch_flattened, dim=ids.size, inputs=[
-            self._upload(ids, 'refresh'), model.layout.blades_per_patch, state.nodes,
-            model.segments, model.rest_tip_z, state.patch_flat, self._no_gate, 0],
-            device=model.device)
+    def _stale_for(self, state: GrassState) -> None:
+        """The stale flags are `state`'s from now on (another state's are summed first)."""
+        if state is not self._stale_state:
+            self.refresh(self._stale_state)
+            self._stale_state = state
+        self._stale_any = True
+
+    def _mark_stale(self, state: GrassState, patch_ids: np.ndarray) -> None:
+        """Mark the listed patches' flattened fractions stale (host step)."""
+        self._stale_for(state)
+        if self._cpu:
+            self._stale.numpy()[patch_ids] = 1
+        else:
+            wp.launch(mark_listed, dim=patch_ids.size, device=self.model.device,
+                      inputs=[self._upload(patch_ids, 'stale'), self._stale])
 
     def _collide_jobs(self, state: GrassState, moving: list[VehicleControl],
                       masks: list[np.ndarray], contact_ids: np.ndarray, overlap: bool
@@ -448,7 +437,6 @@ class SolverTrample:
         for c in moving:
             if c.index not in self._placed:
                 self.place(c, recorded=True)
-        cpu = not self.model.device.startswith('cuda')
         if overlap:
             self._collided.clear()
             self.clear(state, self._upload(contact_ids, 'contact'), contact_ids.size)
@@ -464,7 +452,7 @@ class SolverTrample:
                 jobs += self._jobs(rearm_contacts, ids, f'vehicle{k}', [
                     c.index, state.num, state.hit_vehicle, state.gen, self._patch_hit,
                     self._no_gate, GATE_NONE], self._threads)
-            elif cpu:
+            elif self._cpu:
                 jobs += self._jobs(collide_patches, ids, f'vehicle{k}',
                                    self._collide_inputs(state, c.index, False)[:-2] + [
                                        self._bounds_lo, self._bounds_hi, self._bounds_valid],
@@ -508,9 +496,7 @@ class SolverTrample:
         """
         model, cfg = self.model, self.config
         stats = StepStats(contact_blades=-1, active_blades=-1)
-        if self._stale_dev_state is not None and self._stale_dev_state is not state:
-            self.refresh(self._stale_dev_state)
-        self._stale_dev_state = state
+        self._stale_for(state)          # `finish_patches` marks them
         self._bounds_state = None       # it moves blades without keeping the host step's boxes
         state.time += dt
         moving = [c for c in controls if self._culler.root_reaches_field(c)]
@@ -571,7 +557,7 @@ class SolverTrample:
         self.deform(state, active, count, 0.0, gate=self._listed(nveh + 1))
         wp.launch(finish_patches, dim=count, inputs=[self._moving, self._active,
                                                      state.unsettled_dev, self._patch_hit,
-                                                     self._stale_dev], device=model.device)
+                                                     self._stale], device=model.device)
 
     def _listed(self, slot: int) -> tuple[wp.array, int]:
         """Gate for a launch over device list `slot`: its length on the device."""

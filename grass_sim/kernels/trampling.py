@@ -33,3 +33,9 @@ def patch_flattened(patch_list: wp.array(dtype=wp.int32), blades_per_patch: int,
         b = p * blades_per_patch + i
         total += blade_flattened(nodes[segments, b][2], rest_tip_z[b])
     flattened[p] = total / float(blades_per_patch)
+
+
+@wp.kernel
+def mark_listed(patch_list: wp.array(dtype=wp.int32), flags: wp.array(dtype=wp.int32)):
+    """flags[p] = 1 for each listed patch p (whose flattened fraction is to be summed again)."""
+    flags[patch_list[wp.tid()]] = 1
