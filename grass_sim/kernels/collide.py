@@ -243,6 +243,16 @@ def exact_hits(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int,
 
 
 @wp.func
+def clear_contact(b: int, force: wp.array(dtype=wp.vec3), num: wp.array(dtype=wp.int32),
+                  hit_vehicle: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3)):
+    """Blade b's contact buffers as before any vehicle met it."""
+    force[b] = wp.vec3(0.0, 0.0, 0.0)
+    num[b] = 0
+    hit_vehicle[b] = -1
+    travel_dir[b] = wp.vec3(0.0, 0.0, 0.0)
+
+
+@wp.func
 def collide_blade(b: int, blades_per_patch: int, nodes: wp.array2d(dtype=wp.vec3),
                   segments: int, control: wp.array2d(dtype=wp.float32), vehicle: int,
                   center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
@@ -259,10 +269,7 @@ def collide_blade(b: int, blades_per_patch: int, nodes: wp.array2d(dtype=wp.vec3
     speed = control[vehicle, 19]
     travel = wp.vec3(control[vehicle, 20], control[vehicle, 21], control[vehicle, 22])
     if accumulate == 0:         # what clear_contacts would do (gen is -1 between steps)
-        force[b] = wp.vec3(0.0, 0.0, 0.0)
-        num[b] = 0
-        hit_vehicle[b] = -1
-        travel_dir[b] = wp.vec3(0.0, 0.0, 0.0)
+        clear_contact(b, force, num, hit_vehicle, travel_dir)
     lo = nodes[0, b]
     hi = lo
     for k in range(1, segments + 1):
@@ -385,10 +392,7 @@ def collide_patches(patch_list: wp.array(dtype=wp.int32), start: int, blades_per
                           hit_vehicle, travel_dir, patch_hit)
     elif accumulate == 0:
         for b in range(b0, b0 + blades_per_patch):
-            force[b] = wp.vec3(0.0, 0.0, 0.0)
-            num[b] = 0
-            hit_vehicle[b] = -1
-            travel_dir[b] = wp.vec3(0.0, 0.0, 0.0)
+            clear_contact(b, force, num, hit_vehicle, travel_dir)
 
 
 @wp.kernel
@@ -401,11 +405,8 @@ def clear_contacts(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_
     b = gated_blade(wp.tid() + start, patch_list, blades_per_patch, gate, use_gate)
     if b < 0:
         return
-    force[b] = wp.vec3(0.0, 0.0, 0.0)
     gen[b] = -1
-    num[b] = 0
-    hit_vehicle[b] = -1
-    travel_dir[b] = wp.vec3(0.0, 0.0, 0.0)
+    clear_contact(b, force, num, hit_vehicle, travel_dir)
 
 
 @wp.kernel
