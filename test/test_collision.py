@@ -378,15 +378,35 @@ def test_patch_kernel_hits_what_the_blade_kernel_hits(tank_model, depth):
             assert np.count_nonzero(blade.num.numpy()) > 50
 
 
+def tank_sim() -> Simulation:
+    """The tank on FIELD at precision 3, one CPU thread."""
+    return Simulation(FIELD, [VehicleSpec()], SolverConfig(precision=3), device='cpu',
+                      threads=1)
+
+
+def step_alike_fresh(sim: Simulation, lodge: np.ndarray) -> Simulation:
+    """Step `sim` and a simulation that never ran, given sim's blades and `lodge`, with the
+    tank at TANK_POSE; the hits must be the same (and hundreds). Returns the fresh one."""
+    fresh = tank_sim()
+    fresh.state.nodes.assign(sim.state.nodes.numpy())
+    fresh.state.lodge.assign(lodge)
+    hits = []
+    for s in (sim, fresh):
+        s.step({'tank': TANK_POSE}, 0.05)
+        hits.append(s.state.num.numpy() > 0)
+    assert hits[1].sum() > 200
+    assert np.array_equal(hits[0], hits[1])
+    return fresh
+
+
 def test_patch_boxes_follow_blades_that_moved_out_of_contact():
     """The per-patch box is kept while a patch's blades stand still. Blades that lean over
     into the tank's tracks while it is away (springing back toward a lodged pose that leans
     1 rad sideways) must be hit when it comes back, as by a simulation that never saw the
     upright field: the boxes of the first step must not be reused."""
-    pose, yaw = TANK_POSE, 0.3
-    sim = Simulation(FIELD, [VehicleSpec()], SolverConfig(precision=3), device='cpu',
-                     threads=1)
-    sim.step({'tank': pose}, 0.05)                 # the boxes of the upright patches kept
+    yaw = 0.3
+    sim = tank_sim()
+    sim.step({'tank': TANK_POSE}, 0.05)            # the boxes of the upright patches kept
     state = sim.state
     nodes0 = state.nodes.numpy().copy()
     left = np.array([-math.sin(yaw), math.cos(yaw)])
@@ -396,16 +416,7 @@ def test_patch_boxes_follow_blades_that_moved_out_of_contact():
     for _ in range(80):                            # 16 tau: every blade settles on it
         sim.step({}, 0.05)
     assert not sim.state.unsettled.any()
-    fresh = Simulation(FIELD, [VehicleSpec()], SolverConfig(precision=3), device='cpu',
-                       threads=1)
-    fresh.state.nodes.assign(sim.state.nodes.numpy())
-    fresh.state.lodge.assign(lodge)
-    hits = []
-    for s in (sim, fresh):
-        s.step({'tank': pose}, 0.05)
-        hits.append(s.state.num.numpy() > 0)
-    assert hits[1].sum() > 200
-    assert np.array_equal(hits[0], hits[1])
+    fresh = step_alike_fresh(sim, lodge)
     assert np.array_equal(sim.state.nodes.numpy(), fresh.state.nodes.numpy())
 
 
@@ -415,8 +426,7 @@ def test_patch_boxes_follow_blades_laid_on_a_new_pose_without_moving():
     them settled and moves nothing. The box kept from before must not be used when the tank
     comes: the hits are those of a simulation that never saw the upright field."""
     yaw = 0.3
-    sim = Simulation(FIELD, [VehicleSpec()], SolverConfig(precision=3), device='cpu',
-                     threads=1)
+    sim = tank_sim()
     sim.step({'tank': TANK_POSE}, 0.05)            # the boxes of the upright patches kept
     model, state = sim.model, sim.state
     count, bpp = model.layout.patch_count, model.layout.blades_per_patch
@@ -431,16 +441,7 @@ def test_patch_boxes_follow_blades_laid_on_a_new_pose_without_moving():
     nodes, lodge = state.nodes.numpy().copy(), state.lodge.numpy().copy()
     sim.step({}, 0.05)
     assert np.array_equal(sim.state.nodes.numpy(), nodes), 'laid exactly on the lodged pose'
-    fresh = Simulation(FIELD, [VehicleSpec()], SolverConfig(precision=3), device='cpu',
-                       threads=1)
-    fresh.state.nodes.assign(nodes)
-    fresh.state.lodge.assign(lodge)
-    hits = []
-    for s in (sim, fresh):
-        s.step({'tank': TANK_POSE}, 0.05)
-        hits.append(s.state.num.numpy() > 0)
-    assert hits[1].sum() > 200
-    assert np.array_equal(hits[0], hits[1])
+    step_alike_fresh(sim, lodge)
 
 
 def test_patch_boxes_are_kept_per_state(tank_model):
