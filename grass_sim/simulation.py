@@ -225,7 +225,7 @@ class Simulation:
     def reset(self) -> None:
         """All grass back to rest, the map cleared, time 0, velocity estimates forgotten."""
         with wp.ScopedDevice(self.device):
-            reset_state(self.model, self.state)
+            reset_state(self.model, self._state)
             self.solver.forget()
             if self.lod is not None:
                 self.lod.reset()

@@ -156,7 +156,6 @@ class SolverTrample:
         self._stale = wp.zeros(count, dtype=wp.int32, device=d)
         self._stale_state: GrassState | None = None
         self._stale_any = False
-        self._all_patches = wp.array(np.arange(count, dtype=np.int32), device=d)
 
     # -- launching ---------------------------------------------------------------------------
 
@@ -402,9 +401,8 @@ class SolverTrample:
         self._stale_any = False
         model = self.model
         wp.launch(patch_flattened, dim=model.layout.patch_count, inputs=[
-            self._all_patches, model.layout.blades_per_patch, state.nodes, model.segments,
-            model.rest_tip_z, state.patch_flat, self._stale, GATE_MASK], device=model.device)
-        self._stale.zero_()
+            model.layout.blades_per_patch, state.nodes, model.segments, model.rest_tip_z,
+            self._stale, state.patch_flat], device=model.device)
 
     def _stale_for(self, state: GrassState) -> None:
         """The stale flags are `state`'s from now on (another state's are summed first)."""

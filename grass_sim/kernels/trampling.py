@@ -2,8 +2,6 @@
 
 import warp as wp
 
-from grass_sim.kernels.geometry import GATE_COUNT, GATE_MASK
-
 wp.set_module_options({'enable_backward': False})
 
 
@@ -14,20 +12,15 @@ def blade_flattened(tip_z: float, rest_tip_z: float) -> float:
 
 
 @wp.kernel
-def patch_flattened(patch_list: wp.array(dtype=wp.int32), blades_per_patch: int,
-                    nodes: wp.array2d(dtype=wp.vec3), segments: int,
-                    rest_tip_z: wp.array(dtype=wp.float32), flattened: wp.array(dtype=wp.float32),
-                    gate: wp.array(dtype=wp.int32), use_gate: int):
-    """Mean flattened fraction of the blades of each listed patch (gated per patch as
-    `geometry.gated_blade` gates blades: GATE_MASK, or GATE_COUNT)."""
-    i = wp.tid()
-    if use_gate == GATE_COUNT:
-        if i >= gate[0]:
-            return
-    p = patch_list[i]
-    if use_gate == GATE_MASK:
-        if gate[p] == 0:
-            return
+def patch_flattened(blades_per_patch: int, nodes: wp.array2d(dtype=wp.vec3), segments: int,
+                    rest_tip_z: wp.array(dtype=wp.float32), stale: wp.array(dtype=wp.int32),
+                    flattened: wp.array(dtype=wp.float32)):
+    """Mean flattened fraction of the blades of patch p (one thread per patch), for the patches
+    with stale[p] != 0, whose flag it clears."""
+    p = wp.tid()
+    if stale[p] == 0:
+        return
+    stale[p] = 0
     total = float(0.0)
     for i in range(blades_per_patch):
         b = p * blades_per_patch + i
