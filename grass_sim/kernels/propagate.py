@@ -79,6 +79,21 @@ def gather_blade(b: int, lx: int, ly: int, px: int, py: int, side: int, blades_p
     return reached
 
 
+@wp.func
+def gather_at(b: int, blades_per_patch: int, side: int, patches_x: int, patches_y: int,
+              g: int, att: float, life: float, gen: wp.array(dtype=wp.int32),
+              force: wp.array(dtype=wp.vec3), num: wp.array(dtype=wp.int32),
+              travel_dir: wp.array(dtype=wp.vec3)) -> int:
+    """`gather_blade` for blade b given by its index alone."""
+    patch = b // blades_per_patch
+    local = b - patch * blades_per_patch
+    ly = local // side
+    py = patch // patches_x
+    return gather_blade(b, local - ly * side, ly, patch - py * patches_x, py, side,
+                        blades_per_patch, patches_x, patches_y, g, att, life, gen, force, num,
+                        travel_dir)
+
+
 @wp.kernel
 def propagate_generation(patch_list: wp.array(dtype=wp.int32), start: int,
                          blades_per_patch: int, side: int, patches_x: int, patches_y: int,
@@ -95,29 +110,9 @@ def propagate_generation(patch_list: wp.array(dtype=wp.int32), start: int,
         return
     if gen[b] != -1:
         return
-    patch = b // blades_per_patch
-    local = b - patch * blades_per_patch
-    ly = local // side
-    py = patch // patches_x
-    if gather_blade(b, local - ly * side, ly, patch - py * patches_x, py, side,
-                    blades_per_patch, patches_x, patches_y, g, att, life, gen, force, num,
-                    travel_dir) != 0:
-        frontier[patch] = 1
-
-
-@wp.func
-def gather_at(b: int, blades_per_patch: int, side: int, patches_x: int, patches_y: int,
-              g: int, att: float, life: float, gen: wp.array(dtype=wp.int32),
-              force: wp.array(dtype=wp.vec3), num: wp.array(dtype=wp.int32),
-              travel_dir: wp.array(dtype=wp.vec3)) -> int:
-    """`gather_blade` for blade b given by its index alone."""
-    patch = b // blades_per_patch
-    local = b - patch * blades_per_patch
-    ly = local // side
-    py = patch // patches_x
-    return gather_blade(b, local - ly * side, ly, patch - py * patches_x, py, side,
-                        blades_per_patch, patches_x, patches_y, g, att, life, gen, force, num,
-                        travel_dir)
+    if gather_at(b, blades_per_patch, side, patches_x, patches_y, g, att, life, gen, force,
+                 num, travel_dir) != 0:
+        frontier[b // blades_per_patch] = 1
 
 
 @wp.func
