@@ -218,7 +218,17 @@ class Simulation:
     @state.setter
     def state(self, state: GrassState) -> None:
         """Replace the grass state (e.g. one restored from a copy); the solver forgets what
-        it kept of the old one."""
+        it kept of the old one.
+
+        Raises:
+            ParameterError: `state` is not a GrassState of this field on this device (the
+                current state is kept).
+        """
+        if not isinstance(state, GrassState) or state.nodes.shape != self._state.nodes.shape \
+                or str(state.nodes.device) != str(self._state.nodes.device):
+            raise ParameterError(
+                f'state must be a GrassState of this field ({self.model.blade_count:,} blades '
+                f'on {self.device}), got {type(state).__name__}')
         self._state = state
         self.solver.forget()
 

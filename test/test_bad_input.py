@@ -17,6 +17,7 @@ from grass_sim.control import VehiclePose
 from grass_sim.errors import FieldTooLargeError, GrassSimError, MeshError, ParameterError
 from grass_sim.model import build_model, check_field_fits
 from grass_sim.simulation import Simulation
+from grass_sim.state import new_state
 from grass_sim.vehicle import load_vehicle_mesh
 
 SMALL = FieldConfig(size=(1.0, 1.0), blades_per_cell=16)
@@ -333,6 +334,24 @@ def test_known_precisions_parse():
     assert parse_precision('exact') == EXACT_DEPTH == parse_precision(' Exact ')
     assert [parse_precision(d) for d in range(9)] == list(range(9))
     assert parse_precision('3') == 3
+
+
+def test_bad_state_assignment_names_it_and_keeps_the_state(two_tanks):
+    sim = two_tanks
+    sim.reset()
+    sim.step({'good': VehiclePose.from_xy_yaw(-1.0, GOOD_Y, 0.0, speed=5.0)}, 0.05)
+    before = _arrays(sim)
+    other = Simulation(FieldConfig(size=(2.0, 2.0), blades_per_cell=64), device='cpu')
+    for bad in (None, 'state', other.state):
+        with pytest.raises(ParameterError) as info:
+            sim.state = bad
+        assert 'GrassState' in str(info.value) and '\n' not in str(info.value)
+    for key, value in _arrays(sim).items():
+        assert np.array_equal(before[key], value), key
+    copy = new_state(sim.model)
+    copy.nodes.assign(sim.state.nodes.numpy())
+    sim.state = copy                                      # a state of this field is taken
+    assert sim.state is copy
 
 
 @pytest.mark.parametrize('dt', [0.0, -0.05, NAN, INF, -INF])
