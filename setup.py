@@ -17,15 +17,31 @@ setup(
         ('share/' + package_name + '/rviz', glob('rviz/*.rviz')),
         ('share/' + package_name + '/bags', ['bags/demo.mcap', 'bags/straight_tank.mcap']),
     ],
-    install_requires=['setuptools'],
+    # What `pip install .` needs to run `grass-sim` and the node: the names of
+    # requirements.txt with its lower bounds (the exact pins stay there, for the venv and CI);
+    # test/test_packaging.py keeps the two lists in step.
+    install_requires=[
+        'setuptools',
+        'ros-jazzy-rclpy[fastrtps]>=7.1.6',
+        'ros-jazzy-common-interfaces>=5.3.6',
+        'warp-lang>=1.19.0',
+        'numpy>=1.26,<3',
+        'trimesh>=5.2.4',
+        'mcap>=1.6.0',
+        'mcap-ros2-support>=0.6.0',
+        'zstandard>=0.22',
+        'PyYAML>=6.0',
+        'matplotlib>=3.8',
+        'tqdm>=4.66',
+    ],
+    python_requires='>=3.11',
     zip_safe=True,
     maintainer='grass_sim developers',
     maintainer_email='grass-sim@example.com',
     description='Warp simulation of grass trampled by vehicles, with a ROS 2 node, '
                 'trampling maps and MCAP recording.',
     license='Apache-2.0',
-    tests_require=['pytest'],
-    extras_require={'test': ['pytest', 'rosbags']},
+    extras_require={'test': ['pytest', 'hypothesis', 'rosbags']},
     entry_points={
         'console_scripts': [
             'grass-sim = grass_sim.cli:main',

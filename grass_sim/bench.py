@@ -16,6 +16,7 @@ import numpy as np
 
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.control import VehiclePose
+from grass_sim.errors import ParameterError
 
 SCENARIOS: dict[str, Callable[[str, bool], list[dict]]] = {}
 """Registered scenarios by name, in registration order."""
@@ -24,12 +25,30 @@ EXTRA_SCENARIO_MODULES: tuple[str, ...] = (
 """Modules that register more scenarios when imported (adapters: node, replay, LOD)."""
 
 
-def scenario(name: str):
-    """Register a benchmark scenario function under `name`."""
+SCENARIO_NEEDS: dict[str, tuple[str, ...]] = {}
+"""Modules a scenario imports that a pure-simulation install may lack (rclpy), by name."""
+
+
+def scenario(name: str, needs: tuple[str, ...] = ()):
+    """Register a benchmark scenario function under `name`; `needs` names the modules it
+    imports that may be missing (it is then skipped with the reason, not failed)."""
     def register(fn):
         SCENARIOS[name] = fn
+        SCENARIO_NEEDS[name] = tuple(needs)
         return fn
     return register
+
+
+def missing_module(name: str) -> str | None:
+    """Why scenario `name` cannot run here (a module it needs does not import), or None."""
+    import importlib
+
+    for module in SCENARIO_NEEDS.get(name, ()):
+        try:
+            importlib.import_module(module)
+        except ImportError as exc:
+            return f'needs {module}, which does not import here ({exc})'
+    return None
 
 
 def summarize(name: str, blades: int, device: str, step_ms: list[float], **extra) -> dict:
@@ -70,7 +89,8 @@ def bench_default(device: str, quick: bool) -> list[dict]:
 
 @scenario('dense')
 def bench_dense(device: str, quick: bool) -> list[dict]:
-    """Brute-force baseline: the default scene with every blade tested every step."""
+    """Brute-force baseline: the default scene with every blade's segments tested against the
+    OBB tree every step (no cell, patch or kept-box culling); `tested_blades` counts them."""
     from grass_sim.simulation import Simulation
 
     field = FieldConfig(size=(12.0, 12.0)) if quick else FieldConfig()
@@ -78,21 +98,55 @@ def bench_dense(device: str, quick: bool) -> list[dict]:
                      cull=False)
     times = drive_straight(sim, steps=5 if quick else 20, warmup=2)
     return [summarize('dense_baseline_precision3', field.blade_count, sim.device, times,
-                      precision=3)]
+                      precision=3, tested_blades=sim.solver.last_stats.contact_blades)]
 
 
-def run(names: list[str] | None, device: str, *, quick: bool = False) -> dict:
-    """Run the named scenarios (all by default); return {'scenarios': [...], 'machine': {...}}."""
+@scenario('obb_tree')
+def bench_obb_tree(device: str, quick: bool) -> list[dict]:
+    """Building the built-in tank's OBB tree (leaf size 4) from its mesh, on the host.
+
+    `ms_per_step_*` are per build; `triangles` and `nodes` give the tree's size.
+    """
+    from grass_sim.vehicle import ObbTree, load_vehicle_mesh
+
+    mesh = load_vehicle_mesh('builtin:tank')
+    times, tree = [], None
+    for _ in range(3 if quick else 10):
+        start = time.perf_counter()
+        tree = ObbTree.build(mesh.vertices, mesh.faces, leaf_size=4)
+        times.append((time.perf_counter() - start) * 1e3)
+    return [summarize('obb_tree_build_tank', 0, 'cpu', times,
+                      triangles=tree.triangle_count, nodes=tree.node_count)]
+
+
+def run(names: list[str] | None, device: str, *, quick: bool = False,
+        note: Callable[[str], None] | None = None) -> dict:
+    """Run the named scenarios (all by default).
+
+    A scenario whose modules do not import (`scenario(needs=...)`: rclpy on a machine without
+    ROS) is skipped: `note` (default: print to stderr) gets one line, and the result lists it.
+
+    Returns:
+        {'scenarios': [rows], 'skipped': [{'name', 'reason'}], 'machine': {...}, 'date': ...}
+    """
     import importlib
+    import sys
 
     for module in EXTRA_SCENARIO_MODULES:
         importlib.import_module(module)
-    rows = []
+    unknown = [name for name in names or [] if name not in SCENARIOS]
+    if unknown:
+        raise ParameterError(f'unknown scenario {unknown[0]!r}; known: {", ".join(SCENARIOS)}')
+    note = note or (lambda line: print(line, file=sys.stderr))
+    rows, skipped = [], []
     for name in names or list(SCENARIOS):
-        if name not in SCENARIOS:
-            raise KeyError(f'unknown scenario {name!r}; known: {", ".join(SCENARIOS)}')
+        reason = missing_module(name)
+        if reason is not None:
+            note(f'grass-sim bench: skipping {name}: {reason}')
+            skipped.append({'name': name, 'reason': reason})
+            continue
         rows.extend(SCENARIOS[name](device, quick))
-    return {'scenarios': rows, 'machine': machine_info(),
+    return {'scenarios': rows, 'skipped': skipped, 'machine': machine_info(),
             'date': time.strftime('%Y-%m-%d', time.gmtime())}
 
 

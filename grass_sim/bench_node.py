@@ -193,7 +193,7 @@ def listener_process(context: Any, topic: str) -> Iterator[dict]:
             proc.communicate()
 
 
-@scenario('markers')
+@scenario('markers', needs=('rclpy',))
 def bench_markers(device: str, quick: bool) -> list[dict]:
     """Time the default node's MarkerArray after a drive: build + publish, and its size.
 
@@ -350,7 +350,7 @@ def _run_pose_to_map(device: str, quick: bool, marker_hz: float) -> dict:
         node_steps=stats['steps'], duration_s=duration)
 
 
-@scenario('pose_to_map')
+@scenario('pose_to_map', needs=('rclpy',))
 def bench_pose_to_map(device: str, quick: bool) -> list[dict]:
     """Pose in to map out through ROS at 50 Hz: with the default markers, and without."""
     return [_run_pose_to_map(device, quick, MARKER_RATE_HZ), _run_pose_to_map(device, quick, 0.0)]

@@ -450,7 +450,9 @@ class SolverTrample:
                 jobs += self._jobs(rearm_contacts, ids, f'vehicle{k}', [
                     c.index, state.num, state.hit_vehicle, state.gen, self._patch_hit,
                     self._no_gate, GATE_NONE], self._threads)
-            elif self._cpu:
+            elif self._cpu and self.cull:
+                # The dense baseline (cull off) takes the per-blade kernel below: every blade's
+                # segments against the tree, without the patch box test or kept boxes.
                 jobs += self._jobs(collide_patches, ids, f'vehicle{k}',
                                    self._collide_inputs(state, c.index, False)[:-2] + [
                                        self._bounds_lo, self._bounds_hi, self._bounds_valid],

@@ -6,7 +6,6 @@ import logging
 import math
 import re
 import struct
-import time
 
 import numpy as np
 import pytest
@@ -15,6 +14,7 @@ from grass_sim.config import (EXACT_DEPTH, FieldConfig, SolverConfig, VehicleSpe
                               parse_precision)
 from grass_sim.control import VehiclePose
 from grass_sim.errors import FieldTooLargeError, GrassSimError, MeshError, ParameterError
+import grass_sim.model
 from grass_sim.model import build_model, check_field_fits
 from grass_sim.simulation import Simulation
 from grass_sim.state import new_state
@@ -260,8 +260,17 @@ def test_unknown_vehicle_name_is_skipped(two_tanks):
 HUGE = FieldConfig(size=(100_000.0, 100_000.0))           # 1e13 blades
 
 
-def _check_too_large(exc_info, t0):
-    assert time.perf_counter() - t0 < 10.0, 'must refuse before allocating or planting'
+@pytest.fixture
+def no_planting(monkeypatch):
+    """Make planting (and so any allocation of blade arrays) fail loudly: a refusal for size
+    must come before it."""
+    def plant(*_args, **_kwargs):
+        raise AssertionError('must refuse before allocating or planting')
+
+    monkeypatch.setattr(grass_sim.model, 'plant_blades', plant)
+
+
+def _check_too_large(exc_info):
     msg = str(exc_info.value)
     assert '\n' not in msg and isinstance(exc_info.value, MemoryError)
     m = re.search(r'([\d,]+) bytes', msg)
@@ -271,21 +280,25 @@ def _check_too_large(exc_info, t0):
     assert need >= HUGE.blade_count * (HUGE.segments + 1) * 12
 
 
-def test_field_too_large_is_refused_by_the_model_with_the_bytes():
-    t0 = time.perf_counter()
+def test_field_too_large_is_refused_by_the_model_with_the_bytes(no_planting):
     with pytest.raises(FieldTooLargeError) as info:
         build_model(HUGE, [VehicleSpec()], 'cpu')
-    _check_too_large(info, t0)
+    _check_too_large(info)
     with pytest.raises(FieldTooLargeError):
         check_field_fits(HUGE, 'cpu')
     assert check_field_fits(SMALL, 'cpu') > 0
 
 
-def test_field_too_large_is_refused_by_the_simulation_with_the_bytes():
-    t0 = time.perf_counter()
+def test_field_too_large_is_refused_by_the_simulation_with_the_bytes(no_planting):
     with pytest.raises(FieldTooLargeError) as info:
         Simulation(HUGE, [VehicleSpec()], device='cpu')
-    _check_too_large(info, t0)
+    _check_too_large(info)
+
+
+def test_the_planting_guard_would_catch_a_late_refusal(no_planting):
+    """The fixture above is not blind: a field that fits reaches planting and trips it."""
+    with pytest.raises(AssertionError, match='before allocating'):
+        build_model(SMALL, [VehicleSpec()], 'cpu')
 
 
 # -- parameters -----------------------------------------------------------------------------------

@@ -13,7 +13,7 @@ from mcap.writer import Writer
 import numpy as np
 import pytest
 
-from bag_support import load_make_bags
+from bag_support import load_make_bags, read_mcap
 from grass_sim.errors import BagError
 from grass_sim.io import bag_reader, qos
 from grass_sim.io.bag_reader import iter_messages, open_bag, read_pose_tracks
@@ -82,17 +82,65 @@ def test_straight_tank_matches_analytic_line():
     np.testing.assert_allclose(track.orientation, [[0, 0, 0, 1]] * 251, atol=1e-12)
 
 
+FLOAT_TOLERANCE = 1e-9
+"""Largest difference [m, or unit quaternion components] allowed between a float of a committed
+bag and the same float made again here: NumPy's sin/cos differ by an ulp between CPUs (AMD and
+Intel), so a bag made on one machine is compared with one made on another by value."""
+
+
+def _assert_same_value(kept, fresh, where: str) -> None:
+    """Compare two decoded ROS values: floats within FLOAT_TOLERANCE, all else exactly."""
+    if isinstance(kept, float) or isinstance(fresh, float):
+        assert math.isfinite(kept) and math.isfinite(fresh), where
+        assert abs(kept - fresh) <= FLOAT_TOLERANCE, f'{where}: {kept!r} != {fresh!r}'
+    elif isinstance(kept, (list, tuple)):
+        assert len(kept) == len(fresh), where
+        for i, (a, b) in enumerate(zip(kept, fresh)):
+            _assert_same_value(a, b, f'{where}[{i}]')
+    elif hasattr(type(kept), '__slots__'):
+        assert type(kept).__name__ == type(fresh).__name__, where
+        for name in type(kept).__slots__:
+            _assert_same_value(getattr(kept, name), getattr(fresh, name), f'{where}.{name}')
+    else:
+        assert kept == fresh, f'{where}: {kept!r} != {fresh!r}'
+
+
 def test_committed_bags_are_what_the_script_makes(tmp_path):
-    """Same messages, times and schemas (compressed bytes may differ between zstd builds)."""
+    """Same topics, times, schemas and decoded values (floats within FLOAT_TOLERANCE; the
+    compressed bytes may differ between zstd builds and CPUs)."""
     made = make_bags.make_all(tmp_path)
     for path in made:
         committed = BAGS / path.name
         if not committed.exists():
             pytest.skip(f'{committed} not generated')
         fresh, kept = open_bag(path), open_bag(committed)
-        assert kept.messages == fresh.messages, f'regenerate {committed.name}'
         assert kept.schemas == fresh.schemas and kept.complete and not kept.warnings
         assert committed.stat().st_size < 2 * 1024 * 1024
+        assert ([(m.topic, m.type_name, m.log_time_ns, m.publish_time_ns) for m in kept.messages]
+                == [(m.topic, m.type_name, m.log_time_ns, m.publish_time_ns)
+                    for m in fresh.messages]), f'regenerate {committed.name}'
+        kept_decoded = [d for *_, d in read_mcap(committed)[3]]
+        fresh_decoded = [d for *_, d in read_mcap(path)[3]]
+        assert len(kept_decoded) == len(fresh_decoded) == len(kept.messages)
+        for k, (a, b) in enumerate(zip(kept_decoded, fresh_decoded)):
+            _assert_same_value(a, b, f'{committed.name} message {k}')
+
+
+def test_value_comparison_catches_a_moved_pose():
+    """The comparison above is not blind: a 1 um move or a renamed frame fails it."""
+    path = BAGS / 'straight_tank.mcap'
+    if not path.exists():
+        pytest.skip('bags/straight_tank.mcap not generated')
+    decoded = read_mcap(path)[3][5][3]
+    _assert_same_value(decoded, decoded, 'same')
+    moved = read_mcap(path)[3][5][3]
+    moved.pose.position.x += 1e-6
+    with pytest.raises(AssertionError):
+        _assert_same_value(decoded, moved, 'moved')
+    renamed = read_mcap(path)[3][5][3]
+    renamed.header.frame_id = 'odom'
+    with pytest.raises(AssertionError):
+        _assert_same_value(decoded, renamed, 'renamed')
 
 
 def test_demo_bag_tracks():

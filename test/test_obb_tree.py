@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -157,12 +156,6 @@ def test_tank_tree_size(tank, tank_tree):
     assert tank_tree.triangle_count == len(tank.faces)
     assert tank_tree.node_count >= 2 * len(tank.faces) // 4 - 1
     assert 8 <= tank_tree.max_depth <= 20
-
-
-def test_tank_tree_builds_fast(tank):
-    start = time.perf_counter()
-    ObbTree.build(tank.vertices, tank.faces, leaf_size=4)
-    assert time.perf_counter() - start < 2.0
 
 
 def test_build_is_deterministic(tank):

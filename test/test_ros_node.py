@@ -553,20 +553,30 @@ def test_parameter_service_rejects_with_reason(driven: Harness) -> None:
 # ---- stepping on poses ---------------------------------------------------------------------
 
 def test_a_fresh_pose_steps_without_waiting_for_the_tick(context) -> None:
-    # 1 Hz ticks: a pose sent 0.8 s after a step is stepped at once, not at the next tick.
-    h = Harness(context, BASE + [P('sim_rate_hz', 1.0)], '/posestep')
+    # 1 Hz ticks on a sim clock this test holds: a pose 0.8 s after a step is stepped at once,
+    # while the clock stands where no tick may step (a tick needs 0.9 s since the last step).
+    h = Harness(context, BASE + [P('sim_rate_hz', 1.0), P('use_sim_time', True)], '/posestep')
     try:
+        clock = h.probe.create_publisher(Clock, '/clock', 10)
         tank = h.probe.create_publisher(PoseStamped, '/posestep/tank/pose', 10)
         assert h.spin_until(lambda: tank.get_subscription_count() > 0)
-        assert h.spin_until(lambda: h.node.stats()['steps'] >= 1, 3.0)
-        steps = h.node.stats()['steps']
-        assert h.spin_until(lambda: h.node.stats()['steps'] > steps, 3.0)   # a tick: t = 0
-        ticked = time.monotonic()
-        h.spin_for(0.8 - (time.monotonic() - ticked))
-        tank.publish(pose_msg(0.0, 0.0, 0.0, h.node.get_clock().now().to_msg()))
-        assert h.spin_until(lambda: h.node.simulation.vehicle_pose('tank') is not None,
-                            0.15), 'the pose waited for the tick'
-        assert time.monotonic() - ticked < 0.97
+        t = 100.0
+        while h.node.stats()['steps'] < 1 and t < 110.0:      # ticks step with no pose
+            clock.publish(Clock(clock=Time(sec=int(t), nanosec=0)))
+            h.spin_for(0.05)
+            t += 0.5
+        steps, last = h.node.stats()['steps'], h.node._last_step_ns
+        assert steps >= 1 and last is not None
+        held = last + 800_000_000
+        stamp = Time(sec=held // 10**9, nanosec=held % 10**9)
+        clock.publish(Clock(clock=stamp))
+        assert h.spin_until(lambda: h.node.get_clock().now().nanoseconds == held)
+        assert h.node.stats()['steps'] == steps
+        tank.publish(pose_msg(0.0, 0.0, 0.0, stamp))
+        assert h.spin_until(lambda: h.node.simulation.vehicle_pose('tank') is not None), \
+            'the pose waited for the tick'
+        assert h.node.get_clock().now().nanoseconds == held       # no tick could have come
+        assert h.node.stats()['steps'] == steps + 1
     finally:
         h.close()
 
