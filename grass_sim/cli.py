@@ -12,7 +12,7 @@ import os
 import sys
 from pathlib import Path
 
-from grass_sim.errors import GrassSimError
+from grass_sim.errors import DEBUG_ENV, debug_wanted, error_line, GrassSimError
 
 
 def _out(args: argparse.Namespace):
@@ -163,6 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog='grass-sim', formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         description='Grass trampled by vehicles, simulated with Warp.')
+    parser.add_argument('--debug', action='store_true',
+                        help=f'show full tracebacks (also {DEBUG_ENV}=1)')
     sub = parser.add_subparsers(dest='command', required=True)
 
     p = sub.add_parser('bench', help='time the benchmark scenarios',
@@ -236,20 +238,29 @@ def _add_play(sub) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the `grass-sim` console script."""
-    args = build_parser().parse_args(argv)
+    """Entry point of the `grass-sim` console script.
+
+    Returns:
+        0 on success, 2 for bad input (arguments, files, parameters; one line on stderr),
+        1 for an unexpected failure (one line, the traceback with `--debug`), 130 on Ctrl-C.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = debug_wanted(argv)                 # `--debug` anywhere on the line
+    args = build_parser().parse_args([a for a in argv if a != '--debug'])
     try:
         args.stdout = sys.stdout
         if getattr(args, 'json', False):  # stdout holds only the JSON (Warp prints a banner)
             with contextlib.redirect_stdout(sys.stderr):
                 return int(args.func(args) or 0)
         return int(args.func(args) or 0)
-    except GrassSimError as exc:
-        print(f'grass-sim: error: {exc}', file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print('grass-sim: interrupted', file=sys.stderr)
         return 130
+    except Exception as exc:  # noqa: BLE001 - every failure ends in one line, see error_line
+        if debug:
+            raise
+        print(error_line('grass-sim', exc), file=sys.stderr)
+        return 2 if isinstance(exc, (GrassSimError, OSError)) else 1
 
 
 if __name__ == '__main__':

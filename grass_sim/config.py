@@ -33,6 +33,30 @@ def _range(name: str, pair: tuple[float, float]) -> None:
         raise ParameterError(f'{name} must be (min, max) with min <= max, got {pair!r}')
 
 
+def _real(value: Any) -> bool:
+    """A finite int or float (not a bool: True is no length)."""
+    return (isinstance(value, (int, float)) and not isinstance(value, bool)
+            and math.isfinite(value))
+
+
+def _check_types(config: Any, prefix: str) -> None:
+    """Refuse values of the wrong kind before the range checks compare them: a float field
+    must hold a finite number, an int field an integer, a tuple field that many finite numbers.
+    The annotations (strings, see `from __future__ import annotations`) say which is which."""
+    for f in dataclasses.fields(config):
+        value, kind = getattr(config, f.name), str(f.type)
+        name = f'{prefix}{f.name}'
+        if kind == 'float' and not _real(value):
+            raise ParameterError(f'{name} must be a finite number, got {value!r}')
+        if kind == 'int' and (isinstance(value, bool) or not isinstance(value, int)):
+            raise ParameterError(f'{name} must be an integer, got {value!r}')
+        if kind.startswith('tuple[float'):
+            length = kind.count('float')
+            if (not isinstance(value, (tuple, list)) or len(value) != length
+                    or not all(_real(v) for v in value)):
+                raise ParameterError(f'{name} must be {length} finite numbers, got {value!r}')
+
+
 def parse_precision(value: Any) -> int:
     """Return the tree depth for a precision value (int 0..8 or 'exact'); raise otherwise."""
     text = str(value).strip().lower()
@@ -74,6 +98,7 @@ class FieldConfig:
     """Random seed for planting: same seed, same field."""
 
     def __post_init__(self) -> None:
+        _check_types(self, 'field.')
         _positive('field.size[0]', self.size[0])
         _positive('field.size[1]', self.size[1])
         for i, c in enumerate(self.center):
@@ -173,6 +198,7 @@ class SolverConfig:
     """Lowest height a blade vertex may take [m] (the pressed mat of grass)."""
 
     def __post_init__(self) -> None:
+        _check_types(self, '')
         if self.precision != EXACT_DEPTH and not (
                 isinstance(self.precision, int) and 0 <= self.precision <= 8):
             raise ParameterError(f'precision must be 0..8 or "exact", got {self.precision!r}')

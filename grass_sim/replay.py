@@ -51,6 +51,7 @@ from grass_sim.config import (
 from grass_sim.control import VehiclePose
 from grass_sim.errors import BagError, ParameterError
 from grass_sim.io.bag_reader import BagContents, open_bag, pose_tracks, PoseTrack
+from grass_sim.paths import check_writable
 from grass_sim.trampling_map import TramplingMap
 
 DEFAULT_SIM_RATE_HZ = 50.0
@@ -139,6 +140,8 @@ def read_param_file(path: str | os.PathLike) -> dict[str, Any]:
         data = yaml.safe_load(path.read_text(encoding='utf-8'))
     except OSError as exc:
         raise ParameterError(f'{path}: cannot read the parameter file ({exc.strerror})') from None
+    except UnicodeDecodeError as exc:
+        raise ParameterError(f'{path}: not a text file (byte {exc.start} is not UTF-8)') from None
     except yaml.YAMLError as exc:
         raise ParameterError(f'{path}: not valid YAML ({" ".join(str(exc).split())})') from None
     sections = _node_sections(data)
@@ -601,11 +604,15 @@ def replay_bag(bag: str | os.PathLike, *, out: str | os.PathLike | None = None,
 
     Raises:
         BagError: The bag cannot be read, or no usable pose is left in it.
+        OutputError: `out` or `png` cannot be written (checked before anything runs).
         ParameterError, MeshError, FieldTooLargeError: Bad parameters or mesh.
     """
     from grass_sim.simulation import Simulation
 
     t_start = time.perf_counter()
+    for path, what in ((out, 'output MCAP'), (png, 'map PNG')):
+        if path is not None:                 # before the replay, not after it
+            check_writable(path, what)
     warnings: list[str] = []
     params, contents, pairs = _load(bag, params, meshes, warnings)
     dt_ns = max(1, int(round(1e9 / params.sim_rate_hz)))

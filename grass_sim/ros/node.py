@@ -48,6 +48,7 @@ import math
 import os
 from pathlib import Path
 import queue
+import re
 import signal
 import struct
 import sys
@@ -80,7 +81,7 @@ import yaml
 
 from grass_sim.config import precision_name
 from grass_sim.control import VehiclePose
-from grass_sim.errors import GrassSimError
+from grass_sim.errors import debug_wanted, error_line, GrassSimError, ParameterError
 from grass_sim.io import qos as bag_qos
 from grass_sim.io.recorder import RecorderTopics, SessionRecorder
 from grass_sim.ros import cdr, markers, params
@@ -1159,6 +1160,40 @@ def use_async_publication() -> None:
     os.environ.setdefault(PUBLICATION_MODE_ENV, 'ASYNCHRONOUS')
 
 
+def check_params_files(argv: Sequence[str]) -> None:
+    """Read every `--params-file` of a command line before rclpy does (rcl's parser fails with
+    a C-level trace): it must exist and hold a YAML mapping.
+
+    Raises:
+        ParameterError: One line naming the file and what is wrong with it.
+    """
+    for flag, path in zip(argv, argv[1:]):
+        if flag != '--params-file':
+            continue
+        try:
+            text = Path(path).read_text()
+        except OSError as exc:
+            raise ParameterError(f'cannot read parameter file {path}: '
+                                 f'{exc.strerror or exc}') from None
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            mark = getattr(exc, 'problem_mark', None)
+            where = f' (line {mark.line + 1})' if mark is not None else ''
+            raise ParameterError(f'parameter file {path} is not valid YAML{where}: '
+                                 f'{getattr(exc, "problem", None) or exc}') from None
+        if not isinstance(data, dict):
+            raise ParameterError(f'parameter file {path} must map node names to '
+                                 '"ros__parameters", got '
+                                 f'{type(data).__name__}')
+
+
+def rcl_error_line(exc: Exception) -> str:
+    """rcl's error text without its C source locations (', at /project/src/...')."""
+    text = str(exc).replace('failed to initialize rcl: ', '')
+    return re.split(r', at /\S+:\d+', text, maxsplit=1)[0]
+
+
 def main(args: list[str] | None = None) -> int:
     """Run the node until Ctrl-C or an external shutdown.
 
@@ -1166,18 +1201,32 @@ def main(args: list[str] | None = None) -> int:
         args: Command line including the program name; default `sys.argv`.
 
     Returns:
-        0 on a clean exit, 1 when the node could not start (the reason is logged).
+        0 on a clean exit; 2 when the command line or a parameter file is bad, 1 when the
+        node could not start or failed (one line; the traceback with `--debug` before
+        `--ros-args`, or GRASS_SIM_DEBUG=1).
     """
     argv = list(sys.argv if args is None else args) or ['grass_node']
     if _wants_help(argv):
         print(usage())
         return 0
+    cut = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
+    own = argv[1:cut]                      # the program's own arguments, before --ros-args
+    debug = debug_wanted(own)
+    argv = argv[:1] + [a for a in own if a != '--debug'] + argv[cut:]
     full_argv = with_default_params_file(argv)
     # rclpy's own handlers shut the context down inside the signal handler, under callbacks
     # still running on the executor's threads. Instead, SIGINT and SIGTERM raise
     # KeyboardInterrupt here, and the executor, node and context are shut down in order.
     use_async_publication()
-    rclpy.init(args=full_argv, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        check_params_files(full_argv)
+        rclpy.init(args=full_argv, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:  # noqa: BLE001 - rcl raises RCLError for any bad argument
+        if debug:
+            raise
+        line = str(exc) if isinstance(exc, GrassSimError) else rcl_error_line(exc)
+        print(f'grass_node: error: {line}', file=sys.stderr)
+        return 2
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     signal.signal(signal.SIGINT, _interrupt)       # also when started with SIGINT ignored
     signal.signal(signal.SIGTERM, _interrupt)
@@ -1193,7 +1242,14 @@ def main(args: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except STARTUP_ERRORS as exc:
+        if debug:
+            raise
         rclpy.logging.get_logger(NODE_NAME).fatal(f'cannot start: {exc}')
+        return 1
+    except Exception as exc:  # noqa: BLE001 - one line for the user, see error_line
+        if debug:
+            raise
+        rclpy.logging.get_logger(NODE_NAME).fatal(error_line('grass_node', exc))
         return 1
     finally:
         if executor is not None:

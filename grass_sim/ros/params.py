@@ -342,8 +342,10 @@ def _str(values: Mapping[str, Any], name: str) -> str:
 def _vector(values: Mapping[str, Any], name: str, length: int) -> tuple[float, ...]:
     value = values[name]
     try:
+        if isinstance(value, (str, bytes)) or any(isinstance(v, bool) for v in value):
+            raise TypeError('not a list of numbers')     # '12' is not [1.0, 2.0]
         items = [float(v) for v in value]
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise ParameterError(f'{name} must be a list of {length} numbers, got {value!r}') from None
     if len(items) != length:
         raise ParameterError(f'{name} must have {length} values, got {len(items)}')
@@ -406,7 +408,8 @@ def solver_from_values(values: Mapping[str, Any],
 def vehicle_names(values: Mapping[str, Any]) -> tuple[str, ...]:
     """Return the validated `vehicles` list: unique names of letters, digits and `_`."""
     names = values['vehicles']
-    if isinstance(names, str) or not all(isinstance(n, str) for n in names):
+    if (not isinstance(names, (list, tuple))
+            or not all(isinstance(n, str) for n in names)):
         raise ParameterError(f'vehicles must be a list of names, got {names!r}')
     names = tuple(names)
     for name in names:
