@@ -581,6 +581,56 @@ def test_a_fresh_pose_steps_without_waiting_for_the_tick(context) -> None:
         h.close()
 
 
+# ---- load: the achieved rate and the behind flag -------------------------------------------
+
+def test_stats_report_the_achieved_step_rate_and_not_behind(context) -> None:
+    h = Harness(context, BASE + [P('sim_rate_hz', 10.0)], '/ratenormal')
+    try:
+        assert h.spin_until(lambda: h.node.stats()['steps'] >= 1)
+        h.spin_for(2.5)                                   # a whole rate window of ticks
+        stats = h.node.stats()
+        assert 9.0 <= stats['step_rate_hz'] <= 11.5, stats['step_rate_hz']
+        assert stats['behind'] is False and stats['worker_errors'] == 0
+    finally:
+        h.close()
+
+
+def test_stats_say_behind_when_steps_cannot_keep_up(context, monkeypatch) -> None:
+    """Each step takes 60 ms (a stand-in for an overloaded machine): at most ~16 of the
+    50 steps a second happen, the rate says so and `behind` is set; steps go on."""
+    h = Harness(context, BASE + [P('sim_rate_hz', 50.0)], '/ratebehind')
+    try:
+        step = h.node.simulation.step
+
+        def slow_step(*args, **kwargs):
+            time.sleep(0.06)
+            return step(*args, **kwargs)
+
+        monkeypatch.setattr(h.node.simulation, 'step', slow_step)
+        assert h.spin_until(lambda: h.node.stats()['steps'] >= 1)
+        h.spin_for(2.5)
+        first = h.node.stats()
+        assert first['behind'] is True and 3.0 <= first['step_rate_hz'] <= 17.0, first
+        h.spin_for(0.5)
+        assert h.node.stats()['steps'] > first['steps']          # degraded, not stalled
+    finally:
+        h.close()
+
+
+def test_repeated_worker_errors_are_logged_with_a_count() -> None:
+    from grass_sim.ros.node import RepeatedErrors
+
+    now, logged = [0.0], []
+    errors = RepeatedErrors(logged.append, interval_s=5.0, clock=lambda: now[0])
+    for k in range(7):
+        now[0] = k * 1.0
+        errors.report('ValueError: bad')
+    errors.report('KeyError: other')
+    assert logged == ['ValueError: bad', 'ValueError: bad (and 4 more times in the last 5 s)',
+                      'KeyError: other']
+    assert errors.total == 8
+
+
 # ---- simulated time ------------------------------------------------------------------------
 
 def test_sim_time_clock_and_backward_jump_reset(context) -> None:

@@ -100,6 +100,16 @@ ahead of the clock [ns] is a leftover from before the jump and is dropped."""
 STATS_WINDOW = 500
 """Steps (and poses) the timing statistics are taken over: 10 s at 50 Hz."""
 
+RATE_WINDOW_NS = 2_000_000_000
+"""The achieved step rate (`step_rate_hz` in the stats) is counted over this much of the node
+clock [ns]."""
+
+BEHIND_SHARE = 0.9
+"""The node is `behind` when it achieves less than this share of `sim_rate_hz`."""
+
+ERROR_REPORT_S = 5.0
+"""A worker error that keeps recurring is logged again at most this often [s], with the count."""
+
 SWITCH_INTERVAL_S = 0.001
 """Python thread switch interval `grass_node` runs with [s] (default 0.005): a step's kernel
 launches get the GIL back sooner while the output worker builds markers."""
@@ -397,6 +407,33 @@ class NodeRecording:
 
 # ---- worker threads -------------------------------------------------------------------------
 
+class RepeatedErrors:
+    """Logs each kind of error the first time it happens, then at most once per `interval_s`
+    with how often it recurred meanwhile, so that a failure repeated every step neither floods
+    the log nor hides behind a throttle."""
+
+    def __init__(self, log: Callable[[str], None], interval_s: float = ERROR_REPORT_S,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self._log, self._interval_s, self._clock = log, interval_s, clock
+        self._seen: dict[str, tuple[float, int]] = {}   # text -> (last logged [s], unlogged)
+        self._lock = threading.Lock()
+        self.total = 0
+        """Errors reported since the start."""
+
+    def report(self, text: str) -> None:
+        """Count one error; log it unless the same text was logged less than interval_s ago."""
+        now = self._clock()
+        with self._lock:
+            self.total += 1
+            last, unlogged = self._seen.get(text, (None, 0))
+            if last is not None and now - last < self._interval_s:
+                self._seen[text] = (last, unlogged + 1)
+                return
+            self._seen[text] = (now, 0)
+        again = f' (and {unlogged} more times in the last {now - last:.0f} s)' if unlogged else ''
+        self._log(text + again)
+
+
 class Worker:
     """A daemon thread that runs `job()` after `wake()` (wake-ups while it runs coalesce).
 
@@ -506,6 +543,8 @@ class GrassSimNode(Node):
         self._resets = 0
         self._steps = 0
         self._step_times: collections.deque[float] = collections.deque(maxlen=STATS_WINDOW)
+        self._step_clock: collections.deque[int] = collections.deque(maxlen=STATS_WINDOW)
+        self._errors = RepeatedErrors(self.get_logger().error)
         self._latencies: collections.deque[float] = collections.deque(maxlen=STATS_WINDOW)
         self._last_report = None
         self._marker_ms = 0.0
@@ -785,7 +824,7 @@ class GrassSimNode(Node):
                 run()
 
     def _worker_error(self, exc: Exception) -> None:
-        self.get_logger().error(f'{type(exc).__name__}: {exc}', throttle_duration_sec=5.0)
+        self._errors.report(f'{type(exc).__name__}: {exc}')
 
     def _sim_job(self) -> None:
         """Step by the node-clock time since the last step (see `_due`)."""
@@ -870,11 +909,12 @@ class GrassSimNode(Node):
             log = self.latency_log
             if log is not None and len(log) < LATENCY_LOG_LIMIT:
                 log.extend((stamp, published) for _, stamp in arrivals)
-        self._note_step(report)
+        self._note_step(report, now)
 
-    def _note_step(self, report: Any) -> None:
+    def _note_step(self, report: Any, now: int) -> None:
         self._steps += 1
         self._step_times.append(report.step_ms)
+        self._step_clock.append(now)
         self._last_report = report
         if report.skipped:
             with self._input_lock:
@@ -920,6 +960,7 @@ class GrassSimNode(Node):
             return
         self._reset_pending = False
         self._sim.reset()
+        self._step_clock.clear()        # the clock jumped: the rate starts again
         with self._input_lock:
             for state in self._inputs.values():
                 state.pose, state.stamp_ns, state.fresh = None, None, False
@@ -1008,9 +1049,32 @@ class GrassSimNode(Node):
         if self._recording is not None:
             self._record(self._recording.markers, data)
 
+    def step_rate(self, now: int | None = None) -> tuple[float, bool]:
+        """(steps per second of node clock over the last RATE_WINDOW_NS, whether that is
+        short of BEHIND_SHARE of `sim_rate_hz`: the steps cannot keep up).
+
+        Counted on the node clock, so under `use_sim_time` a stopped clock is not "behind".
+        Until the clock has run a whole window since the first step, the rate is over the
+        time since then.
+        """
+        now = self.get_clock().now().nanoseconds if now is None else now
+        stamps = list(self._step_clock)
+        if not stamps:
+            return 0.0, False
+        start = max(now - RATE_WINDOW_NS, stamps[0])
+        span_ns = now - start
+        if span_ns <= 0:
+            return 0.0, False
+        count = sum(1 for t in stamps if t > start)
+        rate = count * 1e9 / span_ns
+        target = self._settings.rates.sim_hz
+        full = now - stamps[0] >= RATE_WINDOW_NS
+        return rate, bool(full and rate < BEHIND_SHARE * target)
+
     def stats(self) -> dict[str, Any]:
         """Counters since the start, timings over the last STATS_WINDOW steps [ms]."""
         times, latencies = np.array(self._step_times), np.array(self._latencies)
+        rate, behind = self.step_rate()
         report = self._last_report
         with self._input_lock:
             vehicles = {}
@@ -1023,6 +1087,9 @@ class GrassSimNode(Node):
             'device': self._sim.device,
             'precision': precision_name(self._settings.solver.precision),
             'steps': self._steps,
+            'step_rate_hz': round(rate, 2),
+            'behind': behind,
+            'worker_errors': self._errors.total,
             'step_ms': report.step_ms if report else 0.0,
             'step_ms_mean': _mean(times),
             'step_ms_p99': _p99(times),
