@@ -281,6 +281,60 @@ def test_write_errors_and_a_full_backlog_are_counted_and_the_file_stays_readable
         '/recerr/grass_sim/stats', []))
 
 
+def test_disk_full_stops_the_recording_cleanly_and_counts_the_lost_messages(
+        context, tmp_path, monkeypatch) -> None:
+    """The file system fills up under the node's SessionWriter: no exception from any thread,
+    the lost messages are in `record_errors`, and the file closes with summary and footer
+    holding every message of the chunks written before."""
+    import threading
+
+    from mcap.reader import make_reader
+
+    caught = []
+    monkeypatch.setattr(threading, 'excepthook', lambda args: caught.append(args.exc_value))
+    path = tmp_path / 'full.mcap'
+    node = GrassSimNode(context=context, namespace='/recfull', parameter_overrides=overrides(
+        **{'record.path': str(path), 'record.markers': False}))
+    h = Spinner(context, node)
+    writer = node.recording.recorder.writer
+    try:
+        tank = h.probe.create_publisher(PoseStamped, '/recfull/tank/pose', 10)
+        assert h.spin_until(lambda: tank.get_subscription_count() > 0, 5.0)
+        for k in range(15):
+            tank.publish(pose_msg(-4.0 + 0.1 * k, 0.0, 0.0, node.get_clock().now().to_msg()))
+            h.spin_for(0.02)
+        assert h.spin_until(lambda: writer.message_count >= 15, 5.0)
+        writer.close_chunk()
+        guarded = writer._file
+        real = guarded._raw
+
+        class Full:
+            def write(self, data):
+                raise OSError(28, 'No space left on device')
+
+            def __getattr__(self, name):
+                return getattr(real, name)
+
+        guarded._raw = Full()
+        for k in range(15):
+            tank.publish(pose_msg(-2.0 + 0.1 * k, 0.0, 0.0, node.get_clock().now().to_msg()))
+            h.spin_for(0.05)
+        assert h.spin_until(lambda: writer.write_error is not None, 10.0)
+        guarded._raw = real                                       # space freed before close
+        assert h.spin_until(lambda: node.stats()['record_errors'] >= 1, 5.0)
+        kept = writer.message_count
+    finally:
+        h.close()
+        node.destroy_node()
+    assert caught == []
+    assert writer.lost_messages >= 1
+    with open(path, 'rb') as stream:
+        reader = make_reader(stream)
+        assert reader.get_summary().statistics.message_count == kept
+        poses = [m for _, c, m in reader.iter_messages() if c.topic == '/recfull/tank/pose']
+    assert len(poses) >= 15
+
+
 def test_sim_time_recording_logs_sim_time_and_clock(context, tmp_path) -> None:
     path = tmp_path / 'sim.mcap'
     node = GrassSimNode(context=context, namespace='/simrec', parameter_overrides=overrides(

@@ -15,10 +15,18 @@ Crash safety: the chunk in progress is closed (compressed, written, the file flu
 has held messages for `chunk_interval_s` of wall time, checked on every write and by a small
 daemon thread, so a killed process leaves a file that a streaming reader (see `bag_reader`)
 reads up to its last complete chunk. Times are integer nanoseconds.
+
+Write errors (disk full, I/O error): the first one stops the writing (no exception leaves
+`write`, the closer thread or `finish`); one line goes to the `grass_sim.io.mcap_writer`
+logger (and to `on_error`), every message not on disk by then, or written later, is counted in
+`lost_messages`, and `finish()` cuts the file back to the end of its last complete chunk and
+writes the summary and footer there. If even that fails the file stays readable by streaming
+readers up to that chunk, and a second line says so (`recover_bag` makes it complete).
 """
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
+import logging
 import os
 from pathlib import Path
 import threading
@@ -26,17 +34,22 @@ import time
 from typing import Any, BinaryIO
 
 from mcap import __version__ as mcap_version
-from mcap.reader import make_reader
+from mcap.records import Statistics
 from mcap.writer import CompressionType, Writer
-import yaml
 
 from grass_sim import __version__ as grass_sim_version
 from grass_sim.errors import GrassSimError
+from grass_sim.io.bag_metadata import (  # noqa: F401 - write_metadata_yaml re-exported
+    bag_metadata, dump_yaml, METADATA_VERSION, write_metadata_yaml,
+)
 from grass_sim.io.qos import offered_qos_yaml, parse_offered_qos
 from grass_sim.io.ros_types import message_definition, normalize_type_name, type_hash
+from grass_sim.io.write_guard import (
+    drop_chunk_in_progress, GuardedFile, rewind_writer, writer_state_known,
+)
 
+_LOG = logging.getLogger(__name__)
 LIBRARY = f'grass_sim/{grass_sim_version} mcap/{mcap_version}'
-METADATA_VERSION = 9
 DEFAULT_CHUNK_SIZE = 1024 * 1024
 
 
@@ -48,69 +61,10 @@ class _Topic:
     type_name: str
     qos_profiles: list[dict[str, Any]]
     type_hash: str
-    message_count: int = 0
+    message_count: int = 0  # handed to the mcap writer
+    committed: int = 0  # of those, in chunks known to be on disk
+    pending: int = 0  # in the chunk in progress
     sequence: int = 0
-
-
-def bag_metadata(
-        files: list[dict[str, Any]], topics: list[dict[str, Any]], *,
-        ros_distro: str = 'jazzy') -> dict[str, Any]:
-    """rosbag2 version-9 BagMetadata as a dict (the body of `rosbag2_bagfile_information`).
-
-    Args:
-        files: Per file: `path` (relative), `start_ns`, `end_ns`, `message_count`.
-        topics: Per topic: `name`, `type`, `qos_profiles` (list of dicts), `type_hash`,
-            `message_count`.
-        ros_distro: Stored as `ros_distro`.
-
-    Returns:
-        A dict with rosbag2's keys in rosbag2's order (QoS profiles as a YAML list, v9).
-    """
-    counted = [f for f in files if f['message_count']]
-    start = min((f['start_ns'] for f in counted), default=0)
-    end = max((f['end_ns'] for f in counted), default=start)
-    return {
-        'version': METADATA_VERSION,
-        'storage_identifier': 'mcap',
-        'duration': {'nanoseconds': end - start},
-        'starting_time': {'nanoseconds_since_epoch': start},
-        'message_count': sum(f['message_count'] for f in files),
-        'topics_with_message_count': [_topic_entry(t) for t in topics],
-        'compression_format': '',
-        'compression_mode': '',
-        'relative_file_paths': [f['path'] for f in files],
-        'files': [_file_entry(f) for f in files],
-        'custom_data': None,
-        'ros_distro': ros_distro,
-    }
-
-
-def _topic_entry(topic: Mapping[str, Any]) -> dict[str, Any]:
-    return {
-        'topic_metadata': {
-            'name': topic['name'],
-            'type': topic['type'],
-            'serialization_format': 'cdr',
-            'offered_qos_profiles': list(topic['qos_profiles']),
-            'type_description_hash': topic['type_hash'],
-        },
-        'message_count': topic['message_count'],
-    }
-
-
-def _file_entry(info: Mapping[str, Any]) -> dict[str, Any]:
-    start = info['start_ns'] if info['message_count'] else 0
-    end = info['end_ns'] if info['message_count'] else 0
-    return {
-        'path': info['path'],
-        'starting_time': {'nanoseconds_since_epoch': start},
-        'duration': {'nanoseconds': end - start},
-        'message_count': info['message_count'],
-    }
-
-
-def _dump_yaml(data: Any) -> str:
-    return yaml.safe_dump(data, sort_keys=False, default_flow_style=False)
 
 
 class SessionWriter:
@@ -123,7 +77,7 @@ class SessionWriter:
     def __init__(
             self, path: str | os.PathLike, *, chunk_interval_s: float | None = 1.0,
             chunk_size: int = DEFAULT_CHUNK_SIZE, fsync: bool = False,
-            ros_distro: str = 'jazzy') -> None:
+            ros_distro: str = 'jazzy', on_error: Callable[[str], None] | None = None) -> None:
         """Create (truncate) `path` and write the MCAP header.
 
         Args:
@@ -135,6 +89,11 @@ class SessionWriter:
             fsync: Also `os.fsync` after closing each chunk (survives power loss, not only a
                 killed process; costs a disk flush per chunk).
             ros_distro: Stored in the `rosbag2` metadata record.
+            on_error: Also called with the one-line message of a write error (and of a close
+                that could not write the summary); it must not raise.
+
+        Raises:
+            OSError: The file cannot be created or its header written.
         """
         if chunk_interval_s is not None and not chunk_interval_s > 0:
             raise GrassSimError(f'chunk_interval_s must be > 0 or None, got {chunk_interval_s}')
@@ -142,15 +101,23 @@ class SessionWriter:
         self._interval = chunk_interval_s
         self._fsync = fsync
         self._ros_distro = ros_distro
+        self._on_error = on_error
         self._lock = threading.RLock()
-        self._file: BinaryIO = open(self._path, 'wb')
+        self._file = GuardedFile(_open_raw(self._path))
         self._writer = Writer(
             self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self._writer.start(profile='ros2', library=LIBRARY)
-        self._file.flush()
+        try:
+            self._writer.start(profile='ros2', library=LIBRARY)
+        except OSError:
+            self._file.close()
+            raise
+        self._file.commit()
         self._schemas: dict[str, int] = {}
         self._topics: dict[str, _Topic] = {}
-        self._times: list[int] = []  # [first, last] log time
+        self._times: list[int] = []  # [first, last] log time of the messages on disk
+        self._pending_times: list[int] = []  # [first, last] of the chunk in progress
+        self._lost = 0
+        self._error_text: str | None = None
         self._pending_since: float | None = None
         self._finished = False
         self._stop = threading.Event()
@@ -165,9 +132,22 @@ class SessionWriter:
 
     @property
     def message_count(self) -> int:
-        """Messages written so far."""
+        """Messages written so far (after a write error: those on disk)."""
         with self._lock:
+            if self._error_text is not None:
+                return sum(t.committed for t in self._topics.values())
             return sum(t.message_count for t in self._topics.values())
+
+    @property
+    def lost_messages(self) -> int:
+        """Messages not in the file because of a write error (0 while all is well)."""
+        with self._lock:
+            return self._lost
+
+    @property
+    def write_error(self) -> str | None:
+        """The one-line message of the first write error, or None."""
+        return self._error_text
 
     @property
     def finished(self) -> bool:
@@ -223,12 +203,23 @@ class SessionWriter:
             info = self._topics.get(topic)
             if info is None:
                 raise GrassSimError(f'{self._path}: write to unregistered topic {topic}')
-            self._writer.add_message(
-                channel_id=info.channel_id, log_time=log_time, data=bytes(data),
-                publish_time=publish_time, sequence=info.sequence)
+            if self._error_text is not None:
+                self._lost += 1
+                return
             info.sequence = (info.sequence + 1) % 2**32
             info.message_count += 1
+            info.pending += 1
             self._note_time(log_time)
+            before = self._file.tell()
+            try:
+                self._writer.add_message(
+                    channel_id=info.channel_id, log_time=log_time, data=bytes(data),
+                    publish_time=publish_time, sequence=(info.sequence - 1) % 2**32)
+            except OSError as exc:
+                self._fail('writing a chunk', exc)
+                return
+            if self._file.tell() != before:  # the chunk filled up and was written
+                self._commit()
             self._close_chunk_if_due()
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
@@ -236,7 +227,12 @@ class SessionWriter:
         record = {str(k): str(v) for k, v in data.items()}
         with self._lock:
             self._check_open('add_metadata')
-            self._writer.add_metadata(name, record)
+            if self._error_text is None:
+                try:
+                    self._writer.add_metadata(name, record)
+                    self._file.commit()
+                except OSError as exc:
+                    self._fail(f'writing metadata {name!r}', exc)
 
     def add_attachment(
             self, name: str, data: bytes, media_type: str, log_time_ns: int | None = None,
@@ -245,10 +241,16 @@ class SessionWriter:
         now = time.time_ns()
         with self._lock:
             self._check_open('add_attachment')
-            self._writer.add_attachment(
-                create_time=now if create_time_ns is None else int(create_time_ns),
-                log_time=now if log_time_ns is None else int(log_time_ns),
-                name=name, media_type=media_type, data=bytes(data))
+            if self._error_text is not None:
+                return
+            try:
+                self._writer.add_attachment(
+                    create_time=now if create_time_ns is None else int(create_time_ns),
+                    log_time=now if log_time_ns is None else int(log_time_ns),
+                    name=name, media_type=media_type, data=bytes(data))
+                self._file.commit()
+            except OSError as exc:
+                self._fail(f'writing attachment {name!r}', exc)
 
     def close_chunk(self) -> None:
         """Close the chunk in progress now (no-op without messages, or once finished)."""
@@ -257,21 +259,22 @@ class SessionWriter:
                 self._end_chunk()
 
     def finish(self) -> None:
-        """Write the `rosbag2` metadata, summary and footer, and close the file (idempotent)."""
+        """Write the `rosbag2` metadata, summary and footer, and close the file (idempotent).
+
+        Never raises for a write error: see the module docstring.
+        """
         with self._lock:
             if self._finished:
                 return
             self._finished = True
             self._stop.set()
             try:
-                self._writer.add_metadata('rosbag2', {
-                    'serialized_metadata': _dump_yaml(self._bag_metadata())})
-                self._writer.finish()
-                self._file.flush()
-                if self._fsync:
-                    os.fsync(self._file.fileno())
+                if self._error_text is None:
+                    self._finish_file()
+                if self._error_text is not None:
+                    self._finish_after_error()
             finally:
-                self._file.close()
+                self._close_quietly()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=5.0)
 
@@ -282,6 +285,94 @@ class SessionWriter:
         self.finish()
 
     # -- internals ----------------------------------------------------------------------------
+
+    def _finish_file(self) -> None:
+        self._end_chunk()
+        if self._error_text is not None:
+            return
+        try:
+            self._writer.add_metadata('rosbag2', {
+                'serialized_metadata': dump_yaml(self._bag_metadata())})
+            self._writer.finish()
+            if self._fsync:
+                os.fsync(self._file.fileno())
+        except OSError as exc:
+            self._fail('writing the summary', exc)
+
+    def _finish_after_error(self) -> None:
+        """Cut the file back to its last complete record and write summary and footer there."""
+        end = self._file.good_end
+        try:
+            if not writer_state_known(self._writer):
+                raise OSError(0, f'mcap {mcap_version} keeps its summary state elsewhere')
+            self._file.cut_to_good_end()
+            rewind_writer(self._writer, end, self._statistics())
+            self._writer.add_metadata('rosbag2', {
+                'serialized_metadata': dump_yaml(self._bag_metadata())})
+            self._writer.finish()
+            if self._fsync:
+                os.fsync(self._file.fileno())
+            _LOG.info('%s: closed after the write error with summary and footer; %d messages '
+                      'kept, %d lost', self._path, self.message_count, self._lost)
+        except OSError as exc:
+            try:
+                self._file.cut_to_good_end()
+            except OSError:
+                pass
+            self._report(
+                f'{self._path}: no summary could be written ({exc.strerror or exc}); the file '
+                f'is readable by streaming readers up to its last complete chunk (byte {end}); '
+                '`grass-sim recover` makes it complete')
+
+    def _fail(self, what: str, exc: OSError) -> None:
+        """The first write error: stop writing, count what is lost, log one line."""
+        if self._error_text is not None:
+            return
+        pending = sum(t.pending for t in self._topics.values())
+        for topic in self._topics.values():
+            topic.pending = 0
+        self._pending_times = []
+        self._pending_since = None
+        self._lost += pending
+        drop_chunk_in_progress(self._writer)
+        self._error_text = (
+            f'{self._path}: {what} failed ({exc.strerror or exc}); recording stopped, '
+            f'{pending} messages not yet on disk are lost and later ones will be; the file '
+            f'keeps its first {self._file.good_end} bytes')
+        self._report(self._error_text)
+
+    def _report(self, text: str) -> None:
+        _LOG.error(text)
+        if self._on_error is not None:
+            self._on_error(text)
+
+    def _close_quietly(self) -> None:
+        try:
+            self._file.close()
+        except OSError as exc:
+            self._report(f'{self._path}: closing the file failed ({exc.strerror or exc})')
+
+    def _commit(self) -> None:
+        """The chunk in progress is on disk: its messages count as kept."""
+        self._file.commit()
+        for topic in self._topics.values():
+            topic.committed += topic.pending
+            topic.pending = 0
+        if self._pending_times:
+            times = self._times + self._pending_times
+            self._times = [min(times), max(times)]
+            self._pending_times = []
+
+    def _statistics(self) -> Statistics:
+        """Statistics of the messages on disk (the other counts are set by rewind_writer)."""
+        start, end = self._times if self._times else (0, 0)
+        return Statistics(
+            message_count=sum(t.committed for t in self._topics.values()),
+            schema_count=len(self._schemas), channel_count=len(self._topics),
+            attachment_count=0, metadata_count=0, chunk_count=0,
+            message_start_time=start, message_end_time=end,
+            channel_message_counts={t.channel_id: t.committed for t in self._topics.values()
+                                    if t.committed})
 
     def _check_open(self, what: str) -> None:
         if self._finished:
@@ -295,21 +386,29 @@ class SessionWriter:
             raise GrassSimError(f'{self._path}: bad QoS profile for {topic}: {exc}') from None
         schema_id = self._schemas.get(type_name)
         if schema_id is None:
-            schema_id = self._writer.register_schema(
-                type_name, 'ros2msg', definition.encode('utf-8'))
+            schema_id = len(self._schemas) + 1  # the mcap writer's numbering
+            try:
+                self._writer.register_schema(type_name, 'ros2msg', definition.encode('utf-8'))
+            except OSError as exc:  # a full chunk was written: the schema is registered
+                self._fail('writing a chunk', exc)
             self._schemas[type_name] = schema_id
-        channel_id = self._writer.register_channel(
-            topic, 'cdr', schema_id,
-            {'offered_qos_profiles': qos_text, 'topic_type_hash': hash_string})
+        channel_id = len(self._topics) + 1
+        try:
+            self._writer.register_channel(
+                topic, 'cdr', schema_id,
+                {'offered_qos_profiles': qos_text, 'topic_type_hash': hash_string})
+        except OSError as exc:
+            self._fail('writing a chunk', exc)
         self._topics[topic] = _Topic(
             channel_id, type_name, parse_offered_qos(qos_text), hash_string)
         return channel_id
 
     def _note_time(self, log_time: int) -> None:
-        if not self._times:
-            self._times = [log_time, log_time]
+        if not self._pending_times:
+            self._pending_times = [log_time, log_time]
         else:
-            self._times = [min(self._times[0], log_time), max(self._times[1], log_time)]
+            self._pending_times = [min(self._pending_times[0], log_time),
+                                   max(self._pending_times[1], log_time)]
         if self._pending_since is None:
             self._pending_since = time.monotonic()
 
@@ -320,18 +419,25 @@ class SessionWriter:
             self._end_chunk()
 
     def _end_chunk(self) -> None:
-        """Compress and write the chunk in progress, its message indexes, and flush the file.
+        """Compress and write the chunk in progress and its message indexes (and fsync).
 
         mcap >= 1.2 has the public `Writer.flush()` for this; older releases only had the
-        private `__finalize_chunk`, used here as a fallback (pinned by test_io_mcap).
+        private `__finalize_chunk`, used here as a fallback (pinned by test_io_mcap). A write
+        error is handled by `_fail`, not raised.
         """
-        if hasattr(self._writer, 'flush'):
-            self._writer.flush()
-        else:  # pragma: no cover - old mcap
-            self._writer._Writer__finalize_chunk()  # noqa: SLF001
-        self._file.flush()
-        if self._fsync:
-            os.fsync(self._file.fileno())
+        if self._error_text is not None:
+            return
+        try:
+            if hasattr(self._writer, 'flush'):
+                self._writer.flush()
+            else:  # pragma: no cover - old mcap
+                self._writer._Writer__finalize_chunk()  # noqa: SLF001
+            if self._fsync:
+                os.fsync(self._file.fileno())
+        except OSError as exc:
+            self._fail('writing a chunk', exc)
+            return
+        self._commit()
         self._pending_since = None
 
     def _start_closer(self) -> threading.Thread:
@@ -350,74 +456,17 @@ class SessionWriter:
                 self._close_chunk_if_due()
 
     def _bag_metadata(self) -> dict[str, Any]:
-        count = sum(t.message_count for t in self._topics.values())
+        """rosbag2 metadata of the messages on disk (call after the last chunk is written)."""
+        count = sum(t.committed for t in self._topics.values())
         start, end = self._times if self._times else (0, 0)
         files = [{'path': self._path.name, 'start_ns': start, 'end_ns': end,
                   'message_count': count}]
         topics = [{'name': name, 'type': t.type_name, 'qos_profiles': t.qos_profiles,
-                   'type_hash': t.type_hash, 'message_count': t.message_count}
+                   'type_hash': t.type_hash, 'message_count': t.committed}
                   for name, t in self._topics.items()]
         return bag_metadata(files, topics, ros_distro=self._ros_distro)
 
 
-def _file_summary(path: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """File entry and per-topic entries of one finished MCAP, from its summary section."""
-    with open(path, 'rb') as stream:
-        summary = make_reader(stream).get_summary()
-    if summary is None or summary.statistics is None:
-        raise GrassSimError(f'{path}: no summary/statistics (unfinished file?)')
-    stats = summary.statistics
-    info = {'path': path.name, 'start_ns': stats.message_start_time,
-            'end_ns': stats.message_end_time, 'message_count': stats.message_count}
-    topics = []
-    for channel_id, channel in summary.channels.items():
-        schema = summary.schemas.get(channel.schema_id)
-        topics.append({
-            'name': channel.topic,
-            'type': schema.name if schema else '',
-            'qos_profiles': parse_offered_qos(channel.metadata.get('offered_qos_profiles')),
-            'type_hash': channel.metadata.get('topic_type_hash', ''),
-            'message_count': stats.channel_message_counts.get(channel_id, 0),
-        })
-    return info, topics
-
-
-def _merge_topics(per_file: list[list[dict[str, Any]]]) -> list[dict[str, Any]]:
-    merged: dict[str, dict[str, Any]] = {}
-    for topics in per_file:
-        for topic in topics:
-            if topic['name'] in merged:
-                merged[topic['name']]['message_count'] += topic['message_count']
-            else:
-                merged[topic['name']] = dict(topic)
-    return list(merged.values())
-
-
-def write_metadata_yaml(
-        bag_dir: str | os.PathLike, *, ros_distro: str = 'jazzy') -> Path:
-    """Write `metadata.yaml` (rosbag2 version 9) for the finished `*.mcap` files in `bag_dir`.
-
-    rosbag2 (and rosbags) open a bag *directory* only through this file; a single `.mcap`
-    needs none. Files are listed in sorted name order; QoS profiles are a YAML list (v9).
-
-    Args:
-        bag_dir: Directory holding the `.mcap` files.
-        ros_distro: Stored as `ros_distro`.
-
-    Returns:
-        The path of the written `metadata.yaml`.
-
-    Raises:
-        GrassSimError: No `.mcap` file, or one without a summary (not finished).
-    """
-    bag_dir = Path(bag_dir)
-    paths = sorted(bag_dir.glob('*.mcap'))
-    if not paths:
-        raise GrassSimError(f'{bag_dir}: no .mcap files to describe')
-    summaries = [_file_summary(p) for p in paths]
-    metadata = bag_metadata(
-        [s[0] for s in summaries], _merge_topics([s[1] for s in summaries]),
-        ros_distro=ros_distro)
-    target = bag_dir / 'metadata.yaml'
-    target.write_text(_dump_yaml({'rosbag2_bagfile_information': metadata}), encoding='utf-8')
-    return target
+def _open_raw(path: Path) -> BinaryIO:
+    """The unbuffered output file (tests replace this to simulate a full disk)."""
+    return open(path, 'wb', buffering=0)

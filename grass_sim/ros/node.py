@@ -273,8 +273,7 @@ class NodeRecording:
             marker_period_s=0.0)
         self.settings = settings
         """Current recording settings (`markers` and `marker_rate_hz` change at run time)."""
-        self.errors = 0
-        """Writes that failed (logged) or were dropped because the writer fell behind."""
+        self._errors = 0
         self._node = node
         self._parameters: str | None = parameters_yaml
         self._lock = threading.Lock()
@@ -292,6 +291,12 @@ class NodeRecording:
         """The file being written."""
         return self.recorder.path
 
+    @property
+    def errors(self) -> int:
+        """Writes that failed (logged), were dropped because the writer fell behind, or were
+        lost to a write error of the file (disk full: `SessionWriter.lost_messages`)."""
+        return self._errors + self.recorder.writer.lost_messages
+
     def now(self) -> int | None:
         """Node-clock time [ns], or None while it reads 0 (then nothing is recorded)."""
         now = self._node.get_clock().now().nanoseconds
@@ -307,7 +312,7 @@ class NodeRecording:
             if self._closed:
                 return
             if size and self._queued_bytes + size > RECORD_BACKLOG_BYTES:
-                self.errors += 1
+                self._errors += 1
                 self._node.get_logger().warning(
                     'recording: the writer is behind; a message was dropped',
                     throttle_duration_sec=5.0)
@@ -326,7 +331,7 @@ class NodeRecording:
             try:
                 write(*args)
             except (GrassSimError, OSError, ValueError) as exc:
-                self.errors += 1
+                self._errors += 1
                 self._node.get_logger().error(f'recording: {exc}', throttle_duration_sec=5.0)
             with self._lock:
                 self._queued_bytes -= size
