@@ -4,14 +4,17 @@
 import io
 import math
 from pathlib import Path
+import struct
 
-from mcap.data_stream import ReadDataStream
+from mcap.data_stream import ReadDataStream, RecordBuilder
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import Writer
 import numpy as np
 import pytest
+import zstandard
 
 from bag_support import load_make_bags
 from grass_sim.errors import BagError
@@ -331,3 +334,90 @@ def test_schema_text_of_the_bag_is_what_decodes(tmp_path):
     assert contents.schemas[POSE] == ('ros2msg', message_definition(POSE))
     assert contents.topics['/tank/pose'].qos_profiles == [qos.SENSOR_DATA]
     assert contents.expected_message_count == 3 and contents.metadata['rosbag2']
+
+
+# -- salvage of damaged chunks (issue 11, item 8) --------------------------------------------
+
+
+def _record_offsets(data: bytes) -> list[tuple[int, int, int]]:
+    """(offset, opcode, length) of each record in uncompressed chunk bytes."""
+    out, offset = [], 0
+    while offset < len(data):
+        opcode, length = struct.unpack_from('<BQ', data, offset)
+        out.append((offset, opcode, length))
+        offset += 9 + length
+    return out
+
+
+def _rewrite_chunk(path: Path, which: int, mutate) -> tuple[bytes, int]:
+    """The file with chunk `which` decompressed, changed by `mutate(bytearray)` and
+    recompressed under its original CRC; also the chunk's first message index (in log order)."""
+    data = path.read_bytes()
+    chunks = _chunks(path)
+    start, length, _ = chunks[which]
+    first = sum(n for _, _, n in chunks[:which])
+    chunk = Chunk.read(ReadDataStream(io.BytesIO(data[start + 9:start + length])))
+    records = bytearray(zstandard.decompress(chunk.data, chunk.uncompressed_size))
+    mutate(records)
+    damaged = Chunk(compression='zstd', data=zstandard.compress(bytes(records)),
+                    message_start_time=chunk.message_start_time,
+                    message_end_time=chunk.message_end_time,
+                    uncompressed_crc=chunk.uncompressed_crc, uncompressed_size=len(records))
+    builder = RecordBuilder()
+    damaged.write(builder)
+    return data[:start] + builder.end() + data[start + length:], first
+
+
+def _messages_of(path: Path) -> list[tuple[int, bytes]]:
+    """(log time, bytes) of every message, read independently by mcap's seeking reader."""
+    with open(path, 'rb') as stream:
+        return [(m.log_time, bytes(m.data))
+                for _, _, m in make_reader(stream).iter_messages(log_time_order=True)]
+
+
+def test_flipped_payload_bytes_fail_the_crc_but_every_message_is_kept(tmp_path):
+    path = _pose_bag(tmp_path / 'good.mcap')
+    original = _messages_of(path)
+    target = 5  # the 6th message record of the chunk
+
+    def flip_payload(records: bytearray) -> None:
+        messages = [r for r in _record_offsets(bytes(records)) if r[1] == Opcode.MESSAGE]
+        offset, _, length = messages[target]
+        for k in (9 + length - 30, 9 + length - 20, 9 + length - 10):
+            records[offset + k] ^= 0xA5                        # inside the pose's doubles
+
+    damaged, first = _rewrite_chunk(path, 4, flip_payload)
+    bad = tmp_path / 'payload.mcap'
+    bad.write_bytes(damaged)
+    contents = open_bag(bad)
+    assert contents.salvaged_chunks == 1 and contents.skipped_records == 0
+    assert any('CRC' in w and 'salvaged' in w for w in contents.warnings)
+    got = [(m.log_time_ns, m.data) for m in contents.messages]
+    assert len(got) == len(original) == 400
+    changed = [k for k, (a, b) in enumerate(zip(got, original)) if a != b]
+    assert changed == [first + target]
+    assert got[first + target][0] == original[first + target][0]   # same time, other bytes
+    assert len(contents.salvaged_messages) == _chunks(path)[4][2]
+    assert contents.messages[first + target] in contents.salvaged_messages
+
+
+def test_a_damaged_record_header_costs_only_the_records_around_it(tmp_path):
+    path = _pose_bag(tmp_path / 'good.mcap')
+    original = _messages_of(path)
+    target = 7
+
+    def grow_length(records: bytearray) -> None:
+        messages = [r for r in _record_offsets(bytes(records)) if r[1] == Opcode.MESSAGE]
+        offset, _, length = messages[target]
+        struct.pack_into('<Q', records, offset + 1, length + 5)
+
+    damaged, first = _rewrite_chunk(path, 2, grow_length)
+    bad = tmp_path / 'header.mcap'
+    bad.write_bytes(damaged)
+    contents = open_bag(bad)
+    assert contents.skipped_records >= 1
+    got = {(m.log_time_ns, m.data) for m in contents.messages}
+    lost = [k for k, m in enumerate(original) if m not in got]
+    assert lost == [first + target]
+    assert len(contents.messages) == 399
+    assert any('damaged stretches' in w for w in contents.warnings)

@@ -56,7 +56,8 @@ def disk(monkeypatch):
     holder = {}
 
     def open_raw(path):
-        holder['disk'] = FakeDisk(open(path, 'wb', buffering=0), holder.get('capacity'))
+        holder['disk'] = FakeDisk(open(path, 'wb', buffering=0),  # noqa: SIM115
+                                  holder.get('capacity'))
         return holder['disk']
 
     monkeypatch.setattr(mcap_writer, '_open_raw', open_raw)

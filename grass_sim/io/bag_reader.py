@@ -10,7 +10,11 @@ with damaged input (each case adds one line naming the file to `BagContents.warn
 
 * missing, empty or non-MCAP file (bad magic): `BagError`;
 * truncated file: every message of every complete chunk before the cut is used;
-* a chunk whose CRC, compression or records are bad: that chunk is skipped, reading goes on;
+* a chunk whose CRC fails or whose records do not parse: it is salvaged record by record
+  (`salvage`): every plausible record is kept, damaged stretches are skipped and counted
+  (`skipped_records`), and a chunk read despite its CRC counts in `salvaged_chunks`, its
+  messages listed in `salvaged_messages` (their bytes may differ; CDR decoding of pose
+  messages drops what does not decode); a chunk that does not decompress is skipped;
 * a record whose length runs past the end of the file (cut, or a flipped length byte):
   reading stops there; if the file still ends in a valid footer, the chunk index in its
   summary is used to pick up the chunks after the damage;
@@ -41,6 +45,7 @@ import yaml
 from grass_sim.errors import BagError, GrassSimError
 from grass_sim.io.qos import parse_offered_qos
 from grass_sim.io.ros_types import message_definition, normalize_type_name
+from grass_sim.io.salvage import salvage_chunk
 
 MAGIC = b'\x89MCAP0\r\n'
 POSE_STAMPED = 'geometry_msgs/msg/PoseStamped'
@@ -89,6 +94,10 @@ class BagContents:
     warnings: list[str]
     complete: bool  # every file ended in a footer and nothing was skipped
     expected_message_count: int | None  # from Statistics, when a summary was read
+    salvaged_chunks: int = 0  # chunks read despite a failed CRC (their messages may differ)
+    skipped_records: int = 0  # damaged stretches skipped inside chunks (a record or a few)
+    salvaged_messages: list[BagMessage] = field(default_factory=list)
+    """The messages (also in `messages`) from chunks whose CRC failed: bytes may differ."""
 
 
 @dataclass
@@ -140,6 +149,9 @@ class _Scan:
     chunk_offsets: set[int] = field(default_factory=set)  # chunks tried, good or bad
     chunks_read: int = 0
     damaged: bool = False
+    salvaged_chunks: int = 0  # chunks read despite a CRC mismatch
+    skipped_records: int = 0  # damaged stretches skipped inside chunks
+    suspect: set[int] = field(default_factory=set)  # id() of messages from salvaged chunks
 
     def note(self, text: str) -> None:
         """Record a one-line warning naming the file."""
@@ -284,15 +296,39 @@ def _add_inner(scan: _Scan, record: object) -> None:
 
 
 def _handle_chunk(scan: _Scan, offset: int, chunk: Chunk) -> None:
-    """Add a chunk's records, or skip the whole chunk if its CRC, compression or body is bad."""
+    """Add a chunk's records; a damaged chunk is salvaged record by record (`salvage`)."""
     try:
         records = breakup_chunk(chunk, validate_crc=True)
-    except Exception as exc:  # noqa: BLE001 - CRC, zstd/lz4 or struct errors
-        scan.warn(f'chunk at byte {offset} is corrupt ({exc}); its messages are skipped')
+    except Exception:  # noqa: BLE001 - CRC, zstd/lz4 or struct errors: salvage below
+        _salvage(scan, offset, chunk)
         return
     for record in records:
         _add_inner(scan, record)
     scan.chunks_read += 1
+
+
+def _salvage(scan: _Scan, offset: int, chunk: Chunk) -> None:
+    try:
+        salvaged = salvage_chunk(chunk, scan.channels)
+    except Exception as exc:  # noqa: BLE001 - zstd/lz4 errors: nothing is readable
+        scan.warn(f'chunk at byte {offset} is corrupt (it does not decompress: {exc}); '
+                  'its messages are skipped')
+        return
+    for record in salvaged.records:
+        if isinstance(record, Message) and not salvaged.crc_ok:
+            scan.suspect.add(id(record))
+        _add_inner(scan, record)
+    scan.chunks_read += 1
+    scan.skipped_records += salvaged.skipped
+    skipped = (f'; {salvaged.skipped} damaged stretches ({salvaged.skipped_bytes} bytes) '
+               'skipped' if salvaged.skipped else '')
+    if not salvaged.crc_ok:
+        scan.salvaged_chunks += 1
+        scan.warn(f'chunk at byte {offset} is corrupt (CRC mismatch); salvaged '
+                  f'{salvaged.messages} messages from it, whose bytes may be damaged{skipped}')
+    else:
+        scan.warn(f'chunk at byte {offset} has records that do not parse; read '
+                  f'{salvaged.messages} messages from it{skipped}')
 
 
 def _read_sequential(stream: BinaryIO, scan: _Scan) -> None:
@@ -407,8 +443,11 @@ def _collect_messages(scan: _Scan, contents: BagContents) -> None:
             continue
         topic, type_name = topic_type
         contents.topics[topic].message_count += 1
-        contents.messages.append(BagMessage(
-            topic, type_name, record.log_time, record.publish_time, bytes(record.data)))
+        message = BagMessage(
+            topic, type_name, record.log_time, record.publish_time, bytes(record.data))
+        contents.messages.append(message)
+        if id(record) in scan.suspect:
+            contents.salvaged_messages.append(message)
     if orphans:
         scan.warn(f'{orphans} messages on channels whose Channel record was lost; skipped')
 
@@ -429,6 +468,8 @@ def _merge_scan(scan: _Scan, contents: BagContents) -> None:
     contents.metadata.update(scan.metadata)
     contents.attachments.extend(scan.attachments)
     contents.warnings.extend(scan.warnings)
+    contents.salvaged_chunks += scan.salvaged_chunks
+    contents.skipped_records += scan.skipped_records
     contents.complete = contents.complete and scan.footer is not None and not scan.damaged
     if scan.statistics is not None:
         contents.expected_message_count = (
