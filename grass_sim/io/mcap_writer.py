@@ -154,13 +154,19 @@ class SessionWriter:
         """True once `finish()` has run."""
         return self._finished
 
-    def add_topic(self, topic: str, type_name: str, qos_profiles: Iterable[Mapping]) -> int:
+    def add_topic(self, topic: str, type_name: str, qos_profiles: Iterable[Mapping], *,
+                  schema: tuple[str, str] | None = None, type_hash_rihs: str | None = None,
+                  ) -> int:
         """Register `topic` (once; later calls with the same type return the same channel).
 
         Args:
             topic: Topic name, e.g. `/tank/pose`.
             type_name: `pkg/msg/Type`; its schema is registered once per type.
             qos_profiles: Offered QoS profiles (dicts, see `qos`), stored as channel metadata.
+            schema: (encoding `ros2msg`/`ros2idl`, text) to store instead of the installed
+                definition (e.g. the schema of a bag being copied); used for the type's first
+                topic only.
+            type_hash_rihs: `topic_type_hash` to store instead of the installed one.
 
         Returns:
             The MCAP channel id.
@@ -178,7 +184,8 @@ class SessionWriter:
                         f'{self._path}: topic {topic} already has type {known.type_name}, '
                         f'not {type_name}')
                 return known.channel_id
-            return self._register_topic(topic, type_name, list(qos_profiles))
+            return self._register_topic(topic, type_name, list(qos_profiles), schema,
+                                        type_hash_rihs)
 
     def write(
             self, topic: str, data: bytes, log_time_ns: int,
@@ -378,8 +385,14 @@ class SessionWriter:
         if self._finished:
             raise GrassSimError(f'{self._path}: {what} after finish(); the file is closed')
 
-    def _register_topic(self, topic: str, type_name: str, qos_profiles: list) -> int:
-        definition, hash_string = message_definition(type_name), type_hash(type_name)
+    def _register_topic(self, topic: str, type_name: str, qos_profiles: list,
+                        schema: tuple[str, str] | None, hash_string: str | None) -> int:
+        encoding, definition = schema or ('ros2msg', message_definition(type_name))
+        if encoding not in ('ros2msg', 'ros2idl'):
+            raise GrassSimError(f'{self._path}: schema encoding {encoding!r} of {type_name} '
+                                'is not ros2msg or ros2idl')
+        if hash_string is None:
+            hash_string = type_hash(type_name)
         try:
             qos_text = offered_qos_yaml(qos_profiles)
         except (ValueError, TypeError, KeyError) as exc:
@@ -388,7 +401,7 @@ class SessionWriter:
         if schema_id is None:
             schema_id = len(self._schemas) + 1  # the mcap writer's numbering
             try:
-                self._writer.register_schema(type_name, 'ros2msg', definition.encode('utf-8'))
+                self._writer.register_schema(type_name, encoding, definition.encode('utf-8'))
             except OSError as exc:  # a full chunk was written: the schema is registered
                 self._fail('writing a chunk', exc)
             self._schemas[type_name] = schema_id
