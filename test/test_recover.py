@@ -76,7 +76,7 @@ def streamed(data: bytes) -> list[tuple[str, int, int, bytes, dict]]:
                 decode = factory.decoder_for('cdr', schemas[channel.schema_id])
                 out.append((channel.topic, record.log_time, record.publish_time,
                             bytes(record.data), fields(decode(record.data))))
-    except Exception:  # noqa: BLE001 - the streaming reader stops at the cut
+    except Exception:  # noqa: BLE001, S110 - the streaming reader stops at the cut
         pass
     return sorted(out, key=lambda m: m[1])
 
@@ -126,9 +126,8 @@ def test_a_cut_recording_is_recovered_with_every_streamable_message(tmp_path, fr
     cut.write_bytes(data[:int(len(data) * fraction)])
     expected = streamed(cut.read_bytes())
     assert expected, 'the cut keeps at least one chunk'
-    with pytest.raises(Exception):     # what the issue is about: the seeking reader refuses
-        with open(cut, 'rb') as stream:
-            list(make_reader(stream).iter_messages())
+    with pytest.raises(Exception), open(cut, 'rb') as stream:  # noqa: B017 - the issue:
+        list(make_reader(stream).iter_messages())              # the seeking reader refuses
     out = tmp_path / 'out.mcap'
     warnings = []
     report = recover_bag(cut, out, warnings=warnings)

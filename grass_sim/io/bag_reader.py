@@ -152,6 +152,8 @@ class _Scan:
     salvaged_chunks: int = 0  # chunks read despite a CRC mismatch
     skipped_records: int = 0  # damaged stretches skipped inside chunks
     suspect: set[int] = field(default_factory=set)  # id() of messages from salvaged chunks
+    weak_schemas: dict[int, Schema] = field(default_factory=dict)  # from CRC-failed chunks
+    weak_channels: dict[int, Channel] = field(default_factory=dict)  # (an intact copy wins)
 
     def note(self, text: str) -> None:
         """Record a one-line warning naming the file."""
@@ -224,8 +226,8 @@ def _frames(stream: BinaryIO, scan: _Scan, start: int, end: int) -> Iterator[tup
             return
         yield offset, opcode, stream.read(length)
         offset += _FRAME_HEAD + length
-        if opcode == Opcode.FOOTER:
-            return
+        if opcode == Opcode.FOOTER and offset >= end - len(MAGIC):
+            return  # the footer that ends the file (one elsewhere is damage: read on)
     scan.stop_offset = offset
 
 
@@ -249,7 +251,7 @@ def _dispatch(scan: _Scan, offset: int, opcode: int, body: bytes) -> None:
     elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE):
         _add_inner(scan, _inner_record(opcode, body))
     elif opcode == Opcode.HEADER:
-        scan.header = Header.read(_body(body))
+        scan.header = scan.header or Header.read(_body(body))  # the first one is the file's
     elif opcode == Opcode.METADATA:
         record = Metadata.read(_body(body))
         scan.metadata[record.name] = dict(record.metadata)
@@ -309,15 +311,20 @@ def _handle_chunk(scan: _Scan, offset: int, chunk: Chunk) -> None:
 
 def _salvage(scan: _Scan, offset: int, chunk: Chunk) -> None:
     try:
-        salvaged = salvage_chunk(chunk, scan.channels)
+        salvaged = salvage_chunk(chunk, scan.channels.keys() | scan.weak_channels.keys())
     except Exception as exc:  # noqa: BLE001 - zstd/lz4 errors: nothing is readable
         scan.warn(f'chunk at byte {offset} is corrupt (it does not decompress: {exc}); '
                   'its messages are skipped')
         return
     for record in salvaged.records:
-        if isinstance(record, Message) and not salvaged.crc_ok:
-            scan.suspect.add(id(record))
-        _add_inner(scan, record)
+        if salvaged.crc_ok or isinstance(record, Message):
+            _add_inner(scan, record)
+            if not salvaged.crc_ok:
+                scan.suspect.add(id(record))
+        elif isinstance(record, Schema):
+            scan.weak_schemas.setdefault(record.id, record)
+        else:
+            scan.weak_channels.setdefault(record.id, record)
     scan.chunks_read += 1
     scan.skipped_records += salvaged.skipped
     skipped = (f'; {salvaged.skipped} damaged stretches ({salvaged.skipped_bytes} bytes) '
@@ -392,6 +399,8 @@ def _scan_file(path: Path) -> _Scan:
         _read_sequential(stream, scan)
         if scan.stop_offset is not None and not scan.data_end_seen:
             _recover_after_damage(stream, scan)
+    scan.schemas = {**scan.weak_schemas, **scan.schemas}
+    scan.channels = {**scan.weak_channels, **scan.channels}
     return scan
 
 

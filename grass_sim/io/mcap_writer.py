@@ -294,12 +294,14 @@ class SessionWriter:
     # -- internals ----------------------------------------------------------------------------
 
     def _finish_file(self) -> None:
-        self._end_chunk()
-        if self._error_text is not None:
-            return
+        """The `rosbag2` record (counting the chunk in progress), last chunk, summary, footer.
+
+        Nothing here is committed: if any of it fails, `_finish_after_error` cuts the file
+        back to before the record and writes it again with the counts of what is on disk.
+        """
         try:
             self._writer.add_metadata('rosbag2', {
-                'serialized_metadata': dump_yaml(self._bag_metadata())})
+                'serialized_metadata': dump_yaml(self._bag_metadata(pending=True))})
             self._writer.finish()
             if self._fsync:
                 os.fsync(self._file.fileno())
@@ -468,14 +470,16 @@ class SessionWriter:
                     return
                 self._close_chunk_if_due()
 
-    def _bag_metadata(self) -> dict[str, Any]:
-        """rosbag2 metadata of the messages on disk (call after the last chunk is written)."""
-        count = sum(t.committed for t in self._topics.values())
-        start, end = self._times if self._times else (0, 0)
+    def _bag_metadata(self, pending: bool = False) -> dict[str, Any]:
+        """rosbag2 metadata of the messages on disk (and, if `pending`, the open chunk's)."""
+        counts = {name: t.committed + (t.pending if pending else 0)
+                  for name, t in self._topics.items()}
+        times = self._times + (self._pending_times if pending else [])
+        start, end = (min(times), max(times)) if times else (0, 0)
         files = [{'path': self._path.name, 'start_ns': start, 'end_ns': end,
-                  'message_count': count}]
+                  'message_count': sum(counts.values())}]
         topics = [{'name': name, 'type': t.type_name, 'qos_profiles': t.qos_profiles,
-                   'type_hash': t.type_hash, 'message_count': t.committed}
+                   'type_hash': t.type_hash, 'message_count': counts[name]}
                   for name, t in self._topics.items()]
         return bag_metadata(files, topics, ros_distro=self._ros_distro)
 
