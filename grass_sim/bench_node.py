@@ -132,7 +132,7 @@ def _time_markers(node: Any, count: int) -> list[float]:
 
 def _time_phases(node: Any, count: int) -> dict[str, float]:
     """Median time [ms] of each phase of the marker path over `count` arrays at 10 Hz."""
-    from grass_sim.ros import cdr
+    from grass_sim.io import cdr
 
     phases: dict[str, list[float]] = {'capture': [], 'geometry': [], 'encode': [],
                                       'publish': []}

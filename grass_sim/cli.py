@@ -1,4 +1,4 @@
-"""`grass-sim`: the command-line tool (bench, drive, demo, replay, play).
+"""`grass-sim`: the command-line tool (bench, drive, demo, replay, play, recover).
 
 Heavy modules are imported inside the command that needs them, so `--help` is instant.
 """
@@ -158,6 +158,39 @@ def cmd_play(args: argparse.Namespace) -> int:
                     clock_hz=args.clock_hz, delay_s=args.delay)
 
 
+def cmd_recover(args: argparse.Namespace) -> int:
+    """Turn a cut or damaged recording into a complete MCAP file."""
+    import dataclasses
+
+    from grass_sim.io.recover import recover_bag
+
+    src = Path(args.bag)
+    out = Path(args.out) if args.out else src.with_name(src.stem + '_recovered.mcap')
+    report = recover_bag(src, out)
+    _print_warnings(report.warnings)
+    if args.json:
+        result = {k: (str(v) if isinstance(v, Path) else v)
+                  for k, v in dataclasses.asdict(report).items()}
+        print(json.dumps(result), file=_out(args))
+    else:
+        print(report.summary_line(), file=_out(args))
+    return 0
+
+
+def _add_recover(sub) -> None:
+    p = sub.add_parser(
+        'recover', help='make a cut or damaged MCAP recording complete again',
+        description='Reads every message that can still be read from a recording cut by a '
+        'crash, a kill or a full disk (or damaged on disk) and writes them into a complete '
+        'MCAP file (summary, footer, indexes, schemas, QoS metadata) that rosbags, '
+        '`ros2 bag play` and Foxglove open.', formatter_class=_Help)
+    p.add_argument('bag', help='the damaged .mcap file')
+    p.add_argument('--out', metavar='OUT.mcap',
+                   help='the complete file to write (default: <bag>_recovered.mcap)')
+    p.add_argument('--json', action='store_true', help='print the report as one JSON object')
+    p.set_defaults(func=cmd_recover)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of `grass-sim`."""
     parser = argparse.ArgumentParser(
@@ -186,6 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_replay(sub)
     _add_demo(sub)
     _add_play(sub)
+    _add_recover(sub)
     return parser
 
 

@@ -452,7 +452,8 @@ def marker_array_bytes(sim: Any, grid: TramplingMap, stamp_ns: int, frame_id: st
     The geometry is the node's (`grass_sim.ros.markers`, rclpy-free): the ground opaque
     everywhere (no viewpoint offline), the vehicles' meshes at their last poses.
     """
-    from grass_sim.ros import cdr, markers
+    from grass_sim.io import cdr
+    from grass_sim.ros import markers
 
     header = cdr.HeaderSpec.from_nanoseconds(stamp_ns, frame_id)
     points, colors = markers.ground(grid.data, grid.origin, grid.resolution)

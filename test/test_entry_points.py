@@ -4,6 +4,7 @@ non-zero exit before any long work; tracebacks only with `--debug` or GRASS_SIM_
 from __future__ import annotations
 
 from pathlib import Path
+import struct
 
 import pytest
 
@@ -123,3 +124,42 @@ def test_check_writable_makes_missing_folders_and_leaves_no_file(tmp_path):
     assert target.parent.is_dir() and not target.exists()
     with pytest.raises(OutputError, match='is a folder'):
         check_writable(tmp_path, '--png')
+
+
+def _streamed_messages(path: Path) -> int:
+    """Messages mcap's streaming reader gets from a (cut) file before it fails."""
+    from mcap.exceptions import McapError
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+
+    count = 0
+    with open(path, 'rb') as stream:
+        try:
+            for record in StreamReader(stream).records:
+                count += isinstance(record, Message)
+        except (McapError, EOFError, ValueError, struct.error):
+            pass
+    return count
+
+
+def test_recover_command_writes_a_complete_file_from_a_cut_one(tmp_path, capsys):
+    import json
+
+    from mcap.reader import make_reader
+
+    data = (REPO / 'bags' / 'demo.mcap').read_bytes()
+    cut = tmp_path / 'cut.mcap'
+    cut.write_bytes(data[:len(data) * 2 // 3])
+    readable = _streamed_messages(cut)
+    assert 0 < readable < 6000
+    out = tmp_path / 'whole.mcap'
+    assert cli.main(['recover', str(cut), '--out', str(out), '--json']) == 0
+    report = json.loads(capsys.readouterr().out)
+    with open(out, 'rb') as stream:                 # the seeking reader needs the summary
+        reader = make_reader(stream)
+        summary = reader.get_summary()
+        count = sum(1 for _ in reader.iter_messages())
+    assert summary is not None and summary.statistics.message_count == count == readable
+    assert report['messages'] == readable
+    assert cli.main(['recover', str(cut), '--out', str(cut)]) == 2
+    _one_line(capsys.readouterr().err, 'grass-sim: error:', 'not the recording')

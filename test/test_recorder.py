@@ -35,7 +35,7 @@ from grass_sim.io import bag_reader, qos, ros_types  # noqa: E402
 from grass_sim.io.recorder import (  # noqa: E402
     clock_bytes, PARAMETERS_METADATA, RecorderTopics, SessionRecorder, string_bytes,
 )
-from grass_sim.ros import cdr  # noqa: E402
+from grass_sim.io import cdr  # noqa: E402
 from grass_sim.trampling_map import TramplingMap  # noqa: E402
 
 serialize_message = rclpy_serialization.serialize_message

@@ -16,7 +16,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
-from grass_sim.ros import cdr
+from grass_sim.io import cdr
 
 
 def _to_ros_marker(spec: cdr.MarkerSpec) -> Marker:

@@ -84,7 +84,8 @@ from grass_sim.control import VehiclePose
 from grass_sim.errors import debug_wanted, error_line, GrassSimError, ParameterError
 from grass_sim.io import qos as bag_qos
 from grass_sim.io.recorder import RecorderTopics, SessionRecorder
-from grass_sim.ros import cdr, markers, params
+from grass_sim.io import cdr
+from grass_sim.ros import markers, params
 from grass_sim.simulation import Simulation
 
 NODE_NAME = 'grass_sim'
