@@ -17,11 +17,15 @@ class VehiclePose:
         orientation: Unit quaternion (qx, qy, qz, qw) rotating vehicle frame into map frame.
         velocity: Linear velocity (vx, vy, vz) [m/s] in the map frame, or None to derive it
             from successive poses.
+        reseed: True for a pose that does not continue the vehicle's motion (a teleport, see
+            `grass_sim.inputs`): the simulation derives no velocity across it and gives the
+            vehicle zero velocity (no force) until its next distinct pose.
     """
 
     position: tuple[float, float, float]
     orientation: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
     velocity: tuple[float, float, float] | None = None
+    reseed: bool = False
 
     @classmethod
     def from_xy_yaw(cls, x: float, y: float, yaw: float, speed: float | None = None

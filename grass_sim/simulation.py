@@ -10,6 +10,7 @@ Every entry point (CLI, node, replay, bench, tests) goes through `step`, so all 
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
@@ -20,6 +21,7 @@ import warp as wp
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.control import VehicleControl, VehiclePose
 from grass_sim.errors import ParameterError
+from grass_sim.inputs import InputLimits
 from grass_sim.lod import LodConfig, LodController, PatchLevels
 from grass_sim.model import GrassModel, build_model, check_field_fits
 from grass_sim.solver import SolverTrample, StepStats
@@ -41,6 +43,12 @@ class StepReport:
     """Blades tested for collision."""
     skipped: list[tuple[str, str]] = field(default_factory=list)
     """Vehicles left out of the step, with the reason."""
+    teleported: list[str] = field(default_factory=list)
+    """Vehicles re-seeded this step (a `reseed` pose, or a jump from their last pose faster
+    than `InputLimits.max_speed`): no velocity, no force this step."""
+    repaired_patches: int = 0
+    """Patches in which the state guard found non-finite blades after the step and restored
+    them (`SolverTrample.repair`); 0 normally."""
 
 
 def resolve_device(device: str | None) -> str:
@@ -63,7 +71,8 @@ class _VelocityEstimate:
 
     Between distinct poses the last estimate holds; once a pose has stayed the same for longer
     than 2.5 times the last interval between distinct poses (at least 0.1 s), the vehicle has
-    stopped and the estimate drops to zero.
+    stopped and the estimate drops to zero. A distinct pose that would give a speed above
+    `max_speed` (or that is marked `reseed`) is a teleport: the estimate restarts there at zero.
     """
 
     def __init__(self) -> None:
@@ -72,20 +81,33 @@ class _VelocityEstimate:
         self.interval = 0.0
         self.velocity = np.zeros(3)
 
-    def update(self, position: np.ndarray, dt: float) -> np.ndarray:
+    def update(self, position: np.ndarray, dt: float, max_speed: float = math.inf,
+               reseed: bool = False) -> tuple[np.ndarray, bool]:
+        """Take this step's position [m] after dt [s]; return (velocity [m/s], teleported)."""
         self.elapsed += dt
         if self.position is None:
             self.position = position
             self.elapsed = 0.0
         elif not np.array_equal(position, self.position):
-            if self.elapsed > 0.0:
-                self.velocity = (position - self.position) / self.elapsed
+            if not reseed and self.elapsed > 0.0:
+                with np.errstate(over='ignore', invalid='ignore'):
+                    velocity = (position - self.position) / self.elapsed
+                vx, vy, vz = velocity.tolist()
+                reseed = not math.sqrt(vx * vx + vy * vy + vz * vz) <= max_speed
+                if not reseed:
+                    self.velocity = velocity
+            if reseed:
+                self.velocity = np.zeros(3)
+                self.interval = 0.0
+                self.position = position
+                self.elapsed = 0.0
+                return self.velocity, True
             self.interval = self.elapsed
             self.position = position
             self.elapsed = 0.0
         elif self.elapsed > max(2.5 * self.interval, 0.1):
             self.velocity = np.zeros(3)
-        return self.velocity
+        return self.velocity, False
 
 
 class Simulation:
@@ -95,7 +117,8 @@ class Simulation:
                  vehicles: Sequence[VehicleSpec] | None = None,
                  solver: SolverConfig | None = None, *, device: str | None = 'auto',
                  map_resolution: float | None = None, threads: int | None = None,
-                 cull: bool = True, lod: LodConfig | None = None):
+                 cull: bool = True, lod: LodConfig | None = None,
+                 limits: InputLimits | None = None):
         """Build the model, allocate the state and load the kernels (not deferred to step 1).
 
         Args:
@@ -108,6 +131,9 @@ class Simulation:
             cull: False tests every blade every step (benchmark baseline only).
             lod: Levels of detail from a viewpoint (see `grass_sim.lod`); None (the default)
                 simulates every patch as blades.
+            limits: Input bounds (`grass_sim.inputs.InputLimits`; default 50 m/s): a given
+                velocity faster than `max_speed` skips the vehicle for the step, a derived one
+                (a pose jump) re-seeds it there.
         """
         field = field or FieldConfig()
         vehicles = [VehicleSpec()] if vehicles is None else list(vehicles)
@@ -123,6 +149,12 @@ class Simulation:
                                         cull=cull)
             self._state: GrassState = new_state(self.model)
             self.lod: LodController | None = None if lod is None else LodController(self, lod)
+        if limits is not None and not isinstance(limits, InputLimits):
+            raise ParameterError('limits must be a grass_sim.inputs.InputLimits')
+        self.limits = limits or InputLimits()
+        """Input bounds (read at every step)."""
+        self.repaired_patches = 0
+        """Patches the state guard restored since construction (see `StepReport`)."""
         self._velocity = {n: _VelocityEstimate() for n in names}
         self._poses: dict[str, VehiclePose] = {}
         self._map: TramplingMap | None = None
@@ -158,37 +190,50 @@ class Simulation:
 
     # -- stepping ------------------------------------------------------------------------------
 
-    def _control(self, name: str, pose: VehiclePose, dt: float) -> VehicleControl:
+    def _control(self, name: str, pose: VehiclePose, dt: float
+                 ) -> tuple[VehicleControl, bool]:
         position = np.asarray(pose.position, dtype=np.float64)
-        estimate = self._velocity[name].update(position, dt)
-        velocity = estimate if pose.velocity is None else np.asarray(pose.velocity, float)
+        estimate, teleported = self._velocity[name].update(
+            position, dt, self.limits.max_speed, bool(pose.reseed))
+        if pose.reseed:
+            velocity = np.zeros(3)
+        else:
+            velocity = estimate if pose.velocity is None else np.asarray(pose.velocity, float)
         return VehicleControl(self.model.vehicle_index(name), pose.rotation(), position,
-                              velocity)
+                              velocity), teleported
 
     def step(self, poses: Mapping[str, VehiclePose], dt: float, *,
              wait: bool = True) -> StepReport:
         """Advance by dt [s] with the given vehicle poses (map frame); others sit out.
 
-        A vehicle with a non-finite pose or velocity, or a zero quaternion, is skipped for this
-        step with a warning; the grass it would have touched is left as it was. With
+        A vehicle with a non-finite pose or velocity, a zero quaternion, or a given speed above
+        `limits.max_speed`, is skipped for this step with a warning; the grass it would have
+        touched is left as it was. A pose that jumps from the vehicle's last one faster than
+        `max_speed` (or one marked `reseed`) re-seeds the vehicle there: no velocity is derived
+        across the jump, and it pushes with zero force this step (`report.teleported`). After
+        the step the state guard restores any non-finite blade of the patches it touched
+        (`report.repaired_patches`, logged). With
         wait=False the step returns once its work is queued on a GPU (reading any output
         waits for it); `step_ms` is then the host's share only. On CPU the work is done either way.
         """
         if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
             raise ParameterError(f'dt must be a finite number > 0 s, got {dt!r}')
         t0 = time.perf_counter()
-        controls, skipped = [], []
+        controls, skipped, teleported = [], [], []
         for name, pose in poses.items():
             if name not in self._velocity:
                 skipped.append((name, 'unknown vehicle'))
                 continue
-            reason = pose.problem()
+            reason = pose.problem() or self.limits.speed_problem(pose.velocity)
             if reason is not None:
                 skipped.append((name, reason))
                 log.warning('vehicle %s skipped for this step: %s', name, reason)
                 continue
             self._poses[name] = pose
-            controls.append(self._control(name, pose, dt))
+            control, jumped = self._control(name, pose, dt)
+            controls.append(control)
+            if jumped:
+                teleported.append(name)
         used = {self.model.vehicles[c.index].name for c in controls}
         for name, estimate in self._velocity.items():
             if name not in used:       # time passes for a vehicle that sits out a step too
@@ -197,12 +242,17 @@ class Simulation:
             if self.lod is not None:
                 self.lod.begin_step(controls)
             stats: StepStats = self.solver.step(self._state, controls, float(dt))
+            repaired = self.solver.repair(self._state).size
             if self.lod is not None:
                 self.lod.end_step(controls)
             if wait:
                 self.wait()
+        if repaired:
+            self.repaired_patches += repaired
+            log.warning('state guard: %d patch(es) with non-finite blades restored after the '
+                        'step at t = %.3f s', repaired, self._state.time)
         return StepReport((time.perf_counter() - t0) * 1e3, stats.active_blades,
-                          stats.contact_blades, skipped)
+                          stats.contact_blades, skipped, teleported, repaired)
 
     def wait(self) -> None:
         """Block until every queued step has finished (see `step(..., wait=False)`)."""

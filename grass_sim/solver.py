@@ -29,6 +29,7 @@ from grass_sim.kernels.collide import (CONTROL_WIDTH, clear_contacts, collide_pa
 from grass_sim.kernels.culling import cull_window
 from grass_sim.kernels.deform import deform_blades
 from grass_sim.kernels.geometry import GATE_COUNT, GATE_MASK, GATE_NONE
+from grass_sim.kernels.guard import find_nonfinite, restore_blades
 from grass_sim.kernels.propagate import propagate_frontier, propagate_generation
 from grass_sim.kernels.resident import finish_patches, gate_vehicle, mark_domain
 from grass_sim.kernels.trampling import mark_listed, patch_flattened
@@ -52,7 +53,8 @@ SPLIT_MIN = 16384
 """Launches over fewer blades run on one CPU thread (splitting costs more than it saves)."""
 KERNEL_MODULES = ('grass_sim.kernels.collide', 'grass_sim.kernels.culling',
                   'grass_sim.kernels.propagate', 'grass_sim.kernels.deform',
-                  'grass_sim.kernels.trampling', 'grass_sim.kernels.resident')
+                  'grass_sim.kernels.trampling', 'grass_sim.kernels.resident',
+                  'grass_sim.kernels.guard')
 
 
 @dataclass
@@ -156,6 +158,13 @@ class SolverTrample:
         self._stale = wp.zeros(count, dtype=wp.int32, device=d)
         self._stale_state: GrassState | None = None
         self._stale_any = False
+        # The state guard (`repair`): the patches the last host step deformed, per-patch flags
+        # and a count of the patches found with non-finite blades.
+        self._touched = np.zeros(0, dtype=np.int64)
+        self._touched_count = wp.zeros(1, dtype=wp.int32, device=d)
+        self._bad = wp.zeros(count, dtype=wp.int32, device=d)
+        self._bad_count = wp.zeros(1, dtype=wp.int32, device=d)
+        self._last_resident = False
 
     # -- launching ---------------------------------------------------------------------------
 
@@ -303,7 +312,8 @@ class SolverTrample:
         The flattened fractions (`state.patch_flat`) of the patches it moved are brought up to
         date by `refresh`, not here (`Simulation.state` calls it).
         """
-        if self.resident and self.blade_level is None and self.cull:
+        self._last_resident = self.resident and self.blade_level is None and self.cull
+        if self._last_resident:
             return self.step_resident(state, controls, dt)
         stats = StepStats()
         # Rows for every vehicle that can reach the grass (a vehicle whose mask turns out
@@ -385,10 +395,58 @@ class SolverTrample:
             if f is not None:
                 f.result()
         active_ids = np.flatnonzero(active)
+        self._touched = active_ids
         stats.active_blades = active_ids.size * bpp
         if active_ids.size:
             state.unsettled[active_ids] = self._moving.numpy()[active_ids] != 0
             self._mark_stale(state, active_ids)
+
+    def repair(self, state: GrassState) -> np.ndarray:
+        """The state guard: restore non-finite blades in the patches the last step deformed.
+
+        Checks only those patches (the host step's active patches, or the resident step's
+        device-built active list), with one Warp thread per patch. A blade with a non-finite
+        vertex or lodging direction goes back onto its lodged rest pose (a straight blade along
+        `lodge`) when that is a finite direction, else upright at rest, with its contacts
+        cleared (`kernels.guard`); its patch is marked unsettled and its flattened fraction
+        stale. Call right after `step`, on the same state.
+
+        Returns:
+            The flat indices of the patches repaired (usually none).
+        """
+        model, bpp = self.model, self.model.layout.blades_per_patch
+        if self._last_resident:
+            slot = len(model.vehicles) + 1
+            patches, capacity, count, slot_index = (self._lists_dev[slot], model.layout.patch_count,
+                                                    self._counts, slot)
+        else:
+            ids = self._touched
+            if ids.size == 0:
+                return ids
+            patches, capacity = self._upload(ids, 'guard'), ids.size
+            self._touched_count.fill_(int(ids.size))
+            count, slot_index = self._touched_count, 0
+        self._bad_count.zero_()
+        wp.launch(find_nonfinite, dim=capacity, inputs=[
+            patches, count, slot_index, bpp, model.segments, state.nodes, state.lodge,
+            self._bad, self._bad_count], device=model.device)
+        if int(self._bad_count.numpy()[0]) == 0:
+            return np.zeros(0, dtype=np.int64)
+        flags = self._bad.numpy()
+        bad = np.flatnonzero(flags)
+        self._bad.zero_()
+        listed = self._upload(bad, 'repair')
+        wp.launch(restore_blades, dim=bad.size * bpp, inputs=[
+            listed, bpp, model.segments, model.root, model.length, model.rest_dir,
+            state.nodes, state.lodge, state.gen, state.force, state.num], device=model.device)
+        state.unsettled[bad] = True
+        if state.unsettled_dev is not None:
+            wp.launch(mark_listed, dim=bad.size, inputs=[listed, state.unsettled_dev],
+                      device=model.device)
+        self._bounds_valid.zero_()
+        self._collided.clear()
+        self._mark_stale(state, bad)
+        return bad
 
     def refresh(self, state: GrassState | None) -> None:
         """Bring `state.patch_flat` up to date: the steps leave the flattened fractions of the

@@ -85,7 +85,11 @@ class MapSampler:
         self._patches = (py, px)
 
     def sample(self, patch_flat: np.ndarray) -> np.ndarray:
-        """(height, width) int8 map from per-patch flattened fractions (P,) in [0, 1]."""
+        """(height, width) int8 map from per-patch flattened fractions (P,) in [0, 1].
+
+        A non-finite fraction (a corrupted state) counts as no value: a map cell with only
+        such patches is -1, a cell averaging several patches averages the finite ones.
+        """
         py, px = self._patches
         grid = np.asarray(patch_flat, dtype=np.float64).reshape(py, px)
         k = self._block
@@ -94,14 +98,15 @@ class MapSampler:
             h, w = min(py, pad.shape[0]), min(px, pad.shape[1])
             pad[:h, :w] = grid[:h, :w]
             blocks = pad.reshape(self.height, k, self.width, k)
-            counts = np.isfinite(blocks).sum(axis=(1, 3))
+            finite = np.isfinite(blocks)
+            counts = finite.sum(axis=(1, 3))
             inside = counts > 0
-            values = np.nan_to_num(blocks).sum(axis=(1, 3)) / np.maximum(counts, 1)
+            values = np.where(finite, blocks, 0.0).sum(axis=(1, 3)) / np.maximum(counts, 1)
         else:
             rows = np.clip(self._rows, 0, py - 1)
             cols = np.clip(self._cols, 0, px - 1)
             values = grid[rows[:, None], cols[None, :]]
-            inside = self._inside
+            inside = self._inside & np.isfinite(values)
         out = np.full((self.height, self.width), NO_GRASS, dtype=np.int8)
         out[inside] = np.clip(np.rint(100.0 * values[inside]), 0, 100).astype(np.int8)
         return out

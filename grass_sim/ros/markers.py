@@ -74,8 +74,9 @@ _TIP_COLORS = _tip_colors()
 
 
 def color_level(flattened: np.ndarray) -> np.ndarray:
-    """Index into the COLOR_LEVELS colour steps of flattened fractions in [0, 1] (intp)."""
-    f = np.clip(np.asarray(flattened, np.float32), 0.0, 1.0)
+    """Index into the COLOR_LEVELS colour steps of flattened fractions in [0, 1] (intp);
+    NaN counts as 0 (upright), infinities are clamped."""
+    f = np.clip(np.nan_to_num(np.asarray(flattened, np.float32), nan=0.0), 0.0, 1.0)
     return (f * (COLOR_LEVELS - 1) + 0.5).astype(np.intp)
 
 
@@ -115,11 +116,17 @@ def blade_lines(points: np.ndarray, flattened: np.ndarray, alpha: np.ndarray | N
 
     Returns:
         (2 k n, 3) float64 segment end points and (2 k n, 4) float32 colours, shading from the
-        root colour to the tip colour (flattening in COLOR_LEVELS steps).
+        root colour to the tip colour (flattening in COLOR_LEVELS steps). Blades with a
+        non-finite vertex are left out (k counts the others).
     """
     nodes_first = np.asarray(points)
     if not node_major:
         nodes_first = nodes_first.transpose(1, 0, 2)
+    finite = np.isfinite(nodes_first).all(axis=(0, 2))
+    if not finite.all():
+        nodes_first = nodes_first[:, finite]
+        flattened = np.asarray(flattened)[finite]
+        alpha = None if alpha is None else np.asarray(alpha)[finite]
     nodes, k, _ = nodes_first.shape
     if k == 0 or nodes < 2:
         return _EMPTY
@@ -164,7 +171,8 @@ def billboard_quads(centers: np.ndarray, size: float, heights: np.ndarray,
             height * slope, rest (0, 0, 1)); None: upright, lowered as the patch flattens.
 
     Returns:
-        (6 B, 3) float64 vertices and (6 B, 4) float32 colours.
+        (6 B, 3) float64 vertices and (6 B, 4) float32 colours; a quad with a non-finite
+        corner (a non-finite slope) is left out.
     """
     count = len(centers)
     if count == 0:
@@ -198,6 +206,9 @@ def billboard_quads(centers: np.ndarray, size: float, heights: np.ndarray,
     edges[:, 0] = ROOT_COLOR
     edges[:, 1] = grass_color(f)
     edges[:, :, 3] = np.asarray(alpha, np.float32)[:, None]
+    finite = np.isfinite(corners).all(axis=(1, 2))
+    if not finite.all():
+        corners, edges = corners[finite], edges[finite]
     return (np.take(corners, _QUAD_ORDER, axis=1).reshape(-1, 3).astype(np.float64),
             np.take(edges, _QUAD_EDGE, axis=1).reshape(-1, 4))
 

@@ -1,0 +1,208 @@
+"""Input acceptance: which vehicle poses the simulator takes, and what is counted (no rclpy).
+
+One `PoseGate` per vehicle decides, for each converted pose with its header stamp and frame and
+the clock's time, whether the pose is used, and keeps the counters that `/grass_sim/stats`
+reports per vehicle. The rules, in the order they are applied:
+
+1. `dropped_frame`: the pose's frame is not the field's frame (there is no tf2 here).
+2. `dropped_stale`: stamped before the last accepted pose, or a leftover from before a backward
+   clock jump (the caller says so).
+3. `dropped_future`: stamped more than `InputLimits.future_tolerance_s` after the clock's now.
+   It never becomes the last accepted stamp, so it changes nothing for later poses.
+4. `rejected`: non-finite values or a zero quaternion (`VehiclePose.problem`), a given speed
+   |v| above `max_speed`, or a given angular rate |omega| (any axis) above `max_yaw_rate`,
+   or an undecodable message (counted by the caller).
+5. Accepted. If it lies farther from the last accepted pose than the vehicle could have moved,
+   `max_speed * (stamp - last stamp) + teleport_slack`, it is a **teleport** (`teleports`): it
+   is kept with `VehiclePose.reseed` set and no velocity, so the simulator re-seeds the vehicle
+   there (no velocity is derived across the jump, no force this step).
+
+An accepted pose waits for the next step (`take`): `applied` when a step takes it,
+`superseded` when a newer one replaces it first. `skipped_by_core` counts steps whose
+`Simulation.step` left the vehicle out (it is per step, not per pose). So at any time
+
+    received == applied + superseded + dropped_stale + dropped_frame + dropped_future
+                + rejected + (1 if a pose waits else 0)
+
+and teleports <= applied + superseded + (1 if a pose waits else 0).
+
+Positions are in the field frame [m], velocities in the field frame [m/s], angular rates
+[rad/s], stamps and clock times in integer nanoseconds of the same clock.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+from grass_sim.control import VehiclePose
+from grass_sim.errors import ParameterError
+
+COUNTERS = ('received', 'applied', 'superseded', 'dropped_stale', 'dropped_frame',
+            'dropped_future', 'rejected', 'teleports', 'skipped_by_core')
+"""The per-vehicle counters (the keys of `/grass_sim/stats` `vehicles.<name>`)."""
+
+DROPS = ('dropped_stale', 'dropped_frame', 'dropped_future')
+"""The counters of poses dropped without being looked at (their sum is stats' `dropped`)."""
+
+
+@dataclass(frozen=True)
+class InputLimits:
+    """Physical bounds on vehicle inputs."""
+
+    max_speed: float = 50.0
+    """Largest linear speed |v| a vehicle can have [m/s]: a given velocity above it is
+    rejected, a derived one (a pose jump) is a teleport."""
+    max_yaw_rate: float = 10.0
+    """Largest angular rate |omega| (about any axis) a given twist may have [rad/s]."""
+    teleport_slack: float = 1.0
+    """Distance a pose may jump beyond max_speed * elapsed stamp time before it is a
+    teleport [m] (pose noise, stamp jitter)."""
+    future_tolerance_s: float = 1.0
+    """Most a stamp may lie after the clock's now [s]; later ones are dropped."""
+
+    def __post_init__(self) -> None:
+        for name in ('max_speed', 'max_yaw_rate', 'teleport_slack', 'future_tolerance_s'):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                    or not math.isfinite(value) or value < 0.0 \
+                    or (value == 0.0 and name in ('max_speed', 'max_yaw_rate')):
+                raise ParameterError(f'{name} must be a finite number > 0 (slack, tolerance'
+                                     f' >= 0), got {value!r}')
+
+    def speed_problem(self, velocity: Sequence[float] | None) -> str | None:
+        """Why a given velocity [m/s] exceeds the bound, or None (None velocity: no problem)."""
+        if velocity is None:
+            return None
+        speed = math.sqrt(sum(float(c) * float(c) for c in velocity))
+        if not speed <= self.max_speed:
+            return f'speed {speed:.3g} m/s above max_speed {self.max_speed:g} m/s'
+        return None
+
+    def rate_problem(self, angular: Sequence[float] | None) -> str | None:
+        """Why a given angular velocity [rad/s] is unusable or above the bound, or None."""
+        if angular is None:
+            return None
+        try:
+            w = [float(c) for c in angular]
+        except (TypeError, ValueError):
+            return 'angular velocity must be numbers'
+        if len(w) != 3 or not all(map(math.isfinite, w)):
+            return f'non-finite angular velocity {tuple(w)}'
+        rate = math.sqrt(sum(c * c for c in w))
+        if not rate <= self.max_yaw_rate:
+            return f'angular rate {rate:.3g} rad/s above max_yaw_rate {self.max_yaw_rate:g} rad/s'
+        return None
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What `PoseGate.offer` made of a pose."""
+
+    reason: str | None
+    """None when accepted; else 'frame', 'stale', 'leftover', 'future' or the rejection."""
+    counter: str
+    """The counter it went to: 'accepted' (not a counter), or one of DROPS, 'rejected'."""
+    teleport: bool = False
+    """Accepted as a teleport (re-seeds the vehicle)."""
+
+    @property
+    def accepted(self) -> bool:
+        """Whether the pose is kept for the next step."""
+        return self.reason is None
+
+
+class PoseGate:
+    """The acceptance rules and counters of one vehicle's pose input (see the module doc)."""
+
+    def __init__(self, frame_id: str, limits: InputLimits | None = None) -> None:
+        """Args:
+            frame_id: The field frame; poses in other frames are dropped.
+            limits: Bounds; default `InputLimits()`.
+        """
+        self.frame_id = frame_id
+        self.limits = limits or InputLimits()
+        self.counts: dict[str, int] = dict.fromkeys(COUNTERS, 0)
+        """Counters since creation (see the module doc for the identity they keep)."""
+        self.pose: VehiclePose | None = None
+        """The latest accepted pose (field frame), or None."""
+        self.stamp_ns: int | None = None
+        """Header stamp of the latest accepted pose [ns], or None."""
+        self.fresh = False
+        """Whether `pose` waits for a step (has not been taken)."""
+
+    def reset(self) -> None:
+        """Forget the last pose and stamp (after a reset of the grass); a waiting pose is
+        counted as superseded."""
+        if self.fresh:
+            self.counts['superseded'] += 1
+        self.pose, self.stamp_ns, self.fresh = None, None, False
+
+    def offer(self, pose: VehiclePose, stamp_ns: int, frame: str, now_ns: int | None, *,
+              angular_velocity: Sequence[float] | None = None,
+              leftover: bool = False) -> Decision:
+        """Count a received pose and keep it if it passes the rules.
+
+        Args:
+            pose: The converted pose (field frame; velocity None to have it derived).
+            stamp_ns: Its header stamp [ns].
+            frame: Its header frame.
+            now_ns: The clock's now [ns], or None when the clock has not started (sim time
+                before the first /clock): then no stamp is in the future.
+            angular_velocity: Given angular velocity (wx, wy, wz) [rad/s], or None.
+            leftover: The caller knows the stamp dates from before a backward clock jump.
+
+        Returns:
+            The decision; when accepted, `pose` is the pose as kept (a teleport is kept with
+            `reseed` set and no velocity).
+        """
+        counts = self.counts
+        counts['received'] += 1
+        if frame != self.frame_id:
+            return self._drop('frame', 'dropped_frame')
+        if self.stamp_ns is not None and stamp_ns < self.stamp_ns:
+            return self._drop('stale', 'dropped_stale')
+        if leftover:
+            return self._drop('leftover', 'dropped_stale')
+        tolerance_ns = self.limits.future_tolerance_s * 1e9
+        if now_ns is not None and stamp_ns - now_ns > tolerance_ns:
+            return self._drop('future', 'dropped_future')
+        problem = (pose.problem() or self.limits.speed_problem(pose.velocity)
+                   or self.limits.rate_problem(angular_velocity))
+        if problem is not None:
+            return self._drop(problem, 'rejected')
+        teleport = self._is_teleport(pose, stamp_ns)
+        if teleport or (self.fresh and self.pose is not None and self.pose.reseed):
+            # A teleport, or a pose replacing one the core has not seen yet: it still spans
+            # the jump from the core's point of view.
+            pose = replace(pose, velocity=None if teleport else pose.velocity, reseed=True)
+        if teleport:
+            counts['teleports'] += 1
+        if self.fresh:
+            counts['superseded'] += 1
+        self.pose, self.stamp_ns, self.fresh = pose, stamp_ns, True
+        return Decision(None, 'accepted', teleport)
+
+    def take(self) -> VehiclePose | None:
+        """The latest accepted pose for a step (counted `applied` the first time), or None."""
+        if self.fresh:
+            self.counts['applied'] += 1
+            self.fresh = False
+        return self.pose
+
+    def _drop(self, reason: str, counter: str) -> Decision:
+        self.counts[counter] += 1
+        return Decision(reason, counter)
+
+    def _is_teleport(self, pose: VehiclePose, stamp_ns: int) -> bool:
+        last = self.pose
+        if last is None or self.stamp_ns is None:
+            return False
+        elapsed = max(0, stamp_ns - self.stamp_ns) * 1e-9
+        reach = self.limits.max_speed * elapsed + self.limits.teleport_slack
+        d2 = 0.0
+        for a, b in zip(pose.position, last.position):
+            d = float(a) - float(b)
+            d2 += d * d              # may overflow to inf: a teleport all the same
+        return not math.sqrt(d2) <= reach
