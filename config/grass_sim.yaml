@@ -2,7 +2,8 @@
 # defaults. Installed to share/grass_sim/config/ and loaded when no --params-file is given.
 # Floats are written with a decimal point: rclpy rejects `1` for a double parameter.
 # Structural parameters (field.*, vehicles, vehicles.*, map.resolution, frame_id, device,
-# viewpoint.topic, lod.*, record.path) are read-only; the others can change at run time
+# max_speed, max_yaw_rate, future_tolerance_s, viewpoint.topic, lod.*, record.path) are
+# read-only; the others can change at run time
 # (`ros2 param set`).
 grass_sim:
   ros__parameters:
@@ -48,6 +49,11 @@ grass_sim:
 
     map.resolution: 0.25                 # [m]
     frame_id: map
+    # Input bounds (read-only): faster given velocities and twists are rejected, a pose that
+    # jumps farther than max_speed * elapsed stamp time + 1 m re-seeds the vehicle (teleport).
+    max_speed: 50.0                      # [m/s]
+    max_yaw_rate: 10.0                   # [rad/s]
+    future_tolerance_s: 1.0              # [s] ahead of the node clock; later stamps dropped
     device: auto                         # auto, cpu, cuda or cuda:N
 
     # Viewpoint of the level of detail (run time).

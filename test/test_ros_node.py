@@ -459,6 +459,62 @@ def test_bad_poses_are_counted_and_the_node_stays_alive(driven: Harness) -> None
     assert np.all(np.isfinite(node.simulation.vehicle_pose('tank').position))
 
 
+def test_bounds_teleports_and_future_stamps(driven: Harness) -> None:
+    """Issue 11: a 1e20 m/s twist is rejected, a jump to 1e19 m and back re-seeds the vehicle
+    (two teleports), one pose stamped an hour ahead is dropped and does not lock the vehicle
+    out; the grass stays finite and the map keeps its tracks."""
+    h, node = driven, driven.node
+    tank = h.probe.create_publisher(PoseStamped, '/tank/pose', 10)
+    rover = h.probe.create_publisher(Odometry, '/rover/pose', 10)
+    h.spin_until(lambda: tank.get_subscription_count() and rover.get_subscription_count())
+    before = node.stats()['vehicles']
+    trampled = node.simulation.trampling_map().trampled_area(TRAMPLED)
+
+    def send(pub, msg, vehicle: str) -> None:
+        count = node.stats()['vehicles'][vehicle]['received']
+        pub.publish(msg)
+        assert h.spin_until(
+            lambda: node.stats()['vehicles'][vehicle]['received'] > count, 2.0)
+        h.spin_for(0.05)
+
+    x = driven.end
+
+    def now() -> Time:
+        return node.get_clock().now().to_msg()
+
+    send(rover, odom_msg(ROVER_X, x, math.pi / 2, 1e20, now()), 'rover')
+    spin = odom_msg(ROVER_X, x, math.pi / 2, 0.0, now())
+    spin.twist.twist.angular.z = 50.0
+    send(rover, spin, 'rover')
+    send(tank, pose_msg(1e19, TANK_Y, 0.0, now()), 'tank')
+    send(tank, pose_msg(x, TANK_Y, 0.0, now()), 'tank')
+    future = (node.get_clock().now() + Duration(seconds=3600.0)).to_msg()
+    send(tank, pose_msg(x, TANK_Y, 0.0, future), 'tank')
+    for _ in range(5):
+        send(tank, pose_msg(x, TANK_Y, 0.0, now()), 'tank')
+    h.spin_for(0.2)
+    stats = node.stats()
+    counts = stats['vehicles']
+    delta = {k: counts['tank'][k] - before['tank'][k] for k in counts['tank']}
+    assert delta['received'] == 8
+    assert delta['teleports'] == 2 and delta['dropped_future'] == 1
+    assert delta['dropped_stale'] == 0 and delta['rejected'] == 0
+    assert delta['dropped'] == 1
+    assert delta['applied'] + delta['superseded'] == 7
+    assert counts['rover']['rejected'] - before['rover']['rejected'] == 2
+    assert counts['tank']['skipped_by_core'] == counts['rover']['skipped_by_core'] == 0
+    for name, c in counts.items():
+        assert c['received'] == (c['applied'] + c['superseded'] + c['dropped_stale']
+                                 + c['dropped_frame'] + c['dropped_future'] + c['rejected']
+                                 + int(node._inputs[name].fresh)), name
+    assert stats['repaired_patches'] == 0
+    sim = node.simulation
+    assert np.all(np.isfinite(sim.state.nodes.numpy()))
+    assert sim.vehicle_pose('tank').position[0] == pytest.approx(x)
+    assert sim.trampling_map().trampled_area(TRAMPLED) >= 0.9 * trampled
+    node.marker_specs()                  # builds on this state
+
+
 # ---- run-time parameter changes ------------------------------------------------------------
 
 def _set(node: GrassSimNode, name: str, value: Any):

@@ -7,7 +7,10 @@
   QoS, overridable through `qos_overrides.*` parameters), received as raw CDR and deserialized
   here; the latest pose per vehicle is kept, older stamps are dropped, poses in a frame other
   than `frame_id` are skipped (there is no tf2 here), non-finite poses and zero quaternions are
-  rejected. Optionally a PoseStamped viewpoint.
+  rejected; so are speeds and angular rates above `max_speed` and `max_yaw_rate`, poses stamped
+  more than `future_tolerance_s` ahead of the clock are dropped, and a pose that jumps farther
+  than the vehicle could move is a teleport that re-seeds it (the rules and counters:
+  `grass_sim.inputs.PoseGate`). Optionally a PoseStamped viewpoint.
 * steps at `sim_rate_hz` on the node clock (so `use_sim_time` and `/clock` work), on a worker
   thread: a fresh pose steps at once once 3/4 of a period has passed since the last step (one
   that comes sooner steps when that much has passed), and the timer steps whenever poses do
@@ -81,6 +84,7 @@ import yaml
 from grass_sim.config import precision_name
 from grass_sim.control import VehiclePose
 from grass_sim.errors import GrassSimError
+from grass_sim.inputs import PoseGate
 from grass_sim.io import qos as bag_qos
 from grass_sim.io.recorder import RecorderTopics, SessionRecorder
 from grass_sim.ros import cdr, markers, params
@@ -168,7 +172,8 @@ def _max(values: np.ndarray) -> float:
 
 @dataclass
 class VehicleInput:
-    """Latest pose and counters of one vehicle's input topic."""
+    """One vehicle's input topic: its `PoseGate` (latest pose, stamp, counters) and arrival
+    times. `pose`, `stamp_ns`, `fresh` and `counts` are the gate's."""
 
     name: str
     """Vehicle name."""
@@ -176,20 +181,47 @@ class VehicleInput:
     """Resolved topic name."""
     odometry: bool
     """True for nav_msgs/Odometry, False for geometry_msgs/PoseStamped."""
-    pose: VehiclePose | None = None
-    """Latest accepted pose (map frame)."""
-    stamp_ns: int | None = None
-    """Header stamp of the latest accepted pose [ns]."""
+    gate: PoseGate = field(default_factory=lambda: PoseGate('map'))
+    """Acceptance rules and counters (`grass_sim.inputs`)."""
     received_at_ns: int = 0
     """Node-clock time the latest accepted pose arrived [ns]."""
     arrived_s: float = 0.0
     """Monotonic wall time the latest accepted pose arrived [s] (for the latency stats)."""
-    fresh: bool = False
-    """Whether `pose` has not been used by a step yet."""
-    counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(
-        ('received', 'applied', 'superseded', 'dropped_stale', 'dropped_frame', 'rejected',
-         'skipped_by_core'), 0))
-    """Counters reported in the stats."""
+
+    @property
+    def pose(self) -> VehiclePose | None:
+        """Latest accepted pose (map frame); setting None forgets pose and stamp."""
+        return self.gate.pose
+
+    @pose.setter
+    def pose(self, value: VehiclePose | None) -> None:
+        if value is None:
+            self.gate.reset()
+        else:
+            self.gate.pose = value
+
+    @property
+    def stamp_ns(self) -> int | None:
+        """Header stamp of the latest accepted pose [ns]."""
+        return self.gate.stamp_ns
+
+    @stamp_ns.setter
+    def stamp_ns(self, value: int | None) -> None:
+        self.gate.stamp_ns = value
+
+    @property
+    def fresh(self) -> bool:
+        """Whether `pose` has not been used by a step yet."""
+        return self.gate.fresh
+
+    @fresh.setter
+    def fresh(self, value: bool) -> None:
+        self.gate.fresh = value
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Counters reported in the stats (`grass_sim.inputs.COUNTERS`)."""
+        return self.gate.counts
 
 
 def pose_from_message(msg: PoseStamped | Odometry) -> tuple[VehiclePose, str | None]:
@@ -214,6 +246,20 @@ def pose_from_message(msg: PoseStamped | Odometry) -> tuple[VehiclePose, str | N
                              tuple(float(v) for v in velocity))
         problem = result.problem()
     return result, problem
+
+
+def angular_velocity_of(msg: PoseStamped | Odometry, pose: VehiclePose
+                        ) -> tuple[float, float, float] | None:
+    """The Odometry twist's angular velocity rotated into the header frame [rad/s] (REP 105:
+    given in the child frame), as is when not finite or the pose is unusable; None for a
+    PoseStamped."""
+    if not isinstance(msg, Odometry):
+        return None
+    a = msg.twist.twist.angular
+    body = np.array([a.x, a.y, a.z], np.float64)
+    if pose.problem() is None and np.all(np.isfinite(body)):
+        body = pose.rotation() @ body
+    return tuple(float(v) for v in body)
 
 
 def stamp_ns(msg: Any) -> int:
@@ -462,7 +508,7 @@ class GrassSimNode(Node):
         s = self._settings
         self._sim = Simulation(s.field, list(s.vehicles), s.solver, device=s.device,
                                map_resolution=s.map_resolution,
-                               lod=s.lod if s.lod_enabled else None)
+                               lod=s.lod if s.lod_enabled else None, limits=s.inputs)
         self._markers = markers.GrassMarkers(self._sim, float(np.mean(s.field.width_range)))
         self._sim_lock = threading.Lock()
         self._map_lock = threading.Lock()
@@ -535,7 +581,9 @@ class GrassSimNode(Node):
                 kind, vehicle.extra['topic'], self._pose_callback(vehicle.name, kind), qos,
                 callback_group=self._input_group, raw=True,
                 qos_overriding_options=QoSOverridingOptions.with_default_policies())
-            self._inputs[vehicle.name] = VehicleInput(vehicle.name, sub.topic_name, odometry)
+            self._inputs[vehicle.name] = VehicleInput(
+                vehicle.name, sub.topic_name, odometry,
+                PoseGate(self._settings.frame_id, self._settings.inputs))
         if self._recording is not None:
             self.create_subscription(ClockMessage, '/clock', self._on_clock_bytes,
                                      CLOCK_INPUT_QOS, callback_group=self._input_group,
@@ -660,36 +708,25 @@ class GrassSimNode(Node):
         self._record(self._recording.clock, data)
 
     def _on_pose(self, name: str, msg: PoseStamped | Odometry) -> None:
-        """Keep the newest usable pose of a vehicle, counting what is dropped or rejected."""
+        """Keep the newest usable pose of a vehicle, counting what is dropped or rejected
+        (the rules: `grass_sim.inputs.PoseGate`; the node clock is its now, none before the
+        first /clock under sim time)."""
         state = self._inputs[name]
         stamp = stamp_ns(msg)
         frame = msg.header.frame_id
+        pose, _ = pose_from_message(msg)
+        angular = angular_velocity_of(msg, pose)
         with self._input_lock:
-            state.counts['received'] += 1
-            if frame != self._settings.frame_id:
-                state.counts['dropped_frame'] += 1
-                reason = 'frame'
-            elif state.stamp_ns is not None and stamp < state.stamp_ns:
-                state.counts['dropped_stale'] += 1
-                reason = 'stale'
-            elif self._is_leftover(stamp):
-                state.counts['dropped_stale'] += 1
-                reason = 'leftover'
-            else:
-                pose, problem = pose_from_message(msg)
-                if problem is not None:
-                    state.counts['rejected'] += 1
-                    reason = problem
-                else:
-                    reason = None
-                    if state.fresh:
-                        state.counts['superseded'] += 1
-                    state.pose, state.stamp_ns, state.fresh = pose, stamp, True
-                    state.received_at_ns = self.get_clock().now().nanoseconds
-                    state.arrived_s = time.monotonic()
-        if reason is None:
+            now = self.get_clock().now().nanoseconds
+            decision = state.gate.offer(pose, stamp, frame, now if now > 0 else None,
+                                        angular_velocity=angular,
+                                        leftover=self._is_leftover(stamp))
+            if decision.accepted:
+                state.received_at_ns = now
+                state.arrived_s = time.monotonic()
+        if decision.accepted:
             self._sim_worker.wake()
-        self._log_input_problem(name, frame, reason)
+        self._log_input_problem(name, frame, 'teleport' if decision.teleport else decision.reason)
 
     def _is_leftover(self, stamp: int) -> bool:
         """Whether a pose stamp [ns] dates from before the last backward clock jump."""
@@ -713,6 +750,14 @@ class GrassSimNode(Node):
         elif reason == 'leftover':
             logger.warning(f'{name}: pose stamped before the clock jumped back: dropped',
                            throttle_duration_sec=5.0)
+        elif reason == 'future':
+            logger.warning(f'{name}: pose stamped more than future_tolerance_s '
+                           f'({self._settings.inputs.future_tolerance_s:g} s) after the clock:'
+                           ' dropped', throttle_duration_sec=5.0)
+        elif reason == 'teleport':
+            logger.warning(f'{name}: pose jumped farther than max_speed '
+                           f'({self._settings.inputs.max_speed:g} m/s) allows: re-seeded there'
+                           ' (teleport)', throttle_duration_sec=5.0)
         elif reason is not None:
             logger.warning(f'{name}: pose rejected: {reason}', throttle_duration_sec=5.0)
 
@@ -1015,7 +1060,8 @@ class GrassSimNode(Node):
             vehicles = {}
             for name, state in self._inputs.items():
                 counts = dict(state.counts)
-                counts['dropped'] = counts['dropped_stale'] + counts['dropped_frame']
+                counts['dropped'] = (counts['dropped_stale'] + counts['dropped_frame']
+                                     + counts['dropped_future'])
                 vehicles[name] = counts
         return {
             'stamp_ns': self.get_clock().now().nanoseconds,
@@ -1028,6 +1074,7 @@ class GrassSimNode(Node):
             'step_ms_max': _max(times),
             'active_blades': report.active_blades if report else 0,
             'resets': self._resets,
+            'repaired_patches': self._sim.repaired_patches,
             'maps_published': self._maps_published,
             'markers_published': self._markers_published,
             'marker_ms': self._marker_ms,

@@ -25,6 +25,7 @@ from rclpy.node import Node
 
 from grass_sim.config import FieldConfig, parse_precision, SolverConfig, VehicleSpec
 from grass_sim.errors import ParameterError
+from grass_sim.inputs import InputLimits
 from grass_sim.lod import LodConfig
 
 PACKAGE = 'grass_sim'
@@ -56,6 +57,7 @@ _FIELD = FieldConfig()
 _SOLVER = SolverConfig()
 _VEHICLE = VehicleSpec()
 _LOD = LodConfig()
+_LIMITS = InputLimits()
 _LOD_ON = True
 """Default of `lod.enabled`: on, since with `lod.blades_near_vehicles` (the default) the map is
 the same as without levels of detail, while the simulation skips far patches."""
@@ -159,6 +161,17 @@ STATIC_PARAMS: tuple[ParamDef, ...] = (
     ParamDef('map.resolution', 0.25, 'Trampling map cell edge [m].', True,
              float_range=(0.01, 10.0)),
     ParamDef('frame_id', 'map', 'Field frame; poses in other frames are skipped.', True),
+    # Input bounds (grass_sim.inputs): structural.
+    ParamDef('max_speed', _LIMITS.max_speed,
+             'Largest vehicle speed [m/s]: a faster given velocity is rejected; a pose that jumps'
+             ' farther than max_speed * elapsed stamp time + 1 m is a teleport (re-seeded).',
+             True, float_range=(0.1, 1000.0)),
+    ParamDef('max_yaw_rate', _LIMITS.max_yaw_rate,
+             'Largest angular rate |omega| of a given twist [rad/s]; faster is rejected.', True,
+             float_range=(0.1, 1000.0)),
+    ParamDef('future_tolerance_s', _LIMITS.future_tolerance_s,
+             'Poses stamped more than this after the node clock are dropped [s].', True,
+             float_range=(0.0, 3600.0)),
     ParamDef('device', 'auto', 'Warp device: auto, cpu, cuda or cuda:N.', True),
     # Viewpoint of the level of detail.
     ParamDef('viewpoint.mode', 'vehicle',
@@ -314,6 +327,8 @@ class NodeSettings:
     """Whether the simulation itself runs by levels of detail (structural)."""
     record: Recording
     """Session recording."""
+    inputs: InputLimits = _LIMITS
+    """Bounds on vehicle inputs (structural)."""
 
 
 def _float(values: Mapping[str, Any], name: str) -> float:
@@ -526,7 +541,16 @@ def settings_from_values(values: Mapping[str, Any],
         map_resolution=resolution, frame_id=frame_id, device=device, rates=_rates(values),
         viewpoint=_viewpoint(values, names), markers=_markers(values),
         lod=lod_from_values(values), lod_enabled=_bool(values, 'lod.enabled'),
-        record=_recording(values))
+        record=_recording(values), inputs=_limits(values))
+
+
+def _limits(values: Mapping[str, Any]) -> InputLimits:
+    try:
+        return InputLimits(max_speed=_float(values, 'max_speed'),
+                           max_yaw_rate=_float(values, 'max_yaw_rate'),
+                           future_tolerance_s=_float(values, 'future_tolerance_s'))
+    except ParameterError as exc:
+        raise ParameterError(f'input bounds: {exc}') from None
 
 
 def all_params(names: Iterable[str]) -> tuple[ParamDef, ...]:
