@@ -1,0 +1,1 @@
+"""Warp kernels of the simulator (they import only Warp and each other)."""
