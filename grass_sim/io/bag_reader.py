@@ -673,6 +673,54 @@ def pose_tracks(
     return tracks
 
 
+class PoseMessage(NamedTuple):
+    """One PoseStamped or Odometry message as decoded, before any rule is applied.
+
+    The fields are those of the message: nothing is dropped, normalised or rotated here, so
+    that the replay applies the node's own input rules (`grass_sim.inputs`) to each message.
+    """
+
+    log_time_ns: int
+    """Log (receive) time [ns]."""
+    stamp_ns: int
+    """Header stamp [ns] (0 when unset)."""
+    frame_id: str
+    """Header frame."""
+    position: tuple[float, float, float]
+    """Pose position in `frame_id` [m]."""
+    orientation: tuple[float, float, float, float]
+    """Pose orientation quaternion x y z w, as stored."""
+    body_velocity: tuple[float, float, float] | None
+    """Odometry twist.linear in the child frame [m/s]; None for PoseStamped."""
+    error: str | None = None
+    """Why the message does not decode (the other fields are then empty), or None."""
+
+
+def pose_messages(contents: BagContents, topic: str) -> list[PoseMessage]:
+    """Every message of a PoseStamped or Odometry `topic`, decoded, in log-time order; an
+    undecodable one is kept with its `error` (the node counts such a message as rejected)."""
+    info = contents.topics.get(topic)
+    if info is None or info.type_name not in POSE_TYPES:
+        return []
+    index = sorted(contents.topics).index(topic) + 1
+    decode = _decoder(contents, info.type_name, index)
+    out = []
+    for message in contents.messages:
+        if message.topic != topic:
+            continue
+        try:
+            if decode is None:
+                raise ValueError(f'no decoder for {info.type_name}')
+            stamp, frame, _child, position, orientation, velocity = _pose_row(
+                decode(message.data), info.type_name)
+            out.append(PoseMessage(message.log_time_ns, stamp, frame, position, orientation,
+                                   velocity))
+        except Exception as exc:  # noqa: BLE001 - corrupt payload: counted by the caller
+            out.append(PoseMessage(message.log_time_ns, 0, '', (0.0, 0.0, 0.0),
+                                   (0.0, 0.0, 0.0, 1.0), None, _one_line(exc)))
+    return out
+
+
 def read_pose_tracks(
         path: str | os.PathLike, topics: Iterable[str] | None = None,
         warnings: list[str] | None = None) -> dict[str, PoseTrack]:
