@@ -184,6 +184,13 @@ class PoseGate:
         self.pose, self.stamp_ns, self.fresh = pose, stamp_ns, True
         return Decision(None, 'accepted', teleport)
 
+    def report(self) -> dict[str, int]:
+        """The counters as `/grass_sim/stats` reports them per vehicle (and `grass-sim replay
+        --json` under `inputs`): COUNTERS plus `dropped`, the sum of DROPS."""
+        out = dict(self.counts)
+        out['dropped'] = sum(out[k] for k in DROPS)
+        return out
+
     def take(self) -> VehiclePose | None:
         """The latest accepted pose for a step (counted `applied` the first time), or None."""
         if self.fresh:
@@ -206,3 +213,63 @@ class PoseGate:
             d = float(a) - float(b)
             d2 += d * d              # may overflow to inf: a teleport all the same
         return not math.sqrt(d2) <= reach
+
+
+POSE_TIMEOUT_S = 0.5
+"""After this long without a new accepted pose [s] a vehicle is held still (velocity 0) where
+it is: the node and the replay both."""
+
+
+def _unit(q: Sequence[float]) -> tuple[float, float, float, float]:
+    """q / |q| (|q| summed x, y, z, w in that order, as NumPy's norm of 4 values does)."""
+    x, y, z, w = (float(c) for c in q)
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    return x / n, y / n, z / n, w / n
+
+
+def _rotate(q: Sequence[float], v: Sequence[float]) -> tuple[float, float, float]:
+    """Rotate vector v by the unit quaternion q = (x, y, z, w): q v q*, as
+    v + w t + u x t with t = 2 u x v (the operations of `io.bag_reader.rotate_by_quaternion`,
+    in the same order, so offline and live give the same bits)."""
+    x, y, z, w = q
+    vx, vy, vz = (float(c) for c in v)
+    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    return (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz),
+            vz + w * tz + (x * ty - y * tx))
+
+
+def pose_from_fields(position: Sequence[float], orientation: Sequence[float],
+                     body_linear: Sequence[float] | None = None,
+                     body_angular: Sequence[float] | None = None
+                     ) -> tuple[VehiclePose, tuple[float, float, float] | None]:
+    """A pose message's fields as a `VehiclePose` in the header frame, and its angular velocity.
+
+    The one conversion of the node and the replay. An Odometry twist (`body_linear` [m/s],
+    `body_angular` [rad/s]) is given in the child (vehicle) frame (REP 105) and is rotated
+    into the header frame by the pose's orientation (normalised); PoseStamped passes None for
+    both (the core derives the velocity). Nothing is refused here: `PoseGate.offer` decides, so values
+    that cannot be rotated (a non-finite or zero quaternion, a non-finite twist) are passed
+    on as they are, for the gate to reject with the reason.
+    """
+    pose = VehiclePose(tuple(position), tuple(orientation), None)
+    usable = pose.problem() is None
+    if usable:                       # normalised once, here: the core takes it as it is
+        pose = replace(pose, orientation=_unit(pose.orientation))
+
+    def to_header(body: Sequence[float] | None) -> tuple[float, float, float] | None:
+        if body is None:
+            return None
+        values = tuple(float(c) for c in body)
+        if usable and all(map(math.isfinite, values)):
+            return _rotate(pose.orientation, values)
+        return values
+
+    linear = to_header(body_linear)
+    if linear is not None:
+        pose = replace(pose, velocity=linear)
+    return pose, to_header(body_angular)
+
+
+def held_still(pose: VehiclePose) -> VehiclePose:
+    """The pose with zero velocity: a vehicle whose poses stopped coming (POSE_TIMEOUT_S)."""
+    return replace(pose, velocity=(0.0, 0.0, 0.0))

@@ -50,7 +50,9 @@ from grass_sim.config import (
 )
 from grass_sim.control import VehiclePose
 from grass_sim.errors import BagError, ParameterError
-from grass_sim.io.bag_reader import BagContents, open_bag, pose_tracks, PoseTrack
+from grass_sim.inputs import held_still, InputLimits, pose_from_fields, POSE_TIMEOUT_S, PoseGate
+from grass_sim.io.bag_reader import (BagContents, open_bag, pose_messages, pose_tracks,
+                                    PoseMessage, PoseTrack)
 from grass_sim.paths import check_writable
 from grass_sim.trampling_map import TramplingMap
 
@@ -58,8 +60,6 @@ DEFAULT_SIM_RATE_HZ = 50.0
 DEFAULT_MAP_RATE_HZ = 2.0
 DEFAULT_MARKER_RATE_HZ = 1.0
 DEFAULT_MAP_RESOLUTION = 0.25
-POSE_TIMEOUT_S = 0.5
-"""A vehicle whose latest pose is older than this [s] is held still, as in the node."""
 MESSAGE_TYPES = {'PoseStamped': 'geometry_msgs/msg/PoseStamped',
                  'Odometry': 'nav_msgs/msg/Odometry'}
 _TOPIC_SUFFIXES = ('pose', 'odom', 'odometry', 'pose_stamped', 'poses')
@@ -100,6 +100,8 @@ class ReplayParams:
     """Vehicles with `extra['topic']` (absolute) and `extra['type']`; None: one per topic."""
     source: str = ''
     """Parameter file it came from, if any."""
+    limits: InputLimits = dataclasses.field(default_factory=InputLimits)
+    """Bounds on the vehicle inputs (`max_speed`, `max_yaw_rate`, `future_tolerance_s`)."""
 
 
 def _node_sections(data: Any, path: tuple[str, ...] = ()) -> list[tuple[str, dict]]:
@@ -243,6 +245,7 @@ def _vehicles(values: Mapping[str, Any]) -> tuple[VehicleSpec, ...] | None:
 
 def _unknown_keys(values: Mapping[str, Any], names: tuple[str, ...]) -> list[str]:
     known = {'precision', 'map.resolution', 'sim_rate_hz', 'map_rate_hz', 'marker_rate_hz',
+             'max_speed', 'max_yaw_rate', 'future_tolerance_s',
              'frame_id', 'vehicles', 'bending.weights', *_SOLVER_KEYS,
              *(f'field.{k}' for k in _FIELD_VECTORS + _FIELD_SCALARS),
              *(f'vehicles.{n}.{k}' for n in names for k in _VEHICLE_KEYS)}
@@ -274,7 +277,13 @@ def params_from_values(values: Mapping[str, Any], source: str = '',
     if unknown and warnings is not None:
         warnings.append(f'{source or "parameters"}: unknown parameters ignored: '
                         f'{", ".join(unknown)}')
+    try:
+        limits = InputLimits(**{k: _number(values, k, getattr(InputLimits(), k))
+                                for k in ('max_speed', 'max_yaw_rate', 'future_tolerance_s')})
+    except ParameterError as exc:
+        raise ParameterError(f'input bounds: {exc}') from None
     return ReplayParams(
+        limits=limits,
         field=_field(values), solver=_solver(values), map_resolution=resolution,
         sim_rate_hz=rates['sim_rate_hz'], map_rate_hz=rates['map_rate_hz'],
         marker_rate_hz=rates['marker_rate_hz'], frame_id=frame_id.strip(), vehicles=vehicles,
@@ -354,7 +363,8 @@ def bind_vehicles(tracks: Mapping[str, PoseTrack], params: ReplayParams,
                             f'{spec.extra["type"]}; read as {track.type_name}')
         if track.frame_id != params.frame_id:
             warnings.append(f'vehicle {spec.name}: poses on {topic} are in frame '
-                            f'"{track.frame_id}", not "{params.frame_id}"; used as they are')
+                            f'"{track.frame_id}", not "{params.frame_id}"; dropped, as the '
+                            'node drops them (there is no tf2 here)')
         extra = {**spec.extra, 'type': track.type_name}
         pairs.append((replace(spec, mesh=meshes.get(topic, spec.mesh), extra=extra), track))
     bound = {s.extra['topic'] for s, _ in pairs}
@@ -368,25 +378,37 @@ def bind_vehicles(tracks: Mapping[str, PoseTrack], params: ReplayParams,
 # ---- stepping --------------------------------------------------------------------------------
 
 
-@dataclass
 class _Driver:
-    """Per-step poses of one vehicle from its track."""
+    """One vehicle's recorded poses fed to it as the node receives them: each message through
+    the node's input rules (`grass_sim.inputs.PoseGate`, the clock's now = its log time) when
+    bag time reaches its log time; a step takes the latest accepted pose."""
 
-    name: str
-    track: PoseTrack
-    index: np.ndarray
-    """Per step: index of the latest pose logged at or before the step time, or -1."""
+    def __init__(self, name: str, track: PoseTrack, messages: list[PoseMessage],
+                 frame_id: str, limits: InputLimits) -> None:
+        self.name, self.track, self._messages = name, track, messages
+        self.gate = PoseGate(frame_id, limits)
+        self._next = 0
+        self._accepted_at: int | None = None
 
-    def pose(self, k: int, t_ns: int) -> VehiclePose | None:
-        i = int(self.index[k])
-        if i < 0:
-            return None
-        tr = self.track
-        velocity = None if tr.velocity is None else tuple(float(v) for v in tr.velocity[i])
-        if t_ns - int(tr.log_time_ns[i]) > POSE_TIMEOUT_S * 1e9:
-            velocity = (0.0, 0.0, 0.0)
-        return VehiclePose(tuple(float(v) for v in tr.position[i]),
-                           tuple(float(v) for v in tr.orientation[i]), velocity)
+    def pose(self, t_ns: int) -> VehiclePose | None:
+        """The pose for a step at bag time `t_ns` [ns] (held still after POSE_TIMEOUT_S)."""
+        messages, gate = self._messages, self.gate
+        while self._next < len(messages) and messages[self._next].log_time_ns <= t_ns:
+            m = messages[self._next]
+            self._next += 1
+            if m.error is not None:          # undecodable: the node counts it so too
+                gate.counts['received'] += 1
+                gate.counts['rejected'] += 1
+                continue
+            pose, angular = pose_from_fields(m.position, m.orientation, m.body_velocity,
+                                             m.body_angular)
+            if gate.offer(pose, m.stamp_ns, m.frame_id, m.log_time_ns,
+                          angular_velocity=angular).accepted:
+                self._accepted_at = m.log_time_ns
+        pose = gate.take()
+        if pose is not None and t_ns - self._accepted_at > POSE_TIMEOUT_S * 1e9:
+            pose = held_still(pose)
+        return pose
 
 
 def step_times(tracks: list[PoseTrack], dt_ns: int, duration_s: float | None
@@ -427,6 +449,9 @@ class ReplaySummary:
     mcap: str | None = None
     png: str | None = None
     warnings: list[str] = dataclasses.field(default_factory=list)
+    inputs: dict[str, dict[str, int]] = dataclasses.field(default_factory=dict)
+    """Per vehicle, what its input counted: the keys of the node's `/grass_sim/stats`
+    `vehicles` entry (`received`, `applied`, `rejected`, `dropped_frame`, ...)."""
     map: TramplingMap | None = dataclasses.field(default=None, repr=False)
     """The final trampling map (not in `to_dict`)."""
     step_ms: list[float] = dataclasses.field(default_factory=list, repr=False)
@@ -551,12 +576,16 @@ def _run_steps(sim: Any, drivers: list[_Driver], times: np.ndarray, params: Repl
     map_period = int(round(1e9 / params.map_rate_hz)) if params.map_rate_hz > 0 else None
     next_map, last_map = int(times[0]), None
     step_ms: list[float] = []
+    by_name = {d.name: d for d in drivers}
     with progress(len(times), 'replaying', show_progress) as bar:
         for k, t in enumerate(times.tolist()):
             outputs.inputs_until(t)
-            poses = {d.name: p for d in drivers if (p := d.pose(k, t)) is not None}
+            poses = {d.name: p for d in drivers if (p := d.pose(t)) is not None}
             # On a GPU the steps queue up; the maps read back (and the final one) wait for them.
-            step_ms.append(sim.step(poses, dt, wait=False).step_ms)
+            report = sim.step(poses, dt, wait=False)
+            step_ms.append(report.step_ms)
+            for name, _ in report.skipped:        # as the node counts them
+                by_name[name].gate.counts['skipped_by_core'] += 1
             if map_period is not None and t >= next_map:
                 outputs.map(sim.trampling_map(), t, int(times[0]))
                 next_map, last_map = next_map + map_period, t
@@ -621,8 +650,8 @@ def replay_bag(bag: str | os.PathLike, *, out: str | os.PathLike | None = None,
     specs = [s for s, _ in pairs]
     sim = Simulation(params.field, specs, params.solver, device=device,
                      map_resolution=params.map_resolution)
-    drivers = [_Driver(s.name, t, np.searchsorted(t.log_time_ns, times, side='right') - 1)
-               for s, t in pairs]
+    drivers = [_Driver(s.name, t, pose_messages(contents, s.extra['topic']), params.frame_id,
+                       params.limits) for s, t in pairs]
     outputs = _Outputs(Path(out) if out is not None else None, contents,
                        [s.extra['topic'] for s in specs], params, markers)
     try:
@@ -648,4 +677,4 @@ def replay_bag(bag: str | os.PathLike, *, out: str | os.PathLike | None = None,
         topics={s.extra['topic']: s.name for s in specs}, maps_written=outputs.maps,
         markers_written=outputs.markers, mcap=None if out is None else str(out),
         png=None if png is None else str(png), warnings=warnings, map=grid,
-        step_ms=step_ms)
+        step_ms=step_ms, inputs={d.name: d.gate.report() for d in drivers})

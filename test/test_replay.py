@@ -38,7 +38,7 @@ grass_sim:
 SUMMARY_KEYS = {'bag', 'device', 'blades', 'steps', 'dt_s', 'bag_duration_s', 'wall_time_s',
                 'step_wall_s', 'ms_per_step_median', 'ms_per_step_p99', 'realtime_factor',
                 'trampled_area_m2', 'topics', 'vehicles', 'maps_written', 'markers_written',
-                'mcap', 'png', 'warnings'}
+                'mcap', 'png', 'warnings', 'inputs'}
 
 
 make_bags = load_make_bags()
@@ -335,3 +335,39 @@ def test_unknown_message_types_are_skipped(small, tmp_path, capsys):
                                                           'int32 x')])
     code, _, err = _replay_cli(capsys, only_unknown, small, tmp_path)
     assert code == 2 and 'foo_msgs/msg/Bar' in _error_line(err)
+
+
+# -- one input path: the node's rules offline --------------------------------------------------
+
+def test_replay_applies_the_node_input_rules_and_reports_them_under_inputs(small, tmp_path):
+    """A bag with poses the node refuses: zero quaternions and NaN (rejected), a foreign frame
+    (dropped_frame), stamps 1 h ahead (dropped_future), a 1 km jump (a teleport). The counts
+    are known from how the bag was made; the keys are the node's stats keys."""
+    from grass_sim.inputs import COUNTERS
+
+    path = tmp_path / 'mixed.mcap'
+    kinds = (['ok'] * 40 + ['zero_q'] * 3 + ['nan'] + ['odom_frame'] * 4 + ['future'] * 2
+             + ['ok'] * 10 + ['jump'] + ['ok'] * 5)
+    with SessionWriter(path, chunk_interval_s=None, chunk_size=4096) as writer:
+        writer.add_topic('/tank/pose', POSE, [qos.SENSOR_DATA])
+        for k, kind in enumerate(kinds):
+            stamp = T0 + k * 20_000_000
+            x = -4.0 + 0.1 * k if kind != 'jump' else 1000.0
+            msg = make_bags.pose_stamped(stamp + (3600 * 10**9 if kind == 'future' else 0),
+                                         'odom' if kind == 'odom_frame' else 'map',
+                                         (float('nan') if kind == 'nan' else x, 0.0, 0.0), 0.0)
+            if kind == 'zero_q':
+                msg['pose']['orientation'] = {'x': 0.0, 'y': 0.0, 'z': 0.0, 'w': 0.0}
+            writer.write('/tank/pose', encode_pose(msg), stamp)
+    summary = replay_bag(path, params=small, progress=False)
+    counts = summary.inputs['tank']
+    assert set(counts) == set(COUNTERS) | {'dropped'}
+    assert counts['received'] == len(kinds)
+    assert counts['rejected'] == 4
+    assert counts['dropped_frame'] == 4 and counts['dropped_future'] == 2
+    assert counts['dropped_stale'] == 0 and counts['dropped'] == 6
+    assert counts['teleports'] == 2                     # out to x = 1 km, and back
+    accepted = kinds.count('ok') + kinds.count('jump')
+    assert counts['applied'] + counts['superseded'] == accepted
+    assert summary.map.data.max() > 0                   # the good poses still trampled
+    assert np.all(np.isfinite(summary.map.data))

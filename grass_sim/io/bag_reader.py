@@ -692,6 +692,8 @@ class PoseMessage(NamedTuple):
     """Pose orientation quaternion x y z w, as stored."""
     body_velocity: tuple[float, float, float] | None
     """Odometry twist.linear in the child frame [m/s]; None for PoseStamped."""
+    body_angular: tuple[float, float, float] | None = None
+    """Odometry twist.angular in the child frame [rad/s]; None for PoseStamped."""
     error: str | None = None
     """Why the message does not decode (the other fields are then empty), or None."""
 
@@ -711,13 +713,18 @@ def pose_messages(contents: BagContents, topic: str) -> list[PoseMessage]:
         try:
             if decode is None:
                 raise ValueError(f'no decoder for {info.type_name}')
+            msg = decode(message.data)
             stamp, frame, _child, position, orientation, velocity = _pose_row(
-                decode(message.data), info.type_name)
+                msg, info.type_name)
+            angular = None
+            if info.type_name == ODOMETRY:
+                a = msg.twist.twist.angular
+                angular = (a.x, a.y, a.z)
             out.append(PoseMessage(message.log_time_ns, stamp, frame, position, orientation,
-                                   velocity))
+                                   velocity, angular))
         except Exception as exc:  # noqa: BLE001 - corrupt payload: counted by the caller
             out.append(PoseMessage(message.log_time_ns, 0, '', (0.0, 0.0, 0.0),
-                                   (0.0, 0.0, 0.0, 1.0), None, _one_line(exc)))
+                                   (0.0, 0.0, 0.0, 1.0), None, None, _one_line(exc)))
     return out
 
 

@@ -85,7 +85,7 @@ import yaml
 from grass_sim.config import precision_name
 from grass_sim.control import VehiclePose
 from grass_sim.errors import debug_wanted, error_line, GrassSimError, ParameterError
-from grass_sim.inputs import PoseGate
+from grass_sim.inputs import held_still, pose_from_fields, POSE_TIMEOUT_S, PoseGate
 from grass_sim.io import cdr
 from grass_sim.io import qos as bag_qos
 from grass_sim.io.recorder import RecorderTopics, SessionRecorder
@@ -132,8 +132,6 @@ FLOWING_PERIODS = 1.5
 """Poses flow while one came within this many sim periods; ticks then step only after as
 many periods without a step."""
 
-POSE_TIMEOUT_S = 0.5
-"""After this long without a new pose [s] a vehicle is held still (velocity 0) where it is."""
 
 MAP_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
                      reliability=ReliabilityPolicy.RELIABLE,
@@ -236,42 +234,18 @@ class VehicleInput:
         return self.gate.counts
 
 
-def pose_from_message(msg: PoseStamped | Odometry) -> tuple[VehiclePose, str | None]:
-    """Convert a pose message to a `VehiclePose` and say what is wrong with it, if anything.
-
-    The Odometry twist is given in the child (vehicle) frame (REP 105); it is rotated into the
-    header frame to become the velocity. A PoseStamped gives velocity None.
-
-    Returns:
-        The pose and None, or the pose and the reason it cannot be used (non-finite values or
-        a zero quaternion).
-    """
+def pose_from_message(msg: PoseStamped | Odometry
+                      ) -> tuple[VehiclePose, tuple[float, float, float] | None]:
+    """A pose message as a `VehiclePose` (header frame) and its angular velocity [rad/s]
+    (`grass_sim.inputs.pose_from_fields`: the Odometry twist rotated from the child frame;
+    None for a PoseStamped). Whether the pose is usable is the gate's to say."""
     pose = msg.pose.pose if isinstance(msg, Odometry) else msg.pose
     p, q = pose.position, pose.orientation
-    result = VehiclePose((p.x, p.y, p.z), (q.x, q.y, q.z, q.w), None)
-    problem = result.problem()
-    if problem is None and isinstance(msg, Odometry):
-        linear = msg.twist.twist.linear
-        body = np.array([linear.x, linear.y, linear.z], np.float64)
-        velocity = result.rotation() @ body if np.all(np.isfinite(body)) else body
-        result = VehiclePose(result.position, result.orientation,
-                             tuple(float(v) for v in velocity))
-        problem = result.problem()
-    return result, problem
-
-
-def angular_velocity_of(msg: PoseStamped | Odometry, pose: VehiclePose
-                        ) -> tuple[float, float, float] | None:
-    """The Odometry twist's angular velocity rotated into the header frame [rad/s] (REP 105:
-    given in the child frame), as is when not finite or the pose is unusable; None for a
-    PoseStamped."""
     if not isinstance(msg, Odometry):
-        return None
-    a = msg.twist.twist.angular
-    body = np.array([a.x, a.y, a.z], np.float64)
-    if pose.problem() is None and np.all(np.isfinite(body)):
-        body = pose.rotation() @ body
-    return tuple(float(v) for v in body)
+        return pose_from_fields((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
+    linear, angular = msg.twist.twist.linear, msg.twist.twist.angular
+    return pose_from_fields((p.x, p.y, p.z), (q.x, q.y, q.z, q.w),
+                            (linear.x, linear.y, linear.z), (angular.x, angular.y, angular.z))
 
 
 def stamp_ns(msg: Any) -> int:
@@ -760,8 +734,7 @@ class GrassSimNode(Node):
         state = self._inputs[name]
         stamp = stamp_ns(msg)
         frame = msg.header.frame_id
-        pose, _ = pose_from_message(msg)
-        angular = angular_velocity_of(msg, pose)
+        pose, angular = pose_from_message(msg)
         with self._input_lock:
             now = self.get_clock().now().nanoseconds
             decision = state.gate.offer(pose, stamp, frame, now if now > 0 else None,
@@ -832,7 +805,7 @@ class GrassSimNode(Node):
                     arrivals.append((state.arrived_s, state.stamp_ns))
                 pose = state.pose
                 if now_ns - state.received_at_ns > POSE_TIMEOUT_S * 1e9:
-                    pose = VehiclePose(pose.position, pose.orientation, (0.0, 0.0, 0.0))
+                    pose = held_still(pose)
                 poses[name] = pose
         return poses, arrivals
 
@@ -1130,10 +1103,7 @@ class GrassSimNode(Node):
         with self._input_lock:
             vehicles = {}
             for name, state in self._inputs.items():
-                counts = dict(state.counts)
-                counts['dropped'] = (counts['dropped_stale'] + counts['dropped_frame']
-                                     + counts['dropped_future'])
-                vehicles[name] = counts
+                vehicles[name] = state.gate.report()
         return {
             'stamp_ns': self.get_clock().now().nanoseconds,
             'device': self._sim.device,
