@@ -107,7 +107,7 @@ def bench_obb_tree(device: str, quick: bool) -> list[dict]:
 
     `ms_per_step_*` are per build; `triangles` and `nodes` give the tree's size.
     """
-    from grass_sim.vehicle import ObbTree, load_vehicle_mesh
+    from grass_sim.vehicle import load_vehicle_mesh, ObbTree
 
     mesh = load_vehicle_mesh('builtin:tank')
     times, tree = [], None

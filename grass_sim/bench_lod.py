@@ -20,7 +20,7 @@ import math
 import numpy as np
 
 from grass_sim.bench import scenario, summarize
-from grass_sim.config import EXACT_DEPTH, FieldConfig, SolverConfig, VehicleSpec, precision_name
+from grass_sim.config import EXACT_DEPTH, FieldConfig, precision_name, SolverConfig, VehicleSpec
 from grass_sim.control import VehiclePose
 from grass_sim.lod import LodConfig
 

@@ -9,8 +9,8 @@ import argparse
 import contextlib
 import json
 import os
-import sys
 from pathlib import Path
+import sys
 
 from grass_sim.errors import DEBUG_ENV, debug_wanted, error_line, GrassSimError
 

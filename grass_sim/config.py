@@ -7,8 +7,8 @@ naming the parameter, so the CLI, the node and the tests report the same one-lin
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
+import math
 from typing import Any
 
 from grass_sim.errors import ParameterError

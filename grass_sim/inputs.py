@@ -32,9 +32,9 @@ Positions are in the field frame [m], velocities in the field frame [m/s], angul
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+import math
 
 from grass_sim.control import VehiclePose
 from grass_sim.errors import ParameterError
@@ -247,9 +247,9 @@ def pose_from_fields(position: Sequence[float], orientation: Sequence[float],
     The one conversion of the node and the replay. An Odometry twist (`body_linear` [m/s],
     `body_angular` [rad/s]) is given in the child (vehicle) frame (REP 105) and is rotated
     into the header frame by the pose's orientation (normalised); PoseStamped passes None for
-    both (the core derives the velocity). Nothing is refused here: `PoseGate.offer` decides, so values
-    that cannot be rotated (a non-finite or zero quaternion, a non-finite twist) are passed
-    on as they are, for the gate to reject with the reason.
+    both (the core derives the velocity). Nothing is refused here: `PoseGate.offer` decides,
+    so values that cannot be rotated (a non-finite or zero quaternion, a non-finite twist) are
+    passed on as they are, for the gate to reject with the reason.
     """
     pose = VehiclePose(tuple(position), tuple(orientation), None)
     usable = pose.problem() is None

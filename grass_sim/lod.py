@@ -18,8 +18,8 @@ patch is a billboard (its patch is frozen: a patch left springing back resumes o
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
+import math
 from typing import Any
 
 import numpy as np

@@ -5,16 +5,16 @@ Built once (`build_model`), on one Warp device; nothing here changes during a st
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
+import os
 
 import numpy as np
 import warp as wp
 
 from grass_sim.config import FieldConfig, VehicleSpec
 from grass_sim.errors import FieldTooLargeError
-from grass_sim.field import FieldLayout, bytes_per_blade, plant_blades
-from grass_sim.vehicle import ObbTree, load_vehicle_mesh
+from grass_sim.field import bytes_per_blade, FieldLayout, plant_blades
+from grass_sim.vehicle import load_vehicle_mesh, ObbTree
 
 
 @dataclass

@@ -46,13 +46,23 @@ import numpy as np
 import yaml
 
 from grass_sim.config import (
-    FieldConfig, parse_precision, precision_name, SolverConfig, VehicleSpec,
+    FieldConfig,
+    parse_precision,
+    precision_name,
+    SolverConfig,
+    VehicleSpec,
 )
 from grass_sim.control import VehiclePose
 from grass_sim.errors import BagError, ParameterError
 from grass_sim.inputs import held_still, InputLimits, pose_from_fields, POSE_TIMEOUT_S, PoseGate
-from grass_sim.io.bag_reader import (BagContents, open_bag, pose_messages, pose_tracks,
-                                    PoseMessage, PoseTrack)
+from grass_sim.io.bag_reader import (
+    BagContents,
+    open_bag,
+    pose_messages,
+    pose_tracks,
+    PoseMessage,
+    PoseTrack,
+)
 from grass_sim.paths import check_writable
 from grass_sim.trampling_map import TramplingMap
 
@@ -578,7 +588,7 @@ def _run_steps(sim: Any, drivers: list[_Driver], times: np.ndarray, params: Repl
     step_ms: list[float] = []
     by_name = {d.name: d for d in drivers}
     with progress(len(times), 'replaying', show_progress) as bar:
-        for k, t in enumerate(times.tolist()):
+        for t in times.tolist():
             outputs.inputs_until(t)
             poses = {d.name: p for d in drivers if (p := d.pose(t)) is not None}
             # On a GPU the steps queue up; the maps read back (and the final one) wait for them.

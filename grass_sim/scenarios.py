@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
+import sys
 
 import numpy as np
 
-from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec, parse_precision
+from grass_sim.config import FieldConfig, parse_precision, SolverConfig, VehicleSpec
 from grass_sim.control import VehiclePose
 from grass_sim.errors import ParameterError
 

@@ -9,10 +9,10 @@ Every entry point (CLI, node, replay, bench, tests) goes through `step`, so all 
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 import logging
 import math
 import time
-from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -23,7 +23,7 @@ from grass_sim.control import VehicleControl, VehiclePose
 from grass_sim.errors import ParameterError
 from grass_sim.inputs import InputLimits
 from grass_sim.lod import LodConfig, LodController, PatchLevels
-from grass_sim.model import GrassModel, build_model, check_field_fits
+from grass_sim.model import build_model, check_field_fits, GrassModel
 from grass_sim.solver import SolverTrample, StepStats
 from grass_sim.state import GrassState, new_state, reset_state
 from grass_sim.trampling_map import MapSampler, TramplingMap

@@ -11,21 +11,27 @@ step loops over blades in Python.
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import partial
+import math
 from typing import Callable
 
 import numpy as np
 import warp as wp
 
 from grass_sim.config import EXACT_DEPTH, SolverConfig
-from grass_sim.control import VehicleControl, control_row
-from grass_sim.culling import CULL_DEPTH, ContactCuller, dilate
-from grass_sim.kernels.collide import (CONTROL_WIDTH, clear_contacts, collide_patches,
-                                       collide_segments, place_boxes, rearm_contacts)
+from grass_sim.control import control_row, VehicleControl
+from grass_sim.culling import ContactCuller, CULL_DEPTH, dilate
+from grass_sim.kernels.collide import (
+    clear_contacts,
+    collide_patches,
+    collide_segments,
+    CONTROL_WIDTH,
+    place_boxes,
+    rearm_contacts,
+)
 from grass_sim.kernels.culling import cull_window
 from grass_sim.kernels.deform import deform_blades
 from grass_sim.kernels.geometry import GATE_COUNT, GATE_MASK, GATE_NONE
@@ -33,7 +39,7 @@ from grass_sim.kernels.guard import find_nonfinite, restore_blades
 from grass_sim.kernels.propagate import propagate_frontier, propagate_generation
 from grass_sim.kernels.resident import finish_patches, gate_vehicle, mark_domain
 from grass_sim.kernels.trampling import mark_listed, patch_flattened
-from grass_sim.launching import RecordedLaunches, drain
+from grass_sim.launching import drain, RecordedLaunches
 from grass_sim.model import GrassModel
 from grass_sim.state import GrassState
 
@@ -418,8 +424,8 @@ class SolverTrample:
         model, bpp = self.model, self.model.layout.blades_per_patch
         if self._last_resident:
             slot = len(model.vehicles) + 1
-            patches, capacity, count, slot_index = (self._lists_dev[slot], model.layout.patch_count,
-                                                    self._counts, slot)
+            patches, capacity = self._lists_dev[slot], model.layout.patch_count
+            count, slot_index = self._counts, slot
         else:
             ids = self._touched
             if ids.size == 0:

@@ -7,8 +7,8 @@ flattened = 1 - (tip height / rest tip height), clamped to [0, 1], so 0 is uprig
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+import math
 
 import numpy as np
 

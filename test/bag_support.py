@@ -27,3 +27,20 @@ def read_mcap(path: Path):
         metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         decoded = list(reader.iter_decoded_messages(log_time_order=True))
     return header, summary, metadata, decoded
+
+
+def kill_when_ready(script: str, cwd: Path) -> int:
+    """Run a Python `script` that prints 'ready' once its writes are done, SIGKILL it then
+    (a crash at a known point), and return its exit status (-SIGKILL)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, '-c', script], stdout=subprocess.PIPE, cwd=cwd)
+    try:
+        assert proc.stdout.readline().strip() == b'ready'
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    return proc.returncode

@@ -10,8 +10,7 @@ import struct
 import numpy as np
 import pytest
 
-from grass_sim.config import (EXACT_DEPTH, FieldConfig, SolverConfig, VehicleSpec,
-                              parse_precision)
+from grass_sim.config import EXACT_DEPTH, FieldConfig, parse_precision, SolverConfig, VehicleSpec
 from grass_sim.control import VehiclePose
 from grass_sim.errors import FieldTooLargeError, GrassSimError, MeshError, ParameterError
 import grass_sim.model

@@ -6,6 +6,7 @@ import math
 from pathlib import Path
 import struct
 
+from bag_support import load_make_bags, read_mcap
 from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
@@ -16,7 +17,6 @@ import numpy as np
 import pytest
 import zstandard
 
-from bag_support import load_make_bags, read_mcap
 from grass_sim.errors import BagError
 from grass_sim.io import bag_reader, qos
 from grass_sim.io.bag_reader import iter_messages, open_bag, read_pose_tracks

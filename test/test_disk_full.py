@@ -14,6 +14,7 @@ import logging
 import threading
 import time
 
+from bag_support import load_make_bags
 from mcap.exceptions import EndOfFile
 from mcap.reader import make_reader
 from mcap.records import Message
@@ -21,7 +22,6 @@ from mcap.stream_reader import StreamReader
 import pytest
 from rosbags.highlevel import AnyReader
 
-from bag_support import load_make_bags
 from grass_sim.io import bag_reader, mcap_writer, qos
 from grass_sim.io.mcap_writer import SessionWriter
 from grass_sim.io.write_guard import writer_state_known

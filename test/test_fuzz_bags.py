@@ -18,7 +18,9 @@ import os
 from pathlib import Path
 import struct
 
-from hypothesis import given, HealthCheck, settings, strategies as st
+from bag_support import load_make_bags
+from hypothesis import given, HealthCheck, settings
+from hypothesis import strategies as st
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
@@ -26,7 +28,6 @@ from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
 import pytest
 
-from bag_support import load_make_bags
 from grass_sim.errors import BagError
 from grass_sim.io import qos
 from grass_sim.io.bag_reader import open_bag

@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import math
 
+from hypothesis import given, HealthCheck, settings
+from hypothesis import strategies as st
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
 
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.control import VehiclePose

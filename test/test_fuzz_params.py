@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import math
 
-from hypothesis import given, HealthCheck, settings, strategies as st
+from hypothesis import given, HealthCheck, settings
+from hypothesis import strategies as st
 import pytest
 
 from grass_sim.errors import GrassSimError

@@ -12,8 +12,8 @@ import pytest
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.control import VehiclePose
 from grass_sim.inputs import COUNTERS, InputLimits, PoseGate
-from grass_sim.lod import LodConfig
 from grass_sim.io import cdr
+from grass_sim.lod import LodConfig
 from grass_sim.ros import markers
 from grass_sim.simulation import Simulation
 

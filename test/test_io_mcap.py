@@ -5,10 +5,8 @@ rclpy (`rclpy.serialization`, the message classes) and rosbags serve as independ
 and hashers; grass_sim.io itself uses neither.
 """
 
-import os
 from pathlib import Path
 import signal
-import subprocess
 import sys
 import textwrap
 import threading
@@ -28,6 +26,7 @@ import yaml
 rclpy_serialization = pytest.importorskip('rclpy.serialization')
 rosbags_typesys = pytest.importorskip('rosbags.typesys')
 
+from bag_support import kill_when_ready, load_make_bags  # noqa: E402
 from geometry_msgs.msg import PoseStamped  # noqa: E402, I100, I202
 from nav_msgs.msg import Odometry  # noqa: E402
 from rosbags.highlevel import AnyReader  # noqa: E402
@@ -36,7 +35,6 @@ from rosbags.rosbag2 import Reader as RosbagsReader  # noqa: E402
 from rosbags.rosbag2.metadata import parse_qos as rosbags_parse_qos  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 
-from bag_support import load_make_bags  # noqa: E402
 from grass_sim.errors import GrassSimError  # noqa: E402
 from grass_sim.io import bag_reader, qos, ros_types  # noqa: E402
 from grass_sim.io.mcap_writer import LIBRARY, SessionWriter, write_metadata_yaml  # noqa: E402
@@ -448,14 +446,7 @@ def test_kill_9_leaves_file_readable_to_last_chunk(tmp_path):
         print('ready', flush=True)
         time.sleep(60)
     """)
-    proc = subprocess.Popen([sys.executable, '-c', script], stdout=subprocess.PIPE, cwd=REPO)
-    try:
-        line = proc.stdout.readline()
-        assert line.strip() == b'ready'
-    finally:
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
-    assert proc.returncode == -signal.SIGKILL
+    assert kill_when_ready(script, REPO) == -signal.SIGKILL
     contents = bag_reader.open_bag(path)
     assert len(contents.messages) in (100, 150)  # the open chunk dies with the process
     assert any('truncated' in w for w in contents.warnings)

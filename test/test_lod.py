@@ -14,8 +14,15 @@ import pytest
 from grass_sim.config import FieldConfig, VehicleSpec
 from grass_sim.control import VehiclePose
 from grass_sim.errors import ParameterError
-from grass_sim.lod import (LodConfig, billboard_weight, blade_count, compute_levels,
-                           far_billboard_weight, polygon_weight, texture_weight)
+from grass_sim.lod import (
+    billboard_weight,
+    blade_count,
+    compute_levels,
+    far_billboard_weight,
+    LodConfig,
+    polygon_weight,
+    texture_weight,
+)
 from grass_sim.simulation import Simulation
 
 FIELD = FieldConfig(size=(12.0, 12.0), blades_per_cell=256)

@@ -29,9 +29,9 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from ros_support import ros_context
 from visualization_msgs.msg import Marker, MarkerArray
 
-from ros_support import ros_context
 from grass_sim.config import FieldConfig, VehicleSpec
 from grass_sim.control import VehiclePose
 from grass_sim.errors import ParameterError

@@ -23,6 +23,7 @@ import sys
 import time
 from typing import Any, Callable
 
+from bag_support import read_mcap
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import OccupancyGrid, Odometry
@@ -32,11 +33,10 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.serialization import serialize_message
+from ros_support import ros_context, spin_for, spin_until
 from rosgraph_msgs.msg import Clock
 import yaml
 
-from bag_support import read_mcap
-from ros_support import ros_context, spin_for, spin_until
 from grass_sim.io import qos, ros_types
 from grass_sim.io.bag_reader import open_bag
 from grass_sim.io.recorder import PARAMETERS_METADATA

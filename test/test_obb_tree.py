@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 import trimesh
 
 from grass_sim.config import EXACT_DEPTH
 from grass_sim.errors import ParameterError
-from grass_sim.vehicle import ObbTree, build_tank_mesh
+from grass_sim.vehicle import build_tank_mesh, ObbTree
 
 SPLITS = ('sah', 'median')
 

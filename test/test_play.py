@@ -29,6 +29,7 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from rclpy.serialization import serialize_message  # noqa: E402
+from ros_support import spin_until  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 
@@ -36,7 +37,6 @@ from grass_sim import cli  # noqa: E402
 from grass_sim.io import qos  # noqa: E402
 from grass_sim.io.mcap_writer import SessionWriter  # noqa: E402
 from grass_sim.ros.play import BagPlayer  # noqa: E402
-from ros_support import spin_until  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 T0 = 1_700_000_000 * 10**9

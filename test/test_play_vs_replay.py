@@ -22,8 +22,8 @@ import numpy as np
 import pytest
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
-
 from ros_support import ros_context
+
 from grass_sim.replay import read_param_file, replay_bag
 from grass_sim.ros.node import GrassSimNode
 from grass_sim.ros.play import BagPlayer

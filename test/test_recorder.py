@@ -7,11 +7,7 @@ CDR of the small messages the recorder encodes itself.
 """
 
 import json
-import os
 from pathlib import Path
-import signal
-import subprocess
-import sys
 import textwrap
 
 from mcap.reader import make_reader
@@ -22,6 +18,7 @@ import yaml
 rclpy_serialization = pytest.importorskip('rclpy.serialization')
 pytest.importorskip('rosbags')
 
+from bag_support import kill_when_ready, read_mcap  # noqa: E402
 from geometry_msgs.msg import PoseStamped  # noqa: E402, I100, I202
 from nav_msgs.msg import OccupancyGrid  # noqa: E402
 from rosbags.highlevel import AnyReader  # noqa: E402
@@ -29,13 +26,20 @@ from rosbags.interfaces import QosDurability, QosReliability  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 
-from bag_support import read_mcap  # noqa: E402
 from grass_sim.errors import GrassSimError  # noqa: E402
-from grass_sim.io import bag_reader, qos, ros_types  # noqa: E402
-from grass_sim.io.recorder import (  # noqa: E402
-    clock_bytes, PARAMETERS_METADATA, RecorderTopics, SessionRecorder, string_bytes,
+from grass_sim.io import (  # noqa: E402
+    bag_reader,
+    cdr,  # noqa: E402
+    qos,
+    ros_types,
 )
-from grass_sim.io import cdr  # noqa: E402
+from grass_sim.io.recorder import (  # noqa: E402
+    clock_bytes,
+    PARAMETERS_METADATA,
+    RecorderTopics,
+    SessionRecorder,
+    string_bytes,
+)
 from grass_sim.trampling_map import TramplingMap  # noqa: E402
 
 serialize_message = rclpy_serialization.serialize_message
@@ -236,12 +240,7 @@ def test_kill_9_leaves_a_readable_file(tmp_path):
         print('ready', flush=True)
         time.sleep(60)
     """)
-    proc = subprocess.Popen([sys.executable, '-c', script], stdout=subprocess.PIPE, cwd=REPO)
-    try:
-        assert proc.stdout.readline().strip() == b'ready'
-    finally:
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
+    kill_when_ready(script, REPO)
     contents = bag_reader.open_bag(path)
     assert not contents.complete
     maps = [m for m in contents.messages if m.topic == '/grass_sim/trampling_map']

@@ -11,10 +11,9 @@ import io
 import os
 from pathlib import Path
 import signal
-import subprocess
-import sys
 import textwrap
 
+from bag_support import kill_when_ready, load_make_bags
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
@@ -22,7 +21,6 @@ from mcap_ros2.decoder import DecoderFactory
 import pytest
 from rosbags.highlevel import AnyReader
 
-from bag_support import load_make_bags
 from grass_sim.errors import BagError
 from grass_sim.io import qos
 from grass_sim.io.bag_reader import open_bag
@@ -188,13 +186,7 @@ def test_a_recording_killed_with_kill_9_is_recovered(tmp_path):
         print('ready', flush=True)
         time.sleep(60)
     """)
-    proc = subprocess.Popen([sys.executable, '-c', script], stdout=subprocess.PIPE, cwd=REPO)
-    try:
-        assert proc.stdout.readline().strip() == b'ready'
-    finally:
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
-    assert proc.returncode == -signal.SIGKILL
+    assert kill_when_ready(script, REPO) == -signal.SIGKILL
     expected = streamed(path.read_bytes())
     assert len(expected) in (80, 120)
     out = tmp_path / 'recovered.mcap'

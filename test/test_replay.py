@@ -9,12 +9,12 @@ import json
 from pathlib import Path
 import struct
 
+from bag_support import load_make_bags, read_mcap
 from mcap.reader import make_reader
 from mcap.writer import Writer
 import numpy as np
 import pytest
 
-from bag_support import load_make_bags, read_mcap
 from grass_sim import cli
 from grass_sim.errors import BagError, ParameterError
 from grass_sim.io import qos

@@ -26,6 +26,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from ros_support import spin_for, spin_until
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 from visualization_msgs.msg import Marker, MarkerArray
@@ -35,7 +36,6 @@ from grass_sim.errors import ParameterError
 from grass_sim.lod import LodConfig
 from grass_sim.ros import params
 from grass_sim.ros.node import GrassSimNode, main, MAP_QOS
-from ros_support import spin_for, spin_until
 
 REPO = Path(__file__).resolve().parents[1]
 DOMAIN_ID = str(1 + os.getpid() % 100)

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import struct
 from pathlib import Path
+import struct
 
 import numpy as np
 import pytest

@@ -6,12 +6,22 @@ decoded from the schema text stored in each bag. All times are integer nanosecon
 """
 
 from grass_sim.io.bag_reader import (
-    BagContents, BagMessage, iter_messages, open_bag, pose_tracks, PoseTrack, read_pose_tracks,
+    BagContents,
+    BagMessage,
+    iter_messages,
+    open_bag,
+    pose_tracks,
+    PoseTrack,
+    read_pose_tracks,
     TopicInfo,
 )
 from grass_sim.io.mcap_writer import SessionWriter, write_metadata_yaml
 from grass_sim.io.qos import (
-    make_profile, MAP_LATCHED, offered_qos_yaml, parse_offered_qos, RELIABLE_VOLATILE,
+    make_profile,
+    MAP_LATCHED,
+    offered_qos_yaml,
+    parse_offered_qos,
+    RELIABLE_VOLATILE,
     SENSOR_DATA,
 )
 from grass_sim.io.ros_types import message_definition, normalize_type_name, type_hash

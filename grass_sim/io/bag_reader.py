@@ -34,7 +34,15 @@ from typing import Any, BinaryIO, NamedTuple
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import (
-    Attachment, Channel, Chunk, ChunkIndex, Footer, Header, Message, Metadata, Schema,
+    Attachment,
+    Channel,
+    Chunk,
+    ChunkIndex,
+    Footer,
+    Header,
+    Message,
+    Metadata,
+    Schema,
     Statistics,
 )
 from mcap.stream_reader import breakup_chunk

@@ -40,12 +40,18 @@ from mcap.writer import CompressionType, Writer
 from grass_sim import __version__ as grass_sim_version
 from grass_sim.errors import GrassSimError
 from grass_sim.io.bag_metadata import (  # noqa: F401 - write_metadata_yaml re-exported
-    bag_metadata, dump_yaml, METADATA_VERSION, write_metadata_yaml,
+    bag_metadata,
+    dump_yaml,
+    METADATA_VERSION,
+    write_metadata_yaml,
 )
 from grass_sim.io.qos import offered_qos_yaml, parse_offered_qos
 from grass_sim.io.ros_types import message_definition, normalize_type_name, type_hash
 from grass_sim.io.write_guard import (
-    drop_chunk_in_progress, GuardedFile, rewind_writer, writer_state_known,
+    drop_chunk_in_progress,
+    GuardedFile,
+    rewind_writer,
+    writer_state_known,
 )
 
 _LOG = logging.getLogger(__name__)

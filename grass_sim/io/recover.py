@@ -186,7 +186,8 @@ def _add_topics(writer: SessionWriter, contents: BagContents,
             continue
         if info.message_encoding != 'cdr':
             report.warnings.append(f'{contents.path}: {topic} has message encoding '
-                                   f'{info.message_encoding!r}, not cdr; its messages are left out')
+                                   f'{info.message_encoding!r}, not cdr; its messages are '
+                                   'left out')
             continue
         try:
             writer.add_topic(topic, info.type_name, info.qos_profiles,

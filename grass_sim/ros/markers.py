@@ -36,8 +36,8 @@ import numpy as np
 import warp as wp
 
 from grass_sim.control import VehiclePose
-from grass_sim.lod import compute_levels, LodConfig, PatchLevels, texture_weight
 from grass_sim.io import cdr
+from grass_sim.lod import compute_levels, LodConfig, PatchLevels, texture_weight
 
 # Colours (r, g, b, a) of the markers.
 ROOT_COLOR = np.array([0.10, 0.28, 0.05, 1.0], np.float32)

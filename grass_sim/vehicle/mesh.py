@@ -7,9 +7,9 @@ Every mesh comes out in the vehicle frame (x forward, y left, z up, metres) as a
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 import math
 import os
-from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 

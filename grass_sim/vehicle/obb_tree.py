@@ -30,8 +30,8 @@ collision precision then improves steadily with depth.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+import math
 
 import numpy as np
 
