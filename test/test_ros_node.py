@@ -629,10 +629,11 @@ def test_a_fresh_pose_steps_without_waiting_for_the_tick(context) -> None:
         assert h.spin_until(lambda: h.node.get_clock().now().nanoseconds == held)
         assert h.node.stats()['steps'] == steps
         tank.publish(pose_msg(0.0, 0.0, 0.0, stamp))
-        assert h.spin_until(lambda: h.node.simulation.vehicle_pose('tank') is not None), \
+        # The step counter moves after the step has published its map: wait for both.
+        assert h.spin_until(lambda: h.node.simulation.vehicle_pose('tank') is not None
+                            and h.node.stats()['steps'] == steps + 1), \
             'the pose waited for the tick'
         assert h.node.get_clock().now().nanoseconds == held       # no tick could have come
-        assert h.node.stats()['steps'] == steps + 1
     finally:
         h.close()
 
