@@ -44,7 +44,7 @@ setup(
     extras_require={'test': ['pytest', 'hypothesis', 'rosbags']},
     entry_points={
         'console_scripts': [
-            'grass-sim = grass_sim.cli:main',
+            'grass-sim = grass_sim.apps.cli:main',
             'grass_node = grass_sim.ros.node:main',
         ],
     },

@@ -16,15 +16,15 @@ __version__ = '0.1.0'
 _PUBLIC = {
     'FieldConfig': 'grass_sim.config', 'SolverConfig': 'grass_sim.config',
     'VehicleSpec': 'grass_sim.config', 'parse_precision': 'grass_sim.config',
-    'VehiclePose': 'grass_sim.control',
+    'VehiclePose': 'grass_sim.core.control',
     'GrassSimError': 'grass_sim.errors', 'ParameterError': 'grass_sim.errors',
     'MeshError': 'grass_sim.errors', 'FieldTooLargeError': 'grass_sim.errors',
     'BagError': 'grass_sim.errors', 'OutputError': 'grass_sim.errors',
-    'LodConfig': 'grass_sim.lod',
-    'Simulation': 'grass_sim.simulation',
-    'TramplingMap': 'grass_sim.trampling_map',
+    'LodConfig': 'grass_sim.core.lod',
+    'Simulation': 'grass_sim.core.simulation',
+    'TramplingMap': 'grass_sim.core.trampling_map',
     'ObbTree': 'grass_sim.vehicle', 'load_vehicle_mesh': 'grass_sim.vehicle',
-    'replay_bag': 'grass_sim.replay',
+    'replay_bag': 'grass_sim.apps.replay',
 }
 """Public name -> the module that defines it."""
 

@@ -14,8 +14,8 @@ cd "$tmp"                       # away from the checkout: the installed package,
 "$tmp/venv/bin/grass-sim" --help > /dev/null
 "$tmp/venv/bin/python" - <<'PY'
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
-from grass_sim.control import VehiclePose
-from grass_sim.simulation import Simulation
+from grass_sim.core.control import VehiclePose
+from grass_sim.core.simulation import Simulation
 
 sim = Simulation(FieldConfig(size=(4.0, 4.0), blades_per_cell=64), [VehicleSpec()],
                  SolverConfig(precision=3), device='cpu')

@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 
 from grass_sim.config import EXACT_DEPTH, FieldConfig, parse_precision, SolverConfig, VehicleSpec
-from grass_sim.control import VehiclePose
+from grass_sim.core.control import VehiclePose
+import grass_sim.core.model
+from grass_sim.core.model import build_model, check_field_fits
+from grass_sim.core.simulation import Simulation
+from grass_sim.core.state import new_state
 from grass_sim.errors import FieldTooLargeError, GrassSimError, MeshError, ParameterError
-import grass_sim.model
-from grass_sim.model import build_model, check_field_fits
-from grass_sim.simulation import Simulation
-from grass_sim.state import new_state
 from grass_sim.vehicle import load_vehicle_mesh
 
 SMALL = FieldConfig(size=(1.0, 1.0), blades_per_cell=16)
@@ -266,7 +266,7 @@ def no_planting(monkeypatch):
     def plant(*_args, **_kwargs):
         raise AssertionError('must refuse before allocating or planting')
 
-    monkeypatch.setattr(grass_sim.model, 'plant_blades', plant)
+    monkeypatch.setattr(grass_sim.core.model, 'plant_blades', plant)
 
 
 def _check_too_large(exc_info):

@@ -14,11 +14,11 @@ import sys
 import numpy as np
 import pytest
 
-from grass_sim import bench
+from grass_sim.bench import registry as bench
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
-from grass_sim.control import VehiclePose
+from grass_sim.core.control import VehiclePose
+from grass_sim.core.simulation import Simulation
 from grass_sim.errors import ParameterError
-from grass_sim.simulation import Simulation
 
 REPO = Path(__file__).resolve().parents[1]
 NO_ROS = "import sys; sys.modules['rclpy'] = None\n"
@@ -44,7 +44,7 @@ def test_nothing_is_skipped_where_rclpy_imports():
 
 
 def test_bench_command_without_rclpy_reports_the_skips_in_its_json():
-    code = NO_ROS + ("from grass_sim.cli import main\n"
+    code = NO_ROS + ("from grass_sim.apps.cli import main\n"
                      "sys.exit(main(['bench', '--quick', '--json', '--scenario', 'obb_tree',"
                      " '--scenario', 'markers']))\n")
     env = dict(os.environ, PYTHONPATH=str(REPO))
@@ -85,6 +85,6 @@ def test_dense_baseline_tests_every_blade_and_agrees_with_the_culled_step():
 
 def new_rest(sim: Simulation) -> np.ndarray:
     """The rest pose of a simulation's blades (a fresh state's nodes)."""
-    from grass_sim.state import new_state
+    from grass_sim.core.state import new_state
 
     return new_state(sim.model).nodes.numpy()

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from grass_sim.config import EXACT_DEPTH, FieldConfig, SolverConfig, VehicleSpec
-from grass_sim.control import VehiclePose
-from grass_sim.simulation import Simulation
-from grass_sim.state import new_state
+from grass_sim.core.control import VehiclePose
+from grass_sim.core.simulation import Simulation
+from grass_sim.core.state import new_state
 
 FIELD = FieldConfig(size=(2.0, 2.0), center=(0.0, 1.45), blades_per_cell=256)
 DEPTHS = list(range(9)) + [EXACT_DEPTH]

@@ -17,13 +17,13 @@ import trimesh
 import warp as wp
 
 from grass_sim.config import EXACT_DEPTH, FieldConfig, SolverConfig, VehicleSpec
-from grass_sim.control import VehicleControl, VehiclePose
+from grass_sim.core.control import VehicleControl, VehiclePose
+from grass_sim.core.model import build_model
+from grass_sim.core.simulation import Simulation
+from grass_sim.core.state import new_state
 from grass_sim.kernels.billboard import billboard_to_blades
 from grass_sim.kernels.collide import collide_patches
-from grass_sim.model import build_model
-from grass_sim.simulation import Simulation
-from grass_sim.solver import SolverTrample
-from grass_sim.state import new_state
+from grass_sim.solver.solver import SolverTrample
 from grass_sim.vehicle.tank import tank_parts
 
 FIELD = FieldConfig(size=(6.0, 4.0), blades_per_cell=256)

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from grass_sim.config import EXACT_DEPTH, FieldConfig, SolverConfig, VehicleSpec
-from grass_sim.control import VehiclePose
-from grass_sim.field import FieldLayout, plant_blades
-from grass_sim.simulation import Simulation
-from grass_sim.state import new_state
+from grass_sim.core.control import VehiclePose
+from grass_sim.core.field import FieldLayout, plant_blades
+from grass_sim.core.simulation import Simulation
+from grass_sim.core.state import new_state
 
 FIELD = FieldConfig(size=(6.0, 4.0), blades_per_cell=256)
 
@@ -151,7 +151,7 @@ def test_device_resident_step_equals_host_culled_step(precision):
     """The GPU's step (patch lists built on the device, launches over their capacity) run on
     the CPU gives bit-for-bit the host-culled step's state: two vehicles, their paths crossing
     (accumulated forces), then both gone while the grass springs back."""
-    from grass_sim.solver import SolverTrample
+    from grass_sim.solver.solver import SolverTrample
 
     host, resident = make(precision=precision), make(precision=precision)
     resident.solver = SolverTrample(resident.model, resident.solver_config, threads=1,
@@ -178,7 +178,7 @@ def test_a_vehicle_standing_still_holds_its_grass_and_needs_no_new_collision():
     Under a standing vehicle (EqF = 0) the blades it touches keep their pose to the bit; its
     collision is then reused instead of run again, and that gives bit-for-bit the state of
     colliding every step, as does the GPU's step (run here on the CPU)."""
-    from grass_sim.solver import SolverTrample
+    from grass_sim.solver.solver import SolverTrample
 
     def wide(threads: int) -> Simulation:
         return Simulation(FIELD.replace(size=(16.0, 5.0)),

@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 from grass_sim.config import EXACT_DEPTH, FieldConfig, SolverConfig, VehicleSpec
-from grass_sim.control import VehiclePose
-from grass_sim.simulation import Simulation
-from grass_sim.trampling_map import MapSampler
+from grass_sim.core.control import VehiclePose
+from grass_sim.core.simulation import Simulation
+from grass_sim.core.trampling_map import MapSampler
 from grass_sim.vehicle.tank import TRACK_WIDTH, TRACK_Y
 
 FIELD = FieldConfig(size=(6.0, 6.0), blades_per_cell=256)

@@ -8,7 +8,7 @@ import struct
 
 import pytest
 
-from grass_sim import cli, replay
+from grass_sim.apps import cli, replay
 from grass_sim.errors import DEBUG_ENV, OutputError
 from grass_sim.paths import check_writable
 from grass_sim.ros import node

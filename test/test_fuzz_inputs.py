@@ -2,7 +2,7 @@
 through `PoseGate` into a small `Simulation`, and random poses straight into `step`.
 
 Asserted: nothing raises, the grass state stays finite, and the gate's counters keep their
-identity (`grass_sim.inputs`):
+identity (`grass_sim.core.inputs`):
 
     received == applied + superseded + dropped_stale + dropped_frame + dropped_future
                 + rejected + (1 if a pose waits else 0),   teleports <= accepted poses.
@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
-from grass_sim.control import VehiclePose
-from grass_sim.inputs import PoseGate
-from grass_sim.simulation import Simulation
+from grass_sim.core.control import VehiclePose
+from grass_sim.core.inputs import PoseGate
+from grass_sim.core.simulation import Simulation
 
 S = 1_000_000_000
 SPECIALS = [math.nan, math.inf, -math.inf, 1e19, -1e19, 1.7e308, -1.7e308, 1e39, 5e-324, 0.0]

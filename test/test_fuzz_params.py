@@ -1,6 +1,6 @@
 """Fuzz the parameter paths: any value of any type for any parameter, and any bytes as a
 parameter file, ends in the settings or in one clear `ParameterError` line, never in another
-exception. The node's parser (`grass_sim.ros.params`) and the replay's (`grass_sim.replay`)
+exception. The node's parser (`grass_sim.ros.params`) and the replay's (`grass_sim.apps.replay`)
 both get the same values. Settings are only parsed here: no field is planted.
 """
 
@@ -12,8 +12,8 @@ from hypothesis import given, HealthCheck, settings
 from hypothesis import strategies as st
 import pytest
 
+from grass_sim.apps.replay import params_from_values, read_param_file
 from grass_sim.errors import GrassSimError
-from grass_sim.replay import params_from_values, read_param_file
 from grass_sim.ros import params
 
 DEFAULTS = {p.name: p.default for p in params.all_params(['tank'])}

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
-from grass_sim.control import VehiclePose
-from grass_sim.inputs import COUNTERS, InputLimits, PoseGate
+from grass_sim.core.control import VehiclePose
+from grass_sim.core.inputs import COUNTERS, InputLimits, PoseGate
+from grass_sim.core.lod import LodConfig
+from grass_sim.core.simulation import Simulation
 from grass_sim.io import cdr
-from grass_sim.lod import LodConfig
 from grass_sim.ros import markers
-from grass_sim.simulation import Simulation
 
 FIELD = FieldConfig(size=(6.0, 4.0), blades_per_cell=256)
 S = 1_000_000_000                    # ns per s
@@ -151,7 +151,7 @@ def test_markers_and_map_cope_with_a_nan_state():
 
 
 def test_the_map_skips_non_finite_patches():
-    from grass_sim.trampling_map import MapSampler
+    from grass_sim.core.trampling_map import MapSampler
     for resolution in (None, 0.5, 0.3):
         sampler = MapSampler(FIELD, resolution)
         flat = np.full(FIELD.cells[0] * FIELD.cells[1] * 16, 0.5)

@@ -6,10 +6,10 @@ import numpy as np
 import warp as wp
 
 from grass_sim.config import FieldConfig, VehicleSpec
-from grass_sim.control import VehicleControl, VehiclePose
-from grass_sim.culling import ContactCuller
-from grass_sim.launching import RecordedLaunches
-from grass_sim.model import build_model
+from grass_sim.core.control import VehicleControl, VehiclePose
+from grass_sim.core.culling import ContactCuller
+from grass_sim.core.model import build_model
+from grass_sim.solver.launching import RecordedLaunches
 
 
 @wp.kernel

@@ -12,9 +12,8 @@ import numpy as np
 import pytest
 
 from grass_sim.config import FieldConfig, VehicleSpec
-from grass_sim.control import VehiclePose
-from grass_sim.errors import ParameterError
-from grass_sim.lod import (
+from grass_sim.core.control import VehiclePose
+from grass_sim.core.lod import (
     billboard_weight,
     blade_count,
     compute_levels,
@@ -23,7 +22,8 @@ from grass_sim.lod import (
     polygon_weight,
     texture_weight,
 )
-from grass_sim.simulation import Simulation
+from grass_sim.core.simulation import Simulation
+from grass_sim.errors import ParameterError
 
 FIELD = FieldConfig(size=(12.0, 12.0), blades_per_cell=256)
 BANDS = dict(blade_far=2.0, billboard_far=3.0, ground_near=6.0, ground_far=8.0)

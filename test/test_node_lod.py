@@ -33,12 +33,12 @@ from ros_support import ros_context
 from visualization_msgs.msg import Marker, MarkerArray
 
 from grass_sim.config import FieldConfig, VehicleSpec
-from grass_sim.control import VehiclePose
+from grass_sim.core.control import VehiclePose
+from grass_sim.core.lod import billboard_weight, LodConfig, texture_weight
+from grass_sim.core.simulation import Simulation
 from grass_sim.errors import ParameterError
-from grass_sim.lod import billboard_weight, LodConfig, texture_weight
 from grass_sim.ros import params
 from grass_sim.ros.node import GrassSimNode
-from grass_sim.simulation import Simulation
 
 DOMAIN_ID = 1 + (os.getpid() + 50) % 100      # never test_ros_node's in the same process
 D1, D2, D1P, D2P = 1.0, 3.0, 4.0, 6.0        # bands [m]

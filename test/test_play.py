@@ -208,7 +208,8 @@ def test_bad_bag_is_one_line_error(tmp_path, capsys):
 def test_ctrl_c_exits_cleanly(bag):
     env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID), PYTHONPATH=str(REPO))
     proc = subprocess.Popen(
-        [sys.executable, '-m', 'grass_sim.cli', 'play', str(bag[0]), '--loop', '--delay', '0'],
+        [sys.executable, '-m', 'grass_sim.apps.cli', 'play', str(bag[0]), '--loop', '--delay',
+         '0'],
         stderr=subprocess.PIPE, stdout=subprocess.PIPE, env=env, cwd=REPO, text=True)
     try:
         line = proc.stderr.readline()

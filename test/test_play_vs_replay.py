@@ -4,7 +4,7 @@
 `bags/straight_tank.mcap` (the tank at 5 m/s along y = 0 for 5 s) is played in real time by
 `grass_sim.ros.play.BagPlayer` (raw bytes, the bag's QoS, `/clock` at 100 Hz) into a
 GrassSimNode with `use_sim_time`, in this process; the same bag goes through
-`grass_sim.replay.replay_bag` with the same parameter file (a 12 m x 12 m field at 256 blades
+`grass_sim.apps.replay.replay_bag` with the same parameter file (a 12 m x 12 m field at 256 blades
 per cell). Live, the steps follow the poses and the clock (dt varies by a few ms, a pose may
 arrive a little late), offline dt is exactly 20 ms, so the maps agree within a tolerance, not
 bit for bit: at least 90 % of the cells within 10 points, and the trampled cells (>= 10)
@@ -24,7 +24,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from ros_support import ros_context
 
-from grass_sim.replay import read_param_file, replay_bag
+from grass_sim.apps.replay import read_param_file, replay_bag
 from grass_sim.ros.node import GrassSimNode
 from grass_sim.ros.play import BagPlayer
 

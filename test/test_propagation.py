@@ -13,9 +13,9 @@ import pytest
 import warp as wp
 
 from grass_sim.config import FieldConfig, SolverConfig
-from grass_sim.model import build_model
-from grass_sim.solver import SolverTrample
-from grass_sim.state import new_state
+from grass_sim.core.model import build_model
+from grass_sim.core.state import new_state
+from grass_sim.solver.solver import SolverTrample
 
 FIELD = FieldConfig(size=(6.0, 4.0), blades_per_cell=256)
 

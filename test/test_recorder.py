@@ -26,6 +26,7 @@ from rosbags.interfaces import QosDurability, QosReliability  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 
+from grass_sim.core.trampling_map import TramplingMap  # noqa: E402
 from grass_sim.errors import GrassSimError  # noqa: E402
 from grass_sim.io import (  # noqa: E402
     bag_reader,
@@ -40,7 +41,6 @@ from grass_sim.io.recorder import (  # noqa: E402
     SessionRecorder,
     string_bytes,
 )
-from grass_sim.trampling_map import TramplingMap  # noqa: E402
 
 serialize_message = rclpy_serialization.serialize_message
 deserialize_message = rclpy_serialization.deserialize_message
@@ -230,7 +230,7 @@ def test_kill_9_leaves_a_readable_file(tmp_path):
         sys.path.insert(0, {str(REPO)!r})
         import numpy as np
         from grass_sim.io.recorder import SessionRecorder
-        from grass_sim.trampling_map import TramplingMap
+        from grass_sim.core.trampling_map import TramplingMap
         rec = SessionRecorder({str(path)!r}, chunk_interval_s=0.3)
         rec.record_parameters('a: 1', {T0})
         for k in range(50):

@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: Apache-2.0
-"""grass_sim.replay and `grass-sim replay`: determinism, third-party bags, outputs, bad bags.
+"""grass_sim.apps.replay and `grass-sim replay`: determinism, third-party bags, outputs, bad bags.
 
 Small fields only (12 m x 12 m, 256 blades per cell) so the whole file runs in well under a
 minute on two cores; speed is measured by `grass-sim bench`, not here.
@@ -15,13 +15,13 @@ from mcap.writer import Writer
 import numpy as np
 import pytest
 
-from grass_sim import cli
+from grass_sim.apps import cli
+from grass_sim.apps.replay import load_params, replay_bag, vehicle_name
 from grass_sim.errors import BagError, ParameterError
 from grass_sim.io import qos
 from grass_sim.io.bag_reader import open_bag
 from grass_sim.io.mcap_writer import SessionWriter
 from grass_sim.io.ros_types import message_definition
-from grass_sim.replay import load_params, replay_bag, vehicle_name
 
 REPO = Path(__file__).resolve().parents[1]
 BAGS = REPO / 'bags'
@@ -224,7 +224,7 @@ def test_text_summary_and_mesh_argument(small, tmp_path, capsys):
 
 def test_demo_command_wiring(small, tmp_path, capsys, monkeypatch):
     """`grass-sim demo` finds the demo bag and writes both files (patched to 0.5 s, small)."""
-    import grass_sim.replay as replay_module
+    import grass_sim.apps.replay as replay_module
 
     assert cli.find_demo_bag() == BAGS / 'demo.mcap'
     real = replay_module.replay_bag
@@ -343,7 +343,7 @@ def test_replay_applies_the_node_input_rules_and_reports_them_under_inputs(small
     """A bag with poses the node refuses: zero quaternions and NaN (rejected), a foreign frame
     (dropped_frame), stamps 1 h ahead (dropped_future), a 1 km jump (a teleport). The counts
     are known from how the bag was made; the keys are the node's stats keys."""
-    from grass_sim.inputs import COUNTERS
+    from grass_sim.core.inputs import COUNTERS
 
     path = tmp_path / 'mixed.mcap'
     kinds = (['ok'] * 40 + ['zero_q'] * 3 + ['nan'] + ['odom_frame'] * 4 + ['future'] * 2

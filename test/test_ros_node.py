@@ -32,8 +32,8 @@ from std_msgs.msg import String
 from visualization_msgs.msg import Marker, MarkerArray
 
 from grass_sim.config import EXACT_DEPTH, FieldConfig, SolverConfig, VehicleSpec
+from grass_sim.core.lod import LodConfig
 from grass_sim.errors import ParameterError
-from grass_sim.lod import LodConfig
 from grass_sim.ros import params
 from grass_sim.ros.node import GrassSimNode, main, MAP_QOS
 

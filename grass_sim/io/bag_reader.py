@@ -685,7 +685,7 @@ class PoseMessage(NamedTuple):
     """One PoseStamped or Odometry message as decoded, before any rule is applied.
 
     The fields are those of the message: nothing is dropped, normalised or rotated here, so
-    that the replay applies the node's own input rules (`grass_sim.inputs`) to each message.
+    that the replay applies the node's own input rules (`grass_sim.core.inputs`) to each message.
     """
 
     log_time_ns: int

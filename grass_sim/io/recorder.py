@@ -35,11 +35,11 @@ import struct
 import threading
 from typing import Any
 
+from grass_sim.core.trampling_map import TramplingMap
 from grass_sim.errors import GrassSimError
 from grass_sim.io import cdr
 from grass_sim.io.mcap_writer import DEFAULT_CHUNK_SIZE, SessionWriter
 from grass_sim.io.qos import make_profile, MAP_LATCHED, RELIABLE_VOLATILE, SENSOR_DATA
-from grass_sim.trampling_map import TramplingMap
 
 OCCUPANCY_GRID = 'nav_msgs/msg/OccupancyGrid'
 MARKER_ARRAY = 'visualization_msgs/msg/MarkerArray'

@@ -1,4 +1,4 @@
-"""The host step's contact mask (`grass_sim.culling`) computed by a kernel (CPU device).
+"""The host step's contact mask (`grass_sim.core.culling`) computed by a kernel (CPU device).
 
 The NumPy statement in `ContactCuller` is the reference; this is the same test over the
 patches of a window, one thread per patch, from the boxes `place_boxes` put in the map frame.

@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: Apache-2.0
 """Marker geometry of the grass by level of detail, as numpy arrays (no rclpy).
 
-What `~/markers` shows follows the levels of `grass_sim.lod` (paper §2.2, eqs. 1-5), from the
+What `~/markers` shows follows the levels of `grass_sim.core.lod` (paper §2.2, eqs. 1-5), from the
 simulation's own `patch_levels()` when it runs with a `LodConfig`, else computed for drawing
 alone from the same bands:
 
@@ -35,9 +35,9 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import warp as wp
 
-from grass_sim.control import VehiclePose
+from grass_sim.core.control import VehiclePose
+from grass_sim.core.lod import compute_levels, LodConfig, PatchLevels, texture_weight
 from grass_sim.io import cdr
-from grass_sim.lod import compute_levels, LodConfig, PatchLevels, texture_weight
 
 # Colours (r, g, b, a) of the markers.
 ROOT_COLOR = np.array([0.10, 0.28, 0.05, 1.0], np.float32)
@@ -416,7 +416,7 @@ class MarkerScene:
     patch_flat: np.ndarray
     """(P,) flattened fraction per patch."""
     grid: Any
-    """The trampling map (`grass_sim.trampling_map.TramplingMap`)."""
+    """The trampling map (`grass_sim.core.trampling_map.TramplingMap`)."""
     poses: dict[str, VehiclePose | None]
     """Last pose per vehicle."""
 
@@ -425,7 +425,7 @@ class GrassMarkers:
     """Builds the grass_sim MarkerArray of one simulation (see the module docstring)."""
 
     def __init__(self, sim: Any, line_width: float) -> None:
-        """Cache the static arrays of `sim` (a `grass_sim.simulation.Simulation`).
+        """Cache the static arrays of `sim` (a `grass_sim.core.simulation.Simulation`).
 
         Args:
             sim: The simulation; its field, model and vehicles do not change afterwards.

@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: Apache-2.0
 """The grass_sim ROS 2 node: vehicle poses in, trampling map, markers and stats out.
 
-`GrassSimNode` is a thin adapter around `grass_sim.simulation.Simulation`:
+`GrassSimNode` is a thin adapter around `grass_sim.core.simulation.Simulation`:
 
 * inputs: one `geometry_msgs/PoseStamped` or `nav_msgs/Odometry` topic per vehicle (sensor-data
   QoS, overridable through `qos_overrides.*` parameters), received as raw CDR and deserialized
@@ -10,7 +10,7 @@
   rejected; so are speeds and angular rates above `max_speed` and `max_yaw_rate`, poses stamped
   more than `future_tolerance_s` ahead of the clock are dropped, and a pose that jumps farther
   than the vehicle could move is a teleport that re-seeds it (the rules and counters:
-  `grass_sim.inputs.PoseGate`). Optionally a PoseStamped viewpoint.
+  `grass_sim.core.inputs.PoseGate`). Optionally a PoseStamped viewpoint.
 * steps at `sim_rate_hz` on the node clock (so `use_sim_time` and `/clock` work), on a worker
   thread: a fresh pose steps at once once 3/4 of a period has passed since the last step (one
   that comes sooner steps when that much has passed), and the timer steps whenever poses do
@@ -21,7 +21,7 @@
   the ROS callbacks only hand work over, so a SingleThreadedExecutor (what `grass_node` uses)
   never waits on a step.
 * levels of detail (`lod.*`, on by default): the simulation is built with a
-  `grass_sim.lod.LodConfig` and gets the viewpoint (x, y, heading) before every step. With
+  `grass_sim.core.lod.LodConfig` and gets the viewpoint (x, y, heading) before every step. With
   `lod.blades_near_vehicles` (default) the trampling map is the same as without levels.
 * `~/trampling_map` (`nav_msgs/OccupancyGrid`, KeepLast(1), reliable, transient local) after
   every step that changed it (and after a reset), and at `map_rate_hz` in any case;
@@ -88,14 +88,14 @@ from visualization_msgs.msg import MarkerArray
 import yaml
 
 from grass_sim.config import precision_name
-from grass_sim.control import VehiclePose
+from grass_sim.core.control import VehiclePose
+from grass_sim.core.inputs import held_still, pose_from_fields, POSE_TIMEOUT_S, PoseGate
+from grass_sim.core.simulation import Simulation
 from grass_sim.errors import debug_wanted, error_line, GrassSimError, ParameterError
-from grass_sim.inputs import held_still, pose_from_fields, POSE_TIMEOUT_S, PoseGate
 from grass_sim.io import cdr
 from grass_sim.io import qos as bag_qos
 from grass_sim.io.recorder import RecorderTopics, SessionRecorder
 from grass_sim.ros import markers, params
-from grass_sim.simulation import Simulation
 
 NODE_NAME = 'grass_sim'
 """Default node name: outputs are /grass_sim/trampling_map, /grass_sim/markers, ..."""
@@ -197,7 +197,7 @@ class VehicleInput:
     odometry: bool
     """True for nav_msgs/Odometry, False for geometry_msgs/PoseStamped."""
     gate: PoseGate = field(default_factory=lambda: PoseGate('map'))
-    """Acceptance rules and counters (`grass_sim.inputs`)."""
+    """Acceptance rules and counters (`grass_sim.core.inputs`)."""
     received_at_ns: int = 0
     """Node-clock time the latest accepted pose arrived [ns]."""
     arrived_s: float = 0.0
@@ -235,14 +235,14 @@ class VehicleInput:
 
     @property
     def counts(self) -> dict[str, int]:
-        """Counters reported in the stats (`grass_sim.inputs.COUNTERS`)."""
+        """Counters reported in the stats (`grass_sim.core.inputs.COUNTERS`)."""
         return self.gate.counts
 
 
 def pose_from_message(msg: PoseStamped | Odometry
                       ) -> tuple[VehiclePose, tuple[float, float, float] | None]:
     """A pose message as a `VehiclePose` (header frame) and its angular velocity [rad/s]
-    (`grass_sim.inputs.pose_from_fields`: the Odometry twist rotated from the child frame;
+    (`grass_sim.core.inputs.pose_from_fields`: the Odometry twist rotated from the child frame;
     None for a PoseStamped). Whether the pose is usable is the gate's to say."""
     pose = msg.pose.pose if isinstance(msg, Odometry) else msg.pose
     p, q = pose.position, pose.orientation
@@ -734,7 +734,7 @@ class GrassSimNode(Node):
 
     def _on_pose(self, name: str, msg: PoseStamped | Odometry) -> None:
         """Keep the newest usable pose of a vehicle, counting what is dropped or rejected
-        (the rules: `grass_sim.inputs.PoseGate`; the node clock is its now, none before the
+        (the rules: `grass_sim.core.inputs.PoseGate`; the node clock is its now, none before the
         first /clock under sim time)."""
         state = self._inputs[name]
         stamp = stamp_ns(msg)

@@ -24,9 +24,9 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.node import Node
 
 from grass_sim.config import FieldConfig, parse_precision, SolverConfig, VehicleSpec
+from grass_sim.core.inputs import InputLimits
+from grass_sim.core.lod import LodConfig
 from grass_sim.errors import ParameterError
-from grass_sim.inputs import InputLimits
-from grass_sim.lod import LodConfig
 
 PACKAGE = 'grass_sim'
 """Package name, used for the share directory."""
@@ -161,7 +161,7 @@ STATIC_PARAMS: tuple[ParamDef, ...] = (
     ParamDef('map.resolution', 0.25, 'Trampling map cell edge [m].', True,
              float_range=(0.01, 10.0)),
     ParamDef('frame_id', 'map', 'Field frame; poses in other frames are skipped.', True),
-    # Input bounds (grass_sim.inputs): structural.
+    # Input bounds (grass_sim.core.inputs): structural.
     ParamDef('max_speed', _LIMITS.max_speed,
              'Largest vehicle speed [m/s]: a faster given velocity is rejected; a pose that jumps'
              ' farther than max_speed * elapsed stamp time + 1 m is a teleport (re-seeded).',
@@ -184,7 +184,7 @@ STATIC_PARAMS: tuple[ParamDef, ...] = (
              float_range=(-TWO_PI, TWO_PI)),
     ParamDef('viewpoint.topic', 'viewpoint',
              'PoseStamped topic of the viewpoint in topic mode (relative).', True),
-    # Level of detail (grass_sim.lod): structural, the simulation cannot change it in place.
+    # Level of detail (grass_sim.core.lod): structural, the simulation cannot change it in place.
     ParamDef('lod.enabled', _LOD_ON,
              'Simulate by levels of detail (blades near the viewpoint, billboards, ground);'
              ' with lod.blades_near_vehicles the map is the same as without.' + _LOD_RO, True),

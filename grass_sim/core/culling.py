@@ -14,8 +14,8 @@ import math
 
 import numpy as np
 
-from grass_sim.control import VehicleControl
-from grass_sim.model import GrassModel
+from grass_sim.core.control import VehicleControl
+from grass_sim.core.model import GrassModel
 
 CULL_DEPTH = 6
 """Deepest tree cut whose boxes refine the cell culling to patches (never deeper than the

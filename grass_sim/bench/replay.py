@@ -1,13 +1,13 @@
 # SPDX-License-Identifier: Apache-2.0
 """Benchmark scenario `replay_demo`: the 60 s demo bag replayed offline at the node's 50 Hz.
 
-Registered with `grass_sim.bench` on import (list this module in `EXTRA_SCENARIO_MODULES`).
+Registered with `grass_sim.bench.registry` on import (listed in its SCENARIO_MODULES).
 The issue's target: at least 5x real time on the 2-core CPU, 100x on the GPU machine.
 """
 
 from __future__ import annotations
 
-from grass_sim.bench import scenario, summarize
+from grass_sim.bench.registry import scenario, summarize
 
 QUICK_DURATION_S = 5.0
 """Bag time replayed in quick mode [s]."""
@@ -28,8 +28,8 @@ def bench_replay_demo(device: str, quick: bool) -> list[dict]:
         One row: ms/step median and p99 of the core's steps, the whole replay's wall time
         [s] and `realtime_factor` (bag time stepped per second of stepping-loop wall time).
     """
-    from grass_sim.cli import find_demo_bag
-    from grass_sim.replay import replay_bag
+    from grass_sim.apps.cli import find_demo_bag
+    from grass_sim.apps.replay import replay_bag
 
     replay_bag(find_demo_bag(), device=device, progress=False, duration_s=WARMUP_DURATION_S)
     summary = replay_bag(find_demo_bag(), device=device, progress=False,

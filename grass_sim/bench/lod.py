@@ -19,10 +19,10 @@ import math
 
 import numpy as np
 
-from grass_sim.bench import scenario, summarize
+from grass_sim.bench.registry import scenario, summarize
 from grass_sim.config import EXACT_DEPTH, FieldConfig, precision_name, SolverConfig, VehicleSpec
-from grass_sim.control import VehiclePose
-from grass_sim.lod import LodConfig
+from grass_sim.core.control import VehiclePose
+from grass_sim.core.lod import LodConfig
 
 PAPER_FPS = {2: 35, 3: 33, 4: 30, 5: 26}
 """The paper's mean frame rates by precision (5,000 frames each, 9800GT, drawing included)."""
@@ -60,7 +60,7 @@ def drive_through(sim, warmup: int = 5) -> tuple[list[float], np.ndarray]:
 @scenario('paper_table1')
 def bench_paper_table1(device: str, quick: bool) -> list[dict]:
     """Table 1 scene: ms per step and touched blades for precisions 0..6 and exact."""
-    from grass_sim.simulation import Simulation
+    from grass_sim.core.simulation import Simulation
 
     field = table1_field(quick)
     lod = LodConfig(fov=0.5 * math.pi)

@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: Apache-2.0
 """Benchmark scenarios of the ROS 2 node (issue 3): `markers` and `pose_to_map`.
 
-Registered with `grass_sim.bench` on import (list this module in `EXTRA_SCENARIO_MODULES`).
+Registered with `grass_sim.bench.registry` on import (listed in its SCENARIO_MODULES).
 Both run the node in this process, in a private rclpy context on its own ROS domain with
 localhost-only discovery, so they neither see nor disturb a running graph. The issue's targets:
 >= 100,000 blade segments per MarkerArray at 10 Hz, <= 15 ms each built and published; pose in
@@ -37,7 +37,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from grass_sim.bench import scenario, summarize
+from grass_sim.bench.registry import scenario, summarize
 
 MARKER_RATE_HZ = 10.0
 """Rate the markers are built and published at in `markers` [Hz]."""
@@ -105,7 +105,7 @@ def _stamp_of(data: bytes) -> int:
 
 def _drive_in(node: Any, metres: float = 3.0) -> None:
     """Step the node's simulation with the tank driving `metres` in from the field's west edge."""
-    from grass_sim.control import VehiclePose
+    from grass_sim.core.control import VehiclePose
 
     sim = node.simulation
     x0 = sim.field.origin[0] + 1.0

@@ -18,7 +18,7 @@ class VehiclePose:
         velocity: Linear velocity (vx, vy, vz) [m/s] in the map frame, or None to derive it
             from successive poses.
         reseed: True for a pose that does not continue the vehicle's motion (a teleport, see
-            `grass_sim.inputs`): the simulation derives no velocity across it and gives the
+            `grass_sim.core.inputs`): the simulation derives no velocity across it and gives the
             vehicle zero velocity (no force) until its next distinct pose.
     """
 

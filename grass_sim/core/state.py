@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from grass_sim.core.model import GrassModel
 from grass_sim.kernels.deform import reset_blades
-from grass_sim.model import GrassModel
 
 
 @dataclass

@@ -36,7 +36,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 import math
 
-from grass_sim.control import VehiclePose
+from grass_sim.core.control import VehiclePose
 from grass_sim.errors import ParameterError
 
 COUNTERS = ('received', 'applied', 'superseded', 'dropped_stale', 'dropped_frame',

@@ -36,7 +36,7 @@ def _device_arg(p: argparse.ArgumentParser) -> None:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     """Time the benchmark scenarios."""
-    from grass_sim import bench
+    from grass_sim.bench import registry as bench
 
     result = bench.run(args.scenario or None, args.device, quick=args.quick)
     print(bench.dumps(result) if args.json else bench.format_table(result), file=_out(args))
@@ -45,7 +45,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def cmd_drive(args: argparse.Namespace) -> int:
     """Headless scenario: the built-in tank drives straight across the default field."""
-    from grass_sim.scenarios import drive_across
+    from grass_sim.apps.scenarios import drive_across
 
     summary = drive_across(out_dir=Path(args.out), device=args.device, speed=args.speed,
                            precision=args.precision, progress_bar=not args.json)
@@ -100,7 +100,7 @@ def _replay_outputs(bag: Path, out: str | None, png: str | None) -> tuple[Path, 
 
 def cmd_replay(args: argparse.Namespace) -> int:
     """Replay a bag's vehicle poses offline; write the session MCAP and the map PNG."""
-    from grass_sim.replay import replay_bag
+    from grass_sim.apps.replay import replay_bag
 
     bag = Path(args.bag)
     out, png = _replay_outputs(bag, args.out, args.png)
@@ -117,7 +117,7 @@ def find_demo_bag() -> Path:
     """`bags/demo.mcap` of the source checkout, else the installed `share/grass_sim/bags/`."""
     from grass_sim.errors import BagError
 
-    candidates = [Path(__file__).resolve().parents[1] / 'bags' / 'demo.mcap']
+    candidates = [Path(__file__).resolve().parents[2] / 'bags' / 'demo.mcap']
     prefixes = [p for p in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
     for prefix in prefixes + [sys.prefix]:
         candidates.append(Path(prefix) / 'share' / 'grass_sim' / 'bags' / 'demo.mcap')
@@ -129,7 +129,7 @@ def find_demo_bag() -> Path:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """Replay the demo bag on the default field; write out/demo_session.mcap and the PNG."""
-    from grass_sim.replay import replay_bag
+    from grass_sim.apps.replay import replay_bag
 
     bag = find_demo_bag()
     out_dir = Path(args.out_dir)

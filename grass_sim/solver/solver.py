@@ -1,7 +1,7 @@
 """SolverTrample: one step of collision, propagation and deformation (paper §3).
 
-`step(state, controls, dt)` culls on the host (`grass_sim.culling`), then launches kernels only
-over the patches that can be touched:
+`step(state, controls, dt)` culls on the host (`grass_sim.core.culling`), then launches kernels
+only over the patches that can be touched:
   1. the patches whose blades can reach a vehicle, for collision;
   2. the patches hit, dilated by the propagation reach, for propagation;
   3. those plus the patches still springing back from an earlier contact, for deformation.
@@ -22,8 +22,10 @@ import numpy as np
 import warp as wp
 
 from grass_sim.config import EXACT_DEPTH, SolverConfig
-from grass_sim.control import control_row, VehicleControl
-from grass_sim.culling import ContactCuller, CULL_DEPTH, dilate
+from grass_sim.core.control import control_row, VehicleControl
+from grass_sim.core.culling import ContactCuller, CULL_DEPTH, dilate
+from grass_sim.core.model import GrassModel
+from grass_sim.core.state import GrassState
 from grass_sim.kernels.collide import (
     clear_contacts,
     collide_patches,
@@ -39,9 +41,7 @@ from grass_sim.kernels.guard import find_nonfinite, restore_blades
 from grass_sim.kernels.propagate import propagate_frontier, propagate_generation
 from grass_sim.kernels.resident import finish_patches, gate_vehicle, mark_domain
 from grass_sim.kernels.trampling import mark_listed, patch_flattened
-from grass_sim.launching import drain, RecordedLaunches
-from grass_sim.model import GrassModel
-from grass_sim.state import GrassState
+from grass_sim.solver.launching import drain, RecordedLaunches
 
 SETTLE_EPS = 1.0e-3
 """A blade whose tip is this close to its lodged rest pose [m] snaps onto it (and is settled

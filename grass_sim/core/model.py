@@ -12,8 +12,8 @@ import numpy as np
 import warp as wp
 
 from grass_sim.config import FieldConfig, VehicleSpec
+from grass_sim.core.field import bytes_per_blade, FieldLayout, plant_blades
 from grass_sim.errors import FieldTooLargeError
-from grass_sim.field import bytes_per_blade, FieldLayout, plant_blades
 from grass_sim.vehicle import load_vehicle_mesh, ObbTree
 
 

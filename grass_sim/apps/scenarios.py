@@ -9,7 +9,7 @@ import sys
 import numpy as np
 
 from grass_sim.config import FieldConfig, parse_precision, SolverConfig, VehicleSpec
-from grass_sim.control import VehiclePose
+from grass_sim.core.control import VehiclePose
 from grass_sim.errors import ParameterError
 
 
@@ -29,8 +29,8 @@ def drive_across(*, out_dir: Path, device: str = 'cpu', speed: float = 5.0,
     Writes `out_dir/drive_map.png` and returns a summary dict (blades, steps, ms/step,
     trampled area [m^2], the PNG's path).
     """
-    from grass_sim.plotting import save_map_png
-    from grass_sim.simulation import Simulation
+    from grass_sim.apps.plotting import save_map_png
+    from grass_sim.core.simulation import Simulation
 
     if not (math.isfinite(speed) and speed > 0):
         raise ParameterError(f'speed must be a finite number > 0 m/s, got {speed}')

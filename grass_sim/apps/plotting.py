@@ -7,7 +7,7 @@ from typing import Mapping
 
 import numpy as np
 
-from grass_sim.trampling_map import TramplingMap
+from grass_sim.core.trampling_map import TramplingMap
 
 
 def save_map_png(grid: TramplingMap, path: str | Path, *,

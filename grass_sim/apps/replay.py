@@ -52,9 +52,16 @@ from grass_sim.config import (
     SolverConfig,
     VehicleSpec,
 )
-from grass_sim.control import VehiclePose
+from grass_sim.core.control import VehiclePose
+from grass_sim.core.inputs import (
+    held_still,
+    InputLimits,
+    pose_from_fields,
+    POSE_TIMEOUT_S,
+    PoseGate,
+)
+from grass_sim.core.trampling_map import TramplingMap
 from grass_sim.errors import BagError, ParameterError
-from grass_sim.inputs import held_still, InputLimits, pose_from_fields, POSE_TIMEOUT_S, PoseGate
 from grass_sim.io.bag_reader import (
     BagContents,
     open_bag,
@@ -64,7 +71,6 @@ from grass_sim.io.bag_reader import (
     PoseTrack,
 )
 from grass_sim.paths import check_writable
-from grass_sim.trampling_map import TramplingMap
 
 DEFAULT_SIM_RATE_HZ = 50.0
 DEFAULT_MAP_RATE_HZ = 2.0
@@ -390,7 +396,7 @@ def bind_vehicles(tracks: Mapping[str, PoseTrack], params: ReplayParams,
 
 class _Driver:
     """One vehicle's recorded poses fed to it as the node receives them: each message through
-    the node's input rules (`grass_sim.inputs.PoseGate`, the clock's now = its log time) when
+    the node's input rules (`grass_sim.core.inputs.PoseGate`, the clock's now = its log time) when
     bag time reaches its log time; a step takes the latest accepted pose."""
 
     def __init__(self, name: str, track: PoseTrack, messages: list[PoseMessage],
@@ -579,7 +585,7 @@ def _load(bag: str | os.PathLike, params: ReplayParams | str | os.PathLike | Non
 def _run_steps(sim: Any, drivers: list[_Driver], times: np.ndarray, params: ReplayParams,
                outputs: _Outputs, markers: bool, show_progress: bool) -> list[float]:
     """Step through `times`, writing inputs, maps and markers as they come due."""
-    from grass_sim.scenarios import progress
+    from grass_sim.apps.scenarios import progress
 
     dt = (int(times[1] - times[0]) if len(times) > 1 else
           int(round(1e9 / params.sim_rate_hz))) / 1e9
@@ -610,7 +616,7 @@ def _run_steps(sim: Any, drivers: list[_Driver], times: np.ndarray, params: Repl
 
 def _png(path: Path, grid: TramplingMap, field_config: FieldConfig,
          drivers: list[_Driver], t_end: int, bag: str) -> None:
-    from grass_sim.plotting import save_map_png
+    from grass_sim.apps.plotting import save_map_png
 
     x0, y0 = field_config.origin
     cx, cy = field_config.cells
@@ -647,7 +653,7 @@ def replay_bag(bag: str | os.PathLike, *, out: str | os.PathLike | None = None,
         OutputError: `out` or `png` cannot be written (checked before anything runs).
         ParameterError, MeshError, FieldTooLargeError: Bad parameters or mesh.
     """
-    from grass_sim.simulation import Simulation
+    from grass_sim.core.simulation import Simulation
 
     t_start = time.perf_counter()
     for path, what in ((out, 'output MCAP'), (png, 'map PNG')):

@@ -19,14 +19,14 @@ import numpy as np
 import warp as wp
 
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
-from grass_sim.control import VehicleControl, VehiclePose
+from grass_sim.core.control import VehicleControl, VehiclePose
+from grass_sim.core.inputs import InputLimits
+from grass_sim.core.lod import LodConfig, LodController, PatchLevels
+from grass_sim.core.model import build_model, check_field_fits, GrassModel
+from grass_sim.core.state import GrassState, new_state, reset_state
+from grass_sim.core.trampling_map import MapSampler, TramplingMap
 from grass_sim.errors import ParameterError
-from grass_sim.inputs import InputLimits
-from grass_sim.lod import LodConfig, LodController, PatchLevels
-from grass_sim.model import build_model, check_field_fits, GrassModel
-from grass_sim.solver import SolverTrample, StepStats
-from grass_sim.state import GrassState, new_state, reset_state
-from grass_sim.trampling_map import MapSampler, TramplingMap
+from grass_sim.solver.solver import SolverTrample, StepStats
 
 log = logging.getLogger('grass_sim')
 
@@ -129,9 +129,9 @@ class Simulation:
             map_resolution: Trampling map cell edge [m]; default the patch edge.
             threads: CPU threads per launch (default: cores, at most 4).
             cull: False tests every blade every step (benchmark baseline only).
-            lod: Levels of detail from a viewpoint (see `grass_sim.lod`); None (the default)
+            lod: Levels of detail from a viewpoint (see `grass_sim.core.lod`); None (the default)
                 simulates every patch as blades.
-            limits: Input bounds (`grass_sim.inputs.InputLimits`; default 50 m/s): a given
+            limits: Input bounds (`grass_sim.core.inputs.InputLimits`; default 50 m/s): a given
                 velocity faster than `max_speed` skips the vehicle for the step, a derived one
                 (a pose jump) re-seeds it there.
         """
@@ -150,7 +150,7 @@ class Simulation:
             self._state: GrassState = new_state(self.model)
             self.lod: LodController | None = None if lod is None else LodController(self, lod)
         if limits is not None and not isinstance(limits, InputLimits):
-            raise ParameterError('limits must be a grass_sim.inputs.InputLimits')
+            raise ParameterError('limits must be a grass_sim.core.inputs.InputLimits')
         self.limits = limits or InputLimits()
         """Input bounds (read at every step)."""
         self.repaired_patches = 0
@@ -306,7 +306,7 @@ class Simulation:
     def patch_levels(self) -> PatchLevels | None:
         """Per-patch levels for drawing, or None without `lod`.
 
-        Returns a `grass_sim.lod.PatchLevels`: (patches_y, patches_x) arrays `level` (int8,
+        Returns a `grass_sim.core.lod.PatchLevels`: (patches_y, patches_x) arrays `level` (int8,
         0 blades, 1 billboard, 2 ground), `blade_alpha`, `billboard_alpha`, `ground_alpha`
         (float32 vertex alphas of eqs. 2, 1/5 and 4), `blade_count` (int32 K of eq. 3: draw the
         patch's blades `lod.draw_order[:K]`), `slope` ((py, px, 3) float32 billboard slope in

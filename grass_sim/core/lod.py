@@ -26,7 +26,7 @@ import numpy as np
 import warp as wp
 
 from grass_sim.config import FieldConfig
-from grass_sim.control import VehicleControl
+from grass_sim.core.control import VehicleControl
 from grass_sim.errors import ParameterError
 from grass_sim.kernels.billboard import billboard_tilt, billboard_to_blades, blades_to_billboard
 
