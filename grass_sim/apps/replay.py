@@ -60,6 +60,7 @@ from grass_sim.core.inputs import (
     POSE_TIMEOUT_S,
     PoseGate,
 )
+from grass_sim.core.snapshot import Snapshot
 from grass_sim.core.trampling_map import TramplingMap
 from grass_sim.errors import BagError, ParameterError
 from grass_sim.io.bag_reader import (
@@ -487,23 +488,25 @@ def _round(value: float, digits: int = 3) -> float:
 # ---- outputs ---------------------------------------------------------------------------------
 
 
-def marker_array_bytes(sim: Any, grid: TramplingMap, stamp_ns: int, frame_id: str) -> bytes:
+def marker_array_bytes(snapshot: Snapshot, vehicle_points: Mapping[str, np.ndarray],
+                       stamp_ns: int, frame_id: str) -> bytes:
     """CDR MarkerArray: DELETEALL, the ground coloured by the map, each placed vehicle.
 
-    The geometry is the node's (`grass_sim.ros.markers`, rclpy-free): the ground opaque
-    everywhere (no viewpoint offline), the vehicles' meshes at their last poses.
+    Reads only `snapshot` (`Simulation.snapshot()`). The geometry is the node's
+    (`grass_sim.ros.markers`, rclpy-free): the ground opaque everywhere (no viewpoint offline),
+    the vehicles' meshes (`vehicle_points`: (T * 3, 3) vertices per name, vehicle frame [m]) at
+    their last poses.
     """
     from grass_sim.io import cdr
     from grass_sim.ros import markers
 
+    grid = snapshot.trampling_map
     header = cdr.HeaderSpec.from_nanoseconds(stamp_ns, frame_id)
     points, colors = markers.ground(grid.data, grid.origin, grid.resolution)
     specs = [cdr.MarkerSpec(header=header, action=cdr.DELETEALL),
              cdr.MarkerSpec(header=header, ns='ground', type=cdr.TRIANGLE_LIST,
                             points=points, colors=colors)]
-    poses = {name: sim.vehicle_pose(name) for name in sim.vehicle_names}
-    vehicle_points = {name: sim.vehicle_triangles(name).reshape(-1, 3) for name in poses}
-    specs.extend(markers.vehicle_markers(header, poses, vehicle_points))
+    specs.extend(markers.vehicle_markers(header, dict(snapshot.poses), vehicle_points))
     return cdr.encode_marker_array(specs)
 
 
@@ -518,6 +521,7 @@ class _Outputs:
         self._inputs = [m for m in contents.messages if m.topic in set(topics)]
         self._next = 0
         self._frame = params.frame_id
+        self._vehicle_points: dict[str, np.ndarray] | None = None
         self.recorder = None
         if path is None:
             return
@@ -546,8 +550,12 @@ class _Outputs:
     def markers_due(self, t_ns: int) -> bool:
         return self.recorder is not None and self.recorder.markers_due(t_ns)
 
-    def marker(self, sim: Any, grid: TramplingMap, t_ns: int) -> None:
-        if self.recorder.record_markers(marker_array_bytes(sim, grid, t_ns, self._frame), t_ns):
+    def marker(self, sim: Any, t_ns: int) -> None:
+        if self._vehicle_points is None:
+            self._vehicle_points = {name: sim.vehicle_triangles(name).reshape(-1, 3)
+                                    for name in sim.vehicle_names}
+        data = marker_array_bytes(sim.snapshot(), self._vehicle_points, t_ns, self._frame)
+        if self.recorder.record_markers(data, t_ns):
             self.markers += 1
 
     def finish(self) -> None:
@@ -606,7 +614,7 @@ def _run_steps(sim: Any, drivers: list[_Driver], times: np.ndarray, params: Repl
                 outputs.map(sim.trampling_map(), t, int(times[0]))
                 next_map, last_map = next_map + map_period, t
             if markers and outputs.markers_due(t):
-                outputs.marker(sim, sim.trampling_map(), t)
+                outputs.marker(sim, t)
             bar.update(1)
     if last_map != int(times[-1]):
         outputs.map(sim.trampling_map(), int(times[-1]), int(times[0]))

@@ -36,6 +36,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 import math
 
+import numpy as np
+
 from grass_sim.core.control import VehiclePose
 from grass_sim.errors import ParameterError
 
@@ -273,3 +275,47 @@ def pose_from_fields(position: Sequence[float], orientation: Sequence[float],
 def held_still(pose: VehiclePose) -> VehiclePose:
     """The pose with zero velocity: a vehicle whose poses stopped coming (POSE_TIMEOUT_S)."""
     return replace(pose, velocity=(0.0, 0.0, 0.0))
+
+
+class VelocityEstimate:
+    """Velocity from successive distinct poses of one vehicle (map frame, m/s).
+
+    Between distinct poses the last estimate holds; once a pose has stayed the same for longer
+    than 2.5 times the last interval between distinct poses (at least 0.1 s), the vehicle has
+    stopped and the estimate drops to zero. A distinct pose that would give a speed above
+    `max_speed` (or that is marked `reseed`) is a teleport: the estimate restarts there at zero.
+    """
+
+    def __init__(self) -> None:
+        self.position: np.ndarray | None = None
+        self.elapsed = 0.0
+        self.interval = 0.0
+        self.velocity = np.zeros(3)
+
+    def update(self, position: np.ndarray, dt: float, max_speed: float = math.inf,
+               reseed: bool = False) -> tuple[np.ndarray, bool]:
+        """Take this step's position [m] after dt [s]; return (velocity [m/s], teleported)."""
+        self.elapsed += dt
+        if self.position is None:
+            self.position = position
+            self.elapsed = 0.0
+        elif not np.array_equal(position, self.position):
+            if not reseed and self.elapsed > 0.0:
+                with np.errstate(over='ignore', invalid='ignore'):
+                    velocity = (position - self.position) / self.elapsed
+                vx, vy, vz = velocity.tolist()
+                reseed = not math.sqrt(vx * vx + vy * vy + vz * vz) <= max_speed
+                if not reseed:
+                    self.velocity = velocity
+            if reseed:
+                self.velocity = np.zeros(3)
+                self.interval = 0.0
+                self.position = position
+                self.elapsed = 0.0
+                return self.velocity, True
+            self.interval = self.elapsed
+            self.position = position
+            self.elapsed = 0.0
+        elif self.elapsed > max(2.5 * self.interval, 0.1):
+            self.velocity = np.zeros(3)
+        return self.velocity, False

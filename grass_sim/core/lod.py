@@ -13,6 +13,10 @@ the others are billboards that a vehicle tilts by eq. 14 (kernels/billboard.py, 
 the readings of eqs. 14-19). A billboard's flattened fraction (1 - slope.z) is written into the
 trampling map's source, so the map stays correct at every level. Blade state is kept while a
 patch is a billboard (its patch is frozen: a patch left springing back resumes on return).
+
+This module is pure NumPy: the equations, `compute_levels` and `plan_levels` (one step's plan
+from the viewpoint, the vehicles and the last step's levels). What the levels carry from step to
+step and the state moves live in `grass_sim.core.lod_stage`.
 """
 
 from __future__ import annotations
@@ -20,15 +24,14 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 import math
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
-import warp as wp
 
 from grass_sim.config import FieldConfig
 from grass_sim.core.control import VehicleControl
+from grass_sim.core.field import FieldLayout
 from grass_sim.errors import ParameterError
-from grass_sim.kernels.billboard import billboard_tilt, billboard_to_blades, blades_to_billboard
 
 TWO_PI = 2.0 * math.pi
 ROUNDING = 1.0e-9
@@ -230,165 +233,62 @@ def compute_levels(field: FieldConfig, config: LodConfig, x: float, y: float,
         cell_visible=cells)
 
 
-# -- the controller -------------------------------------------------------------------------------
+# -- the plan -------------------------------------------------------------------------------------
 
-class LodController:
-    """Per step: levels from the viewpoint, the solver's blade-level mask, transfers, eq. 14."""
+@dataclass(frozen=True)
+class LodPlan:
+    """Which patches one step simulates as blades, and the switches it makes (eqs. 15-19).
 
-    def __init__(self, sim: Any, config: LodConfig):
-        """Allocate the billboard state of `sim` (a Simulation); viewpoint at the field centre."""
-        if not isinstance(config, LodConfig):
-            raise ParameterError('lod must be a LodConfig')
-        self.sim = sim
-        self.config = config
-        model = sim.model
-        layout = model.layout
-        self._shape = layout.patches[::-1]
-        self._bpp = layout.blades_per_patch
-        count = layout.patch_count
-        centers = layout.patch_centers()
-        self._centers = centers.astype(np.float64)
-        heights = model.rest_tip_z.numpy().reshape(count, self._bpp).mean(axis=1)
-        up = np.tile(np.float32([0.0, 0.0, 1.0]), (count, 1))
-        d = model.device
-        wp.load_module('grass_sim.kernels.billboard', device=d)
-        self.slope = wp.array(up, dtype=wp.vec3, device=d)
-        """Billboard slope per patch, vec3 in units of the patch's mean rest height."""
-        self._slope_switch = wp.array(up, dtype=wp.vec3, device=d)
-        self._height = wp.array(heights.astype(np.float32), dtype=wp.float32, device=d)
-        base = np.zeros((count, 3), np.float32)
-        base[:, :2] = centers
-        self._base = wp.array(base, dtype=wp.vec3, device=d)
-        self._blade = np.ones(self._shape, dtype=bool)
-        self._before = np.zeros(count, dtype=bool)
-        self._levels: PatchLevels | None = None
-        self.viewpoint = tuple(float(c) for c in model.config.center) + (0.0,)
-        """(x [m], y [m], yaw [rad]) in the map frame."""
-        self.draw_order = np.random.default_rng(model.config.seed).permutation(
-            self._bpp).astype(np.int32)
-        """A fixed order of a patch's local blade indices: draw its first K (eq. 3), spread
-        over the patch."""
+    Masks are (patches_y, patches_x) bool, row = y; ids are flat patch indices (row-major).
+    """
 
-    # -- viewpoint and levels ------------------------------------------------------------------
+    levels: PatchLevels
+    """Drawn levels for the step's viewpoint (`compute_levels`)."""
+    blade_level: np.ndarray
+    """Patches simulated as blades this step; the others are billboards (eq. 14)."""
+    leave: np.ndarray
+    """Patches leaving blade level (blades -> billboard, eqs. 15-18), int64."""
+    enter: np.ndarray
+    """Patches coming back to blade level (billboard -> blades, eq. 19), int64."""
 
-    def set_viewpoint(self, x: float, y: float, yaw: float = 0.0) -> None:
-        """Move the viewpoint (map frame x, y [m], heading yaw [rad]); used from the next step."""
-        for name, v in (('x', x), ('y', y), ('yaw', yaw)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ParameterError(f'viewpoint {name} must be a finite number, got {v!r}')
-        vp = (float(x), float(y), float(yaw))
-        if vp != self.viewpoint:
-            self.viewpoint = vp
-            self._levels = None
 
-    def levels(self) -> PatchLevels:
-        """Drawn levels for the current viewpoint (cached until it moves)."""
-        if self._levels is None:
-            self._levels = compute_levels(self.sim.model.config, self.config, *self.viewpoint)
-        return self._levels
+def near_vehicles(centers: np.ndarray, controls: Sequence[VehicleControl],
+                  radius: float) -> np.ndarray:
+    """(P,) bool: patch centres ((P, 2) map frame [m]) within radius [m] of a vehicle's origin."""
+    near = np.zeros(centers.shape[0], dtype=bool)
+    r2 = radius ** 2
+    for c in controls:
+        near |= ((centers - c.position[:2]) ** 2).sum(axis=1) <= r2
+    return near
 
-    def patch_levels(self) -> PatchLevels:
-        """`levels()` plus the billboard slopes and the blade-level mask of the last step."""
-        slope = self.slope.numpy().reshape(self._shape + (3,)).astype(np.float32)
-        return dataclasses.replace(self.levels(), slope=slope, simulated=self._blade.copy())
 
-    def reset(self) -> None:
-        """Billboards upright, every patch back at blade level (after the state's reset)."""
-        up = np.tile(np.float32([0.0, 0.0, 1.0]), (self.slope.shape[0], 1))
-        self.slope.assign(up)
-        self._slope_switch.assign(up)
-        self._blade[:] = True
+def plan_levels(field: FieldConfig, config: LodConfig, viewpoint: Sequence[float],
+                controls: Sequence[VehicleControl], unsettled: np.ndarray,
+                previous: np.ndarray, *, levels: PatchLevels | None = None,
+                centers: np.ndarray | None = None) -> LodPlan:
+    """Plan one step's levels: a pure function of its arguments (nothing is written).
 
-    # -- the step ------------------------------------------------------------------------------
+    Blade level is the drawn level 0 and, with `blades_near_vehicles`, every patch within
+    `vehicle_radius` of a vehicle and every unsettled patch (its blades still move).
 
-    def begin_step(self, controls: list[VehicleControl]) -> None:
-        """Before the solver: choose the blade-level patches, transfer those that switch."""
-        state = self.sim.state
-        blade = self.levels().level == 0
-        if self.config.blades_near_vehicles:
-            blade = blade | self._near(controls) | state.unsettled.reshape(self._shape)
-        self._transfer(blade)
-        state.unsettled[~blade.ravel()] = False     # billboards are frozen as blades
-        self.sim.solver.blade_level = blade
-        self._before = state.unsettled.copy()
-
-    def end_step(self, controls: list[VehicleControl]) -> None:
-        """After the solver: eq. 14 on billboards, eqs. 15-18 on drawn blade patches that moved."""
-        self._tilt(controls)
-        state = self.sim.state
-        moved = (self._before | state.unsettled).reshape(self._shape) & self._blade
-        moved &= self.levels().billboard_alpha > 0.0
-        if moved.any():
-            self._to_billboard(np.flatnonzero(moved.ravel()))
-
-    def _near(self, controls: list[VehicleControl]) -> np.ndarray:
-        """Patches whose centres lie within vehicle_radius of a vehicle's origin."""
-        near = np.zeros(self._centers.shape[0], dtype=bool)
-        r2 = self.config.vehicle_radius ** 2
-        for c in controls:
-            near |= ((self._centers - c.position[:2]) ** 2).sum(axis=1) <= r2
-        return near.reshape(self._shape)
-
-    def _transfer(self, blade: np.ndarray) -> None:
-        """Eqs. 15-18 for patches leaving blade level, eq. 19 for patches coming back."""
-        leave = np.flatnonzero((self._blade & ~blade).ravel())
-        enter = np.flatnonzero((~self._blade & blade).ravel())
-        if leave.size:
-            self._to_billboard(leave)
-        if enter.size:
-            self._to_blades(enter)
-            self.sim.state.unsettled[enter] = True   # resume; the solver refreshes patch_flat
-        self._blade = blade
-
-    def _ids(self, ids: np.ndarray) -> wp.array:
-        return wp.array(ids.astype(np.int32), dtype=wp.int32, device=self.sim.model.device)
-
-    def _to_billboard(self, ids: np.ndarray) -> None:
-        model, state = self.sim.model, self.sim.state
-        wp.launch(blades_to_billboard, dim=ids.size,
-                  inputs=[self._ids(ids), self._bpp, state.nodes, model.segments, model.rest_dir,
-                          self.slope, self._slope_switch], device=model.device)
-
-    def _to_blades(self, ids: np.ndarray) -> None:
-        model, state = self.sim.model, self.sim.state
-        wp.launch(billboard_to_blades, dim=ids.size * self._bpp,
-                  inputs=[self._ids(ids), 0, self._bpp, state.nodes, model.segments,
-                          model.length, state.lodge, self.slope, self._slope_switch,
-                          self.sim.solver.config.ground_clearance], device=model.device)
-
-    def _tilt(self, controls: list[VehicleControl]) -> None:
-        """Eq. 14: every billboard patch whose skeleton line meets a vehicle box tilts."""
-        if self._blade.all() or not controls:
-            return
-        model = self.sim.model
-        reach = model.max_length
-        mask = np.zeros(self._shape, dtype=bool)
-        boxes = []
-        for c in controls:
-            center, axes, half = self._boxes(c)
-            ext = (np.abs(axes) * half[:, :, None]).sum(axis=1)
-            lo, hi = center - ext, center + ext
-            keep = (lo[:, 2] <= reach) & (hi[:, 2] >= 0.0)
-            for a, b in zip(lo[keep], hi[keep]):
-                x0, x1, y0, y1 = model.layout.patch_range(a[:2] - reach, b[:2] + reach)
-                mask[y0:y1, x0:x1] = True
-            boxes.append((center[keep], axes[keep], half[keep]))
-        ids = np.flatnonzero((mask & ~self._blade).ravel())
-        if ids.size == 0:
-            return
-        center, axes, half = (np.concatenate(parts).astype(np.float32) for parts in zip(*boxes))
-        d = model.device
-        wp.launch(billboard_tilt, dim=ids.size, inputs=[
-            self._ids(ids), self._base, self._height, wp.array(center, dtype=wp.vec3, device=d),
-            wp.array(axes, dtype=wp.mat33, device=d), wp.array(half, dtype=wp.vec3, device=d),
-            len(center), self.config.billboard_gain, self.sim.solver.config.ground_clearance,
-            self.slope, self.sim.state.patch_flat], device=d)
-
-    def _boxes(self, control: VehicleControl) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The vehicle's tree cut at billboard_depth, map frame: centres, axes (rows), halves."""
-        tree = self.sim.model.vehicles[control.index].tree
-        nodes = tree.cut(self.config.billboard_depth)
-        rot = control.rotation
-        center = tree.center[nodes].astype(np.float64) @ rot.T + control.position
-        axes = tree.axes[nodes].astype(np.float64) @ rot.T
-        return center, axes, tree.half[nodes].astype(np.float64)
+    Args:
+        field: The field's layout.
+        config: Bands, field of view and the blade-level rules.
+        viewpoint: (x [m], y [m], yaw [rad]) in the map frame.
+        controls: The vehicles of the step (map-frame positions).
+        unsettled: (P,) bool, patches whose blades still move (`GrassState.unsettled`).
+        previous: (patches_y, patches_x) bool, the blade level of the previous step.
+        levels: `compute_levels(field, config, *viewpoint)` when the caller has it.
+        centers: Patch centres (P, 2) float64 map frame [m] when the caller has them.
+    """
+    if levels is None:
+        levels = compute_levels(field, config, *viewpoint)
+    shape = levels.level.shape
+    blade = levels.level == 0
+    if config.blades_near_vehicles:
+        if centers is None:
+            centers = FieldLayout(field).patch_centers().astype(np.float64)
+        near = near_vehicles(centers, controls, config.vehicle_radius)
+        blade = blade | near.reshape(shape) | np.asarray(unsettled).reshape(shape)
+    return LodPlan(levels, blade, np.flatnonzero((previous & ~blade).ravel()),
+                   np.flatnonzero((~previous & blade).ravel()))

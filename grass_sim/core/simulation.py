@@ -5,13 +5,16 @@
     grid = sim.trampling_map()
 
 Every entry point (CLI, node, replay, bench, tests) goes through `step`, so all run the same code.
+One step flows forward: poses -> vehicle controls -> level-of-detail plan (`LodStage.plan`, from
+the viewpoint, an input) -> switches (`LodStage.begin`) -> solver step -> state guard ->
+flattened fractions -> billboards (`LodStage.finish`). Outputs read `snapshot()`, taken at most
+once per step.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 import logging
-import math
 import time
 from typing import Mapping, Sequence
 
@@ -20,9 +23,11 @@ import warp as wp
 
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.core.control import VehicleControl, VehiclePose
-from grass_sim.core.inputs import InputLimits
-from grass_sim.core.lod import LodConfig, LodController, PatchLevels
+from grass_sim.core.inputs import InputLimits, VelocityEstimate
+from grass_sim.core.lod import LodConfig, PatchLevels
+from grass_sim.core.lod_stage import LodStage
 from grass_sim.core.model import build_model, check_field_fits, GrassModel
+from grass_sim.core.snapshot import make_snapshot, Snapshot, SnapshotValidity
 from grass_sim.core.state import GrassState, new_state, reset_state
 from grass_sim.core.trampling_map import MapSampler, TramplingMap
 from grass_sim.errors import ParameterError
@@ -66,50 +71,6 @@ def resolve_device(device: str | None) -> str:
     raise ParameterError(f'device must be auto, cpu or cuda, got {device!r}')
 
 
-class _VelocityEstimate:
-    """Velocity from successive distinct poses of one vehicle (map frame, m/s).
-
-    Between distinct poses the last estimate holds; once a pose has stayed the same for longer
-    than 2.5 times the last interval between distinct poses (at least 0.1 s), the vehicle has
-    stopped and the estimate drops to zero. A distinct pose that would give a speed above
-    `max_speed` (or that is marked `reseed`) is a teleport: the estimate restarts there at zero.
-    """
-
-    def __init__(self) -> None:
-        self.position: np.ndarray | None = None
-        self.elapsed = 0.0
-        self.interval = 0.0
-        self.velocity = np.zeros(3)
-
-    def update(self, position: np.ndarray, dt: float, max_speed: float = math.inf,
-               reseed: bool = False) -> tuple[np.ndarray, bool]:
-        """Take this step's position [m] after dt [s]; return (velocity [m/s], teleported)."""
-        self.elapsed += dt
-        if self.position is None:
-            self.position = position
-            self.elapsed = 0.0
-        elif not np.array_equal(position, self.position):
-            if not reseed and self.elapsed > 0.0:
-                with np.errstate(over='ignore', invalid='ignore'):
-                    velocity = (position - self.position) / self.elapsed
-                vx, vy, vz = velocity.tolist()
-                reseed = not math.sqrt(vx * vx + vy * vy + vz * vz) <= max_speed
-                if not reseed:
-                    self.velocity = velocity
-            if reseed:
-                self.velocity = np.zeros(3)
-                self.interval = 0.0
-                self.position = position
-                self.elapsed = 0.0
-                return self.velocity, True
-            self.interval = self.elapsed
-            self.position = position
-            self.elapsed = 0.0
-        elif self.elapsed > max(2.5 * self.interval, 0.1):
-            self.velocity = np.zeros(3)
-        return self.velocity, False
-
-
 class Simulation:
     """A field, its vehicles, the solver and the state, on one Warp device."""
 
@@ -148,17 +109,21 @@ class Simulation:
             self.solver = SolverTrample(self.model, solver or SolverConfig(), threads=threads,
                                         cull=cull)
             self._state: GrassState = new_state(self.model)
-            self.lod: LodController | None = None if lod is None else LodController(self, lod)
+            self.lod: LodStage | None = None if lod is None else LodStage(self.model, lod)
         if limits is not None and not isinstance(limits, InputLimits):
             raise ParameterError('limits must be a grass_sim.core.inputs.InputLimits')
         self.limits = limits or InputLimits()
         """Input bounds (read at every step)."""
         self.repaired_patches = 0
         """Patches the state guard restored since construction (see `StepReport`)."""
-        self._velocity = {n: _VelocityEstimate() for n in names}
+        self._velocity = {n: VelocityEstimate() for n in names}
         self._poses: dict[str, VehiclePose] = {}
         self._map: TramplingMap | None = None
         self._map_version = 0
+        self._steps = 0
+        self._version = 0
+        self._validity = SnapshotValidity()
+        self._snapshot: Snapshot | None = None
 
     # -- properties ----------------------------------------------------------------------------
 
@@ -180,7 +145,7 @@ class Simulation:
     @property
     def time(self) -> float:
         """Simulated time since the start or the last reset [s]."""
-        return self.state.time
+        return self._state.time
 
     def set_solver_config(self, config: SolverConfig) -> None:
         """Change precision or constants; takes effect at the next step."""
@@ -238,15 +203,22 @@ class Simulation:
         for name, estimate in self._velocity.items():
             if name not in used:       # time passes for a vehicle that sits out a step too
                 estimate.elapsed += dt
+        clearance = self.solver.config.ground_clearance
         with wp.ScopedDevice(self.device):
-            if self.lod is not None:
-                self.lod.begin_step(controls)
+            plan = None if self.lod is None else self.lod.plan(controls, self._state.unsettled)
+            if plan is not None:
+                self.lod.begin(plan, self.model, self._state, clearance)
+            # What the solver takes from the plan: the patches it simulates as blades.
+            self.solver.blade_level = None if plan is None else plan.blade_level
             stats: StepStats = self.solver.step(self._state, controls, float(dt))
             repaired = self.solver.repair(self._state).size
-            if self.lod is not None:
-                self.lod.end_step(controls)
+            self.solver.refresh(self._state)          # state.patch_flat up to date
+            if plan is not None:
+                self.lod.finish(plan, self.model, self._state, controls, clearance)
             if wait:
                 self.wait()
+        self._steps += 1
+        self._advance()
         if repaired:
             self.repaired_patches += repaired
             log.warning('state guard: %d patch(es) with non-finite blades restored after the '
@@ -260,9 +232,8 @@ class Simulation:
 
     @property
     def state(self) -> GrassState:
-        """The grass state (time-varying arrays), its per-patch flattened fractions brought up
-        to date (`SolverTrample.refresh`)."""
-        self.solver.refresh(self._state)
+        """The grass state (time-varying arrays); each step leaves its per-patch flattened
+        fractions up to date. Outputs read `snapshot()` instead."""
         return self._state
 
     @state.setter
@@ -281,6 +252,7 @@ class Simulation:
                 f'on {self.device}), got {type(state).__name__}')
         self._state = state
         self.solver.forget()
+        self._advance()
 
     def reset(self) -> None:
         """All grass back to rest, the map cleared, time 0, velocity estimates forgotten."""
@@ -290,18 +262,54 @@ class Simulation:
             if self.lod is not None:
                 self.lod.reset()
         for name in self._velocity:
-            self._velocity[name] = _VelocityEstimate()
+            self._velocity[name] = VelocityEstimate()
         self._poses.clear()
+        self._steps = 0
+        self._advance()
+
+    # -- the snapshot --------------------------------------------------------------------------
+
+    def _advance(self) -> None:
+        """A new version: the last snapshot is no longer current."""
+        self._version += 1
+        self._validity.current = False
+        self._validity = SnapshotValidity()
+        self._snapshot = None
+
+    def snapshot(self) -> Snapshot:
+        """What the outputs read, as of now (`grass_sim.core.snapshot.Snapshot`).
+
+        Taken at most once per step: until the next step, reset, state replacement or
+        viewpoint move, every call returns the same object (no second copy or launch).
+        """
+        if self._snapshot is not None:
+            return self._snapshot
+        with wp.ScopedDevice(self.device):
+            patch_flat = self._state.patch_flat.numpy().copy()
+            levels = None if self.lod is None else self.lod.patch_levels()
+        data = self._sampler.sample(patch_flat)
+        if self._map is None or not np.array_equal(data, self._map.data):
+            self._map_version += 1
+            self._map = TramplingMap(data, self._sampler.origin, self._sampler.resolution,
+                                     self._map_version)
+        poses = {name: self._poses.get(name) for name in self.vehicle_names}
+        self._snapshot = make_snapshot(
+            self._version, self._steps, self._state.time, self._map, patch_flat, poses,
+            None if self.lod is None else self.lod.config,
+            None if self.lod is None else self.lod.viewpoint, levels, self._state.nodes,
+            self._validity)
+        return self._snapshot
 
     # -- level of detail -----------------------------------------------------------------------
 
     def set_viewpoint(self, x: float, y: float, yaw: float = 0.0) -> None:
         """Place the level-of-detail viewpoint (map frame x, y [m], heading yaw [rad]).
 
-        Takes effect at the next step; ignored when the simulation has no `lod`.
+        An input: takes effect at the next step (and in the next `snapshot()`); ignored when
+        the simulation has no `lod`.
         """
-        if self.lod is not None:
-            self.lod.set_viewpoint(x, y, yaw)
+        if self.lod is not None and self.lod.set_viewpoint(x, y, yaw):
+            self._advance()
 
     def patch_levels(self) -> PatchLevels | None:
         """Per-patch levels for drawing, or None without `lod`.
@@ -315,27 +323,22 @@ class Simulation:
         `distance` [m], and `cell_visible` ((cells_y, cells_x) bool, False where the field of
         view culls the cell; `visible` expands it per patch). Alphas and K are 0 in culled cells.
         """
-        return None if self.lod is None else self.lod.patch_levels()
+        return self.snapshot().levels
 
     # -- outputs -------------------------------------------------------------------------------
 
     def patch_flattened(self) -> np.ndarray:
         """Mean flattened fraction per patch, (patches_y, patches_x) float32 in [0, 1]."""
         px, py = self.model.layout.patches
-        return self.state.patch_flat.numpy().reshape(py, px)
+        return self.snapshot().patch_flat.reshape(py, px)
 
     def trampling_map(self) -> TramplingMap:
         """The current trampling map (a new version whenever its content changed)."""
-        data = self._sampler.sample(self.state.patch_flat.numpy())
-        if self._map is None or not np.array_equal(data, self._map.data):
-            self._map_version += 1
-            self._map = TramplingMap(data, self._sampler.origin, self._sampler.resolution,
-                                     self._map_version)
-        return self._map
+        return self.snapshot().trampling_map
 
     def blade_vertices(self) -> np.ndarray:
         """All blade vertices, (blade_count, segments + 1, 3) float32, map frame [m]."""
-        return np.ascontiguousarray(self.state.nodes.numpy().transpose(1, 0, 2))
+        return np.ascontiguousarray(self.snapshot().blade_nodes().transpose(1, 0, 2))
 
     def blade_segments(self, center_xy: Sequence[float], radius: float,
                        max_blades: int | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -362,7 +365,7 @@ class Simulation:
         if max_blades is not None:
             order = order[:max_blades]
         ids = np.sort(ids[order])
-        nodes = self.state.nodes.numpy()[:, ids, :]
+        nodes = self.snapshot().blade_nodes(ids)
         rest_tip = self.model.rest_tip_z.numpy()[ids]
         flat = np.clip(1.0 - nodes[-1, :, 2] / np.maximum(rest_tip, 1e-6), 0.0, 1.0)
         return np.ascontiguousarray(nodes.transpose(1, 0, 2)), flat.astype(np.float32)
@@ -375,7 +378,7 @@ class Simulation:
             self._patch_heights = tips.mean(axis=1).astype(np.float32)
             self._patch_centers = self.model.layout.patch_centers()
         return (self._patch_centers, self.model.config.patch_size,
-                self.state.patch_flat.numpy().astype(np.float32), self._patch_heights)
+                self.snapshot().patch_flat.astype(np.float32), self._patch_heights)
 
     def vehicle_triangles(self, name: str) -> np.ndarray:
         """The vehicle's triangles, (T, 3, 3) float32 in the vehicle frame [m]."""

@@ -2,8 +2,8 @@
 """Marker geometry of the grass by level of detail, as numpy arrays (no rclpy).
 
 What `~/markers` shows follows the levels of `grass_sim.core.lod` (paper §2.2, eqs. 1-5), from the
-simulation's own `patch_levels()` when it runs with a `LodConfig`, else computed for drawing
-alone from the same bands:
+simulation's snapshot (`Simulation.snapshot().levels`) when it runs with a `LodConfig`, else
+computed for drawing alone from the same bands and the viewpoint given:
 
 * `blades` (LINE_LIST): the blades of level-0 patches, thinned to the first K = floor(n Kp(d))
   of each patch's fixed `draw_order` (eq. 3), vertex alpha Kp (eq. 2), coloured from the root
@@ -20,7 +20,8 @@ alone from the same bands:
 * `vehicles` (TRIANGLE_LIST): each placed vehicle's mesh at its pose.
 
 All coordinates are in the map frame [m]. `MarkerScene` is what `GrassMarkers.capture` copies
-from the simulation (call it under the simulation's lock); `GrassMarkers.specs` then builds the
+from the simulation's snapshot (call it under the simulation's lock; it never sets the
+simulation's viewpoint, an input); `GrassMarkers.specs` then builds the
 `cdr.MarkerSpec` list without touching the simulation. The offline replay shares `ground` and
 `vehicle_markers`.
 """
@@ -33,7 +34,6 @@ import math
 from typing import Any, Mapping, Sequence
 
 import numpy as np
-import warp as wp
 
 from grass_sim.core.control import VehiclePose
 from grass_sim.core.lod import compute_levels, LodConfig, PatchLevels, texture_weight
@@ -371,30 +371,6 @@ def select_blades(levels: PatchLevels, blades_per_patch: int, draw_order: np.nda
     return BladeSelection(ids, patches, k, cut)
 
 
-@wp.kernel
-def _gather_nodes(nodes: wp.array2d(dtype=wp.vec3), ids: wp.array(dtype=wp.int32),
-                  out: wp.array2d(dtype=wp.vec3)):
-    row, j = wp.tid()
-    out[row, j] = nodes[row, ids[j]]
-
-
-def gather_nodes(nodes: wp.array2d, ids: np.ndarray) -> np.ndarray:
-    """Vertices of some blades, (segments + 1, k, 3) float32 on the host (a copy).
-
-    On the CPU `nodes` is read in place; on a GPU only the selected blades are copied back.
-    """
-    if len(ids) == 0:
-        return np.zeros((nodes.shape[0], 0, 3), np.float32)
-    if nodes.device.is_cpu:
-        return np.take(nodes.numpy(), ids, axis=1)     # faster than fancy indexing
-    device = nodes.device
-    index = wp.array(np.asarray(ids, np.int32), dtype=wp.int32, device=device)
-    out = wp.empty((nodes.shape[0], len(ids)), dtype=wp.vec3, device=device)
-    wp.launch(_gather_nodes, dim=out.shape, inputs=[nodes, index], outputs=[out],
-              device=device)
-    return out.numpy()
-
-
 # ---- scenes ----------------------------------------------------------------------------------
 
 @dataclass
@@ -448,9 +424,11 @@ class GrassMarkers:
 
     def levels(self, sim: Any, lod: LodConfig, viewpoint: Sequence[float]
                ) -> tuple[PatchLevels, tuple[float, float, float]]:
-        """Return the simulation's levels and viewpoint if it has a lod, else compute them."""
-        if sim.lod is not None:
-            return sim.patch_levels(), tuple(float(v) for v in sim.lod.viewpoint)
+        """Return the levels and viewpoint of the simulation's snapshot if it has a lod, else
+        compute them for `lod` and `viewpoint` ((x [m], y [m], yaw [rad]), map frame)."""
+        snap = sim.snapshot()
+        if snap.levels is not None:
+            return snap.levels, snap.viewpoint
         view = tuple(float(v) for v in viewpoint)
         if self._levels_key != (lod, view):
             self._levels = compute_levels(self.field, lod, *view)
@@ -459,7 +437,8 @@ class GrassMarkers:
 
     def capture(self, sim: Any, lod: LodConfig, viewpoint: Sequence[float],
                 max_blades: int) -> MarkerScene:
-        """Copy what the markers need from `sim` (hold the simulation's lock meanwhile).
+        """Copy what the markers need from `sim.snapshot()` (hold the simulation's lock
+        meanwhile).
 
         Args:
             sim: The simulation (the one given to the constructor).
@@ -468,16 +447,16 @@ class GrassMarkers:
                 simulation has no lod (else its own viewpoint is used).
             max_blades: Most blades drawn.
         """
+        snap = sim.snapshot()
         levels, view = self.levels(sim, lod, viewpoint)
-        config = sim.lod.config if sim.lod is not None else lod
+        config = snap.lod if snap.lod is not None else lod
         selection = select_blades(levels, self.blades_per_patch, self.draw_order, max_blades)
-        nodes = gather_nodes(sim.state.nodes, selection.ids)
+        nodes = snap.blade_nodes(selection.ids)
         rest = self.rest_tip_z[selection.ids]
         flat = np.clip(1.0 - nodes[-1, :, 2] / np.maximum(rest, 1e-6), 0.0, 1.0)
-        _, _, patch_flat, _ = sim.patch_state()
-        poses = {name: sim.vehicle_pose(name) for name in self.vehicle_points}
-        return MarkerScene(view, config, levels, selection, nodes, flat, patch_flat,
-                           sim.trampling_map(), poses)
+        poses = {name: snap.poses.get(name) for name in self.vehicle_points}
+        return MarkerScene(view, config, levels, selection, nodes, flat, snap.patch_flat,
+                           snap.trampling_map, poses)
 
     def specs(self, scene: MarkerScene, header: cdr.HeaderSpec) -> list[cdr.MarkerSpec]:
         """Return the markers: DELETEALL, blades, billboards, ground, vehicles.
