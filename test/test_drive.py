@@ -217,7 +217,7 @@ def test_coarser_map_is_the_block_mean_of_the_patch_map():
     # 0.75 m (3 x 3, the last row of cells holding only one row of patches).
     for res, block in ((1.0, 4), (0.75, 3)):
         sampler = MapSampler(sim.field, res)
-        data = sampler.sample(sim.state.patch_flat.numpy())
+        data = sampler.sample(sim.snapshot().patch_flat)
         assert data.shape == (math.ceil(4.0 / res), math.ceil(6.0 / res))
         assert sampler.origin == pytest.approx((-3.0, -2.0))
         assert data.min() >= 0
