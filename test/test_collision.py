@@ -437,7 +437,7 @@ def test_patch_boxes_follow_blades_laid_on_a_new_pose_without_moving():
         wp.array(np.arange(count, dtype=np.int32)), 0, bpp, state.nodes, model.segments,
         model.length, state.lodge, wp.array(slope, dtype=wp.vec3),
         wp.array(up, dtype=wp.vec3), 0.02])
-    state.unsettled[:] = True                       # what LodController._transfer does
+    state.unsettled[:] = True                       # what LodStage.begin does
     nodes, lodge = state.nodes.numpy().copy(), state.lodge.numpy().copy()
     sim.step({}, 0.05)
     assert np.array_equal(sim.state.nodes.numpy(), nodes), 'laid exactly on the lodged pose'

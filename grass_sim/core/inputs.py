@@ -26,6 +26,8 @@ An accepted pose waits for the next step (`take`): `applied` when a step takes i
 
 and teleports <= applied + superseded + (1 if a pose waits else 0).
 
+`VelocityEstimate` derives a vehicle's velocity from its successive poses when none is given.
+
 Positions are in the field frame [m], velocities in the field frame [m/s], angular rates
 [rad/s], stamps and clock times in integer nanoseconds of the same clock.
 """
