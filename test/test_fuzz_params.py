@@ -12,8 +12,9 @@ from hypothesis import given, HealthCheck, settings
 from hypothesis import strategies as st
 import pytest
 
-from grass_sim.apps.replay import params_from_values, read_param_file
+from grass_sim.apps.replay import params_from_values
 from grass_sim.errors import GrassSimError
+from grass_sim.io.params_file import read_param_file
 from grass_sim.ros import params
 
 DEFAULTS = {p.name: p.default for p in params.all_params(['tank'])}
@@ -84,3 +85,21 @@ def test_the_fuzzed_parsers_do_refuse_bad_values():
         params.settings_from_values(dict(DEFAULTS, **{'map.resolution': -1.0}))
     with pytest.raises(GrassSimError, match='sim_rate_hz'):
         params_from_values({'sim_rate_hz': float('nan')})
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.dictionaries(st.sampled_from([n for n in NAMES if not n.startswith('vehicles')]),
+                       values, min_size=1, max_size=3))
+def test_node_and_replay_refuse_the_same_values_with_the_same_reason(change):
+    """One parser: a value the node refuses the replay refuses with the same message, and a
+    value the node accepts the replay accepts."""
+    node_error = replay_error = None
+    try:
+        params.settings_from_values(dict(DEFAULTS, **change))
+    except GrassSimError as exc:
+        node_error = str(exc)
+    try:
+        params_from_values(dict(change, vehicles=['tank']), 'fuzz')
+    except GrassSimError as exc:
+        replay_error = str(exc)
+    assert replay_error == node_error

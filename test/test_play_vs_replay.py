@@ -24,7 +24,8 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from ros_support import ros_context
 
-from grass_sim.apps.replay import read_param_file, replay_bag
+from grass_sim.apps.replay import replay_bag
+from grass_sim.io.params_file import read_param_file
 from grass_sim.ros.node import GrassSimNode
 from grass_sim.ros.play import BagPlayer
 

@@ -227,7 +227,7 @@ def test_descriptors_mark_structural_parameters_read_only() -> None:
     assert not read_only & {'precision', 'sim_rate_hz', 'map_rate_hz', 'marker_rate_hz',
                             'propagation.attenuation', 'bending.gain', 'bending.weights'}
     for p in params.all_params(['tank']):
-        assert p.descriptor().description
+        assert params.descriptor(p).description
 
 
 def test_default_params_file_falls_back_to_sys_prefix(monkeypatch) -> None:

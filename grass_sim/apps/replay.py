@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, replace
-import math
 import os
 from pathlib import Path
 import re
@@ -47,7 +46,6 @@ import yaml
 
 from grass_sim.config import (
     FieldConfig,
-    parse_precision,
     precision_name,
     SolverConfig,
     VehicleSpec,
@@ -60,8 +58,10 @@ from grass_sim.core.inputs import (
     POSE_TIMEOUT_S,
     PoseGate,
 )
+from grass_sim.core.parameters import all_params
+from grass_sim.core.settings import settings_from_values, vehicle_names
 from grass_sim.core.trampling_map import TramplingMap
-from grass_sim.errors import BagError, ParameterError
+from grass_sim.errors import BagError
 from grass_sim.io.bag_reader import (
     BagContents,
     open_bag,
@@ -70,6 +70,7 @@ from grass_sim.io.bag_reader import (
     PoseMessage,
     PoseTrack,
 )
+from grass_sim.io.params_file import read_param_file
 from grass_sim.paths import check_writable
 
 DEFAULT_SIM_RATE_HZ = 50.0
@@ -79,8 +80,6 @@ DEFAULT_MAP_RESOLUTION = 0.25
 MESSAGE_TYPES = {'PoseStamped': 'geometry_msgs/msg/PoseStamped',
                  'Odometry': 'nav_msgs/msg/Odometry'}
 _TOPIC_SUFFIXES = ('pose', 'odom', 'odometry', 'pose_stamped', 'poses')
-_NODE_ONLY_KEYS = ('use_sim_time', 'device', 'viewpoint.', 'markers.', 'qos_overrides.',
-                   'record.', 'lod.', 'start_type_description_service')
 _SOLVER_KEYS = {'propagation.attenuation': 'attenuation',
                 'propagation.life_threshold': 'life_threshold',
                 'propagation.max_generations': 'max_generations', 'bending.gain': 'bend_gain',
@@ -88,7 +87,6 @@ _SOLVER_KEYS = {'propagation.attenuation': 'attenuation',
 _FIELD_VECTORS = ('size', 'center', 'height_range', 'width_range', 'stiffness_range')
 _FIELD_SCALARS = ('cell_size', 'patches_per_cell', 'blades_per_cell', 'segments', 'lean_max',
                   'seed')
-_VEHICLE_KEYS = ('topic', 'type', 'mesh', 'scale', 'offset', 'qos')
 
 
 # ---- parameters ------------------------------------------------------------------------------
@@ -120,108 +118,6 @@ class ReplayParams:
     """Bounds on the vehicle inputs (`max_speed`, `max_yaw_rate`, `future_tolerance_s`)."""
 
 
-def _node_sections(data: Any, path: tuple[str, ...] = ()) -> list[tuple[str, dict]]:
-    """(node path, ros__parameters) of every section of a parameter file."""
-    sections = []
-    if isinstance(data, dict):
-        for key, value in data.items():
-            if key == 'ros__parameters' and isinstance(value, dict):
-                sections.append(('/'.join(path), value))
-            elif isinstance(value, dict):
-                sections.extend(_node_sections(value, path + (str(key).strip('/'),)))
-    return sections
-
-
-def _flatten(values: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
-    """Nested parameter dicts to dotted names (`field: {size: ..}` -> `field.size`)."""
-    flat: dict[str, Any] = {}
-    for key, value in values.items():
-        name = f'{prefix}{key}'
-        if isinstance(value, dict):
-            flat.update(_flatten(value, name + '.'))
-        else:
-            flat[name] = value
-    return flat
-
-
-def read_param_file(path: str | os.PathLike) -> dict[str, Any]:
-    """Flat parameter values for node `grass_sim` from a ROS 2 parameter file.
-
-    Wildcard sections (`/**`, `/*`) are applied first, then sections for `grass_sim` (also
-    `/grass_sim` or `/ns/grass_sim`), so the node's own values win.
-
-    Raises:
-        ParameterError: Unreadable file, bad YAML, or no section for this node.
-    """
-    path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding='utf-8'))
-    except OSError as exc:
-        raise ParameterError(f'{path}: cannot read the parameter file ({exc.strerror})') from None
-    except UnicodeDecodeError as exc:
-        raise ParameterError(f'{path}: not a text file (byte {exc.start} is not UTF-8)') from None
-    except yaml.YAMLError as exc:
-        raise ParameterError(f'{path}: not valid YAML ({" ".join(str(exc).split())})') from None
-    sections = _node_sections(data)
-    wild = [v for p, v in sections if '*' in p]
-    mine = [v for p, v in sections if '*' not in p and p.split('/')[-1] == 'grass_sim']
-    if not wild and not mine:
-        raise ParameterError(
-            f'{path}: no "grass_sim:" or "/**:" section with "ros__parameters:"')
-    values: dict[str, Any] = {}
-    for section in wild + mine:
-        values.update(_flatten(section))
-    return values
-
-
-def _number(values: Mapping[str, Any], name: str, default: float) -> float:
-    value = values.get(name, default)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(
-            value):
-        raise ParameterError(f'{name} must be a finite number, got {value!r}')
-    return float(value)
-
-
-def _vector(values: Mapping[str, Any], name: str, default: tuple, length: int) -> tuple:
-    value = values.get(name, default)
-    try:
-        items = tuple(float(v) for v in value)
-    except (TypeError, ValueError):
-        raise ParameterError(f'{name} must be a list of {length} numbers, got {value!r}') from None
-    if len(items) != length or not all(math.isfinite(v) for v in items):
-        raise ParameterError(f'{name} must be {length} finite numbers, got {value!r}')
-    return items
-
-
-def _field(values: Mapping[str, Any]) -> FieldConfig:
-    base = FieldConfig()
-    changes = {}
-    for key in _FIELD_VECTORS:
-        if f'field.{key}' in values:
-            changes[key] = _vector(values, f'field.{key}', getattr(base, key), 2)
-    for key in _FIELD_SCALARS:
-        if f'field.{key}' in values:
-            changes[key] = values[f'field.{key}']
-    return base.replace(**changes)
-
-
-def _solver(values: Mapping[str, Any]) -> SolverConfig:
-    changes: dict[str, Any] = {}
-    if 'precision' in values:
-        changes['precision'] = parse_precision(values['precision'])
-    for name, key in _SOLVER_KEYS.items():
-        if name in values:
-            value = values[name]
-            changes[key] = value if key == 'max_generations' else _number(values, name, 0.0)
-    if 'bending.weights' in values:
-        m, a, b, c = _vector(values, 'bending.weights', (), 4)
-        changes.update(weight_m=m, weight_a=a, weight_b=b, weight_c=c)
-    try:
-        return SolverConfig().replace(**changes)
-    except ParameterError as exc:
-        raise ParameterError(f'solver parameters: {exc}') from None
-
-
 def _absolute_topic(topic: str, node: str = 'grass_sim') -> str:
     topic = topic.strip()
     if topic.startswith('~/'):
@@ -229,81 +125,43 @@ def _absolute_topic(topic: str, node: str = 'grass_sim') -> str:
     return topic if topic.startswith('/') else '/' + topic
 
 
-def _vehicle(values: Mapping[str, Any], name: str) -> VehicleSpec:
-    prefix = f'vehicles.{name}.'
-    topic = values.get(prefix + 'topic', f'{name}/pose')
-    kind = values.get(prefix + 'type', 'PoseStamped')
-    if not isinstance(topic, str) or not topic.strip():
-        raise ParameterError(f'{prefix}topic must be a non-empty string, got {topic!r}')
-    if kind not in MESSAGE_TYPES:
-        raise ParameterError(f'{prefix}type must be PoseStamped or Odometry, got {kind!r}')
-    mesh = values.get(prefix + 'mesh', 'builtin:tank')
-    if not isinstance(mesh, str):
-        raise ParameterError(f'{prefix}mesh must be a string, got {mesh!r}')
-    return VehicleSpec(
-        name=name, mesh=mesh, scale=_vector(values, prefix + 'scale', (1.0, 1.0, 1.0), 3),
-        offset=_vector(values, prefix + 'offset', (0.0, 0.0, 0.0), 3),
-        extra={'topic': _absolute_topic(topic), 'type': MESSAGE_TYPES[kind]})
-
-
-def _vehicles(values: Mapping[str, Any]) -> tuple[VehicleSpec, ...] | None:
-    if 'vehicles' not in values:
-        return None
-    names = values['vehicles']
-    if isinstance(names, str) or not isinstance(names, list) or not all(
-            isinstance(n, str) and re.match(r'^[A-Za-z][A-Za-z0-9_]*$', n) for n in names):
-        raise ParameterError(f'vehicles must be a list of names (letters, digits, _), '
-                             f'got {names!r}')
-    if len(set(names)) != len(names):
-        raise ParameterError(f'vehicles must be unique, got {names!r}')
-    return tuple(_vehicle(values, n) for n in names)
-
-
-def _unknown_keys(values: Mapping[str, Any], names: tuple[str, ...]) -> list[str]:
-    known = {'precision', 'map.resolution', 'sim_rate_hz', 'map_rate_hz', 'marker_rate_hz',
-             'max_speed', 'max_yaw_rate', 'future_tolerance_s',
-             'frame_id', 'vehicles', 'bending.weights', *_SOLVER_KEYS,
-             *(f'field.{k}' for k in _FIELD_VECTORS + _FIELD_SCALARS),
-             *(f'vehicles.{n}.{k}' for n in names for k in _VEHICLE_KEYS)}
-    return sorted(k for k in values if k not in known and not k.startswith(_NODE_ONLY_KEYS))
+_ROS_ONLY = ('use_sim_time', 'start_type_description_service')
+"""Parameters rclpy itself declares; a parameter file may hold them."""
 
 
 def params_from_values(values: Mapping[str, Any], source: str = '',
                        warnings: list[str] | None = None) -> ReplayParams:
-    """ReplayParams from flat parameter values; missing keys keep the node's defaults.
+    """ReplayParams from flat parameter values, through the node's own conversion
+    (`grass_sim.core.settings.settings_from_values`): missing names take the node's defaults,
+    and a value the node would refuse is refused here with the same message. Without a
+    `vehicles` list the vehicles come from the bag's pose topics; `marker_rate_hz` defaults to
+    DEFAULT_MARKER_RATE_HZ offline.
 
     Raises:
         ParameterError: A value is invalid (the message names the parameter).
     """
-    vehicles = _vehicles(values)
-    rates = {k: _number(values, k, d) for k, d in (
-        ('sim_rate_hz', DEFAULT_SIM_RATE_HZ), ('map_rate_hz', DEFAULT_MAP_RATE_HZ),
-        ('marker_rate_hz', DEFAULT_MARKER_RATE_HZ))}
-    if rates['sim_rate_hz'] <= 0.0:
-        raise ParameterError(f'sim_rate_hz must be > 0 Hz, got {rates["sim_rate_hz"]!r}')
-    if rates['map_rate_hz'] < 0.0 or rates['marker_rate_hz'] < 0.0:
-        raise ParameterError('map_rate_hz and marker_rate_hz must be >= 0 Hz')
-    resolution = _number(values, 'map.resolution', DEFAULT_MAP_RESOLUTION)
-    if resolution <= 0.0:
-        raise ParameterError(f'map.resolution must be > 0 m, got {resolution!r}')
-    frame_id = values.get('frame_id', 'map')
-    if not isinstance(frame_id, str) or not frame_id.strip():
-        raise ParameterError(f'frame_id must be a non-empty string, got {frame_id!r}')
-    unknown = _unknown_keys(values, tuple(v.name for v in vehicles or ()))
+    names = vehicle_names(values) if 'vehicles' in values else ()
+    defaults = {p.name: p.default for p in all_params(names)}
+    unknown = sorted(k for k in values if k not in defaults and k not in _ROS_ONLY
+                     and not k.startswith('qos_overrides.'))
     if unknown and warnings is not None:
         warnings.append(f'{source or "parameters"}: unknown parameters ignored: '
                         f'{", ".join(unknown)}')
-    try:
-        limits = InputLimits(**{k: _number(values, k, getattr(InputLimits(), k))
-                                for k in ('max_speed', 'max_yaw_rate', 'future_tolerance_s')})
-    except ParameterError as exc:
-        raise ParameterError(f'input bounds: {exc}') from None
+    given = {k: v for k, v in values.items() if k in defaults}
+    if 'vehicles' not in values:     # from the bag; the node's viewpoint rules need none
+        defaults.update({'vehicles': [], 'viewpoint.mode': 'point', 'viewpoint.vehicle': ''})
+    settings = settings_from_values({**defaults, **given})
+    vehicles = None
+    if 'vehicles' in values:
+        vehicles = tuple(replace(v, extra={'topic': _absolute_topic(v.extra['topic']),
+                                           'type': MESSAGE_TYPES[v.extra['type']]})
+                         for v in settings.vehicles)
     return ReplayParams(
-        limits=limits,
-        field=_field(values), solver=_solver(values), map_resolution=resolution,
-        sim_rate_hz=rates['sim_rate_hz'], map_rate_hz=rates['map_rate_hz'],
-        marker_rate_hz=rates['marker_rate_hz'], frame_id=frame_id.strip(), vehicles=vehicles,
-        source=source)
+        field=settings.field, solver=settings.solver, map_resolution=settings.map_resolution,
+        sim_rate_hz=settings.rates.sim_hz, map_rate_hz=settings.rates.map_hz,
+        marker_rate_hz=(settings.rates.marker_hz if 'marker_rate_hz' in values
+                        else DEFAULT_MARKER_RATE_HZ),
+        frame_id=settings.frame_id, vehicles=vehicles, source=source, limits=settings.inputs)
 
 
 def load_params(path: str | os.PathLike, warnings: list[str] | None = None) -> ReplayParams:
