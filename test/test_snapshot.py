@@ -93,7 +93,9 @@ def test_snapshot_is_taken_once_per_step(lod, monkeypatch):
     _ = sim.state                                          # a plain read
     assert not launches, 'reading the state launched a kernel'
     first = sim.snapshot()
-    assert sim.snapshot() is first and not launches
+    summed = len(launches)      # the step's first snapshot sums the moved patches, once
+    assert summed <= 1
+    assert sim.snapshot() is first and len(launches) == summed
     assert sim.trampling_map() is first.trampling_map
     assert (sim.patch_levels() is first.levels) and first.step == 10
     with pytest.raises(ValueError):

@@ -212,8 +212,10 @@ class Simulation:
             self.solver.blade_level = None if plan is None else plan.blade_level
             stats: StepStats = self.solver.step(self._state, controls, float(dt))
             repaired = self.solver.repair(self._state).size
-            self.solver.refresh(self._state)          # state.patch_flat up to date
             if plan is not None:
+                # The transfers read the flattened fractions; without levels they are summed
+                # when an output reads them (`snapshot`), once however many steps went by.
+                self.solver.refresh(self._state)
                 self.lod.finish(plan, self.model, self._state, controls, clearance)
             if wait:
                 self.wait()
@@ -232,8 +234,9 @@ class Simulation:
 
     @property
     def state(self) -> GrassState:
-        """The grass state (time-varying arrays); each step leaves its per-patch flattened
-        fractions up to date. Outputs read `snapshot()` instead."""
+        """The grass state (time-varying arrays), as it is: reading it launches nothing, so its
+        per-patch flattened fractions (`patch_flat`) are those of the last `snapshot()`; outputs
+        read the snapshot."""
         return self._state
 
     @state.setter
@@ -285,6 +288,7 @@ class Simulation:
         if self._snapshot is not None:
             return self._snapshot
         with wp.ScopedDevice(self.device):
+            self.solver.refresh(self._state)      # the fractions of the patches that moved
             patch_flat = self._state.patch_flat.numpy().copy()
             levels = None if self.lod is None else self.lod.patch_levels()
         data = self._sampler.sample(patch_flat)
