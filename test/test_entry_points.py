@@ -12,6 +12,7 @@ from grass_sim.apps import cli, replay
 from grass_sim.errors import DEBUG_ENV, OutputError
 from grass_sim.paths import check_writable
 from grass_sim.ros import node
+from grass_sim.ros.main import rcl_error_line
 
 REPO = Path(__file__).resolve().parents[1]
 BAG = REPO / 'bags' / 'straight_tank.mcap'
@@ -78,7 +79,7 @@ def test_grass_node_debug_from_the_environment(tmp_path, monkeypatch):
 def test_rcl_error_line_drops_the_c_source_locations():
     text = ("failed to initialize rcl: Couldn't parse params file: '--params-file x'. Error: "
             "Error opening YAML file, at /project/src/parser.c:271, at /project/src/rcl/a.c:415")
-    assert node.rcl_error_line(RuntimeError(text)) == (
+    assert rcl_error_line(RuntimeError(text)) == (
         "Couldn't parse params file: '--params-file x'. Error: Error opening YAML file")
 
 

@@ -239,7 +239,7 @@ def test_write_errors_and_a_full_backlog_are_counted_and_the_file_stays_readable
         context, tmp_path, monkeypatch) -> None:
     """A failing write (disk full) and a writer too far behind drop those messages only: they
     are counted in the stats' `record_errors`, the node goes on, the file closes readable."""
-    import grass_sim.ros.node as node_module
+    import grass_sim.ros.recording as recording_module
 
     path = tmp_path / 'errors.mcap'
     node = GrassSimNode(context=context, namespace='/recerr', parameter_overrides=overrides(
@@ -262,7 +262,7 @@ def test_write_errors_and_a_full_backlog_are_counted_and_the_file_stays_readable
             assert h.spin_until(lambda: rec.errors >= 1, 5.0)
         failed = rec.errors
         with monkeypatch.context() as patch:
-            patch.setattr(node_module, 'RECORD_BACKLOG_BYTES', 0)
+            patch.setattr(recording_module, 'RECORD_BACKLOG_BYTES', 0)
             rec.stats('{"backlog_probe": 1}')
         assert rec.errors == failed + 1
         for k in range(25):

@@ -621,7 +621,7 @@ def test_a_fresh_pose_steps_without_waiting_for_the_tick(context) -> None:
             clock.publish(Clock(clock=Time(sec=int(t), nanosec=0)))
             h.spin_for(0.05)
             t += 0.5
-        steps, last = h.node.stats()['steps'], h.node._last_step_ns
+        steps, last = h.node.stats()['steps'], h.node._scheduler.last_step_ns
         assert steps >= 1 and last is not None
         held = last + 800_000_000
         stamp = Time(sec=held // 10**9, nanosec=held % 10**9)
@@ -674,7 +674,7 @@ def test_stats_say_behind_when_steps_cannot_keep_up(context, monkeypatch) -> Non
 
 
 def test_repeated_worker_errors_are_logged_with_a_count() -> None:
-    from grass_sim.ros.node import RepeatedErrors
+    from grass_sim.ros.workers import RepeatedErrors
 
     now, logged = [0.0], []
     errors = RepeatedErrors(logged.append, interval_s=5.0, clock=lambda: now[0])
@@ -764,13 +764,13 @@ def test_a_pose_that_comes_early_steps_when_the_rate_allows(driven: Harness, mon
     monkeypatch.setattr(node_module.time, 'sleep', slept.append)
     monkeypatch.setattr(node._sim_worker, 'wake', lambda: woken.append(1))
     now = node.get_clock().now().nanoseconds
-    saved = node._last_step_ns, node._sim_tick
+    saved = node._scheduler.last_step_ns, node._sim_tick
     state = node._inputs['tank']
     was_fresh = state.fresh
     try:
         with node._input_lock:
             state.fresh = True
-        node._last_step_ns = now - int(0.05 * period_ns)     # just now
+        node._scheduler.last_step_ns = now - int(0.05 * period_ns)     # just now
         node._sim_tick = False
         steps = node.stats()['steps']
         node._sim_job()
@@ -783,13 +783,13 @@ def test_a_pose_that_comes_early_steps_when_the_rate_allows(driven: Harness, mon
         node._sim_job()                                       # no fresh pose: nothing to wait for
         assert not slept and not woken
     finally:
-        node._last_step_ns, node._sim_tick = saved
+        node._scheduler.last_step_ns, node._sim_tick = saved
         with node._input_lock:
             state.fresh = was_fresh
 
 
 def test_async_publication_is_the_default_but_a_chosen_mode_is_kept(monkeypatch) -> None:
-    from grass_sim.ros.node import PUBLICATION_MODE_ENV, use_async_publication
+    from grass_sim.ros.main import PUBLICATION_MODE_ENV, use_async_publication
 
     monkeypatch.delenv(PUBLICATION_MODE_ENV, raising=False)
     use_async_publication()

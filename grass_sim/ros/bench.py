@@ -57,7 +57,7 @@ def private_context() -> Iterator[Any]:
     Fast DDS publication mode `grass_node` uses (`use_async_publication`)."""
     import rclpy
 
-    from grass_sim.ros.node import PUBLICATION_MODE_ENV, use_async_publication
+    from grass_sim.ros.main import PUBLICATION_MODE_ENV, use_async_publication
 
     names = ('ROS_AUTOMATIC_DISCOVERY_RANGE', PUBLICATION_MODE_ENV)
     saved = {name: os.environ.get(name) for name in names}
@@ -311,7 +311,8 @@ def _run_pose_to_map(device: str, quick: bool, marker_hz: float) -> dict:
     """One run of the node with the probe; the row of the figures."""
     from rclpy.executors import SingleThreadedExecutor
 
-    from grass_sim.ros.node import _shutdown_executor, GrassSimNode, SWITCH_INTERVAL_S
+    from grass_sim.ros.main import _shutdown_executor, SWITCH_INTERVAL_S
+    from grass_sim.ros.node import GrassSimNode
 
     duration = 3.0 if quick else 20.0
     switch = sys.getswitchinterval()
@@ -425,7 +426,8 @@ def bench_node_load(device: str, quick: bool) -> list[dict]:
     `ms_per_step_*` are the node's step times."""
     from rclpy.executors import SingleThreadedExecutor
 
-    from grass_sim.ros.node import _shutdown_executor, GrassSimNode, SWITCH_INTERVAL_S
+    from grass_sim.ros.main import _shutdown_executor, SWITCH_INTERVAL_S
+    from grass_sim.ros.node import GrassSimNode
 
     duration = 4.0 if quick else 20.0
     names = [f'v{k}' for k in range(LOAD_VEHICLES)]

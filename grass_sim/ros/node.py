@@ -12,14 +12,14 @@
   than the vehicle could move is a teleport that re-seeds it (the rules and counters:
   `grass_sim.core.inputs.PoseGate`). Optionally a PoseStamped viewpoint.
 * steps at `sim_rate_hz` on the node clock (so `use_sim_time` and `/clock` work), on a worker
-  thread: a fresh pose steps at once once 3/4 of a period has passed since the last step (one
-  that comes sooner steps when that much has passed), and the timer steps whenever poses do
-  not come, so a pose does not wait for the next tick. Every
-  step gets the latest pose of every vehicle seen so far, with the Odometry twist rotated into
-  the map frame as velocity, or no velocity for PoseStamped (the core derives it). A backward
-  time jump (a bag loop) resets the grass. The outputs are built on a second worker thread;
-  the ROS callbacks only hand work over, so a SingleThreadedExecutor (what `grass_node` uses)
-  never waits on a step.
+  thread, when `grass_sim.ros.scheduler.StepScheduler` says: a fresh pose steps at once once
+  3/4 of a period has passed since the last step (one that comes sooner steps when that much
+  has passed), and the timer steps whenever poses do not come, so a pose does not wait for
+  the next tick. Every step gets the latest pose of every vehicle seen so far, with the
+  Odometry twist rotated into the map frame as velocity, or no velocity for PoseStamped (the
+  core derives it). A backward time jump (a bag loop) resets the grass. The outputs are built
+  on a second worker thread (`grass_sim.ros.workers`); the ROS callbacks only hand work over,
+  so a SingleThreadedExecutor (what `grass_node` uses) never waits on a step.
 * levels of detail (`lod.*`, on by default): the simulation is built with a
   `grass_sim.core.lod.LodConfig` and gets the viewpoint (x, y, heading) before every step. With
   `lod.blades_near_vehicles` (default) the trampling map is the same as without levels.
@@ -30,7 +30,7 @@
   `~/stats` (`std_msgs/String` holding one JSON object) at 1 Hz. The periodic map, marker and
   stats timers run on the steady clock.
 * recording (`record.path`): the session goes to a rosbag2-compatible MCAP file through
-  `grass_sim.io.recorder.SessionRecorder`: every vehicle input as received (raw bytes; log time
+  `grass_sim.ros.recording.NodeRecording`: every vehicle input as received (raw bytes; log time
   = receive time, or the node clock under `use_sim_time`), every published map, markers
   (`record.markers`, at most `record.marker_rate_hz`), stats, `/clock` under sim time and the
   parameters in effect at start (parameter-file YAML). Nothing is recorded while the node
@@ -44,31 +44,18 @@ parameters.
 
 from __future__ import annotations
 
-import collections
-from dataclasses import dataclass, field
 import json
-import math
-import os
-from pathlib import Path
-import queue
-import re
-import signal
-import struct
-import sys
 import threading
 import time
-from typing import Any, Callable, Sequence
+from typing import Any, Callable
 
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import OccupancyGrid, Odometry
 import numpy as np
 from rcl_interfaces.msg import SetParametersResult
-import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockChange, ClockType, JumpThreshold, TimeJump
 from rclpy.duration import Duration
-from rclpy.exceptions import NameValidationException, ParameterException
-from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (
@@ -80,7 +67,6 @@ from rclpy.qos import (
 )
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.serialization import deserialize_message
-from rclpy.signals import SignalHandlerOptions
 from rclpy.timer import Timer
 from rosgraph_msgs.msg import Clock as ClockMessage
 from std_msgs.msg import String
@@ -88,14 +74,19 @@ from visualization_msgs.msg import MarkerArray
 import yaml
 
 from grass_sim.config import precision_name
-from grass_sim.core.control import VehiclePose
-from grass_sim.core.inputs import held_still, pose_from_fields, POSE_TIMEOUT_S, PoseGate
+from grass_sim.core.inputs import PoseGate
 from grass_sim.core.simulation import Simulation
-from grass_sim.errors import debug_wanted, error_line, GrassSimError, ParameterError
+from grass_sim.errors import GrassSimError
 from grass_sim.io import cdr
-from grass_sim.io import qos as bag_qos
-from grass_sim.io.recorder import RecorderTopics, SessionRecorder
-from grass_sim.ros import markers, params
+from grass_sim.ros import inputs, markers, params
+from grass_sim.ros.inputs import MESSAGE_TYPE_NAMES, RELIABLE_INPUT_QOS, VehicleInput
+from grass_sim.ros.main import main
+from grass_sim.ros.recording import CLOCK_INPUT_QOS, NodeRecording
+from grass_sim.ros.scheduler import StepScheduler
+from grass_sim.ros.stats import node_stats, NodeCounters
+from grass_sim.ros.workers import RepeatedErrors, Worker
+
+__all__ = ['GrassSimNode', 'main', 'MAP_QOS', 'MARKER_QOS', 'NODE_NAME', 'STATS_QOS']
 
 NODE_NAME = 'grass_sim'
 """Default node name: outputs are /grass_sim/trampling_map, /grass_sim/markers, ..."""
@@ -107,36 +98,8 @@ LEFTOVER_TOLERANCE_NS = 500_000_000
 """After a backward jump, until the clock is back where it was, a pose stamped more than this
 ahead of the clock [ns] is a leftover from before the jump and is dropped."""
 
-STATS_WINDOW = 500
-"""Steps (and poses) the timing statistics are taken over: 10 s at 50 Hz."""
-
-RATE_WINDOW_NS = 2_000_000_000
-"""The achieved step rate (`step_rate_hz` in the stats) is counted over this much of the node
-clock [ns]."""
-
-BEHIND_SHARE = 0.9
-"""The node is `behind` when it achieves less than this share of `sim_rate_hz`."""
-
-ERROR_REPORT_S = 5.0
-"""A worker error that keeps recurring is logged again at most this often [s], with the count."""
-
-SWITCH_INTERVAL_S = 0.001
-"""Python thread switch interval `grass_node` runs with [s] (default 0.005): a step's kernel
-launches get the GIL back sooner while the output worker builds markers."""
-
-TICK_SLACK = 0.9
-"""A sim tick steps only if at least this share of a period passed since the last step."""
-
-PUBLICATION_MODE_ENV = 'RMW_FASTRTPS_PUBLICATION_MODE'
-"""Fast DDS publication mode variable; `grass_node` sets it to ASYNCHRONOUS unless it is set."""
-
-POSE_STEP_AFTER = 0.75
-"""A fresh pose steps at once if at least this share of a period passed since the last step."""
-
-FLOWING_PERIODS = 1.5
-"""Poses flow while one came within this many sim periods; ticks then step only after as
-many periods without a step."""
-
+LATENCY_LOG_LIMIT = 1_000_000
+"""Most (pose stamp, map stamp) pairs `GrassSimNode.latency_log` collects."""
 
 MAP_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
                      reliability=ReliabilityPolicy.RELIABLE,
@@ -151,362 +114,6 @@ MARKER_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
 STATS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 """Stats QoS."""
 
-RELIABLE_INPUT_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST,
-                                reliability=ReliabilityPolicy.RELIABLE)
-"""Input QoS for `vehicles.<name>.qos: reliable`."""
-
-RECORD_BACKLOG_BYTES = 512 * 1024 * 1024
-"""Most bytes of messages waiting for the recording's writer thread; beyond, new ones drop."""
-
-LATENCY_LOG_LIMIT = 1_000_000
-"""Most (pose stamp, map stamp) pairs `GrassSimNode.latency_log` collects."""
-
-CLOCK_INPUT_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
-                             reliability=ReliabilityPolicy.BEST_EFFORT)
-"""QoS of the recorder's own `/clock` subscription (accepts best-effort ClockQoS)."""
-
-MESSAGE_TYPE_NAMES = {PoseStamped: 'geometry_msgs/msg/PoseStamped',
-                      Odometry: 'nav_msgs/msg/Odometry'}
-
-
-# ---- helpers --------------------------------------------------------------------------------
-
-def _mean(values: np.ndarray) -> float:
-    return float(np.mean(values)) if len(values) else 0.0
-
-
-def _p99(values: np.ndarray) -> float:
-    return float(np.percentile(values, 99)) if len(values) else 0.0
-
-
-def _max(values: np.ndarray) -> float:
-    return float(np.max(values)) if len(values) else 0.0
-
-
-# ---- inputs ---------------------------------------------------------------------------------
-
-@dataclass
-class VehicleInput:
-    """One vehicle's input topic: its `PoseGate` (latest pose, stamp, counters) and arrival
-    times. `pose`, `stamp_ns`, `fresh` and `counts` are the gate's."""
-
-    name: str
-    """Vehicle name."""
-    topic: str
-    """Resolved topic name."""
-    odometry: bool
-    """True for nav_msgs/Odometry, False for geometry_msgs/PoseStamped."""
-    gate: PoseGate = field(default_factory=lambda: PoseGate('map'))
-    """Acceptance rules and counters (`grass_sim.core.inputs`)."""
-    received_at_ns: int = 0
-    """Node-clock time the latest accepted pose arrived [ns]."""
-    arrived_s: float = 0.0
-    """Monotonic wall time the latest accepted pose arrived [s] (for the latency stats)."""
-
-    @property
-    def pose(self) -> VehiclePose | None:
-        """Latest accepted pose (map frame); setting None forgets pose and stamp."""
-        return self.gate.pose
-
-    @pose.setter
-    def pose(self, value: VehiclePose | None) -> None:
-        if value is None:
-            self.gate.reset()
-        else:
-            self.gate.pose = value
-
-    @property
-    def stamp_ns(self) -> int | None:
-        """Header stamp of the latest accepted pose [ns]."""
-        return self.gate.stamp_ns
-
-    @stamp_ns.setter
-    def stamp_ns(self, value: int | None) -> None:
-        self.gate.stamp_ns = value
-
-    @property
-    def fresh(self) -> bool:
-        """Whether `pose` has not been used by a step yet."""
-        return self.gate.fresh
-
-    @fresh.setter
-    def fresh(self, value: bool) -> None:
-        self.gate.fresh = value
-
-    @property
-    def counts(self) -> dict[str, int]:
-        """Counters reported in the stats (`grass_sim.core.inputs.COUNTERS`)."""
-        return self.gate.counts
-
-
-def pose_from_message(msg: PoseStamped | Odometry
-                      ) -> tuple[VehiclePose, tuple[float, float, float] | None]:
-    """A pose message as a `VehiclePose` (header frame) and its angular velocity [rad/s]
-    (`grass_sim.core.inputs.pose_from_fields`: the Odometry twist rotated from the child frame;
-    None for a PoseStamped). Whether the pose is usable is the gate's to say."""
-    pose = msg.pose.pose if isinstance(msg, Odometry) else msg.pose
-    p, q = pose.position, pose.orientation
-    if not isinstance(msg, Odometry):
-        return pose_from_fields((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
-    linear, angular = msg.twist.twist.linear, msg.twist.twist.angular
-    return pose_from_fields((p.x, p.y, p.z), (q.x, q.y, q.z, q.w),
-                            (linear.x, linear.y, linear.z), (angular.x, angular.y, angular.z))
-
-
-def stamp_ns(msg: Any) -> int:
-    """Header stamp of a message in integer nanoseconds."""
-    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
-
-
-def yaw_of(orientation: Sequence[float]) -> float:
-    """Heading [rad] of a quaternion (x, y, z, w): the rotation about z of its x axis."""
-    x, y, z, w = (float(v) for v in orientation)
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-def offered_profiles(node: Node, topic: str) -> list[dict]:
-    """Return the QoS offered by the publishers of `topic` now, as rosbag2 profile dicts."""
-    profiles = []
-    for info in node.get_publishers_info_by_topic(topic):
-        q = info.qos_profile
-        durations = {key: min(getattr(q, key).nanoseconds, bag_qos.INFINITE_NS)
-                     for key in ('deadline', 'lifespan', 'liveliness_lease_duration')}
-        profiles.append(bag_qos.make_profile(
-            history=int(q.history), depth=q.depth, reliability=int(q.reliability),
-            durability=int(q.durability), liveliness=int(q.liveliness),
-            deadline_ns=durations['deadline'], lifespan_ns=durations['lifespan'],
-            liveliness_lease_duration_ns=durations['liveliness_lease_duration'],
-            avoid_ros_namespace_conventions=q.avoid_ros_namespace_conventions))
-    return profiles
-
-
-# ---- recording ------------------------------------------------------------------------------
-
-class NodeRecording:
-    """The node's session recording: a `SessionRecorder` plus the node's rules (issue 4).
-
-    Log times are the node clock (ROS time, so sim time under `use_sim_time`), except that
-    inputs under wall time are logged at their rmw receive time; nothing is written while the
-    clock reads 0. The parameters in effect at start are written before the first message.
-    The writes (and the chunk compression they trigger: some 25 ms for a default MarkerArray)
-    happen on a writer thread of their own, in call order, so neither the executor nor the
-    step waits for them. Thread-safe.
-    """
-
-    def __init__(self, node: Node, settings: params.Recording, parameters_yaml: str) -> None:
-        """Create (truncate) the file `settings.path` (parent folders too).
-
-        Raises:
-            GrassSimError: The file cannot be created.
-        """
-        path = Path(settings.path).expanduser()
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise GrassSimError(
-                f'record.path: cannot create {path.parent} ({exc.strerror})') from None
-        self.recorder = SessionRecorder(
-            path, topics=RecorderTopics.for_node(node.get_fully_qualified_name()),
-            marker_period_s=0.0)
-        self.settings = settings
-        """Current recording settings (`markers` and `marker_rate_hz` change at run time)."""
-        self._errors = 0
-        self._node = node
-        self._parameters: str | None = parameters_yaml
-        self._lock = threading.Lock()
-        self._inputs: set[str] = set()
-        self._last_marker_ns: int | None = None
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._queued_bytes = 0
-        self._closed = False
-        self._writer = threading.Thread(target=self._drain, name='grass_sim recorder',
-                                        daemon=True)
-        self._writer.start()
-
-    @property
-    def path(self) -> Path:
-        """The file being written."""
-        return self.recorder.path
-
-    @property
-    def errors(self) -> int:
-        """Writes that failed (logged), were dropped because the writer fell behind, or were
-        lost to a write error of the file (disk full: `SessionWriter.lost_messages`)."""
-        return self._errors + self.recorder.writer.lost_messages
-
-    def now(self) -> int | None:
-        """Node-clock time [ns], or None while it reads 0 (then nothing is recorded)."""
-        now = self._node.get_clock().now().nanoseconds
-        return now if now > 0 and not self._closed else None
-
-    def _submit(self, log_ns: int, write: Callable[..., Any], *args: Any, size: int = 0) -> None:
-        """Queue a recorder call for a message logged at `log_ns` [ns].
-
-        The start parameters are queued first, logged at the first message's time. A message
-        is dropped (and counted in `errors`) while RECORD_BACKLOG_BYTES wait to be written.
-        """
-        with self._lock:
-            if self._closed:
-                return
-            if size and self._queued_bytes + size > RECORD_BACKLOG_BYTES:
-                self._errors += 1
-                self._node.get_logger().warning(
-                    'recording: the writer is behind; a message was dropped',
-                    throttle_duration_sec=5.0)
-                return
-            self._queued_bytes += size
-            if self._parameters is not None:
-                self._queue.put((self.recorder.record_parameters, (self._parameters, log_ns), 0))
-                self._parameters = None
-            self._queue.put((write, args, size))
-
-    def _drain(self) -> None:
-        while True:
-            write, args, size = self._queue.get()
-            if write is None:
-                return
-            try:
-                write(*args)
-            except (GrassSimError, OSError, ValueError) as exc:
-                self._errors += 1
-                self._node.get_logger().error(f'recording: {exc}', throttle_duration_sec=5.0)
-            with self._lock:
-                self._queued_bytes -= size
-
-    def input(self, topic: str, type_name: str, data: bytes, info: dict) -> None:
-        """Record one vehicle input as received (raw CDR, rmw message info)."""
-        now = self.now()
-        if now is None:
-            return
-        received = int(info.get('received_timestamp') or 0)
-        sim_time = self._node.get_clock().ros_time_is_active
-        log = now if sim_time or received <= 0 else received
-        source = int(info.get('source_timestamp') or 0)
-        if topic not in self._inputs:
-            self._inputs.add(topic)
-            self._submit(log, self.recorder.add_input, topic, type_name,
-                         offered_profiles(self._node, topic))
-        self._submit(log, self.recorder.record_input, topic, data, log,
-                     source if source > 0 else None, size=len(data))
-
-    def clock(self, data: bytes) -> None:
-        """Record a received `/clock` message (only while the node runs on sim time)."""
-        if not self._node.get_clock().ros_time_is_active or len(data) < 12:
-            return
-        sec, nanosec = struct.unpack_from('<iI', data, 4)
-        stamp = sec * 1_000_000_000 + nanosec
-        if stamp > 0 and self.now() is not None:
-            self._submit(stamp, self.recorder.record_clock, stamp, size=len(data))
-
-    def map(self, data: bytes, stamp: int) -> None:
-        """Record a published OccupancyGrid (its CDR) stamped `stamp` [ns]."""
-        if stamp > 0 and self.now() is not None:
-            self._submit(stamp, self.recorder.record_map, data, stamp, size=len(data))
-
-    def markers_due(self) -> bool:
-        """Whether a MarkerArray published now would be recorded."""
-        now = self.now()
-        if not self.settings.markers or now is None:
-            return False
-        rate, last = self.settings.marker_rate_hz, self._last_marker_ns
-        # 10 % slack, so that publishing at exactly the recording rate records every one.
-        return rate <= 0.0 or last is None or now < last or now - last >= 0.9e9 / rate
-
-    def markers(self, data: bytes) -> bool:
-        """Record a published MarkerArray if due; returns whether it was queued."""
-        now = self.now()
-        if now is None or not self.markers_due():
-            return False
-        self._last_marker_ns = now
-        self._submit(now, self.recorder.record_markers, data, now, size=len(data))
-        return True
-
-    def stats(self, text: str) -> None:
-        """Record the stats JSON."""
-        now = self.now()
-        if now is not None:
-            self._submit(now, self.recorder.record_stats, text, now, size=len(text))
-
-    def finish(self, timeout_s: float = 30.0) -> None:
-        """Write what is queued, then the summary, and close the file (idempotent)."""
-        with self._lock:
-            self._closed = True
-        self._queue.put((None, (), 0))
-        self._writer.join(timeout_s)
-        self.recorder.finish()
-
-
-# ---- worker threads -------------------------------------------------------------------------
-
-class RepeatedErrors:
-    """Logs each kind of error the first time it happens, then at most once per `interval_s`
-    with how often it recurred meanwhile, so that a failure repeated every step neither floods
-    the log nor hides behind a throttle."""
-
-    def __init__(self, log: Callable[[str], None], interval_s: float = ERROR_REPORT_S,
-                 clock: Callable[[], float] = time.monotonic) -> None:
-        self._log, self._interval_s, self._clock = log, interval_s, clock
-        self._seen: dict[str, tuple[float, int]] = {}   # text -> (last logged [s], unlogged)
-        self._lock = threading.Lock()
-        self.total = 0
-        """Errors reported since the start."""
-
-    def report(self, text: str) -> None:
-        """Count one error; log it unless the same text was logged less than interval_s ago."""
-        now = self._clock()
-        with self._lock:
-            self.total += 1
-            last, unlogged = self._seen.get(text, (None, 0))
-            if last is not None and now - last < self._interval_s:
-                self._seen[text] = (last, unlogged + 1)
-                return
-            self._seen[text] = (now, 0)
-        again = f' (and {unlogged} more times in the last {now - last:.0f} s)' if unlogged else ''
-        self._log(text + again)
-
-
-class Worker:
-    """A daemon thread that runs `job()` after `wake()` (wake-ups while it runs coalesce).
-
-    The node's timers and subscriptions only set flags and wake a worker, so no executor
-    callback runs long. (A long callback makes rclpy 7.1.6's executors spin on the ready
-    timers of its busy callback group, holding the GIL, which stretched 5 ms steps to hundreds
-    of milliseconds.)
-    """
-
-    def __init__(self, name: str, job: Callable[[], None],
-                 on_error: Callable[[Exception], None]) -> None:
-        """Start the thread `name`; it runs `job`, passing its exceptions to `on_error`."""
-        self._job, self._on_error = job, on_error
-        self._event = threading.Event()
-        self._stopping = False
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._thread.start()
-
-    def wake(self) -> None:
-        """Run the job (again) as soon as the thread is free."""
-        self._event.set()
-
-    def stop(self, timeout_s: float = 10.0) -> None:
-        """Let the running job finish, then end the thread."""
-        self._stopping = True
-        self._event.set()
-        if self._thread is not threading.current_thread():
-            self._thread.join(timeout_s)
-
-    def _run(self) -> None:
-        while True:
-            self._event.wait()
-            self._event.clear()
-            if self._stopping:
-                return
-            try:
-                self._job()
-            except Exception as exc:  # noqa: BLE001 - a worker must survive and report
-                self._on_error(exc)
-
-
-# ---- the node -------------------------------------------------------------------------------
 
 class GrassSimNode(Node):
     """ROS 2 node around one `Simulation`; see the module docstring for topics and QoS."""
@@ -567,25 +174,15 @@ class GrassSimNode(Node):
     # -- set-up -------------------------------------------------------------------------------
 
     def _init_state(self) -> None:
-        self._last_step_ns: int | None = None
+        self._scheduler = StepScheduler()
+        self._counts = NodeCounters()
         self._sim_tick = False
         self._reset_pending = False
         self._leftover_until_ns: int | None = None
-        self._resets = 0
-        self._steps = 0
-        self._step_times: collections.deque[float] = collections.deque(maxlen=STATS_WINDOW)
-        self._step_clock: collections.deque[int] = collections.deque(maxlen=STATS_WINDOW)
         self._errors = RepeatedErrors(self.get_logger().error)
-        self._latencies: collections.deque[float] = collections.deque(maxlen=STATS_WINDOW)
-        self._last_report = None
-        self._marker_ms = 0.0
-        self._marker_points = 0
-        self._maps_published = 0
         self._map_version_published: int | None = None
-        self._markers_published = 0
         self._map_load_ns = self.get_clock().now().nanoseconds
         self._viewpoint_pose: tuple[float, float, float] | None = None
-        self._record_errors = 0
         self.latency_log: list[tuple[int, int]] | None = None
         """Set to a list to collect (pose header stamp, map header stamp) [ns] for every pose
         a step used before a map was published (the benchmark's end-to-end latency)."""
@@ -644,13 +241,13 @@ class GrassSimNode(Node):
 
     def _log_ready(self) -> None:
         s = self._settings
-        inputs = ', '.join(f'{i.name} <- {i.topic} '
-                           f'({"Odometry" if i.odometry else "PoseStamped"})'
-                           for i in self._inputs.values())
+        names = ', '.join(f'{i.name} <- {i.topic} '
+                          f'({"Odometry" if i.odometry else "PoseStamped"})'
+                          for i in self._inputs.values())
         self.get_logger().info(
             f'ready: {s.field.blade_count} blades on {self._sim.device}, '
             f'{s.field.size[0]:g} m x {s.field.size[1]:g} m in frame "{s.frame_id}"; '
-            f'inputs: {inputs or "none"}; outputs: {self._map_pub.topic_name}, '
+            f'inputs: {names or "none"}; outputs: {self._map_pub.topic_name}, '
             f'{self._marker_pub.topic_name}, {self._stats_pub.topic_name}; levels of detail '
             f'{"on" if s.lod_enabled else "off (markers only)"}'
             + (f'; recording to {self._recording.path}' if self._recording else ''))
@@ -737,9 +334,9 @@ class GrassSimNode(Node):
         (the rules: `grass_sim.core.inputs.PoseGate`; the node clock is its now, none before the
         first /clock under sim time)."""
         state = self._inputs[name]
-        stamp = stamp_ns(msg)
+        stamp = inputs.stamp_ns(msg)
         frame = msg.header.frame_id
-        pose, angular = pose_from_message(msg)
+        pose, angular = inputs.pose_from_message(msg)
         with self._input_lock:
             now = self.get_clock().now().nanoseconds
             decision = state.gate.offer(pose, stamp, frame, now if now > 0 else None,
@@ -750,7 +347,11 @@ class GrassSimNode(Node):
                 state.arrived_s = time.monotonic()
         if decision.accepted:
             self._sim_worker.wake()
-        self._log_input_problem(name, frame, 'teleport' if decision.teleport else decision.reason)
+        text = inputs.problem_text(name, frame, 'teleport' if decision.teleport else
+                                   decision.reason, self._settings.frame_id,
+                                   self._settings.inputs)
+        if text is not None:
+            self.get_logger().warning(text, throttle_duration_sec=5.0)
 
     def _is_leftover(self, stamp: int) -> bool:
         """Whether a pose stamp [ns] dates from before the last backward clock jump."""
@@ -763,56 +364,20 @@ class GrassSimNode(Node):
             return False
         return stamp > now + LEFTOVER_TOLERANCE_NS
 
-    def _log_input_problem(self, name: str, frame: str, reason: str | None) -> None:
-        logger = self.get_logger()
-        if reason == 'frame':
-            logger.warning(f'{name}: pose in frame "{frame}", expected "{self._settings.frame_id}"'
-                           ' (no tf2 here): skipped', throttle_duration_sec=5.0)
-        elif reason == 'stale':
-            logger.warning(f'{name}: pose older than the last one: dropped',
-                           throttle_duration_sec=5.0)
-        elif reason == 'leftover':
-            logger.warning(f'{name}: pose stamped before the clock jumped back: dropped',
-                           throttle_duration_sec=5.0)
-        elif reason == 'future':
-            logger.warning(f'{name}: pose stamped more than future_tolerance_s '
-                           f'({self._settings.inputs.future_tolerance_s:g} s) after the clock:'
-                           ' dropped', throttle_duration_sec=5.0)
-        elif reason == 'teleport':
-            logger.warning(f'{name}: pose jumped farther than max_speed '
-                           f'({self._settings.inputs.max_speed:g} m/s) allows: re-seeded there'
-                           ' (teleport)', throttle_duration_sec=5.0)
-        elif reason is not None:
-            logger.warning(f'{name}: pose rejected: {reason}', throttle_duration_sec=5.0)
-
     def _on_viewpoint(self, msg: PoseStamped) -> None:
-        p, q = msg.pose.position, msg.pose.orientation
-        yaw = yaw_of((q.x, q.y, q.z, q.w))
-        if msg.header.frame_id == self._settings.frame_id and math.isfinite(p.x + p.y + yaw):
-            self._viewpoint_pose = (p.x, p.y, yaw)
+        view = inputs.viewpoint_from_message(msg, self._settings.frame_id)
+        if view is not None:
+            self._viewpoint_pose = view
 
-    def _take_poses(self, now_ns: int
-                    ) -> tuple[dict[str, VehiclePose], list[tuple[float, int]]]:
-        """The latest pose of every vehicle seen so far; one silent too long is held still.
+    def _viewpoint(self) -> tuple[float, float, float]:
+        """Viewpoint (x [m], y [m], heading [rad]) of the level of detail, map frame."""
+        vp = self._settings.viewpoint
+        vehicle = self._sim.vehicle_pose(vp.vehicle) if vp.mode == 'vehicle' else None
+        return inputs.choose_viewpoint(vp, vehicle, self._viewpoint_pose)
 
-        Returns:
-            The poses by vehicle, and (monotonic arrival time [s], header stamp [ns]) of those
-            not used before.
-        """
-        poses, arrivals = {}, []
-        with self._input_lock:
-            for name, state in self._inputs.items():
-                if state.pose is None:
-                    continue
-                if state.fresh:
-                    state.counts['applied'] += 1
-                    state.fresh = False
-                    arrivals.append((state.arrived_s, state.stamp_ns))
-                pose = state.pose
-                if now_ns - state.received_at_ns > POSE_TIMEOUT_S * 1e9:
-                    pose = held_still(pose)
-                poses[name] = pose
-        return poses, arrivals
+    def _apply_viewpoint(self) -> None:
+        """Give the simulation the viewpoint (caller holds the sim lock; no-op without lod)."""
+        self._sim.set_viewpoint(*self._viewpoint())
 
     # -- simulation ---------------------------------------------------------------------------
 
@@ -855,23 +420,29 @@ class GrassSimNode(Node):
     def _worker_error(self, exc: Exception) -> None:
         self._errors.report(f'{type(exc).__name__}: {exc}')
 
+    def _pose_flow(self) -> tuple[bool, int | None]:
+        with self._input_lock:
+            return inputs.pose_flow(self._inputs)
+
     def _sim_job(self) -> None:
-        """Step by the node-clock time since the last step (see `_due`)."""
+        """Step when the scheduler says so, by the node-clock time since the last step."""
         tick, self._sim_tick = self._sim_tick, False
         now = self.get_clock().now().nanoseconds
         if now == 0:                       # use_sim_time before the first /clock
             return
-        last = self._last_step_ns
+        last = self._scheduler.last_step_ns
         if last is not None and now - last < BACKWARD_JUMP.nanoseconds:
             self._reset(f'clock went back by {(last - now) * 1e-9:.3f} s', last)
         if self._reset_pending:
             with self._sim_lock:
                 self._reset_now()
-        period_ns = 1e9 / self._settings.rates.sim_hz
-        if self._due(now, period_ns, tick):
-            self._step(now, period_ns * 1e-9)
+        sim_hz = self._settings.rates.sim_hz
+        fresh, newest = self._pose_flow()
+        if self._scheduler.due(now, sim_hz, tick=tick, pose_waits=fresh, newest_pose_ns=newest,
+                               reset_pending=self._reset_pending):
+            self._step(now, sim_hz)
             return
-        early = self._early_pose_s(now, period_ns)
+        early = self._scheduler.early_wait_s(now, sim_hz, pose_waits=self._pose_flow()[0])
         if early is not None:
             # A fresh pose came too soon after the last step for the sim rate: step it as soon
             # as the rate allows instead of at the next tick. The steps then move to the poses'
@@ -879,54 +450,15 @@ class GrassSimNode(Node):
             time.sleep(early)
             self._sim_worker.wake()
 
-    def _due(self, now: int, period_ns: float, tick: bool) -> bool:
-        """Whether to step at node-clock time `now` [ns]: on poses as they come, else on ticks.
-
-        A fresh pose steps once POSE_STEP_AFTER of a period has passed since the last step,
-        so it need not wait for the next tick. While poses flow (one came within
-        FLOWING_PERIODS periods), a tick steps only if no step happened for that long; else
-        a tick steps after TICK_SLACK of a period. With poses at the sim rate, the steps
-        follow the poses instead of beating against the timer.
-        """
-        last = self._last_step_ns
-        if last is None or self._reset_pending:
-            return True
-        since = now - last
-        fresh, newest = self._pose_flow()
-        if fresh and since >= POSE_STEP_AFTER * period_ns:
-            return True
-        if not tick:
-            return False
-        flowing = newest is not None and now - newest < FLOWING_PERIODS * period_ns
-        return since >= (FLOWING_PERIODS if flowing else TICK_SLACK) * period_ns
-
-    def _pose_flow(self) -> tuple[bool, int | None]:
-        """(whether a pose not stepped yet waits, node-clock time [ns] the newest pose came)."""
-        with self._input_lock:
-            states = list(self._inputs.values())
-            return (any(state.fresh for state in states),
-                    max((state.received_at_ns for state in states if state.pose is not None),
-                        default=None))
-
-    def _early_pose_s(self, now: int, period_ns: float) -> float | None:
-        """Seconds until a fresh pose may step (POSE_STEP_AFTER of a period after the last
-        step, on the node clock, slept as wall time), or None when no pose waits."""
-        last = self._last_step_ns
-        if last is None or not self._pose_flow()[0]:
-            return None
-        wait_ns = last + POSE_STEP_AFTER * period_ns - now
-        return min(max(wait_ns, 0.0), period_ns) * 1e-9
-
-    def _step(self, now: int, period: float) -> None:
+    def _step(self, now: int, sim_hz: float) -> None:
         """One simulation step to node-clock time `now` [ns], then the map if it changed."""
-        last = self._last_step_ns
-        dt = period if last is None else min((now - last) * 1e-9, max(0.1, 2.0 * period))
-        if dt <= 0.0:
+        dt = self._scheduler.begin_step(now, sim_hz)
+        if dt is None:
             return
-        self._last_step_ns = now
-        poses, arrivals = self._take_poses(now)
+        with self._input_lock:
+            poses, arrivals = inputs.take_poses(self._inputs, now)
         with self._sim_lock:
-            self._sim.set_viewpoint(*self._viewpoint())   # no-op unless the core has a lod
+            self._apply_viewpoint()            # no-op unless the core has a lod
             report = self._sim.step(poses, dt)
             grid = self._sim.trampling_map()
         published = self._publish_map(grid, if_changed=True)
@@ -934,17 +466,12 @@ class GrassSimNode(Node):
         self._hand_over_markers()
         if published is not None:
             done = time.monotonic()
-            self._latencies.extend((done - a) * 1e3 for a, _ in arrivals)
+            self._counts.latencies.extend((done - a) * 1e3 for a, _ in arrivals)
             log = self.latency_log
             if log is not None and len(log) < LATENCY_LOG_LIMIT:
                 log.extend((stamp, published) for _, stamp in arrivals)
-        self._note_step(report, now)
-
-    def _note_step(self, report: Any, now: int) -> None:
-        self._steps += 1
-        self._step_times.append(report.step_ms)
-        self._step_clock.append(now)
-        self._last_report = report
+        self._counts.stepped(report)
+        self._scheduler.stepped(now)
         if report.skipped:
             with self._input_lock:
                 for name, _ in report.skipped:
@@ -955,7 +482,7 @@ class GrassSimNode(Node):
         """Clock jump callback: a backward jump resets the grass; a clock change re-times."""
         if jump.clock_change in (ClockChange.ROS_TIME_ACTIVATED,
                                  ClockChange.ROS_TIME_DEACTIVATED):
-            self._last_step_ns = None
+            self._scheduler.last_step_ns = None
             return
         if jump.delta.nanoseconds <= BACKWARD_JUMP.nanoseconds:
             before = self.get_clock().now().nanoseconds - jump.delta.nanoseconds
@@ -972,7 +499,7 @@ class GrassSimNode(Node):
         self.get_logger().info(f'{why}: resetting the grass')
         self._leftover_until_ns = before_ns
         self._reset_pending = True
-        self._last_step_ns = None
+        self._scheduler.last_step_ns = None
         if self._sim_lock.acquire(blocking=False):
             try:
                 self._reset_now()
@@ -989,11 +516,11 @@ class GrassSimNode(Node):
             return
         self._reset_pending = False
         self._sim.reset()
-        self._step_clock.clear()        # the clock jumped: the rate starts again
+        self._scheduler.restart_rate()     # the clock jumped: the rate starts again
         with self._input_lock:
             for state in self._inputs.values():
                 state.pose, state.stamp_ns, state.fresh = None, None, False
-        self._resets += 1
+        self._counts.resets += 1
         self._map_load_ns = self.get_clock().now().nanoseconds
         self._publish_map(self._sim.trampling_map())
 
@@ -1031,22 +558,10 @@ class GrassSimNode(Node):
                 resolution=grid.resolution, origin=origin,
                 map_load_time=divmod(self._map_load_ns, 1_000_000_000))
             self._map_pub.publish(data)
-            self._maps_published += 1
+            self._counts.maps_published += 1
             if self._recording is not None:
                 self._record(self._recording.map, data, stamp)
         return stamp
-
-    def _viewpoint(self) -> tuple[float, float, float]:
-        """Viewpoint (x [m], y [m], heading [rad]) of the level of detail, map frame."""
-        vp = self._settings.viewpoint
-        if vp.mode == 'vehicle':
-            pose = self._sim.vehicle_pose(vp.vehicle)
-            if pose is not None:
-                return (float(pose.position[0]), float(pose.position[1]),
-                        yaw_of(pose.orientation))
-        elif vp.mode == 'topic' and self._viewpoint_pose is not None:
-            return self._viewpoint_pose
-        return vp.point[0], vp.point[1], vp.yaw
 
     def marker_scene(self) -> markers.MarkerScene:
         """Copy what one MarkerArray draws from the simulation (under its lock)."""
@@ -1072,72 +587,33 @@ class GrassSimNode(Node):
         specs = self.marker_specs()
         data = cdr.encode_marker_array(specs)
         self._marker_pub.publish(data)
-        self._marker_ms = (time.perf_counter() - t0) * 1e3
-        self._marker_points = sum(len(s.points) for s in specs)
-        self._markers_published += 1
+        self._counts.marker_ms = (time.perf_counter() - t0) * 1e3
+        self._counts.marker_points = sum(len(s.points) for s in specs)
+        self._counts.markers_published += 1
         if self._recording is not None:
             self._record(self._recording.markers, data)
 
     def step_rate(self, now: int | None = None) -> tuple[float, bool]:
-        """(steps per second of node clock over the last RATE_WINDOW_NS, whether that is
-        short of BEHIND_SHARE of `sim_rate_hz`: the steps cannot keep up).
-
-        Counted on the node clock, so under `use_sim_time` a stopped clock is not "behind".
-        Until the clock has run a whole window since the first step, the rate is over the
-        time since then.
-        """
+        """(steps per second of node clock [Hz], whether that is short of `sim_rate_hz`);
+        see `StepScheduler.rate`. `now` defaults to the node clock [ns]."""
         now = self.get_clock().now().nanoseconds if now is None else now
-        stamps = list(self._step_clock)
-        if not stamps:
-            return 0.0, False
-        start = max(now - RATE_WINDOW_NS, stamps[0])
-        span_ns = now - start
-        if span_ns <= 0:
-            return 0.0, False
-        count = sum(1 for t in stamps if t > start)
-        rate = count * 1e9 / span_ns
-        target = self._settings.rates.sim_hz
-        full = now - stamps[0] >= RATE_WINDOW_NS
-        return rate, bool(full and rate < BEHIND_SHARE * target)
+        return self._scheduler.rate(now, self._settings.rates.sim_hz)
 
     def stats(self) -> dict[str, Any]:
         """Counters since the start, timings over the last STATS_WINDOW steps [ms]."""
-        times, latencies = np.array(self._step_times), np.array(self._latencies)
         rate, behind = self.step_rate()
-        report = self._last_report
         with self._input_lock:
-            vehicles = {}
-            for name, state in self._inputs.items():
-                vehicles[name] = state.gate.report()
-        return {
-            'stamp_ns': self.get_clock().now().nanoseconds,
-            'device': self._sim.device,
-            'precision': precision_name(self._settings.solver.precision),
-            'steps': self._steps,
-            'step_rate_hz': round(rate, 2),
-            'behind': behind,
-            'worker_errors': self._errors.total,
-            'step_ms': report.step_ms if report else 0.0,
-            'step_ms_mean': _mean(times),
-            'step_ms_p99': _p99(times),
-            'step_ms_max': _max(times),
-            'active_blades': report.active_blades if report else 0,
-            'resets': self._resets,
-            'repaired_patches': self._sim.repaired_patches,
-            'maps_published': self._maps_published,
-            'markers_published': self._markers_published,
-            'marker_ms': self._marker_ms,
-            'marker_points': self._marker_points,
-            'pose_to_map_ms_mean': _mean(latencies),
-            'pose_to_map_ms_p99': _p99(latencies),
-            'pose_to_map_ms_max': _max(latencies),
-            'vehicles': vehicles,
-            'lod': self._settings.lod_enabled,
-            'recorded': (dict(self._recording.recorder.counts) if self._recording is not None
-                         else None),
-            'record_errors': self._record_errors + (self._recording.errors
-                                                    if self._recording is not None else 0),
-        }
+            vehicles = {name: state.gate.report() for name, state in self._inputs.items()}
+        recording = self._recording
+        return node_stats(
+            self._counts, stamp_ns=self.get_clock().now().nanoseconds, device=self._sim.device,
+            precision=precision_name(self._settings.solver.precision), step_rate_hz=rate,
+            behind=behind, worker_errors=self._errors.total,
+            repaired_patches=self._sim.repaired_patches, vehicles=vehicles,
+            lod=self._settings.lod_enabled,
+            recorded=dict(recording.recorder.counts) if recording is not None else None,
+            record_errors=self._counts.record_errors + (recording.errors
+                                                        if recording is not None else 0))
 
     def _publish_stats(self) -> None:
         text = json.dumps(self.stats(), sort_keys=True)
@@ -1164,7 +640,7 @@ class GrassSimNode(Node):
         try:
             write(*args)
         except (GrassSimError, OSError, ValueError) as exc:
-            self._record_errors += 1
+            self._counts.record_errors += 1
             self.get_logger().error(f'recording: {exc}', throttle_duration_sec=5.0)
 
     def destroy_node(self) -> None:
@@ -1187,173 +663,5 @@ class GrassSimNode(Node):
         super().destroy_node()
 
 
-# ---- entry point ----------------------------------------------------------------------------
-
-STARTUP_ERRORS = (GrassSimError, ParameterException, NameValidationException)
-"""Errors that stop the node at startup with a one-line message (exit code 1)."""
-
-
-def usage() -> str:
-    """Text of `grass_node --help`: how to run it and every parameter with its default."""
-    lines = [
-        'usage: grass_node [--ros-args [--params-file FILE] [-p NAME:=VALUE] ...]',
-        '',
-        'Simulates grass trampled by vehicles (grass_sim). Subscribes to the PoseStamped or',
-        'Odometry topic of each vehicle; publishes ~/trampling_map (nav_msgs/OccupancyGrid,',
-        'transient local), ~/markers (visualization_msgs/MarkerArray) and ~/stats',
-        '(std_msgs/String, JSON). Without --params-file the installed default file is loaded',
-        f'({params.default_params_file() or "not installed"}).',
-        '',
-        'parameters (read-only ones marked *; vehicles.<name>.* shown for "tank"):',
-    ]
-    for p in params.all_params(['tank']):
-        mark = '*' if p.read_only else ' '
-        lines.append(f'  {mark} {p.name} = {p.default!r}\n        {p.description}')
-    return '\n'.join(lines)
-
-
-def _interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
-
-
-def _shutdown_executor(executor: Executor) -> None:
-    """Stop the executor and wait until no callback runs any more.
-
-    rclpy 7.1.6's `Executor.shutdown` returns without waiting for running callbacks, so the
-    worker pool is also shut down (queued callbacks dropped, running ones awaited) before the
-    node's publishers are destroyed under them.
-    """
-    executor.shutdown(timeout_sec=10.0)
-    pool = getattr(executor, '_executor', None)
-    if pool is not None:
-        pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _wants_help(argv: Sequence[str]) -> bool:
-    user = list(argv[1:])
-    if '--ros-args' in user:
-        user = user[:user.index('--ros-args')]
-    return '-h' in user or '--help' in user
-
-
-def with_default_params_file(argv: Sequence[str]) -> list[str]:
-    """Return argv with the installed default parameter file first, unless one is given.
-
-    The default file comes first so that `-p` and a user's own `--params-file` still win.
-    """
-    argv = list(argv)
-    path = params.default_params_file()
-    if path is None or '--params-file' in argv[1:]:
-        return argv
-    return argv[:1] + ['--ros-args', '--params-file', str(path), '--'] + argv[1:]
-
-
-def use_async_publication() -> None:
-    """Have Fast DDS deliver from its own thread unless the user chose a mode (call before
-    `rclpy.init`). Jazzy's default is synchronous: `publish` of a 12 MB MarkerArray then waits
-    for the delivery to every subscriber (about 5 ms here) instead of one copy (2-3 ms)."""
-    os.environ.setdefault(PUBLICATION_MODE_ENV, 'ASYNCHRONOUS')
-
-
-def check_params_files(argv: Sequence[str]) -> None:
-    """Read every `--params-file` of a command line before rclpy does (rcl's parser fails with
-    a C-level trace): it must exist and hold a YAML mapping.
-
-    Raises:
-        ParameterError: One line naming the file and what is wrong with it.
-    """
-    for flag, path in zip(argv, argv[1:]):
-        if flag != '--params-file':
-            continue
-        try:
-            text = Path(path).read_text()
-        except OSError as exc:
-            raise ParameterError(f'cannot read parameter file {path}: '
-                                 f'{exc.strerror or exc}') from None
-        try:
-            data = yaml.safe_load(text)
-        except yaml.YAMLError as exc:
-            mark = getattr(exc, 'problem_mark', None)
-            where = f' (line {mark.line + 1})' if mark is not None else ''
-            raise ParameterError(f'parameter file {path} is not valid YAML{where}: '
-                                 f'{getattr(exc, "problem", None) or exc}') from None
-        if not isinstance(data, dict):
-            raise ParameterError(f'parameter file {path} must map node names to '
-                                 '"ros__parameters", got '
-                                 f'{type(data).__name__}')
-
-
-def rcl_error_line(exc: Exception) -> str:
-    """rcl's error text without its C source locations (', at /project/src/...')."""
-    text = str(exc).replace('failed to initialize rcl: ', '')
-    return re.split(r', at /\S+:\d+', text, maxsplit=1)[0]
-
-
-def main(args: list[str] | None = None) -> int:
-    """Run the node until Ctrl-C or an external shutdown.
-
-    Args:
-        args: Command line including the program name; default `sys.argv`.
-
-    Returns:
-        0 on a clean exit; 2 when the command line or a parameter file is bad, 1 when the
-        node could not start or failed (one line; the traceback with `--debug` before
-        `--ros-args`, or GRASS_SIM_DEBUG=1).
-    """
-    argv = list(sys.argv if args is None else args) or ['grass_node']
-    if _wants_help(argv):
-        print(usage())
-        return 0
-    cut = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
-    own = argv[1:cut]                      # the program's own arguments, before --ros-args
-    debug = debug_wanted(own)
-    argv = argv[:1] + [a for a in own if a != '--debug'] + argv[cut:]
-    full_argv = with_default_params_file(argv)
-    # rclpy's own handlers shut the context down inside the signal handler, under callbacks
-    # still running on the executor's threads. Instead, SIGINT and SIGTERM raise
-    # KeyboardInterrupt here, and the executor, node and context are shut down in order.
-    use_async_publication()
-    try:
-        check_params_files(full_argv)
-        rclpy.init(args=full_argv, signal_handler_options=SignalHandlerOptions.NO)
-    except Exception as exc:  # noqa: BLE001 - rcl raises RCLError for any bad argument
-        if debug:
-            raise
-        line = str(exc) if isinstance(exc, GrassSimError) else rcl_error_line(exc)
-        print(f'grass_node: error: {line}', file=sys.stderr)
-        return 2
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
-    signal.signal(signal.SIGINT, _interrupt)       # also when started with SIGINT ignored
-    signal.signal(signal.SIGTERM, _interrupt)
-    node, executor = None, None
-    try:
-        if full_argv != argv:
-            rclpy.logging.get_logger(NODE_NAME).info(
-                f'using the default parameter file {full_argv[3]}')
-        node = GrassSimNode()
-        executor = SingleThreadedExecutor()   # every callback is short: see `Worker`
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except STARTUP_ERRORS as exc:
-        if debug:
-            raise
-        rclpy.logging.get_logger(NODE_NAME).fatal(f'cannot start: {exc}')
-        return 1
-    except Exception as exc:  # noqa: BLE001 - one line for the user, see error_line
-        if debug:
-            raise
-        rclpy.logging.get_logger(NODE_NAME).fatal(error_line('grass_node', exc))
-        return 1
-    finally:
-        if executor is not None:
-            _shutdown_executor(executor)
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
-
-
 if __name__ == '__main__':
-    sys.exit(main())
+    raise SystemExit(main())
