@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Levels of detail in GrassSimNode (issue 5): the simulation and the markers follow `lod.*`.
+"""Levels of detail in GrassSimNode: the simulation and the markers follow `lod.*`.
 
 * marker blade counts follow eq. 3: per patch, the LINE_LIST holds exactly floor(n Kp(d))
   blades (each attributed to its patch by its root), its first K in the patch's draw order,
@@ -11,6 +11,7 @@
 * the ground's alpha is Kt (eq. 4) at each vertex; `markers.max_blades` keeps the nearest
   patches' blades and draws the others as opaque billboards;
 * the expected namespaces still arrive over ROS; invalid `lod.*` values are rejected;
+* the viewpoint is an input: the parameters set the simulation's, drawing markers never does;
 * the default `lod.*` (with `blades_near_vehicles`) gives the same map as no levels at all.
 
 Small field (12 m x 12 m, 4 x 4 patches of 16 blades per cell, CPU); own ROS domain.
@@ -288,6 +289,27 @@ def test_expected_namespaces_arrive(context) -> None:
 def test_invalid_bands_are_rejected_with_a_reason(context, name, value, needle) -> None:
     with pytest.raises(ParameterError, match=needle.replace('.', r'\.')):
         GrassSimNode('lod_bad', context=context, parameter_overrides=overrides(**{name: value}))
+
+
+def test_the_viewpoint_is_set_by_the_parameters_and_only_read_by_the_markers(
+        context, monkeypatch) -> None:
+    n = GrassSimNode('lod_view', context=context, parameter_overrides=overrides())
+    try:
+        sim = n.simulation
+        assert sim.lod.viewpoint == pytest.approx(VIEW)          # before any step
+        far = (-4.0, 4.0, -1.0)
+        results = n.set_parameters([Parameter('viewpoint.point', value=[far[0], far[1], 0.0]),
+                                    Parameter('viewpoint.yaw', value=far[2])])
+        assert all(r.successful for r in results)
+        assert sim.lod.viewpoint == pytest.approx(far)
+        calls: list[tuple] = []
+        monkeypatch.setattr(sim, 'set_viewpoint', lambda *args: calls.append(args))
+        ground = layers(n)['ground'][0]
+        assert calls == []
+        d = np.hypot(ground.points[:, 0] - far[0], ground.points[:, 1] - far[1])
+        np.testing.assert_allclose(ground.colors[:, 3], texture_weight(d, D1P, D2P), atol=1e-5)
+    finally:
+        n.destroy_node()
 
 
 def test_lod_parameters_are_read_only_at_run_time(node: GrassSimNode) -> None:

@@ -373,6 +373,14 @@ def test_viewpoint_point_and_topic(driven: Harness, mode: str) -> None:
         driven.spin_for(0.2)
     assert _set(node, 'viewpoint.mode', mode).successful
     try:
+        if mode == 'topic':                    # a viewpoint that moves reaches the simulation
+            pub.publish(pose_msg(target[0], target[1] + 0.5, 0.0,
+                                 node.get_clock().now().to_msg()))
+            assert driven.spin_until(lambda: tuple(node.simulation.lod.viewpoint[:2])
+                                     == pytest.approx((target[0], target[1] + 0.5)))
+            pub.publish(pose_msg(target[0], target[1], 0.0, node.get_clock().now().to_msg()))
+            assert driven.spin_until(lambda: tuple(node.simulation.lod.viewpoint[:2])
+                                     == pytest.approx(target))
         blades = next(s for s in node.marker_specs() if s.ns == 'blades')
         roots = blades.points[0::8]
         distance = np.hypot(roots[:, 0] - target[0], roots[:, 1] - target[1])

@@ -21,7 +21,9 @@
   on a second worker thread (`grass_sim.ros.workers`); the ROS callbacks only hand work over,
   so a SingleThreadedExecutor (what `grass_node` uses) never waits on a step.
 * levels of detail (`lod.*`, on by default): the simulation is built with a
-  `grass_sim.core.lod.LodConfig` and gets the viewpoint (x, y, heading) before every step. With
+  `grass_sim.core.lod.LodConfig`. The viewpoint (x, y, heading) is an input: set from the
+  parameters when they change, from the viewpoint topic as it comes, and from the followed
+  vehicle around every step; the markers draw from it but never set it. With
   `lod.blades_near_vehicles` (default) the trampling map is the same as without levels.
 * `~/trampling_map` (`nav_msgs/OccupancyGrid`, KeepLast(1), reliable, transient local) after
   every step that changed it (and after a reset), and at `map_rate_hz` in any case;
@@ -150,6 +152,7 @@ class GrassSimNode(Node):
         self._input_group = MutuallyExclusiveCallbackGroup()
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._init_state()
+        self._apply_viewpoint()
         self._recording = (NodeRecording(self, s.record, self.parameters_yaml())
                            if s.record.path else None)
         self._create_publishers()
@@ -183,6 +186,7 @@ class GrassSimNode(Node):
         self._map_version_published: int | None = None
         self._map_load_ns = self.get_clock().now().nanoseconds
         self._viewpoint_pose: tuple[float, float, float] | None = None
+        self._viewpoint_moved = False
         self.latency_log: list[tuple[int, int]] | None = None
         """Set to a list to collect (pose header stamp, map header stamp) [ns] for every pose
         a step used before a map was published (the benchmark's end-to-end latency)."""
@@ -297,6 +301,9 @@ class GrassSimNode(Node):
         if new.solver != old.solver:
             with self._sim_lock:
                 self._sim.set_solver_config(new.solver)
+        if new.viewpoint != old.viewpoint:
+            with self._sim_lock:
+                self._apply_viewpoint()
         if new.rates != old.rates:
             self._make_timers(new.rates, old.rates)
         if new.record != old.record and self._recording is not None:
@@ -365,9 +372,13 @@ class GrassSimNode(Node):
         return stamp > now + LEFTOVER_TOLERANCE_NS
 
     def _on_viewpoint(self, msg: PoseStamped) -> None:
+        """Viewpoint topic: keep the pose; the step worker hands it to the simulation."""
         view = inputs.viewpoint_from_message(msg, self._settings.frame_id)
         if view is not None:
             self._viewpoint_pose = view
+            if self._settings.viewpoint.mode == 'topic':
+                self._viewpoint_moved = True
+                self._sim_worker.wake()
 
     def _viewpoint(self) -> tuple[float, float, float]:
         """Viewpoint (x [m], y [m], heading [rad]) of the level of detail, map frame."""
@@ -427,6 +438,10 @@ class GrassSimNode(Node):
     def _sim_job(self) -> None:
         """Step when the scheduler says so, by the node-clock time since the last step."""
         tick, self._sim_tick = self._sim_tick, False
+        if self._viewpoint_moved:
+            self._viewpoint_moved = False
+            with self._sim_lock:
+                self._apply_viewpoint()
         now = self.get_clock().now().nanoseconds
         if now == 0:                       # use_sim_time before the first /clock
             return
@@ -460,6 +475,7 @@ class GrassSimNode(Node):
         with self._sim_lock:
             self._apply_viewpoint()            # no-op unless the core has a lod
             report = self._sim.step(poses, dt)
+            self._apply_viewpoint()            # a followed vehicle moved
             grid = self._sim.trampling_map()
         published = self._publish_map(grid, if_changed=True)
         self._last_step_mono = time.monotonic()
@@ -516,6 +532,7 @@ class GrassSimNode(Node):
             return
         self._reset_pending = False
         self._sim.reset()
+        self._apply_viewpoint()            # a followed vehicle has no pose any more
         self._scheduler.restart_rate()     # the clock jumped: the rate starts again
         with self._input_lock:
             for state in self._inputs.values():
@@ -564,12 +581,12 @@ class GrassSimNode(Node):
         return stamp
 
     def marker_scene(self) -> markers.MarkerScene:
-        """Copy what one MarkerArray draws from the simulation (under its lock)."""
+        """Copy what one MarkerArray draws from the simulation (under its lock); the
+        viewpoint is read, not set: the inputs and the step set it."""
         s = self._settings
         with self._sim_lock:
-            view = self._viewpoint()
-            self._sim.set_viewpoint(*view)     # what the next step uses anyway
-            return self._markers.capture(self._sim, s.lod, view, s.markers.max_blades)
+            return self._markers.capture(self._sim, s.lod, self._viewpoint(),
+                                         s.markers.max_blades)
 
     def marker_specs(self) -> list[cdr.MarkerSpec]:
         """Build the markers of one MarkerArray: DELETEALL, blades, billboards, ground, vehicles.
