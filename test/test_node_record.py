@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Session recording by GrassSimNode (`record.path`, issue 4).
+"""Session recording by GrassSimNode (`record.path`).
 
 In-process: the node records while test publishers drive two vehicles; the file is read back
 with the `mcap` reader and `mcap_ros2` decoder (profile, schemas, encodings, QoS and type-hash

@@ -1,11 +1,9 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Benchmark scenarios of the ROS 2 node (issue 3): `markers` and `pose_to_map`.
+"""Benchmark scenarios of the ROS 2 node: `markers` and `pose_to_map`.
 
 Registered with `grass_sim.bench.registry` on import (listed in its SCENARIO_MODULES).
 Both run the node in this process, in a private rclpy context on its own ROS domain with
-localhost-only discovery, so they neither see nor disturb a running graph. The issue's targets:
->= 100,000 blade segments per MarkerArray at 10 Hz, <= 15 ms each built and published; pose in
-to map out p99 <= 25 ms at 50 Hz with the default field.
+localhost-only discovery, so they neither see nor disturb a running graph.
 
 * `markers`: the default node (default field, `markers.max_blades` 25,000 = 100,000 segments)
   after the tank drove 3 m into the field; `GrassSimNode._publish_markers` (capture under the
