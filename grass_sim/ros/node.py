@@ -5,21 +5,16 @@
 
 * inputs: one `geometry_msgs/PoseStamped` or `nav_msgs/Odometry` topic per vehicle (sensor-data
   QoS, overridable through `qos_overrides.*` parameters), received as raw CDR and deserialized
-  here; the latest pose per vehicle is kept, older stamps are dropped, poses in a frame other
-  than `frame_id` are skipped (there is no tf2 here), non-finite poses and zero quaternions are
-  rejected; so are speeds and angular rates above `max_speed` and `max_yaw_rate`, poses stamped
-  more than `future_tolerance_s` ahead of the clock are dropped, and a pose that jumps farther
-  than the vehicle could move is a teleport that re-seeds it (the rules and counters:
-  `grass_sim.core.inputs.PoseGate`). Optionally a PoseStamped viewpoint.
+  here (`grass_sim.ros.inputs`); the latest usable pose per vehicle is kept, by the rules and
+  counters of `grass_sim.core.inputs.PoseGate` (stale, future, foreign-frame, non-finite,
+  too fast, teleport). Optionally a PoseStamped viewpoint.
 * steps at `sim_rate_hz` on the node clock (so `use_sim_time` and `/clock` work), on a worker
   thread, when `grass_sim.ros.scheduler.StepScheduler` says: a fresh pose steps at once once
-  3/4 of a period has passed since the last step (one that comes sooner steps when that much
-  has passed), and the timer steps whenever poses do not come, so a pose does not wait for
-  the next tick. Every step gets the latest pose of every vehicle seen so far, with the
-  Odometry twist rotated into the map frame as velocity, or no velocity for PoseStamped (the
-  core derives it). A backward time jump (a bag loop) resets the grass. The outputs are built
-  on a second worker thread (`grass_sim.ros.workers`); the ROS callbacks only hand work over,
-  so a SingleThreadedExecutor (what `grass_node` uses) never waits on a step.
+  3/4 of a period has passed since the last step, and the timer steps whenever poses do not
+  come. Every step gets the latest pose of every vehicle seen so far. A backward time jump (a
+  bag loop) resets the grass. The outputs are built on a second worker thread
+  (`grass_sim.ros.workers`); the ROS callbacks only hand work over, so a
+  SingleThreadedExecutor (what `grass_node` uses) never waits on a step.
 * levels of detail (`lod.*`, on by default): the simulation is built with a
   `grass_sim.core.lod.LodConfig`. The viewpoint (x, y, heading) is an input: set from the
   parameters when they change, from the viewpoint topic as it comes, and from the followed
@@ -29,19 +24,15 @@
   every step that changed it (and after a reset), and at `map_rate_hz` in any case;
   `~/markers` (`visualization_msgs/MarkerArray`, built as CDR bytes with numpy by
   `grass_sim.ros.markers` and published raw) at `marker_rate_hz`, following the levels;
-  `~/stats` (`std_msgs/String` holding one JSON object) at 1 Hz. The periodic map, marker and
-  stats timers run on the steady clock.
-* recording (`record.path`): the session goes to a rosbag2-compatible MCAP file through
-  `grass_sim.ros.recording.NodeRecording`: every vehicle input as received (raw bytes; log time
-  = receive time, or the node clock under `use_sim_time`), every published map, markers
-  (`record.markers`, at most `record.marker_rate_hz`), stats, `/clock` under sim time and the
-  parameters in effect at start (parameter-file YAML). Nothing is recorded while the node
-  clock reads 0 (sim time before the first `/clock`). The file is closed on shutdown
-  (SIGINT, SIGTERM, `destroy_node`); chunks close at least once a second, so after `kill -9`
-  the file is readable up to its last complete chunk.
+  `~/stats` (`std_msgs/String` holding one JSON object, `grass_sim.ros.stats`) at 1 Hz. The
+  periodic map, marker and stats timers run on the steady clock.
+* recording (`record.path`): the session goes to a rosbag2-compatible MCAP file
+  (`grass_sim.ros.recording.NodeRecording`: inputs as received, maps, markers, stats, `/clock`
+  and the parameters in effect at start), closed on shutdown (SIGINT, SIGTERM,
+  `destroy_node`).
 
-Run it with `grass_node` (or `ros2 run grass_sim grass_node`); `grass_node --help` lists the
-parameters.
+Run it with `grass_node` (or `ros2 run grass_sim grass_node`, `grass_sim.ros.main`);
+`grass_node --help` lists the parameters.
 """
 
 from __future__ import annotations

@@ -1,9 +1,14 @@
 # SPDX-License-Identifier: Apache-2.0
 """The node's session recording: what goes into the MCAP file, logged when, on its own thread.
 
-`NodeRecording` wraps `grass_sim.io.recorder.SessionRecorder` with the node's rules (log
-times on the node clock, inputs as received with the QoS their publishers offer, nothing while
-the clock reads 0, a bounded backlog).
+With `record.path` set, the session goes to a rosbag2-compatible MCAP file through
+`grass_sim.io.recorder.SessionRecorder`: every vehicle input as received (raw bytes; log time
+= receive time, or the node clock under `use_sim_time`), every published map, markers
+(`record.markers`, at most `record.marker_rate_hz`), stats, `/clock` under sim time and the
+parameters in effect at start (parameter-file YAML). Nothing is recorded while the node
+clock reads 0 (sim time before the first `/clock`). The node closes the file on shutdown;
+chunks close at least once a second, so after `kill -9` the file is readable up to its last
+complete chunk.
 """
 
 from __future__ import annotations
