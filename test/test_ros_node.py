@@ -373,6 +373,14 @@ def test_viewpoint_point_and_topic(driven: Harness, mode: str) -> None:
         driven.spin_for(0.2)
     assert _set(node, 'viewpoint.mode', mode).successful
     try:
+        if mode == 'topic':                    # a viewpoint that moves reaches the simulation
+            pub.publish(pose_msg(target[0], target[1] + 0.5, 0.0,
+                                 node.get_clock().now().to_msg()))
+            assert driven.spin_until(lambda: tuple(node.simulation.lod.viewpoint[:2])
+                                     == pytest.approx((target[0], target[1] + 0.5)))
+            pub.publish(pose_msg(target[0], target[1], 0.0, node.get_clock().now().to_msg()))
+            assert driven.spin_until(lambda: tuple(node.simulation.lod.viewpoint[:2])
+                                     == pytest.approx(target))
         blades = next(s for s in node.marker_specs() if s.ns == 'blades')
         roots = blades.points[0::8]
         distance = np.hypot(roots[:, 0] - target[0], roots[:, 1] - target[1])
@@ -621,7 +629,7 @@ def test_a_fresh_pose_steps_without_waiting_for_the_tick(context) -> None:
             clock.publish(Clock(clock=Time(sec=int(t), nanosec=0)))
             h.spin_for(0.05)
             t += 0.5
-        steps, last = h.node.stats()['steps'], h.node._last_step_ns
+        steps, last = h.node.stats()['steps'], h.node._scheduler.last_step_ns
         assert steps >= 1 and last is not None
         held = last + 800_000_000
         stamp = Time(sec=held // 10**9, nanosec=held % 10**9)
@@ -675,7 +683,7 @@ def test_stats_say_behind_when_steps_cannot_keep_up(context, monkeypatch) -> Non
 
 
 def test_repeated_worker_errors_are_logged_with_a_count() -> None:
-    from grass_sim.ros.node import RepeatedErrors
+    from grass_sim.ros.workers import RepeatedErrors
 
     now, logged = [0.0], []
     errors = RepeatedErrors(logged.append, interval_s=5.0, clock=lambda: now[0])
@@ -765,13 +773,13 @@ def test_a_pose_that_comes_early_steps_when_the_rate_allows(driven: Harness, mon
     monkeypatch.setattr(node_module.time, 'sleep', slept.append)
     monkeypatch.setattr(node._sim_worker, 'wake', lambda: woken.append(1))
     now = node.get_clock().now().nanoseconds
-    saved = node._last_step_ns, node._sim_tick
+    saved = node._scheduler.last_step_ns, node._sim_tick
     state = node._inputs['tank']
     was_fresh = state.fresh
     try:
         with node._input_lock:
             state.fresh = True
-        node._last_step_ns = now - int(0.05 * period_ns)     # just now
+        node._scheduler.last_step_ns = now - int(0.05 * period_ns)     # just now
         node._sim_tick = False
         steps = node.stats()['steps']
         node._sim_job()
@@ -784,13 +792,13 @@ def test_a_pose_that_comes_early_steps_when_the_rate_allows(driven: Harness, mon
         node._sim_job()                                       # no fresh pose: nothing to wait for
         assert not slept and not woken
     finally:
-        node._last_step_ns, node._sim_tick = saved
+        node._scheduler.last_step_ns, node._sim_tick = saved
         with node._input_lock:
             state.fresh = was_fresh
 
 
 def test_async_publication_is_the_default_but_a_chosen_mode_is_kept(monkeypatch) -> None:
-    from grass_sim.ros.node import PUBLICATION_MODE_ENV, use_async_publication
+    from grass_sim.ros.main import PUBLICATION_MODE_ENV, use_async_publication
 
     monkeypatch.delenv(PUBLICATION_MODE_ENV, raising=False)
     use_async_publication()

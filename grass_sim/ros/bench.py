@@ -1,11 +1,9 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Benchmark scenarios of the ROS 2 node (issue 3): `markers` and `pose_to_map`.
+"""Benchmark scenarios of the ROS 2 node: `markers` and `pose_to_map`.
 
 Registered with `grass_sim.bench.registry` on import (listed in its SCENARIO_MODULES).
 Both run the node in this process, in a private rclpy context on its own ROS domain with
-localhost-only discovery, so they neither see nor disturb a running graph. The issue's targets:
->= 100,000 blade segments per MarkerArray at 10 Hz, <= 15 ms each built and published; pose in
-to map out p99 <= 25 ms at 50 Hz with the default field.
+localhost-only discovery, so they neither see nor disturb a running graph.
 
 * `markers`: the default node (default field, `markers.max_blades` 25,000 = 100,000 segments)
   after the tank drove 3 m into the field; `GrassSimNode._publish_markers` (capture under the
@@ -57,7 +55,7 @@ def private_context() -> Iterator[Any]:
     Fast DDS publication mode `grass_node` uses (`use_async_publication`)."""
     import rclpy
 
-    from grass_sim.ros.node import PUBLICATION_MODE_ENV, use_async_publication
+    from grass_sim.ros.main import PUBLICATION_MODE_ENV, use_async_publication
 
     names = ('ROS_AUTOMATIC_DISCOVERY_RANGE', PUBLICATION_MODE_ENV)
     saved = {name: os.environ.get(name) for name in names}
@@ -311,7 +309,8 @@ def _run_pose_to_map(device: str, quick: bool, marker_hz: float) -> dict:
     """One run of the node with the probe; the row of the figures."""
     from rclpy.executors import SingleThreadedExecutor
 
-    from grass_sim.ros.node import _shutdown_executor, GrassSimNode, SWITCH_INTERVAL_S
+    from grass_sim.ros.main import _shutdown_executor, SWITCH_INTERVAL_S
+    from grass_sim.ros.node import GrassSimNode
 
     duration = 3.0 if quick else 20.0
     switch = sys.getswitchinterval()
@@ -425,7 +424,8 @@ def bench_node_load(device: str, quick: bool) -> list[dict]:
     `ms_per_step_*` are the node's step times."""
     from rclpy.executors import SingleThreadedExecutor
 
-    from grass_sim.ros.node import _shutdown_executor, GrassSimNode, SWITCH_INTERVAL_S
+    from grass_sim.ros.main import _shutdown_executor, SWITCH_INTERVAL_S
+    from grass_sim.ros.node import GrassSimNode
 
     duration = 4.0 if quick else 20.0
     names = [f'v{k}' for k in range(LOAD_VEHICLES)]
