@@ -33,7 +33,7 @@ from ros_support import spin_until  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 
-from grass_sim import cli  # noqa: E402
+from grass_sim.apps import cli  # noqa: E402
 from grass_sim.io import qos  # noqa: E402
 from grass_sim.io.mcap_writer import SessionWriter  # noqa: E402
 from grass_sim.ros.play import BagPlayer  # noqa: E402
