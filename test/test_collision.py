@@ -343,9 +343,10 @@ def collide_per_patch(model, precision, control, state):
     solver.write_controls([control], 0.05)
     solver.place(control)
     inputs = solver._collide_inputs(state, control.index, False)[:-2]
+    cache = solver.cache(state)
     wp.launch(collide_patches, dim=ids.size, device=model.device, inputs=[
         wp.array(ids, dtype=wp.int32, device=model.device), 0, model.layout.blades_per_patch,
-        *inputs, solver._bounds_lo, solver._bounds_hi, solver._bounds_valid])
+        *inputs, cache.bounds_lo, cache.bounds_hi, cache.bounds_valid])
     return state
 
 
@@ -473,12 +474,13 @@ def test_patch_boxes_are_kept_per_state(tank_model):
         pose = VehiclePose.from_xy_yaw(-1.6 + 0.25 * (i + 1), 0.35, 0.3, speed=5.0)
         shared.step(upright, [control_of(pose)], 0.05)
     shared._keep_bounds(upright)                    # what the host step does first
-    valid = shared._bounds_valid.numpy() != 0
+    cache = shared.cache(upright)
+    valid = cache.bounds_valid.numpy() != 0
     nodes = upright.nodes.numpy().reshape(tank_model.segments + 1, -1,
                                           tank_model.layout.blades_per_patch, 3)
     lo, hi = nodes.min(axis=(0, 2)), nodes.max(axis=(0, 2))
-    assert np.array_equal(shared._bounds_lo.numpy()[valid], lo[valid])
-    assert np.array_equal(shared._bounds_hi.numpy()[valid], hi[valid])
+    assert np.array_equal(cache.bounds_lo.numpy()[valid], lo[valid])
+    assert np.array_equal(cache.bounds_hi.numpy()[valid], hi[valid])
 
 
 @pytest.mark.parametrize('depth', [3, EXACT_DEPTH])

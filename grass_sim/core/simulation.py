@@ -267,8 +267,8 @@ class Simulation:
 
     @state.setter
     def state(self, state: GrassState) -> None:
-        """Replace the grass state (e.g. one restored from a copy); the solver forgets what
-        it kept of the old one.
+        """Replace the grass state (e.g. one restored from a copy); the solver keeps nothing
+        of the old one for it (what it keeps of a state lives on that state).
 
         Raises:
             ParameterError: `state` is not a GrassState of this field on this device (the
@@ -280,13 +280,11 @@ class Simulation:
                 f'state must be a GrassState of this field ({self.model.blade_count:,} blades '
                 f'on {self.device}), got {type(state).__name__}')
         self._state = state
-        self.solver.forget()
 
     def reset(self) -> None:
         """All grass back to rest, the map cleared, time 0, velocity estimates forgotten."""
         with wp.ScopedDevice(self.device):
             reset_state(self.model, self._state)
-            self.solver.forget()
             if self.lod is not None:
                 self.lod.reset()
         for name in self._velocity:

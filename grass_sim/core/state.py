@@ -46,6 +46,9 @@ class GrassState:
     """Device copy of `unsettled` kept by the resident step, int32 (P,)."""
     time: float = 0.0
     """Simulation time [s]."""
+    solver_cache: object | None = None
+    """What a solver keeps of this state between steps (`grass_sim.solver.state_cache`),
+    made by the solver on first use; None on a new or reset state."""
 
 
 def new_state(model: GrassModel) -> GrassState:
@@ -79,3 +82,4 @@ def reset_state(model: GrassModel, state: GrassState) -> None:
     state.unsettled[:] = False
     state.unsettled_dev.zero_()
     state.time = 0.0
+    state.solver_cache = None

@@ -42,6 +42,7 @@ from grass_sim.kernels.propagate import propagate_frontier, propagate_generation
 from grass_sim.kernels.resident import finish_patches, gate_vehicle, mark_domain
 from grass_sim.kernels.trampling import mark_listed, patch_flattened
 from grass_sim.solver.launching import drain, RecordedLaunches
+from grass_sim.solver.state_cache import cache_of, SolverCache
 
 SETTLE_EPS = 1.0e-3
 """A blade whose tip is this close to its lodged rest pose [m] snaps onto it (and is settled
@@ -122,9 +123,6 @@ class SolverTrample:
                                          dtype=wp.int32, device=d)
         self._lists: dict[str, wp.array] = {}
         self._launches = RecordedLaunches(d)
-        self._host_steps = 0
-        self._collided: dict[int, tuple] = {}
-        """Per vehicle: (control row bytes, host step, solver config) of its last collision."""
         self._culler = ContactCuller(model, cull)
         self._no_gate = wp.zeros(1, dtype=wp.int32, device=d)
         rows = max(1, len(v))
@@ -135,7 +133,6 @@ class SolverTrample:
                                       device='cpu', pinned=True) if cuda else self._control
         self._control_rows = self._control_host.numpy()
         self._scalars = self._control[rows]
-        self._graphs: dict[tuple, object] = {}
         count = model.layout.patch_count
         # Resident step: per-step patch lists built on the device (one per vehicle, the
         # propagation domain, the active patches) and their lengths (vehicles, domain, active).
@@ -146,13 +143,6 @@ class SolverTrample:
         self._cuts: dict[tuple, wp.array] = {}
         self._placed: set[int] = set()
         """Vehicles whose boxes this host step has placed already."""
-        # Per patch: the box around its blades' vertices (`collide_patches`), kept while the
-        # patch stays settled (`_keep_bounds`).
-        self._bounds_lo = wp.zeros(count, dtype=wp.vec3, device=d)
-        self._bounds_hi = wp.zeros(count, dtype=wp.vec3, device=d)
-        self._bounds_valid = wp.zeros(count, dtype=wp.int32, device=d)
-        self._bounds_state: GrassState | None = None
-        """The state whose blades the kept boxes hold (`_keep_bounds`)."""
         # Launches over a device list's capacity run as this many blocks striding over it
         # (idle past the list's length), not one thread per listed blade (0: no cap).
         self._max_blocks = 4 * wp.get_device(d).sm_count if cuda else 0
@@ -160,17 +150,11 @@ class SolverTrample:
         """Optional (patches_y, patches_x) bool mask of patches simulated as blades; None = all.
         Patches outside it are left to the level-of-detail layer (billboards)."""
         self.last_stats = StepStats()
-        # Per patch of `_stale_state`, 1 while its flattened fraction waits for `refresh`.
-        self._stale = wp.zeros(count, dtype=wp.int32, device=d)
-        self._stale_state: GrassState | None = None
-        self._stale_any = False
-        # The state guard (`repair`): the patches the last host step deformed, per-patch flags
-        # and a count of the patches found with non-finite blades.
-        self._touched = np.zeros(0, dtype=np.int64)
+        # The state guard (`repair`): per-patch flags and a count of the patches found with
+        # non-finite blades.
         self._touched_count = wp.zeros(1, dtype=wp.int32, device=d)
         self._bad = wp.zeros(count, dtype=wp.int32, device=d)
         self._bad_count = wp.zeros(1, dtype=wp.int32, device=d)
-        self._last_resident = False
 
     # -- launching ---------------------------------------------------------------------------
 
@@ -251,17 +235,22 @@ class SolverTrample:
         (`ContactCuller.contact_mask` at the current precision)."""
         return self._culler.contact_mask(control, self.config.precision)
 
+    def cache(self, state: GrassState) -> SolverCache:
+        """What this solver keeps of `state` between steps (made on first use)."""
+        return cache_of(state, self.model, self)
+
     def _keep_bounds(self, state: GrassState) -> None:
         """Drop the kept patch boxes (`collide_patches`) that may no longer hold their blades:
         all of them for a state other than the one they were taken of, else those of every
         unsettled patch (whatever moved its blades: the last step, which marks the patches it
         moved unsettled, a level-of-detail transfer, a caller that wrote the state and marked
         it unsettled)."""
-        if state is not self._bounds_state:
-            self._bounds_state = state
-            self._bounds_valid.zero_()
+        cache = self.cache(state)
+        if not cache.bounds_kept:
+            cache.bounds_kept = True
+            cache.bounds_valid.zero_()
         elif self._cpu:
-            self._bounds_valid.numpy()[state.unsettled] = 0
+            cache.bounds_valid.numpy()[state.unsettled] = 0
 
     def _step_mask(self, control: VehicleControl) -> tuple[np.ndarray, int]:
         """`contact_mask` for the host step: on CPU from this step's placed boxes by a kernel
@@ -318,8 +307,9 @@ class SolverTrample:
         The flattened fractions (`state.patch_flat`) of the patches it moved are brought up to
         date by `refresh`, not here (`Simulation.state` calls it).
         """
-        self._last_resident = self.resident and self.blade_level is None and self.cull
-        if self._last_resident:
+        resident = self.resident and self.blade_level is None and self.cull
+        self.cache(state).last_resident = resident
+        if resident:
             return self.step_resident(state, controls, dt)
         stats = StepStats()
         # Rows for every vehicle that can reach the grass (a vehicle whose mask turns out
@@ -343,7 +333,7 @@ class SolverTrample:
         state.time += dt
         stats.generations = self.generations([math.hypot(*c.velocity.tolist())
                                               for c in moving])
-        self._host_steps += 1
+        self.cache(state).host_steps += 1
         self._host_stages(state, moving, masks, contact, stats)
         self.last_stats = stats
         return stats
@@ -401,7 +391,7 @@ class SolverTrample:
             if f is not None:
                 f.result()
         active_ids = np.flatnonzero(active)
-        self._touched = active_ids
+        self.cache(state).touched = active_ids
         stats.active_blades = active_ids.size * bpp
         if active_ids.size:
             state.unsettled[active_ids] = self._moving.numpy()[active_ids] != 0
@@ -422,12 +412,13 @@ class SolverTrample:
             The flat indices of the patches repaired (usually none).
         """
         model, bpp = self.model, self.model.layout.blades_per_patch
-        if self._last_resident:
+        cache = self.cache(state)
+        if cache.last_resident:
             slot = len(model.vehicles) + 1
             patches, capacity = self._lists_dev[slot], model.layout.patch_count
             count, slot_index = self._counts, slot
         else:
-            ids = self._touched
+            ids = cache.touched
             if ids.size == 0:
                 return ids
             if self._cpu:
@@ -438,7 +429,7 @@ class SolverTrample:
                 patches, capacity = self._upload(ids, 'guard'), ids.size
                 self._touched_count.fill_(int(ids.size))
                 count, slot_index = self._touched_count, 0
-        if not (self._cpu and not self._last_resident):
+        if not (self._cpu and not cache.last_resident):
             self._bad_count.zero_()
             wp.launch(find_nonfinite, dim=capacity, inputs=[
                 patches, count, slot_index, bpp, model.segments, state.nodes, state.lodge,
@@ -455,8 +446,7 @@ class SolverTrample:
         if state.unsettled_dev is not None:
             wp.launch(mark_listed, dim=bad.size, inputs=[listed, state.unsettled_dev],
                       device=model.device)
-        self._bounds_valid.zero_()
-        self._collided.clear()
+        cache.forget_blades()
         self._mark_stale(state, bad)
         return bad
 
@@ -483,29 +473,24 @@ class SolverTrample:
         50), so a patch is summed once however many steps it moved in. The host step marks
         them (`_mark_stale`), the resident step on the device (`finish_patches`; on the GPU
         the per-step sum had cost 25 us of the 136 us of a step's kernels, H200)."""
-        if state is None or state is not self._stale_state or not self._stale_any:
+        cache = None if state is None else state.solver_cache
+        if cache is None or cache.owner() is not state or not cache.stale_any:
             return
-        self._stale_any = False
+        cache.stale_any = False
         model = self.model
         wp.launch(patch_flattened, dim=model.layout.patch_count, inputs=[
             model.layout.blades_per_patch, state.nodes, model.segments, model.rest_tip_z,
-            self._stale, state.patch_flat], device=model.device)
-
-    def _stale_for(self, state: GrassState) -> None:
-        """The stale flags are `state`'s from now on (another state's are summed first)."""
-        if state is not self._stale_state:
-            self.refresh(self._stale_state)
-            self._stale_state = state
-        self._stale_any = True
+            cache.stale, state.patch_flat], device=model.device)
 
     def _mark_stale(self, state: GrassState, patch_ids: np.ndarray) -> None:
         """Mark the listed patches' flattened fractions stale (host step)."""
-        self._stale_for(state)
+        cache = self.cache(state)
+        cache.stale_any = True
         if self._cpu:
-            self._stale.numpy()[patch_ids] = 1
+            cache.stale.numpy()[patch_ids] = 1
         else:
             wp.launch(mark_listed, dim=patch_ids.size, device=self.model.device,
-                      inputs=[self._upload(patch_ids, 'stale'), self._stale])
+                      inputs=[self._upload(patch_ids, 'stale'), cache.stale])
 
     def _collide_jobs(self, state: GrassState, moving: list[VehicleControl],
                       masks: list[np.ndarray], contact_ids: np.ndarray, overlap: bool
@@ -519,11 +504,12 @@ class SolverTrample:
         """
         if contact_ids.size == 0:
             return []
+        cache = self.cache(state)
         for c in moving:
             if c.index not in self._placed:
                 self.place(c, recorded=True)
         if overlap:
-            self._collided.clear()
+            cache.collided.clear()
             self.clear(state, self._upload(contact_ids, 'contact'), contact_ids.size)
             for k, (c, mask) in enumerate(zip(moving, masks)):
                 ids = np.flatnonzero(mask.ravel())
@@ -542,7 +528,7 @@ class SolverTrample:
                 # segments against the tree, without the patch box test or kept boxes.
                 jobs += self._jobs(collide_patches, ids, f'vehicle{k}',
                                    self._collide_inputs(state, c.index, False)[:-2] + [
-                                       self._bounds_lo, self._bounds_hi, self._bounds_valid],
+                                       cache.bounds_lo, cache.bounds_hi, cache.bounds_valid],
                                    self._threads, per_patch=True)
             else:
                 jobs += self._jobs(collide_segments, ids, f'vehicle{k}',
@@ -560,17 +546,13 @@ class SolverTrample:
         moved since (none of them is unsettled: a patch is unsettled after a step in which any
         of its blades changed). The collision reads only those blades and the pose.
         """
+        cache = self.cache(state)
         row = self._control_rows[control.index].tobytes()
-        last = self._collided.get(control.index)
-        self._collided[control.index] = (row, self._host_steps, self.config)
-        return bool(last == (row, self._host_steps - 1, self.config)
+        last = cache.collided.get(control.index)
+        cache.collided[control.index] = (row, cache.host_steps, self.config)
+        return bool(last == (row, cache.host_steps - 1, self.config)
                     and self.config.precision < EXACT_DEPTH and self.blade_level is None
                     and not np.any(control.velocity) and not state.unsettled[ids].any())
-
-    def forget(self) -> None:
-        """Forget what earlier steps did (call after the state was reset or written)."""
-        self._bounds_valid.zero_()
-        self._collided.clear()
 
     def step_resident(self, state: GrassState, controls: list[VehicleControl],
                       dt: float) -> StepStats:
@@ -583,8 +565,9 @@ class SolverTrample:
         """
         model, cfg = self.model, self.config
         stats = StepStats(contact_blades=-1, active_blades=-1)
-        self._stale_for(state)          # `finish_patches` marks them
-        self._bounds_state = None       # it moves blades without keeping the host step's boxes
+        cache = self.cache(state)
+        cache.stale_any = True          # `finish_patches` marks them
+        cache.bounds_kept = False       # it moves blades without keeping the host step's boxes
         state.time += dt
         moving = [c for c in controls if self._culler.root_reaches_field(c)]
         stats.generations = self.generations([math.hypot(*c.velocity.tolist())
@@ -595,12 +578,12 @@ class SolverTrample:
         else:
             # One graph per configuration and generation count: inputs come from the control
             # array, so a replay costs one small copy and one launch.
-            key = (id(state), cfg, stats.generations)
-            graph = self._graphs.get(key)
+            key = (cfg, stats.generations)
+            graph = cache.graphs.get(key)
             if graph is None:
                 with wp.ScopedCapture(device=model.device) as capture:
                     self._resident_launches(state, stats.generations)
-                graph = self._graphs[key] = capture.graph
+                graph = cache.graphs[key] = capture.graph
             wp.capture_launch(graph)
         self.last_stats = stats
         return stats
@@ -644,7 +627,8 @@ class SolverTrample:
         self.deform(state, active, count, 0.0, gate=self._listed(nveh + 1))
         wp.launch(finish_patches, dim=count, inputs=[self._moving, self._active,
                                                      state.unsettled_dev, self._patch_hit,
-                                                     self._stale], device=model.device)
+                                                     self.cache(state).stale],
+                   device=model.device)
 
     def _listed(self, slot: int) -> tuple[wp.array, int]:
         """Gate for a launch over device list `slot`: its length on the device."""

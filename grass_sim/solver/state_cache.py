@@ -1,0 +1,77 @@
+"""What the solver keeps of one state between steps, owned by it (`GrassState.solver_cache`).
+
+A state that is new, reset (`reset_state`) or copied carries no cache of its own, so nothing a
+solver kept of another state, or of this state's earlier blades, can leak into its steps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import weakref
+
+import numpy as np
+import warp as wp
+
+from grass_sim.core.model import GrassModel
+from grass_sim.core.state import GrassState
+
+
+@dataclass(eq=False)
+class SolverCache:
+    """The per-state memo of one solver: kept patch boxes, stale flags, the last collisions.
+
+    Every per-patch array has length `layout.patch_count` (flat patch index).
+    """
+
+    owner: weakref.ref
+    """The state this cache belongs to (a copied state's reference does not match it)."""
+    solver: weakref.ref
+    """The solver that keeps it (another solver stepping the state starts a cache of its own)."""
+    bounds_lo: wp.array
+    """Per patch: min corner of the box around its blades' vertices, map frame [m], vec3."""
+    bounds_hi: wp.array
+    """Per patch: max corner of that box, map frame [m], vec3."""
+    bounds_valid: wp.array
+    """Per patch: 1 while the box holds the patch's blades as they are (`collide_patches`)."""
+    stale: wp.array
+    """Per patch: 1 while its flattened fraction waits for `SolverTrample.refresh`, int32."""
+    bounds_kept: bool = False
+    """False until the host step first keeps boxes (and after a step that moved blades
+    without keeping them): then every box is dropped before use."""
+    stale_any: bool = False
+    """Whether any stale flag may be set."""
+    host_steps: int = 0
+    """Host steps taken on this state."""
+    collided: dict[int, tuple] = field(default_factory=dict)
+    """Per vehicle: (control row bytes, host step, solver config) of its last collision."""
+    graphs: dict[tuple, object] = field(default_factory=dict)
+    """Resident step on CUDA: one captured graph per (config, generation count)."""
+    touched: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """The patches the last host step deformed (flat ids), for the state guard."""
+    last_resident: bool = False
+    """Whether the last step of this state was the resident one."""
+
+    def forget_blades(self) -> None:
+        """Drop what depends on the blades' positions (kept boxes, reusable collisions)."""
+        self.bounds_valid.zero_()
+        self.collided.clear()
+
+
+def cache_of(state: GrassState, model: GrassModel, solver: object) -> SolverCache:
+    """`state`'s cache for `solver`, made (empty) if it has none of its own yet."""
+    cache = state.solver_cache
+    if cache is not None and cache.owner() is state and cache.solver() is solver:
+        return cache
+    count, d = model.layout.patch_count, model.device
+    # Another solver's cache of this very state hands on its stale flags (they describe the
+    # state's patch_flat, whoever stepped it); everything else starts empty.
+    inherit = cache is not None and cache.owner() is state
+    new = SolverCache(
+        owner=weakref.ref(state), solver=weakref.ref(solver),
+        bounds_lo=wp.zeros(count, dtype=wp.vec3, device=d),
+        bounds_hi=wp.zeros(count, dtype=wp.vec3, device=d),
+        bounds_valid=wp.zeros(count, dtype=wp.int32, device=d),
+        stale=cache.stale if inherit else wp.zeros(count, dtype=wp.int32, device=d),
+        stale_any=inherit and cache.stale_any)
+    state.solver_cache = new
+    return new
