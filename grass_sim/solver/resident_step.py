@@ -1,0 +1,104 @@
+"""The device-resident step of `SolverTrample` (the CUDA default): the patch sets built on the
+device, every launch over a list's capacity, replayed as one CUDA graph.
+
+The device-built lists hold the host step's patch sets (root box reach, hit patches dilated by
+the propagation reach, unsettled patches), so the results are bit for bit the host step's.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import warp as wp
+
+from grass_sim.core.control import VehicleControl
+from grass_sim.core.state import GrassState
+from grass_sim.kernels.geometry import GATE_COUNT
+from grass_sim.kernels.resident import finish_patches, gate_vehicle, mark_domain
+from grass_sim.solver.stats import StepStats
+
+
+class ResidentStep:
+    """The device-resident path of `SolverTrample` (a mixin: it uses the solver's stages and
+    scratch buffers)."""
+
+    def step_resident(self, state: GrassState, controls: list[VehicleControl],
+                      dt: float) -> StepStats:
+        """The step with culling on the device (`_resident_launches`).
+
+        The device-built lists hold the host step's patch sets (root box reach, hit patches
+        dilated by the propagation reach, unsettled patches), so results are the same; no patch
+        list goes up and no flag comes down, which is what a GPU needs. Blade counts are not
+        reported (-1).
+        """
+        model, cfg = self.model, self.config
+        stats = StepStats(contact_blades=-1, active_blades=-1)
+        cache = self.cache(state)
+        cache.stale_any = True          # `finish_patches` marks them
+        cache.bounds_kept = False       # it moves blades without keeping the host step's boxes
+        state.time += dt
+        moving = [c for c in controls if self._culler.root_reaches_field(c)]
+        stats.generations = self.generations([math.hypot(*c.velocity.tolist())
+                                              for c in moving])
+        self.write_controls(moving, dt)
+        if not model.device.startswith('cuda'):
+            self._resident_launches(state, stats.generations)
+        else:
+            # One graph per configuration and generation count: inputs come from the control
+            # array, so a replay costs one small copy and one launch.
+            key = (cfg, stats.generations)
+            graph = cache.graphs.get(key)
+            if graph is None:
+                with wp.ScopedCapture(device=model.device) as capture:
+                    self._resident_launches(state, stats.generations)
+                graph = cache.graphs[key] = capture.graph
+            wp.capture_launch(graph)
+        self.last_stats = stats
+        return stats
+
+    def _resident_launches(self, state: GrassState, generations: int) -> None:
+        """The resident step's launches: patch lists built and used on the device.
+
+        Each vehicle lists the patches its root box can reach (`gate_vehicle`), collides over
+        them; the hit patches give the propagation domain and, with the unsettled ones, the
+        active patches (`mark_domain`). The per-blade launches cover a list's capacity and
+        idle past its length, so one captured graph serves every step.
+        """
+        model, layout = self.model, self.model.layout
+        count = layout.patch_count
+        ox, oy = model.config.origin
+        px, py = layout.patches
+        nveh = len(model.vehicles)
+        lists, counts = self._lists_dev, self._counts
+        counts.zero_()
+        vehicles = [VehicleControl(i, np.eye(3), np.zeros(3), np.zeros(3)) for i in range(nveh)]
+        for c in vehicles:          # inactive vehicles return at once (control flag 0)
+            self.place(c)
+            a = model.vehicles[c.index].arrays
+            wp.launch(gate_vehicle, dim=count, inputs=[
+                a['world_lo'], a['world_hi'], ox, oy, model.config.patch_size, px,
+                model.max_length, self._control, c.index, counts, lists[c.index]],
+                device=model.device)
+        accumulate = nveh > 1
+        if accumulate:              # clearing a patch listed twice is harmless
+            for c in vehicles:
+                self.clear(state, lists[c.index], count, gate=self._listed(c.index))
+        for c in vehicles:
+            self.collide(state, c, lists[c.index], count, accumulate=accumulate,
+                         gate=self._listed(c.index), placed=True)
+        radius = math.ceil(generations / layout.side)
+        domain, active = lists[nveh], lists[nveh + 1]
+        wp.launch(mark_domain, dim=count, inputs=[
+            self._patch_hit, radius, px, py, state.unsettled_dev, self._active, counts, nveh,
+            domain, active], device=model.device)
+        self.propagate(state, domain, count, generations, gate=self._listed(nveh))
+        self.deform(state, active, count, 0.0, gate=self._listed(nveh + 1))
+        wp.launch(finish_patches, dim=count, inputs=[self._moving, self._active,
+                                                     state.unsettled_dev, self._patch_hit,
+                                                     self.cache(state).stale],
+                   device=model.device)
+
+    def _listed(self, slot: int) -> tuple[wp.array, int]:
+        """Gate for a launch over device list `slot`: its length on the device."""
+        return self._counts[slot:slot + 1], GATE_COUNT
