@@ -7,6 +7,17 @@ import math
 
 import numpy as np
 
+from grass_sim.kernels.types import (
+    COL_ACTIVE,
+    COL_POSITION,
+    COL_ROTATION,
+    COL_SPEED,
+    COL_TO_VEHICLE_P,
+    COL_TO_VEHICLE_Q,
+    COL_TRAVEL,
+    CONTROL_WIDTH,
+)
+
 
 @dataclass(frozen=True)
 class VehiclePose:
@@ -115,9 +126,15 @@ def world_to_vehicle(control: VehicleControl) -> list[float]:
 
 
 def control_row(c: VehicleControl) -> list[float]:
-    """A vehicle's row of the control array (layout: kernels.collide.CONTROL_WIDTH)."""
+    """A vehicle's row of the control array, CONTROL_WIDTH floats (layout and frames:
+    `grass_sim.kernels.types`)."""
     vx, vy, vz = (float(v) for v in c.velocity)
     norm = math.hypot(vx, vy)
-    flat = [vx / norm, vy / norm, 0.0] if norm > 1e-9 else [vx, vy, 0.0]
-    return (c.rotation.ravel().tolist() + c.position.tolist() + world_to_vehicle(c)
-            + [math.sqrt(vx * vx + vy * vy + vz * vz)] + flat + [1.0])
+    row = [0.0] * CONTROL_WIDTH
+    row[COL_ROTATION:COL_ROTATION + 9] = c.rotation.ravel().tolist()
+    row[COL_POSITION:COL_POSITION + 3] = c.position.tolist()
+    row[COL_TO_VEHICLE_P:COL_TO_VEHICLE_Q + 4] = world_to_vehicle(c)
+    row[COL_SPEED] = math.sqrt(vx * vx + vy * vy + vz * vz)
+    row[COL_TRAVEL:COL_TRAVEL + 3] = [vx / norm, vy / norm, 0.0] if norm > 1e-9 else [vx, vy, 0.0]
+    row[COL_ACTIVE] = 1.0
+    return row

@@ -13,14 +13,17 @@ the closed root box), the outward normal of the box face nearest to the segment'
 import warp as wp
 
 from grass_sim.kernels.geometry import gated_blade, obb_face_normal, slab_hits
+from grass_sim.kernels.types import (
+    COL_ACTIVE,
+    COL_POSITION,
+    COL_ROTATION,
+    COL_SPEED,
+    COL_TO_VEHICLE_P,
+    COL_TO_VEHICLE_Q,
+    COL_TRAVEL,
+)
 
 wp.set_module_options({'enable_backward': False})
-
-CONTROL_WIDTH = 24
-"""Floats per vehicle in the control array: rotation (9, row-major, vehicle -> map), position
-(3) [m], map -> vehicle transform (7: p, q xyzw), speed (1) [m/s], unit travel direction (3),
-active flag (1). Kernels read a step's inputs from it, so a captured CUDA graph replays with
-new poses after one small copy."""
 
 STACK_SIZE = 16
 """Enough for precision <= 8: a depth-first descent to depth d holds at most d + 1 entries."""
@@ -30,15 +33,20 @@ Stack = wp.types.vector(length=STACK_SIZE, dtype=wp.int32)
 @wp.func
 def control_rotation(control: wp.array2d(dtype=wp.float32), v: int) -> wp.mat33:
     """Vehicle -> map rotation of vehicle v from the control array."""
-    return wp.mat33(control[v, 0], control[v, 1], control[v, 2], control[v, 3], control[v, 4],
-                    control[v, 5], control[v, 6], control[v, 7], control[v, 8])
+    r = COL_ROTATION
+    return wp.mat33(control[v, r + 0], control[v, r + 1], control[v, r + 2],
+                    control[v, r + 3], control[v, r + 4], control[v, r + 5],
+                    control[v, r + 6], control[v, r + 7], control[v, r + 8])
 
 
 @wp.func
 def control_to_vehicle(control: wp.array2d(dtype=wp.float32), v: int) -> wp.transform:
     """Map -> vehicle transform of vehicle v from the control array."""
-    return wp.transform(wp.vec3(control[v, 12], control[v, 13], control[v, 14]),
-                        wp.quat(control[v, 15], control[v, 16], control[v, 17], control[v, 18]))
+    p = COL_TO_VEHICLE_P
+    q = COL_TO_VEHICLE_Q
+    return wp.transform(wp.vec3(control[v, p + 0], control[v, p + 1], control[v, p + 2]),
+                        wp.quat(control[v, q + 0], control[v, q + 1], control[v, q + 2],
+                                control[v, q + 3]))
 
 
 @wp.kernel
@@ -55,10 +63,11 @@ def place_boxes(center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
     blades. Axes stay rows (u v w), so `axes * (p - c)` gives box coordinates.
     """
     i = wp.tid()
-    if control[vehicle, 23] == 0.0:
+    if control[vehicle, COL_ACTIVE] == 0.0:
         return
     rot = control_rotation(control, vehicle)
-    pos = wp.vec3(control[vehicle, 9], control[vehicle, 10], control[vehicle, 11])
+    pos = wp.vec3(control[vehicle, COL_POSITION + 0], control[vehicle, COL_POSITION + 1],
+                  control[vehicle, COL_POSITION + 2])
     a = axes[i] * wp.transpose(rot)
     c = rot * center[i] + pos
     h = half[i]
@@ -266,8 +275,9 @@ def collide_blade(b: int, blades_per_patch: int, nodes: wp.array2d(dtype=wp.vec3
                   normal: wp.array(dtype=wp.vec3), hit_vehicle: wp.array(dtype=wp.int32),
                   travel_dir: wp.array(dtype=wp.vec3), patch_hit: wp.array(dtype=wp.int32)):
     """Blade b against one vehicle (see `collide_segments`)."""
-    speed = control[vehicle, 19]
-    travel = wp.vec3(control[vehicle, 20], control[vehicle, 21], control[vehicle, 22])
+    speed = control[vehicle, COL_SPEED]
+    travel = wp.vec3(control[vehicle, COL_TRAVEL + 0], control[vehicle, COL_TRAVEL + 1],
+                     control[vehicle, COL_TRAVEL + 2])
     if accumulate == 0:         # what clear_contacts would do (gen is -1 between steps)
         clear_contact(b, force, num, hit_vehicle, travel_dir)
     lo = nodes[0, b]
@@ -326,7 +336,7 @@ def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_pe
     A patch with a hit gets patch_hit = 1. Gated as `geometry.gated_blade` says. One thread
     per blade (a GPU's launch); `collide_patches` is the CPU's.
     """
-    if control[vehicle, 23] == 0.0:
+    if control[vehicle, COL_ACTIVE] == 0.0:
         return
     b = gated_blade(wp.tid() + start, patch_list, blades_per_patch, gate, use_gate)
     if b < 0:
@@ -363,7 +373,7 @@ def collide_patches(patch_list: wp.array(dtype=wp.int32), start: int, blades_per
     reused while bounds_valid[p] != 0; the caller clears it for every patch whose blades may
     have moved since (the box is the exact min/max of the vertices, so reuse changes nothing).
     """
-    if control[vehicle, 23] == 0.0:
+    if control[vehicle, COL_ACTIVE] == 0.0:
         return
     p = patch_list[wp.tid() + start]
     b0 = p * blades_per_patch

@@ -21,6 +21,7 @@ import warp as wp
 
 from grass_sim.kernels.collide import control_to_vehicle
 from grass_sim.kernels.geometry import gated_blade
+from grass_sim.kernels.types import COL_ACTIVE, SCALAR_SPRING
 
 wp.set_module_options({'enable_backward': False})
 
@@ -68,7 +69,7 @@ def inside_vehicle(p: wp.vec3, vehicle_count: int, mesh_ids: wp.array(dtype=wp.u
     deeper inside a vehicle than a blade is long); the bound keeps the closest-point search short.
     """
     for i in range(vehicle_count):
-        if control[i, 23] == 0.0:
+        if control[i, COL_ACTIVE] == 0.0:
             continue
         q = wp.transform_point(control_to_vehicle(control, i), p)
         a = lo[i]
@@ -132,7 +133,7 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
     b = gated_blade(wp.tid() + start, patch_list, blades_per_patch, gate, use_gate)
     if b < 0:
         return
-    alpha = step_scalars[0]
+    alpha = step_scalars[SCALAR_SPRING]
     root = nodes[0, b]
     g0 = gen[b]
     reached = g0 >= 0

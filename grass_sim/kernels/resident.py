@@ -10,6 +10,8 @@ culled step: the lists hold exactly its patch sets.
 
 import warp as wp
 
+from grass_sim.kernels.types import COL_ACTIVE
+
 wp.set_module_options({'enable_backward': False})
 
 
@@ -21,7 +23,7 @@ def gate_vehicle(box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3
     """List the patches with a blade that can reach the vehicle's root box (map frame):
     appended to patch_list, counted in counts[vehicle]."""
     p = wp.tid()
-    if control[vehicle, 23] == 0.0:
+    if control[vehicle, COL_ACTIVE] == 0.0:
         return
     lo = box_lo[0]
     hi = box_hi[0]

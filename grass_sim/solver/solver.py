@@ -24,12 +24,13 @@ from grass_sim.core.control import control_row, VehicleControl
 from grass_sim.core.culling import ContactCuller, CULL_DEPTH, dilate
 from grass_sim.core.model import GrassModel
 from grass_sim.core.state import GrassState
-from grass_sim.kernels.collide import clear_contacts, collide_segments, CONTROL_WIDTH, place_boxes
+from grass_sim.kernels.collide import clear_contacts, collide_segments, place_boxes
 from grass_sim.kernels.deform import deform_blades
 from grass_sim.kernels.geometry import GATE_MASK, GATE_NONE
 from grass_sim.kernels.guard import find_nonfinite, restore_blades
 from grass_sim.kernels.propagate import propagate_frontier, propagate_generation
 from grass_sim.kernels.trampling import mark_listed, patch_flattened
+from grass_sim.kernels.types import CONTROL_WIDTH, SCALAR_SPRING
 from grass_sim.solver.host_step import HostStep
 from grass_sim.solver.resident_step import ResidentStep
 from grass_sim.solver.scheduling import Scheduler
@@ -275,7 +276,7 @@ class SolverTrample(HostStep, ResidentStep):
         rows[:] = 0.0
         for c in active:
             rows[c.index] = control_row(c)
-        rows[-1, 0] = 1.0 - math.exp(-dt / self.config.spring_tau)
+        rows[-1, SCALAR_SPRING] = 1.0 - math.exp(-dt / self.config.spring_tau)
         self._copy_controls()
 
     def _set_row(self, control: VehicleControl) -> None:
