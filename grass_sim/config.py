@@ -12,6 +12,7 @@ import math
 from typing import Any
 
 from grass_sim.errors import ParameterError
+from grass_sim.tolerances import CELL_ROUNDING, GROUND_CLEARANCE
 
 PRECISIONS = ('0', '1', '2', '3', '4', '5', '6', '7', '8', 'exact')
 """Collision precision: an OBB-tree depth (0 = root box only) or `exact` (triangles)."""
@@ -130,8 +131,8 @@ class FieldConfig:
     @property
     def cells(self) -> tuple[int, int]:
         """Number of cells along x and y (the size is rounded up to whole cells)."""
-        return (max(1, math.ceil(self.size[0] / self.cell_size - 1e-9)),
-                max(1, math.ceil(self.size[1] / self.cell_size - 1e-9)))
+        return (max(1, math.ceil(self.size[0] / self.cell_size - CELL_ROUNDING)),
+                max(1, math.ceil(self.size[1] / self.cell_size - CELL_ROUNDING)))
 
     @property
     def blades_per_cell_side(self) -> int:
@@ -194,7 +195,7 @@ class SolverConfig:
     """Fraction of a contact's tilt that a blade keeps as lodging once the vehicle has gone."""
     eqn_min: float = 0.25
     """An equivalent normal shorter than this is replaced by the hit box face's normal."""
-    ground_clearance: float = 0.002
+    ground_clearance: float = GROUND_CLEARANCE
     """Lowest height a blade vertex may take [m] (the pressed mat of grass)."""
 
     def __post_init__(self) -> None:

@@ -16,6 +16,7 @@ import numpy as np
 
 from grass_sim.core.control import VehicleControl
 from grass_sim.core.model import GrassModel
+from grass_sim.tolerances import DIRECTION_MIN
 
 CULL_DEPTH = 6
 """Deepest tree cut whose boxes refine the cell culling to patches (never deeper than the
@@ -45,7 +46,7 @@ def footprints(axes: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarr
     flat = axes[:, :, :2]                                               # (K, 3, 2)
     pick = np.argmax(np.linalg.norm(flat, axis=2), axis=1)
     u = flat[np.arange(len(flat)), pick]
-    u = u / np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
+    u = u / np.maximum(np.linalg.norm(u, axis=1, keepdims=True), DIRECTION_MIN)
     v = np.stack([-u[:, 1], u[:, 0]], axis=1)
     ext_u = np.sum(half * np.abs(np.einsum('kij,kj->ki', flat, u)), axis=1)
     ext_v = np.sum(half * np.abs(np.einsum('kij,kj->ki', flat, v)), axis=1)

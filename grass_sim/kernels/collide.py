@@ -14,6 +14,7 @@ import warp as wp
 
 from grass_sim.kernels.geometry import gated_blade, obb_face_normal, slab_hits
 from grass_sim.kernels.types import (
+    BOX_PAD,
     COL_ACTIVE,
     COL_POSITION,
     COL_ROTATION,
@@ -77,8 +78,8 @@ def place_boxes(center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
     center_out[i] = c
     axes_out[i] = a
     eqn_out[i] = rot * eqn[i]
-    lo_out[i] = c - ext - wp.vec3(1.0e-5, 1.0e-5, 1.0e-5)
-    hi_out[i] = c + ext + wp.vec3(1.0e-5, 1.0e-5, 1.0e-5)
+    lo_out[i] = c - ext - wp.vec3(BOX_PAD, BOX_PAD, BOX_PAD)
+    hi_out[i] = c + ext + wp.vec3(BOX_PAD, BOX_PAD, BOX_PAD)
 
 
 @wp.func

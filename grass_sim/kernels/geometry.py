@@ -2,9 +2,11 @@
 
 import warp as wp
 
+from grass_sim.kernels.types import SLAB_EPS, TRIANGLE_TOL
+
 wp.set_module_options({'enable_backward': False})
 
-EPS = wp.constant(1.0e-9)
+EPS = SLAB_EPS
 
 
 @wp.func
@@ -77,14 +79,14 @@ def segment_hits_triangle(a: wp.vec3, b: wp.vec3, p0: wp.vec3, p1: wp.vec3,
     inv = 1.0 / det
     s = a - p0
     u = wp.dot(s, h) * inv
-    if u < -1.0e-7 or u > 1.0 + 1.0e-7:
+    if u < -TRIANGLE_TOL or u > 1.0 + TRIANGLE_TOL:
         return False
     q = wp.cross(s, e1)
     v = wp.dot(d, q) * inv
-    if v < -1.0e-7 or u + v > 1.0 + 1.0e-7:
+    if v < -TRIANGLE_TOL or u + v > 1.0 + TRIANGLE_TOL:
         return False
     t = wp.dot(e2, q) * inv
-    return t >= -1.0e-7 and t <= 1.0 + 1.0e-7
+    return t >= -TRIANGLE_TOL and t <= 1.0 + TRIANGLE_TOL
 
 
 @wp.func

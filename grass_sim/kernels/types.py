@@ -1,4 +1,5 @@
-"""Layouts shared by the kernels and the host code: the control array's columns.
+"""Layouts and constants shared by the kernels and the host code: the control array's
+columns, the kernels' geometric tolerances (re-exported by `grass_sim.tolerances`).
 
 Each vehicle's row of the control array (`core.control.control_row`) holds, from column 0:
 rotation vehicle -> map (9, row-major), position of the vehicle origin (3) [m], the map ->
@@ -30,3 +31,13 @@ CONTROL_WIDTH = 24
 SCALAR_SPRING = wp.constant(0)
 """Column of the step-scalars row (the control array's last row): the spring-back factor
 1 - exp(-dt / spring_tau), dimensionless."""
+
+BOX_PAD = wp.constant(1.0e-5)
+"""Padding of each placed tree box's map-frame AABB [m] (`place_boxes`): float32 rounding of
+the moved box never lets a segment that meets the box miss its AABB."""
+SLAB_EPS = wp.constant(1.0e-9)
+"""Below this |component| a segment direction counts as parallel to a slab [m]
+(`geometry.slab_hits`); also the floor of the triangle test's scale."""
+TRIANGLE_TOL = wp.constant(1.0e-7)
+"""Barycentric and segment-parameter slack of the segment-triangle test, dimensionless: hits
+on an edge or an end point count."""

@@ -26,10 +26,7 @@ from grass_sim.kernels.deform import deform_blades
 from grass_sim.kernels.geometry import GATE_NONE
 from grass_sim.solver.scheduling import drain
 from grass_sim.solver.stats import StepStats
-
-CULL_SLACK = 1.0e-4
-"""Added to the kernel contact mask's margin [m]: float32 rounding never drops a patch that
-the float64 reference (`ContactCuller.contact_mask`) keeps."""
+from grass_sim.tolerances import CULL_SLACK
 
 
 class HostStep:

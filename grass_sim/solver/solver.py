@@ -36,12 +36,10 @@ from grass_sim.solver.resident_step import ResidentStep
 from grass_sim.solver.scheduling import Scheduler
 from grass_sim.solver.state_cache import cache_of, SolverCache
 from grass_sim.solver.stats import StepStats
+from grass_sim.tolerances import SETTLE_EPS
 
 __all__ = ['SolverTrample', 'StepStats']
 
-SETTLE_EPS = 1.0e-3
-"""A blade whose tip is this close to its lodged rest pose [m] snaps onto it (and is settled
-from the next step on)."""
 Gate = wp.array | tuple[wp.array, int] | None
 """Which listed patches a launch covers: all (None), those of a per-patch mask, or the first
 n of a device-built list (`SolverTrample._listed`)."""
