@@ -1,8 +1,8 @@
 # SPDX-License-Identifier: Apache-2.0
 """Benchmark scenario `replay_demo`: the 60 s demo bag replayed offline at the node's 50 Hz.
 
-Registered with `grass_sim.bench.registry` on import (listed in its SCENARIO_MODULES).
-The issue's target: at least 5x real time on the 2-core CPU, 100x on the GPU machine.
+Registered with `grass_sim.bench.registry` on import (listed in its SCENARIO_MODULES); the
+targets and the figures are in BENCHMARKS.md.
 """
 
 from __future__ import annotations

@@ -188,7 +188,7 @@ STATIC_PARAMS: tuple[ParamDef, ...] = (
              'Most blades drawn as lines; when the blade level holds more, the patches nearest'
              ' the viewpoint keep their blades and the others are drawn as billboards.',
              int_range=(0, 5_000_000)),
-    # Session recording (issue 4).
+    # Session recording.
     ParamDef('record.path', '',
              'Record the session to this MCAP file (rosbag2 layout); empty = off.', True),
     ParamDef('record.markers', True, 'Also record ~/markers (when recording).'),

@@ -61,7 +61,7 @@ class MarkerLod:
 
 @dataclass(frozen=True)
 class Recording:
-    """Session recording (issue 4)."""
+    """Session recording."""
 
     path: str = ''
     """MCAP file to record to; empty = no recording (structural)."""
