@@ -36,16 +36,16 @@ def snapshot(sim: Simulation) -> dict:
             'patch_flat': s.patch_flat.numpy().copy(), 'map': sim.trampling_map().data.copy()}
 
 
-def make(seed=7, precision=3, threads=1):
+def make(seed=7, precision=3, threads=1, device: str = 'cpu'):
     return Simulation(FIELD.replace(seed=seed),
                       [VehicleSpec(name='tank'), VehicleSpec(name='other')],
-                      SolverConfig(precision=precision), device='cpu', threads=threads)
+                      SolverConfig(precision=precision), device=device, threads=threads)
 
 
 @pytest.fixture(scope='module')
-def sims():
+def sims(device):
     """Three independent Simulations of the same field: two on one thread, one on two."""
-    return [make(threads=1), make(threads=1), make(threads=2)]
+    return [make(threads=t, device=device) for t in (1, 1, 2)]
 
 
 @pytest.mark.parametrize('precision', [3, EXACT_DEPTH])
@@ -78,7 +78,7 @@ def test_reset_gives_back_the_initial_state(sims):
     assert np.array_equal(fresh['nodes'], new_state(sim.model).nodes.numpy())
 
 
-def test_different_seed_different_field(sims):
+def test_different_seed_different_field(sims, device):
     a, b = plant_blades(FIELD), plant_blades(FIELD.replace(seed=8))
     same = plant_blades(FIELD.replace(seed=7))
     for name in ('root', 'length', 'rest_dir', 'stiffness', 'width'):
@@ -87,7 +87,7 @@ def test_different_seed_different_field(sims):
                        ('rest_dir', a.rest_dir, b.rest_dir), ('width', a.width, b.width),
                        ('stiffness', a.stiffness, b.stiffness)):
         assert (x != y).mean() > 0.99, name
-    other = make(seed=8)
+    other = make(seed=8, device=device)
     assert np.array_equal(sims[0].model.host_root, a.root)
     assert np.array_equal(other.model.host_root, b.root)
     for sim in (sims[0], other):
@@ -147,13 +147,13 @@ def test_planting(config):
 
 
 @pytest.mark.parametrize('precision', [3, EXACT_DEPTH])
-def test_device_resident_step_equals_host_culled_step(precision):
+def test_device_resident_step_equals_host_culled_step(precision, device):
     """The GPU's step (patch lists built on the device, launches over their capacity) run on
     the CPU gives bit-for-bit the host-culled step's state: two vehicles, their paths crossing
     (accumulated forces), then both gone while the grass springs back."""
     from grass_sim.solver.solver import SolverTrample
 
-    host, resident = make(precision=precision), make(precision=precision)
+    host, resident = (make(precision=precision, device=device) for _ in range(2))
     resident.solver = SolverTrample(resident.model, resident.solver_config, threads=1,
                                     resident=True)
     for sim in (host, resident):

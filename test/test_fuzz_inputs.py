@@ -43,10 +43,10 @@ event = st.tuples(triple, quat, velocity, angular, stamp_step, st.sampled_from(
 
 
 @pytest.fixture(scope='module')
-def sim():
+def sim(device):
     return Simulation(FieldConfig(size=(2.0, 2.0), blades_per_cell=64),
                       [VehicleSpec('tank', scale=(0.3, 0.3, 0.3))],
-                      SolverConfig(precision=3), device='cpu', threads=1)
+                      SolverConfig(precision=3), device=device, threads=1)
 
 
 def _check_state(sim):

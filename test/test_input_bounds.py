@@ -22,9 +22,9 @@ S = 1_000_000_000                    # ns per s
 
 
 @pytest.fixture(scope='module')
-def sim():
+def sim(device):
     return Simulation(FIELD, [VehicleSpec('tank', scale=(0.5, 0.5, 0.5))],
-                      SolverConfig(precision=3), device='cpu', threads=1)
+                      SolverConfig(precision=3), device=device, threads=1)
 
 
 def _drive(sim, steps=12, x0=-2.0, speed=4.0, dt=0.02, given=True):

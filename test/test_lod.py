@@ -33,8 +33,8 @@ FAR = (-5.5, -5.5)
 """A viewpoint far (> d2 = 3 m) from the whole track."""
 
 
-def make_sim(lod: LodConfig | None) -> Simulation:
-    return Simulation(FIELD, [VehicleSpec()], device='cpu', lod=lod, threads=2)
+def make_sim(lod: LodConfig | None, device: str = 'cpu') -> Simulation:
+    return Simulation(FIELD, [VehicleSpec()], device=device, lod=lod, threads=2)
 
 
 def drive(sim: Simulation, x0: float = -4.0, x1: float = 4.0, *, speed: float = 5.0,
@@ -173,10 +173,10 @@ def test_a_pass_at_billboard_level_carries_over_to_the_blades():
     np.testing.assert_allclose(sim.patch_flattened()[near], flat_bb[near], atol=0.05)
 
 
-def test_map_does_not_depend_on_the_viewpoint_near_vehicles():
+def test_map_does_not_depend_on_the_viewpoint_near_vehicles(device):
     maps = []
     for viewpoint in [TRACK, FAR, None]:
-        sim = make_sim(None if viewpoint is None else LodConfig(**BANDS))
+        sim = make_sim(None if viewpoint is None else LodConfig(**BANDS), device=device)
         if viewpoint is not None:
             sim.set_viewpoint(*viewpoint)
         drive(sim)
@@ -191,8 +191,8 @@ def test_map_does_not_depend_on_the_viewpoint_near_vehicles():
     np.testing.assert_array_equal(maps[0], maps[2])     # and equal to no LOD at all
 
 
-def test_far_drive_tilts_billboards_and_the_map_shows_the_track():
-    sim = make_sim(LodConfig(**BANDS, blades_near_vehicles=False))
+def test_far_drive_tilts_billboards_and_the_map_shows_the_track(device):
+    sim = make_sim(LodConfig(**BANDS, blades_near_vehicles=False), device=device)
     sim.set_viewpoint(*FAR)
     drive(sim)
     levels = sim.patch_levels()
@@ -209,14 +209,14 @@ def test_far_drive_tilts_billboards_and_the_map_shows_the_track():
     assert (levels.slope[..., 2] >= 0.0).all()
 
 
-def test_without_lod_nothing_changes():
-    sim = make_sim(None)
+def test_without_lod_nothing_changes(device):
+    sim = make_sim(None, device=device)
     sim.set_viewpoint(1.0, 2.0)
     assert sim.lod is None and sim.patch_levels() is None and sim.solver.blade_level is None
 
 
-def test_reset_stands_the_billboards_up():
-    sim = make_sim(LodConfig(**BANDS, blades_near_vehicles=False))
+def test_reset_stands_the_billboards_up(device):
+    sim = make_sim(LodConfig(**BANDS, blades_near_vehicles=False), device=device)
     sim.set_viewpoint(*FAR)
     drive(sim, -1.0, 1.0)
     sim.reset()

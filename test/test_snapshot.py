@@ -23,8 +23,8 @@ FIELD = FieldConfig(size=(6.0, 6.0), blades_per_cell=256)
 LOD = LodConfig(blade_far=1.0, billboard_far=2.0, ground_near=3.0, ground_far=4.0)
 
 
-def make(lod: LodConfig | None = None) -> Simulation:
-    return Simulation(FIELD, [VehicleSpec('tank', scale=(0.5, 0.5, 0.5))], device='cpu',
+def make(lod: LodConfig | None = None, device: str = 'cpu') -> Simulation:
+    return Simulation(FIELD, [VehicleSpec('tank', scale=(0.5, 0.5, 0.5))], device=device,
                       threads=1, lod=lod)
 
 
@@ -68,8 +68,8 @@ def test_the_plan_is_a_pure_function_of_its_inputs():
     np.testing.assert_array_equal(pure.blade_level, levels.level == 0)
 
 
-def test_the_simulation_steps_by_the_plan():
-    sim = make(LOD)
+def test_the_simulation_steps_by_the_plan(device):
+    sim = make(LOD, device=device)
     sim.set_viewpoint(2.5, 2.5, 0.0)
     pose = VehiclePose.from_xy_yaw(-2.0, 0.0, 0.0, speed=5.0)
     first = np.ones(sim.patch_levels().level.shape, dtype=bool)   # all blades at the start
@@ -83,8 +83,8 @@ def test_the_simulation_steps_by_the_plan():
 # ---- the snapshot --------------------------------------------------------------------------
 
 @pytest.mark.parametrize('lod', [None, LOD], ids=['lod_off', 'lod_on'])
-def test_snapshot_is_taken_once_per_step(lod, monkeypatch):
-    sim = make(lod)
+def test_snapshot_is_taken_once_per_step(lod, monkeypatch, device):
+    sim = make(lod, device=device)
     drive(sim, 10)
     launches = []
     refresh = sim.solver.refresh
@@ -110,8 +110,8 @@ def test_snapshot_is_taken_once_per_step(lod, monkeypatch):
     assert sim.snapshot().step == 0 and sim.snapshot() is not second
 
 
-def test_outputs_equal_what_the_state_gives_directly():
-    sim = make()
+def test_outputs_equal_what_the_state_gives_directly(device):
+    sim = make(device=device)
     drive(sim, 30)
     snap = sim.snapshot()
     flat = sim.state.patch_flat.numpy()
@@ -132,8 +132,8 @@ def test_outputs_equal_what_the_state_gives_directly():
     assert data == marker_array_bytes(sim.snapshot(), points, 7, 'map')
 
 
-def test_the_viewpoint_is_an_input_only():
-    sim = make(LOD)
+def test_the_viewpoint_is_an_input_only(device):
+    sim = make(LOD, device=device)
     drive(sim, 5)
     sim.set_viewpoint(1.0, -1.0, 0.5)
     snap = sim.snapshot()

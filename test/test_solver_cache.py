@@ -10,8 +10,8 @@ from grass_sim.core.state import new_state
 FIELD = FieldConfig(size=(6.0, 4.0), blades_per_cell=64)
 
 
-def _sim() -> Simulation:
-    return Simulation(FIELD, [VehicleSpec()], SolverConfig(precision=3), device='cpu',
+def _sim(device: str = 'cpu') -> Simulation:
+    return Simulation(FIELD, [VehicleSpec()], SolverConfig(precision=3), device=device,
                       threads=1)
 
 
@@ -25,10 +25,10 @@ def _same(a, b) -> bool:
                for n in ('nodes', 'lodge', 'force', 'num', 'gen', 'patch_flat'))
 
 
-def test_a_replaced_or_reset_state_steps_like_a_fresh_one():
-    reference = _sim()
+def test_a_replaced_or_reset_state_steps_like_a_fresh_one(device):
+    reference = _sim(device=device)
     _drive(reference, 6, -2.0)
-    replaced, reset = _sim(), _sim()
+    replaced, reset = _sim(device=device), _sim(device=device)
     for sim in (replaced, reset):
         _drive(sim, 5, 0.5)                     # boxes, stale flags and collisions kept
         assert sim.state.solver_cache is not None
@@ -40,8 +40,8 @@ def test_a_replaced_or_reset_state_steps_like_a_fresh_one():
         assert _same(sim.state, reference.state)
 
 
-def test_two_states_stepped_by_one_solver_keep_their_own_caches():
-    one, two = _sim(), _sim()
+def test_two_states_stepped_by_one_solver_keep_their_own_caches(device):
+    one, two = _sim(device=device), _sim(device=device)
     other = new_state(one.model)
     solver = one.solver
     for i in range(6):

@@ -1,0 +1,20 @@
+"""Shared fixtures: `device`, every Warp device the core can run on here.
+
+Tests of the core take `device` instead of writing `device='cpu'`, so on a machine with a GPU
+they run on both; CI and the project's machines have only the CPU.
+"""
+
+import pytest
+import warp as wp
+
+wp.config.quiet = True
+wp.init()
+
+DEVICES = ['cpu'] + (['cuda'] if wp.is_cuda_available() else [])
+"""The devices the core tests run on."""
+
+
+@pytest.fixture(scope='session', params=DEVICES)
+def device(request) -> str:
+    """A Warp device name: 'cpu', and 'cuda' where a GPU is available."""
+    return request.param
