@@ -4,18 +4,23 @@
 Whether a pose is accepted is decided by `grass_sim.core.inputs.PoseGate` (the rules the node
 and the replay share); this module turns `geometry_msgs/PoseStamped` and `nav_msgs/Odometry`
 messages into what the gate takes, holds each vehicle's gate with the node-clock time its
-latest pose came, and words the log line of a refused pose.
+latest pose came (`VehicleInputs`: decoding, leftovers after a backward clock jump, resets and
+the counters), and words the log line of a refused pose.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 import math
-from typing import Any, Sequence
+import threading
+import time
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import HistoryPolicy, qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
+from rclpy.qos_overriding_options import QoSOverridingOptions
+from rclpy.serialization import deserialize_message
 
 from grass_sim.core.control import VehiclePose
 from grass_sim.core.inputs import (
@@ -34,6 +39,10 @@ MESSAGE_TYPE_NAMES = {PoseStamped: 'geometry_msgs/msg/PoseStamped',
 RELIABLE_INPUT_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST,
                                 reliability=ReliabilityPolicy.RELIABLE)
 """Input QoS for `vehicles.<name>.qos: reliable`."""
+
+LEFTOVER_TOLERANCE_NS = 500_000_000
+"""After a backward jump, until the clock is back where it was, a pose stamped more than this
+ahead of the clock [ns] is a leftover from before the jump and is dropped."""
 
 
 @dataclass
@@ -203,3 +212,185 @@ def problem_text(name: str, frame: str, reason: str | None, frame_id: str,
     if reason is not None:
         return f'{name}: pose rejected: {reason}'
     return None
+
+
+class VehicleInputs:
+    """The vehicles' inputs of the node: decoding, the gates, leftovers after a backward jump.
+
+    `lock` guards every vehicle's state (the node also guards its pending output jobs with it);
+    the methods take it themselves, except where said. Times are node-clock nanoseconds.
+    """
+
+    def __init__(self, now_ns: Callable[[], int], logger: Any,
+                 settings: Callable[[], params.NodeSettings],
+                 on_accepted: Callable[[], None]) -> None:
+        """Inputs read the node clock through `now_ns` [ns], warn through `logger` (an rclpy
+        logger), word their warnings by the current `settings()` and call `on_accepted()`
+        after each pose they accept."""
+        self._now_ns, self._logger, self._settings = now_ns, logger, settings
+        self._on_accepted = on_accepted
+        self._by_name: dict[str, VehicleInput] = {}
+        self._leftover_until_ns: int | None = None
+        self.lock = threading.Lock()
+
+    def subscribe(self, node: Any, group: Any,
+                  record: Callable[[str, str, bytes, dict], None] | None) -> None:
+        """Subscribe `node` (an `rclpy.node.Node`) to the topic of each vehicle of the settings.
+
+        Raw CDR, in callback group `group`, QoS sensor-data or RELIABLE_INPUT_QOS by
+        `vehicles.<name>.qos` (overridable through `qos_overrides.*`); `record(topic, type
+        name, data, message info)`, unless None, gets every message as received.
+        """
+        settings = self._settings()
+        for vehicle in settings.vehicles:
+            odometry = vehicle.extra['type'] == 'Odometry'
+            qos = (qos_profile_sensor_data if vehicle.extra['qos'] == 'sensor_data'
+                   else RELIABLE_INPUT_QOS)
+            kind = Odometry if odometry else PoseStamped
+            sub = node.create_subscription(
+                kind, vehicle.extra['topic'], self._callback(vehicle.name, kind, record), qos,
+                callback_group=group, raw=True,
+                qos_overriding_options=QoSOverridingOptions.with_default_policies())
+            self._by_name[vehicle.name] = VehicleInput(
+                vehicle.name, sub.topic_name, odometry,
+                PoseGate(settings.frame_id, settings.inputs))
+
+    def _callback(self, name: str, kind: type, record: Callable[..., None] | None
+                  ) -> Callable[[bytes, dict], None]:
+        """Subscription callback of a vehicle: raw CDR and rmw message info."""
+        type_name = MESSAGE_TYPE_NAMES[kind]
+
+        def callback(data: bytes, info: dict) -> None:
+            if record is not None:
+                record(self._by_name[name].topic, type_name, data, info)
+            self.offer_bytes(name, kind, data)
+        return callback
+
+    def describe(self) -> str:
+        """'name <- topic (type), ...' of the inputs, 'none' without any."""
+        return ', '.join(f'{i.name} <- {i.topic} ({"Odometry" if i.odometry else "PoseStamped"})'
+                         for i in self._by_name.values()) or 'none'
+
+    def __getitem__(self, name: str) -> VehicleInput:
+        return self._by_name[name]
+
+    def __iter__(self) -> Iterator[VehicleInput]:
+        return iter(self._by_name.values())
+
+    def offer_bytes(self, name: str, kind: type, data: bytes) -> bool:
+        """Decode a raw CDR message of vehicle `name` (class `kind`) and offer its pose; an
+        undecodable one counts as received and rejected, and is logged. Returns whether the
+        pose was accepted."""
+        try:
+            msg = deserialize_message(data, kind)
+        except Exception as exc:  # noqa: BLE001 - rclpy raises bare exceptions here
+            with self.lock:
+                self._by_name[name].counts['received'] += 1
+                self._by_name[name].counts['rejected'] += 1
+            self._logger.warning(f'{name}: undecodable message dropped: {exc}',
+                                 throttle_duration_sec=5.0)
+            return False
+        return self.offer(name, msg)
+
+    def offer(self, name: str, msg: PoseStamped | Odometry) -> bool:
+        """Keep the newest usable pose of a vehicle, counting what is dropped or rejected
+        (the rules: `grass_sim.core.inputs.PoseGate`; the node clock is its now, none before the
+        first /clock under sim time). Returns whether the pose was accepted."""
+        state = self._by_name[name]
+        stamp = stamp_ns(msg)
+        frame = msg.header.frame_id
+        pose, angular = pose_from_message(msg)
+        with self.lock:
+            now = self._now_ns()
+            decision = state.gate.offer(pose, stamp, frame, now if now > 0 else None,
+                                        angular_velocity=angular,
+                                        leftover=self.is_leftover(stamp))
+            if decision.accepted:
+                state.received_at_ns = now
+                state.arrived_s = time.monotonic()
+        if decision.accepted:
+            self._on_accepted()
+        settings = self._settings()
+        text = problem_text(name, frame, 'teleport' if decision.teleport else decision.reason,
+                            settings.frame_id, settings.inputs)
+        if text is not None:
+            self._logger.warning(text, throttle_duration_sec=5.0)
+        return decision.accepted
+
+    def is_leftover(self, stamp: int) -> bool:
+        """Whether a pose stamp [ns] dates from before the last backward clock jump."""
+        until = self._leftover_until_ns
+        if until is None:
+            return False
+        now = self._now_ns()
+        if now >= until:
+            self._leftover_until_ns = None
+            return False
+        return stamp > now + LEFTOVER_TOLERANCE_NS
+
+    def jumped_back(self, before_ns: int) -> None:
+        """The clock jumped back from `before_ns` [ns]: until it is back there, poses stamped
+        ahead of it are leftovers from before the jump."""
+        self._leftover_until_ns = before_ns
+
+    def forget_poses(self) -> None:
+        """Forget every vehicle's pose and stamp (a reset of the grass)."""
+        with self.lock:
+            for state in self._by_name.values():
+                state.pose, state.stamp_ns, state.fresh = None, None, False
+
+    def take(self, now_ns: int) -> tuple[dict[str, VehiclePose], list[tuple[float, int]]]:
+        """`take_poses` of the vehicles for a step at `now_ns` [ns]."""
+        with self.lock:
+            return take_poses(self._by_name, now_ns)
+
+    def flow(self) -> tuple[bool, int | None]:
+        """`pose_flow` of the vehicles."""
+        with self.lock:
+            return pose_flow(self._by_name)
+
+    def count_skipped(self, skipped: Iterable[tuple[str, Any]]) -> None:
+        """Count the (vehicle, reason) pairs the simulation did not use in `skipped_by_core`."""
+        with self.lock:
+            for name, _ in skipped:
+                if name in self._by_name:
+                    self._by_name[name].counts['skipped_by_core'] += 1
+
+    def reports(self) -> dict[str, dict]:
+        """Per-vehicle input counters (`PoseGate.report()`) by name."""
+        with self.lock:
+            return {name: state.gate.report() for name, state in self._by_name.items()}
+
+
+class ViewpointInput:
+    """The viewpoint of the levels of detail as an input: the parameters' point, the latest
+    pose of the viewpoint topic or the followed vehicle's pose (`choose_viewpoint`)."""
+
+    def __init__(self) -> None:
+        self.topic_pose: tuple[float, float, float] | None = None
+        """Latest (x [m], y [m], heading [rad]) from the viewpoint topic, map frame."""
+        self.moved = False
+        """Whether a topic pose came that the simulation has not been given yet."""
+
+    def offer(self, msg: PoseStamped, settings: params.NodeSettings) -> bool:
+        """Keep the pose of a viewpoint message (dropped in another frame or not finite);
+        returns whether the simulation's viewpoint is to move (mode `topic`)."""
+        view = viewpoint_from_message(msg, settings.frame_id)
+        if view is None:
+            return False
+        self.topic_pose = view
+        if settings.viewpoint.mode == 'topic':
+            self.moved = True
+            return True
+        return False
+
+    def take_moved(self) -> bool:
+        """Whether the viewpoint moved since the last call."""
+        moved, self.moved = self.moved, False
+        return moved
+
+    def choose(self, viewpoint: params.Viewpoint, sim: Any) -> tuple[float, float, float]:
+        """Viewpoint (x [m], y [m], heading [rad]) of the level of detail, map frame, for the
+        `viewpoint.*` settings and `sim` (a `Simulation`: the followed vehicle's pose)."""
+        vehicle = sim.vehicle_pose(viewpoint.vehicle) if viewpoint.mode == 'vehicle' else None
+        return choose_viewpoint(viewpoint, vehicle, self.topic_pose)

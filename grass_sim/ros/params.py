@@ -12,9 +12,17 @@ from pathlib import Path
 import sys
 from typing import Any, Iterable
 
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
 from rclpy.node import Node
+from rclpy.parameter import Parameter
+import yaml
 
+from grass_sim.config import SolverConfig
 from grass_sim.core.parameters import (
     all_params,
     MESSAGE_TYPES,
@@ -38,13 +46,15 @@ from grass_sim.core.settings import (
     vehicle_names,
     Viewpoint,
 )
+from grass_sim.errors import GrassSimError
 
-__all__ = ['all_params', 'declare_parameters', 'default_params_file', 'descriptor',
+__all__ = ['all_params', 'check_change', 'declare_parameters', 'default_params_file', 'descriptor',
            'field_from_values', 'lod_from_values', 'MarkerLod', 'MESSAGE_TYPES', 'NodeSettings',
-           'package_share_directory', 'parameter_values', 'ParamDef', 'QOS_CHOICES', 'Rates',
-           'Recording', 'settings_from_values', 'solver_from_values', 'STATIC_NAMES',
-           'STATIC_PARAMS', 'unknown_overrides', 'vehicle_from_values', 'vehicle_names',
-           'vehicle_params', 'Viewpoint', 'VIEWPOINT_MODES']
+           'package_share_directory', 'parameter_values', 'parameters_yaml', 'ParamDef',
+           'QOS_CHOICES', 'Rates', 'Recording', 'settings_from_values', 'solver_from_values',
+           'STATIC_NAMES', 'STATIC_PARAMS', 'unknown_overrides', 'vehicle_from_values',
+           'vehicle_names', 'vehicle_params', 'Viewpoint', 'VIEWPOINT_MODES',
+           'warn_unknown_overrides']
 
 PACKAGE = 'grass_sim'
 """Package name, used for the share directory."""
@@ -90,6 +100,38 @@ def declare_parameters(node: Node) -> list[str]:
 def parameter_values(node: Node, names: Iterable[str]) -> dict[str, Any]:
     """Return the current value of each named parameter of `node`."""
     return {name: node.get_parameter(name).value for name in names}
+
+
+def check_change(values: dict[str, Any], parameters: Iterable[Parameter],
+                 solver: SolverConfig) -> SetParametersResult:
+    """Whether the current `values` changed by `parameters` make valid settings together (the
+    node's on-set callback: no side effects); `solver` is the solver config in effect."""
+    values = dict(values)
+    values.update({p.name: p.value for p in parameters if p.name in values})
+    try:
+        settings_from_values(values, solver)
+    except (GrassSimError, TypeError, ValueError) as exc:
+        return SetParametersResult(successful=False, reason=str(exc))
+    return SetParametersResult(successful=True)
+
+
+def parameters_yaml(node: Node, names: Iterable[str]) -> str:
+    """The current values of the named parameters and `use_sim_time` of `node` as a parameter
+    file (`/<node>: ros__parameters:`)."""
+    values = parameter_values(node, names)
+    values['use_sim_time'] = node.get_parameter('use_sim_time').value
+    section = {node.get_fully_qualified_name(): {'ros__parameters': values}}
+    return yaml.safe_dump(section, sort_keys=False, default_flow_style=None)
+
+
+def warn_unknown_overrides(node: Node, declared: Iterable[str]) -> None:
+    """Log each `unknown_overrides` name: per-vehicle keys of a vehicle not in `vehicles` at
+    info level, the others as warnings."""
+    for name in unknown_overrides(node, declared):
+        if name.startswith('vehicles.'):
+            node.get_logger().info(f'ignoring {name}: that vehicle is not in "vehicles"')
+        else:
+            node.get_logger().warning(f'ignoring unknown parameter {name}')
 
 
 def unknown_overrides(node: Node, declared: Iterable[str]) -> list[str]:

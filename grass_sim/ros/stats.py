@@ -9,12 +9,17 @@ from __future__ import annotations
 
 import collections
 from dataclasses import dataclass, field
+import time
 from typing import Any
 
 import numpy as np
 
 STATS_WINDOW = 500
 """Steps (and poses) the timing statistics are taken over: 10 s at 50 Hz."""
+
+
+LATENCY_LOG_LIMIT = 1_000_000
+"""Most (pose stamp, map stamp) pairs `NodeCounters.map_followed` adds to a latency log."""
 
 
 def _window() -> collections.deque:
@@ -63,6 +68,17 @@ class NodeCounters:
         self.steps += 1
         self.step_times.append(report.step_ms)
         self.last_report = report
+
+    def map_followed(self, arrivals: list[tuple[float, int]], map_stamp_ns: int,
+                     log: list[tuple[int, int]] | None) -> None:
+        """A map stamped `map_stamp_ns` [ns] was published after a step that used the poses
+        `arrivals` ((monotonic arrival time [s], header stamp [ns]) each): count their
+        latencies [ms] up to now, and add (pose stamp, map stamp) to `log` unless None or
+        full (LATENCY_LOG_LIMIT)."""
+        done = time.monotonic()
+        self.latencies.extend((done - a) * 1e3 for a, _ in arrivals)
+        if log is not None and len(log) < LATENCY_LOG_LIMIT:
+            log.extend((stamp, map_stamp_ns) for _, stamp in arrivals)
 
 
 def node_stats(counters: NodeCounters, *, stamp_ns: int, device: str, precision: str,

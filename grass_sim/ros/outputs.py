@@ -1,0 +1,153 @@
+# SPDX-License-Identifier: Apache-2.0
+"""The node's outputs: the trampling map, the markers and the stats, published and recorded.
+
+* `~/trampling_map` (`nav_msgs/OccupancyGrid`, MAP_QOS) encoded as CDR bytes and published
+  raw, in version order: a map older than the last one published is dropped.
+* `~/markers` (`visualization_msgs/MarkerArray`, MARKER_QOS) encoded from `cdr.MarkerSpec`s
+  and published raw.
+* `~/stats` (`std_msgs/String`, STATS_QOS): one JSON object with sorted keys.
+
+With a `NodeRecording`, each published message is recorded too; a failing recording call is
+counted and logged, never raised. Headers are stamped with the node clock [ns] in the map
+frame `frame_id`.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from typing import Any, Callable
+
+from nav_msgs.msg import OccupancyGrid
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+from visualization_msgs.msg import MarkerArray
+
+from grass_sim.errors import GrassSimError
+from grass_sim.io import cdr
+from grass_sim.ros.recording import NodeRecording
+from grass_sim.ros.stats import NodeCounters
+
+MAP_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
+                     reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+"""Trampling map QoS, as Nav2's map_server: late subscribers get the last map."""
+
+MARKER_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
+                        reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.VOLATILE)
+"""MarkerArray QoS: reliable, volatile, one message of history (they are large)."""
+
+STATS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+"""Stats QoS."""
+
+
+class NodeOutputs:
+    """The node's publishers, with the map's version order, the counters and the recording.
+
+    Thread-safe for the map (its own lock); the markers and stats are published by one thread
+    at a time (the node's output worker).
+    """
+
+    def __init__(self, node: Node, frame_id: Callable[[], str], counts: NodeCounters,
+                 recording: NodeRecording | None) -> None:
+        """Create `~/trampling_map`, `~/markers` and `~/stats` on `node`.
+
+        Args:
+            node: The node publishing (its clock stamps the headers [ns]).
+            frame_id: The map frame the headers name, as currently set.
+            counts: The node's counters (maps, markers, record errors).
+            recording: The session recording, None when not recording.
+        """
+        self._node, self._frame_id, self._counts = node, frame_id, counts
+        self.recording = recording
+        self.map_pub = node.create_publisher(OccupancyGrid, '~/trampling_map', MAP_QOS)
+        self.marker_pub = node.create_publisher(MarkerArray, '~/markers', MARKER_QOS)
+        self.stats_pub = node.create_publisher(String, '~/stats', STATS_QOS)
+        self._map_lock = threading.Lock()
+        self._map_version_published: int | None = None
+        self.map_load_ns = self._now()
+        """The maps' `map_load_time` [ns]: the start, or the last reset of the grass."""
+
+    def _now(self) -> int:
+        return self._node.get_clock().now().nanoseconds
+
+    def header(self) -> cdr.HeaderSpec:
+        """A header stamped now (node clock) in the map frame."""
+        return cdr.HeaderSpec.from_nanoseconds(self._now(), self._frame_id())
+
+    def map_loaded(self) -> None:
+        """The grass was reset: the maps' `map_load_time` is now."""
+        self.map_load_ns = self._now()
+
+    def publish_map(self, grid: Any, if_changed: bool = False) -> int | None:
+        """Publish (and record) the trampling map as raw OccupancyGrid CDR.
+
+        Maps go out in version order: one older than the last published is dropped.
+
+        Args:
+            grid: The map (a `TramplingMap`) to publish.
+            if_changed: Publish only if the map's version differs from the last one published.
+
+        Returns:
+            The header stamp [ns] of the published map, or None when none was published.
+        """
+        with self._map_lock:
+            last = self._map_version_published
+            if last is not None and (grid.version < last or (if_changed and grid.version == last)):
+                return None
+            self._map_version_published = grid.version
+            stamp = self._now()
+            origin = cdr.PoseSpec((float(grid.origin[0]), float(grid.origin[1]), 0.0))
+            data = cdr.encode_occupancy_grid(
+                cdr.HeaderSpec.from_nanoseconds(stamp, self._frame_id()), grid.data,
+                resolution=grid.resolution, origin=origin,
+                map_load_time=divmod(self.map_load_ns, 1_000_000_000))
+            self.map_pub.publish(data)
+            self._counts.maps_published += 1
+            if self.recording is not None:
+                self.record(self.recording.map, data, stamp)
+        return stamp
+
+    def publish_markers(self, build: Callable[[], list[cdr.MarkerSpec]]) -> None:
+        """Build the markers with `build()`, encode them as MarkerArray CDR with numpy, publish
+        them raw and maybe record them; `marker_ms` [ms] times all of it."""
+        t0 = time.perf_counter()
+        specs = build()
+        data = cdr.encode_marker_array(specs)
+        self.marker_pub.publish(data)
+        self._counts.marker_ms = (time.perf_counter() - t0) * 1e3
+        self._counts.marker_points = sum(len(s.points) for s in specs)
+        self._counts.markers_published += 1
+        if self.recording is not None:
+            self.record(self.recording.markers, data)
+
+    def publish_stats(self, stats: dict[str, Any]) -> None:
+        """Publish (and record) the stats object as JSON with sorted keys."""
+        text = json.dumps(stats, sort_keys=True)
+        self.stats_pub.publish(String(data=text))
+        if self.recording is not None:
+            self.record(self.recording.stats, text)
+
+    def record(self, write: Callable[..., Any], *args: Any) -> None:
+        """Call a recording method; an error (disk full, file closed) is logged, not raised."""
+        try:
+            write(*args)
+        except (GrassSimError, OSError, ValueError) as exc:
+            self._counts.record_errors += 1
+            self._node.get_logger().error(f'recording: {exc}', throttle_duration_sec=5.0)
+
+
+def finish_recording(recording: NodeRecording | None, logger: Any) -> None:
+    """Close a recording not closed yet and log how many messages it holds (or why it could
+    not be closed)."""
+    if recording is None or recording.recorder.finished:
+        return
+    try:
+        recording.finish()
+        counts = recording.recorder.counts
+        logger.info(f'recorded {sum(counts.values())} messages to {recording.path}')
+    except (GrassSimError, OSError) as exc:
+        logger.error(f'recording: cannot close {recording.path}: {exc}')
