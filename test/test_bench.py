@@ -38,9 +38,18 @@ def test_rclpy_scenarios_are_skipped_with_a_reason_when_rclpy_does_not_import(mo
     assert row['steps'] == 3 and row['triangles'] > 1000 and row['nodes'] >= row['triangles'] // 4
 
 
+def test_node_load_is_registered_and_skipped_with_a_reason_without_rclpy(monkeypatch):
+    monkeypatch.setitem(sys.modules, 'rclpy', None)
+    result = bench.run(['node_load'], 'cpu', quick=True, note=lambda line: None)
+    assert 'node_load' in bench.SCENARIOS and result['scenarios'] == []
+    assert [s['name'] for s in result['skipped']] == ['node_load']
+    assert 'rclpy' in result['skipped'][0]['reason']
+
+
 def test_nothing_is_skipped_where_rclpy_imports():
     pytest.importorskip('rclpy')
     assert bench.missing_module('markers') is None and bench.missing_module('default') is None
+    assert bench.missing_module('node_load') is None
 
 
 def test_bench_command_without_rclpy_reports_the_skips_in_its_json():

@@ -1,5 +1,6 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Benchmark scenarios of the ROS 2 node: `markers` and `pose_to_map`.
+"""Benchmark scenarios of the ROS 2 node: `markers` and `pose_to_map` (`node_load`, the node
+under load, is `grass_sim.ros.bench_load`'s).
 
 Registered with `grass_sim.bench.registry` on import (listed in its SCENARIO_MODULES).
 Both run the node in this process, in a private rclpy context on its own ROS domain with
@@ -75,7 +76,8 @@ def private_context() -> Iterator[Any]:
 
 
 @contextlib.contextmanager
-def _restore_switch(interval: float) -> Iterator[None]:
+def restore_switch(interval: float) -> Iterator[None]:
+    """Set the thread switch interval back to `interval` [s] on exit."""
     try:
         yield
     finally:
@@ -138,11 +140,11 @@ def _time_phases(node: Any, count: int) -> dict[str, float]:
         t0 = time.perf_counter()
         scene = node.marker_scene()
         t1 = time.perf_counter()
-        specs = node._markers.specs(scene, node._header())    # noqa: SLF001
+        specs = node._markers.specs(scene, node._outputs.header())    # noqa: SLF001
         t2 = time.perf_counter()
         data = cdr.encode_marker_array(specs)
         t3 = time.perf_counter()
-        node._marker_pub.publish(data)    # noqa: SLF001
+        node._outputs.marker_pub.publish(data)    # noqa: SLF001
         t4 = time.perf_counter()
         for key, (a, b) in zip(phases, ((t0, t1), (t1, t2), (t2, t3), (t3, t4))):
             phases[key].append((b - a) * 1e3)
@@ -207,7 +209,7 @@ def bench_markers(device: str, quick: bool) -> list[dict]:
             with listener_process(context, topic) as received:
                 _drive_in(node)
                 deadline = time.monotonic() + 20.0
-                while (node._marker_pub.get_subscription_count() < 1    # noqa: SLF001
+                while (node._outputs.marker_pub.get_subscription_count() < 1    # noqa: SLF001
                        and time.monotonic() < deadline):
                     time.sleep(0.05)
                 _time_markers(node, 3)                          # warm-up
@@ -315,7 +317,7 @@ def _run_pose_to_map(device: str, quick: bool, marker_hz: float) -> dict:
     duration = 3.0 if quick else 20.0
     switch = sys.getswitchinterval()
     sys.setswitchinterval(SWITCH_INTERVAL_S)           # as grass_node runs
-    with private_context() as context, _restore_switch(switch):
+    with private_context() as context, restore_switch(switch):
         node = GrassSimNode(context=context, parameter_overrides=node_overrides(
             device, quick, marker_rate_hz=marker_hz))
         node.latency_log = []
@@ -353,120 +355,3 @@ def _run_pose_to_map(device: str, quick: bool, marker_hz: float) -> dict:
 def bench_pose_to_map(device: str, quick: bool) -> list[dict]:
     """Pose in to map out through ROS at 50 Hz: with the default markers, and without."""
     return [_run_pose_to_map(device, quick, MARKER_RATE_HZ), _run_pose_to_map(device, quick, 0.0)]
-
-
-# ---- load: many vehicles, fast poses ---------------------------------------------------------
-
-LOAD_VEHICLES = 10
-"""Vehicles of `node_load`."""
-LOAD_RATE_HZ = 100.0
-"""Pose rate of each of them [Hz]."""
-
-FLEET = """
-import math, signal, sys, time, rclpy
-from geometry_msgs.msg import PoseStamped
-from rclpy.signals import SignalHandlerOptions
-rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-node = rclpy.create_node('fleet')
-count, rate, radius, speed = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]), 5.0
-pubs = [node.create_publisher(PoseStamped, f'/v{k}/pose', 10) for k in range(count)]
-stop = []
-signal.signal(signal.SIGINT, lambda *a: stop.append(1))
-while not stop and any(p.get_subscription_count() == 0 for p in pubs):
-    rclpy.spin_once(node, timeout_sec=0.01)
-t0, sent, msg = time.monotonic(), 0, PoseStamped()
-msg.header.frame_id = 'map'
-while not stop:
-    now = time.monotonic()
-    for k, pub in enumerate(pubs):     # each vehicle on its own circle around the centre
-        angle = speed * (now - t0) / radius + 2.0 * math.pi * k / count
-        msg.header.stamp = node.get_clock().now().to_msg()
-        msg.pose.position.x = radius * math.cos(angle)
-        msg.pose.position.y = radius * math.sin(angle)
-        yaw = angle + 0.5 * math.pi
-        msg.pose.orientation.z, msg.pose.orientation.w = math.sin(yaw / 2), math.cos(yaw / 2)
-        pub.publish(msg)
-        sent += 1
-    time.sleep(max(0.0, t0 + sent / count / rate - time.monotonic()))
-print(sent, flush=True)
-"""
-"""A publisher process (as a fleet simulator would be): `count` vehicles at `rate` Hz each."""
-
-
-@contextlib.contextmanager
-def fleet_process(context: Any, count: int, rate_hz: float, radius: float) -> Iterator[dict]:
-    """Run FLEET in the context's domain; yields a dict that gets `poses_sent` at exit."""
-    import signal
-    import subprocess
-
-    env = dict(os.environ, ROS_DOMAIN_ID=str(context.get_domain_id()))
-    proc = subprocess.Popen([sys.executable, '-c', FLEET, str(count), str(rate_hz),
-                             str(radius)], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True)
-    result: dict = {}
-    try:
-        yield result
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            out, _ = proc.communicate(timeout=10)
-            result['poses_sent'] = int(out.split()[-1])
-        except (subprocess.TimeoutExpired, ValueError, IndexError):
-            proc.kill()
-            proc.communicate()
-
-
-@scenario('node_load', needs=('rclpy',))
-def bench_node_load(device: str, quick: bool) -> list[dict]:
-    """The default node under load: LOAD_VEHICLES tanks at LOAD_RATE_HZ each (another
-    process), markers at the default rate. Reports the achieved step rate against the 50 Hz
-    asked for, the node's `behind` flag and pose-to-map latency, and what the inputs counted;
-    `ms_per_step_*` are the node's step times."""
-    from rclpy.executors import SingleThreadedExecutor
-
-    from grass_sim.ros.main import _shutdown_executor, SWITCH_INTERVAL_S
-    from grass_sim.ros.node import GrassSimNode
-
-    duration = 4.0 if quick else 20.0
-    names = [f'v{k}' for k in range(LOAD_VEHICLES)]
-    extra: dict[str, Any] = {'vehicles': names}
-    for name in names:
-        extra[f'vehicles.{name}.topic'] = f'/{name}/pose'
-        extra[f'vehicles.{name}.scale'] = [0.5, 0.5, 0.5]
-    switch = sys.getswitchinterval()
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
-    samples: list[dict] = []
-    with private_context() as context, _restore_switch(switch):
-        node = GrassSimNode(context=context,
-                            parameter_overrides=node_overrides(device, quick, **extra))
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
-        spinner = threading.Thread(target=executor.spin, daemon=True)
-        spinner.start()
-        try:
-            with fleet_process(context, LOAD_VEHICLES, LOAD_RATE_HZ,
-                               3.0 if quick else 10.0) as sent:
-                start = time.monotonic()
-                while time.monotonic() - start < duration:
-                    time.sleep(0.5)
-                    samples.append(node.stats())
-        finally:
-            stats = node.stats()
-            _shutdown_executor(executor)
-            spinner.join(timeout=5.0)
-            node.destroy_node()
-    late = [s for s in samples if s['vehicles']['v0']['received'] > 0][2:] or samples[-1:]
-    rates = [s['step_rate_hz'] for s in late]
-    counts = {key: sum(v[key] for v in stats['vehicles'].values())
-              for key in ('received', 'applied', 'superseded', 'rejected', 'dropped')}
-    sim = node.simulation
-    return [summarize(
-        'node_load_10_vehicles_100hz', sim.field.blade_count, sim.device,
-        list(node._step_times) or [float('nan')], vehicles=LOAD_VEHICLES,
-        pose_rate_hz=LOAD_RATE_HZ, sim_rate_hz=stats.get('sim_rate_hz', 50.0),
-        step_rate_hz_median=round(float(np.median(rates)), 2) if rates else None,
-        step_rate_hz_min=round(float(np.min(rates)), 2) if rates else None,
-        behind_share=round(sum(s['behind'] for s in late) / max(1, len(late)), 2),
-        pose_to_map_ms_p99=round(stats['pose_to_map_ms_p99'], 3),
-        node_steps=stats['steps'], duration_s=duration, poses_sent=sent.get('poses_sent'),
-        **{f'poses_{k}': v for k, v in counts.items()})]
