@@ -9,7 +9,7 @@ length that fits, a body that parses, a Message on a channel known to the file o
 chunk with a log time inside the chunk's time range, and the next record start also
 plausible (or the end of the chunk). Where that fails the reader moves on one byte at a time
 to the next plausible record, so a damaged record header costs only the records around it.
-Message payloads are not checked here (CDR decoding validates them, see `bag_reader`).
+Message payloads are not checked here (CDR decoding validates them, see `pose_topics`).
 Times are integer nanoseconds; offsets are bytes into the uncompressed chunk.
 """
 
