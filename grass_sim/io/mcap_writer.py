@@ -25,52 +25,32 @@ readers up to that chunk, and a second line says so (`recover_bag` makes it comp
 """
 
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass
 import logging
 import os
 from pathlib import Path
 import threading
 import time
-from typing import Any, BinaryIO
+from typing import BinaryIO
 
 from mcap import __version__ as mcap_version
-from mcap.records import Statistics
 from mcap.writer import CompressionType, Writer
 
 from grass_sim import __version__ as grass_sim_version
 from grass_sim.errors import GrassSimError
 from grass_sim.io.bag_metadata import (  # noqa: F401 - write_metadata_yaml re-exported
-    bag_metadata,
     dump_yaml,
     METADATA_VERSION,
     write_metadata_yaml,
 )
+from grass_sim.io.chunk_timer import ChunkTimer
 from grass_sim.io.qos import offered_qos_yaml, parse_offered_qos
 from grass_sim.io.ros_types import message_definition, normalize_type_name, type_hash
-from grass_sim.io.write_guard import (
-    drop_chunk_in_progress,
-    GuardedFile,
-    rewind_writer,
-    writer_state_known,
-)
+from grass_sim.io.session_ledger import SessionLedger, TopicEntry
+from grass_sim.io.write_guard import drop_chunk_in_progress, finish_at_good_end, GuardedFile
 
 _LOG = logging.getLogger(__name__)
 LIBRARY = f'grass_sim/{grass_sim_version} mcap/{mcap_version}'
 DEFAULT_CHUNK_SIZE = 1024 * 1024
-
-
-@dataclass
-class _Topic:
-    """One registered topic: its channel and what the bag metadata needs about it."""
-
-    channel_id: int
-    type_name: str
-    qos_profiles: list[dict[str, Any]]
-    type_hash: str
-    message_count: int = 0  # handed to the mcap writer
-    committed: int = 0  # of those, in chunks known to be on disk
-    pending: int = 0  # in the chunk in progress
-    sequence: int = 0
 
 
 class SessionWriter:
@@ -104,7 +84,6 @@ class SessionWriter:
         if chunk_interval_s is not None and not chunk_interval_s > 0:
             raise GrassSimError(f'chunk_interval_s must be > 0 or None, got {chunk_interval_s}')
         self._path = Path(path)
-        self._interval = chunk_interval_s
         self._fsync = fsync
         self._ros_distro = ros_distro
         self._on_error = on_error
@@ -118,16 +97,12 @@ class SessionWriter:
             self._file.close()
             raise
         self._file.commit()
-        self._schemas: dict[str, int] = {}
-        self._topics: dict[str, _Topic] = {}
-        self._times: list[int] = []  # [first, last] log time of the messages on disk
-        self._pending_times: list[int] = []  # [first, last] of the chunk in progress
-        self._lost = 0
+        self._ledger = SessionLedger()
         self._error_text: str | None = None
-        self._pending_since: float | None = None
         self._finished = False
-        self._stop = threading.Event()
-        self._thread = self._start_closer() if chunk_interval_s is not None else None
+        self._timer = ChunkTimer(chunk_interval_s, self._lock, self._close_chunk_if_due,
+                                 f'SessionWriter({self._path.name})')
+        self._timer.start()
 
     # -- public API ---------------------------------------------------------------------------
 
@@ -141,14 +116,14 @@ class SessionWriter:
         """Messages written so far (after a write error: those on disk)."""
         with self._lock:
             if self._error_text is not None:
-                return sum(t.committed for t in self._topics.values())
-            return sum(t.message_count for t in self._topics.values())
+                return self._ledger.committed
+            return self._ledger.handed
 
     @property
     def lost_messages(self) -> int:
         """Messages not in the file because of a write error (0 while all is well)."""
         with self._lock:
-            return self._lost
+            return self._ledger.lost
 
     @property
     def write_error(self) -> str | None:
@@ -183,7 +158,7 @@ class SessionWriter:
         type_name = normalize_type_name(type_name)
         with self._lock:
             self._check_open('add_topic')
-            known = self._topics.get(topic)
+            known = self._ledger.topics.get(topic)
             if known is not None:
                 if known.type_name != type_name:
                     raise GrassSimError(
@@ -213,16 +188,17 @@ class SessionWriter:
             raise GrassSimError(f'{self._path}: negative message time on {topic}')
         with self._lock:
             self._check_open('write')
-            info = self._topics.get(topic)
+            info = self._ledger.topics.get(topic)
             if info is None:
                 raise GrassSimError(f'{self._path}: write to unregistered topic {topic}')
             if self._error_text is not None:
-                self._lost += 1
+                self._ledger.lost += 1
                 return
             info.sequence = (info.sequence + 1) % 2**32
             info.message_count += 1
             info.pending += 1
-            self._note_time(log_time)
+            self._ledger.note_time(log_time)
+            self._timer.note_message()
             before = self._file.tell()
             try:
                 self._writer.add_message(
@@ -280,7 +256,7 @@ class SessionWriter:
             if self._finished:
                 return
             self._finished = True
-            self._stop.set()
+            self._timer.stop()
             try:
                 if self._error_text is None:
                     self._finish_file()
@@ -288,8 +264,7 @@ class SessionWriter:
                     self._finish_after_error()
             finally:
                 self._close_quietly()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout=5.0)
+        self._timer.join()
 
     def __enter__(self) -> 'SessionWriter':
         return self
@@ -306,8 +281,7 @@ class SessionWriter:
         back to before the record and writes it again with the counts of what is on disk.
         """
         try:
-            self._writer.add_metadata('rosbag2', {
-                'serialized_metadata': dump_yaml(self._bag_metadata(pending=True))})
+            self._writer.add_metadata('rosbag2', self._rosbag2_record(pending=True))
             self._writer.finish()
             if self._fsync:
                 os.fsync(self._file.fileno())
@@ -318,22 +292,11 @@ class SessionWriter:
         """Cut the file back to its last complete record and write summary and footer there."""
         end = self._file.good_end
         try:
-            if not writer_state_known(self._writer):
-                raise OSError(0, f'mcap {mcap_version} keeps its summary state elsewhere')
-            self._file.cut_to_good_end()
-            rewind_writer(self._writer, end, self._statistics())
-            self._writer.add_metadata('rosbag2', {
-                'serialized_metadata': dump_yaml(self._bag_metadata())})
-            self._writer.finish()
-            if self._fsync:
-                os.fsync(self._file.fileno())
+            finish_at_good_end(self._writer, self._file, self._ledger.statistics(),
+                               {'rosbag2': self._rosbag2_record()}, self._fsync)
             _LOG.info('%s: closed after the write error with summary and footer; %d messages '
-                      'kept, %d lost', self._path, self.message_count, self._lost)
+                      'kept, %d lost', self._path, self.message_count, self._ledger.lost)
         except OSError as exc:
-            try:
-                self._file.cut_to_good_end()
-            except OSError:
-                pass
             self._report(
                 f'{self._path}: no summary could be written ({exc.strerror or exc}); the file '
                 f'is readable by streaming readers up to its last complete chunk (byte {end}); '
@@ -343,12 +306,8 @@ class SessionWriter:
         """The first write error: stop writing, count what is lost, log one line."""
         if self._error_text is not None:
             return
-        pending = sum(t.pending for t in self._topics.values())
-        for topic in self._topics.values():
-            topic.pending = 0
-        self._pending_times = []
-        self._pending_since = None
-        self._lost += pending
+        pending = self._ledger.drop_pending()
+        self._timer.clear()
         drop_chunk_in_progress(self._writer)
         self._error_text = (
             f'{self._path}: {what} failed ({exc.strerror or exc}); recording stopped, '
@@ -370,24 +329,7 @@ class SessionWriter:
     def _commit(self) -> None:
         """The chunk in progress is on disk: its messages count as kept."""
         self._file.commit()
-        for topic in self._topics.values():
-            topic.committed += topic.pending
-            topic.pending = 0
-        if self._pending_times:
-            times = self._times + self._pending_times
-            self._times = [min(times), max(times)]
-            self._pending_times = []
-
-    def _statistics(self) -> Statistics:
-        """Statistics of the messages on disk (the other counts are set by rewind_writer)."""
-        start, end = self._times if self._times else (0, 0)
-        return Statistics(
-            message_count=sum(t.committed for t in self._topics.values()),
-            schema_count=len(self._schemas), channel_count=len(self._topics),
-            attachment_count=0, metadata_count=0, chunk_count=0,
-            message_start_time=start, message_end_time=end,
-            channel_message_counts={t.channel_id: t.committed for t in self._topics.values()
-                                    if t.committed})
+        self._ledger.commit()
 
     def _check_open(self, what: str) -> None:
         if self._finished:
@@ -405,38 +347,28 @@ class SessionWriter:
             qos_text = offered_qos_yaml(qos_profiles)
         except (ValueError, TypeError, KeyError) as exc:
             raise GrassSimError(f'{self._path}: bad QoS profile for {topic}: {exc}') from None
-        schema_id = self._schemas.get(type_name)
+        schemas, topics = self._ledger.schemas, self._ledger.topics
+        schema_id = schemas.get(type_name)
         if schema_id is None:
-            schema_id = len(self._schemas) + 1  # the mcap writer's numbering
+            schema_id = len(schemas) + 1  # the mcap writer's numbering
             try:
                 self._writer.register_schema(type_name, encoding, definition.encode('utf-8'))
             except OSError as exc:  # a full chunk was written: the schema is registered
                 self._fail('writing a chunk', exc)
-            self._schemas[type_name] = schema_id
-        channel_id = len(self._topics) + 1
+            schemas[type_name] = schema_id
+        channel_id = len(topics) + 1
         try:
             self._writer.register_channel(
                 topic, 'cdr', schema_id,
                 {'offered_qos_profiles': qos_text, 'topic_type_hash': hash_string})
         except OSError as exc:
             self._fail('writing a chunk', exc)
-        self._topics[topic] = _Topic(
+        topics[topic] = TopicEntry(
             channel_id, type_name, parse_offered_qos(qos_text), hash_string)
         return channel_id
 
-    def _note_time(self, log_time: int) -> None:
-        if not self._pending_times:
-            self._pending_times = [log_time, log_time]
-        else:
-            self._pending_times = [min(self._pending_times[0], log_time),
-                                   max(self._pending_times[1], log_time)]
-        if self._pending_since is None:
-            self._pending_since = time.monotonic()
-
     def _close_chunk_if_due(self) -> None:
-        if self._interval is None or self._pending_since is None:
-            return
-        if time.monotonic() - self._pending_since >= self._interval:
+        if self._timer.due():
             self._end_chunk()
 
     def _end_chunk(self) -> None:
@@ -459,35 +391,13 @@ class SessionWriter:
             self._fail('writing a chunk', exc)
             return
         self._commit()
-        self._pending_since = None
+        self._timer.clear()
 
-    def _start_closer(self) -> threading.Thread:
-        thread = threading.Thread(
-            target=self._closer_loop, name=f'SessionWriter({self._path.name})', daemon=True)
-        thread.start()
-        return thread
-
-    def _closer_loop(self) -> None:
-        """Close chunks that have waited `chunk_interval_s`, even when no write comes."""
-        poll = max(0.005, min(0.1, self._interval / 10.0))
-        while not self._stop.wait(poll):
-            with self._lock:
-                if self._finished:
-                    return
-                self._close_chunk_if_due()
-
-    def _bag_metadata(self, pending: bool = False) -> dict[str, Any]:
-        """rosbag2 metadata of the messages on disk (and, if `pending`, the open chunk's)."""
-        counts = {name: t.committed + (t.pending if pending else 0)
-                  for name, t in self._topics.items()}
-        times = self._times + (self._pending_times if pending else [])
-        start, end = (min(times), max(times)) if times else (0, 0)
-        files = [{'path': self._path.name, 'start_ns': start, 'end_ns': end,
-                  'message_count': sum(counts.values())}]
-        topics = [{'name': name, 'type': t.type_name, 'qos_profiles': t.qos_profiles,
-                   'type_hash': t.type_hash, 'message_count': counts[name]}
-                  for name, t in self._topics.items()]
-        return bag_metadata(files, topics, ros_distro=self._ros_distro)
+    def _rosbag2_record(self, pending: bool = False) -> dict[str, str]:
+        """The `rosbag2` Metadata record: the bag metadata YAML of the messages on disk (and,
+        if `pending`, of the chunk in progress)."""
+        metadata = self._ledger.bag_metadata(self._path.name, self._ros_distro, pending)
+        return {'serialized_metadata': dump_yaml(metadata)}
 
 
 def _open_raw(path: Path) -> BinaryIO:

@@ -7,14 +7,18 @@ offset after the last complete write (`good_end`) and refuses every write after 
 error, so the file holds complete records up to `good_end` plus, at most, one partly written
 chunk. `rewind_writer` then cuts the file back to `good_end` and makes the mcap writer's
 summary describe only what is there, so `Writer.finish()` can still write a valid summary and
-footer. Offsets are bytes from the start of the file.
+footer; `finish_at_good_end` does both and finishes the file. Offsets are bytes from the start
+of the file.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 import errno
+import os
 from typing import Any, BinaryIO
 
+from mcap import __version__ as mcap_version
 from mcap.data_stream import RecordBuilder
 from mcap.records import Statistics
 from mcap.writer import Writer
@@ -129,3 +133,34 @@ def rewind_writer(writer: Writer, good_end: int, statistics: Statistics) -> None
     writer._Writer__chunk_builder.reset()
     writer._Writer__record_builder = RecordBuilder()
     writer._Writer__summary_offsets = []
+
+
+def finish_at_good_end(writer: Writer, file: GuardedFile, statistics: Statistics,
+                       metadata: Mapping[str, Mapping[str, str]], fsync: bool = False) -> None:
+    """Cut the file back to `file.good_end` and finish it there after a write error.
+
+    Writes the Metadata records `metadata` (name -> string keys and values), then DataEnd, a
+    summary that describes only the records kept (`rewind_writer`, with `statistics`) and the
+    footer; with `fsync`, also `os.fsync` the file.
+
+    Raises:
+        OSError: That failed too, or this mcap release keeps its summary state elsewhere; the
+            file is then cut back to `good_end` again where possible.
+    """
+    end = file.good_end
+    try:
+        if not writer_state_known(writer):
+            raise OSError(0, f'mcap {mcap_version} keeps its summary state elsewhere')
+        file.cut_to_good_end()
+        rewind_writer(writer, end, statistics)
+        for name, record in metadata.items():
+            writer.add_metadata(name, dict(record))
+        writer.finish()
+        if fsync:
+            os.fsync(file.fileno())
+    except OSError:
+        try:
+            file.cut_to_good_end()
+        except OSError:
+            pass
+        raise
