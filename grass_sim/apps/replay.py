@@ -20,11 +20,9 @@ PNG of the trampling map out. No rclpy.
   effective parameters as a node parameter file) and, with `markers=True`, a small
   `/grass_sim/markers` MarkerArray (ground coloured by the map, vehicle meshes) every
   1 / marker_rate_hz of bag time (default 1 Hz; the node's 10 Hz would make the file large).
-* Parameters: a node parameter file (`grass_sim:` or `/**:` then `ros__parameters:`), read with
-  PyYAML; the keys used are `field.*`, `precision`, `propagation.*`, `bending.*`,
-  `map.resolution`, `sim_rate_hz`, `map_rate_hz`, `marker_rate_hz`, `frame_id`, `vehicles` and
-  `vehicles.<name>.{topic,type,mesh,scale,offset}`; the node's other keys are accepted and
-  ignored, anything else gives a warning.
+* Parameters: a node parameter file (`replay_params`); outputs: `replay_outputs`.
+* Stepping: `iter_steps` is a generator of (bag time, step report), one per step;
+  `replay_bag` loads the bag, drives it, records, draws the PNG and shows progress.
 
 The same bag, parameters and device give a bit-identical map. Damaged bags: whatever
 `grass_sim.io.bag_reader` can read is used, with its warnings; `BagError` only when no usable
@@ -33,6 +31,7 @@ pose is left.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 import dataclasses
 from dataclasses import dataclass, replace
 import os
@@ -42,14 +41,21 @@ import time
 from typing import Any, Mapping
 
 import numpy as np
-import yaml
 
-from grass_sim.config import (
-    FieldConfig,
-    precision_name,
-    SolverConfig,
-    VehicleSpec,
+from grass_sim.apps.replay_outputs import marker_array_bytes, ReplayOutputs, save_png
+from grass_sim.apps.replay_params import (
+    absolute_topic,
+    DEFAULT_MAP_RATE_HZ,
+    DEFAULT_MAP_RESOLUTION,
+    DEFAULT_MARKER_RATE_HZ,
+    DEFAULT_SIM_RATE_HZ,
+    load_params,
+    MESSAGE_TYPES,
+    params_from_values,
+    params_yaml,
+    ReplayParams,
 )
+from grass_sim.config import VehicleSpec
 from grass_sim.core.control import VehiclePose
 from grass_sim.core.inputs import (
     held_still,
@@ -58,137 +64,20 @@ from grass_sim.core.inputs import (
     POSE_TIMEOUT_S,
     PoseGate,
 )
-from grass_sim.core.parameters import all_params
-from grass_sim.core.settings import settings_from_values, vehicle_names
-from grass_sim.core.snapshot import Snapshot
 from grass_sim.core.trampling_map import TramplingMap
 from grass_sim.errors import BagError
-from grass_sim.io.bag_reader import (
-    BagContents,
-    open_bag,
-    pose_messages,
-    pose_tracks,
-    PoseMessage,
-    PoseTrack,
-)
-from grass_sim.io.params_file import read_param_file
+from grass_sim.io.bag_reader import open_bag
+from grass_sim.io.pose_topics import pose_messages, pose_tracks, PoseMessage, PoseTrack
 from grass_sim.paths import check_writable
 
-DEFAULT_SIM_RATE_HZ = 50.0
-DEFAULT_MAP_RATE_HZ = 2.0
-DEFAULT_MARKER_RATE_HZ = 1.0
-DEFAULT_MAP_RESOLUTION = 0.25
-MESSAGE_TYPES = {'PoseStamped': 'geometry_msgs/msg/PoseStamped',
-                 'Odometry': 'nav_msgs/msg/Odometry'}
+__all__ = [
+    'bind_vehicles', 'DEFAULT_MAP_RATE_HZ', 'DEFAULT_MAP_RESOLUTION', 'DEFAULT_MARKER_RATE_HZ',
+    'DEFAULT_SIM_RATE_HZ', 'iter_steps', 'load_params', 'marker_array_bytes', 'MESSAGE_TYPES',
+    'params_from_values', 'params_yaml', 'replay_bag', 'ReplayParams', 'ReplaySummary',
+    'step_times', 'vehicle_name',
+]
+
 _TOPIC_SUFFIXES = ('pose', 'odom', 'odometry', 'pose_stamped', 'poses')
-_SOLVER_KEYS = {'propagation.attenuation': 'attenuation',
-                'propagation.life_threshold': 'life_threshold',
-                'propagation.max_generations': 'max_generations', 'bending.gain': 'bend_gain',
-                'bending.spring_tau': 'spring_tau', 'bending.plasticity': 'plasticity'}
-_FIELD_VECTORS = ('size', 'center', 'height_range', 'width_range', 'stiffness_range')
-_FIELD_SCALARS = ('cell_size', 'patches_per_cell', 'blades_per_cell', 'segments', 'lean_max',
-                  'seed')
-
-
-# ---- parameters ------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ReplayParams:
-    """What a replay is configured by (the node's parameters that matter offline)."""
-
-    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
-    """Field layout."""
-    solver: SolverConfig = dataclasses.field(default_factory=SolverConfig)
-    """Solver tuning."""
-    map_resolution: float = DEFAULT_MAP_RESOLUTION
-    """Trampling map cell edge [m]."""
-    sim_rate_hz: float = DEFAULT_SIM_RATE_HZ
-    """Step rate in bag time [Hz]; dt = 1 / sim_rate_hz."""
-    map_rate_hz: float = DEFAULT_MAP_RATE_HZ
-    """Maps written per second of bag time [Hz]; 0 writes only the final map."""
-    marker_rate_hz: float = DEFAULT_MARKER_RATE_HZ
-    """MarkerArrays per second of bag time when markers are on [Hz]."""
-    frame_id: str = 'map'
-    """Field frame; poses in another frame are used as they are, with a warning."""
-    vehicles: tuple[VehicleSpec, ...] | None = None
-    """Vehicles with `extra['topic']` (absolute) and `extra['type']`; None: one per topic."""
-    source: str = ''
-    """Parameter file it came from, if any."""
-    limits: InputLimits = dataclasses.field(default_factory=InputLimits)
-    """Bounds on the vehicle inputs (`max_speed`, `max_yaw_rate`, `future_tolerance_s`)."""
-
-
-def _absolute_topic(topic: str, node: str = 'grass_sim') -> str:
-    topic = topic.strip()
-    if topic.startswith('~/'):
-        return f'/{node}/{topic[2:]}'
-    return topic if topic.startswith('/') else '/' + topic
-
-
-_ROS_ONLY = ('use_sim_time', 'start_type_description_service')
-"""Parameters rclpy itself declares; a parameter file may hold them."""
-
-
-def params_from_values(values: Mapping[str, Any], source: str = '',
-                       warnings: list[str] | None = None) -> ReplayParams:
-    """ReplayParams from flat parameter values, through the node's own conversion
-    (`grass_sim.core.settings.settings_from_values`): missing names take the node's defaults,
-    and a value the node would refuse is refused here with the same message. Without a
-    `vehicles` list the vehicles come from the bag's pose topics; `marker_rate_hz` defaults to
-    DEFAULT_MARKER_RATE_HZ offline.
-
-    Raises:
-        ParameterError: A value is invalid (the message names the parameter).
-    """
-    names = vehicle_names(values) if 'vehicles' in values else ()
-    defaults = {p.name: p.default for p in all_params(names)}
-    unknown = sorted(k for k in values if k not in defaults and k not in _ROS_ONLY
-                     and not k.startswith('qos_overrides.'))
-    if unknown and warnings is not None:
-        warnings.append(f'{source or "parameters"}: unknown parameters ignored: '
-                        f'{", ".join(unknown)}')
-    given = {k: v for k, v in values.items() if k in defaults}
-    if 'vehicles' not in values:     # from the bag; the node's viewpoint rules need none
-        defaults.update({'vehicles': [], 'viewpoint.mode': 'point', 'viewpoint.vehicle': ''})
-    settings = settings_from_values({**defaults, **given})
-    vehicles = None
-    if 'vehicles' in values:
-        vehicles = tuple(replace(v, extra={'topic': _absolute_topic(v.extra['topic']),
-                                           'type': MESSAGE_TYPES[v.extra['type']]})
-                         for v in settings.vehicles)
-    return ReplayParams(
-        field=settings.field, solver=settings.solver, map_resolution=settings.map_resolution,
-        sim_rate_hz=settings.rates.sim_hz, map_rate_hz=settings.rates.map_hz,
-        marker_rate_hz=(settings.rates.marker_hz if 'marker_rate_hz' in values
-                        else DEFAULT_MARKER_RATE_HZ),
-        frame_id=settings.frame_id, vehicles=vehicles, source=source, limits=settings.inputs)
-
-
-def load_params(path: str | os.PathLike, warnings: list[str] | None = None) -> ReplayParams:
-    """ReplayParams from a node parameter file (see `read_param_file`)."""
-    return params_from_values(read_param_file(path), str(path), warnings)
-
-
-def params_yaml(params: ReplayParams, vehicles: list[VehicleSpec]) -> str:
-    """The effective parameters as a node parameter file (replayable with `--params`)."""
-    f, s = params.field, params.solver
-    values: dict[str, Any] = {f'field.{k}': list(getattr(f, k)) for k in _FIELD_VECTORS}
-    values.update({f'field.{k}': getattr(f, k) for k in _FIELD_SCALARS})
-    values['precision'] = precision_name(s.precision)
-    values.update({name: getattr(s, key) for name, key in _SOLVER_KEYS.items()})
-    values['bending.weights'] = [s.weight_m, s.weight_a, s.weight_b, s.weight_c]
-    values.update({'sim_rate_hz': params.sim_rate_hz, 'map_rate_hz': params.map_rate_hz,
-                   'marker_rate_hz': params.marker_rate_hz,
-                   'map.resolution': params.map_resolution, 'frame_id': params.frame_id,
-                   'vehicles': [v.name for v in vehicles]})
-    kinds = {t: k for k, t in MESSAGE_TYPES.items()}
-    for v in vehicles:
-        p = f'vehicles.{v.name}.'
-        values.update({p + 'topic': v.extra['topic'], p + 'type': kinds[v.extra['type']],
-                       p + 'mesh': v.mesh, p + 'scale': list(v.scale),
-                       p + 'offset': list(v.offset)})
-    return yaml.safe_dump({'grass_sim': {'ros__parameters': values}}, sort_keys=False)
 
 
 # ---- vehicles --------------------------------------------------------------------------------
@@ -225,7 +114,7 @@ def bind_vehicles(tracks: Mapping[str, PoseTrack], params: ReplayParams,
                   ) -> list[tuple[VehicleSpec, PoseTrack]]:
     """Pair each vehicle with its pose track; problems are appended to `warnings`."""
     specs = list(params.vehicles) if params.vehicles is not None else _auto_vehicles(tracks)
-    meshes = {_absolute_topic(t): m for t, m in meshes.items()}
+    meshes = {absolute_topic(t): m for t, m in meshes.items()}
     pairs = []
     for spec in specs:
         topic = spec.extra['topic']
@@ -343,85 +232,6 @@ def _round(value: float, digits: int = 3) -> float:
     return float(round(float(value), digits))
 
 
-# ---- outputs ---------------------------------------------------------------------------------
-
-
-def marker_array_bytes(snapshot: Snapshot, vehicle_points: Mapping[str, np.ndarray],
-                       stamp_ns: int, frame_id: str) -> bytes:
-    """CDR MarkerArray: DELETEALL, the ground coloured by the map, each placed vehicle.
-
-    Reads only `snapshot` (`Simulation.snapshot()`). The geometry is the node's
-    (`grass_sim.ros.markers`, rclpy-free): the ground opaque everywhere (no viewpoint offline),
-    the vehicles' meshes (`vehicle_points`: (T * 3, 3) vertices per name, vehicle frame [m]) at
-    their last poses.
-    """
-    from grass_sim.io import cdr
-    from grass_sim.ros import markers
-
-    grid = snapshot.trampling_map
-    header = cdr.HeaderSpec.from_nanoseconds(stamp_ns, frame_id)
-    points, colors = markers.ground(grid.data, grid.origin, grid.resolution)
-    specs = [cdr.MarkerSpec(header=header, action=cdr.DELETEALL),
-             cdr.MarkerSpec(header=header, ns='ground', type=cdr.TRIANGLE_LIST,
-                            points=points, colors=colors)]
-    specs.extend(markers.vehicle_markers(header, dict(snapshot.poses), vehicle_points))
-    return cdr.encode_marker_array(specs)
-
-
-class _Outputs:
-    """The session MCAP of a replay: inputs in log-time order, maps, markers."""
-
-    def __init__(self, path: Path | None, contents: BagContents, topics: list[str],
-                 params: ReplayParams, markers: bool) -> None:
-        from grass_sim.io.recorder import SessionRecorder
-
-        self.maps = self.markers = 0
-        self._inputs = [m for m in contents.messages if m.topic in set(topics)]
-        self._next = 0
-        self._frame = params.frame_id
-        self._vehicle_points: dict[str, np.ndarray] | None = None
-        self.recorder = None
-        if path is None:
-            return
-        path.parent.mkdir(parents=True, exist_ok=True)
-        period = 1.0 / params.marker_rate_hz if markers and params.marker_rate_hz > 0 else None
-        self.recorder = SessionRecorder(path, marker_period_s=period, chunk_interval_s=None)
-        for topic in topics:
-            info = contents.topics[topic]
-            self.recorder.add_input(topic, info.type_name, info.qos_profiles)
-
-    def inputs_until(self, t_ns: int) -> None:
-        """Write the input messages logged at or before `t_ns` (all with `t_ns=None`)."""
-        if self.recorder is None:
-            return
-        while self._next < len(self._inputs) and (
-                t_ns is None or self._inputs[self._next].log_time_ns <= t_ns):
-            m = self._inputs[self._next]
-            self.recorder.record_input(m.topic, m.data, m.log_time_ns, m.publish_time_ns)
-            self._next += 1
-
-    def map(self, grid: TramplingMap, t_ns: int, load_ns: int) -> None:
-        self.maps += 1
-        if self.recorder is not None:
-            self.recorder.record_map(grid, t_ns, frame_id=self._frame, map_load_time_ns=load_ns)
-
-    def markers_due(self, t_ns: int) -> bool:
-        return self.recorder is not None and self.recorder.markers_due(t_ns)
-
-    def marker(self, sim: Any, t_ns: int) -> None:
-        if self._vehicle_points is None:
-            self._vehicle_points = {name: sim.vehicle_triangles(name).reshape(-1, 3)
-                                    for name in sim.vehicle_names}
-        data = marker_array_bytes(sim.snapshot(), self._vehicle_points, t_ns, self._frame)
-        if self.recorder.record_markers(data, t_ns):
-            self.markers += 1
-
-    def finish(self) -> None:
-        if self.recorder is not None:
-            self.inputs_until(None)
-            self.recorder.finish()
-
-
 # ---- the replay ------------------------------------------------------------------------------
 
 
@@ -448,48 +258,47 @@ def _load(bag: str | os.PathLike, params: ReplayParams | str | os.PathLike | Non
     return params, contents, pairs
 
 
-def _run_steps(sim: Any, drivers: list[_Driver], times: np.ndarray, params: ReplayParams,
-               outputs: _Outputs, markers: bool, show_progress: bool) -> list[float]:
-    """Step through `times`, writing inputs, maps and markers as they come due."""
+def iter_steps(sim: Any, drivers: list[_Driver], times: np.ndarray,
+               dt_s: float) -> Iterator[tuple[int, Any]]:
+    """Step `sim` at each of `times` [ns] with the drivers' poses.
+
+    Each step is queued (on a GPU the steps queue up; reading a map back waits for them).
+    Vehicles the core skipped are counted in their driver's input counts, as the node counts
+    them.
+
+    Yields:
+        (bag time [ns], the core's `StepReport`), one per step, right after it is queued.
+    """
+    by_name = {d.name: d for d in drivers}
+    for t in times.tolist():
+        poses = {d.name: p for d in drivers if (p := d.pose(t)) is not None}
+        report = sim.step(poses, dt_s, wait=False)
+        for name, _ in report.skipped:
+            by_name[name].gate.counts['skipped_by_core'] += 1
+        yield t, report
+
+
+def _step_dt_s(times: np.ndarray, sim_rate_hz: float) -> float:
+    """The step of `times` [s] (of the rate for a single step)."""
+    return (int(times[1] - times[0]) if len(times) > 1 else
+            int(round(1e9 / sim_rate_hz))) / 1e9
+
+
+def _drive(sim: Any, drivers: list[_Driver], times: np.ndarray, params: ReplayParams,
+           outputs: ReplayOutputs, show_progress: bool) -> list[float]:
+    """Run `iter_steps` to the end, writing what comes due after each step, with a progress
+    bar; returns each step's wall time [ms]."""
     from grass_sim.apps.scenarios import progress
 
-    dt = (int(times[1] - times[0]) if len(times) > 1 else
-          int(round(1e9 / params.sim_rate_hz))) / 1e9
-    map_period = int(round(1e9 / params.map_rate_hz)) if params.map_rate_hz > 0 else None
-    next_map, last_map = int(times[0]), None
     step_ms: list[float] = []
-    by_name = {d.name: d for d in drivers}
     with progress(len(times), 'replaying', show_progress) as bar:
-        for t in times.tolist():
-            outputs.inputs_until(t)
-            poses = {d.name: p for d in drivers if (p := d.pose(t)) is not None}
-            # On a GPU the steps queue up; the maps read back (and the final one) wait for them.
-            report = sim.step(poses, dt, wait=False)
+        for t, report in iter_steps(sim, drivers, times, _step_dt_s(times, params.sim_rate_hz)):
             step_ms.append(report.step_ms)
-            for name, _ in report.skipped:        # as the node counts them
-                by_name[name].gate.counts['skipped_by_core'] += 1
-            if map_period is not None and t >= next_map:
-                outputs.map(sim.trampling_map(), t, int(times[0]))
-                next_map, last_map = next_map + map_period, t
-            if markers and outputs.markers_due(t):
-                outputs.marker(sim, t)
+            outputs.after_step(sim, t)
             bar.update(1)
-    if last_map != int(times[-1]):
-        outputs.map(sim.trampling_map(), int(times[-1]), int(times[0]))
+    outputs.final_map(sim, int(times[-1]))
     sim.wait()
     return step_ms
-
-
-def _png(path: Path, grid: TramplingMap, field_config: FieldConfig,
-         drivers: list[_Driver], t_end: int, bag: str) -> None:
-    from grass_sim.apps.plotting import save_map_png
-
-    x0, y0 = field_config.origin
-    cx, cy = field_config.cells
-    rect = (x0, y0, x0 + cx * field_config.cell_size, y0 + cy * field_config.cell_size)
-    tracks = {d.name: d.track.position[d.track.log_time_ns <= t_end, :2] for d in drivers}
-    save_map_png(grid, path, tracks=tracks, field_rect=rect,
-                 title=f'Trampling map, replay of {Path(bag).name}')
 
 
 def replay_bag(bag: str | os.PathLike, *, out: str | os.PathLike | None = None,
@@ -534,19 +343,20 @@ def replay_bag(bag: str | os.PathLike, *, out: str | os.PathLike | None = None,
                      map_resolution=params.map_resolution)
     drivers = [_Driver(s.name, t, pose_messages(contents, s.extra['topic']), params.frame_id,
                        params.limits) for s, t in pairs]
-    outputs = _Outputs(Path(out) if out is not None else None, contents,
-                       [s.extra['topic'] for s in specs], params, markers)
+    outputs = ReplayOutputs(Path(out) if out is not None else None, contents,
+                            [s.extra['topic'] for s in specs], params, markers, int(times[0]))
     try:
         if outputs.recorder is not None:
             outputs.recorder.record_parameters(params_yaml(params, specs), int(times[0]))
         t_loop = time.perf_counter()
-        step_ms = _run_steps(sim, drivers, times, params, outputs, markers, progress)
+        step_ms = _drive(sim, drivers, times, params, outputs, progress)
         loop_s = time.perf_counter() - t_loop
     finally:
         outputs.finish()
     grid = sim.trampling_map()
     if png is not None:
-        _png(Path(png), grid, params.field, drivers, int(times[-1]), str(bag))
+        save_png(Path(png), grid, params.field, {d.name: d.track for d in drivers},
+                 int(times[-1]), str(bag))
     stepped_s = len(times) * dt_ns / 1e9
     return ReplaySummary(
         bag=str(bag), device=sim.device, blades=params.field.blade_count, steps=len(times),
