@@ -1,279 +1,25 @@
 """The vehicle's OBB binary hierarchy (paper section 3.2) with eq. 8 equivalent normals.
 
-Built once when a vehicle is loaded, top-down: the root box holds the whole mesh, each inner
-node splits its triangles in two along one of its box's axes, and leaves hold at most
-`leaf_size` triangles. All arrays are in the vehicle frame (x forward, y left, z up) in metres,
-float32 / int32, so they can go to the GPU as they are.
-
-Box fit: each node's candidate axes are (a) the principal axes of its triangles' vertices,
-each vertex weighted by a third of its triangle's area (uniform weights if the node has no
-area), and (b) the vehicle frame's axes; the candidate whose padded box has the smaller volume
-wins (ties go to the vehicle axes, which also covers coplanar and axis-aligned sets). The
-extents come from projecting every vertex of the node onto the axes, plus `pad` on each side,
-so every box contains all of its triangles. A child's box is fit to the child's own triangles
-and is not necessarily inside its parent's box.
-
-Split (the paper does not say how). The default `split='ground'` is built for grass: it picks,
-looking one level ahead at the top of the tree, the cut that leaves the smallest ground
-footprint of the boxes that come down to grass height (GROUND_HEIGHT), with "the triangles that
-reach that low against the rest" as an extra candidate; on the built-in tank the cut at depth 2
-already covers only the two tracks (about 7.6 m^2 of the 24 m^2 under the tank), so coarse
-precisions are both cheap and close to exact. `split='median'` cuts at the median of the triangle
-centroids along the box's longest axis (a balanced tree). The default `split='sah'` sorts the
-centroids along each box axis and takes the axis and cut of the smallest surface-area
-heuristic, keeping at least a quarter of the triangles on each side (depth <= about
-log_{4/3}(T / leaf_size)). On the built-in tank it separates the hull and turret from the
-tracks early, so the boxes of a cut at depth 4-8 cover much less of the grass layer under the
-vehicle than the median split's (which mixes both tracks and the hull down to depth ~8):
-collision precision then improves steadily with depth.
+Built once when a vehicle is loaded (`obb_build`: box fits and split rules): the root box
+holds the whole mesh, each inner node splits its triangles in two along one of its box's
+axes, and leaves hold at most `leaf_size` triangles. All arrays are in the vehicle frame
+(x forward, y left, z up) in metres, float32 / int32, so they can go to the GPU as they are.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-import math
 
 import numpy as np
 
 from grass_sim.errors import ParameterError
-
-_TIE = 1.0 - 1e-9
-"""PCA axes replace the vehicle axes only if their box is smaller by more than this ratio."""
-
-
-def _triangle_geometry(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Areas [m^2] and unit normals of (T, 3, 3) triangles (zero normal if degenerate)."""
-    cross = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
-    double = np.linalg.norm(cross, axis=1)
-    normals = np.divide(cross, double[:, None], out=np.zeros_like(cross),
-                        where=double[:, None] > 0.0)
-    return 0.5 * double, normals
-
-
-def _box_for_axes(points: np.ndarray, axes: np.ndarray,
-                  pad: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """Centre [m], padded half extents [m] and volume [m^3] of the box of `points` whose
-    axes are the rows of `axes`."""
-    proj = points @ axes.T
-    lo, hi = proj.min(0), proj.max(0)
-    half = 0.5 * (hi - lo) + pad
-    return axes.T @ (0.5 * (lo + hi)), half, float(np.prod(half))
-
-
-def _pca_axes(points: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Rows: the weighted principal axes of `points`, largest spread first, right-handed."""
-    total = weights.sum()
-    if not total > 0.0:
-        weights, total = np.ones(len(points)), float(len(points))
-    mean = weights @ points / total
-    dev = points - mean
-    cov = (dev * weights[:, None]).T @ dev / total
-    _, vecs = np.linalg.eigh(cov)
-    axes = vecs[:, ::-1].T.copy()
-    (ax, ay, az), (bx, by, bz) = axes[0], axes[1]
-    axes[2] = (ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx)  # u x v: right-handed
-    return axes
-
-
-def _fit_obb(tris: np.ndarray, areas: np.ndarray,
-             pad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Oriented box of (k, 3, 3) triangles: centre (3,), axes (3, 3) rows, half (3,) [m]."""
-    points = tris.reshape(-1, 3)
-    identity = np.eye(3)
-    c_id, h_id, v_id = _box_for_axes(points, identity, pad)
-    pca = _pca_axes(points, np.repeat(areas / 3.0, 3))
-    c_pca, h_pca, v_pca = _box_for_axes(points, pca, pad)
-    if v_pca < _TIE * v_id:
-        return c_pca, pca, h_pca
-    return c_id, identity, h_id
-
-
-SPLITS = ('ground', 'sah', 'median', 'volume')
-"""Split rules of `ObbTree.build`."""
-
-BALANCE = 0.25
-"""With `split='sah'`, each child keeps at least this fraction of its parent's triangles."""
-
-
-def _surface_area(extent: np.ndarray) -> np.ndarray:
-    """Half the surface area of boxes with (..., 3) full extents [m^2]."""
-    ex, ey, ez = extent[..., 0], extent[..., 1], extent[..., 2]
-    return ex * ey + ey * ez + ex * ez
-
-
-def _sah_cost(lo: np.ndarray, hi: np.ndarray, cuts: np.ndarray, pad: float) -> np.ndarray:
-    """Surface-area-heuristic cost of cutting sorted triangles at each of `cuts`.
-
-    Args:
-        lo: (m, k, 3) per-triangle minimum in the parent's box axes [m], one row of triangles
-            per candidate axis, sorted along that axis.
-        hi: (m, k, 3) per-triangle maximum, same order [m].
-        cuts: (c,) sizes of the first child.
-        pad: Box margin [m].
-
-    Returns:
-        (m, c) cost: sum over the two children of (box surface area x triangle count) [m^2].
-    """
-    k = lo.shape[1]
-    pre = np.maximum.accumulate(hi, axis=1) - np.minimum.accumulate(lo, axis=1)
-    suf = (np.maximum.accumulate(hi[:, ::-1], axis=1)
-           - np.minimum.accumulate(lo[:, ::-1], axis=1))[:, ::-1]
-    return (_surface_area(pre[:, cuts - 1] + 2.0 * pad) * cuts
-            + _surface_area(suf[:, cuts] + 2.0 * pad) * (k - cuts))
-
-
-def _volume_cost(lo: np.ndarray, hi: np.ndarray, cuts: np.ndarray, pad: float) -> np.ndarray:
-    """Summed volume of the two children's boxes for each cut, (m, c) [m^3] (see `_sah_cost`).
-
-    Unlike SAH it ignores triangle counts, so it separates parts in space (a track from the
-    hull above it) rather than following where the triangles are dense (the road wheels).
-    """
-    pre = np.maximum.accumulate(hi, axis=1) - np.minimum.accumulate(lo, axis=1) + 2.0 * pad
-    suf = (np.maximum.accumulate(hi[:, ::-1], axis=1)
-           - np.minimum.accumulate(lo[:, ::-1], axis=1))[:, ::-1] + 2.0 * pad
-    return np.prod(pre[:, cuts - 1], axis=-1) + np.prod(suf[:, cuts], axis=-1)
-
-
-GROUND_HEIGHT = 0.4
-"""With `split='ground'`: the height [m] below which a box can meet grass (vehicle frame)."""
-
-
-def _ground_cost(lo: np.ndarray, hi: np.ndarray, cuts: np.ndarray, pad: float) -> np.ndarray:
-    """Ground footprint of the children's boxes that reach grass height, per cut, (m, c) [m^2].
-
-    lo/hi are per-triangle bounds in the vehicle frame (z up). A child whose box comes below
-    GROUND_HEIGHT costs its x-y extent; a small volume term orders the splits of parts that
-    stay above the grass (turret, barrel). Grass collision only sees the low boxes, so this
-    separates the running gear from the hull above it as early as possible.
-    """
-    def footprint(ext: np.ndarray, zmin: np.ndarray) -> np.ndarray:
-        return np.where(zmin < GROUND_HEIGHT, ext[..., 0] * ext[..., 1], 0.0) \
-            + 1e-3 * np.prod(ext, axis=-1)
-
-    pre_lo = np.minimum.accumulate(lo, axis=1)
-    pre = np.maximum.accumulate(hi, axis=1) - pre_lo + 2.0 * pad
-    suf_lo = np.minimum.accumulate(lo[:, ::-1], axis=1)[:, ::-1]
-    suf = np.maximum.accumulate(hi[:, ::-1], axis=1)[:, ::-1] - suf_lo + 2.0 * pad
-    return (footprint(pre[:, cuts - 1], pre_lo[:, cuts - 1, 2])
-            + footprint(suf[:, cuts], suf_lo[:, cuts, 2]))
-
-
-LOOKAHEAD_DEPTH = 3
-"""With `split='ground'`, nodes shallower than this choose their split looking one level ahead."""
-
-
-def _best_ground_cost(tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray,
-                      pad: float) -> float:
-    """Lowest `_ground_cost` over the one-level splits of a set of triangles."""
-    k = len(tris)
-    first = max(1, min(k // 2, math.ceil(BALANCE * k)))
-    if k < 2 or first > k - first:
-        return _node_ground_cost(tris, pad)
-    orders = np.argsort(centroids @ axes.T, axis=0, kind='stable').T
-    cuts = np.arange(first, k - first + 1)
-    return float(_ground_cost(tris.min(axis=1)[orders], tris.max(axis=1)[orders], cuts,
-                              pad).min())
-
-
-def _node_ground_cost(tris: np.ndarray, pad: float) -> float:
-    """`_ground_cost` of one box around `tris` (no split)."""
-    if not len(tris):
-        return 0.0
-    lo, hi = tris.reshape(-1, 3).min(axis=0), tris.reshape(-1, 3).max(axis=0)
-    ext = hi - lo + 2.0 * pad
-    return float((ext[0] * ext[1] if lo[2] < GROUND_HEIGHT else 0.0) + 1e-3 * np.prod(ext))
-
-
-def _ground_lookahead(tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray,
-                      orders: np.ndarray, cuts: np.ndarray, pad: float) -> tuple[np.ndarray, int]:
-    """Pick the split whose children split best (two levels of `_ground_cost`).
-
-    A greedy split cannot see that cutting a tank in half lengthwise only pays once each half
-    then separates its track from the hull; looking one level ahead on 16 candidate cuts per
-    axis does, at a build cost of well under a second for a few thousand triangles.
-    """
-    low = tris[:, :, 2].min(axis=1) < GROUND_HEIGHT
-    candidates = []
-    for order in orders:
-        # 16 evenly spaced cuts, the median, and the widest gap between sorted centroids
-        # (where two separate parts, say the left and right tracks, come apart).
-        proj = centroids[order] @ axes.T
-        gaps = np.abs(np.diff(proj, axis=0)).max(axis=1)[cuts[0] - 1:cuts[-1]]
-        picks = np.concatenate([np.linspace(cuts[0], cuts[-1], 16).round(),
-                                [len(order) // 2, cuts[0] + int(np.argmax(gaps))]])
-        candidates += [(order, int(c)) for c in np.unique(np.clip(picks, cuts[0], cuts[-1]))]
-    if 0 < low.sum() < len(tris):
-        # The parts that reach down to the grass against those that stay above it.
-        candidates.append((np.concatenate([np.flatnonzero(low), np.flatnonzero(~low)]),
-                           int(low.sum())))
-    best, best_cost = candidates[0], np.inf
-    for order, c in candidates:
-        lo, hi = order[:c], order[c:]
-        cost = (_best_ground_cost(tris[lo], centroids[lo], axes, pad)
-                + _best_ground_cost(tris[hi], centroids[hi], axes, pad)
-                + 0.5 * (_node_ground_cost(tris[lo], pad) + _node_ground_cost(tris[hi], pad)))
-        if cost < best_cost - 1e-12:
-            best, best_cost = (order, c), cost
-    return best
-
-
-def _split_order(tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray, half: np.ndarray,
-                 split: str, pad: float, depth: int = 0) -> tuple[np.ndarray, int]:
-    """How to split a node: a permutation of its triangles and the size of the first child.
-
-    Candidates are the box axes along which the triangle centroids spread, longest first.
-    `split='median'`: sorted by centroid along the longest candidate, cut at the median
-    (k // 2). `split='sah'`: sorted by centroid along a candidate and cut anywhere that leaves
-    at least `BALANCE` of the triangles in each child, choosing the axis and cut of the
-    smallest surface-area-heuristic cost (`_sah_cost`, boxes measured in the parent's axes);
-    near-ties go to the longer axis, then to the more balanced cut. In both, a half split by
-    count in the current order if all centroids coincide.
-    """
-    k = len(centroids)
-    proj = centroids @ axes[np.argsort(-half, kind='stable')].T
-    spread = np.ptp(proj, axis=0) > 1e-12 * (1.0 + np.abs(proj).max(axis=0))
-    if not spread.any():
-        return np.arange(k), k // 2
-    orders = np.argsort(proj[:, spread], axis=0, kind='stable').T
-    if split == 'median':
-        return orders[0], k // 2
-    local = tris @ axes.T
-    first = max(1, min(k // 2, math.ceil(BALANCE * k)))
-    cuts = np.arange(first, k - first + 1)
-    if split == 'ground':
-        if depth < LOOKAHEAD_DEPTH and k > 64:
-            return _ground_lookahead(tris, centroids, axes, orders, cuts, pad)
-        cost = _ground_cost(tris.min(axis=1)[orders], tris.max(axis=1)[orders], cuts, pad)
-    else:
-        cost_fn = _volume_cost if split == 'volume' else _sah_cost
-        cost = cost_fn(local.min(axis=1)[orders], local.max(axis=1)[orders], cuts, pad)
-    near = cost <= cost.min() * (1.0 + 1e-6)
-    rank = np.arange(len(orders))[:, None] * (k + 1.0) + np.abs(cuts - 0.5 * k)[None, :]
-    axis, cut = np.unravel_index(np.argmin(np.where(near, rank, np.inf)), cost.shape)
-    return orders[axis], int(cuts[cut])
-
-
-def _check_inputs(vertices: np.ndarray, faces: np.ndarray, leaf_size: int, pad: float,
-                  split: str) -> None:
-    """Raise ParameterError naming the first bad argument."""
-    if split not in SPLITS:
-        raise ParameterError(f'split must be one of {SPLITS}, got {split!r}')
-    if isinstance(leaf_size, bool) or not isinstance(leaf_size, (int, np.integer)) \
-            or leaf_size < 1:
-        raise ParameterError(f'leaf_size must be an integer >= 1, got {leaf_size!r}')
-    if not (isinstance(pad, (int, float, np.floating)) and np.isfinite(pad) and pad >= 0.0):
-        raise ParameterError(f'pad must be a finite number >= 0 [m], got {pad!r}')
-    if vertices.ndim != 2 or vertices.shape[1] != 3:
-        raise ParameterError(f'vertices must have shape (V, 3), got {vertices.shape}')
-    if not np.all(np.isfinite(vertices)):
-        raise ParameterError('vertices must all be finite')
-    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
-        raise ParameterError(f'faces must have shape (F, 3) with F >= 1, got {faces.shape}')
-    if not np.issubdtype(faces.dtype, np.integer):
-        raise ParameterError(f'faces must be integer vertex indices, got dtype {faces.dtype}')
-    if faces.min() < 0 or faces.max() >= len(vertices):
-        raise ParameterError(f'faces index vertices outside [0, {len(vertices) - 1}]: '
-                             f'min {faces.min()}, max {faces.max()}')
+from grass_sim.vehicle.obb_build import (  # noqa: F401 - the split constants re-exported
+    BALANCE,
+    build_nodes,
+    GROUND_HEIGHT,
+    LOOKAHEAD_DEPTH,
+    SPLITS,
+)
 
 
 @dataclass(eq=False)
@@ -325,7 +71,7 @@ class ObbTree:
             leaf_size: Most triangles in a leaf (>= 1).
             pad: Margin added to every half extent [m] (>= 0).
             split: 'ground' (the default: separate what reaches the grass from what stays
-                above it, see `_ground_lookahead`), 'sah' (surface area heuristic),
+                above it, see `obb_build`), 'sah' (surface area heuristic),
                 'volume' (summed child volume) or 'median' (median of the
                 centroids along the longest box axis); see the module docstring.
 
@@ -336,40 +82,8 @@ class ObbTree:
             ParameterError: Naming `leaf_size`, `pad`, `split`, `vertices` or `faces` when
                 invalid.
         """
-        verts = np.asarray(vertices, dtype=np.float64)
-        face_idx = np.asarray(faces)
-        _check_inputs(verts, face_idx, leaf_size, pad, split)
-        tris = verts[face_idx.astype(np.int64)]
-        areas, normals = _triangle_geometry(tris)
-        weighted = areas[:, None] * normals
-        centroids = tris.mean(axis=1)
-        order = np.arange(len(tris))
-        nodes: dict[str, list] = {k: [] for k in ('center', 'axes', 'half', 'eqn', 'area',
-                                                  'left', 'right', 'depth', 'start', 'count')}
-        _append_node(nodes, 0, len(tris), 0)
-        i = 0
-        while i < len(nodes['start']):
-            start, count = nodes['start'][i], nodes['count'][i]
-            idx = order[start:start + count]
-            center, axes, half = _fit_obb(tris[idx], areas[idx], float(pad))
-            total = areas[idx].sum()
-            nodes['center'].append(center)
-            nodes['axes'].append(axes)
-            nodes['half'].append(half)
-            nodes['area'].append(total)
-            nodes['eqn'].append(weighted[idx].sum(0) / total if total > 0.0 else np.zeros(3))
-            if count > leaf_size:
-                perm, mid = _split_order(tris[idx], centroids[idx], axes, half, split,
-                                         float(pad), depth=nodes['depth'][i])
-                order[start:start + count] = idx[perm]
-                nodes['left'].append(len(nodes['start']))
-                _append_node(nodes, start, mid, nodes['depth'][i] + 1)
-                nodes['right'].append(len(nodes['start']))
-                _append_node(nodes, start + mid, count - mid, nodes['depth'][i] + 1)
-            else:
-                nodes['left'].append(-1)
-                nodes['right'].append(-1)
-            i += 1
+        nodes, tris, normals, order = build_nodes(
+            np.asarray(vertices, dtype=np.float64), np.asarray(faces), leaf_size, pad, split)
         return cls._from_lists(nodes, tris, normals, order)
 
     @classmethod
@@ -482,10 +196,3 @@ class ObbTree:
     def __repr__(self) -> str:
         return (f'ObbTree(nodes={self.node_count}, triangles={self.triangle_count}, '
                 f'max_depth={self.max_depth})')
-
-
-def _append_node(nodes: dict[str, list], start: int, count: int, depth: int) -> None:
-    """Register a node's triangle range and depth; its box is fit when it is visited."""
-    nodes['start'].append(start)
-    nodes['count'].append(count)
-    nodes['depth'].append(depth)
