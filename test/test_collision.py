@@ -342,7 +342,7 @@ def collide_per_patch(model, precision, control, state):
     ids = np.arange(model.layout.patch_count, dtype=np.int32)
     solver.write_controls([control], 0.05)
     solver.place(control)
-    inputs = solver._collide_inputs(state, control.index, False)[:-2]
+    inputs = solver._collide_inputs(state, control.index, False)
     cache = solver.cache(state)
     wp.launch(collide_patches, dim=ids.size, device=model.device, inputs=[
         wp.array(ids, dtype=wp.int32, device=model.device), 0, model.layout.blades_per_patch,
@@ -497,7 +497,7 @@ def test_skipping_boxes_that_hold_their_children_changes_no_hit(depth):
     """The descent goes straight to the children of a box that holds both (`children_inside`);
     with that shortcut switched off (every box tested) the hits and normals are the same."""
     model = build_model(FIELD, [VehicleSpec()], 'cpu')
-    flags = model.vehicles[0].arrays['children_inside']
+    flags = model.vehicles[0].arrays.children_inside
     assert flags.numpy()[0] == 1 and flags.numpy().sum() > 10      # the root holds its halves
     for pose in (TANK_POSE, VehiclePose.from_xy_yaw(0.4, -0.8, 2.0, speed=4.0)):
         control = control_of(pose)

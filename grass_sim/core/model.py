@@ -14,6 +14,7 @@ import warp as wp
 from grass_sim.config import FieldConfig, VehicleSpec
 from grass_sim.core.field import bytes_per_blade, FieldLayout, plant_blades
 from grass_sim.errors import FieldTooLargeError
+from grass_sim.kernels.types import ObbTreeArrays
 from grass_sim.vehicle import load_vehicle_mesh, ObbTree
 
 
@@ -24,8 +25,9 @@ class VehicleModel:
     name: str
     tree: ObbTree
     """Host copy of the tree (NumPy), used for culling."""
-    arrays: dict
-    """Device arrays of the tree, keyed like the collide kernel's parameters."""
+    arrays: ObbTreeArrays
+    """Device arrays of the tree and the mesh id, as the collide kernels take them (one
+    instance per vehicle: recorded launches replay it)."""
     mesh: wp.Mesh
     """Warp mesh of the triangles (winding numbers on) for the exact-mode inside test."""
     lo: np.ndarray
@@ -56,24 +58,26 @@ def _mesh_and_tree(spec: VehicleSpec) -> tuple:
 def _vehicle_model(spec: VehicleSpec, device: str) -> VehicleModel:
     mesh, tree = _mesh_and_tree(spec)
     axes = np.ascontiguousarray(tree.axes, dtype=np.float32)
-    arrays = {
-        'center': wp.array(tree.center, dtype=wp.vec3, device=device),
-        'axes': wp.array(axes, dtype=wp.mat33, device=device),
-        'half': wp.array(tree.half, dtype=wp.vec3, device=device),
-        'eqn': wp.array(tree.eqn, dtype=wp.vec3, device=device),
-        'left': wp.array(tree.left, dtype=wp.int32, device=device),
-        'right': wp.array(tree.right, dtype=wp.int32, device=device),
-        'depth': wp.array(tree.depth, dtype=wp.int32, device=device),
-        'children_inside': wp.array(tree.children_inside().astype(np.int32), dtype=wp.int32,
-                                    device=device),
-    }
-    count = tree.node_count
-    for name, dtype in (('world_center', wp.vec3), ('world_axes', wp.mat33),
-                        ('world_eqn', wp.vec3), ('world_lo', wp.vec3), ('world_hi', wp.vec3)):
-        arrays[name] = wp.zeros(count, dtype=dtype, device=device)   # this step's map frame
     points = wp.array(np.asarray(mesh.vertices, np.float32), dtype=wp.vec3, device=device)
     indices = wp.array(np.asarray(mesh.faces, np.int32).ravel(), dtype=wp.int32, device=device)
     wmesh = wp.Mesh(points=points, indices=indices, support_winding_number=True)
+    arrays = ObbTreeArrays()
+    arrays.vehicle_center = wp.array(tree.center, dtype=wp.vec3, device=device)
+    arrays.vehicle_axes = wp.array(axes, dtype=wp.mat33, device=device)
+    arrays.vehicle_eqn = wp.array(tree.eqn, dtype=wp.vec3, device=device)
+    arrays.half = wp.array(tree.half, dtype=wp.vec3, device=device)
+    arrays.left = wp.array(tree.left, dtype=wp.int32, device=device)
+    arrays.right = wp.array(tree.right, dtype=wp.int32, device=device)
+    arrays.depth = wp.array(tree.depth, dtype=wp.int32, device=device)
+    arrays.children_inside = wp.array(tree.children_inside().astype(np.int32),
+                                      dtype=wp.int32, device=device)
+    count = tree.node_count
+    arrays.center = wp.zeros(count, dtype=wp.vec3, device=device)    # this step's map frame
+    arrays.axes = wp.zeros(count, dtype=wp.mat33, device=device)
+    arrays.eqn = wp.zeros(count, dtype=wp.vec3, device=device)
+    arrays.lo = wp.zeros(count, dtype=wp.vec3, device=device)
+    arrays.hi = wp.zeros(count, dtype=wp.vec3, device=device)
+    arrays.mesh = wmesh.id
     lo, hi = np.asarray(mesh.bounds, dtype=np.float64)
     return VehicleModel(spec.name, tree, arrays, wmesh, lo, hi,
                         np.asarray(mesh.triangles, dtype=np.float32))

@@ -14,6 +14,7 @@ import warp as wp
 
 from grass_sim.kernels.geometry import gated_blade, obb_face_normal, slab_hits
 from grass_sim.kernels.types import (
+    BladeContacts,
     BOX_PAD,
     COL_ACTIVE,
     COL_POSITION,
@@ -22,6 +23,7 @@ from grass_sim.kernels.types import (
     COL_TO_VEHICLE_P,
     COL_TO_VEHICLE_Q,
     COL_TRAVEL,
+    ObbTreeArrays,
 )
 
 wp.set_module_options({'enable_backward': False})
@@ -51,13 +53,9 @@ def control_to_vehicle(control: wp.array2d(dtype=wp.float32), v: int) -> wp.tran
 
 
 @wp.kernel
-def place_boxes(center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
-                half: wp.array(dtype=wp.vec3), eqn: wp.array(dtype=wp.vec3),
-                control: wp.array2d(dtype=wp.float32), vehicle: int,
-                center_out: wp.array(dtype=wp.vec3), axes_out: wp.array(dtype=wp.mat33),
-                eqn_out: wp.array(dtype=wp.vec3), lo_out: wp.array(dtype=wp.vec3),
-                hi_out: wp.array(dtype=wp.vec3)):
-    """Move every tree box into the map frame for this step (x_map = rot x_vehicle + pos).
+def place_boxes(tree: ObbTreeArrays, control: wp.array2d(dtype=wp.float32), vehicle: int):
+    """Move every tree box into the map frame for this step (x_map = rot x_vehicle + pos): the
+    tree's vehicle-frame boxes give its map-frame center, axes, eqn and AABB (lo, hi).
 
     Testing map-frame segments against map-frame boxes spares each blade the transform of
     its vertices; the tree has a few thousand nodes, the contact patches tens of thousands of
@@ -69,17 +67,17 @@ def place_boxes(center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
     rot = control_rotation(control, vehicle)
     pos = wp.vec3(control[vehicle, COL_POSITION + 0], control[vehicle, COL_POSITION + 1],
                   control[vehicle, COL_POSITION + 2])
-    a = axes[i] * wp.transpose(rot)
-    c = rot * center[i] + pos
-    h = half[i]
+    a = tree.vehicle_axes[i] * wp.transpose(rot)
+    c = rot * tree.vehicle_center[i] + pos
+    h = tree.half[i]
     ext = wp.vec3(0.0, 0.0, 0.0)
     for k in range(3):
         ext += h[k] * wp.vec3(wp.abs(a[k, 0]), wp.abs(a[k, 1]), wp.abs(a[k, 2]))
-    center_out[i] = c
-    axes_out[i] = a
-    eqn_out[i] = rot * eqn[i]
-    lo_out[i] = c - ext - wp.vec3(BOX_PAD, BOX_PAD, BOX_PAD)
-    hi_out[i] = c + ext + wp.vec3(BOX_PAD, BOX_PAD, BOX_PAD)
+    tree.center[i] = c
+    tree.axes[i] = a
+    tree.eqn[i] = rot * tree.vehicle_eqn[i]
+    tree.lo[i] = c - ext - wp.vec3(BOX_PAD, BOX_PAD, BOX_PAD)
+    tree.hi[i] = c + ext + wp.vec3(BOX_PAD, BOX_PAD, BOX_PAD)
 
 
 @wp.func
@@ -101,12 +99,7 @@ def sphere_misses_box(mid: wp.vec3, radius: float, center: wp.vec3, axes: wp.mat
 
 @wp.func
 def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp.vec3,
-                 hi: wp.vec3, center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
-                 half: wp.array(dtype=wp.vec3), eqn: wp.array(dtype=wp.vec3),
-                 box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
-                 left: wp.array(dtype=wp.int32), right: wp.array(dtype=wp.int32),
-                 depth: wp.array(dtype=wp.int32), children_inside: wp.array(dtype=wp.int32),
-                 max_depth: int, eqn_min: float) -> wp.vec4:
+                 hi: wp.vec3, tree: ObbTreeArrays, max_depth: int, eqn_min: float) -> wp.vec4:
     """All segments of blade b down the tree at once; returns (sum of normals, hit count).
 
     A segment enters a node only if it met the parent's box; its descent ends at the first
@@ -133,23 +126,23 @@ def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp
         sp -= 1
         node = stack_node[sp]
         mask = stack_mask[sp] & open_mask
-        if mask == 0 or not boxes_overlap(lo, hi, box_lo[node], box_hi[node]):
+        if mask == 0 or not boxes_overlap(lo, hi, tree.lo[node], tree.hi[node]):
             continue
         push = mask
-        terminal = left[node] < 0 or depth[node] >= max_depth
-        if node == 0 and not terminal and children_inside[0] != 0:
+        terminal = tree.left[node] < 0 or tree.depth[node] >= max_depth
+        if node == 0 and not terminal and tree.children_inside[0] != 0:
             # The root is passed through (below), but one transform of the blade's bounding
             # sphere still rejects the whole tree for the grass beside the vehicle: inside its
             # loose map-frame AABB and the culled patches, yet clear of the box (5 % of the
             # collision time under a turned tank, measured).
-            if sphere_misses_box(mid, radius, center[0], axes[0], half[0]):
+            if sphere_misses_box(mid, radius, tree.center[0], tree.axes[0], tree.half[0]):
                 continue
-        if terminal or children_inside[node] == 0:
+        if terminal or tree.children_inside[node] == 0:
             # (An inner node holding both children is not tested: that could only prune, and
             # under the vehicle it is nearly always met.)
-            c = center[node]
-            m = axes[node]
-            h = half[node]
+            c = tree.center[node]
+            m = tree.axes[node]
+            h = tree.half[node]
             # The blade's bounding sphere against the box: one transform rejects what a
             # turned box's loose map-frame AABB let through, before the segment tests' five.
             if sphere_misses_box(mid, radius, c, m, h):
@@ -164,8 +157,8 @@ def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp
                 la = lb
             if hit == 0:
                 continue
-            if left[node] < 0 or depth[node] >= max_depth:
-                n = eqn[node]
+            if tree.left[node] < 0 or tree.depth[node] >= max_depth:
+                n = tree.eqn[node]
                 for s in range(segments):
                     if (hit >> s) & 1 != 0:
                         if wp.length(n) < eqn_min:
@@ -178,9 +171,9 @@ def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp
                 continue
             push = hit
         if sp + 2 <= STACK_SIZE:
-            stack_node[sp] = right[node]
+            stack_node[sp] = tree.right[node]
             stack_mask[sp] = push
-            stack_node[sp + 1] = left[node]
+            stack_node[sp + 1] = tree.left[node]
             stack_mask[sp + 1] = push
             sp += 2
     return wp.vec4(acc[0], acc[1], acc[2], float(count))
@@ -200,11 +193,7 @@ def box_misses_obb(mid: wp.vec3, ext: wp.vec3, center: wp.vec3, axes: wp.mat33,
 
 
 @wp.func
-def tree_may_touch(lo: wp.vec3, hi: wp.vec3, center: wp.array(dtype=wp.vec3),
-                   axes: wp.array(dtype=wp.mat33), half: wp.array(dtype=wp.vec3),
-                   box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
-                   left: wp.array(dtype=wp.int32), right: wp.array(dtype=wp.int32),
-                   depth: wp.array(dtype=wp.int32), max_depth: int) -> bool:
+def tree_may_touch(lo: wp.vec3, hi: wp.vec3, tree: ObbTreeArrays, max_depth: int) -> bool:
     """Can a segment inside the map-frame box [lo, hi] meet a terminal node of the descent
     (`descend_tree`) at max_depth? False only if every path from the root to such a node has a
     box that [lo, hi] misses: a segment meets every box on its path that the descent tests,
@@ -218,16 +207,16 @@ def tree_may_touch(lo: wp.vec3, hi: wp.vec3, center: wp.array(dtype=wp.vec3),
     while sp > 0:
         sp -= 1
         node = stack[sp]
-        if not boxes_overlap(lo, hi, box_lo[node], box_hi[node]):
+        if not boxes_overlap(lo, hi, tree.lo[node], tree.hi[node]):
             continue
-        if box_misses_obb(mid, ext, center[node], axes[node], half[node]):
+        if box_misses_obb(mid, ext, tree.center[node], tree.axes[node], tree.half[node]):
             continue
-        if left[node] < 0 or depth[node] >= max_depth:
+        if tree.left[node] < 0 or tree.depth[node] >= max_depth:
             return True
         if sp + 2 > STACK_SIZE:
             return True
-        stack[sp] = right[node]
-        stack[sp + 1] = left[node]
+        stack[sp] = tree.right[node]
+        stack[sp + 1] = tree.left[node]
         sp += 2
     return False
 
@@ -253,62 +242,53 @@ def exact_hits(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int,
 
 
 @wp.func
-def clear_contact(b: int, force: wp.array(dtype=wp.vec3), num: wp.array(dtype=wp.int32),
-                  hit_vehicle: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3)):
-    """Blade b's contact buffers as before any vehicle met it."""
-    force[b] = wp.vec3(0.0, 0.0, 0.0)
-    num[b] = 0
-    hit_vehicle[b] = -1
-    travel_dir[b] = wp.vec3(0.0, 0.0, 0.0)
+def clear_contact(b: int, contacts: BladeContacts):
+    """Blade b's contact buffers as before any vehicle met it (all but gen)."""
+    contacts.force[b] = wp.vec3(0.0, 0.0, 0.0)
+    contacts.num[b] = 0
+    contacts.hit_vehicle[b] = -1
+    contacts.travel_dir[b] = wp.vec3(0.0, 0.0, 0.0)
 
 
 @wp.func
 def collide_blade(b: int, blades_per_patch: int, nodes: wp.array2d(dtype=wp.vec3),
                   segments: int, control: wp.array2d(dtype=wp.float32), vehicle: int,
-                  center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
-                  half: wp.array(dtype=wp.vec3), eqn: wp.array(dtype=wp.vec3),
-                  box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
-                  left: wp.array(dtype=wp.int32), right: wp.array(dtype=wp.int32),
-                  depth: wp.array(dtype=wp.int32), children_inside: wp.array(dtype=wp.int32),
-                  mesh: wp.uint64, max_depth: int, exact: int, eqn_min: float,
-                  accumulate: int, force: wp.array(dtype=wp.vec3),
-                  gen: wp.array(dtype=wp.int32), num: wp.array(dtype=wp.int32),
-                  normal: wp.array(dtype=wp.vec3), hit_vehicle: wp.array(dtype=wp.int32),
-                  travel_dir: wp.array(dtype=wp.vec3), patch_hit: wp.array(dtype=wp.int32)):
+                  tree: ObbTreeArrays, max_depth: int, exact: int, eqn_min: float,
+                  accumulate: int, contacts: BladeContacts,
+                  patch_hit: wp.array(dtype=wp.int32)):
     """Blade b against one vehicle (see `collide_segments`)."""
     speed = control[vehicle, COL_SPEED]
     travel = wp.vec3(control[vehicle, COL_TRAVEL + 0], control[vehicle, COL_TRAVEL + 1],
                      control[vehicle, COL_TRAVEL + 2])
     if accumulate == 0:         # what clear_contacts would do (gen is -1 between steps)
-        clear_contact(b, force, num, hit_vehicle, travel_dir)
+        clear_contact(b, contacts)
     lo = nodes[0, b]
     hi = lo
     for k in range(1, segments + 1):
         q = nodes[k, b]
         lo = wp.min(lo, q)
         hi = wp.max(hi, q)
-    if not boxes_overlap(lo, hi, box_lo[0], box_hi[0]):
+    if not boxes_overlap(lo, hi, tree.lo[0], tree.hi[0]):
         return
     hits = wp.vec4(0.0, 0.0, 0.0, 0.0)
     if exact != 0:
         world_to_vehicle = control_to_vehicle(control, vehicle)
         hits = exact_hits(nodes, b, segments, world_to_vehicle,
-                          wp.quat_inverse(world_to_vehicle.q), mesh)
+                          wp.quat_inverse(world_to_vehicle.q), tree.mesh)
     else:
-        hits = descend_tree(nodes, b, segments, lo, hi, center, axes, half, eqn, box_lo, box_hi,
-                            left, right, depth, children_inside, max_depth, eqn_min)
+        hits = descend_tree(nodes, b, segments, lo, hi, tree, max_depth, eqn_min)
     count = int(hits[3])
     if count > 0:
         n_world = wp.vec3(hits[0], hits[1], hits[2]) / float(count)
         # A vehicle presses grass down or aside, never lifts it: a loose box whose faces point
         # up on average would otherwise pull blades upright.
         n_world = wp.vec3(n_world[0], n_world[1], wp.min(n_world[2], 0.0))
-        force[b] = force[b] + speed * n_world
-        num[b] = num[b] + count
-        gen[b] = 0
-        normal[b] = n_world
-        hit_vehicle[b] = vehicle
-        travel_dir[b] = travel
+        contacts.force[b] = contacts.force[b] + speed * n_world
+        contacts.num[b] = contacts.num[b] + count
+        contacts.gen[b] = 0
+        contacts.normal[b] = n_world
+        contacts.hit_vehicle[b] = vehicle
+        contacts.travel_dir[b] = travel
         patch_hit[b // blades_per_patch] = 1
 
 
@@ -316,21 +296,13 @@ def collide_blade(b: int, blades_per_patch: int, nodes: wp.array2d(dtype=wp.vec3
 def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_patch: int,
                      nodes: wp.array2d(dtype=wp.vec3), segments: int,
                      control: wp.array2d(dtype=wp.float32), vehicle: int,
-                     center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
-                     half: wp.array(dtype=wp.vec3), eqn: wp.array(dtype=wp.vec3),
-                     box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
-                     left: wp.array(dtype=wp.int32), right: wp.array(dtype=wp.int32),
-                     depth: wp.array(dtype=wp.int32), children_inside: wp.array(dtype=wp.int32),
-                     mesh: wp.uint64, max_depth: int,
-                     exact: int, eqn_min: float, accumulate: int,
-                     force: wp.array(dtype=wp.vec3), gen: wp.array(dtype=wp.int32),
-                     num: wp.array(dtype=wp.int32), normal: wp.array(dtype=wp.vec3),
-                     hit_vehicle: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3),
+                     tree: ObbTreeArrays, max_depth: int, exact: int, eqn_min: float,
+                     accumulate: int, contacts: BladeContacts,
                      patch_hit: wp.array(dtype=wp.int32), gate: wp.array(dtype=wp.int32),
                      use_gate: int):
     """Test every segment of a blade against one vehicle; on a hit write eq. 7's force.
 
-    The tree arrays are this step's map-frame boxes (`place_boxes`). EqF = |V| * EqN (eq. 7)
+    The tree's map-frame boxes are this step's (`place_boxes`). EqF = |V| * EqN (eq. 7)
     with EqN the mean over the blade's collided segments of their normals, its upward part
     dropped. A blade hit by several vehicles sums their forces (accumulate = 1, after
     `clear_contacts`); with accumulate = 0 the buffers of every listed blade are overwritten.
@@ -342,26 +314,16 @@ def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_pe
     b = gated_blade(wp.tid() + start, patch_list, blades_per_patch, gate, use_gate)
     if b < 0:
         return
-    collide_blade(b, blades_per_patch, nodes, segments, control, vehicle, center, axes, half,
-                  eqn, box_lo, box_hi, left, right, depth, children_inside, mesh, max_depth,
-                  exact, eqn_min, accumulate, force, gen, num, normal, hit_vehicle, travel_dir,
-                  patch_hit)
+    collide_blade(b, blades_per_patch, nodes, segments, control, vehicle, tree, max_depth, exact,
+                  eqn_min, accumulate, contacts, patch_hit)
 
 
 @wp.kernel
 def collide_patches(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_patch: int,
                     nodes: wp.array2d(dtype=wp.vec3), segments: int,
                     control: wp.array2d(dtype=wp.float32), vehicle: int,
-                    center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
-                    half: wp.array(dtype=wp.vec3), eqn: wp.array(dtype=wp.vec3),
-                    box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
-                    left: wp.array(dtype=wp.int32), right: wp.array(dtype=wp.int32),
-                    depth: wp.array(dtype=wp.int32), children_inside: wp.array(dtype=wp.int32),
-                    mesh: wp.uint64, max_depth: int,
-                    exact: int, eqn_min: float, accumulate: int,
-                    force: wp.array(dtype=wp.vec3), gen: wp.array(dtype=wp.int32),
-                    num: wp.array(dtype=wp.int32), normal: wp.array(dtype=wp.vec3),
-                    hit_vehicle: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3),
+                    tree: ObbTreeArrays, max_depth: int, exact: int, eqn_min: float,
+                    accumulate: int, contacts: BladeContacts,
                     patch_hit: wp.array(dtype=wp.int32), bounds_lo: wp.array(dtype=wp.vec3),
                     bounds_hi: wp.array(dtype=wp.vec3), bounds_valid: wp.array(dtype=wp.int32)):
     """`collide_segments` with one thread per listed patch (CPU: Warp runs a CPU launch on one
@@ -394,44 +356,36 @@ def collide_patches(patch_list: wp.array(dtype=wp.int32), start: int, blades_per
     terminal_depth = max_depth
     if exact != 0:
         terminal_depth = 0          # only the root box is placed; it holds every triangle
-    if tree_may_touch(lo, hi, center, axes, half, box_lo, box_hi, left, right, depth,
-                      terminal_depth):
+    if tree_may_touch(lo, hi, tree, terminal_depth):
         for b in range(b0, b0 + blades_per_patch):
-            collide_blade(b, blades_per_patch, nodes, segments, control, vehicle, center, axes,
-                          half, eqn, box_lo, box_hi, left, right, depth, children_inside, mesh,
-                          max_depth, exact, eqn_min, accumulate, force, gen, num, normal,
-                          hit_vehicle, travel_dir, patch_hit)
+            collide_blade(b, blades_per_patch, nodes, segments, control, vehicle, tree,
+                          max_depth, exact, eqn_min, accumulate, contacts, patch_hit)
     elif accumulate == 0:
         for b in range(b0, b0 + blades_per_patch):
-            clear_contact(b, force, num, hit_vehicle, travel_dir)
+            clear_contact(b, contacts)
 
 
 @wp.kernel
 def clear_contacts(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_patch: int,
-                   force: wp.array(dtype=wp.vec3), gen: wp.array(dtype=wp.int32),
-                   num: wp.array(dtype=wp.int32), hit_vehicle: wp.array(dtype=wp.int32),
-                   travel_dir: wp.array(dtype=wp.vec3), gate: wp.array(dtype=wp.int32),
-                   use_gate: int):
+                   contacts: BladeContacts, gate: wp.array(dtype=wp.int32), use_gate: int):
     """Reset the per-step contact buffers of the listed patches' blades (gated like collide)."""
     b = gated_blade(wp.tid() + start, patch_list, blades_per_patch, gate, use_gate)
     if b < 0:
         return
-    gen[b] = -1
-    clear_contact(b, force, num, hit_vehicle, travel_dir)
+    contacts.gen[b] = -1
+    clear_contact(b, contacts)
 
 
 @wp.kernel
 def rearm_contacts(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_patch: int,
-                   vehicle: int, num: wp.array(dtype=wp.int32),
-                   hit_vehicle: wp.array(dtype=wp.int32), gen: wp.array(dtype=wp.int32),
-                   patch_hit: wp.array(dtype=wp.int32), gate: wp.array(dtype=wp.int32),
-                   use_gate: int):
+                   vehicle: int, contacts: BladeContacts, patch_hit: wp.array(dtype=wp.int32),
+                   gate: wp.array(dtype=wp.int32), use_gate: int):
     """What `collide_segments` (overwrite mode) writes again when nothing changed since it
     last ran for this vehicle: its contact buffers still hold that run's hits (only `gen` was
     reset by the bending), so the hit blades get gen = 0 and their patches patch_hit = 1."""
     b = gated_blade(wp.tid() + start, patch_list, blades_per_patch, gate, use_gate)
     if b < 0:
         return
-    if hit_vehicle[b] == vehicle and num[b] > 0:
-        gen[b] = 0
+    if contacts.hit_vehicle[b] == vehicle and contacts.num[b] > 0:
+        contacts.gen[b] = 0
         patch_hit[b // blades_per_patch] = 1

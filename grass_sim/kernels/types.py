@@ -6,7 +6,9 @@ rotation vehicle -> map (9, row-major), position of the vehicle origin (3) [m], 
 vehicle transform (7: p [m], q xyzw), speed (1) [m/s], unit horizontal travel direction (3),
 active flag (1), all in the map frame. The last row holds the step scalars. Kernels read a
 step's inputs from this array, so a captured CUDA graph replays with new poses after one small
-copy. Warp only: imported by the kernels and the host alike.
+copy. The kernels take a vehicle's tree (`ObbTreeArrays`) and a state's contact buffers
+(`BladeContacts`) as structs, built once per vehicle and per state. Warp only: imported by the
+kernels and the host alike.
 """
 
 import warp as wp
@@ -41,3 +43,64 @@ SLAB_EPS = wp.constant(1.0e-9)
 TRIANGLE_TOL = wp.constant(1.0e-7)
 """Barycentric and segment-parameter slack of the segment-triangle test, dimensionless: hits
 on an edge or an end point count."""
+
+
+@wp.struct
+class ObbTreeArrays:
+    """One vehicle's OBB tree on the device, nodes in breadth-first order (node 0 the root).
+
+    The vehicle-frame boxes are the tree as built; `place_boxes` moves them into the map frame
+    each step (`center`, `axes`, `eqn`, `lo`, `hi`), which is what the collision and the
+    culling read. Box axes are rows (u v w), so `axes * (p - center)` gives box coordinates.
+    """
+
+    vehicle_center: wp.array(dtype=wp.vec3)
+    """Box centres, vehicle frame [m]."""
+    vehicle_axes: wp.array(dtype=wp.mat33)
+    """Box axes as rows, vehicle frame."""
+    vehicle_eqn: wp.array(dtype=wp.vec3)
+    """Equivalent normals (paper eq. 8), vehicle frame, dimensionless (|EqN| <= 1)."""
+    half: wp.array(dtype=wp.vec3)
+    """Box half extents along the box's own axes [m] (either frame)."""
+    left: wp.array(dtype=wp.int32)
+    """Left child of each node, -1 for a leaf."""
+    right: wp.array(dtype=wp.int32)
+    """Right child of each node, -1 for a leaf."""
+    depth: wp.array(dtype=wp.int32)
+    """Depth of each node (the root's is 0)."""
+    children_inside: wp.array(dtype=wp.int32)
+    """1 where the node's box holds both children's boxes (the descent passes it untested)."""
+    center: wp.array(dtype=wp.vec3)
+    """Box centres this step, map frame [m]."""
+    axes: wp.array(dtype=wp.mat33)
+    """Box axes as rows this step, map frame."""
+    eqn: wp.array(dtype=wp.vec3)
+    """Equivalent normals this step, map frame."""
+    lo: wp.array(dtype=wp.vec3)
+    """Lower corner of each box's map-frame AABB this step, padded by BOX_PAD [m]."""
+    hi: wp.array(dtype=wp.vec3)
+    """Upper corner of each box's map-frame AABB this step, padded by BOX_PAD [m]."""
+    mesh: wp.uint64
+    """Id of the vehicle's `wp.Mesh` (vehicle frame [m]) for exact precision."""
+
+
+@wp.struct
+class BladeContacts:
+    """A state's per-blade contact buffers, indexed by blade (storage order).
+
+    Written by the collision and the propagation, read by the deformation; `gen` is -1 for a
+    blade no force reached this step, 0 for a directly hit one, g for propagation generation g.
+    """
+
+    force: wp.array(dtype=wp.vec3)
+    """Force of this step (eq. 7, or propagated), map frame [m/s]."""
+    gen: wp.array(dtype=wp.int32)
+    """Generation of the force (-1: none this step)."""
+    num: wp.array(dtype=wp.int32)
+    """Collided segments of a directly hit blade (0 for a propagated force)."""
+    normal: wp.array(dtype=wp.vec3)
+    """Mean equivalent normal of the contact, map frame (valid where num > 0)."""
+    hit_vehicle: wp.array(dtype=wp.int32)
+    """Index of the last vehicle that hit the blade, -1 for none."""
+    travel_dir: wp.array(dtype=wp.vec3)
+    """Unit horizontal travel direction of that vehicle, map frame (0 for none)."""

@@ -105,8 +105,7 @@ class HostStep:
                                   (x1 - x0) * (y1 - y0), [x0, y0, x1 - x0], [
                 px, cfg.origin[0], cfg.origin[1], ps, self.model.max_length,
                 culler.shadow_margin + CULL_SLACK, cut_dev, cut.size,
-                a['world_center'], a['world_axes'], a['half'], a['world_lo'], a['world_hi'],
-                self._mask_flags])
+                a.center, a.axes, a.half, a.lo, a.hi, self._mask_flags])
             flags = self._mask_flags.numpy().reshape(self._patch_shape)
             mask[y0:y1, x0:x1] = flags[y0:y1, x0:x1] != 0
         culler.remember(control, precision, mask, cells)
@@ -201,18 +200,18 @@ class HostStep:
             ids = contact_ids if len(moving) == 1 else np.flatnonzero(mask.ravel())
             if self._holds_still(state, c, ids):
                 jobs += sched.jobs(rearm_contacts, ids, f'vehicle{k}', [
-                    c.index, state.num, state.hit_vehicle, state.gen, self._patch_hit,
-                    self._no_gate, GATE_NONE], sched.threads)
+                    c.index, cache.contacts, self._patch_hit, self._no_gate, GATE_NONE],
+                    sched.threads)
             elif self._cpu and self.cull:
                 # The dense baseline (cull off) takes the per-blade kernel below: every blade's
                 # segments against the tree, without the patch box test or kept boxes.
-                jobs += sched.jobs(collide_patches, ids, f'vehicle{k}',
-                                   self._collide_inputs(state, c.index, False)[:-2] + [
-                                       cache.bounds_lo, cache.bounds_hi, cache.bounds_valid],
-                                   sched.threads, per_patch=True)
+                jobs += sched.jobs(collide_patches, ids, f'vehicle{k}', [
+                    *self._collide_inputs(state, c.index, False), cache.bounds_lo,
+                    cache.bounds_hi, cache.bounds_valid], sched.threads, per_patch=True)
             else:
-                jobs += sched.jobs(collide_segments, ids, f'vehicle{k}',
-                                   self._collide_inputs(state, c.index, False), sched.threads)
+                jobs += sched.jobs(collide_segments, ids, f'vehicle{k}', [
+                    *self._collide_inputs(state, c.index, False), self._no_gate, GATE_NONE],
+                    sched.threads)
         return jobs
 
     def _holds_still(self, state: GrassState, control: VehicleControl,

@@ -77,7 +77,7 @@ class ResidentStep:
             self.place(c)
             a = model.vehicles[c.index].arrays
             wp.launch(gate_vehicle, dim=count, inputs=[
-                a['world_lo'], a['world_hi'], ox, oy, model.config.patch_size, px,
+                a.lo, a.hi, ox, oy, model.config.patch_size, px,
                 model.max_length, self._control, c.index, counts, lists[c.index]],
                 device=model.device)
         accumulate = nveh > 1

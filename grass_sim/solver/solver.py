@@ -257,8 +257,7 @@ class SolverTrample(HostStep, ResidentStep):
               gate: Gate = None) -> None:
         """Reset the contact buffers of the listed patches (only gated ones, with a gate)."""
         self._launch(clear_contacts, patches, count,
-                     [state.force, state.gen, state.num, state.hit_vehicle, state.travel_dir,
-                      *self._gate_args(gate)], gate)
+                     [self.cache(state).contacts, *self._gate_args(gate)], gate)
 
     def _gate_args(self, gate: Gate) -> list:
         """Kernel gate inputs: none, a per-patch mask, or (array, mode) as from `_listed`."""
@@ -290,10 +289,7 @@ class SolverTrample(HostStep, ResidentStep):
         """Move the vehicle's tree boxes into the map frame for this step (with `recorded`,
         by a recorded launch: not while a CUDA graph is being captured)."""
         veh = self.model.vehicles[control.index]
-        a = veh.arrays
-        params = [a['center'], a['axes'], a['half'], a['eqn'], self._control, control.index,
-                  a['world_center'], a['world_axes'], a['world_eqn'], a['world_lo'],
-                  a['world_hi']]
+        params = [veh.arrays, self._control, control.index]
         dim = self._placed_nodes(veh.tree)
         if recorded:
             self._sched.launches.launch(place_boxes, 'place', dim, [], params)
@@ -319,21 +315,17 @@ class SolverTrample(HostStep, ResidentStep):
             self._set_row(control)
             self.place(control)
         self._launch(collide_segments, patches, count,
-                     self._collide_inputs(state, control.index, accumulate, gate), gate)
+                     [*self._collide_inputs(state, control.index, accumulate),
+                      *self._gate_args(gate)], gate)
 
-    def _collide_inputs(self, state: GrassState, index: int, accumulate: bool,
-                        gate: Gate = None) -> list:
-        """`collide_segments` inputs after the patch list (see `collide`)."""
+    def _collide_inputs(self, state: GrassState, index: int, accumulate: bool) -> list:
+        """The inputs `collide_segments` and `collide_patches` share after the patch list
+        (see `collide`); the first adds the gate, the second the kept patch boxes."""
         model, cfg = self.model, self.config
-        veh = model.vehicles[index]
-        a = veh.arrays
         return [state.nodes, model.segments, self._control, index,
-                a['world_center'], a['world_axes'], a['half'], a['world_eqn'], a['world_lo'],
-                a['world_hi'], a['left'], a['right'], a['depth'], a['children_inside'],
-                veh.mesh.id, min(cfg.precision, EXACT_DEPTH), int(cfg.precision >= EXACT_DEPTH),
-                cfg.eqn_min, int(accumulate),
-                state.force, state.gen, state.num, state.normal, state.hit_vehicle,
-                state.travel_dir, self._patch_hit, *self._gate_args(gate)]
+                model.vehicles[index].arrays, min(cfg.precision, EXACT_DEPTH),
+                int(cfg.precision >= EXACT_DEPTH), cfg.eqn_min, int(accumulate),
+                self.cache(state).contacts, self._patch_hit]
 
     def propagate(self, state: GrassState, patches: wp.array, count: int,
                   generations: int, gate: Gate = None,

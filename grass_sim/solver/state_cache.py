@@ -14,6 +14,7 @@ import warp as wp
 
 from grass_sim.core.model import GrassModel
 from grass_sim.core.state import GrassState
+from grass_sim.kernels.types import BladeContacts
 
 
 @dataclass(eq=False)
@@ -35,6 +36,9 @@ class SolverCache:
     """Per patch: 1 while the box holds the patch's blades as they are (`collide_patches`)."""
     stale: wp.array
     """Per patch: 1 while its flattened fraction waits for `SolverTrample.refresh`, int32."""
+    contacts: BladeContacts
+    """The state's contact buffers as the kernels take them, one instance for the state's
+    lifetime (recorded launches replay it; a new one would be recorded anew)."""
     bounds_kept: bool = False
     """False until the host step first keeps boxes (and after a step that moved blades
     without keeping them): then every box is dropped before use."""
@@ -72,6 +76,19 @@ def cache_of(state: GrassState, model: GrassModel, solver: object) -> SolverCach
         bounds_hi=wp.zeros(count, dtype=wp.vec3, device=d),
         bounds_valid=wp.zeros(count, dtype=wp.int32, device=d),
         stale=cache.stale if inherit else wp.zeros(count, dtype=wp.int32, device=d),
+        contacts=contacts_of(state),
         stale_any=inherit and cache.stale_any)
     state.solver_cache = new
     return new
+
+
+def contacts_of(state: GrassState) -> BladeContacts:
+    """A struct of `state`'s contact buffers (the arrays themselves, not copies)."""
+    contacts = BladeContacts()
+    contacts.force = state.force
+    contacts.gen = state.gen
+    contacts.num = state.num
+    contacts.normal = state.normal
+    contacts.hit_vehicle = state.hit_vehicle
+    contacts.travel_dir = state.travel_dir
+    return contacts
