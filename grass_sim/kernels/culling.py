@@ -6,20 +6,21 @@ patches of a window, one thread per patch, from the boxes `place_boxes` put in t
 
 import warp as wp
 
+from grass_sim.kernels.types import ObbTreeArrays
+
 wp.set_module_options({'enable_backward': False})
 
 
 @wp.kernel
 def cull_window(x0: int, y0: int, width: int, patches_x: int, origin_x: float,
                 origin_y: float, patch_size: float, reach: float, margin: float,
-                cut: wp.array(dtype=wp.int32), cut_count: int,
-                center: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.mat33),
-                half: wp.array(dtype=wp.vec3), box_lo: wp.array(dtype=wp.vec3),
-                box_hi: wp.array(dtype=wp.vec3), mask: wp.array(dtype=wp.int32)):
+                cut: wp.array(dtype=wp.int32), cut_count: int, tree: ObbTreeArrays,
+                mask: wp.array(dtype=wp.int32)):
     """mask[p] = 1 for each patch p of the window (x0, y0, `width` patches wide) whose blades
-    can reach one of the `cut` boxes that comes down to grass height (`reach` [m], the longest
-    blade), else 0: the patch lies within `reach` of the box's map-frame bounds and within
-    `margin` [m] of the rectangle holding its shadow (`culling.footprints`). Map frame."""
+    can reach one of the tree's `cut` boxes (as placed this step) that comes down to grass
+    height (`reach` [m], the longest blade), else 0: the patch lies within `reach` of the box's
+    map-frame bounds and within `margin` [m] of the rectangle holding its shadow
+    (`culling.footprints`). Map frame."""
     i = wp.tid()
     qy = i // width
     px = x0 + i - qy * width
@@ -31,15 +32,15 @@ def cull_window(x0: int, y0: int, width: int, patches_x: int, origin_x: float,
     hit = int(0)
     for k in range(cut_count):
         n = cut[k]
-        lo = box_lo[n]
-        hi = box_hi[n]
+        lo = tree.lo[n]
+        hi = tree.hi[n]
         if lo[2] > reach or hi[2] < 0.0:
             continue
         if ax > hi[0] + reach or ax + patch_size < lo[0] - reach or \
                 ay > hi[1] + reach or ay + patch_size < lo[1] - reach:
             continue
-        a = axes[n]
-        h = half[n]
+        a = tree.axes[n]
+        h = tree.half[n]
         # The shadow's long direction u: the horizontal part of the axis that has most of it.
         pick = int(0)
         best = float(-1.0)
@@ -56,7 +57,7 @@ def cull_window(x0: int, y0: int, width: int, patches_x: int, origin_x: float,
         for r in range(3):
             ext_u += h[r] * wp.abs(a[r, 0] * ux + a[r, 1] * uy)
             ext_v += h[r] * wp.abs(a[r, 1] * ux - a[r, 0] * uy)
-        c = center[n]
+        c = tree.center[n]
         dx = cx - c[0]
         dy = cy - c[1]
         if wp.abs(dx * ux + dy * uy) <= ext_u + margin and \

@@ -13,17 +13,17 @@ generation -1, so the result does not depend on thread order.
 import warp as wp
 
 from grass_sim.kernels.geometry import gated_blade
+from grass_sim.kernels.types import BladeContacts
 
 wp.set_module_options({'enable_backward': False})
 
 
 @wp.func
-def parent_push(nb: int, g: int, life: float, gen: wp.array(dtype=wp.int32),
-                force: wp.array(dtype=wp.vec3)) -> wp.vec3:
+def parent_push(nb: int, g: int, life: float, contacts: BladeContacts) -> wp.vec3:
     """Force of neighbour nb if it is an alive parent of generation g - 1, else zero."""
-    if gen[nb] != g - 1:
+    if contacts.gen[nb] != g - 1:
         return wp.vec3(0.0, 0.0, 0.0)
-    f = force[nb]
+    f = contacts.force[nb]
     if wp.length(f) <= life:
         return wp.vec3(0.0, 0.0, 0.0)
     return f
@@ -32,15 +32,14 @@ def parent_push(nb: int, g: int, life: float, gen: wp.array(dtype=wp.int32),
 @wp.func
 def gather_blade(b: int, lx: int, ly: int, px: int, py: int, side: int, blades_per_patch: int,
                  patches_x: int, patches_y: int, g: int, att: float, life: float,
-                 gen: wp.array(dtype=wp.int32), force: wp.array(dtype=wp.vec3),
-                 num: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3)) -> int:
+                 contacts: BladeContacts) -> int:
     """Give blade b (slot lx, ly of patch px, py) generation g if an alive parent pushes at it.
 
     Neighbours inside the patch are b -+ 1 (x) and b -+ side (y); across a patch edge they are
     the matching blade of the next patch, so no grid-to-storage division is needed per
     neighbour. Returns 1 if the blade was reached.
     """
-    if gen[b] != -1:
+    if contacts.gen[b] != -1:
         return 0
     row = patches_x * blades_per_patch
     edge = (side - 1) * side
@@ -49,57 +48,52 @@ def gather_blade(b: int, lx: int, ly: int, px: int, py: int, side: int, blades_p
     reached = int(0)
     if lx > 0 or px > 0:
         nb = wp.where(lx > 0, b - 1, b - blades_per_patch + side - 1)
-        f = parent_push(nb, g, life, gen, force)
+        f = parent_push(nb, g, life, contacts)
         if f[0] > 0.0:
             fx += att * f[0]
             reached = 1
     if lx < side - 1 or px < patches_x - 1:
         nb = wp.where(lx < side - 1, b + 1, b + blades_per_patch - side + 1)
-        f = parent_push(nb, g, life, gen, force)
+        f = parent_push(nb, g, life, contacts)
         if f[0] < 0.0:
             fx += att * f[0]
             reached = 1
     if ly > 0 or py > 0:
         nb = wp.where(ly > 0, b - side, b - row + edge)
-        f = parent_push(nb, g, life, gen, force)
+        f = parent_push(nb, g, life, contacts)
         if f[1] > 0.0:
             fy += att * f[1]
             reached = 1
     if ly < side - 1 or py < patches_y - 1:
         nb = wp.where(ly < side - 1, b + side, b + row - edge)
-        f = parent_push(nb, g, life, gen, force)
+        f = parent_push(nb, g, life, contacts)
         if f[1] < 0.0:
             fy += att * f[1]
             reached = 1
     if reached != 0:
-        force[b] = wp.vec3(fx, fy, 0.0)     # EF_own is 0: the blade was not hit this step
-        gen[b] = g
-        num[b] = 0
-        travel_dir[b] = wp.vec3(0.0, 0.0, 0.0)
+        contacts.force[b] = wp.vec3(fx, fy, 0.0)    # EF_own is 0: not hit this step
+        contacts.gen[b] = g
+        contacts.num[b] = 0
+        contacts.travel_dir[b] = wp.vec3(0.0, 0.0, 0.0)
     return reached
 
 
 @wp.func
 def gather_at(b: int, blades_per_patch: int, side: int, patches_x: int, patches_y: int,
-              g: int, att: float, life: float, gen: wp.array(dtype=wp.int32),
-              force: wp.array(dtype=wp.vec3), num: wp.array(dtype=wp.int32),
-              travel_dir: wp.array(dtype=wp.vec3)) -> int:
+              g: int, att: float, life: float, contacts: BladeContacts) -> int:
     """`gather_blade` for blade b given by its index alone."""
     patch = b // blades_per_patch
     local = b - patch * blades_per_patch
     ly = local // side
     py = patch // patches_x
     return gather_blade(b, local - ly * side, ly, patch - py * patches_x, py, side,
-                        blades_per_patch, patches_x, patches_y, g, att, life, gen, force, num,
-                        travel_dir)
+                        blades_per_patch, patches_x, patches_y, g, att, life, contacts)
 
 
 @wp.kernel
 def propagate_generation(patch_list: wp.array(dtype=wp.int32), start: int,
                          blades_per_patch: int, side: int, patches_x: int, patches_y: int,
-                         g: int, att: float, life: float,
-                         gen: wp.array(dtype=wp.int32), force: wp.array(dtype=wp.vec3),
-                         num: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3),
+                         g: int, att: float, life: float, contacts: BladeContacts,
                          gate: wp.array(dtype=wp.int32), use_gate: int,
                          frontier: wp.array(dtype=wp.int32)):
     """Give generation g to every unreached blade of the listed patches that an alive
@@ -108,27 +102,26 @@ def propagate_generation(patch_list: wp.array(dtype=wp.int32), start: int,
     b = gated_blade(wp.tid() + start, patch_list, blades_per_patch, gate, use_gate)
     if b < 0:
         return
-    if gen[b] != -1:
+    if contacts.gen[b] != -1:
         return
-    if gather_at(b, blades_per_patch, side, patches_x, patches_y, g, att, life, gen, force,
-                 num, travel_dir) != 0:
+    if gather_at(b, blades_per_patch, side, patches_x, patches_y, g, att, life,
+                 contacts) != 0:
         frontier[b // blades_per_patch] = 1
 
 
 @wp.func
 def visit(nb: int, blades_per_patch: int, side: int, patches_x: int, patches_y: int, g: int,
-          att: float, life: float, gen: wp.array(dtype=wp.int32),
-          force: wp.array(dtype=wp.vec3), num: wp.array(dtype=wp.int32),
-          travel_dir: wp.array(dtype=wp.vec3), in_domain: wp.array(dtype=wp.int32),
-          out: wp.array2d(dtype=wp.int32), slot: int, n: int) -> int:
+          att: float, life: float, contacts: BladeContacts,
+          in_domain: wp.array(dtype=wp.int32), out: wp.array2d(dtype=wp.int32), slot: int,
+          n: int) -> int:
     """Gather at candidate nb (if unreached and in the domain); append it to out[slot] if it
     was reached. Returns the new length n."""
-    if gen[nb] != -1:
+    if contacts.gen[nb] != -1:
         return n
     if in_domain[nb // blades_per_patch] == 0:
         return n
-    if gather_at(nb, blades_per_patch, side, patches_x, patches_y, g, att, life, gen, force,
-                 num, travel_dir) != 0:
+    if gather_at(nb, blades_per_patch, side, patches_x, patches_y, g, att, life,
+                 contacts) != 0:
         out[slot, n] = nb
         return n + 1
     return n
@@ -137,9 +130,7 @@ def visit(nb: int, blades_per_patch: int, side: int, patches_x: int, patches_y: 
 @wp.kernel
 def propagate_frontier(patch_list: wp.array(dtype=wp.int32), count: int,
                        blades_per_patch: int, side: int, patches_x: int, patches_y: int,
-                       generations: int, att: float, life: float,
-                       gen: wp.array(dtype=wp.int32), force: wp.array(dtype=wp.vec3),
-                       num: wp.array(dtype=wp.int32), travel_dir: wp.array(dtype=wp.vec3),
+                       generations: int, att: float, life: float, contacts: BladeContacts,
                        in_domain: wp.array(dtype=wp.int32),
                        frontier: wp.array2d(dtype=wp.int32)):
     """Every generation over the listed patches (the domain, in_domain[p] = 1 for them) in one
@@ -159,8 +150,8 @@ def propagate_frontier(patch_list: wp.array(dtype=wp.int32), count: int,
     for i in range(count):
         b0 = patch_list[i] * blades_per_patch
         for b in range(b0, b0 + blades_per_patch):
-            if gen[b] == 0:
-                if wp.length(force[b]) > life:
+            if contacts.gen[b] == 0:
+                if wp.length(contacts.force[b]) > life:
                     frontier[0, n] = b
                     n += 1
     row = patches_x * blades_per_patch
@@ -179,26 +170,26 @@ def propagate_frontier(patch_list: wp.array(dtype=wp.int32), count: int,
             px = patch - py * patches_x
             if lx > 0 or px > 0:
                 nb = wp.where(lx > 0, f - 1, f - blades_per_patch + side - 1)
-                m = visit(nb, blades_per_patch, side, patches_x, patches_y, g, att, life, gen,
-                          force, num, travel_dir, in_domain, frontier, nxt, m)
+                m = visit(nb, blades_per_patch, side, patches_x, patches_y, g, att, life,
+                          contacts, in_domain, frontier, nxt, m)
             if lx < side - 1 or px < patches_x - 1:
                 nb = wp.where(lx < side - 1, f + 1, f + blades_per_patch - side + 1)
-                m = visit(nb, blades_per_patch, side, patches_x, patches_y, g, att, life, gen,
-                          force, num, travel_dir, in_domain, frontier, nxt, m)
+                m = visit(nb, blades_per_patch, side, patches_x, patches_y, g, att, life,
+                          contacts, in_domain, frontier, nxt, m)
             if ly > 0 or py > 0:
                 nb = wp.where(ly > 0, f - side, f - row + edge)
-                m = visit(nb, blades_per_patch, side, patches_x, patches_y, g, att, life, gen,
-                          force, num, travel_dir, in_domain, frontier, nxt, m)
+                m = visit(nb, blades_per_patch, side, patches_x, patches_y, g, att, life,
+                          contacts, in_domain, frontier, nxt, m)
             if ly < side - 1 or py < patches_y - 1:
                 nb = wp.where(ly < side - 1, f + side, f + row - edge)
-                m = visit(nb, blades_per_patch, side, patches_x, patches_y, g, att, life, gen,
-                          force, num, travel_dir, in_domain, frontier, nxt, m)
+                m = visit(nb, blades_per_patch, side, patches_x, patches_y, g, att, life,
+                          contacts, in_domain, frontier, nxt, m)
         if m == 0:
             break
         # Only alive blades push on (parent_push): the dead ones need no visit.
         n = int(0)
         for i in range(m):
             b = frontier[nxt, i]
-            if wp.length(force[b]) > life:
+            if wp.length(contacts.force[b]) > life:
                 frontier[nxt, n] = b
                 n += 1

@@ -98,14 +98,13 @@ class HostStep:
             if cut_dev is None:
                 cut_dev = self._cuts[key] = wp.array(cut, dtype=wp.int32,
                                                      device=self.model.device)
-            a = self.model.vehicles[control.index].arrays
             cfg, ps = self.model.config, self.model.config.patch_size
             px = self.model.layout.patches[0]
             self._sched.launches.launch(cull_window, f'mask{control.index}',
                                   (x1 - x0) * (y1 - y0), [x0, y0, x1 - x0], [
                 px, cfg.origin[0], cfg.origin[1], ps, self.model.max_length,
                 culler.shadow_margin + CULL_SLACK, cut_dev, cut.size,
-                a.center, a.axes, a.half, a.lo, a.hi, self._mask_flags])
+                self.model.vehicles[control.index].arrays, self._mask_flags])
             flags = self._mask_flags.numpy().reshape(self._patch_shape)
             mask[y0:y1, x0:x1] = flags[y0:y1, x0:x1] != 0
         culler.remember(control, precision, mask, cells)

@@ -340,6 +340,7 @@ class SolverTrample(HostStep, ResidentStep):
         """
         model, cfg = self.model, self.config
         px, py = model.layout.patches
+        contacts = self.cache(state).contacts
         if domain is not None and not model.device.startswith('cuda'):
             if generations > 0:
                 flags = self._in_domain.numpy()
@@ -347,15 +348,14 @@ class SolverTrample(HostStep, ResidentStep):
                 flags[ids] = 1
                 self._sched.launches.launch(propagate_frontier, 'propagate', 1, [patches, count], [
                     model.layout.blades_per_patch, model.layout.side, px, py,
-                    generations, cfg.attenuation, cfg.life_threshold, state.gen, state.force,
-                    state.num, state.travel_dir, self._in_domain, self._frontier_blades])
+                    generations, cfg.attenuation, cfg.life_threshold, contacts, self._in_domain,
+                    self._frontier_blades])
                 flags[ids] = 0
             return
         for g in range(1, generations + 1):
             self._launch(propagate_generation, patches, count, [
                 model.layout.side, px, py, g, cfg.attenuation, cfg.life_threshold,
-                state.gen, state.force, state.num, state.travel_dir, *self._gate_args(gate),
-                self._frontier], gate)
+                contacts, *self._gate_args(gate), self._frontier], gate)
             if domain is None or g == generations:
                 continue
             reached = self._frontier.numpy().reshape(self._patch_shape) != 0
