@@ -21,7 +21,7 @@ import warp as wp
 
 from grass_sim.kernels.collide import control_to_vehicle
 from grass_sim.kernels.geometry import gated_blade
-from grass_sim.kernels.types import COL_ACTIVE, SCALAR_SPRING
+from grass_sim.kernels.types import BladeContacts, COL_ACTIVE, SCALAR_SPRING
 
 wp.set_module_options({'enable_backward': False})
 
@@ -107,9 +107,8 @@ def bend_base(a: wp.vec3, tip: wp.vec3, f: wp.vec3, count: int, travel: wp.vec3,
 def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_patch: int,
                   nodes: wp.array2d(dtype=wp.vec3), segments: int,
                   length: wp.array(dtype=wp.float32), rest_dir: wp.array(dtype=wp.vec3),
-                  stiffness: wp.array(dtype=wp.float32), gen: wp.array(dtype=wp.int32),
-                  force: wp.array(dtype=wp.vec3), num: wp.array(dtype=wp.int32),
-                  travel_dir: wp.array(dtype=wp.vec3), lodge: wp.array(dtype=wp.vec3),
+                  stiffness: wp.array(dtype=wp.float32), contacts: BladeContacts,
+                  lodge: wp.array(dtype=wp.vec3),
                   bend_gain: float, wm: float, wa: float, wb: float, wc: float,
                   step_scalars: wp.array(dtype=wp.float32),
                   plasticity: float, clearance: float, exact: int, vehicle_count: int,
@@ -135,22 +134,22 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
         return
     alpha = step_scalars[SCALAR_SPRING]
     root = nodes[0, b]
-    g0 = gen[b]
+    g0 = contacts.gen[b]
     reached = g0 >= 0
     if reached:
-        gen[b] = -1     # the contact ends with this step: no generation leaks into the next
+        contacts.gen[b] = -1    # the contact ends with this step: no generation leaks on
         if g0 == 0 and exact == 0:
-            if wp.length_sq(force[b]) == 0.0:
+            if wp.length_sq(contacts.force[b]) == 0.0:
                 return  # held by a vehicle standing still
     rest = lodge[b]
     seg = length[b] / float(segments)
     if not reached:
         if nodes[segments, b] == root + (float(segments) * seg) * rest:
             return  # settled on its lodged pose: the common case in an active patch
-    travel = travel_dir[b]
+    travel = contacts.travel_dir[b]
     base = wp.vec3(0.0, 0.0, 0.0)
     if reached:
-        base = bend_base(root, nodes[segments, b], force[b], num[b], travel,
+        base = bend_base(root, nodes[segments, b], contacts.force[b], contacts.num[b], travel,
                          bend_gain / stiffness[b])
     prev = root
     flat = int(0)

@@ -377,7 +377,7 @@ class SolverTrample(HostStep, ResidentStep):
         """`deform_blades` inputs after the patch list (see `deform`)."""
         model, cfg = self.model, self.config
         return [state.nodes, model.segments, model.length, model.rest_dir, model.stiffness,
-                state.gen, state.force, state.num, state.travel_dir, state.lodge,
+                self.cache(state).contacts, state.lodge,
                 cfg.bend_gain, cfg.weight_m, cfg.weight_a, cfg.weight_b, cfg.weight_c,
                 self._scalars, cfg.plasticity, cfg.ground_clearance,
                 int(cfg.precision >= EXACT_DEPTH), len(model.vehicles),
