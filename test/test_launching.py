@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from grass_sim.config import FieldConfig, VehicleSpec
+from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.core.control import VehicleControl, VehiclePose
 from grass_sim.core.culling import ContactCuller
 from grass_sim.core.model import build_model
+from grass_sim.core.simulation import Simulation
 from grass_sim.solver.launching import RecordedLaunches
 
 
@@ -58,3 +59,24 @@ def test_the_contact_mask_is_reused_only_for_the_same_pose_and_precision():
     coarse, _ = culler.contact_mask(_control(1.5, 0.3), 0)
     assert np.array_equal(coarse, ContactCuller(model)._contact_mask(_control(1.5, 0.3), 0)[0])
     assert coarse.sum() >= moved.sum()          # the root box's shadow holds every node's
+
+
+def test_the_host_step_replays_its_recorded_launches_without_recording_new_ones():
+    """The kernels' struct arguments (a vehicle's tree, a state's contact buffers) are built
+    once, so a recorded launch keyed by them is replayed step after step, not recorded anew."""
+    sim = Simulation(FieldConfig(size=(12.0, 12.0)), [VehicleSpec()], SolverConfig(precision=3),
+                     device='cpu')
+    recorded = sim.solver._sched.launches._recorded
+
+    def drive(steps: range) -> None:
+        for k in steps:
+            sim.step({'tank': VehiclePose.from_xy_yaw(-4.0 + 0.1 * k, 0.0, 0.0, speed=5.0)},
+                     0.02)
+
+    drive(range(40))            # every share slot of the track's patch lists has been used
+    contacts = sim.solver.cache(sim.state).contacts
+    before = dict(recorded)
+    drive(range(40, 60))
+    assert sim.solver.cache(sim.state).contacts is contacts
+    assert recorded.keys() == before.keys()
+    assert all(recorded[k] is before[k] for k in before)
