@@ -8,6 +8,8 @@ when `lodge` is a finite direction, else upright at rest; its contact buffers ar
 
 import warp as wp
 
+from grass_sim.kernels.types import BladeContacts
+
 wp.set_module_options({'enable_backward': False})
 
 
@@ -49,8 +51,7 @@ def find_nonfinite(patches: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.i
 def restore_blades(patches: wp.array(dtype=wp.int32), blades_per_patch: int, segments: int,
                    root: wp.array(dtype=wp.vec3), length: wp.array(dtype=wp.float32),
                    rest_dir: wp.array(dtype=wp.vec3), nodes: wp.array2d(dtype=wp.vec3),
-                   lodge: wp.array(dtype=wp.vec3), gen: wp.array(dtype=wp.int32),
-                   force: wp.array(dtype=wp.vec3), num: wp.array(dtype=wp.int32)):
+                   lodge: wp.array(dtype=wp.vec3), contacts: BladeContacts):
     """One thread per blade of the listed patches: a non-finite blade goes back onto its
     lodged rest pose (finite unit-ish `lodge`), else upright at rest; no contact."""
     t = wp.tid()
@@ -65,6 +66,6 @@ def restore_blades(patches: wp.array(dtype=wp.int32), blades_per_patch: int, seg
     seg = length[b] / float(segments)
     for k in range(segments + 1):
         nodes[k, b] = root[b] + (float(k) * seg) * direction
-    gen[b] = -1
-    force[b] = wp.vec3(0.0, 0.0, 0.0)
-    num[b] = 0
+    contacts.gen[b] = -1
+    contacts.force[b] = wp.vec3(0.0, 0.0, 0.0)
+    contacts.num[b] = 0

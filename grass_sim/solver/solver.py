@@ -213,7 +213,7 @@ class SolverTrample(HostStep, ResidentStep):
         listed = self._sched.upload(bad, 'repair')
         wp.launch(restore_blades, dim=bad.size * bpp, inputs=[
             listed, bpp, model.segments, model.root, model.length, model.rest_dir,
-            state.nodes, state.lodge, state.gen, state.force, state.num], device=model.device)
+            state.nodes, state.lodge, cache.contacts], device=model.device)
         state.unsettled[bad] = True
         if state.unsettled_dev is not None:
             wp.launch(mark_listed, dim=bad.size, inputs=[listed, state.unsettled_dev],
