@@ -213,7 +213,7 @@ class SolverTrample(HostStep, ResidentStep):
         listed = self._sched.upload(bad, 'repair')
         wp.launch(restore_blades, dim=bad.size * bpp, inputs=[
             listed, bpp, model.segments, model.root, model.length, model.rest_dir,
-            state.nodes, state.lodge, state.gen, state.force, state.num], device=model.device)
+            state.nodes, state.lodge, cache.contacts], device=model.device)
         state.unsettled[bad] = True
         if state.unsettled_dev is not None:
             wp.launch(mark_listed, dim=bad.size, inputs=[listed, state.unsettled_dev],
@@ -257,8 +257,7 @@ class SolverTrample(HostStep, ResidentStep):
               gate: Gate = None) -> None:
         """Reset the contact buffers of the listed patches (only gated ones, with a gate)."""
         self._launch(clear_contacts, patches, count,
-                     [state.force, state.gen, state.num, state.hit_vehicle, state.travel_dir,
-                      *self._gate_args(gate)], gate)
+                     [self.cache(state).contacts, *self._gate_args(gate)], gate)
 
     def _gate_args(self, gate: Gate) -> list:
         """Kernel gate inputs: none, a per-patch mask, or (array, mode) as from `_listed`."""
@@ -290,10 +289,7 @@ class SolverTrample(HostStep, ResidentStep):
         """Move the vehicle's tree boxes into the map frame for this step (with `recorded`,
         by a recorded launch: not while a CUDA graph is being captured)."""
         veh = self.model.vehicles[control.index]
-        a = veh.arrays
-        params = [a['center'], a['axes'], a['half'], a['eqn'], self._control, control.index,
-                  a['world_center'], a['world_axes'], a['world_eqn'], a['world_lo'],
-                  a['world_hi']]
+        params = [veh.arrays, self._control, control.index]
         dim = self._placed_nodes(veh.tree)
         if recorded:
             self._sched.launches.launch(place_boxes, 'place', dim, [], params)
@@ -319,21 +315,17 @@ class SolverTrample(HostStep, ResidentStep):
             self._set_row(control)
             self.place(control)
         self._launch(collide_segments, patches, count,
-                     self._collide_inputs(state, control.index, accumulate, gate), gate)
+                     [*self._collide_inputs(state, control.index, accumulate),
+                      *self._gate_args(gate)], gate)
 
-    def _collide_inputs(self, state: GrassState, index: int, accumulate: bool,
-                        gate: Gate = None) -> list:
-        """`collide_segments` inputs after the patch list (see `collide`)."""
+    def _collide_inputs(self, state: GrassState, index: int, accumulate: bool) -> list:
+        """The inputs `collide_segments` and `collide_patches` share after the patch list
+        (see `collide`); the first adds the gate, the second the kept patch boxes."""
         model, cfg = self.model, self.config
-        veh = model.vehicles[index]
-        a = veh.arrays
         return [state.nodes, model.segments, self._control, index,
-                a['world_center'], a['world_axes'], a['half'], a['world_eqn'], a['world_lo'],
-                a['world_hi'], a['left'], a['right'], a['depth'], a['children_inside'],
-                veh.mesh.id, min(cfg.precision, EXACT_DEPTH), int(cfg.precision >= EXACT_DEPTH),
-                cfg.eqn_min, int(accumulate),
-                state.force, state.gen, state.num, state.normal, state.hit_vehicle,
-                state.travel_dir, self._patch_hit, *self._gate_args(gate)]
+                model.vehicles[index].arrays, min(cfg.precision, EXACT_DEPTH),
+                int(cfg.precision >= EXACT_DEPTH), cfg.eqn_min, int(accumulate),
+                self.cache(state).contacts, self._patch_hit]
 
     def propagate(self, state: GrassState, patches: wp.array, count: int,
                   generations: int, gate: Gate = None,
@@ -348,6 +340,7 @@ class SolverTrample(HostStep, ResidentStep):
         """
         model, cfg = self.model, self.config
         px, py = model.layout.patches
+        contacts = self.cache(state).contacts
         if domain is not None and not model.device.startswith('cuda'):
             if generations > 0:
                 flags = self._in_domain.numpy()
@@ -355,15 +348,14 @@ class SolverTrample(HostStep, ResidentStep):
                 flags[ids] = 1
                 self._sched.launches.launch(propagate_frontier, 'propagate', 1, [patches, count], [
                     model.layout.blades_per_patch, model.layout.side, px, py,
-                    generations, cfg.attenuation, cfg.life_threshold, state.gen, state.force,
-                    state.num, state.travel_dir, self._in_domain, self._frontier_blades])
+                    generations, cfg.attenuation, cfg.life_threshold, contacts, self._in_domain,
+                    self._frontier_blades])
                 flags[ids] = 0
             return
         for g in range(1, generations + 1):
             self._launch(propagate_generation, patches, count, [
                 model.layout.side, px, py, g, cfg.attenuation, cfg.life_threshold,
-                state.gen, state.force, state.num, state.travel_dir, *self._gate_args(gate),
-                self._frontier], gate)
+                contacts, *self._gate_args(gate), self._frontier], gate)
             if domain is None or g == generations:
                 continue
             reached = self._frontier.numpy().reshape(self._patch_shape) != 0
@@ -385,7 +377,7 @@ class SolverTrample(HostStep, ResidentStep):
         """`deform_blades` inputs after the patch list (see `deform`)."""
         model, cfg = self.model, self.config
         return [state.nodes, model.segments, model.length, model.rest_dir, model.stiffness,
-                state.gen, state.force, state.num, state.travel_dir, state.lodge,
+                self.cache(state).contacts, state.lodge,
                 cfg.bend_gain, cfg.weight_m, cfg.weight_a, cfg.weight_b, cfg.weight_c,
                 self._scalars, cfg.plasticity, cfg.ground_clearance,
                 int(cfg.precision >= EXACT_DEPTH), len(model.vehicles),
