@@ -234,13 +234,15 @@ class HostStep:
 
     def _nonfinite_host(self, state: GrassState, ids: np.ndarray) -> np.ndarray:
         """The listed patches with a non-finite blade vertex or lodging direction (CPU: the
-        arrays are read in place). One float32 sum per patch finds candidates (any NaN or
-        infinity makes it non-finite), an exact test confirms them."""
+        arrays are read in place). One float32 sum per patch of the tips and the lodging
+        directions finds candidates (any NaN or infinity makes it non-finite; the bending
+        places each vertex from the one below, so a non-finite vertex the step wrote reaches
+        the tip), an exact test of every vertex confirms them."""
         count, bpp = self.model.layout.patch_count, self.model.layout.blades_per_patch
         nodes = state.nodes.numpy().reshape(self.model.segments + 1, count, bpp * 3)
         lodge = state.lodge.numpy().reshape(count, bpp * 3)
         with np.errstate(over='ignore', invalid='ignore'):
-            total = nodes[:, ids].sum(axis=(0, 2)) + lodge[ids].sum(axis=1)
+            total = nodes[-1, ids].sum(axis=1) + lodge[ids].sum(axis=1)
         suspect = ids[~np.isfinite(total)]
         if suspect.size == 0:
             return suspect
