@@ -57,7 +57,7 @@ def test_collide_stage_uses_the_control_it_is_given(tank_model):
     solver = SolverTrample(tank_model, SolverConfig(precision=3), threads=1)
     state = new_state(tank_model)
     ids = np.arange(tank_model.layout.patch_count, dtype=np.int32)
-    patches = wp.array(ids, dtype=wp.int32, device='cpu')
+    patches = wp.array(ids, dtype=wp.int32, device=tank_model.device)
     solver.clear(state, patches, ids.size)
     solver.collide(state, control, patches, ids.size)
     assert np.count_nonzero(state.num.numpy()) > 200
@@ -153,8 +153,8 @@ def point_triangle_distance(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
 # -- fixtures -------------------------------------------------------------------------------------
 
 @pytest.fixture(scope='module')
-def tank_model():
-    return build_model(FIELD, [VehicleSpec()], 'cpu')
+def tank_model(device):
+    return build_model(FIELD, [VehicleSpec()], device)
 
 
 @pytest.fixture(scope='module')

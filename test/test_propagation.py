@@ -21,8 +21,8 @@ FIELD = FieldConfig(size=(6.0, 4.0), blades_per_cell=256)
 
 
 @pytest.fixture(scope='module')
-def model():
-    return build_model(FIELD, [], 'cpu')
+def model(device):
+    return build_model(FIELD, [], device)
 
 
 def index(model, gx, gy):
@@ -74,7 +74,7 @@ def run(model, ancestors, *, att=0.5, life=0.5, generations=16, threads=1, patch
         domain = np.zeros(py * px, bool)
         domain[ids] = True
         domain = domain.reshape(py, px)
-    solver.propagate(state, wp.array(ids.astype(np.int32), dtype=wp.int32, device='cpu'),
+    solver.propagate(state, wp.array(ids.astype(np.int32), dtype=wp.int32, device=model.device),
                      len(ids), generations, domain=domain)
     return grids(model, state)
 

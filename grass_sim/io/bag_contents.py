@@ -52,3 +52,6 @@ class BagContents:
     skipped_records: int = 0  # damaged stretches skipped inside chunks (a record or a few)
     salvaged_messages: list[BagMessage] = field(default_factory=list)
     """The messages (also in `messages`) from chunks whose CRC failed: bytes may differ."""
+    decoded: dict[str, list] = field(default_factory=dict, repr=False)
+    """Per pose topic, each message decoded once: (message, decoded message or the exception
+    that decoding raised) (`io.pose_topics`: the tracks and the per-message path share it)."""

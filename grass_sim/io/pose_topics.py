@@ -114,17 +114,35 @@ def _unit_quaternions(q: np.ndarray) -> tuple[np.ndarray, int]:
     return out, int(bad.sum())
 
 
-def _decode_rows(contents: BagContents, topic: str, type_name: str, schema_id: int) -> tuple:
-    """Decoded pose rows of one topic and their log times; undecodable messages are counted."""
+def _decoded(contents: BagContents, topic: str, type_name: str, schema_id: int) -> list:
+    """The messages of one pose topic with their decoded form (or the exception decoding
+    raised, or None without a decoder), decoded once per bag (`BagContents.decoded`)."""
+    cached = contents.decoded.get(topic)
+    if cached is not None:
+        return cached
     decode = _decoder(contents, type_name, schema_id)
-    rows, log_times, failed = [], [], 0
-    if decode is None:
-        return rows, log_times
+    out = []
     for message in contents.messages:
         if message.topic != topic:
             continue
         try:
-            rows.append(_pose_row(decode(message.data), type_name))
+            out.append((message, None if decode is None else decode(message.data)))
+        except Exception as exc:  # noqa: BLE001 - corrupt payload: the callers count it
+            out.append((message, exc))
+    contents.decoded[topic] = out
+    return out
+
+
+def _decode_rows(contents: BagContents, topic: str, type_name: str, schema_id: int) -> tuple:
+    """Decoded pose rows of one topic and their log times; undecodable messages are counted."""
+    rows, log_times, failed = [], [], 0
+    for message, msg in _decoded(contents, topic, type_name, schema_id):
+        if msg is None:
+            return [], []
+        try:
+            if isinstance(msg, Exception):
+                raise msg
+            rows.append(_pose_row(msg, type_name))
             log_times.append(message.log_time_ns)
         except Exception:  # noqa: BLE001 - corrupt payload: skip the message
             failed += 1
@@ -232,15 +250,13 @@ def pose_messages(contents: BagContents, topic: str) -> list[PoseMessage]:
     if info is None or info.type_name not in POSE_TYPES:
         return []
     index = sorted(contents.topics).index(topic) + 1
-    decode = _decoder(contents, info.type_name, index)
     out = []
-    for message in contents.messages:
-        if message.topic != topic:
-            continue
+    for message, msg in _decoded(contents, topic, info.type_name, index):
         try:
-            if decode is None:
+            if msg is None:
                 raise ValueError(f'no decoder for {info.type_name}')
-            msg = decode(message.data)
+            if isinstance(msg, Exception):
+                raise msg
             stamp, frame, _child, position, orientation, velocity = _pose_row(
                 msg, info.type_name)
             angular = None
