@@ -87,6 +87,14 @@ def _blade_color_table(nodes: int) -> np.ndarray:
     return table
 
 
+def all_finite(values: np.ndarray) -> bool:
+    """Whether every value is finite, by one sum: a NaN or an infinity anywhere makes it
+    non-finite (coordinates in metres are far from float32 overflow), so the exact per-item
+    test runs only when something is wrong."""
+    with np.errstate(over='ignore', invalid='ignore'):
+        return bool(np.isfinite(np.sum(values)))
+
+
 def blade_lines(points: np.ndarray, flattened: np.ndarray, alpha: np.ndarray | None = None,
                 node_major: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """LINE_LIST vertices and colours of blade polylines.
@@ -106,8 +114,8 @@ def blade_lines(points: np.ndarray, flattened: np.ndarray, alpha: np.ndarray | N
     nodes_first = np.asarray(points)
     if not node_major:
         nodes_first = nodes_first.transpose(1, 0, 2)
-    finite = np.isfinite(nodes_first).all(axis=(0, 2))
-    if not finite.all():
+    if not all_finite(nodes_first):
+        finite = np.isfinite(nodes_first).all(axis=(0, 2))
         nodes_first = nodes_first[:, finite]
         flattened = np.asarray(flattened)[finite]
         alpha = None if alpha is None else np.asarray(alpha)[finite]
@@ -190,8 +198,8 @@ def billboard_quads(centers: np.ndarray, size: float, heights: np.ndarray,
     edges[:, 0] = ROOT_COLOR
     edges[:, 1] = grass_color(f)
     edges[:, :, 3] = np.asarray(alpha, np.float32)[:, None]
-    finite = np.isfinite(corners).all(axis=(1, 2))
-    if not finite.all():
+    if not all_finite(corners):
+        finite = np.isfinite(corners).all(axis=(1, 2))
         corners, edges = corners[finite], edges[finite]
     return (np.take(corners, _QUAD_ORDER, axis=1).reshape(-1, 3).astype(np.float64),
             np.take(edges, _QUAD_EDGE, axis=1).reshape(-1, 4))
