@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: Apache-2.0
 """SessionRecorder: a grass_sim session (inputs, maps, markers, stats, clock) to one MCAP file.
 
-The recording rules of issue 4, in one rclpy-free class that the node and the offline replay
+The recording rules in one rclpy-free class that the node and the offline replay
 share (`SessionWriter` does the rosbag2-compatible MCAP: profile `ros2`, `ros2msg` schemas,
 `cdr`, QoS and type-hash channel metadata, zstd chunks, Statistics, summary):
 

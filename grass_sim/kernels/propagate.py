@@ -144,7 +144,7 @@ def propagate_frontier(patch_list: wp.array(dtype=wp.int32), count: int,
     the domain whose force is alive (the caller's domain holds every alive hit blade);
     `frontier` holds two lists (ping-pong) of capacity >= the domain's blades. Warp's CPU
     kernels run on one thread anyway; here the per-generation launches and the blades that
-    no parent borders cost nothing (0.74 -> 0.35 ms a step in the demo replay).
+    no parent borders cost nothing.
     """
     n = int(0)
     for i in range(count):

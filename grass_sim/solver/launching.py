@@ -21,8 +21,8 @@ class RecordedLaunches:
 
     def launch(self, kernel, slot: str, dim: int, head: list, inputs: list) -> None:
         """`wp.launch(kernel, dim, head + inputs)` from a recorded launch: packing a kernel's
-        thirty arguments costs ~40 us of Python (holding the GIL) per launch, updating the
-        changed ones ~10. One record per kernel, slot (so threads never share one) and inputs;
+        arguments is Python work under the GIL on every launch, updating only the changed ones
+        much less. One record per kernel, slot (so threads never share one) and inputs;
         arrays and struct instances count by identity, so build a struct once and reuse it."""
         key = (kernel.key, slot, tuple(id(x) if isinstance(x, wp.array) else x for x in inputs))
         entry = self._recorded.get(key)

@@ -227,8 +227,7 @@ class SolverTrample(HostStep, ResidentStep):
         """Bring `state.patch_flat` up to date: the steps leave the flattened fractions of the
         patches they deformed to this call (the map is read at a few hertz, the blades move at
         50), so a patch is summed once however many steps it moved in. The host step marks
-        them (`_mark_stale`), the resident step on the device (`finish_patches`; on the GPU
-        the per-step sum had cost 25 us of the 136 us of a step's kernels, H200)."""
+        them (`_mark_stale`), the resident step on the device (`finish_patches`)."""
         cache = None if state is None else state.solver_cache
         if cache is None or cache.owner() is not state or not cache.stale_any:
             return
