@@ -32,7 +32,7 @@ import struct
 import sys
 import threading
 import time
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -171,13 +171,16 @@ print(len(sizes), max(sizes, default=0), flush=True)
 
 
 @contextlib.contextmanager
-def listener_process(context: Any, topic: str) -> Iterator[dict]:
-    """Run LISTENER on `topic` in the context's domain; yields a dict filled at exit."""
+def probe_process(context: Any, script: str, args: list[str],
+                  parse: Callable[[str], dict]) -> Iterator[dict]:
+    """Run a Python `script` (a subscriber or publisher as another program would be) with
+    `args` in the context's ROS domain; at exit it gets SIGINT, and the yielded dict gets
+    `parse(its stdout)`, or stays empty when it does not answer."""
     import signal
     import subprocess
 
     env = dict(os.environ, ROS_DOMAIN_ID=str(context.get_domain_id()))
-    proc = subprocess.Popen([sys.executable, '-c', LISTENER, topic], env=env,
+    proc = subprocess.Popen([sys.executable, '-c', script, *args], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     result: dict = {}
     try:
@@ -186,11 +189,19 @@ def listener_process(context: Any, topic: str) -> Iterator[dict]:
         proc.send_signal(signal.SIGINT)
         try:
             out, _ = proc.communicate(timeout=10)
-            count, size = (int(v) for v in out.split()[-2:])
-            result.update(received=count, message_bytes=size)
-        except (subprocess.TimeoutExpired, ValueError):
+            result.update(parse(out))
+        except (subprocess.TimeoutExpired, ValueError, IndexError):
             proc.kill()
             proc.communicate()
+
+
+def listener_process(context: Any, topic: str):
+    """LISTENER on `topic`; the dict gets `received` and `message_bytes` at exit."""
+    def parse(out: str) -> dict:
+        count, size = (int(v) for v in out.split()[-2:])
+        return {'received': count, 'message_bytes': size}
+
+    return probe_process(context, LISTENER, [topic], parse)
 
 
 @scenario('markers', needs=('rclpy',))

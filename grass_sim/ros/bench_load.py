@@ -12,17 +12,15 @@ Quick mode: a 12 m x 12 m field at 256 blades per cell, shorter runs.
 
 from __future__ import annotations
 
-import contextlib
-import os
 import sys
 import threading
 import time
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
 from grass_sim.bench.registry import scenario, summarize
-from grass_sim.ros.bench import node_overrides, private_context, restore_switch
+from grass_sim.ros.bench import node_overrides, private_context, probe_process, restore_switch
 
 LOAD_VEHICLES = 10
 """Vehicles of `node_load`."""
@@ -60,27 +58,11 @@ print(sent, flush=True)
 """A publisher process (as a fleet simulator would be): `count` vehicles at `rate` Hz each."""
 
 
-@contextlib.contextmanager
-def fleet_process(context: Any, count: int, rate_hz: float, radius: float) -> Iterator[dict]:
-    """Run FLEET in the context's domain; yields a dict that gets `poses_sent` at exit."""
-    import signal
-    import subprocess
-
-    env = dict(os.environ, ROS_DOMAIN_ID=str(context.get_domain_id()))
-    proc = subprocess.Popen([sys.executable, '-c', FLEET, str(count), str(rate_hz),
-                             str(radius)], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True)
-    result: dict = {}
-    try:
-        yield result
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            out, _ = proc.communicate(timeout=10)
-            result['poses_sent'] = int(out.split()[-1])
-        except (subprocess.TimeoutExpired, ValueError, IndexError):
-            proc.kill()
-            proc.communicate()
+def fleet_process(context: Any, count: int, rate_hz: float, radius: float):
+    """FLEET with `count` vehicles at `rate_hz` on circles of `radius` [m]; the dict gets
+    `poses_sent` at exit."""
+    return probe_process(context, FLEET, [str(count), str(rate_hz), str(radius)],
+                         lambda out: {'poses_sent': int(out.split()[-1])})
 
 
 @scenario('node_load', needs=('rclpy',))
