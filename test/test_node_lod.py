@@ -256,9 +256,15 @@ def test_expected_namespaces_arrive(context) -> None:
     probe.create_subscription(MarkerArray, '/lod_ros/markers', got.append,
                               QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
     tank = probe.create_publisher(PoseStamped, '/tank/pose', 10)
+    want = {'blades', 'billboards', 'ground', 'vehicles'}
     try:
-        end = time.monotonic() + 20.0   # bounded; discovery can be slow on a loaded machine
-        while time.monotonic() < end and not (got and len(got[-1].markers) > 4):
+        end = time.monotonic() + 30.0   # bounded; discovery can be slow on a loaded machine
+        while time.monotonic() < end and tank.get_subscription_count() == 0:
+            executor.spin_once(timeout_sec=0.02)
+        # Until a MarkerArray with every layer arrives (the vehicle's after the first step
+        # that had its pose; arrays from before it lack it).
+        while time.monotonic() < end and not (
+                got and {m.ns for m in got[-1].markers[1:]} >= want):
             msg = PoseStamped()
             msg.header.frame_id, msg.header.stamp = 'map', n.get_clock().now().to_msg()
             msg.pose.position.x, msg.pose.orientation.w = 0.5, 1.0
@@ -267,7 +273,7 @@ def test_expected_namespaces_arrive(context) -> None:
         assert got, 'no MarkerArray'
         markers = got[-1].markers
         assert markers[0].action == Marker.DELETEALL
-        assert {m.ns for m in markers[1:]} == {'blades', 'billboards', 'ground', 'vehicles'}
+        assert {m.ns for m in markers[1:]} == want
         for m in markers[1:]:
             if m.type == Marker.LINE_LIST:
                 assert len(m.points) % 2 == 0
