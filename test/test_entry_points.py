@@ -47,6 +47,7 @@ def no_replay(monkeypatch):
     (None, 'cannot read parameter file'),
     (b'{{{ not: yaml: [', 'not valid YAML (line 1)'),
     (b'- just\n- a list\n', 'must map node names'),
+    (b'grass_sim:\n  ros__parameters: {precision: \x80}\n', 'not a text file'),
 ])
 def test_grass_node_refuses_a_bad_params_file_in_one_line(tmp_path, capsys, content, needle):
     path = tmp_path / 'params.yaml'

@@ -36,6 +36,35 @@ def _flatten(values: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
     return flat
 
 
+def load_param_yaml(path: str | os.PathLike) -> dict[str, Any]:
+    """The YAML mapping of a ROS 2 parameter file (node names to `ros__parameters`).
+
+    Raises:
+        ParameterError: One line naming the file: unreadable, not UTF-8 text, not valid YAML
+            (with the line), or not a mapping.
+    """
+    try:
+        text = Path(path).read_text(encoding='utf-8')
+    except OSError as exc:
+        raise ParameterError(f'cannot read parameter file {path}: '
+                             f'{exc.strerror or exc}') from None
+    except UnicodeDecodeError as exc:
+        raise ParameterError(f'parameter file {path} is not a text file (byte {exc.start} '
+                             'is not UTF-8)') from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, 'problem_mark', None)
+        where = f' (line {mark.line + 1})' if mark is not None else ''
+        problem = getattr(exc, 'problem', None) or ' '.join(str(exc).split())
+        raise ParameterError(f'parameter file {path} is not valid YAML{where}: '
+                             f'{problem}') from None
+    if not isinstance(data, dict):
+        raise ParameterError(f'parameter file {path} must map node names to '
+                             f'"ros__parameters", got {type(data).__name__}')
+    return data
+
+
 def read_param_file(path: str | os.PathLike) -> dict[str, Any]:
     """Flat parameter values for node `grass_sim` from a ROS 2 parameter file.
 
@@ -43,18 +72,10 @@ def read_param_file(path: str | os.PathLike) -> dict[str, Any]:
     `/grass_sim` or `/ns/grass_sim`), so the node's own values win.
 
     Raises:
-        ParameterError: Unreadable file, bad YAML, or no section for this node.
+        ParameterError: Unreadable file, bad YAML (`load_param_yaml`), or no section for this
+            node.
     """
-    path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding='utf-8'))
-    except OSError as exc:
-        raise ParameterError(f'{path}: cannot read the parameter file ({exc.strerror})') from None
-    except UnicodeDecodeError as exc:
-        raise ParameterError(f'{path}: not a text file (byte {exc.start} is not UTF-8)') from None
-    except yaml.YAMLError as exc:
-        raise ParameterError(f'{path}: not valid YAML ({" ".join(str(exc).split())})') from None
-    sections = _node_sections(data)
+    sections = _node_sections(load_param_yaml(path))
     wild = [v for p, v in sections if '*' in p]
     mine = [v for p, v in sections if '*' not in p and p.split('/')[-1] == 'grass_sim']
     if not wild and not mine:

@@ -7,7 +7,6 @@
 from __future__ import annotations
 
 import os
-from pathlib import Path
 import re
 import signal
 import sys
@@ -17,9 +16,9 @@ import rclpy
 from rclpy.exceptions import NameValidationException, ParameterException
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
-import yaml
 
-from grass_sim.errors import debug_wanted, error_line, GrassSimError, ParameterError
+from grass_sim.errors import debug_wanted, error_line, GrassSimError
+from grass_sim.io.params_file import load_param_yaml
 from grass_sim.ros import params
 
 SWITCH_INTERVAL_S = 0.001
@@ -97,30 +96,15 @@ def use_async_publication() -> None:
 
 def check_params_files(argv: Sequence[str]) -> None:
     """Read every `--params-file` of a command line before rclpy does (rcl's parser fails with
-    a C-level trace): it must exist and hold a YAML mapping.
+    a C-level trace): it must be readable text holding a YAML mapping
+    (`grass_sim.io.params_file.load_param_yaml`, the replay's reader too).
 
     Raises:
         ParameterError: One line naming the file and what is wrong with it.
     """
     for flag, path in zip(argv, argv[1:]):
-        if flag != '--params-file':
-            continue
-        try:
-            text = Path(path).read_text()
-        except OSError as exc:
-            raise ParameterError(f'cannot read parameter file {path}: '
-                                 f'{exc.strerror or exc}') from None
-        try:
-            data = yaml.safe_load(text)
-        except yaml.YAMLError as exc:
-            mark = getattr(exc, 'problem_mark', None)
-            where = f' (line {mark.line + 1})' if mark is not None else ''
-            raise ParameterError(f'parameter file {path} is not valid YAML{where}: '
-                                 f'{getattr(exc, "problem", None) or exc}') from None
-        if not isinstance(data, dict):
-            raise ParameterError(f'parameter file {path} must map node names to '
-                                 '"ros__parameters", got '
-                                 f'{type(data).__name__}')
+        if flag == '--params-file':
+            load_param_yaml(path)
 
 
 def rcl_error_line(exc: Exception) -> str:
