@@ -165,3 +165,16 @@ def test_recover_command_writes_a_complete_file_from_a_cut_one(tmp_path, capsys)
     assert report['messages'] == readable
     assert cli.main(['recover', str(cut), '--out', str(cut)]) == 2
     _one_line(capsys.readouterr().err, 'grass-sim: error:', 'not the recording')
+
+
+def test_recover_refuses_an_unwritable_out_before_reading(tmp_path, capsys, monkeypatch):
+    from grass_sim.io import recover
+
+    def read(*_args, **_kwargs):
+        raise AssertionError('the recording was read before the output was checked')
+
+    monkeypatch.setattr(recover, 'open_bag', read)
+    blocker = tmp_path / 'a_file'
+    blocker.write_text('')
+    assert cli.main(['recover', str(BAG), '--out', str(blocker / 'x.mcap')]) == 2
+    _one_line(capsys.readouterr().err, 'grass-sim: error: --out', 'is a file')

@@ -163,9 +163,12 @@ def cmd_recover(args: argparse.Namespace) -> int:
     import dataclasses
 
     from grass_sim.io.recover import recover_bag
+    from grass_sim.paths import check_writable
 
     src = Path(args.bag)
     out = Path(args.out) if args.out else src.with_name(src.stem + '_recovered.mcap')
+    if src.resolve() != out.resolve():       # recover_bag refuses that case itself
+        check_writable(out, '--out')         # before reading the whole recording
     report = recover_bag(src, out)
     _print_warnings(report.warnings)
     if args.json:
