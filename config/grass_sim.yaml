@@ -32,7 +32,8 @@ grass_sim:
     vehicles.tank.qos: sensor_data       # sensor_data or reliable
 
     # Solver (run time).
-    precision: 3                         # OBB-tree depth 0..8 or exact
+    precision: auto                      # auto (boxes down to precision_size), depth 0..8 or exact
+    precision_size: 0.3                  # [m] largest edge of a box where auto stops
     propagation.attenuation: 0.5
     propagation.life_threshold: 0.5      # [m/s]
     propagation.max_generations: 8

@@ -14,11 +14,22 @@ from typing import Any
 from grass_sim.errors import ParameterError
 from grass_sim.tolerances import CELL_ROUNDING, GROUND_CLEARANCE
 
-PRECISIONS = ('0', '1', '2', '3', '4', '5', '6', '7', '8', 'exact')
-"""Collision precision: an OBB-tree depth (0 = root box only) or `exact` (triangles)."""
+PRECISIONS = ('auto', '0', '1', '2', '3', '4', '5', '6', '7', '8', 'exact')
+"""Collision precision: `auto` (boxes down to `precision_size`), an OBB-tree depth (0 = root
+box only) or `exact` (triangles)."""
 
 EXACT_DEPTH = 1 << 30
 """Internal depth used for `exact`: deeper than any tree, so the descent ends at the leaves."""
+
+AUTO_DEPTH = -1
+"""Internal value of `auto`: each segment descends the tree until the node's box is no larger
+than `SolverConfig.precision_size` (or is a leaf); never a depth (`ObbTree.cut` refuses it)."""
+
+PRECISION_SIZE = 0.3
+"""Default `precision_size` [m]: a terminal box's largest edge at `auto`. Chosen by measurement
+(BENCHMARKS.md, "Precision by size"): about the spacing of 2 blades of the default field (32
+blades per metre, 3.1 cm apart) and well under the shortest blade (0.12 m), so a box around a
+0.33 m rover wheel or a tank track's edge hugs it within a blade or two."""
 
 
 def _positive(name: str, value: float) -> None:
@@ -59,15 +70,20 @@ def _check_types(config: Any, prefix: str) -> None:
 
 
 def parse_precision(value: Any) -> int:
-    """Return the tree depth for a precision value (int 0..8 or 'exact'); raise otherwise."""
+    """Return the internal precision for a value ('auto', int 0..8 or 'exact'): AUTO_DEPTH,
+    the tree depth or EXACT_DEPTH; raise ParameterError otherwise."""
     text = str(value).strip().lower()
-    if text not in PRECISIONS:
-        raise ParameterError(f'precision must be one of 0..8 or "exact", got {value!r}')
+    if isinstance(value, bool) or text not in PRECISIONS:
+        raise ParameterError(f'precision must be "auto", 0..8 or "exact", got {value!r}')
+    if text == 'auto':
+        return AUTO_DEPTH
     return EXACT_DEPTH if text == 'exact' else int(text)
 
 
 def precision_name(depth: int) -> str:
-    """Inverse of `parse_precision`: 'exact' or the depth as text."""
+    """Inverse of `parse_precision`: 'auto', 'exact' or the depth as text."""
+    if depth == AUTO_DEPTH:
+        return 'auto'
     return 'exact' if depth >= EXACT_DEPTH else str(depth)
 
 
@@ -171,8 +187,12 @@ class FieldConfig:
 class SolverConfig:
     """Tuning of collision, propagation and bending; all may change between steps."""
 
-    precision: int = 3
-    """OBB-tree depth of the collision test (0 = root box), or `EXACT_DEPTH` for triangles."""
+    precision: int = AUTO_DEPTH
+    """`AUTO_DEPTH` (the default: boxes down to `precision_size`), the OBB-tree depth of the
+    collision test (0 = root box), or `EXACT_DEPTH` for triangles (see `parse_precision`)."""
+    precision_size: float = PRECISION_SIZE
+    """At `auto` precision a segment's descent ends at the first box it meets whose largest
+    edge is at most this long [m] (or at a leaf); ignored at the other precisions."""
     attenuation: float = 0.5
     """att of the propagation: a child receives att times its parent's force component."""
     life_threshold: float = 0.5
@@ -200,9 +220,13 @@ class SolverConfig:
 
     def __post_init__(self) -> None:
         _check_types(self, '')
-        if self.precision != EXACT_DEPTH and not (
+        if self.precision not in (AUTO_DEPTH, EXACT_DEPTH) and not (
                 isinstance(self.precision, int) and 0 <= self.precision <= 8):
-            raise ParameterError(f'precision must be 0..8 or "exact", got {self.precision!r}')
+            raise ParameterError(
+                f'precision must be "auto", 0..8 or "exact", got {self.precision!r}')
+        if not (0.0 < self.precision_size <= 100.0):
+            raise ParameterError(
+                f'precision_size must be in (0, 100] m, got {self.precision_size!r}')
         if not (0.0 <= self.attenuation <= 1.0):
             raise ParameterError(f'attenuation (att) must be in [0, 1], got {self.attenuation!r}')
         if not (math.isfinite(self.life_threshold) and self.life_threshold >= 0.0):

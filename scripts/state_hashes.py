@@ -1,12 +1,15 @@
 """State hashes of a scripted drive, of the 60 s demo replay's map and of the paper scene (LOD,
-precision 3): a refactoring prints the same three lines before and after. Uses only the public
-names of `grass_sim`, so it runs on older commits too. Run it from the repository root:
+precision 3, named explicitly in all three, so that a change of the default precision changes no
+hash): a refactoring prints the same three lines before and after. Uses only the public names of
+`grass_sim`, so it runs on older commits too. Run it from the repository root:
 
     .venv/bin/python scripts/state_hashes.py [scripted] [demo] [paper]
 """
 import hashlib
 import math
+import os
 import sys
+import tempfile
 
 import numpy as np
 
@@ -42,7 +45,13 @@ def scripted() -> str:
 
 
 def demo() -> str:
-    summary = grass_sim.replay_bag('bags/demo.mcap', progress=False)
+    # A parameter file without `vehicles` keeps the bag's vehicles and the node's defaults
+    # for all but the precision.
+    with tempfile.TemporaryDirectory() as tmp:
+        params = os.path.join(tmp, 'precision3.yaml')
+        with open(params, 'w') as f:
+            f.write('/**:\n  ros__parameters:\n    precision: 3\n')
+        summary = grass_sim.replay_bag('bags/demo.mcap', params=params, progress=False)
     return hashlib.sha256(summary.map.data.tobytes()).hexdigest()[:16] + \
         f' area {summary.trampled_area_m2}'
 

@@ -48,7 +48,9 @@ def cmd_drive(args: argparse.Namespace) -> int:
     from grass_sim.apps.scenarios import drive_across
 
     summary = drive_across(out_dir=Path(args.out), device=args.device, speed=args.speed,
-                           precision=args.precision, progress_bar=not args.json)
+                           precision=args.precision, progress_bar=not args.json,
+                           **({} if args.precision_size is None
+                              else {'precision_size': args.precision_size}))
     print(json.dumps(summary) if args.json else _format_summary(summary), file=_out(args))
     return 0
 
@@ -216,7 +218,11 @@ def build_parser() -> argparse.ArgumentParser:
     _device_arg(p)
     p.add_argument('--out', default='out', help='output folder for the PNG')
     p.add_argument('--speed', type=float, default=5.0, help='tank speed [m/s]')
-    p.add_argument('--precision', default='3', help='collision precision: 0..8 or exact')
+    p.add_argument('--precision', default='auto',
+                   help='collision precision: auto (boxes down to precision_size), 0..8 or exact')
+    p.add_argument('--precision-size', type=float, default=None,
+                   help='largest edge of a box where the descent stops at auto [m] '
+                   '(default: SolverConfig.precision_size, 0.3)')
     p.add_argument('--json', action='store_true', help='print the summary as JSON')
     p.set_defaults(func=cmd_drive)
     _add_replay(sub)

@@ -38,7 +38,8 @@ MESSAGE_TYPES = {'PoseStamped': 'geometry_msgs/msg/PoseStamped',
 _SOLVER_KEYS = {'propagation.attenuation': 'attenuation',
                 'propagation.life_threshold': 'life_threshold',
                 'propagation.max_generations': 'max_generations', 'bending.gain': 'bend_gain',
-                'bending.spring_tau': 'spring_tau', 'bending.plasticity': 'plasticity'}
+                'bending.spring_tau': 'spring_tau', 'bending.plasticity': 'plasticity',
+                'precision_size': 'precision_size'}
 _FIELD_VECTORS = ('size', 'center', 'height_range', 'width_range', 'stiffness_range')
 _FIELD_SCALARS = ('cell_size', 'patches_per_cell', 'blades_per_cell', 'segments', 'lean_max',
                   'seed')

@@ -8,7 +8,13 @@ import sys
 
 import numpy as np
 
-from grass_sim.config import FieldConfig, parse_precision, SolverConfig, VehicleSpec
+from grass_sim.config import (
+    FieldConfig,
+    parse_precision,
+    PRECISION_SIZE,
+    SolverConfig,
+    VehicleSpec,
+)
 from grass_sim.core.control import VehiclePose
 from grass_sim.errors import ParameterError
 
@@ -22,7 +28,8 @@ def progress(total: int, desc: str, enabled: bool = True):
 
 
 def drive_across(*, out_dir: Path, device: str = 'cpu', speed: float = 5.0,
-                 precision: str = '3', field: FieldConfig | None = None, dt: float = 0.02,
+                 precision: str = 'auto', precision_size: float = PRECISION_SIZE,
+                 field: FieldConfig | None = None, dt: float = 0.02,
                  progress_bar: bool = True) -> dict:
     """The built-in tank crosses the field along +x through its centre at `speed` [m/s].
 
@@ -35,8 +42,8 @@ def drive_across(*, out_dir: Path, device: str = 'cpu', speed: float = 5.0,
     if not (math.isfinite(speed) and speed > 0):
         raise ParameterError(f'speed must be a finite number > 0 m/s, got {speed}')
     field = field or FieldConfig()
-    sim = Simulation(field, [VehicleSpec()], SolverConfig(precision=parse_precision(precision)),
-                     device=device)
+    solver = SolverConfig(precision=parse_precision(precision), precision_size=precision_size)
+    sim = Simulation(field, [VehicleSpec()], solver, device=device)
     x0, y0 = field.origin
     cx, cy = field.cells
     x1 = x0 + cx * field.cell_size

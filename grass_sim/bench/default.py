@@ -25,14 +25,41 @@ def drive_straight(sim, *, speed: float = 5.0, dt: float = 0.02, steps: int,
 
 @scenario('default')
 def bench_default(device: str, quick: bool) -> list[dict]:
-    """The default scene: 1,048,576 blades, built-in tank at 5 m/s, precision 3, 50 Hz."""
+    """The default scene: 1,048,576 blades, built-in tank at 5 m/s, 50 Hz, at the default
+    precision (`auto`) and at precision 3, their steps interleaved (A, B, A, B, ...) so that
+    both see the same machine load."""
     from grass_sim.core.simulation import Simulation
 
     field = FieldConfig(size=(12.0, 12.0)) if quick else FieldConfig()
-    sim = Simulation(field, [VehicleSpec()], SolverConfig(precision=3), device=device)
-    times = drive_straight(sim, steps=30 if quick else 250)
-    return [summarize('default_tank_5mps_precision3', field.blade_count, sim.device, times,
-                      precision=3, active_blades=sim.solver.last_stats.active_blades)]
+    configs = {'auto': SolverConfig(), '3': SolverConfig(precision=3)}
+    sims = {name: Simulation(field, [VehicleSpec()], cfg, device=device)
+            for name, cfg in configs.items()}
+    times = drive_interleaved(list(sims.values()), steps=30 if quick else 250)
+    rows = []
+    for (name, sim), ms in zip(sims.items(), times):
+        extra = {'precision': name if name == 'auto' else int(name),
+                 'active_blades': sim.solver.last_stats.active_blades}
+        if name == 'auto':
+            extra['precision_size_m'] = configs[name].precision_size
+        label = 'auto' if name == 'auto' else f'precision{name}'
+        rows.append(summarize(f'default_tank_5mps_{label}', field.blade_count, sim.device, ms,
+                              **extra))
+    return rows
+
+
+def drive_interleaved(sims: list, *, speed: float = 5.0, dt: float = 0.02, steps: int,
+                      warmup: int = 5) -> list[list[float]]:
+    """`drive_straight` for several simulations, one step of each in turn; per-step wall
+    times [ms] of each."""
+    times: list[list[float]] = [[] for _ in sims]
+    for k in range(warmup + steps):
+        for sim, out in zip(sims, times):
+            x0 = sim.field.origin[0] + 4.0
+            pose = VehiclePose.from_xy_yaw(x0 + speed * k * dt, 0.0, 0.0, speed=speed)
+            report = sim.step({n: pose for n in sim.vehicle_names}, dt)
+            if k >= warmup:
+                out.append(report.step_ms)
+    return times
 
 
 @scenario('dense')

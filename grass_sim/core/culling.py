@@ -14,13 +14,40 @@ import math
 
 import numpy as np
 
+from grass_sim.config import AUTO_DEPTH, EXACT_DEPTH, PRECISION_SIZE
 from grass_sim.core.control import VehicleControl
 from grass_sim.core.model import GrassModel
+from grass_sim.kernels.collide import MAX_DESCENT_DEPTH
 from grass_sim.tolerances import DIRECTION_MIN
+from grass_sim.vehicle import ObbTree
 
 CULL_DEPTH = 6
-"""Deepest tree cut whose boxes refine the cell culling to patches (never deeper than the
-precision, so culling stays conservative)."""
+"""Deepest tree cut whose boxes refine the cell culling to patches (never below the nodes where
+the descent stops, so culling stays conservative)."""
+
+
+def descent_terminal(tree: ObbTree, precision: int, size: float = PRECISION_SIZE) -> np.ndarray:
+    """(N,) bool: where `descend_tree` stops at `precision` (`config.parse_precision`'s value).
+
+    A depth d: leaves and depth >= d. `auto`: leaves, boxes whose largest edge is <= `size`
+    [m], and depth MAX_DESCENT_DEPTH (the kernels' stack bound). `exact` tests the triangles,
+    not the tree; its patch pre-test (`tree_may_touch`) stops at the root box.
+    """
+    if precision == AUTO_DEPTH:
+        return tree.terminal(MAX_DESCENT_DEPTH, size)
+    if precision >= EXACT_DEPTH:
+        return tree.terminal(0)
+    return tree.terminal(min(precision, MAX_DESCENT_DEPTH))
+
+
+def cull_cut(tree: ObbTree, precision: int, size: float = PRECISION_SIZE) -> np.ndarray:
+    """The nodes whose boxes refine the culling to patches: the cut at min(precision,
+    CULL_DEPTH) (at `exact`, CULL_DEPTH: the triangles lie in every box above them); at `auto`
+    the nodes where a descent stops that also stops at depth CULL_DEPTH. A segment that meets
+    a terminal node met every box above it, so each of these holds what the descent can hit."""
+    if precision == AUTO_DEPTH:
+        return tree.frontier(tree.terminal(CULL_DEPTH, size))
+    return tree.cut(min(precision, CULL_DEPTH))
 
 
 def dilate(mask: np.ndarray, r: int) -> np.ndarray:
@@ -64,9 +91,12 @@ class ContactCuller:
         self._corners = [m.tree.node_corners() for m in model.vehicles]
         self._reach_corners = [_box_corners(*m.tree.all_boxes_aabb()) for m in model.vehicles]
         self._masks: dict[int, tuple] = {}
+        self._cuts: dict[tuple, np.ndarray] = {}
 
-    def contact_mask(self, control: VehicleControl, precision: int) -> tuple[np.ndarray, int]:
-        """Patches whose blades can reach the vehicle at `precision`, and the cells culled in.
+    def contact_mask(self, control: VehicleControl, precision: int,
+                     size: float = PRECISION_SIZE) -> tuple[np.ndarray, int]:
+        """Patches whose blades can reach the vehicle at `precision` (with `size`, the
+        `precision_size` [m] of `auto`), and the cells culled in.
 
         A vehicle standing still gets its last mask again (it depends on the pose alone).
 
@@ -74,40 +104,52 @@ class ContactCuller:
             (mask, cells): mask is a read-only (patches_y, patches_x) bool array; cells counts
             the cells whose blade bounding box overlaps the vehicle's root box (§3.2 step 2).
         """
-        last = self.cached(control, precision)
+        last = self.cached(control, precision, size)
         if last is not None:
             return last
-        mask, cells = self._contact_mask(control, precision)
-        self.remember(control, precision, mask, cells)
+        mask, cells = self._contact_mask(control, precision, size)
+        self.remember(control, precision, mask, cells, size)
         return mask, cells
 
-    def cached(self, control: VehicleControl, precision: int) -> tuple[np.ndarray, int] | None:
+    def cached(self, control: VehicleControl, precision: int,
+               size: float = PRECISION_SIZE) -> tuple[np.ndarray, int] | None:
         """The mask `contact_mask` gave for this very pose and precision last, else None."""
         last = self._masks.get(control.index)
-        if last is not None and last[0] == self._key(control, precision):
+        if last is not None and last[0] == self._key(control, precision, size):
             return last[1], last[2]
         return None
 
     def remember(self, control: VehicleControl, precision: int, mask: np.ndarray,
-                 cells: int) -> None:
+                 cells: int, size: float = PRECISION_SIZE) -> None:
         """Keep a mask computed elsewhere (`contact_window`) as this pose's (made read-only)."""
         mask.flags.writeable = False
-        self._masks[control.index] = (self._key(control, precision), mask, cells)
+        self._masks[control.index] = (self._key(control, precision, size), mask, cells)
 
-    def _key(self, control: VehicleControl, precision: int) -> tuple:
-        return (control.rotation.tobytes(), control.position.tobytes(), precision, self.cull)
+    def _key(self, control: VehicleControl, precision: int, size: float) -> tuple:
+        return (control.rotation.tobytes(), control.position.tobytes(), precision,
+                size if precision == AUTO_DEPTH else None, self.cull)
 
-    def contact_window(self, control: VehicleControl, precision: int
+    def cut(self, index: int, precision: int, size: float = PRECISION_SIZE) -> np.ndarray:
+        """`cull_cut` of vehicle `index`'s tree, computed once per precision."""
+        key = (index, precision, size if precision == AUTO_DEPTH else None)
+        cut = self._cuts.get(key)
+        if cut is None:
+            cut = self._cuts[key] = cull_cut(self.model.vehicles[index].tree, precision, size)
+            cut.flags.writeable = False
+        return cut
+
+    def contact_window(self, control: VehicleControl, precision: int,
+                       size: float = PRECISION_SIZE
                        ) -> tuple[int, tuple[int, int, int, int] | None, np.ndarray]:
         """What a kernel needs to compute `contact_mask` (`kernels.culling.cull_window`).
 
         Returns:
             (cells, window, cut): the cells count of `contact_mask`; the patch window
             [x0, x1) x [y0, y1) holding the mask (the patches near the box around all of the
-            tree's boxes), or None where it is empty; the tree nodes whose boxes decide it (the
-            cut at min(precision, CULL_DEPTH)).
+            tree's boxes), or None where it is empty; the tree nodes whose boxes decide it
+            (`cull_cut`).
         """
-        cut = self.model.vehicles[control.index].tree.cut(min(precision, CULL_DEPTH))
+        cut = self.cut(control.index, precision, size)
         cells = self._root_cells(control)
         if cells == 0:
             return 0, None, cut
@@ -141,7 +183,8 @@ class ContactCuller:
               for k, o, n in ((0, ox, cx), (1, oy, cy))]
         return max(0, c1[0] - c0[0]) * max(0, c1[1] - c0[1])
 
-    def _contact_mask(self, control: VehicleControl, precision: int) -> tuple[np.ndarray, int]:
+    def _contact_mask(self, control: VehicleControl, precision: int,
+                      size: float = PRECISION_SIZE) -> tuple[np.ndarray, int]:
         """`contact_mask` computed afresh (a writable mask)."""
         model = self.model
         tree = model.vehicles[control.index].tree
@@ -156,8 +199,7 @@ class ContactCuller:
             return mask, 0
         cfg = model.config
         ox, oy = cfg.origin
-        depth = min(precision, CULL_DEPTH)
-        nodes = tree.cut(depth)
+        nodes = self.cut(control.index, precision, size)
         corners = self._corners[control.index][nodes] @ control.rotation.T + control.position
         nlo, nhi = corners.min(axis=1), corners.max(axis=1)
         keep = np.flatnonzero((nlo[:, 2] <= reach) & (nhi[:, 2] >= 0.0))

@@ -27,7 +27,8 @@ class VehicleModel:
     """Host copy of the tree (NumPy), used for culling."""
     arrays: ObbTreeArrays
     """Device arrays of the tree and the mesh id, as the collide kernels take them (one
-    instance per vehicle: recorded launches replay it)."""
+    instance per vehicle: recorded launches replay it; the solver's copies per precision
+    share its arrays but for `terminal`, see `with_terminal`)."""
     mesh: wp.Mesh
     """Warp mesh of the triangles (winding numbers on) for the exact-mode inside test."""
     lo: np.ndarray
@@ -36,6 +37,16 @@ class VehicleModel:
     """Upper corner of the mesh's bounding box, (3,) vehicle frame [m]."""
     triangles: np.ndarray
     """Triangle vertices, (T, 3, 3) float32, vehicle frame [m] (drawing)."""
+
+
+def with_terminal(arrays: ObbTreeArrays, terminal: np.ndarray, device: str) -> ObbTreeArrays:
+    """A new instance holding `arrays`' arrays (the same ones: boxes placed into either are
+    placed into both) but for `terminal`, (N,) bool flags of the nodes a descent stops at."""
+    out = ObbTreeArrays()
+    for name in ObbTreeArrays.vars:
+        setattr(out, name, getattr(arrays, name))
+    out.terminal = wp.array(np.asarray(terminal).astype(np.int32), dtype=wp.int32, device=device)
+    return out
 
 
 _TREES: dict[tuple, tuple] = {}
@@ -71,6 +82,7 @@ def _vehicle_model(spec: VehicleSpec, device: str) -> VehicleModel:
     arrays.depth = wp.array(tree.depth, dtype=wp.int32, device=device)
     arrays.children_inside = wp.array(tree.children_inside().astype(np.int32),
                                       dtype=wp.int32, device=device)
+    arrays.terminal = wp.array(tree.is_leaf.astype(np.int32), dtype=wp.int32, device=device)
     count = tree.node_count
     arrays.center = wp.zeros(count, dtype=wp.vec3, device=device)    # this step's map frame
     arrays.axes = wp.zeros(count, dtype=wp.mat33, device=device)

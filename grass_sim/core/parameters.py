@@ -15,7 +15,7 @@ import math
 import re
 from typing import Any, Iterable
 
-from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
+from grass_sim.config import FieldConfig, precision_name, SolverConfig, VehicleSpec
 from grass_sim.core.inputs import InputLimits
 from grass_sim.core.lod import LodConfig
 
@@ -35,7 +35,7 @@ _SOLVER_FIELD_PARAMS = {
     'attenuation': 'propagation.attenuation', 'life_threshold': 'propagation.life_threshold',
     'max_generations': 'propagation.max_generations', 'bend_gain': 'bending.gain',
     'weight_': 'bending.weights', 'spring_tau': 'bending.spring_tau',
-    'plasticity': 'bending.plasticity'}
+    'plasticity': 'bending.plasticity', 'precision_size': 'precision_size'}
 """SolverConfig field (prefix of its error messages) -> parameter name."""
 
 _FIELD = FieldConfig()
@@ -101,9 +101,12 @@ STATIC_PARAMS: tuple[ParamDef, ...] = (
     ParamDef('vehicles', [_VEHICLE.name],
              'Vehicle names; each has vehicles.<name>.{topic,type,mesh,scale,offset,qos}.', True),
     # Solver: may change at run time.
-    ParamDef('precision', _SOLVER.precision,
-             'Collision precision: OBB-tree depth 0..8 or "exact" (triangles).',
-             dynamic_typing=True),
+    ParamDef('precision', precision_name(_SOLVER.precision),
+             'Collision precision: "auto" (boxes down to precision_size), OBB-tree depth 0..8'
+             ' or "exact" (triangles).', dynamic_typing=True),
+    ParamDef('precision_size', _SOLVER.precision_size,
+             'At precision auto, a segment stops at the first box it meets whose largest edge'
+             ' is at most this [m] (or at a leaf); (0, 100].', float_range=(0.0, 100.0)),
     ParamDef('propagation.attenuation', _SOLVER.attenuation,
              'att: share of the parent force a child blade receives.', float_range=(0.0, 1.0)),
     ParamDef('propagation.life_threshold', _SOLVER.life_threshold,

@@ -176,6 +176,7 @@ def solver_from_values(values: Mapping[str, Any],
     m, a, b, c = _vector(values, 'bending.weights', 4)
     changes = {
         'precision': parse_precision(values['precision']),
+        'precision_size': _float(values, 'precision_size'),
         'attenuation': _float(values, 'propagation.attenuation'),
         'life_threshold': _float(values, 'propagation.life_threshold'),
         'max_generations': _int(values, 'propagation.max_generations'),

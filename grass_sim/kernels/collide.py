@@ -2,7 +2,8 @@
 
 One thread per blade of the listed patches. Each skeleton segment descends the vehicle's OBB tree
 from the root; a node is entered only if the segment meets its box, and the descent ends at the
-precision depth (or at a leaf). At `exact` precision the segment is tested against the mesh's
+node the tree's `terminal` flags mark (a leaf, the precision depth, or at `auto` the first box
+no larger than `precision_size`). At `exact` precision the segment is tested against the mesh's
 triangles through Warp's mesh BVH (`mesh_query_ray` with the segment as a ray of length 1), which
 finds the same triangles as descending our tree to its leaves, at a fraction of the cost.
 The first terminal node (or triangle) a segment meets gives that segment's normal:
@@ -28,8 +29,13 @@ from grass_sim.kernels.types import (
 
 wp.set_module_options({'enable_backward': False})
 
-STACK_SIZE = 16
-"""Enough for precision <= 8: a depth-first descent to depth d holds at most d + 1 entries."""
+STACK_SIZE = 24
+"""A depth-first descent to depth d holds at most d + 1 entries, and it pushes a node's children
+only below depth STACK_SIZE - 1 (`MAX_DESCENT_DEPTH`): enough for every built-in tree (the
+tank's is 18 deep) and for `auto` on trees up to that deep."""
+MAX_DESCENT_DEPTH = STACK_SIZE - 1
+"""Deepest node a descent reaches: the host marks every node this deep terminal
+(`SolverTrample`'s terminal flags), so the stack never overflows."""
 Stack = wp.types.vector(length=STACK_SIZE, dtype=wp.int32)
 
 
@@ -99,12 +105,12 @@ def sphere_misses_box(mid: wp.vec3, radius: float, center: wp.vec3, axes: wp.mat
 
 @wp.func
 def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp.vec3,
-                 hi: wp.vec3, tree: ObbTreeArrays, max_depth: int, eqn_min: float) -> wp.vec4:
+                 hi: wp.vec3, tree: ObbTreeArrays, eqn_min: float) -> wp.vec4:
     """All segments of blade b down the tree at once; returns (sum of normals, hit count).
 
     A segment enters a node only if it met the parent's box; its descent ends at the first
-    terminal node (precision depth or leaf) it meets, in depth-first left-to-right order. The
-    blade's AABB [lo, hi] against each node's AABB rejects whole subtrees cheaply. An inner
+    terminal node (`tree.terminal`: leaf, precision depth or, at `auto`, size) it meets, in
+    depth-first left-to-right order. The blade's AABB [lo, hi] against each node's AABB rejects whole subtrees cheaply. An inner
     node whose box holds both children's (`children_inside`) is passed through untested: a
     segment meeting a child meets it too, so the hits are the same (tested). The normal
     of a terminal node is the direction of its EqN (eq. 8: the node acts as a single face, and
@@ -129,7 +135,7 @@ def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp
         if mask == 0 or not boxes_overlap(lo, hi, tree.lo[node], tree.hi[node]):
             continue
         push = mask
-        terminal = tree.left[node] < 0 or tree.depth[node] >= max_depth
+        terminal = tree.terminal[node] != 0
         if node == 0 and not terminal and tree.children_inside[0] != 0:
             # The root is passed through (below), but one transform of the blade's bounding
             # sphere still rejects the whole tree for the grass beside the vehicle: inside its
@@ -157,7 +163,7 @@ def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp
                 la = lb
             if hit == 0:
                 continue
-            if tree.left[node] < 0 or tree.depth[node] >= max_depth:
+            if terminal:
                 n = tree.eqn[node]
                 for s in range(segments):
                     if (hit >> s) & 1 != 0:
@@ -193,9 +199,9 @@ def box_misses_obb(mid: wp.vec3, ext: wp.vec3, center: wp.vec3, axes: wp.mat33,
 
 
 @wp.func
-def tree_may_touch(lo: wp.vec3, hi: wp.vec3, tree: ObbTreeArrays, max_depth: int) -> bool:
+def tree_may_touch(lo: wp.vec3, hi: wp.vec3, tree: ObbTreeArrays) -> bool:
     """Can a segment inside the map-frame box [lo, hi] meet a terminal node of the descent
-    (`descend_tree`) at max_depth? False only if every path from the root to such a node has a
+    (`descend_tree`, `tree.terminal`)? False only if every path from the root to such a node has a
     box that [lo, hi] misses: a segment meets every box on its path that the descent tests,
     and a box that holds its children (`children_inside`) holds whatever a segment meets in
     them, so testing it too only prunes what the descent could never hit."""
@@ -211,7 +217,7 @@ def tree_may_touch(lo: wp.vec3, hi: wp.vec3, tree: ObbTreeArrays, max_depth: int
             continue
         if box_misses_obb(mid, ext, tree.center[node], tree.axes[node], tree.half[node]):
             continue
-        if tree.left[node] < 0 or tree.depth[node] >= max_depth:
+        if tree.terminal[node] != 0:
             return True
         if sp + 2 > STACK_SIZE:
             return True
@@ -253,7 +259,7 @@ def clear_contact(b: int, contacts: BladeContacts):
 @wp.func
 def collide_blade(b: int, blades_per_patch: int, nodes: wp.array2d(dtype=wp.vec3),
                   segments: int, control: wp.array2d(dtype=wp.float32), vehicle: int,
-                  tree: ObbTreeArrays, max_depth: int, exact: int, eqn_min: float,
+                  tree: ObbTreeArrays, exact: int, eqn_min: float,
                   accumulate: int, contacts: BladeContacts,
                   patch_hit: wp.array(dtype=wp.int32)):
     """Blade b against one vehicle (see `collide_segments`)."""
@@ -276,7 +282,7 @@ def collide_blade(b: int, blades_per_patch: int, nodes: wp.array2d(dtype=wp.vec3
         hits = exact_hits(nodes, b, segments, world_to_vehicle,
                           wp.quat_inverse(world_to_vehicle.q), tree.mesh)
     else:
-        hits = descend_tree(nodes, b, segments, lo, hi, tree, max_depth, eqn_min)
+        hits = descend_tree(nodes, b, segments, lo, hi, tree, eqn_min)
     count = int(hits[3])
     if count > 0:
         n_world = wp.vec3(hits[0], hits[1], hits[2]) / float(count)
@@ -296,7 +302,7 @@ def collide_blade(b: int, blades_per_patch: int, nodes: wp.array2d(dtype=wp.vec3
 def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_patch: int,
                      nodes: wp.array2d(dtype=wp.vec3), segments: int,
                      control: wp.array2d(dtype=wp.float32), vehicle: int,
-                     tree: ObbTreeArrays, max_depth: int, exact: int, eqn_min: float,
+                     tree: ObbTreeArrays, exact: int, eqn_min: float,
                      accumulate: int, contacts: BladeContacts,
                      patch_hit: wp.array(dtype=wp.int32), gate: wp.array(dtype=wp.int32),
                      use_gate: int):
@@ -314,15 +320,15 @@ def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_pe
     b = gated_blade(wp.tid() + start, patch_list, blades_per_patch, gate, use_gate)
     if b < 0:
         return
-    collide_blade(b, blades_per_patch, nodes, segments, control, vehicle, tree, max_depth, exact,
-                  eqn_min, accumulate, contacts, patch_hit)
+    collide_blade(b, blades_per_patch, nodes, segments, control, vehicle, tree, exact, eqn_min,
+                  accumulate, contacts, patch_hit)
 
 
 @wp.kernel
 def collide_patches(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_patch: int,
                     nodes: wp.array2d(dtype=wp.vec3), segments: int,
                     control: wp.array2d(dtype=wp.float32), vehicle: int,
-                    tree: ObbTreeArrays, max_depth: int, exact: int, eqn_min: float,
+                    tree: ObbTreeArrays, exact: int, eqn_min: float,
                     accumulate: int, contacts: BladeContacts,
                     patch_hit: wp.array(dtype=wp.int32), bounds_lo: wp.array(dtype=wp.vec3),
                     bounds_hi: wp.array(dtype=wp.vec3), bounds_valid: wp.array(dtype=wp.int32)):
@@ -353,13 +359,11 @@ def collide_patches(patch_list: wp.array(dtype=wp.int32), start: int, blades_per
         bounds_lo[p] = lo
         bounds_hi[p] = hi
         bounds_valid[p] = 1
-    terminal_depth = max_depth
-    if exact != 0:
-        terminal_depth = 0          # only the root box is placed; it holds every triangle
-    if tree_may_touch(lo, hi, tree, terminal_depth):
+    # (At `exact` the host marks only the root terminal: it holds every triangle.)
+    if tree_may_touch(lo, hi, tree):
         for b in range(b0, b0 + blades_per_patch):
-            collide_blade(b, blades_per_patch, nodes, segments, control, vehicle, tree,
-                          max_depth, exact, eqn_min, accumulate, contacts, patch_hit)
+            collide_blade(b, blades_per_patch, nodes, segments, control, vehicle, tree, exact,
+                          eqn_min, accumulate, contacts, patch_hit)
     elif accumulate == 0:
         for b in range(b0, b0 + blades_per_patch):
             clear_contact(b, contacts)

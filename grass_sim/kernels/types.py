@@ -70,6 +70,10 @@ class ObbTreeArrays:
     """Depth of each node (the root's is 0)."""
     children_inside: wp.array(dtype=wp.int32)
     """1 where the node's box holds both children's boxes (the descent passes it untested)."""
+    terminal: wp.array(dtype=wp.int32)
+    """1 where a descent stops at the current precision (`ObbTree.terminal`: a leaf, the
+    precision depth, or at `auto` a box no larger than `precision_size`); set per precision by
+    the solver (`SolverTrample.tree_arrays`), the model's own instance marks the leaves."""
     center: wp.array(dtype=wp.vec3)
     """Box centres this step, map frame [m]."""
     axes: wp.array(dtype=wp.mat33)

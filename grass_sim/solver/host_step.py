@@ -82,14 +82,15 @@ class HostStep:
         (`cull_window`), the same test; the control
         row must be written. A vehicle standing still gets its last mask."""
         culler, precision = self._culler, self.config.precision
-        last = culler.cached(control, precision)
+        size = self.config.precision_size
+        last = culler.cached(control, precision, size)
         if last is not None:
             return last
         if not self.cull or not self._cpu:
             return self.contact_mask(control)
         self.place(control, recorded=True)
         self._placed.add(control.index)
-        cells, window, cut = culler.contact_window(control, precision)
+        cells, window, cut = culler.contact_window(control, precision, size)
         mask = np.zeros(self._patch_shape, dtype=bool)
         if window is not None:
             x0, x1, y0, y1 = window
@@ -107,7 +108,7 @@ class HostStep:
                 self.model.vehicles[control.index].arrays, self._mask_flags])
             flags = self._mask_flags.numpy().reshape(self._patch_shape)
             mask[y0:y1, x0:x1] = flags[y0:y1, x0:x1] != 0
-        culler.remember(control, precision, mask, cells)
+        culler.remember(control, precision, mask, cells, size)
         return mask, cells
 
     def _host_stages(self, state: GrassState, moving: list[VehicleControl],

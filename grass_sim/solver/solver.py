@@ -19,10 +19,10 @@ import math
 import numpy as np
 import warp as wp
 
-from grass_sim.config import EXACT_DEPTH, SolverConfig
+from grass_sim.config import AUTO_DEPTH, EXACT_DEPTH, SolverConfig
 from grass_sim.core.control import control_row, VehicleControl
-from grass_sim.core.culling import ContactCuller, CULL_DEPTH, dilate
-from grass_sim.core.model import GrassModel
+from grass_sim.core.culling import ContactCuller, CULL_DEPTH, descent_terminal, dilate
+from grass_sim.core.model import GrassModel, with_terminal
 from grass_sim.core.state import GrassState
 from grass_sim.kernels.collide import clear_contacts, collide_segments, place_boxes
 from grass_sim.kernels.deform import deform_blades
@@ -30,13 +30,14 @@ from grass_sim.kernels.geometry import GATE_MASK, GATE_NONE
 from grass_sim.kernels.guard import find_nonfinite, restore_blades
 from grass_sim.kernels.propagate import propagate_frontier, propagate_generation
 from grass_sim.kernels.trampling import mark_listed, patch_flattened
-from grass_sim.kernels.types import CONTROL_WIDTH, SCALAR_SPRING
+from grass_sim.kernels.types import CONTROL_WIDTH, ObbTreeArrays, SCALAR_SPRING
 from grass_sim.solver.host_step import HostStep
 from grass_sim.solver.resident_step import ResidentStep
 from grass_sim.solver.scheduling import Scheduler
 from grass_sim.solver.state_cache import cache_of, SolverCache
 from grass_sim.solver.stats import StepStats
 from grass_sim.tolerances import SETTLE_EPS
+from grass_sim.vehicle import ObbTree
 
 __all__ = ['SolverTrample', 'StepStats']
 
@@ -108,6 +109,9 @@ class SolverTrample(HostStep, ResidentStep):
         self._active = wp.zeros(count, dtype=wp.int32, device=d)
         self._mask_flags = wp.zeros(count, dtype=wp.int32, device=d)
         self._cuts: dict[tuple, wp.array] = {}
+        self._trees: dict[tuple, tuple[ObbTreeArrays, int]] = {}
+        """Per vehicle and precision: its `ObbTreeArrays` with that precision's terminal flags
+        (`tree_arrays`)."""
         self._placed: set[int] = set()
         """Vehicles whose boxes this host step has placed already."""
         self.blade_level: np.ndarray | None = None
@@ -134,7 +138,8 @@ class SolverTrample(HostStep, ResidentStep):
     def contact_mask(self, control: VehicleControl) -> tuple[np.ndarray, int]:
         """Patches whose blades can reach the vehicle, and the cells culled in
         (`ContactCuller.contact_mask` at the current precision)."""
-        return self._culler.contact_mask(control, self.config.precision)
+        return self._culler.contact_mask(control, self.config.precision,
+                                         self.config.precision_size)
 
     def cache(self, state: GrassState) -> SolverCache:
         """What this solver keeps of `state` between steps (made on first use)."""
@@ -289,18 +294,43 @@ class SolverTrample(HostStep, ResidentStep):
         by a recorded launch: not while a CUDA graph is being captured)."""
         veh = self.model.vehicles[control.index]
         params = [veh.arrays, self._control, control.index]
-        dim = self._placed_nodes(veh.tree)
+        dim = self._tree_entry(control.index)[1]
         if recorded:
             self._sched.launches.launch(place_boxes, 'place', dim, [], params)
         else:
             wp.launch(place_boxes, dim=dim, inputs=params, device=self.model.device)
 
-    def _placed_nodes(self, tree) -> int:
-        """Nodes a descent to this precision can visit: those of depth <= precision, a prefix
-        of the breadth-first node order (exact precision tests only the root box, and the
-        contact mask's cut, `_step_mask`, goes to CULL_DEPTH)."""
-        depth = CULL_DEPTH if self.config.precision >= EXACT_DEPTH else self.config.precision
+    def _placed_nodes(self, tree: ObbTree) -> int:
+        """Nodes a descent at this precision can visit: those of depth <= precision (at `auto`
+        <= the deepest node it stops at), a prefix of the breadth-first node order (exact
+        precision tests only the root box, and the contact mask's cut, `_step_mask`, goes to
+        CULL_DEPTH; at `auto` that cut is never below the descent's nodes)."""
+        cfg = self.config
+        if cfg.precision == AUTO_DEPTH:
+            stops = tree.frontier(descent_terminal(tree, cfg.precision, cfg.precision_size))
+            depth = int(tree.depth[stops].max())
+        else:
+            depth = CULL_DEPTH if cfg.precision >= EXACT_DEPTH else cfg.precision
         return int(np.searchsorted(tree.depth, depth, side='right'))
+
+    def tree_arrays(self, index: int) -> ObbTreeArrays:
+        """Vehicle `index`'s `ObbTreeArrays` for this precision: the model's arrays, with the
+        terminal flags of `descent_terminal` (one instance per precision, kept: recorded
+        launches and captured graphs hold it)."""
+        return self._tree_entry(index)[0]
+
+    def _tree_entry(self, index: int) -> tuple[ObbTreeArrays, int]:
+        """(`tree_arrays`, `_placed_nodes`) of vehicle `index` at this precision."""
+        cfg = self.config
+        key = (index, cfg.precision,
+               cfg.precision_size if cfg.precision == AUTO_DEPTH else None)
+        hit = self._trees.get(key)
+        if hit is None:
+            veh = self.model.vehicles[index]
+            terminal = descent_terminal(veh.tree, cfg.precision, cfg.precision_size)
+            hit = self._trees[key] = (with_terminal(veh.arrays, terminal, self.model.device),
+                                      self._placed_nodes(veh.tree))
+        return hit
 
     def collide(self, state: GrassState, control: VehicleControl, patches: wp.array,
                 count: int, *, accumulate: bool = False, gate: Gate = None,
@@ -322,8 +352,8 @@ class SolverTrample(HostStep, ResidentStep):
         (see `collide`); the first adds the gate, the second the kept patch boxes."""
         model, cfg = self.model, self.config
         return [state.nodes, model.segments, self._control, index,
-                model.vehicles[index].arrays, min(cfg.precision, EXACT_DEPTH),
-                int(cfg.precision >= EXACT_DEPTH), cfg.eqn_min, int(accumulate),
+                self.tree_arrays(index), int(cfg.precision >= EXACT_DEPTH), cfg.eqn_min,
+                int(accumulate),
                 self.cache(state).contacts, self._patch_hit]
 
     def propagate(self, state: GrassState, patches: wp.array, count: int,

@@ -18,12 +18,14 @@ import trimesh
 
 from grass_sim.errors import MeshError
 from grass_sim.vehicle.tank import build_tank_mesh
+from grass_sim.vehicle.wheeled import build_rover_mesh, build_tractor_mesh
 
 BUILTIN_PREFIX = 'builtin:'
 """Prefix of a built-in mesh source, e.g. `builtin:tank`."""
 
-BUILTIN_MESHES: dict[str, Callable[[], trimesh.Trimesh]] = {'tank': build_tank_mesh}
-"""Built-in meshes by name."""
+BUILTIN_MESHES: dict[str, Callable[[], trimesh.Trimesh]] = {
+    'tank': build_tank_mesh, 'rover': build_rover_mesh, 'tractor': build_tractor_mesh}
+"""Built-in meshes by name (`vehicle.tank`, `vehicle.wheeled`)."""
 
 SUPPORTED_FORMATS = ('stl', 'obj', 'ply', 'off', 'glb', 'gltf')
 """File extensions (lower case, no dot) that `load_vehicle_mesh` reads."""

@@ -142,6 +142,41 @@ class ObbTree:
         mask = (self.depth == depth) | (self.is_leaf & (self.depth < depth))
         return np.flatnonzero(mask).astype(np.int32)
 
+    def terminal(self, depth: int, size: float | None = None) -> np.ndarray:
+        """(N,) bool: the nodes where a descent stops (paper §3.2's precision, by size too).
+
+        Args:
+            depth: A node this deep or deeper is terminal (>= 0; 0 = the root).
+            size: With a size [m], a node whose box's largest edge (2 * max half extent, pad
+                included) is at most `size` is terminal too (`auto` precision).
+
+        Returns:
+            leaf, or depth >= `depth`, or (with `size`) largest edge <= `size`.
+        """
+        out = self.is_leaf | (self.depth >= depth)
+        if size is not None:
+            out |= 2.0 * self.half.astype(np.float64).max(axis=1) <= size
+        return out
+
+    def frontier(self, terminal: np.ndarray) -> np.ndarray:
+        """The terminal nodes a descent that stops at `terminal` nodes can reach.
+
+        Args:
+            terminal: (N,) bool, e.g. from `terminal`.
+
+        Returns:
+            (K,) int32 node indices, ascending: the terminal nodes none of whose ancestors is
+            terminal; their triangle ranges cover every triangle exactly once (for
+            `terminal(d)` these are `cut(d)`).
+        """
+        reach = np.zeros(self.node_count, dtype=bool)
+        reach[0] = True
+        for d in range(self.max_depth):         # breadth first: parents before children
+            open_ = np.flatnonzero((self.depth == d) & reach & ~terminal)
+            reach[self.left[open_]] = True
+            reach[self.right[open_]] = True
+        return np.flatnonzero(reach & terminal).astype(np.int32)
+
     def children_inside(self, tol: float = 1.0e-5) -> np.ndarray:
         """(N,) bool: True where both children's boxes lie inside the node's own box.
 
