@@ -21,15 +21,16 @@ box only) or `exact` (triangles)."""
 EXACT_DEPTH = 1 << 30
 """Internal depth used for `exact`: deeper than any tree, so the descent ends at the leaves."""
 
-AUTO_DEPTH = -1
+AUTO_DEPTH = -(1 << 30)
 """Internal value of `auto`: each segment descends the tree until the node's box is no larger
 than `SolverConfig.precision_size` (or is a leaf); never a depth (`ObbTree.cut` refuses it)."""
 
 PRECISION_SIZE = 0.3
-"""Default `precision_size` [m]: a terminal box's largest edge at `auto`. Chosen by measurement
-(BENCHMARKS.md, "Precision by size"): about the spacing of 2 blades of the default field (32
-blades per metre, 3.1 cm apart) and well under the shortest blade (0.12 m), so a box around a
-0.33 m rover wheel or a tank track's edge hugs it within a blade or two."""
+"""Default `precision_size` [m]: the largest edge of a box where `auto` stops. The tallest blade
+of the default field (`FieldConfig.height_range` max): a terminal box is no longer than a blade,
+so it follows a track's or wheel's outline within a blade's length. Measured (BENCHMARKS.md,
+"Precision by size"): on the tank the map against `exact` is as close from 0.2 to 0.6 m and
+closer than precision 3; at 1 m it falls back to precision 3's."""
 
 
 def _positive(name: str, value: float) -> None:

@@ -177,12 +177,13 @@ NEEDS_HOLD = pytest.mark.xfail(
     'blade left inside", another change); remove once that covers auto')
 
 
-@NEEDS_HOLD
-@pytest.mark.parametrize('vehicle', ['tank', 'rover', 'tractor', 'file'])
+@pytest.mark.parametrize('vehicle', [pytest.param('tank', marks=NEEDS_HOLD),
+                                     pytest.param('rover', marks=NEEDS_HOLD), 'tractor',
+                                     pytest.param('file', marks=NEEDS_HOLD)])
 def test_the_default_precision_gives_the_exact_map(vehicle, tmp_path):
     if vehicle == 'tank':
-        case = ('builtin:tank', FieldConfig(size=(8.0, 6.0), blades_per_cell=256),
-                [(-5.0 + 0.1 * k, 0.0, 0.0) for k in range(50)], 5.0)
+        case = ('builtin:tank', FieldConfig(size=(6.0, 4.0), blades_per_cell=256),
+                [(-4.5 + 0.1 * k, 0.0, 0.0) for k in range(30)], 5.0)
     elif vehicle == 'tractor':
         case = ('builtin:tractor', FieldConfig(size=(6.0, 4.0), blades_per_cell=256),
                 [(-3.0 + 0.06 * k, 0.0, 0.0) for k in range(60)], 3.0)

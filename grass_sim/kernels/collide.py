@@ -110,7 +110,8 @@ def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp
 
     A segment enters a node only if it met the parent's box; its descent ends at the first
     terminal node (`tree.terminal`: leaf, precision depth or, at `auto`, size) it meets, in
-    depth-first left-to-right order. The blade's AABB [lo, hi] against each node's AABB rejects whole subtrees cheaply. An inner
+    depth-first left-to-right order. The blade's AABB [lo, hi] against each node's AABB
+    rejects whole subtrees cheaply. An inner
     node whose box holds both children's (`children_inside`) is passed through untested: a
     segment meeting a child meets it too, so the hits are the same (tested). The normal
     of a terminal node is the direction of its EqN (eq. 8: the node acts as a single face, and
