@@ -6,8 +6,9 @@ Here: a 16 m x 16 m field at 1,024 blades per cell (256 cells, 262,144 blades), 
 driving straight along +x at y = 0 at 5 m/s and 50 Hz from fully outside the field (x = -11.6 m)
 to fully beyond it (x = +11.6 m), levels of detail on (defaults, `blades_near_vehicles` on) with
 the viewpoint fixed 2 m off the field's south edge looking north (90 degree field of view), and
-for each precision 0..6 and `exact` the milliseconds per step (simulation only, no drawing) and
-the blades it marks touched (hit, `state.num > 0`, the union over the run) against `exact`:
+for each precision 0..6, `auto` and `exact` the milliseconds per step (simulation only, no
+drawing) and the blades it marks touched (hit, `state.num > 0`, the union over the run) against
+`exact`:
 `touched_vs_exact` = touched / touched at exact, `exact_recall` = share of exact's touched blades
 that this precision touches too. Quick mode: a 6 m x 6 m field at 256 blades per cell (9,216
 blades, 128 steps per precision).
@@ -20,13 +21,20 @@ import math
 import numpy as np
 
 from grass_sim.bench.registry import scenario, summarize
-from grass_sim.config import EXACT_DEPTH, FieldConfig, precision_name, SolverConfig, VehicleSpec
+from grass_sim.config import (
+    AUTO_DEPTH,
+    EXACT_DEPTH,
+    FieldConfig,
+    precision_name,
+    SolverConfig,
+    VehicleSpec,
+)
 from grass_sim.core.control import VehiclePose
 from grass_sim.core.lod import LodConfig
 
 PAPER_FPS = {2: 35, 3: 33, 4: 30, 5: 26}
 """The paper's mean frame rates by precision (5,000 frames each, 9800GT, drawing included)."""
-DEPTHS = (0, 1, 2, 3, 4, 5, 6, EXACT_DEPTH)
+DEPTHS = (0, 1, 2, 3, 4, 5, 6, AUTO_DEPTH, EXACT_DEPTH)
 SPEED = 5.0
 """Tank speed [m/s]."""
 DT = 0.02
@@ -59,7 +67,7 @@ def drive_through(sim, warmup: int = 5) -> tuple[list[float], np.ndarray]:
 
 @scenario('paper_table1')
 def bench_paper_table1(device: str, quick: bool) -> list[dict]:
-    """Table 1 scene: ms per step and touched blades for precisions 0..6 and exact."""
+    """Table 1 scene: ms per step and touched blades for precisions 0..6, auto and exact."""
     from grass_sim.core.simulation import Simulation
 
     field = table1_field(quick)
@@ -76,7 +84,7 @@ def bench_paper_table1(device: str, quick: bool) -> list[dict]:
     for depth in DEPTHS:
         times, touched = runs[depth]
         name = precision_name(depth)
-        extra = {'precision': 'exact' if depth >= EXACT_DEPTH else depth,
+        extra = {'precision': depth if 0 <= depth <= 8 else name,
                  'touched_blades': int(touched.sum()),
                  'touched_vs_exact': round(float(touched.sum()) / max(1, int(exact.sum())), 4),
                  'exact_recall': round(float((touched & exact).sum()) / max(1, int(exact.sum())),
