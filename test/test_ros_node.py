@@ -583,7 +583,7 @@ def test_runtime_precision_and_constants_take_effect(driven: Harness) -> None:
     driven.spin_for(0.2)
     assert node.stats()['steps'] > steps
     assert node.stats()['precision'] == 'exact'
-    assert _set(node, 'precision', 3).successful
+    assert _set(node, 'precision', 'auto').successful
     assert _set(node, 'bending.plasticity', SolverConfig().plasticity).successful
     assert node.simulation.solver_config == SolverConfig()
 
