@@ -41,7 +41,10 @@ setup(
     description='Warp simulation of grass trampled by vehicles, with a ROS 2 node, '
                 'trampling maps and MCAP recording.',
     license='Apache-2.0',
-    extras_require={'test': ['pytest', 'hypothesis', 'rosbags']},
+    # `pip install grass_sim[mujoco]`: the MuJoCo rover of `grass-sim example mujoco-rover`
+    # (requirements-test.txt pins the version CI tests with).
+    extras_require={'test': ['pytest', 'hypothesis', 'rosbags', 'mujoco>=3.17.0'],
+                    'mujoco': ['mujoco>=3.17.0']},
     entry_points={
         'console_scripts': [
             'grass-sim = grass_sim.apps.cli:main',

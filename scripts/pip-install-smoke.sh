@@ -12,6 +12,11 @@ trap 'rm -rf "$tmp"' EXIT
 "$tmp/venv/bin/pip" install -q "$PWD"
 cd "$tmp"                       # away from the checkout: the installed package, not the source
 "$tmp/venv/bin/grass-sim" --help > /dev/null
+# Without the `mujoco` extra, the MuJoCo example says in one line how to get it.
+if "$tmp/venv/bin/grass-sim" example mujoco-rover 2> "$tmp/example.err"; then
+  echo "grass-sim example mujoco-rover ran without mujoco installed" >&2; exit 1
+fi
+grep -q "pip install 'grass_sim\[mujoco\]'" "$tmp/example.err" || { cat "$tmp/example.err" >&2; exit 1; }
 "$tmp/venv/bin/python" - <<'PY'
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.core.control import VehiclePose

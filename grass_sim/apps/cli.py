@@ -1,4 +1,4 @@
-"""`grass-sim`: the command-line tool (bench, drive, demo, replay, play, recover).
+"""`grass-sim`: the command-line tool (bench, drive, demo, replay, play, recover, example).
 
 Heavy modules are imported inside the command that needs them, so `--help` is instant.
 """
@@ -182,6 +182,38 @@ def cmd_recover(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_example(args: argparse.Namespace) -> int:
+    """Run an example beside another program (`mujoco-rover`: a MuJoCo rover, grass_node)."""
+    from grass_sim.apps.examples.mujoco_rover import format_summary, run_rover
+
+    run = run_rover(duration_s=args.duration, record=args.record, device=args.device,
+                    png=args.png, log=lambda line: print(f'grass-sim example: {line}',
+                                                         file=sys.stderr, flush=True))
+    out = json.dumps(run.summary) if args.json else format_summary(run.summary)
+    print(out, file=_out(args))
+    return 0
+
+
+def _add_example(sub) -> None:
+    p = sub.add_parser(
+        'example', help='grass_node beside a vehicle simulator (mujoco-rover)',
+        description="mujoco-rover: a 50 kg skid-steer rover drives a scripted course in MuJoCo "
+        "(500 Hz), publishing /clock, /rover/odom and /rover/wheel_contacts; grass_node runs "
+        "as its own process on sim time and tramples where the rover goes. Needs the extra: "
+        "pip install 'grass_sim[mujoco]'.", formatter_class=_Help)
+    p.add_argument('name', choices=('mujoco-rover',), help='the example')
+    p.add_argument('--duration', type=float, metavar='S',
+                   help='simulated time [s] (default: the whole course, about 22 s)')
+    p.add_argument('--record', metavar='OUT.mcap', help="record the session with grass_node's "
+                   'recorder (record.path)')
+    p.add_argument('--device', default='cpu', choices=('cpu', 'cuda'),
+                   help="grass_node's Warp device")
+    p.add_argument('--png', metavar='MAP.png',
+                   help="write grass_node's map with MuJoCo's wheel contacts on top")
+    p.add_argument('--json', action='store_true', help='print the summary as one JSON object')
+    p.set_defaults(func=cmd_example)
+
+
 def _add_recover(sub) -> None:
     p = sub.add_parser(
         'recover', help='make a cut or damaged MCAP recording complete again',
@@ -229,6 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_demo(sub)
     _add_play(sub)
     _add_recover(sub)
+    _add_example(sub)
     return parser
 
 

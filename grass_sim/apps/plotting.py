@@ -13,7 +13,9 @@ from grass_sim.core.trampling_map import TramplingMap
 def save_map_png(grid: TramplingMap, path: str | Path, *,
                  tracks: Mapping[str, np.ndarray] | None = None,
                  field_rect: tuple[float, float, float, float] | None = None,
-                 title: str = 'Trampling map') -> Path:
+                 title: str = 'Trampling map',
+                 points: Mapping[str, np.ndarray] | None = None,
+                 crop: tuple[float, float, float, float] | None = None) -> Path:
     """Write the map as a PNG: flattened percent in colour, metres on the axes.
 
     Args:
@@ -22,6 +24,8 @@ def save_map_png(grid: TramplingMap, path: str | Path, *,
         tracks: Optional vehicle paths, name -> (K, 2) map-frame xy [m], drawn as lines.
         field_rect: (x0, y0, x1, y1) field outline in the map frame [m].
         title: Figure title.
+        points: Optional point sets, label -> (K, 2) map-frame xy [m], drawn as small dots.
+        crop: (x0, y0, x1, y1) map-frame window to show [m]; default the whole map.
     """
     import matplotlib
     matplotlib.use('Agg')
@@ -46,7 +50,14 @@ def save_map_png(grid: TramplingMap, path: str | Path, *,
         if xy.size:
             ax.plot(xy[:, 0], xy[:, 1], lw=0.8, ls='--', color=f'C{(i + 1) % 10}',
                     label=f'{name} path')
-    if tracks or field_rect is not None:
+    for i, (label, xy) in enumerate((points or {}).items()):
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        ax.scatter(xy[:, 0], xy[:, 1], s=1.5, color=f'C{(i + 3) % 10}', label=label,
+                   linewidths=0)
+    if crop is not None:
+        ax.set_xlim(crop[0], crop[2])
+        ax.set_ylim(crop[1], crop[3])
+    if tracks or points or field_rect is not None:
         ax.legend(loc='upper right', fontsize=8, framealpha=0.8)
     ax.set_xlabel('x [m] (map frame)')
     ax.set_ylabel('y [m] (map frame)')

@@ -1,0 +1,1 @@
+"""`grass-sim example NAME`: grass_sim beside other programs (a vehicle simulator, ...)."""
