@@ -42,7 +42,7 @@ def run(tmp_path_factory):
     try:
         result = run_rover(duration_s=DURATION_S, record=out / 'rover.mcap',
                            png=out / 'rover.png', node_params=SMALL_FIELD, device='cpu',
-                           rate=RATE)
+                           rate=RATE, startup_timeout_s=300.0)   # Warp may compile first
     finally:
         for k, v in saved.items():
             if v is None:
@@ -154,7 +154,7 @@ def test_rover_model_mass_and_mesh_follow_the_spec() -> None:
     r, w = spec.wheel_radius, spec.wheel_width
     x_half = max(0.5 * spec.wheelbase + r, 0.5 * spec.chassis[0])
     y_half = max(0.5 * spec.track + 0.5 * w, 0.5 * spec.chassis[1])
-    assert lo == pytest.approx([-x_half, -y_half, -r], abs=2e-3)     # 32-gon cylinders
+    assert lo == pytest.approx([-x_half, -y_half, -r], abs=2e-3)     # 16-gons: vertices at 0, 90 deg
     assert hi == pytest.approx([x_half, y_half, spec.clearance + spec.chassis[2] - r], abs=2e-3)
     assert mesh.is_watertight or len(mesh.split()) == 5
 

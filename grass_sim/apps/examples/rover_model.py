@@ -64,6 +64,9 @@ WHEEL_PREFIX = 'wheel_'
 """Geom names of the wheels start with this (the contact filter uses it)."""
 FLOOR = 'floor'
 """Geom name of the ground plane."""
+CYLINDER_SECTIONS = 16
+"""Sides of a wheel in the mesh: a 16-gon is within 2 % of the radius and, at precision
+`exact`, costs grass_node about 3/4 of the step time of a 32-gon for the same tracks."""
 
 
 def _f(*values: float) -> str:
@@ -141,7 +144,8 @@ def rover_mesh(model: Any, data: Any, body: str = 'base') -> Any:
         if kind == mujoco.mjtGeom.mjGEOM_BOX:
             part = trimesh.creation.box(extents=2.0 * size)
         elif kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
-            part = trimesh.creation.cylinder(radius=size[0], height=2.0 * size[1], sections=32)
+            part = trimesh.creation.cylinder(radius=size[0], height=2.0 * size[1],
+                                             sections=CYLINDER_SECTIONS)
         elif kind == mujoco.mjtGeom.mjGEOM_SPHERE:
             part = trimesh.creation.icosphere(subdivisions=2, radius=size[0])
         else:
