@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from grass_sim.apps import cli
+from grass_sim.apps.examples.mujoco_rover import format_summary
 from grass_sim.apps.examples.rover_drive import DRIVE, drive_duration, segment_at
 from grass_sim.apps.examples.rover_model import RoverSpec
 
@@ -115,6 +116,9 @@ def test_summary_and_picture(run) -> None:
     assert s['trampled_area_m2'] == pytest.approx(
         np.count_nonzero(grid.data >= 50) * grid.resolution ** 2, abs=1e-3)
     assert (out / 'rover.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    text = format_summary(s).splitlines()
+    assert text[0].split() == ['MuJoCo', 'steps', str(s['steps'])]
+    assert any(line.startswith('grass_node real-time factor') for line in text)
 
 
 @pytest.mark.timeout(600)
@@ -130,13 +134,54 @@ def test_the_recording_opens_in_rosbags(run) -> None:
         grids = [reader.deserialize(raw, c.msgtype)
                  for c, _, raw in reader.messages([conns['/grass_sim/trampling_map']])]
         assert reader.message_count == sum(1 for _ in reader.messages())
-    assert len(odoms) == result.stats['vehicles']['rover']['received']
+    sent, received = result.summary['odometry_published'], result.summary['odometry_received']
+    assert 0.5 * sent <= len(odoms) <= sent
+    # As received; the stats were taken when the map reached the last pose, so a few messages
+    # may still have waited in the node's queue (depth 10), and one received before the first
+    # /clock is counted but not recorded (nothing is, at node time 0).
+    assert abs(len(odoms) - received) <= 10, (len(odoms), received)
     last = odoms[-1]
     assert last.header.frame_id == 'map' and last.child_frame_id == 'rover/base_link'
     end = result.path[-1]
     assert math.hypot(last.pose.pose.position.x - end[0],
                       last.pose.pose.position.y - end[1]) < 0.05
     assert np.asarray(grids[-1].data).max() > TRAMPLED
+
+
+def _rotate(q: tuple[float, float, float, float], v: np.ndarray) -> np.ndarray:
+    """v rotated by the unit quaternion q = (x, y, z, w) (rotation matrix, written out)."""
+    x, y, z, w = q
+    m = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return m @ v
+
+
+@pytest.mark.timeout(600)
+def test_recorded_odometry_twist_is_in_the_child_frame(run) -> None:
+    """REP 105: rotated by the pose, the twist is the map-frame velocity that successive
+    positions show (finite differences of the recorded poses, 10 ms apart)."""
+    rosbags = pytest.importorskip('rosbags.highlevel')
+    _, out = run
+    with rosbags.AnyReader([out / 'rover.mcap']) as reader:
+        conns = [c for c in reader.connections if c.topic == '/rover/odom']
+        odoms = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages(conns)]
+    errors, turning = [], 0
+    for a, b in zip(odoms, odoms[1:]):
+        ta = a.header.stamp.sec + a.header.stamp.nanosec * 1e-9
+        tb = b.header.stamp.sec + b.header.stamp.nanosec * 1e-9
+        if abs(tb - ta - 0.01) > 1e-6:
+            continue                                  # a message the node did not receive
+        pa, pb = a.pose.pose.position, b.pose.pose.position
+        seen = np.array([pb.x - pa.x, pb.y - pa.y]) / (tb - ta)
+        o, lin = a.pose.pose.orientation, a.twist.twist.linear
+        given = _rotate((o.x, o.y, o.z, o.w), np.array([lin.x, lin.y, lin.z]))[:2]
+        errors.append(np.linalg.norm(seen - given))
+        yaw = 2.0 * math.atan2(o.z, o.w)
+        turning += abs(math.sin(yaw)) > 0.5               # heading far from the map's x
+    assert len(errors) >= 100 and turning >= 20
+    assert np.median(errors) < 0.05 and np.percentile(errors, 95) < 0.2, np.percentile(
+        errors, [50, 95])
 
 
 # ---- without ROS ----------------------------------------------------------------------------
@@ -154,9 +199,13 @@ def test_rover_model_mass_and_mesh_follow_the_spec() -> None:
     r, w = spec.wheel_radius, spec.wheel_width
     x_half = max(0.5 * spec.wheelbase + r, 0.5 * spec.chassis[0])
     y_half = max(0.5 * spec.track + 0.5 * w, 0.5 * spec.chassis[1])
-    assert lo == pytest.approx([-x_half, -y_half, -r], abs=2e-3)     # 16-gons: vertices at 0, 90 deg
+    # The wheels are 16-gons, with vertices at 0 and 90 degrees: the bounds are exact.
+    assert lo == pytest.approx([-x_half, -y_half, -r], abs=2e-3)
     assert hi == pytest.approx([x_half, y_half, spec.clearance + spec.chassis[2] - r], abs=2e-3)
-    assert mesh.is_watertight or len(mesh.split()) == 5
+    # Closed parts: the volume is the chassis box's plus four 16-gon prisms'.
+    polygon = 0.5 * 16 * r * r * math.sin(2.0 * math.pi / 16)
+    assert mesh.volume == pytest.approx(
+        math.prod(spec.chassis) + 4 * polygon * w, rel=1e-6)
 
 
 def test_scripted_drive_goes_straight_then_closes_a_circle() -> None:
