@@ -231,3 +231,13 @@ def test_without_mujoco_the_command_says_how_to_get_it(monkeypatch, capsys) -> N
     assert cli.main(['example', 'mujoco-rover', '--duration', '1']) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["grass-sim: error: MuJoCo is not installed: pip install 'grass_sim[mujoco]'"]
+
+
+def test_bad_duration_and_unwritable_outputs_are_one_line_before_the_run(tmp_path, capsys):
+    assert cli.main(['example', 'mujoco-rover', '--duration', '-1']) == 2
+    blocker = tmp_path / 'file'
+    blocker.write_text('')
+    assert cli.main(['example', 'mujoco-rover', '--record', str(blocker / 'x.mcap')]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith('grass-sim: error: ') for line in err)
+    assert '--duration' in err[0] and '--record' in err[1] and 'grass_node' not in err[1]

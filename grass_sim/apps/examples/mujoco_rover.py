@@ -32,6 +32,7 @@ from grass_sim.apps.examples.rover_drive import drive_duration
 from grass_sim.apps.examples.rover_model import export_mesh, rover_mesh, RoverSpec
 from grass_sim.apps.examples.rover_sim import import_mujoco, RoverSim
 from grass_sim.errors import GrassSimError, ParameterError
+from grass_sim.paths import check_writable
 
 ODOM_HZ = 100.0
 """Odometry and /clock rate [Hz of sim time]."""
@@ -153,6 +154,7 @@ def run_rover(*, duration_s: float | None = None, record: str | Path | None = No
     Raises:
         GrassSimError: MuJoCo missing (how to install it), grass_node failed or fell silent.
         ParameterError: A bad duration or rate.
+        OutputError: `record` or `png` cannot be written (checked before the run).
     """
     import_mujoco()                        # first: without it, one line saying how to get it
     from grass_sim.apps.examples import rover_ros
@@ -162,6 +164,9 @@ def run_rover(*, duration_s: float | None = None, record: str | Path | None = No
         raise ParameterError(f'--duration must be a number of seconds > 0, got {duration_s}')
     if not (0.0 < rate < 1e3):
         raise ParameterError(f'rate must be > 0, got {rate}')
+    for path, what in ((record, '--record'), (png, '--png')):
+        if path is not None:
+            check_writable(path, what)     # before the run, not after it
     sim = RoverSim(RoverSpec(), x=START[0], y=START[1], yaw=START[2])
     record_path = Path(record).resolve() if record else None
     with tempfile.TemporaryDirectory(prefix='grass_sim_rover_') as tmp:
