@@ -163,8 +163,9 @@ def write_node_params(path: Path, *, mesh: Path, device: str, record: Path | Non
         f'vehicles.{VEHICLE}.mesh': str(mesh),
         'frame_id': FRAME,
         'device': device,
-        # Triangle-exact collision: at the default OBB-tree depth (3) the boxes of 0.33 m
-        # wheels leave only faint tracks (max ~25 % flattened vs ~80 % exact).
+        # Triangle-exact collision: at the default `auto` (and at depth 3) the 0.33 m wheels
+        # leave only faint tracks (at most ~20 % flattened against ~85 % exact): a blade
+        # wholly inside a wheel's box springs back, exact holds it (its inside test).
         'precision': PRECISION,
     }
     if record is not None:
