@@ -164,10 +164,9 @@ class _Driver:
                 gate.counts['received'] += 1
                 gate.counts['rejected'] += 1
                 continue
-            pose, angular = pose_from_fields(m.position, m.orientation, m.body_velocity,
-                                             m.body_angular)
-            if gate.offer(pose, m.stamp_ns, m.frame_id, m.log_time_ns,
-                          angular_velocity=angular).accepted:
+            pose = pose_from_fields(m.position, m.orientation, m.body_velocity,
+                                    m.body_angular)
+            if gate.offer(pose, m.stamp_ns, m.frame_id, m.log_time_ns).accepted:
                 self._accepted_at = m.log_time_ns
         pose = gate.take()
         if pose is not None and t_ns - self._accepted_at > POSE_TIMEOUT_S * 1e9:

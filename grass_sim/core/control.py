@@ -2,19 +2,21 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 import math
 
 import numpy as np
 
 from grass_sim.kernels.types import (
     COL_ACTIVE,
+    COL_ANGULAR,
     COL_POSITION,
     COL_ROTATION,
     COL_SPEED,
     COL_TO_VEHICLE_P,
     COL_TO_VEHICLE_Q,
     COL_TRAVEL,
+    COL_VELOCITY,
     CONTROL_WIDTH,
 )
 
@@ -31,12 +33,16 @@ class VehiclePose:
         reseed: True for a pose that does not continue the vehicle's motion (a teleport, see
             `grass_sim.core.inputs`): the simulation derives no velocity across it and gives the
             vehicle zero velocity (no force) until its next distinct pose.
+        angular_velocity: Angular velocity (wx, wy, wz) [rad/s] of the vehicle in the map
+            frame, or None to derive it from successive poses (each of the two velocities
+            is derived when it is not given).
     """
 
     position: tuple[float, float, float]
     orientation: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
     velocity: tuple[float, float, float] | None = None
     reseed: bool = False
+    angular_velocity: tuple[float, float, float] | None = None
 
     @classmethod
     def from_xy_yaw(cls, x: float, y: float, yaw: float, speed: float | None = None
@@ -53,8 +59,10 @@ class VehiclePose:
             p = tuple(float(v) for v in self.position)
             q = tuple(float(v) for v in self.orientation)
             v = None if self.velocity is None else tuple(float(c) for c in self.velocity)
+            w = None if self.angular_velocity is None else tuple(
+                float(c) for c in self.angular_velocity)
         except (TypeError, ValueError):
-            return 'position, orientation and velocity must be numbers'
+            return 'position, orientation, velocity and angular velocity must be numbers'
         if len(p) != 3 or len(q) != 4:
             return 'position must have 3 and orientation 4 components'
         if not all(map(math.isfinite, p)):
@@ -65,6 +73,8 @@ class VehiclePose:
             return 'zero quaternion'
         if v is not None and (len(v) != 3 or not all(map(math.isfinite, v))):
             return f'non-finite velocity {v}'
+        if w is not None and (len(w) != 3 or not all(map(math.isfinite, w))):
+            return f'non-finite angular velocity {w}'
         return None
 
     def rotation(self) -> np.ndarray:
@@ -90,7 +100,23 @@ class VehicleControl:
     position: np.ndarray
     """Vehicle origin in the map frame, (3,) float64 [m]."""
     velocity: np.ndarray
-    """Velocity in the map frame, (3,) float64 [m/s]."""
+    """Velocity of the vehicle origin in the map frame, (3,) float64 [m/s]."""
+    angular_velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """Angular velocity in the map frame, (3,) float64 [rad/s]: a point at r [m] from the
+    origin (map frame) moves at velocity + angular_velocity x r."""
+
+    def stands_still(self) -> bool:
+        """True when no point of the vehicle moves (v = 0 and w = 0)."""
+        return not (np.any(self.velocity) or np.any(self.angular_velocity))
+
+    def speed_bound(self, radius: float) -> float:
+        """The largest speed [m/s] of a point within `radius` [m] of the origin,
+        |v| + |w| radius (|w x r| <= |w| |r|); |v| exactly for a vehicle that does not turn."""
+        speed = math.hypot(*self.velocity.tolist())
+        wx, wy, wz = self.angular_velocity.tolist()
+        if wx == 0.0 and wy == 0.0 and wz == 0.0:
+            return speed
+        return speed + math.sqrt(wx * wx + wy * wy + wz * wz) * radius
 
 
 def quat_from_rotation(r) -> tuple[float, float, float, float]:
@@ -137,4 +163,6 @@ def control_row(c: VehicleControl) -> list[float]:
     row[COL_SPEED] = math.sqrt(vx * vx + vy * vy + vz * vz)
     row[COL_TRAVEL:COL_TRAVEL + 3] = [vx / norm, vy / norm, 0.0] if norm > 1e-9 else [vx, vy, 0.0]
     row[COL_ACTIVE] = 1.0
+    row[COL_VELOCITY:COL_VELOCITY + 3] = [vx, vy, vz]
+    row[COL_ANGULAR:COL_ANGULAR + 3] = [float(w) for w in c.angular_velocity]
     return row

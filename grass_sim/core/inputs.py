@@ -26,7 +26,8 @@ An accepted pose waits for the next step (`take`): `applied` when a step takes i
 
 and teleports <= applied + superseded + (1 if a pose waits else 0).
 
-`VelocityEstimate` derives a vehicle's velocity from its successive poses when none is given.
+`VelocityEstimate` derives a vehicle's linear and angular velocity from its successive poses
+when they are not given.
 
 Positions are in the field frame [m], velocities in the field frame [m/s], angular rates
 [rad/s], stamps and clock times in integer nanoseconds of the same clock.
@@ -154,12 +155,13 @@ class PoseGate:
             frame: Its header frame.
             now_ns: The clock's now [ns], or None when the clock has not started (sim time
                 before the first /clock): then no stamp is in the future.
-            angular_velocity: Given angular velocity (wx, wy, wz) [rad/s], or None.
+            angular_velocity: Given angular velocity (wx, wy, wz) [rad/s] in place of the
+                pose's `angular_velocity` (kept on the pose), or None for the pose's own.
             leftover: The caller knows the stamp dates from before a backward clock jump.
 
         Returns:
             The decision; when accepted, `pose` is the pose as kept (a teleport is kept with
-            `reseed` set and no velocity).
+            `reseed` set and no velocities).
         """
         counts = self.counts
         counts['received'] += 1
@@ -172,15 +174,19 @@ class PoseGate:
         tolerance_ns = self.limits.future_tolerance_s * 1e9
         if now_ns is not None and stamp_ns - now_ns > tolerance_ns:
             return self._drop('future', 'dropped_future')
+        if angular_velocity is not None:
+            pose = replace(pose, angular_velocity=tuple(angular_velocity))
         problem = (pose.problem() or self.limits.speed_problem(pose.velocity)
-                   or self.limits.rate_problem(angular_velocity))
+                   or self.limits.rate_problem(pose.angular_velocity))
         if problem is not None:
             return self._drop(problem, 'rejected')
         teleport = self._is_teleport(pose, stamp_ns)
-        if teleport or (self.fresh and self.pose is not None and self.pose.reseed):
-            # A teleport, or a pose replacing one the core has not seen yet: it still spans
-            # the jump from the core's point of view.
-            pose = replace(pose, velocity=None if teleport else pose.velocity, reseed=True)
+        if teleport:
+            pose = replace(pose, velocity=None, angular_velocity=None, reseed=True)
+        elif self.fresh and self.pose is not None and self.pose.reseed:
+            # A pose replacing one the core has not seen yet: it still spans the jump from
+            # the core's point of view.
+            pose = replace(pose, reseed=True)
         if teleport:
             counts['teleports'] += 1
         if self.fresh:
@@ -244,14 +250,14 @@ def _rotate(q: Sequence[float], v: Sequence[float]) -> tuple[float, float, float
 
 def pose_from_fields(position: Sequence[float], orientation: Sequence[float],
                      body_linear: Sequence[float] | None = None,
-                     body_angular: Sequence[float] | None = None
-                     ) -> tuple[VehiclePose, tuple[float, float, float] | None]:
-    """A pose message's fields as a `VehiclePose` in the header frame, and its angular velocity.
+                     body_angular: Sequence[float] | None = None) -> VehiclePose:
+    """A pose message's fields as a `VehiclePose` in the header frame, with its velocities.
 
     The one conversion of the node and the replay. An Odometry twist (`body_linear` [m/s],
     `body_angular` [rad/s]) is given in the child (vehicle) frame (REP 105) and is rotated
-    into the header frame by the pose's orientation (normalised); PoseStamped passes None for
-    both (the core derives the velocity). Nothing is refused here: `PoseGate.offer` decides,
+    into the header frame by the pose's orientation (normalised): `velocity` and
+    `angular_velocity` of the pose. PoseStamped passes None for both (the core derives them
+    from successive poses). Nothing is refused here: `PoseGate.offer` decides,
     so values that cannot be rotated (a non-finite or zero quaternion, a non-finite twist) are
     passed on as they are, for the gate to reject with the reason.
     """
@@ -268,56 +274,93 @@ def pose_from_fields(position: Sequence[float], orientation: Sequence[float],
             return _rotate(pose.orientation, values)
         return values
 
-    linear = to_header(body_linear)
-    if linear is not None:
-        pose = replace(pose, velocity=linear)
-    return pose, to_header(body_angular)
+    return replace(pose, velocity=to_header(body_linear),
+                   angular_velocity=to_header(body_angular))
 
 
 def held_still(pose: VehiclePose) -> VehiclePose:
-    """The pose with zero velocity: a vehicle whose poses stopped coming (POSE_TIMEOUT_S)."""
-    return replace(pose, velocity=(0.0, 0.0, 0.0))
+    """The pose with zero velocities (linear and angular): a vehicle whose poses stopped
+    coming (POSE_TIMEOUT_S)."""
+    return replace(pose, velocity=(0.0, 0.0, 0.0), angular_velocity=(0.0, 0.0, 0.0))
+
+
+def relative_rotation_rate(q0: Sequence[float], q1: Sequence[float], elapsed: float
+                           ) -> tuple[float, float, float]:
+    """The constant angular velocity [rad/s] (map frame) that turns orientation q0 into q1
+    (unit quaternions x y z w, vehicle -> map) in `elapsed` [s]: the axis-angle of the
+    relative rotation q1 q0* (R1 = R_rel R0, so its axis is in the map frame), the shorter way
+    round, over the elapsed time. Exactly 0 for equal orientations."""
+    x0, y0, z0, w0 = (float(c) for c in q0)
+    x1, y1, z1, w1 = (float(c) for c in q1)
+    # q1 * conj(q0), conj(q0) = (-x0, -y0, -z0, w0).
+    x = -w1 * x0 + x1 * w0 - y1 * z0 + z1 * y0
+    y = -w1 * y0 + y1 * w0 - z1 * x0 + x1 * z0
+    z = -w1 * z0 + z1 * w0 - x1 * y0 + y1 * x0
+    w = w1 * w0 + x1 * x0 + y1 * y0 + z1 * z0
+    if w < 0.0:                 # q and -q are the same rotation: take the shorter way
+        x, y, z, w = -x, -y, -z, -w
+    s = math.sqrt(x * x + y * y + z * z)
+    if s == 0.0:
+        return 0.0, 0.0, 0.0
+    k = 2.0 * math.atan2(s, w) / (s * elapsed)
+    return x * k, y * k, z * k
 
 
 class VelocityEstimate:
-    """Velocity from successive distinct poses of one vehicle (map frame, m/s).
+    """Linear (m/s) and angular (rad/s) velocity from successive distinct poses of one vehicle,
+    map frame.
 
-    Between distinct poses the last estimate holds; once a pose has stayed the same for longer
-    than 2.5 times the last interval between distinct poses (at least 0.1 s), the vehicle has
-    stopped and the estimate drops to zero. A distinct pose that would give a speed above
-    `max_speed` (or that is marked `reseed`) is a teleport: the estimate restarts there at zero.
+    A pose is distinct when its position or its orientation differs from the last one. The
+    linear velocity is the displacement over the elapsed time, the angular velocity the
+    relative rotation over it (`relative_rotation_rate`). Between distinct poses the last
+    estimates hold; once a pose has stayed the same for longer than 2.5 times the last
+    interval between distinct poses (at least 0.1 s), the vehicle has stopped and both drop
+    to zero. A distinct pose that would give a speed above `max_speed` or an angular rate above
+    `max_rate` (or that is marked `reseed`) is a teleport: the estimates restart there at zero.
     """
 
     def __init__(self) -> None:
         self.position: np.ndarray | None = None
+        self.orientation: tuple[float, ...] | None = None
         self.elapsed = 0.0
         self.interval = 0.0
         self.velocity = np.zeros(3)
+        self.angular = np.zeros(3)
 
     def update(self, position: np.ndarray, dt: float, max_speed: float = math.inf,
-               reseed: bool = False) -> tuple[np.ndarray, bool]:
-        """Take this step's position [m] after dt [s]; return (velocity [m/s], teleported)."""
+               reseed: bool = False, orientation: Sequence[float] = (0.0, 0.0, 0.0, 1.0),
+               max_rate: float = math.inf) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Take this step's position [m] and orientation (quaternion x y z w, vehicle -> map)
+        after dt [s]; return (velocity [m/s], angular velocity [rad/s], teleported)."""
         self.elapsed += dt
+        orientation = _unit(orientation)
         if self.position is None:
             self.position = position
+            self.orientation = orientation
             self.elapsed = 0.0
-        elif not np.array_equal(position, self.position):
+        elif not (np.array_equal(position, self.position) and orientation == self.orientation):
             if not reseed and self.elapsed > 0.0:
                 with np.errstate(over='ignore', invalid='ignore'):
                     velocity = (position - self.position) / self.elapsed
                 vx, vy, vz = velocity.tolist()
-                reseed = not math.sqrt(vx * vx + vy * vy + vz * vz) <= max_speed
+                angular = relative_rotation_rate(self.orientation, orientation, self.elapsed)
+                wx, wy, wz = angular
+                reseed = not (math.sqrt(vx * vx + vy * vy + vz * vz) <= max_speed
+                              and math.sqrt(wx * wx + wy * wy + wz * wz) <= max_rate)
                 if not reseed:
                     self.velocity = velocity
+                    self.angular = np.array(angular)
+            self.position = position
+            self.orientation = orientation
             if reseed:
                 self.velocity = np.zeros(3)
+                self.angular = np.zeros(3)
                 self.interval = 0.0
-                self.position = position
                 self.elapsed = 0.0
-                return self.velocity, True
+                return self.velocity, self.angular, True
             self.interval = self.elapsed
-            self.position = position
             self.elapsed = 0.0
         elif self.elapsed > max(2.5 * self.interval, 0.1):
             self.velocity = np.zeros(3)
-        return self.velocity, False
+            self.angular = np.zeros(3)
+        return self.velocity, self.angular, False

@@ -158,24 +158,31 @@ class Simulation:
     def _control(self, name: str, pose: VehiclePose, dt: float
                  ) -> tuple[VehicleControl, bool]:
         position = np.asarray(pose.position, dtype=np.float64)
-        estimate, teleported = self._velocity[name].update(
-            position, dt, self.limits.max_speed, bool(pose.reseed))
+        estimate, turning, teleported = self._velocity[name].update(
+            position, dt, self.limits.max_speed, bool(pose.reseed), pose.orientation,
+            self.limits.max_yaw_rate)
         if pose.reseed:
-            velocity = np.zeros(3)
+            velocity, angular = np.zeros(3), np.zeros(3)
         else:
+            # Each velocity the pose does not give is derived from the successive poses.
             velocity = estimate if pose.velocity is None else np.asarray(pose.velocity, float)
+            angular = turning if pose.angular_velocity is None else np.asarray(
+                pose.angular_velocity, float)
         return VehicleControl(self.model.vehicle_index(name), pose.rotation(), position,
-                              velocity), teleported
+                              velocity, angular), teleported
 
     def step(self, poses: Mapping[str, VehiclePose], dt: float, *,
              wait: bool = True) -> StepReport:
         """Advance by dt [s] with the given vehicle poses (map frame); others sit out.
 
-        A vehicle with a non-finite pose or velocity, a zero quaternion, or a given speed above
-        `limits.max_speed`, is skipped for this step with a warning; the grass it would have
-        touched is left as it was. A pose that jumps from the vehicle's last one faster than
-        `max_speed` (or one marked `reseed`) re-seeds the vehicle there: no velocity is derived
-        across the jump, and it pushes with zero force this step (`report.teleported`). After
+        A vehicle with a non-finite pose, velocity or angular velocity, a zero quaternion, a
+        given speed above `limits.max_speed` or a given angular rate above
+        `limits.max_yaw_rate`, is skipped for this step with a warning; the grass it would
+        have touched is left as it was. Velocities a pose does not give are derived from the
+        vehicle's successive poses (`core.inputs.VelocityEstimate`). A pose that jumps from the
+        vehicle's last one faster than `max_speed` or turns faster than `max_yaw_rate` (or one
+        marked `reseed`) re-seeds the vehicle there: no velocity is derived across the jump,
+        and it pushes with zero force this step (`report.teleported`). After
         the step the state guard restores any non-finite blade of the patches it touched
         (`report.repaired_patches`, logged). With
         wait=False the step returns once its work is queued on a GPU (reading any output
@@ -189,7 +196,8 @@ class Simulation:
             if name not in self._velocity:
                 skipped.append((name, 'unknown vehicle'))
                 continue
-            reason = pose.problem() or self.limits.speed_problem(pose.velocity)
+            reason = (pose.problem() or self.limits.speed_problem(pose.velocity)
+                      or self.limits.rate_problem(pose.angular_velocity))
             if reason is not None:
                 skipped.append((name, reason))
                 log.warning('vehicle %s skipped for this step: %s', name, reason)

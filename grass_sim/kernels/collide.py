@@ -17,12 +17,14 @@ from grass_sim.kernels.types import (
     BladeContacts,
     BOX_PAD,
     COL_ACTIVE,
+    COL_ANGULAR,
     COL_POSITION,
     COL_ROTATION,
     COL_SPEED,
     COL_TO_VEHICLE_P,
     COL_TO_VEHICLE_Q,
     COL_TRAVEL,
+    COL_VELOCITY,
     ObbTreeArrays,
 )
 
@@ -242,6 +244,28 @@ def exact_hits(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int,
 
 
 @wp.func
+def contact_motion(control: wp.array2d(dtype=wp.float32), v: int, point: wp.vec3) -> wp.vec4:
+    """How the point `point` (map frame [m]) of vehicle v moves: (unit horizontal direction of
+    its velocity (3), its speed [m/s]). The velocity of a point at r from the origin is
+    v + w x r (rigid body, map frame). A vehicle that does not turn (w = 0 exactly) gives the
+    origin's speed and travel direction from the row as they are (to the bit)."""
+    w = wp.vec3(control[v, COL_ANGULAR + 0], control[v, COL_ANGULAR + 1],
+                control[v, COL_ANGULAR + 2])
+    if w[0] == 0.0 and w[1] == 0.0 and w[2] == 0.0:
+        return wp.vec4(control[v, COL_TRAVEL + 0], control[v, COL_TRAVEL + 1],
+                       control[v, COL_TRAVEL + 2], control[v, COL_SPEED])
+    origin = wp.vec3(control[v, COL_POSITION + 0], control[v, COL_POSITION + 1],
+                     control[v, COL_POSITION + 2])
+    vel = wp.vec3(control[v, COL_VELOCITY + 0], control[v, COL_VELOCITY + 1],
+                  control[v, COL_VELOCITY + 2]) + wp.cross(w, point - origin)
+    norm = wp.sqrt(vel[0] * vel[0] + vel[1] * vel[1])
+    travel = wp.vec3(vel[0], vel[1], 0.0)
+    if norm > 1.0e-9:           # as `core.control.control_row` does for the origin
+        travel = travel / norm
+    return wp.vec4(travel[0], travel[1], travel[2], wp.length(vel))
+
+
+@wp.func
 def clear_contact(b: int, contacts: BladeContacts):
     """Blade b's contact buffers as before any vehicle met it (all but gen)."""
     contacts.force[b] = wp.vec3(0.0, 0.0, 0.0)
@@ -257,9 +281,6 @@ def collide_blade(b: int, blades_per_patch: int, nodes: wp.array2d(dtype=wp.vec3
                   accumulate: int, contacts: BladeContacts,
                   patch_hit: wp.array(dtype=wp.int32)):
     """Blade b against one vehicle (see `collide_segments`)."""
-    speed = control[vehicle, COL_SPEED]
-    travel = wp.vec3(control[vehicle, COL_TRAVEL + 0], control[vehicle, COL_TRAVEL + 1],
-                     control[vehicle, COL_TRAVEL + 2])
     if accumulate == 0:         # what clear_contacts would do (gen is -1 between steps)
         clear_contact(b, contacts)
     lo = nodes[0, b]
@@ -283,7 +304,11 @@ def collide_blade(b: int, blades_per_patch: int, nodes: wp.array2d(dtype=wp.vec3
         # A vehicle presses grass down or aside, never lifts it: a loose box whose faces point
         # up on average would otherwise pull blades upright.
         n_world = wp.vec3(n_world[0], n_world[1], wp.min(n_world[2], 0.0))
-        contacts.force[b] = contacts.force[b] + speed * n_world
+        # The contact point: the centre of the blade's box (within half a blade of where the
+        # vehicle meets it; the speed of a turning vehicle varies over metres).
+        motion = contact_motion(control, vehicle, 0.5 * (lo + hi))
+        travel = wp.vec3(motion[0], motion[1], motion[2])
+        contacts.force[b] = contacts.force[b] + motion[3] * n_world
         contacts.num[b] = contacts.num[b] + count
         contacts.gen[b] = 0
         contacts.normal[b] = n_world
@@ -304,8 +329,11 @@ def collide_segments(patch_list: wp.array(dtype=wp.int32), start: int, blades_pe
 
     The tree's map-frame boxes are this step's (`place_boxes`). EqF = |V| * EqN (eq. 7)
     with EqN the mean over the blade's collided segments of their normals, its upward part
-    dropped. A blade hit by several vehicles sums their forces (accumulate = 1, after
-    `clear_contacts`); with accumulate = 0 the buffers of every listed blade are overwritten.
+    dropped, and V the velocity of the contact point, v + w x r (`contact_motion`: a vehicle
+    turning on the spot pushes along its arc, a reversing one backward); the blade's
+    `travel_dir` is V's horizontal direction. A blade hit by several vehicles sums their
+    forces (accumulate = 1, after `clear_contacts`); with accumulate = 0 the buffers of every
+    listed blade are overwritten.
     A patch with a hit gets patch_hit = 1. Gated as `geometry.gated_blade` says. One thread
     per blade (a GPU's launch); `collide_patches` is the CPU's.
     """

@@ -1,14 +1,14 @@
 """Layouts and constants shared by the kernels and the host code: the control array's
 columns, the kernels' geometric tolerances (re-exported by `grass_sim.tolerances`).
 
-Each vehicle's row of the control array (`core.control.control_row`) holds, from column 0:
-rotation vehicle -> map (9, row-major), position of the vehicle origin (3) [m], the map ->
-vehicle transform (7: p [m], q xyzw), speed (1) [m/s], unit horizontal travel direction (3),
-active flag (1), all in the map frame. The last row holds the step scalars. Kernels read a
-step's inputs from this array, so a captured CUDA graph replays with new poses after one small
-copy. The kernels take a vehicle's tree (`ObbTreeArrays`) and a state's contact buffers
-(`BladeContacts`) as structs, built once per vehicle and per state. Warp only: imported by the
-kernels and the host alike.
+Each vehicle's row of the control array (`core.control.control_row`) holds, from column 0: rotation
+vehicle -> map (9, row-major), position of the vehicle origin (3) [m], the map -> vehicle transform
+(7: p [m], q xyzw), speed (1) [m/s], unit horizontal travel direction (3), active flag (1), linear
+velocity of the origin (3) [m/s], angular velocity (3) [rad/s], all in the map frame. The last row
+holds the step scalars. Kernels read a step's inputs from this array, so a captured CUDA graph
+replays with new poses after one small copy. The kernels take a vehicle's tree (`ObbTreeArrays`)
+and a state's contact buffers (`BladeContacts`) as structs, built once per vehicle and per state.
+Warp only: imported by the kernels and the host alike.
 """
 
 import warp as wp
@@ -22,12 +22,19 @@ COL_TO_VEHICLE_P = wp.constant(12)
 COL_TO_VEHICLE_Q = wp.constant(15)
 """First of 4 columns: rotation of the map -> vehicle transform, quaternion x y z w."""
 COL_SPEED = wp.constant(19)
-"""Speed |v| of the vehicle [m/s]."""
+"""Speed |v| of the vehicle origin [m/s]."""
 COL_TRAVEL = wp.constant(20)
-"""First of 3 columns: unit horizontal direction of travel, map frame (0 when standing)."""
+"""First of 3 columns: unit horizontal direction of the origin's travel, map frame (0 when
+standing)."""
 COL_ACTIVE = wp.constant(23)
 """1 for a vehicle taking part in the step, 0 for one whose row the kernels skip."""
-CONTROL_WIDTH = 24
+COL_VELOCITY = wp.constant(24)
+"""First of 3 columns: linear velocity v of the vehicle origin, map frame [m/s]."""
+COL_ANGULAR = wp.constant(27)
+"""First of 3 columns: angular velocity w of the vehicle, map frame [rad/s]; a point at r from
+the origin moves at v + w x r. All 0 for a vehicle that does not turn (the collision then
+takes COL_SPEED and COL_TRAVEL as they are)."""
+CONTROL_WIDTH = 30
 """Floats per row of the control array."""
 
 SCALAR_SPRING = wp.constant(0)
@@ -103,4 +110,5 @@ class BladeContacts:
     hit_vehicle: wp.array(dtype=wp.int32)
     """Index of the last vehicle that hit the blade, -1 for none."""
     travel_dir: wp.array(dtype=wp.vec3)
-    """Unit horizontal travel direction of that vehicle, map frame (0 for none)."""
+    """Unit horizontal direction of travel of the contact point on that vehicle (v + w x r),
+    map frame (0 for none)."""

@@ -99,11 +99,11 @@ class VehicleInput:
         return self.gate.counts
 
 
-def pose_from_message(msg: PoseStamped | Odometry
-                      ) -> tuple[VehiclePose, tuple[float, float, float] | None]:
-    """A pose message as a `VehiclePose` (header frame) and its angular velocity [rad/s]
-    (`grass_sim.core.inputs.pose_from_fields`: the Odometry twist rotated from the child frame;
-    None for a PoseStamped). Whether the pose is usable is the gate's to say."""
+def pose_from_message(msg: PoseStamped | Odometry) -> VehiclePose:
+    """A pose message as a `VehiclePose` (header frame) with its linear [m/s] and angular
+    [rad/s] velocity (`grass_sim.core.inputs.pose_from_fields`: the Odometry twist rotated from
+    the child frame into the header frame; None for a PoseStamped, the core derives them).
+    Whether the pose is usable is the gate's to say."""
     pose = msg.pose.pose if isinstance(msg, Odometry) else msg.pose
     p, q = pose.position, pose.orientation
     if not isinstance(msg, Odometry):
@@ -299,11 +299,10 @@ class VehicleInputs:
         state = self._by_name[name]
         stamp = stamp_ns(msg)
         frame = msg.header.frame_id
-        pose, angular = pose_from_message(msg)
+        pose = pose_from_message(msg)
         with self.lock:
             now = self._now_ns()
             decision = state.gate.offer(pose, stamp, frame, now if now > 0 else None,
-                                        angular_velocity=angular,
                                         leftover=self.is_leftover(stamp))
             if decision.accepted:
                 state.received_at_ns = now

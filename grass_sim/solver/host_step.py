@@ -57,8 +57,7 @@ class HostStep:
                 moving.append(c)
                 masks.append(mask)
         state.time += dt
-        stats.generations = self.generations([math.hypot(*c.velocity.tolist())
-                                              for c in moving])
+        stats.generations = self.generations(self.contact_speeds(moving))
         self.cache(state).host_steps += 1
         self._host_stages(state, moving, masks, contact, stats)
         self.last_stats = stats
@@ -218,7 +217,7 @@ class HostStep:
         """Would this vehicle's collision write exactly what its last one did? Then it need not
         run again (`rearm_contacts` restores its hits), and it is recorded as run now.
 
-        True when the vehicle stands still (zero velocity: its contacts are held, see
+        True when the vehicle stands still (v = 0 and w = 0: its contacts are held, see
         `deform_blades`, not exact precision), it collided in the last step alone on its
         patches from the same pose with the same tuning, and no blade of its patches has
         moved since (none of them is unsettled: a patch is unsettled after a step in which any
@@ -230,7 +229,7 @@ class HostStep:
         cache.collided[control.index] = (row, cache.host_steps, self.config)
         return bool(last == (row, cache.host_steps - 1, self.config)
                     and self.config.precision < EXACT_DEPTH and self.blade_level is None
-                    and not np.any(control.velocity) and not state.unsettled[ids].any())
+                    and control.stands_still() and not state.unsettled[ids].any())
 
     def _nonfinite_host(self, state: GrassState, ids: np.ndarray) -> np.ndarray:
         """The listed patches with a non-finite blade vertex or lodging direction (CPU: the
@@ -254,10 +253,11 @@ class HostStep:
 def _pushing(hit: np.ndarray, moving: list[VehicleControl], masks: list[np.ndarray]
              ) -> np.ndarray:
     """The hit patches whose blades can push their neighbours (§3.3.1): not those of a
-    vehicle standing still, whose contacts have zero force (below any life threshold). For
-    vehicles on patches of their own (where they overlap, their forces add up)."""
+    vehicle standing still (v = 0 and w = 0), whose contacts have zero force (below any life
+    threshold). For vehicles on patches of their own (where they overlap, their forces add
+    up)."""
     out = hit
     for c, m in zip(moving, masks):
-        if not np.any(c.velocity):
+        if c.stands_still():
             out = out & ~m
     return out

@@ -39,8 +39,7 @@ class ResidentStep:
         cache.bounds_kept = False       # it moves blades without keeping the host step's boxes
         state.time += dt
         moving = [c for c in controls if self._culler.root_reaches_field(c)]
-        stats.generations = self.generations([math.hypot(*c.velocity.tolist())
-                                              for c in moving])
+        stats.generations = self.generations(self.contact_speeds(moving))
         self.write_controls(moving, dt)
         if not model.device.startswith('cuda'):
             self._resident_launches(state, stats.generations)

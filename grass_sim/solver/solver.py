@@ -81,6 +81,11 @@ class SolverTrample(HostStep, ResidentStep):
         self._mesh_ids = wp.array([m.mesh.id for m in v] or [0], dtype=wp.uint64, device=d)
         self._mesh_lo = wp.array([m.lo for m in v] or [[0, 0, 0]], dtype=wp.vec3, device=d)
         self._mesh_hi = wp.array([m.hi for m in v] or [[0, 0, 0]], dtype=wp.vec3, device=d)
+        # How far from its origin a vehicle can meet a blade [m]: the farthest corner of its
+        # mesh box plus the longest blade (bounds |r| of a contact point, see `contact_speeds`).
+        self._contact_radius = [
+            float(np.linalg.norm(np.maximum(np.abs(m.lo), np.abs(m.hi)))) + model.max_length
+            for m in v]
         self._moving = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
         self._patch_hit = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
         self._frontier = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
@@ -141,6 +146,11 @@ class SolverTrample(HostStep, ResidentStep):
         return cache_of(state, self.model, self)
 
 
+
+    def contact_speeds(self, controls: list[VehicleControl]) -> list[float]:
+        """The largest contact-point speed of each vehicle [m/s]: |v + w x r| <= |v| + |w| |r|
+        over the points r it can touch (`_contact_radius`); |v| for one that does not turn."""
+        return [c.speed_bound(self._contact_radius[c.index]) for c in controls]
 
     def generations(self, speeds: list[float]) -> int:
         """Generations the force can live: att^g * F_max > L bounds g (|EqN| <= 1)."""
