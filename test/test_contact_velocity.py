@@ -294,3 +294,25 @@ def test_speed_bound_covers_every_point_of_a_turning_vehicle():
     assert VehicleControl(0, np.eye(3), np.zeros(3), np.zeros(3)).stands_still()
     assert not VehicleControl(0, np.eye(3), np.zeros(3), np.zeros(3),
                               np.array([0.0, 0.0, 0.1])).stands_still()
+
+
+def test_resident_step_equals_host_step_for_a_turning_vehicle():
+    # The CUDA path's launches (run here on the CPU) take the same contact-point velocity:
+    # a tank driving on an arc (v and w given), bit for bit the host-culled step's state.
+    from grass_sim.solver.solver import SolverTrample
+
+    sims = [Simulation(TURN_FIELD, [VehicleSpec(scale=(0.6, 0.6, 0.6))],
+                       SolverConfig(precision=3), device='cpu', threads=1) for _ in range(2)]
+    sims[1].solver = SolverTrample(sims[1].model, sims[1].solver_config, threads=1,
+                                   resident=True)
+    for k in range(15):
+        yaw = 0.8 * k * 0.02
+        pose = VehiclePose((-1.0 + 1.5 * k * 0.02, 0.0, 0.0), _yaw_quat(yaw),
+                           (1.5 * math.cos(yaw), 1.5 * math.sin(yaw), 0.0),
+                           angular_velocity=(0.0, 0.0, 0.8))
+        for sim in sims:
+            sim.step({'tank': pose}, 0.02)
+    host, resident = (s.state for s in sims)
+    assert (host.num.numpy() > 0).sum() > 100
+    for name in ('nodes', 'lodge', 'force', 'num', 'travel_dir'):
+        assert np.array_equal(getattr(host, name).numpy(), getattr(resident, name).numpy()), name

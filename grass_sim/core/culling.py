@@ -82,7 +82,12 @@ class ContactCuller:
         return mask, cells
 
     def cached(self, control: VehicleControl, precision: int) -> tuple[np.ndarray, int] | None:
-        """The mask `contact_mask` gave for this very pose and precision last, else None."""
+        """The mask `contact_mask` gave for this very pose and precision last, else None.
+
+        The mask is geometry alone (where the boxes lie), so the key is the pose, not the
+        velocities: a vehicle turning on the spot changes its rotation every step and never
+        finds its mask here; one whose pose stays while a twist is given still gets the right
+        mask (its contact points move, `collide_blade` gives them force)."""
         last = self._masks.get(control.index)
         if last is not None and last[0] == self._key(control, precision):
             return last[1], last[2]
