@@ -174,8 +174,8 @@ class PoseGate:
         tolerance_ns = self.limits.future_tolerance_s * 1e9
         if now_ns is not None and stamp_ns - now_ns > tolerance_ns:
             return self._drop('future', 'dropped_future')
-        if angular_velocity is not None:
-            pose = replace(pose, angular_velocity=tuple(angular_velocity))
+        if angular_velocity is not None:     # checked with the pose (`VehiclePose.problem`)
+            pose = replace(pose, angular_velocity=angular_velocity)
         problem = (pose.problem() or self.limits.speed_problem(pose.velocity)
                    or self.limits.rate_problem(pose.angular_velocity))
         if problem is not None:
