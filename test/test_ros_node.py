@@ -410,7 +410,7 @@ def test_stats_topic_reports_steps_and_counters(driven: Harness) -> None:
     stats = driven.stats[-1]
     assert stats['steps'] > 50
     assert stats['step_ms'] > 0.0 and stats['active_blades'] >= 0
-    assert stats['device'] == 'cpu' and stats['precision'] == '3'
+    assert stats['device'] == 'cpu' and stats['precision'] == 'auto'  # the default
     for name in ('tank', 'rover'):
         counts = stats['vehicles'][name]
         assert counts['received'] > 50
