@@ -37,7 +37,8 @@ grass_sim:
 """
 SUMMARY_KEYS = {'bag', 'device', 'blades', 'steps', 'dt_s', 'bag_duration_s', 'wall_time_s',
                 'step_wall_s', 'ms_per_step_median', 'ms_per_step_p99', 'realtime_factor',
-                'trampled_area_m2', 'topics', 'vehicles', 'maps_written', 'markers_written',
+                'trampled_area_m2', 'topics', 'vehicles', 'maps_written', 'local_maps_written',
+                'markers_written', 'local_png',
                 'mcap', 'png', 'warnings', 'inputs'}
 
 
@@ -183,12 +184,24 @@ def test_out_mcap_holds_inputs_and_maps(small, tmp_path):
     assert np.all(np.diff(stamps) == 500_000_000)
     _, last = grids[-1]
     grid = summary.map
-    assert (last.info.width, last.info.height) == (grid.width, grid.height) == (48, 48)
+    # The global map covers the trampled tiles (8 m squares from the field's corner at
+    # (-6, -6)): the tank drives along y = 0 across the field, its footprint (|y| < 2 m) in
+    # the lower row of tiles (y in [-6, 2)) and in both columns (x up to the field's edge).
+    assert (last.info.width, last.info.height) == (grid.width, grid.height) == (48, 32)
     assert last.info.resolution == pytest.approx(0.25)
     assert (last.info.origin.position.x, last.info.origin.position.y) == (-6.0, -6.0)
     assert last.header.frame_id == 'map'
     data = np.asarray(last.data, np.int8).reshape(grid.height, grid.width)
     assert np.array_equal(data, grid.data)
+    local = [(m, msg) for _, c, m, msg in decoded
+             if c.topic == '/grass_sim/local_trampling_map']
+    assert len(local) == summary.local_maps_written == len(grids)
+    assert [m.log_time for m, _ in local] == stamps
+    _, lm = local[-1]
+    assert (lm.info.width, lm.info.height) == (160, 160)          # 40 m at 0.25 m
+    assert lm.info.resolution == pytest.approx(0.25) and lm.header.frame_id == 'map'
+    ldata = np.asarray(lm.data, np.int8).reshape(160, 160)
+    assert ldata.min() == -1 and ldata.max() >= 50    # beyond the 12 m field, and the tracks
     params = [msg.data for _, c, _, msg in decoded if c.topic == '/grass_sim/parameters']
     replayed = tmp_path / 'again.yaml'
     replayed.write_text(params[0])
@@ -207,6 +220,9 @@ def test_png_and_json_summary(small, tmp_path, capsys):
     assert png[:8] == b'\x89PNG\r\n\x1a\n'
     width, height = struct.unpack('>II', png[16:24])
     assert 400 <= width <= 2000 and 400 <= height <= 2000
+    local_png = tmp_path / 'map_local.png'
+    assert summary['local_png'] == str(local_png)
+    assert local_png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
     markers = [msg for _, c, _, msg in _read_out(tmp_path / 'out.mcap')
                if c.topic == '/grass_sim/markers']
     assert len(markers) == 6 and markers[-1].markers[1].ns == 'ground'

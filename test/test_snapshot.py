@@ -96,7 +96,8 @@ def test_snapshot_is_taken_once_per_step(lod, monkeypatch, device):
     summed = len(launches)      # the step's first snapshot sums the moved patches, once
     assert summed <= 1
     assert sim.snapshot() is first and len(launches) == summed
-    assert sim.trampling_map() is first.trampling_map
+    assert sim.trampling_map('field') is first.trampling_map
+    assert sim.trampling_map() is sim.trampling_map()        # the global map: built once
     assert (sim.patch_levels() is first.levels) and first.step == 10
     with pytest.raises(ValueError):
         first.patch_flat[0] = 1.0                          # read-only

@@ -13,7 +13,8 @@ from grass_sim.core.trampling_map import TramplingMap
 def save_map_png(grid: TramplingMap, path: str | Path, *,
                  tracks: Mapping[str, np.ndarray] | None = None,
                  field_rect: tuple[float, float, float, float] | None = None,
-                 title: str = 'Trampling map') -> Path:
+                 title: str = 'Trampling map',
+                 window: tuple[float, float, float, float] | None = None) -> Path:
     """Write the map as a PNG: flattened percent in colour, metres on the axes.
 
     Args:
@@ -22,6 +23,7 @@ def save_map_png(grid: TramplingMap, path: str | Path, *,
         tracks: Optional vehicle paths, name -> (K, 2) map-frame xy [m], drawn as lines.
         field_rect: (x0, y0, x1, y1) field outline in the map frame [m].
         title: Figure title.
+        window: (x0, y0, x1, y1) map-frame axis limits [m]; None fits everything drawn.
     """
     import matplotlib
     matplotlib.use('Agg')
@@ -52,6 +54,9 @@ def save_map_png(grid: TramplingMap, path: str | Path, *,
     ax.set_ylabel('y [m] (map frame)')
     ax.set_title(title)
     ax.set_aspect('equal')
+    if window is not None:
+        ax.set_xlim(window[0], window[2])
+        ax.set_ylim(window[1], window[3])
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

@@ -50,6 +50,7 @@ from grass_sim.apps.replay_params import (
     DEFAULT_MARKER_RATE_HZ,
     DEFAULT_SIM_RATE_HZ,
     load_params,
+    local_vehicle_of,
     MESSAGE_TYPES,
     params_from_values,
     params_yaml,
@@ -209,9 +210,15 @@ class ReplaySummary:
     topics: dict[str, str]
     """Pose topic -> vehicle name."""
     maps_written: int = 0
+    local_maps_written: int = 0
+    """`/grass_sim/local_trampling_map` messages (with each global map once the followed
+    vehicle has a pose)."""
     markers_written: int = 0
     mcap: str | None = None
     png: str | None = None
+    local_png: str | None = None
+    """PNG of the final local map beside `png` (`<png stem>_local.png`), None without `png` or
+    while the followed vehicle had no pose."""
     warnings: list[str] = dataclasses.field(default_factory=list)
     inputs: dict[str, dict[str, int]] = dataclasses.field(default_factory=dict)
     """Per vehicle, what its input counted: the keys of the node's `/grass_sim/stats`
@@ -340,11 +347,12 @@ def replay_bag(bag: str | os.PathLike, *, out: str | os.PathLike | None = None,
     times = step_times([t for _, t in pairs], dt_ns, duration_s)
     specs = [s for s, _ in pairs]
     sim = Simulation(params.field, specs, params.solver, device=device,
-                     map_resolution=params.map_resolution)
+                     map_resolution=params.map_resolution, map_max_cells=params.maps.max_cells)
     drivers = [_Driver(s.name, t, pose_messages(contents, s.extra['topic']), params.frame_id,
                        params.limits) for s, t in pairs]
     outputs = ReplayOutputs(Path(out) if out is not None else None, contents,
-                            [s.extra['topic'] for s in specs], params, markers, int(times[0]))
+                            [s.extra['topic'] for s in specs], params, markers, int(times[0]),
+                            local_vehicle_of(params, [s.name for s in specs]))
     try:
         if outputs.recorder is not None:
             outputs.recorder.record_parameters(params_yaml(params, specs), int(times[0]))
@@ -354,9 +362,15 @@ def replay_bag(bag: str | os.PathLike, *, out: str | os.PathLike | None = None,
     finally:
         outputs.finish()
     grid = sim.trampling_map()
+    local_png = None
     if png is not None:
-        save_png(Path(png), grid, params.field, {d.name: d.track for d in drivers},
-                 int(times[-1]), str(bag))
+        tracks = {d.name: d.track for d in drivers}
+        save_png(Path(png), grid, params.field, tracks, int(times[-1]), str(bag))
+        local = outputs.local_trampling_map(sim)
+        if local is not None:
+            local_png = Path(png).with_name(Path(png).stem + '_local' + Path(png).suffix)
+            save_png(local_png, local, params.field, tracks, int(times[-1]), str(bag),
+                     local=True)
     stepped_s = len(times) * dt_ns / 1e9
     return ReplaySummary(
         bag=str(bag), device=sim.device, blades=params.field.blade_count, steps=len(times),
@@ -367,6 +381,8 @@ def replay_bag(bag: str | os.PathLike, *, out: str | os.PathLike | None = None,
         realtime_factor=_round(stepped_s / max(loop_s, 1e-9)),
         trampled_area_m2=_round(grid.trampled_area()),
         topics={s.extra['topic']: s.name for s in specs}, maps_written=outputs.maps,
+        local_maps_written=outputs.local_maps,
+        local_png=None if local_png is None else str(local_png),
         markers_written=outputs.markers, mcap=None if out is None else str(out),
         png=None if png is None else str(png), warnings=warnings, map=grid,
         step_ms=step_ms, inputs={d.name: d.gate.report() for d in drivers})

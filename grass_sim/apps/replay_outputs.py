@@ -49,7 +49,8 @@ class ReplayOutputs:
     due; without a path only the maps are counted."""
 
     def __init__(self, path: Path | None, contents: BagContents, topics: list[str],
-                 params: ReplayParams, markers: bool, t0_ns: int) -> None:
+                 params: ReplayParams, markers: bool, t0_ns: int,
+                 local_vehicle: str = '') -> None:
         """Open the recorder (if `path`) and register the input `topics`.
 
         Args:
@@ -59,10 +60,14 @@ class ReplayOutputs:
             params: Frame, map and marker rates.
             markers: Also write `/grass_sim/markers` at `params.marker_rate_hz`.
             t0_ns: Bag time of the first step [ns] (the maps' load time).
+            local_vehicle: The vehicle `/grass_sim/local_trampling_map` is centred on (a
+                `params.maps.local_size` square, written with each global map once the
+                vehicle has a pose); empty: none.
         """
         from grass_sim.io.recorder import SessionRecorder
 
-        self.maps = self.markers = 0
+        self.maps = self.markers = self.local_maps = 0
+        self._local_vehicle, self._local_size = local_vehicle, params.maps.local_size
         self._inputs = [m for m in contents.messages if m.topic in set(topics)]
         self._next = 0
         self._frame = params.frame_id
@@ -88,6 +93,7 @@ class ReplayOutputs:
         self.inputs_until(t_ns)
         if self._map_period is not None and t_ns >= self._next_map:
             self.map(sim.trampling_map(), t_ns)
+            self.local_map(sim, t_ns)
             self._next_map, self._last_map = self._next_map + self._map_period, t_ns
         if self._markers_on and self.markers_due(t_ns):
             self.marker(sim, t_ns)
@@ -96,6 +102,25 @@ class ReplayOutputs:
         """The map after the last step at `t_end_ns` [ns], unless it was just written."""
         if self._last_map != t_end_ns:
             self.map(sim.trampling_map(), t_end_ns)
+            self.local_map(sim, t_end_ns)
+
+    def local_trampling_map(self, sim: Any) -> TramplingMap | None:
+        """The local map around the followed vehicle now; None while it has no pose."""
+        pose = sim.vehicle_pose(self._local_vehicle) if self._local_vehicle else None
+        if pose is None:
+            return None
+        return sim.local_trampling_map(pose.position[:2], self._local_size)
+
+    def local_map(self, sim: Any, t_ns: int) -> None:
+        """Count (and write) the local trampling map of bag time `t_ns` [ns], if there is
+        one."""
+        grid = self.local_trampling_map(sim)
+        if grid is None:
+            return
+        self.local_maps += 1
+        if self.recorder is not None:
+            self.recorder.record_local_map(grid, t_ns, frame_id=self._frame,
+                                           map_load_time_ns=self._t0)
 
     def inputs_until(self, t_ns: int | None) -> None:
         """Write the input messages logged at or before `t_ns` [ns] (all with `t_ns=None`)."""
@@ -135,14 +160,21 @@ class ReplayOutputs:
 
 
 def save_png(path: Path, grid: TramplingMap, field_config: FieldConfig,
-             tracks: Mapping[str, PoseTrack], t_end_ns: int, bag: str) -> None:
+             tracks: Mapping[str, PoseTrack], t_end_ns: int, bag: str,
+             local: bool = False) -> None:
     """The map PNG: `grid` over the field, each vehicle's track (name -> its poses) up to
-    bag time `t_end_ns` [ns]."""
+    bag time `t_end_ns` [ns]; `local` marks the local map's picture (drawn within its window:
+    the field's outline and the tracks are clipped to it)."""
     from grass_sim.apps.plotting import save_map_png
 
     x0, y0 = field_config.origin
     cx, cy = field_config.cells
     rect = (x0, y0, x0 + cx * field_config.cell_size, y0 + cy * field_config.cell_size)
     xy = {name: t.position[t.log_time_ns <= t_end_ns, :2] for name, t in tracks.items()}
-    save_map_png(grid, path, tracks=xy, field_rect=rect,
-                 title=f'Trampling map, replay of {Path(bag).name}')
+    title = 'Local trampling map' if local else 'Trampling map'
+    window = None
+    if local:
+        x0, y0 = grid.origin
+        window = (x0, y0, x0 + grid.width * grid.resolution, y0 + grid.height * grid.resolution)
+    save_map_png(grid, path, tracks=xy, field_rect=rect, window=window,
+                 title=f'{title}, replay of {Path(bag).name}')

@@ -4,6 +4,7 @@ flat values through the node's own conversion, and written back as a parameter f
 
 A node parameter file (`grass_sim:` or `/**:` then `ros__parameters:`) is read with PyYAML;
 the keys used are `field.*`, `precision`, `propagation.*`, `bending.*`, `map.resolution`,
+`map.max_cells`, `map.local_size`, `map.local_vehicle`,
 `sim_rate_hz`, `map_rate_hz`, `marker_rate_hz`, `frame_id`, `vehicles` and
 `vehicles.<name>.{topic,type,mesh,scale,offset}`; the node's other keys are accepted and
 ignored, anything else gives a warning. Rates are in Hz of bag time, lengths in metres.
@@ -26,7 +27,8 @@ from grass_sim.config import (
 )
 from grass_sim.core.inputs import InputLimits
 from grass_sim.core.parameters import all_params
-from grass_sim.core.settings import settings_from_values, vehicle_names
+from grass_sim.core.settings import MapOutputs, settings_from_values, vehicle_names
+from grass_sim.errors import ParameterError
 from grass_sim.io.params_file import read_param_file
 
 DEFAULT_SIM_RATE_HZ = 50.0
@@ -68,6 +70,9 @@ class ReplayParams:
     """Parameter file it came from, if any."""
     limits: InputLimits = dataclasses.field(default_factory=InputLimits)
     """Bounds on the vehicle inputs (`max_speed`, `max_yaw_rate`, `future_tolerance_s`)."""
+    maps: MapOutputs = dataclasses.field(default_factory=MapOutputs)
+    """`map.max_cells`, `map.local_size`, `map.local_vehicle` (empty: the first vehicle, also
+    when the vehicles come from the bag)."""
 
 
 def absolute_topic(topic: str, node: str = 'grass_sim') -> str:
@@ -101,9 +106,16 @@ def params_from_values(values: Mapping[str, Any], source: str = '',
         warnings.append(f'{source or "parameters"}: unknown parameters ignored: '
                         f'{", ".join(unknown)}')
     given = {k: v for k, v in values.items() if k in defaults}
+    local_vehicle = ''
     if 'vehicles' not in values:     # from the bag; the node's viewpoint rules need none
         defaults.update({'vehicles': [], 'viewpoint.mode': 'point', 'viewpoint.vehicle': ''})
+        # The bag's vehicles are known later: `local_vehicle_of` checks the name then.
+        local_vehicle = given.pop('map.local_vehicle', '')
+        if not isinstance(local_vehicle, str):
+            raise ParameterError(f'map.local_vehicle must be a string, got {local_vehicle!r}')
     settings = settings_from_values({**defaults, **given})
+    maps = settings.maps if 'vehicles' in values else replace(
+        settings.maps, local_vehicle=local_vehicle.strip())
     vehicles = None
     if 'vehicles' in values:
         vehicles = tuple(replace(v, extra={'topic': absolute_topic(v.extra['topic']),
@@ -114,7 +126,20 @@ def params_from_values(values: Mapping[str, Any], source: str = '',
         sim_rate_hz=settings.rates.sim_hz, map_rate_hz=settings.rates.map_hz,
         marker_rate_hz=(settings.rates.marker_hz if 'marker_rate_hz' in values
                         else DEFAULT_MARKER_RATE_HZ),
-        frame_id=settings.frame_id, vehicles=vehicles, source=source, limits=settings.inputs)
+        frame_id=settings.frame_id, vehicles=vehicles, source=source, limits=settings.inputs,
+        maps=maps)
+
+
+def local_vehicle_of(params: ReplayParams, names: list[str]) -> str:
+    """The vehicle the local map follows: `map.local_vehicle`, or the first of `names`.
+
+    Raises:
+        ParameterError: `map.local_vehicle` names none of the vehicles.
+    """
+    name = params.maps.local_vehicle
+    if name and name not in names:
+        raise ParameterError(f'map.local_vehicle must be one of vehicles {names!r}, got {name!r}')
+    return name or (names[0] if names else '')
 
 
 def load_params(path: str | os.PathLike, warnings: list[str] | None = None) -> ReplayParams:
@@ -132,7 +157,11 @@ def params_yaml(params: ReplayParams, vehicles: list[VehicleSpec]) -> str:
     values['bending.weights'] = [s.weight_m, s.weight_a, s.weight_b, s.weight_c]
     values.update({'sim_rate_hz': params.sim_rate_hz, 'map_rate_hz': params.map_rate_hz,
                    'marker_rate_hz': params.marker_rate_hz,
-                   'map.resolution': params.map_resolution, 'frame_id': params.frame_id,
+                   'map.resolution': params.map_resolution,
+                   'map.max_cells': params.maps.max_cells,
+                   'map.local_size': params.maps.local_size,
+                   'map.local_vehicle': local_vehicle_of(params, [v.name for v in vehicles]),
+                   'frame_id': params.frame_id,
                    'vehicles': [v.name for v in vehicles]})
     kinds = {t: k for k, t in MESSAGE_TYPES.items()}
     for v in vehicles:

@@ -18,6 +18,7 @@ from typing import Any, Iterable
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.core.inputs import InputLimits
 from grass_sim.core.lod import LodConfig
+from grass_sim.core.trampling_map import DEFAULT_LOCAL_SIZE, DEFAULT_MAX_CELLS
 
 MESSAGE_TYPES = ('PoseStamped', 'Odometry')
 """Accepted values of `vehicles.<name>.type`."""
@@ -132,6 +133,15 @@ STATIC_PARAMS: tuple[ParamDef, ...] = (
     # Structural output settings.
     ParamDef('map.resolution', 0.25, 'Trampling map cell edge [m].', True,
              float_range=(0.01, 10.0)),
+    ParamDef('map.max_cells', DEFAULT_MAX_CELLS,
+             'Most cells of ~/trampling_map (the trampled area in whole tiles); beyond, its'
+             ' resolution coarsens by powers of 2 (each cell the max of the finer ones).', True,
+             int_range=(1, 1_000_000_000)),
+    ParamDef('map.local_size', DEFAULT_LOCAL_SIZE,
+             'Edge of the square ~/local_trampling_map around map.local_vehicle, at'
+             ' map.resolution [m].', True, float_range=(0.01, 100_000.0)),
+    ParamDef('map.local_vehicle', '',
+             'Vehicle ~/local_trampling_map is centred on; empty = the first.', True),
     ParamDef('frame_id', 'map', 'Field frame; poses in other frames are skipped.', True),
     # Input bounds (grass_sim.core.inputs): structural.
     ParamDef('max_speed', _LIMITS.max_speed,

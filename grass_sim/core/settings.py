@@ -20,6 +20,7 @@ from grass_sim.core.parameters import (
     QOS_CHOICES,
     VIEWPOINT_MODES,
 )
+from grass_sim.core.trampling_map import DEFAULT_LOCAL_SIZE, DEFAULT_MAX_CELLS
 from grass_sim.errors import ParameterError
 
 
@@ -57,6 +58,19 @@ class MarkerLod:
 
     max_blades: int = 25_000
     """Most blades drawn as lines."""
+
+
+@dataclass(frozen=True)
+class MapOutputs:
+    """The two trampling maps' extents (structural)."""
+
+    max_cells: int = DEFAULT_MAX_CELLS
+    """Most cells of the global map (`map.max_cells`); beyond, it coarsens by powers of 2."""
+    local_size: float = DEFAULT_LOCAL_SIZE
+    """Edge of the local map [m] (`map.local_size`)."""
+    local_vehicle: str = ''
+    """Vehicle the local map is centred on (resolved: the first when `map.local_vehicle` is
+    empty; empty only without vehicles)."""
 
 
 @dataclass(frozen=True)
@@ -102,6 +116,8 @@ class NodeSettings:
     """Session recording."""
     inputs: InputLimits = _LIMITS
     """Bounds on vehicle inputs (structural)."""
+    maps: MapOutputs = MapOutputs()
+    """Extents of the global and local trampling maps (structural)."""
 
 
 def _float(values: Mapping[str, Any], name: str) -> float:
@@ -317,7 +333,29 @@ def settings_from_values(values: Mapping[str, Any],
         map_resolution=resolution, frame_id=frame_id, device=device, rates=_rates(values),
         viewpoint=_viewpoint(values, names), markers=_markers(values),
         lod=lod_from_values(values), lod_enabled=_bool(values, 'lod.enabled'),
-        record=_recording(values), inputs=_limits(values))
+        record=_recording(values), inputs=_limits(values),
+        maps=_map_outputs(values, names, resolution))
+
+
+def _map_outputs(values: Mapping[str, Any], names: tuple[str, ...],
+                 resolution: float) -> MapOutputs:
+    max_cells = _int(values, 'map.max_cells')
+    if max_cells < 1:
+        raise ParameterError(f'map.max_cells must be >= 1, got {max_cells!r}')
+    size = _float(values, 'map.local_size')
+    if size <= 0.0:
+        raise ParameterError(f'map.local_size must be > 0 m, got {size!r}')
+    side = max(1, round(size / resolution))
+    if side * side > max_cells:
+        raise ParameterError(
+            f'map.local_size {size:g} m at map.resolution {resolution:g} m is {side} x {side}'
+            f' cells, more than map.max_cells = {max_cells:,}')
+    vehicle = _str(values, 'map.local_vehicle').strip()
+    if vehicle and vehicle not in names:
+        raise ParameterError(
+            f'map.local_vehicle must be one of vehicles {list(names)!r}, got {vehicle!r}')
+    return MapOutputs(max_cells=max_cells, local_size=size,
+                      local_vehicle=vehicle or (names[0] if names else ''))
 
 
 def _limits(values: Mapping[str, Any]) -> InputLimits:

@@ -29,11 +29,48 @@ from grass_sim.core.lod_stage import LodStage
 from grass_sim.core.model import build_model, check_field_fits, GrassModel
 from grass_sim.core.snapshot import make_snapshot, Snapshot, SnapshotValidity
 from grass_sim.core.state import GrassState, new_state, reset_state
-from grass_sim.core.trampling_map import MapSampler, TramplingMap
+from grass_sim.core.tiles import TileBox, TileGrid, union
+from grass_sim.core.trampling_map import (
+    coarsening_factor,
+    DEFAULT_MAX_CELLS,
+    MapSampler,
+    TRAMPLED_FRACTION,
+    TramplingMap,
+)
 from grass_sim.errors import ParameterError
 from grass_sim.solver.solver import SolverTrample, StepStats
 
 log = logging.getLogger('grass_sim')
+
+
+class _MapCache:
+    """The last map of each kind (global, local, window) with its own version counter: a map
+    is rebuilt at most once per snapshot version, and its version increases only when its
+    content, origin or resolution changed."""
+
+    def __init__(self) -> None:
+        self._maps: dict[str, tuple[int, TramplingMap]] = {}
+        self._versions: dict[str, int] = {}
+
+    def get(self, key: str, snap_version: int, build) -> TramplingMap:
+        cached = self._maps.get(key)
+        if cached is not None and cached[0] == snap_version:
+            return cached[1]
+        return build()
+
+    def put(self, key: str, snap_version: int, data: np.ndarray, origin: tuple[float, float],
+            resolution: float) -> TramplingMap:
+        cached = self._maps.get(key)
+        last = None if cached is None else cached[1]
+        if last is not None and last.origin == origin and last.resolution == resolution \
+                and np.array_equal(last.data, data):
+            grid = last
+        else:
+            self._versions[key] = self._versions.get(key, 0) + 1
+            data.setflags(write=False)
+            grid = TramplingMap(data, origin, resolution, self._versions[key])
+        self._maps[key] = (snap_version, grid)
+        return grid
 
 
 @dataclass
@@ -79,7 +116,7 @@ class Simulation:
                  solver: SolverConfig | None = None, *, device: str | None = 'auto',
                  map_resolution: float | None = None, threads: int | None = None,
                  cull: bool = True, lod: LodConfig | None = None,
-                 limits: InputLimits | None = None):
+                 limits: InputLimits | None = None, map_max_cells: int = DEFAULT_MAX_CELLS):
         """Build the model, allocate the state and load the kernels (not deferred to step 1).
 
         Args:
@@ -95,6 +132,8 @@ class Simulation:
             limits: Input bounds (`grass_sim.core.inputs.InputLimits`; default 50 m/s): a given
                 velocity faster than `max_speed` skips the vehicle for the step, a derived one
                 (a pose jump) re-seeds it there.
+            map_max_cells: Most cells of the global trampling map (`trampling_map()`); a
+                bigger trampled area is published coarser (see `trampling_map`).
         """
         field = field or FieldConfig()
         vehicles = [VehicleSpec()] if vehicles is None else list(vehicles)
@@ -104,6 +143,13 @@ class Simulation:
         self.device = resolve_device(device)
         check_field_fits(field, self.device)        # before anything allocates for the field
         self._sampler = MapSampler(field, map_resolution)
+        if isinstance(map_max_cells, bool) or not isinstance(map_max_cells, int) \
+                or map_max_cells < 1:
+            raise ParameterError(f'map.max_cells must be an integer >= 1, got {map_max_cells!r}')
+        self.map_max_cells = map_max_cells
+        """Most cells of the global trampling map."""
+        self.tiles = TileGrid(field)
+        """The field's tiles (`grass_sim.core.tiles`): the global map grows by them."""
         with wp.ScopedDevice(self.device):
             self.model: GrassModel = build_model(field, vehicles, self.device)
             self.solver = SolverTrample(self.model, solver or SolverConfig(), threads=threads,
@@ -120,6 +166,8 @@ class Simulation:
         self._poses: dict[str, VehiclePose] = {}
         self._map: TramplingMap | None = None
         self._map_version = 0
+        self._trampled: TileBox | None = None
+        self._maps = _MapCache()
         self._steps = 0
         self._version = 0
         self._validity = SnapshotValidity()
@@ -266,6 +314,7 @@ class Simulation:
             self._velocity[name] = VelocityEstimate()
         self._poses.clear()
         self._steps = 0
+        self._trampled = None
         self._advance()
 
     # -- the snapshot --------------------------------------------------------------------------
@@ -290,6 +339,7 @@ class Simulation:
             patch_flat = self._state.patch_flat.numpy().copy()
             levels = None if self.lod is None else self.lod.patch_levels()
         data = self._sampler.sample(patch_flat)
+        self._note_trampled(patch_flat)
         if self._map is None or not np.array_equal(data, self._map.data):
             self._map_version += 1
             self._map = TramplingMap(data, self._sampler.origin, self._sampler.resolution,
@@ -334,9 +384,111 @@ class Simulation:
         px, py = self.model.layout.patches
         return self.snapshot().patch_flat.reshape(py, px)
 
-    def trampling_map(self) -> TramplingMap:
-        """The current trampling map (a new version whenever its content changed)."""
-        return self.snapshot().trampling_map
+    def _note_trampled(self, patch_flat: np.ndarray) -> None:
+        """Grow the trampled tile window by the tiles of patches flattened now."""
+        hit = patch_flat >= TRAMPLED_FRACTION          # NaN compares False: not trampled
+        if hit.any():
+            self._trampled = union(self._trampled, self.tiles.box_of(self.tiles.tile_mask(hit)))
+
+    @property
+    def trampled_tiles(self) -> TileBox | None:
+        """Tile window [tx0, tx1) x [ty0, ty1) of everything trampled since the start or the
+        last reset (a patch counts once its mean flattened fraction reached
+        `TRAMPLED_FRACTION`); None before anything was. It never shrinks until a reset, also
+        when the grass recovers, so the global map keeps its extent."""
+        self.snapshot()
+        return self._trampled
+
+    def trampling_map(self, bounds: str | Sequence[float] | None = None) -> TramplingMap:
+        """The trampling map as of now, in the map frame.
+
+        Args:
+            bounds: What it covers:
+
+                * None (the default; what `/grass_sim/trampling_map` publishes): the global
+                  map, the bounding box of the tiles (`grass_sim.core.tiles`) trampled since
+                  the start or the last reset (`trampled_tiles`), cut at the field's edge.
+                  Before anything is trampled it is the one tile holding the field's centre
+                  (upright grass, 0), so consumers always get a valid map. When the box holds
+                  more than `map_max_cells` cells at the map resolution, the map coarsens by
+                  the smallest power of 2, f, that fits (`resolution` = f * map resolution);
+                  a coarse cell is the MAX of its f x f cells (a trampled spot is never
+                  averaged away; -1 only where all are -1). Its version increases whenever
+                  its content, origin or resolution changes.
+                * 'field': the whole field at the map resolution, uncapped (small fields,
+                  tests; the snapshot's `trampling_map`).
+                * (x0, y0, x1, y1): the cells of the map grid (cell (0, 0) at the field's
+                  lower-left corner) covering that map-frame rectangle [m], at the map
+                  resolution, -1 outside the field; refused beyond `map_max_cells` cells.
+        """
+        snap = self.snapshot()
+        if isinstance(bounds, str) and bounds == 'field':
+            return snap.trampling_map
+        if bounds is None:
+            return self._maps.get('global', snap.version, self._global_map)
+        try:
+            x0, y0, x1, y1 = (float(v) for v in bounds)
+        except (TypeError, ValueError):
+            raise ParameterError(f"bounds must be None, 'field' or (x0, y0, x1, y1) [m], "
+                                 f'got {bounds!r}') from None
+        if not all(np.isfinite((x0, y0, x1, y1))) or x1 <= x0 or y1 <= y0:
+            raise ParameterError(f'bounds must be finite with x1 > x0 and y1 > y0 [m], '
+                                 f'got {bounds!r}')
+        return self._window_map(self._sampler.window_of(x0, y0, x1, y1), 'window')
+
+    def local_trampling_map(self, center: Sequence[float], size: float) -> TramplingMap:
+        """A size x size [m] window of the map around a map-frame point, at the map resolution
+        (what `/grass_sim/local_trampling_map` publishes, centred on a vehicle).
+
+        The window is n = max(1, round(size / resolution)) cells a side, on the cells of the
+        global map's grid, its centre within half a cell of `center` on each axis; cells
+        outside the field are -1 (unknown). Its version increases whenever its content or
+        origin changes.
+
+        Raises:
+            ParameterError: `center` is not a finite (x, y), `size` not > 0, or the window
+                would hold more than `map_max_cells` cells.
+        """
+        try:
+            cx, cy = (float(v) for v in list(center)[:2])
+        except (TypeError, ValueError):
+            raise ParameterError(f'center must be a map-frame (x, y) [m], got {center!r}') \
+                from None
+        if not (np.isfinite(cx) and np.isfinite(cy)):
+            raise ParameterError(f'center must be finite, got {center!r}')
+        if isinstance(size, bool) or not isinstance(size, (int, float)) \
+                or not np.isfinite(size) or size <= 0:
+            raise ParameterError(f'map.local_size must be a finite number > 0 m, got {size!r}')
+        res = self._sampler.resolution
+        n = max(1, int(round(size / res)))
+        ox, oy = self._sampler.origin
+        col0 = int(round((cx - ox) / res - 0.5 * n))
+        row0 = int(round((cy - oy) / res - 0.5 * n))
+        self.snapshot()
+        return self._window_map((col0, row0, n, n), 'local')
+
+    def _window_map(self, window: tuple[int, int, int, int], key: str) -> TramplingMap:
+        col0, row0, w, h = window
+        if w * h > self.map_max_cells:
+            raise ParameterError(
+                f'a {w} x {h} cell window exceeds map.max_cells = {self.map_max_cells:,}')
+        snap = self.snapshot()
+        data = self._sampler.sample_window(snap.patch_flat, col0, row0, w, h)
+        return self._maps.put(key, snap.version, data, self._sampler.cell_origin(col0, row0),
+                              self._sampler.resolution)
+
+    def _global_map(self) -> TramplingMap:
+        snap = self.snapshot()
+        box = self._trampled
+        if box is None:
+            tx, ty = self.tiles.tile_of(*self.field.center)
+            box = (tx, tx + 1, ty, ty + 1)
+        window = self._sampler.window_of(*self.tiles.bounds(box))
+        factor = coarsening_factor(window[2], window[3], self.map_max_cells)
+        data = self._sampler.sample_coarse(snap.patch_flat, window, factor)
+        return self._maps.put('global', snap.version, data,
+                              self._sampler.cell_origin(window[0], window[1]),
+                              self._sampler.resolution * factor)
 
     def blade_vertices(self) -> np.ndarray:
         """All blade vertices, (blade_count, segments + 1, 3) float32, map frame [m]."""

@@ -17,6 +17,16 @@ from grass_sim.errors import ParameterError
 
 NO_GRASS = -1
 
+DEFAULT_MAX_CELLS = 4_000_000
+"""Default `map.max_cells`: most cells of the global trampling map."""
+
+DEFAULT_LOCAL_SIZE = 40.0
+"""Default `map.local_size`: edge of the local (rolling) trampling map [m]."""
+
+TRAMPLED_FRACTION = 0.005
+"""A patch whose mean flattened fraction reaches this counts as trampled for the global map's
+extent (`Simulation.trampled_tiles`): the least that shows as 1 (%) in a map cell of one patch."""
+
 
 @dataclass(frozen=True)
 class TramplingMap:
@@ -78,35 +88,110 @@ class MapSampler:
         px, py = cx * field.patches_per_cell, cy * field.patches_per_cell
         ratio = res / ps
         self._block = int(round(ratio)) if abs(ratio - round(ratio)) < 1e-9 else 0
-        cols = np.floor((np.arange(self.width) + 0.5) * res / ps).astype(int)
-        rows = np.floor((np.arange(self.height) + 0.5) * res / ps).astype(int)
-        self._cols, self._rows = cols, rows
-        self._inside = (rows[:, None] < py) & (cols[None, :] < px)
         self._patches = (py, px)
+        self._patch_size = ps
 
     def sample(self, patch_flat: np.ndarray) -> np.ndarray:
-        """(height, width) int8 map from per-patch flattened fractions (P,) in [0, 1].
+        """(height, width) int8 map of the whole field from per-patch flattened fractions (P,)
+        in [0, 1].
 
         A non-finite fraction (a corrupted state) counts as no value: a map cell with only
         such patches is -1, a cell averaging several patches averages the finite ones.
+        """
+        return self.sample_window(patch_flat, 0, 0, self.width, self.height)
+
+    def sample_window(self, patch_flat: np.ndarray, col0: int, row0: int, width: int,
+                      height: int) -> np.ndarray:
+        """(height, width) int8 map of a window of the field's map grid.
+
+        The field's map grid has its cell (0, 0) at `origin` (the field's lower-left corner)
+        and cells of edge `resolution` [m]; the window holds its cells [col0, col0 + width) x
+        [row0, row0 + height), which may reach outside the field: those cells are -1, as are
+        cells with only non-finite fractions (see `sample`).
         """
         py, px = self._patches
         grid = np.asarray(patch_flat, dtype=np.float64).reshape(py, px)
         k = self._block
         if k >= 1:
-            pad = np.full((self.height * k, self.width * k), np.nan)
-            h, w = min(py, pad.shape[0]), min(px, pad.shape[1])
-            pad[:h, :w] = grid[:h, :w]
-            blocks = pad.reshape(self.height, k, self.width, k)
+            pad = np.full((height * k, width * k), np.nan)
+            r0, c0 = row0 * k, col0 * k          # first patch row / column of the window
+            ra, rb = max(r0, 0), min(r0 + height * k, py, self.height * k)
+            ca, cb = max(c0, 0), min(c0 + width * k, px, self.width * k)
+            if ra < rb and ca < cb:
+                pad[ra - r0:rb - r0, ca - c0:cb - c0] = grid[ra:rb, ca:cb]
+            blocks = pad.reshape(height, k, width, k)
             finite = np.isfinite(blocks)
             counts = finite.sum(axis=(1, 3))
             inside = counts > 0
             values = np.where(finite, blocks, 0.0).sum(axis=(1, 3)) / np.maximum(counts, 1)
         else:
-            rows = np.clip(self._rows, 0, py - 1)
-            cols = np.clip(self._cols, 0, px - 1)
-            values = grid[rows[:, None], cols[None, :]]
-            inside = self._inside & np.isfinite(values)
-        out = np.full((self.height, self.width), NO_GRASS, dtype=np.int8)
+            res, ps = self.resolution, self._patch_size
+            rows = np.floor((row0 + np.arange(height) + 0.5) * res / ps).astype(np.int64)
+            cols = np.floor((col0 + np.arange(width) + 0.5) * res / ps).astype(np.int64)
+            in_rows = (rows >= 0) & (rows < py)
+            in_cols = (cols >= 0) & (cols < px)
+            values = grid[np.clip(rows, 0, py - 1)[:, None], np.clip(cols, 0, px - 1)[None, :]]
+            inside = in_rows[:, None] & in_cols[None, :] & np.isfinite(values)
+        out = np.full((height, width), NO_GRASS, dtype=np.int8)
         out[inside] = np.clip(np.rint(100.0 * values[inside]), 0, 100).astype(np.int8)
         return out
+
+    def window_of(self, x0: float, y0: float, x1: float, y1: float
+                  ) -> tuple[int, int, int, int]:
+        """(col0, row0, width, height): the cells of the field's map grid that cover the
+        map-frame rectangle [x0, x1) x [y0, y1) [m] (at least one cell each way)."""
+        ox, oy = self.origin
+        res = self.resolution
+        col0 = math.floor((x0 - ox) / res + 1e-9)
+        row0 = math.floor((y0 - oy) / res + 1e-9)
+        col1 = max(col0 + 1, math.ceil((x1 - ox) / res - 1e-9))
+        row1 = max(row0 + 1, math.ceil((y1 - oy) / res - 1e-9))
+        return col0, row0, col1 - col0, row1 - row0
+
+    def cell_origin(self, col0: int, row0: int) -> tuple[float, float]:
+        """Map-frame (x, y) of the lower-left corner of cell (col0, row0) of the grid [m]."""
+        return (self.origin[0] + col0 * self.resolution, self.origin[1] + row0 * self.resolution)
+
+    def sample_coarse(self, patch_flat: np.ndarray, window: tuple[int, int, int, int],
+                      factor: int, chunk_cells: int = 1 << 22) -> np.ndarray:
+        """The window's map coarsened by `factor` (see `coarsen`), sampled in strips of at most
+        about `chunk_cells` fine cells so a big window never exists at full resolution."""
+        col0, row0, width, height = window
+        if factor == 1:
+            return self.sample_window(patch_flat, col0, row0, width, height)
+        cw, ch = -(-width // factor), -(-height // factor)
+        strip = max(1, chunk_cells // max(1, cw * factor * factor))    # coarse rows per strip
+        out = np.empty((ch, cw), dtype=np.int8)
+        for r in range(0, ch, strip):
+            n = min(strip, ch - r)
+            fine = self.sample_window(patch_flat, col0, row0 + r * factor, cw * factor,
+                                      n * factor)
+            if r + n == ch:           # fine rows past the window's top are not in the map
+                fine[height - r * factor:] = NO_GRASS
+            fine[:, width:] = NO_GRASS
+            out[r:r + n] = coarsen(fine, factor)
+        return out
+
+
+def coarsening_factor(width: int, height: int, max_cells: int) -> int:
+    """Smallest power of 2, f, with ceil(width / f) * ceil(height / f) <= max_cells."""
+    if max_cells < 1:
+        raise ParameterError(f'map.max_cells must be >= 1, got {max_cells!r}')
+    f = 1
+    while -(-width // f) * -(-height // f) > max_cells:
+        f *= 2
+    return f
+
+
+def coarsen(data: np.ndarray, factor: int) -> np.ndarray:
+    """A map with cells `factor` times larger: each coarse cell is the MAX of its
+    factor x factor fine cells (the most flattened one: a trampled spot is never averaged
+    away), -1 only where every fine cell is -1 (no grass; -1 is below every grass value, so
+    the max skips it). The fine map is padded with -1 to whole coarse cells."""
+    if factor == 1:
+        return data
+    h, w = data.shape
+    ch, cw = -(-h // factor), -(-w // factor)
+    pad = np.full((ch * factor, cw * factor), NO_GRASS, dtype=np.int8)
+    pad[:h, :w] = data
+    return pad.reshape(ch, factor, cw, factor).max(axis=(1, 3))

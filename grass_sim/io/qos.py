@@ -127,6 +127,11 @@ def RELIABLE_VOLATILE(depth: int = 10) -> dict[str, Any]:  # noqa: N802 (reads a
 SENSOR_DATA = make_profile(depth=5, reliability='best_effort', durability='volatile')
 # Maps, the Nav2 map_server way: keep_last 1, reliable, transient_local ("latched").
 MAP_LATCHED = make_profile(depth=1, reliability='reliable', durability='transient_local')
+# The local (rolling) map: keep_last 1, reliable, volatile. A rolling window is stale as soon
+# as the vehicle moves, so late joiners get the next one (at map_rate_hz) rather than an old
+# one; reliable, since Nav2's StaticLayer subscribes reliable (volatile unless
+# map_subscribe_transient_local) and a best-effort publisher would not match it.
+LOCAL_MAP = make_profile(depth=1, reliability='reliable', durability='volatile')
 
 
 def normalize_profile(profile: Mapping[str, Any]) -> dict[str, Any]:

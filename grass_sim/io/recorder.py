@@ -9,7 +9,9 @@ share (`SessionWriter` does the rosbag2-compatible MCAP: profile `ros2`, `ros2ms
   time the caller received it (the node: receive time, or sim time under `use_sim_time`; the
   replay: the original log time), publish time = its source time when known;
 * outputs go under the node's topics (default node `/grass_sim`): `/grass_sim/trampling_map`
-  (`nav_msgs/msg/OccupancyGrid`, offered latched like Nav2's map_server), `/grass_sim/markers`
+  (`nav_msgs/msg/OccupancyGrid`, offered latched like Nav2's map_server),
+  `/grass_sim/local_trampling_map` (the same type, offered reliable volatile keep-last 1,
+  `qos.LOCAL_MAP`), `/grass_sim/markers`
   (`visualization_msgs/msg/MarkerArray`, optionally rate-limited in log time, or off),
   `/grass_sim/stats` (`std_msgs/msg/String`, one JSON object) and `/clock`
   (`rosgraph_msgs/msg/Clock`, only when the caller records it, i.e. under sim time);
@@ -39,7 +41,13 @@ from grass_sim.core.trampling_map import TramplingMap
 from grass_sim.errors import GrassSimError
 from grass_sim.io import cdr
 from grass_sim.io.mcap_writer import DEFAULT_CHUNK_SIZE, SessionWriter
-from grass_sim.io.qos import make_profile, MAP_LATCHED, RELIABLE_VOLATILE, SENSOR_DATA
+from grass_sim.io.qos import (
+    LOCAL_MAP,
+    make_profile,
+    MAP_LATCHED,
+    RELIABLE_VOLATILE,
+    SENSOR_DATA,
+)
 
 OCCUPANCY_GRID = 'nav_msgs/msg/OccupancyGrid'
 MARKER_ARRAY = 'visualization_msgs/msg/MarkerArray'
@@ -63,6 +71,7 @@ class RecorderTopics:
     """Topic names of the recorded outputs."""
 
     map: str = '/grass_sim/trampling_map'
+    local_map: str = '/grass_sim/local_trampling_map'
     markers: str = '/grass_sim/markers'
     stats: str = '/grass_sim/stats'
     parameters: str = '/grass_sim/parameters'
@@ -72,7 +81,8 @@ class RecorderTopics:
     def for_node(cls, node_name: str) -> 'RecorderTopics':
         """Topics of a node with this fully qualified name, e.g. `/ns/grass_sim` (`~/x`)."""
         base = '/' + node_name.strip('/')
-        return cls(map=f'{base}/trampling_map', markers=f'{base}/markers',
+        return cls(map=f'{base}/trampling_map', local_map=f'{base}/local_trampling_map',
+                   markers=f'{base}/markers',
                    stats=f'{base}/stats', parameters=f'{base}/parameters')
 
 
@@ -146,8 +156,8 @@ class SessionRecorder:
         self._last_marker_ns: int | None = None
         self._inputs: set[str] = set()
         self._outputs: set[str] = set()
-        self.counts = {'inputs': 0, 'maps': 0, 'markers': 0, 'stats': 0, 'clock': 0,
-                       'parameters': 0}
+        self.counts = {'inputs': 0, 'maps': 0, 'local_maps': 0, 'markers': 0, 'stats': 0,
+                       'clock': 0, 'parameters': 0}
         """Messages recorded per kind."""
 
     def _write(self, topic: str, type_name: str, qos_profile: dict, data: bytes,
@@ -214,6 +224,14 @@ class SessionRecorder:
         data = grid if isinstance(grid, (bytes, bytearray, memoryview)) else \
             occupancy_grid_bytes(grid, time_ns, frame_id, map_load_time_ns)
         self._write(self.topics.map, OCCUPANCY_GRID, MAP_LATCHED, bytes(data), time_ns, 'maps')
+
+    def record_local_map(self, grid: TramplingMap | bytes, time_ns: int, *,
+                         frame_id: str = 'map', map_load_time_ns: int = 0) -> None:
+        """Write the local (rolling) trampling map, as `record_map` does the global one."""
+        data = grid if isinstance(grid, (bytes, bytearray, memoryview)) else \
+            occupancy_grid_bytes(grid, time_ns, frame_id, map_load_time_ns)
+        self._write(self.topics.local_map, OCCUPANCY_GRID, LOCAL_MAP, bytes(data), time_ns,
+                    'local_maps')
 
     def markers_due(self, time_ns: int) -> bool:
         """Whether a MarkerArray at `time_ns` would be recorded (lets callers skip building it)."""

@@ -21,7 +21,12 @@
   vehicle around every step; the markers draw from it but never set it. With
   `lod.blades_near_vehicles` (default) the trampling map is the same as without levels.
 * `~/trampling_map` (`nav_msgs/OccupancyGrid`, KeepLast(1), reliable, transient local) after
-  every step that changed it (and after a reset), and at `map_rate_hz` in any case;
+  every step that changed it (and after a reset), and at `map_rate_hz` in any case: the
+  trampled area in whole tiles, at most `map.max_cells` cells (coarser beyond,
+  `Simulation.trampling_map`); `~/local_trampling_map` (the same type, KeepLast(1), reliable,
+  volatile) at `map_rate_hz` (after every step that changed the map when that is 0): a
+  `map.local_size` square at `map.resolution` centred on `map.local_vehicle`, once that
+  vehicle has a pose (`Simulation.local_trampling_map`);
   `~/markers` (`visualization_msgs/MarkerArray`, built as CDR bytes with numpy by
   `grass_sim.ros.markers` and published raw) at `marker_rate_hz`, following the levels;
   `~/stats` (`std_msgs/String` holding one JSON object, `grass_sim.ros.stats`) at 1 Hz, all
@@ -59,13 +64,21 @@ from grass_sim.errors import GrassSimError
 from grass_sim.io import cdr
 from grass_sim.ros import inputs, markers, params
 from grass_sim.ros.main import main
-from grass_sim.ros.outputs import finish_recording, MAP_QOS, MARKER_QOS, NodeOutputs, STATS_QOS
+from grass_sim.ros.outputs import (
+    finish_recording,
+    LOCAL_MAP_QOS,
+    MAP_QOS,
+    MARKER_QOS,
+    NodeOutputs,
+    STATS_QOS,
+)
 from grass_sim.ros.recording import CLOCK_INPUT_QOS, NodeRecording
 from grass_sim.ros.scheduler import StepScheduler
 from grass_sim.ros.stats import node_stats, NodeCounters
 from grass_sim.ros.workers import OutputJobs, RateTimers, RepeatedErrors, Worker
 
-__all__ = ['GrassSimNode', 'main', 'MAP_QOS', 'MARKER_QOS', 'NODE_NAME', 'STATS_QOS']
+__all__ = ['GrassSimNode', 'LOCAL_MAP_QOS', 'main', 'MAP_QOS', 'MARKER_QOS', 'NODE_NAME',
+           'STATS_QOS']
 
 NODE_NAME = 'grass_sim'
 """Default node name: outputs are /grass_sim/trampling_map, /grass_sim/markers, ..."""
@@ -97,7 +110,8 @@ class GrassSimNode(Node):
         s = self._settings
         self._sim = Simulation(s.field, list(s.vehicles), s.solver, device=s.device,
                                map_resolution=s.map_resolution,
-                               lod=s.lod if s.lod_enabled else None, limits=s.inputs)
+                               lod=s.lod if s.lod_enabled else None, limits=s.inputs,
+                               map_max_cells=s.maps.max_cells)
         self._markers = markers.GrassMarkers(self._sim, float(np.mean(s.field.width_range)))
         self._sim_lock = threading.Lock()
         # The step and the outputs run on worker threads (see `Worker`); the callbacks only
@@ -116,7 +130,8 @@ class GrassSimNode(Node):
         self._rate_timers = RateTimers(self, ('sim', 'map', 'markers'))
         self._last_step_mono = 0.0
         self._sim_worker = Worker('grass_sim step', self._sim_job, self._worker_error)
-        self._output_jobs = OutputJobs({'map': self._publish_map, 'markers': self._publish_markers,
+        self._output_jobs = OutputJobs({'map': self._publish_maps,
+                                        'markers': self._publish_markers,
                                         'stats': self._publish_stats}, self._worker_error)
         self._make_timers(s.rates)
         self.create_timer(1.0, self._output_jobs.tick('stats'), self._output_group,
@@ -306,6 +321,8 @@ class GrassSimNode(Node):
         self._output_jobs.stepped()
         if published is not None:
             self._counts.map_followed(arrivals, published, self.latency_log)
+            if self._settings.rates.map_hz == 0.0:
+                self._publish_local_map()
         self._counts.stepped(report)
         self._scheduler.stepped(now)
         if report.skipped:
@@ -366,6 +383,26 @@ class GrassSimNode(Node):
             with self._sim_lock:
                 grid = self._sim.trampling_map()
         return self._outputs.publish_map(grid, if_changed)
+
+    def _publish_maps(self) -> None:
+        """The periodic map job: the global map, then the local one."""
+        self._publish_map()
+        self._publish_local_map()
+
+    def local_map(self) -> Any:
+        """The local trampling map around `map.local_vehicle` (a `TramplingMap`), or None
+        while that vehicle has no pose (the caller must not hold the simulation lock)."""
+        maps = self._settings.maps
+        with self._sim_lock:
+            pose = self._sim.vehicle_pose(maps.local_vehicle) if maps.local_vehicle else None
+            if pose is None:
+                return None
+            return self._sim.local_trampling_map(pose.position[:2], maps.local_size)
+
+    def _publish_local_map(self) -> int | None:
+        """Publish (and record) the local map; None when there is none yet."""
+        grid = self.local_map()
+        return None if grid is None else self._outputs.publish_local_map(grid)
 
     def marker_scene(self) -> markers.MarkerScene:
         """Copy what one MarkerArray draws from the simulation (under its lock); the

@@ -3,6 +3,8 @@
 
 * `~/trampling_map` (`nav_msgs/OccupancyGrid`, MAP_QOS) encoded as CDR bytes and published
   raw, in version order: a map older than the last one published is dropped.
+* `~/local_trampling_map` (`nav_msgs/OccupancyGrid`, LOCAL_MAP_QOS): the rolling window
+  around one vehicle, encoded and published the same way.
 * `~/markers` (`visualization_msgs/MarkerArray`, MARKER_QOS) encoded from `cdr.MarkerSpec`s
   and published raw.
 * `~/stats` (`std_msgs/String`, STATS_QOS): one JSON object with sorted keys.
@@ -35,6 +37,13 @@ MAP_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 """Trampling map QoS, as Nav2's map_server: late subscribers get the last map."""
 
+LOCAL_MAP_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
+                           reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.VOLATILE)
+"""Local (rolling) map QoS (`grass_sim.io.qos.LOCAL_MAP`): reliable, as Nav2's StaticLayer
+subscribes; volatile, since an old window is of no use to a rolling costmap (it matches the
+StaticLayer's subscription with `map_subscribe_transient_local: false`)."""
+
 MARKER_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
                         reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
@@ -53,7 +62,8 @@ class NodeOutputs:
 
     def __init__(self, node: Node, frame_id: Callable[[], str], counts: NodeCounters,
                  recording: NodeRecording | None) -> None:
-        """Create `~/trampling_map`, `~/markers` and `~/stats` on `node`.
+        """Create `~/trampling_map`, `~/local_trampling_map`, `~/markers` and `~/stats` on
+        `node`.
 
         Args:
             node: The node publishing (its clock stamps the headers [ns]).
@@ -64,6 +74,8 @@ class NodeOutputs:
         self._node, self._frame_id, self._counts = node, frame_id, counts
         self.recording = recording
         self.map_pub = node.create_publisher(OccupancyGrid, '~/trampling_map', MAP_QOS)
+        self.local_map_pub = node.create_publisher(OccupancyGrid, '~/local_trampling_map',
+                                                   LOCAL_MAP_QOS)
         self.marker_pub = node.create_publisher(MarkerArray, '~/markers', MARKER_QOS)
         self.stats_pub = node.create_publisher(String, '~/stats', STATS_QOS)
         self._map_lock = threading.Lock()
@@ -100,16 +112,30 @@ class NodeOutputs:
                 return None
             self._map_version_published = grid.version
             stamp = self._now()
-            origin = cdr.PoseSpec((float(grid.origin[0]), float(grid.origin[1]), 0.0))
-            data = cdr.encode_occupancy_grid(
-                cdr.HeaderSpec.from_nanoseconds(stamp, self._frame_id()), grid.data,
-                resolution=grid.resolution, origin=origin,
-                map_load_time=divmod(self.map_load_ns, 1_000_000_000))
+            data = self._grid_bytes(grid, stamp)
             self.map_pub.publish(data)
             self._counts.maps_published += 1
             if self.recording is not None:
                 self.record(self.recording.map, data, stamp)
         return stamp
+
+    def publish_local_map(self, grid: Any) -> int:
+        """Publish (and record) the local trampling map (a `TramplingMap`) as raw
+        OccupancyGrid CDR; returns its header stamp [ns]."""
+        with self._map_lock:
+            stamp = self._now()
+            data = self._grid_bytes(grid, stamp)
+            self.local_map_pub.publish(data)
+            if self.recording is not None:
+                self.record(self.recording.local_map, data, stamp)
+        return stamp
+
+    def _grid_bytes(self, grid: Any, stamp: int) -> bytes:
+        origin = cdr.PoseSpec((float(grid.origin[0]), float(grid.origin[1]), 0.0))
+        return cdr.encode_occupancy_grid(
+            cdr.HeaderSpec.from_nanoseconds(stamp, self._frame_id()), grid.data,
+            resolution=grid.resolution, origin=origin,
+            map_load_time=divmod(self.map_load_ns, 1_000_000_000))
 
     def publish_markers(self, build: Callable[[], list[cdr.MarkerSpec]]) -> None:
         """Build the markers with `build()`, encode them as MarkerArray CDR with numpy, publish

@@ -171,6 +171,11 @@ class NodeRecording:
         if stamp > 0 and self.now() is not None:
             self._submit(stamp, self.recorder.record_map, data, stamp, size=len(data))
 
+    def local_map(self, data: bytes, stamp: int) -> None:
+        """Record a published local OccupancyGrid (its CDR) stamped `stamp` [ns]."""
+        if stamp > 0 and self.now() is not None:
+            self._submit(stamp, self.recorder.record_local_map, data, stamp, size=len(data))
+
     def markers_due(self) -> bool:
         """Whether a MarkerArray published now would be recorded."""
         now = self.now()
