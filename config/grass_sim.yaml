@@ -1,7 +1,7 @@
 # Default parameters of the grass_sim node (`ros2 run grass_sim grass_node`), all at their
 # defaults. Installed to share/grass_sim/config/ and loaded when no --params-file is given.
 # Floats are written with a decimal point: rclpy rejects `1` for a double parameter.
-# Structural parameters (field.*, vehicles, vehicles.*, map.resolution, frame_id, device,
+# Structural parameters (field.*, vehicles, vehicles.*, map.*, frame_id, device,
 # max_speed, max_yaw_rate, future_tolerance_s, viewpoint.topic, lod.*, record.path) are
 # read-only; the others can change at run time
 # (`ros2 param set`).
@@ -48,6 +48,9 @@ grass_sim:
     marker_rate_hz: 10.0
 
     map.resolution: 0.25                 # [m]
+    map.max_cells: 4000000               # ~/trampling_map coarsens by powers of 2 beyond this
+    map.local_size: 40.0                 # ~/local_trampling_map edge [m]
+    map.local_vehicle: ''                # the local map follows it; empty = the first vehicle
     frame_id: map
     # Input bounds (read-only): faster given velocities and twists are rejected, a pose that
     # jumps farther than max_speed * elapsed stamp time + 1 m re-seeds the vehicle (teleport).

@@ -165,11 +165,15 @@ def test_file_follows_the_rosbag2_rules(session) -> None:
     assert {t: n for t, (n, _) in types.items()} == {
         '/tank/pose': POSE, '/rover/pose': ODOM,
         '/grass_sim/trampling_map': 'nav_msgs/msg/OccupancyGrid',
+        '/grass_sim/local_trampling_map': 'nav_msgs/msg/OccupancyGrid',
         '/grass_sim/markers': 'visualization_msgs/msg/MarkerArray',
         '/grass_sim/stats': 'std_msgs/msg/String',
         '/grass_sim/parameters': 'std_msgs/msg/String'}        # no /clock on wall time
     assert types['/tank/pose'][1][0]['reliability'] == 'reliable'    # the test publisher's
     assert types['/grass_sim/trampling_map'][1] == [qos.MAP_LATCHED]
+    local = types['/grass_sim/local_trampling_map'][1]
+    assert [(p['reliability'], p['durability'], p['depth']) for p in local] == [
+        ('reliable', 'volatile', 1)]
     assert PARAMETERS_METADATA in metadata and 'rosbag2' in metadata
 
 
@@ -247,8 +251,15 @@ def test_write_errors_and_a_full_backlog_are_counted_and_the_file_stays_readable
     h = Spinner(context, node)
     rec = node.recording
 
+    full = [True]
+    record_map = rec.recorder.record_map
+
     def disk_full(*args, **kwargs):
-        raise OSError(28, 'No space left on device')
+        # Map writes still queued when the disk is "freed" go through: the writer thread may
+        # run them after the patch is gone, and they must not count as failures then.
+        if full[0]:
+            raise OSError(28, 'No space left on device')
+        return record_map(*args, **kwargs)
 
     try:
         tank = h.probe.create_publisher(PoseStamped, '/recerr/tank/pose', 10)
@@ -260,6 +271,8 @@ def test_write_errors_and_a_full_backlog_are_counted_and_the_file_stays_readable
                                       node.get_clock().now().to_msg()))
                 h.spin_for(0.02)
             assert h.spin_until(lambda: rec.errors >= 1, 5.0)
+            full[0] = False
+            h.spin_for(0.2)                  # a failing write in progress finishes
         failed = rec.errors
         with monkeypatch.context() as patch:
             patch.setattr(recording_module, 'RECORD_BACKLOG_BYTES', 0)

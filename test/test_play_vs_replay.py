@@ -95,7 +95,9 @@ def play_into_node(context, params_file: Path) -> tuple[np.ndarray, dict]:
 def test_play_into_the_node_matches_the_offline_replay(context, params_file) -> None:
     offline = replay_bag(BAG, params=params_file, progress=False).map.data
     live, stats = play_into_node(context, params_file)
-    assert live.shape == offline.shape == (48, 48)
+    # The trampled tiles of the 12 m field (8 m tiles from its corner): both columns, the
+    # lower row (the tank drives along y = 0, within |y| < 2 m).
+    assert live.shape == offline.shape == (32, 48)
     tank = stats['vehicles']['tank']
     assert tank['received'] >= 240 and tank['dropped'] == tank['rejected'] == 0
     assert stats['resets'] == 0 and stats['steps'] >= 200    # ~5 s of sim time at 50 Hz
