@@ -125,6 +125,43 @@ def test_global_map_coarsens_by_powers_of_2_taking_the_max(driven):
     assert grid.data[grid.cell_of(x, y)] == fine.max() >= 50
 
 
+def _block_max(fine: np.ndarray, f: int) -> np.ndarray:
+    """Coarse cells by explicit loops: the max of each f x f block, -1 past the edges."""
+    h, w = fine.shape
+    out = np.empty((math.ceil(h / f), math.ceil(w / f)), np.int8)
+    for r in range(out.shape[0]):
+        for c in range(out.shape[1]):
+            out[r, c] = fine[r * f:(r + 1) * f, c * f:(c + 1) * f].max()
+    return out
+
+
+@pytest.mark.parametrize('max_cells', [4_000_000, 300])
+def test_global_map_updated_by_tiles_equals_a_full_rebuild(max_cells):
+    """Between extent changes only the tiles that moved are rebuilt; every map of a drive
+    that turns across tiles equals the whole-field map cut (and coarsened) by hand."""
+    sim = Simulation(FIELD, [VehicleSpec()], device='cpu', map_resolution=RES,
+                     map_max_cells=max_cells)
+    seen = set()
+    for k in range(90):
+        yaw = 0.02 * k
+        x, y = -13.0 + 0.22 * k * math.cos(yaw), -5.0 + 0.22 * k * math.sin(yaw)
+        sim.step({'tank': VehiclePose.from_xy_yaw(x, y, yaw, speed=SPEED)}, DT)
+        if k % 6:
+            continue
+        grid = sim.trampling_map()
+        field = sim.trampling_map('field')
+        c0, r0 = round((grid.origin[0] + 10.0) / RES), round((grid.origin[1] + 10.0) / RES)
+        f = round(grid.resolution / RES)
+        span = round(TILE / RES)
+        tiles = driven_tiles = sim.trampled_tiles
+        w = min(tiles[1] * span, 80) - tiles[0] * span if tiles else span
+        h = min(tiles[3] * span, 80) - tiles[2] * span if tiles else span
+        fine = field.data[r0:r0 + h, c0:c0 + w]
+        np.testing.assert_array_equal(grid.data, _block_max(fine, f))
+        seen.add((driven_tiles, f))
+    assert len(seen) >= 3                # the extent (and, capped, the factor) changed
+
+
 def test_coarsen_keeps_no_grass_only_where_all_is_no_grass():
     data = np.array([[-1, -1, 5], [-1, 30, -1], [-1, -1, -1]], np.int8)
     np.testing.assert_array_equal(coarsen(data, 2), [[30, 5], [-1, -1]])

@@ -272,68 +272,6 @@ def test_help_lists_parameters(capsys) -> None:
 
 # ---- the two-vehicle run --------------------------------------------------------------------
 
-NAV2_STATIC_LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
-"""What Nav2's StaticLayer subscribes with `map_subscribe_transient_local: true`."""
-NAV2_STATIC_DEFAULT = QoSProfile(depth=10)
-"""What it subscribes with `map_subscribe_transient_local: false`: rclcpp::QoS(10), reliable,
-volatile."""
-
-
-def check_occupancy_grid(msg: OccupancyGrid) -> np.ndarray:
-    """The rules every map message keeps; returns its (height, width) data."""
-    assert msg.header.frame_id == 'map'
-    assert msg.info.width > 0 and msg.info.height > 0
-    assert len(msg.data) == msg.info.width * msg.info.height
-    assert msg.info.origin.orientation.w == 1.0 and msg.info.origin.position.z == 0.0
-    data = grid_array(msg)
-    assert data.min() >= -1 and data.max() <= 100
-    return data
-
-
-def publisher_qos(h: Harness, topic: str) -> list[tuple]:
-    return [(i.qos_profile.reliability, i.qos_profile.durability, i.qos_profile.depth)
-            for i in h.probe.get_publishers_info_by_topic(topic)]
-
-
-def test_global_map_follows_the_nav2_static_layer_rules(driven: Harness) -> None:
-    topic = '/grass_sim/trampling_map'
-    assert publisher_qos(driven, topic) == [
-        (ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL, 1)]
-    msg = driven.receive(OccupancyGrid, topic, NAV2_STATIC_LATCHED)   # a late subscriber
-    check_occupancy_grid(msg)
-    # Whole 8 m tiles from the field's corner (-6, -6): the origin is on the tile grid and
-    # the extent holds both paths (tank along y = 2, rover along x = -2, from -4.5 to 4.5).
-    o, res = msg.info.origin.position, msg.info.resolution
-    assert res == pytest.approx(0.25)
-    for corner in (o.x, o.y):
-        assert (corner + 6.0) / 8.0 == pytest.approx(round((corner + 6.0) / 8.0))
-    x1, y1 = o.x + msg.info.width * res, o.y + msg.info.height * res
-    assert o.x <= START and x1 >= driven.end and o.y <= TANK_Y <= y1
-    assert o.y <= START and y1 >= driven.end and o.x <= ROVER_X <= x1
-
-
-def test_local_map_is_a_rolling_window_on_the_first_vehicle(driven: Harness) -> None:
-    topic = '/grass_sim/local_trampling_map'
-    assert publisher_qos(driven, topic) == [
-        (ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE, 1)]
-    assert LOCAL_MAP_QOS.durability == DurabilityPolicy.VOLATILE
-
-    def centred_on_tank(m: OccupancyGrid) -> bool:
-        res, o = m.info.resolution, m.info.origin.position
-        return (abs(o.x + 0.5 * m.info.width * res - driven.end) <= 0.5 * res + 1e-6
-                and abs(o.y + 0.5 * m.info.height * res - TANK_Y) <= 0.5 * res + 1e-6)
-
-    msg = driven.receive(OccupancyGrid, topic, NAV2_STATIC_DEFAULT, centred_on_tank)
-    data = check_occupancy_grid(msg)
-    assert (msg.info.width, msg.info.height) == (160, 160)      # map.local_size 40 m at 0.25 m
-    assert msg.info.resolution == pytest.approx(0.25)
-    xs, ys = cell_centers(msg)
-    inside = (np.abs(xs) < 6.0) & (np.abs(ys) < 6.0)            # the 12 m field
-    assert np.all(data[~inside] == -1) and np.all(data[inside] >= 0)
-    assert data.max() >= 50                                     # the tank's tracks
-
-
 def test_late_subscriber_gets_map_trampled_along_both_paths_only(driven: Harness) -> None:
     msg = driven.receive(OccupancyGrid, '/grass_sim/trampling_map', MAP_QOS)
     assert msg.header.frame_id == 'map'
@@ -478,6 +416,81 @@ def test_stats_topic_reports_steps_and_counters(driven: Harness) -> None:
         assert counts['received'] > 50
         assert counts['applied'] > 0.5 * counts['received']
         assert counts['rejected'] == counts['dropped'] == 0
+
+
+# ---- the maps against the Nav2 StaticLayer rules (after the tests of the map content: the
+# grass springs back while these wait) ------------------------------------------------------
+
+NAV2_STATIC_LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
+"""What Nav2's StaticLayer subscribes with `map_subscribe_transient_local: true`."""
+NAV2_STATIC_DEFAULT = QoSProfile(depth=10)
+"""What it subscribes with `map_subscribe_transient_local: false`: rclcpp::QoS(10), reliable,
+volatile."""
+
+
+def check_occupancy_grid(msg: OccupancyGrid) -> np.ndarray:
+    """The rules every map message keeps; returns its (height, width) data."""
+    assert msg.header.frame_id == 'map'
+    assert msg.info.width > 0 and msg.info.height > 0
+    assert len(msg.data) == msg.info.width * msg.info.height
+    assert msg.info.origin.orientation.w == 1.0 and msg.info.origin.position.z == 0.0
+    data = grid_array(msg)
+    assert data.min() >= -1 and data.max() <= 100
+    return data
+
+
+def publisher_qos(h: Harness, topic: str) -> list[tuple]:
+    """(reliability, durability) of each publisher (discovery does not report the depth)."""
+    return [(i.qos_profile.reliability, i.qos_profile.durability)
+            for i in h.probe.get_publishers_info_by_topic(topic)]
+
+
+def test_global_map_follows_the_nav2_static_layer_rules(driven: Harness) -> None:
+    topic = '/grass_sim/trampling_map'
+    assert publisher_qos(driven, topic) == [
+        (ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)]
+    msg = driven.receive(OccupancyGrid, topic, NAV2_STATIC_LATCHED)   # a late subscriber
+    check_occupancy_grid(msg)
+    # Whole 8 m tiles from the field's corner (-6, -6): the origin is on the tile grid and
+    # the extent holds both paths (tank along y = 2, rover along x = -2, from -4.5 to 4.5).
+    o, res = msg.info.origin.position, msg.info.resolution
+    assert res == pytest.approx(0.25)
+    for corner in (o.x, o.y):
+        assert (corner + 6.0) / 8.0 == pytest.approx(round((corner + 6.0) / 8.0))
+    x1, y1 = o.x + msg.info.width * res, o.y + msg.info.height * res
+    assert o.x <= START and x1 >= driven.end and o.y <= TANK_Y <= y1
+    assert o.y <= START and y1 >= driven.end and o.x <= ROVER_X <= x1
+
+
+def test_local_map_is_a_rolling_window_on_the_first_vehicle(driven: Harness) -> None:
+    topic = '/grass_sim/local_trampling_map'
+    assert publisher_qos(driven, topic) == [
+        (ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)]
+    assert LOCAL_MAP_QOS.depth == 1 and MAP_QOS.depth == 1
+
+    # The tank backs up from where the tests above left it (0.72 m short of the end) to x0.
+    tank = driven.probe.create_publisher(PoseStamped, '/tank/pose', 10)
+    assert driven.spin_until(lambda: tank.get_subscription_count() > 0)
+    x0 = driven.end - 1.0
+    for x in np.linspace(driven.end - 0.76, x0, 5):
+        tank.publish(pose_msg(float(x), TANK_Y, 0.0, driven.node.get_clock().now().to_msg()))
+        driven.spin_for(0.02)
+
+    def centred_on_tank(m: OccupancyGrid) -> bool:
+        res, o = m.info.resolution, m.info.origin.position
+        return (abs(o.x + 0.5 * m.info.width * res - x0) <= 0.5 * res + 1e-6
+                and abs(o.y + 0.5 * m.info.height * res - TANK_Y) <= 0.5 * res + 1e-6)
+
+    msg = driven.receive(OccupancyGrid, topic, NAV2_STATIC_DEFAULT, centred_on_tank)
+    data = check_occupancy_grid(msg)
+    assert (msg.info.width, msg.info.height) == (160, 160)      # map.local_size 40 m at 0.25 m
+    assert msg.info.resolution == pytest.approx(0.25)
+    xs, ys = cell_centers(msg)
+    inside = (np.abs(xs) < 6.0) & (np.abs(ys) < 6.0)            # the 12 m field
+    assert np.all(data[~inside] == -1) and np.all(data[inside] >= 0)
+    assert data.max() >= 50                                     # the tank's tracks
+
 
 
 # ---- bad inputs ----------------------------------------------------------------------------

@@ -345,7 +345,8 @@ def _map_outputs(values: Mapping[str, Any], names: tuple[str, ...],
     size = _float(values, 'map.local_size')
     if size <= 0.0:
         raise ParameterError(f'map.local_size must be > 0 m, got {size!r}')
-    side = max(1, round(size / resolution))
+    ratio = size / resolution                    # finite: both are finite and > 0 ...
+    side = max(1, round(min(ratio, 1e9)))        # ... but their ratio may overflow
     if side * side > max_cells:
         raise ParameterError(
             f'map.local_size {size:g} m at map.resolution {resolution:g} m is {side} x {side}'

@@ -168,6 +168,8 @@ class Simulation:
         self._map_version = 0
         self._trampled: TileBox | None = None
         self._maps = _MapCache()
+        self._global_last: tuple | None = None     # (window, factor, patch_flat) and cells
+        self._global_data: np.ndarray | None = None    # of the last global map built
         self._steps = 0
         self._version = 0
         self._validity = SnapshotValidity()
@@ -460,7 +462,7 @@ class Simulation:
                 or not np.isfinite(size) or size <= 0:
             raise ParameterError(f'map.local_size must be a finite number > 0 m, got {size!r}')
         res = self._sampler.resolution
-        n = max(1, int(round(size / res)))
+        n = max(1, int(round(min(size / res, 1e9))))       # the ratio may overflow
         ox, oy = self._sampler.origin
         col0 = int(round((cx - ox) / res - 0.5 * n))
         row0 = int(round((cy - oy) / res - 0.5 * n))
@@ -485,10 +487,45 @@ class Simulation:
             box = (tx, tx + 1, ty, ty + 1)
         window = self._sampler.window_of(*self.tiles.bounds(box))
         factor = coarsening_factor(window[2], window[3], self.map_max_cells)
-        data = self._sampler.sample_coarse(snap.patch_flat, window, factor)
+        data = self._global_update(snap.patch_flat, box, window, factor)
         return self._maps.put('global', snap.version, data,
                               self._sampler.cell_origin(window[0], window[1]),
                               self._sampler.resolution * factor)
+
+    def _global_update(self, patch_flat: np.ndarray, box: TileBox,
+                       window: tuple[int, int, int, int], factor: int) -> np.ndarray:
+        """The global map's cells: rebuilt whole when its window or factor changed, else only
+        the coarse cells over the tiles whose patches changed since the last build, so the
+        cost follows the vehicles, not the trampled area."""
+        last = self._global_last
+        self._global_last = (window, factor, patch_flat)
+        if last is None or last[0] != window or last[1] != factor:
+            data = self._sampler.sample_coarse(patch_flat, window, factor)
+            self._global_data = data
+            return data
+        old = last[2]
+        moved = ~((patch_flat == old) | (np.isnan(patch_flat) & np.isnan(old)))
+        if not moved.any():
+            return self._global_data
+        data = self._global_data.copy()
+        col0, row0, width, height = window
+        ch, cw = data.shape
+        for ty, tx in np.argwhere(self.tiles.tile_mask(moved)):
+            if not (box[0] <= tx < box[1] and box[2] <= ty < box[3]):
+                continue                  # below the trampled threshold, outside the map
+            c, r, w, h = self._sampler.window_of(
+                *self.tiles.bounds((int(tx), int(tx) + 1, int(ty), int(ty) + 1)))
+            cc0, cr0 = max(0, (c - col0) // factor), max(0, (r - row0) // factor)
+            cc1 = min(cw, -(-(c - col0 + w) // factor))
+            cr1 = min(ch, -(-(r - row0 + h) // factor))
+            if cc0 >= cc1 or cr0 >= cr1:
+                continue
+            sub = (col0 + cc0 * factor, row0 + cr0 * factor,
+                   min((cc1 - cc0) * factor, width - cc0 * factor),
+                   min((cr1 - cr0) * factor, height - cr0 * factor))
+            data[cr0:cr1, cc0:cc1] = self._sampler.sample_coarse(patch_flat, sub, factor)
+        self._global_data = data
+        return data
 
     def blade_vertices(self) -> np.ndarray:
         """All blade vertices, (blade_count, segments + 1, 3) float32, map frame [m]."""
