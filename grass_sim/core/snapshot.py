@@ -84,7 +84,9 @@ class Snapshot:
     time: float
     """Simulated time [s]."""
     trampling_map: TramplingMap
-    """The trampling map (its own version increases when its content changes)."""
+    """The trampling map of the whole field at the map resolution (its own version increases
+    when its content changes); `Simulation.trampling_map()` gives the published global map
+    (the trampled tiles) and `local_trampling_map` the rolling window."""
     patch_flat: np.ndarray
     """(P,) float32 mean flattened fraction per patch, flat patch order, in [0, 1]."""
     poses: Mapping[str, VehiclePose | None]
