@@ -25,7 +25,7 @@ def save_map_png(grid: TramplingMap, path: str | Path, *,
         field_rect: (x0, y0, x1, y1) field outline in the map frame [m].
         title: Figure title.
         points: Optional point sets, label -> (K, 2) map-frame xy [m], drawn as small dots.
-        crop: (x0, y0, x1, y1) map-frame window to show [m]; default the whole map.
+        crop: (x0, y0, x1, y1) map-frame axis limits [m]; None fits everything drawn.
     """
     import matplotlib
     matplotlib.use('Agg')
@@ -54,15 +54,15 @@ def save_map_png(grid: TramplingMap, path: str | Path, *,
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         ax.scatter(xy[:, 0], xy[:, 1], s=1.5, color=f'C{(i + 3) % 10}', label=label,
                    linewidths=0)
-    if crop is not None:
-        ax.set_xlim(crop[0], crop[2])
-        ax.set_ylim(crop[1], crop[3])
     if tracks or points or field_rect is not None:
         ax.legend(loc='upper right', fontsize=8, framealpha=0.8)
     ax.set_xlabel('x [m] (map frame)')
     ax.set_ylabel('y [m] (map frame)')
     ax.set_title(title)
     ax.set_aspect('equal')
+    if crop is not None:       # after set_aspect, which would widen the limits again
+        ax.set_xlim(crop[0], crop[2])
+        ax.set_ylim(crop[1], crop[3])
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
