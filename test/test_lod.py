@@ -103,7 +103,7 @@ def test_config_errors_name_the_parameter():
                          (dict(fov=0.0), 'lod.fov'), (dict(fov=7.0), 'lod.fov'),
                          (dict(vehicle_radius=math.nan), 'lod.vehicle_radius'),
                          (dict(blades_near_vehicles=1), 'lod.blades_near_vehicles'),
-                         (dict(billboard_depth=9), 'lod.billboard_depth')]:
+                         (dict(billboard_tufts=0), 'lod.billboard_tufts')]:
         with pytest.raises(ParameterError, match=name):
             LodConfig(**kwargs)
 

@@ -9,10 +9,13 @@ of view are culled as a whole (drawn nothing, simulated as billboards).
 Simulation follows the levels: only blade-level patches (the drawn level 0, i.e. d < d2 where
 eq. 3 still draws blades, plus, with `blades_near_vehicles`, every patch within `vehicle_radius`
 of a vehicle and every patch whose blades are still moving) are collided, propagated and bent;
-the others are billboards that a vehicle tilts by eq. 14 (kernels/billboard.py, which documents
-the readings of eqs. 14-19). A billboard's flattened fraction (1 - slope.z) is written into the
-trampling map's source, so the map stays correct at every level. Blade state is kept while a
-patch is a billboard (its patch is frozen: a patch left springing back resumes on return).
+the others are billboards, simulated through a few straight tufts per patch that meet the vehicle
+as blade segments do (at the solver's precision), spring back and lodge like blades
+(kernels/billboard.py, which documents the readings of eqs. 14-19). A billboard's flattened
+fraction (the tufts' weighted mean, = 1 - slope.z) is written into the trampling map's source,
+so the map stays correct at every level and agrees with what blades would give. Blade state is
+kept while a patch is a billboard (its patch is frozen: a patch left springing back resumes on
+return).
 
 This module is pure NumPy: the equations, `compute_levels` and `plan_levels` (one step's plan
 from the viewpoint, the vehicles and the last step's levels). What the levels carry from step to
@@ -66,11 +69,10 @@ class LodConfig:
     vehicle_radius: float = 6.0
     """Radius around a vehicle's map-frame origin kept at blade level [m]; it should exceed the
     vehicle's half diagonal plus the blades' and the propagation's reach (tank: 3.9 + 0.6)."""
-    billboard_depth: int = 0
-    """Depth of the vehicle's OBB-tree cut a billboard is tested against (0 = root box, the
-    paper's single OBB; no exact collision at billboard level)."""
-    billboard_gain: float = 1.0
-    """Scale of eq. 14's tilt D_hat * R / |D| per step (1 = the reconstructed equation)."""
+    billboard_tufts: int = 4
+    """Tufts along a patch edge that simulate a billboard patch (T x T straight skeleton lines
+    tested against the vehicle like blade segments, at the solver's precision; see
+    `grass_sim.kernels.billboard`); at most the blades along a patch edge are used."""
 
     def __post_init__(self) -> None:
         names = ('lod.blade_far', 'lod.billboard_far', 'lod.ground_near', 'lod.ground_far')
@@ -89,11 +91,10 @@ class LodConfig:
                 'lod.blades_near_vehicles must be true or false, '
                 f'got {self.blades_near_vehicles!r}')
         _finite('lod.vehicle_radius', self.vehicle_radius)
-        if isinstance(self.billboard_depth, bool) or not isinstance(self.billboard_depth, int) \
-                or not 0 <= self.billboard_depth <= 8:
+        if isinstance(self.billboard_tufts, bool) or not isinstance(self.billboard_tufts, int) \
+                or not 1 <= self.billboard_tufts <= 16:
             raise ParameterError(
-                f'lod.billboard_depth must be an integer in [0, 8], got {self.billboard_depth!r}')
-        _finite('lod.billboard_gain', self.billboard_gain)
+                f'lod.billboard_tufts must be an integer in [1, 16], got {self.billboard_tufts!r}')
 
     def replace(self, **changes: Any) -> 'LodConfig':
         """Return a copy with some fields changed (validated again)."""

@@ -21,50 +21,133 @@ from typing import Sequence
 import numpy as np
 import warp as wp
 
-from grass_sim.core.control import VehicleControl
+from grass_sim.config import EXACT_DEPTH, SolverConfig
+from grass_sim.core.control import control_row, VehicleControl
 from grass_sim.core.lod import compute_levels, LodConfig, LodPlan, PatchLevels, plan_levels
 from grass_sim.core.model import GrassModel
 from grass_sim.core.state import GrassState
 from grass_sim.errors import ParameterError
-from grass_sim.kernels.billboard import billboard_tilt, billboard_to_blades, blades_to_billboard
+from grass_sim.kernels.billboard import (
+    blades_to_tufts,
+    press_tufts,
+    settle_tufts,
+    tuft_slopes,
+    tufts_to_blades,
+)
+from grass_sim.kernels.collide import place_boxes
+from grass_sim.kernels.types import CONTROL_WIDTH, ObbTreeArrays
+from grass_sim.tolerances import SETTLE_EPS
 
 
 @dataclass
 class BillboardState:
-    """Per-patch billboard arrays on the model's device, (P,) in flat patch order."""
+    """Per-patch billboard arrays and their tufts on the model's device (module docstring of
+    `grass_sim.kernels.billboard`): patches (P,) in flat patch order, tufts (P * T^2,) with tuft
+    t of patch p at p * T^2 + ty * T + tx."""
 
     slope: wp.array
-    """Billboard slope, vec3 in units of the patch's mean rest height (rest (0, 0, 1))."""
-    slope_switch: wp.array
-    """The slope the patch had when it last left blade level, vec3."""
+    """Drawn billboard slope (eq. 18), vec3 in units of the patch's mean rest height (rest
+    (0, 0, 1)): the weighted mean of its tufts' directions."""
     height: wp.array
     """Mean rest height of the patch's blades, float32 [m]."""
     base: wp.array
     """Patch centre on the ground, vec3 map frame [m] (z = 0)."""
+    tufts: int
+    """Tufts per patch, T^2."""
+    tuft_nodes: wp.array2d
+    """(2, P * T^2) vec3 map frame [m]: row 0 each tuft's base (the
+    mean root of its blades, z = 0), row 1 scratch."""
+    tuft_len: wp.array
+    """Tuft length: the mean rest tip height of its blades [m], float32."""
+    weight: wp.array
+    """Share of the patch's blades in each tuft, float32 (a patch's weights sum to 1)."""
+    blade_tuft: wp.array
+    """Tuft (0 .. T^2 - 1) of each local blade index of a patch, int32 (blades_per_patch,)."""
+    tuft_dir: wp.array
+    """Unit direction of each tuft, vec3 map frame (upright (0, 0, 1))."""
+    tuft_lodge: wp.array
+    """Unit direction of each tuft's lodged rest pose (its spring-back target), vec3."""
+    dir_switch: wp.array
+    """tuft_dir when the patch last left blade level, vec3 (eq. 19)."""
+    lodge_switch: wp.array
+    """tuft_lodge when the patch last left blade level, vec3 (eq. 19)."""
+    hit: wp.array
+    """Tufts pressed (1) or reached by the propagation (2) this step, int32 scratch (0 between
+    steps)."""
+    tuft_force: wp.array
+    """Contact force of the pressed tufts this step (eq. 7) [m/s], vec3 scratch (0 between)."""
+    moving: wp.array
+    """Patches whose tufts changed this step, int32 (P,) scratch."""
+    unsettled: np.ndarray
+    """Host: billboard patches whose tufts still spring back, bool (P,)."""
 
 
-def new_billboards(model: GrassModel) -> BillboardState:
-    """Upright billboards for every patch of `model`; loads the billboard kernels."""
+def _tufts(model: GrassModel, per_edge: int) -> tuple[int, np.ndarray]:
+    """(T, tuft of each local blade index): T = min(per_edge, blades per patch side); a
+    blade's tuft is the sub-square of its planting slot (`FieldLayout`: local = ly side + lx)."""
+    side = model.layout.side
+    t = max(1, min(per_edge, side))
+    local = np.arange(side * side)
+    tx, ty = (local % side) * t // side, (local // side) * t // side
+    return t, (ty * t + tx).astype(np.int32)
+
+
+def new_billboards(model: GrassModel, per_edge: int = 4) -> BillboardState:
+    """Upright billboards (and tufts of `per_edge`^2 per patch) for every patch of `model`;
+    loads the billboard kernels."""
     layout = model.layout
     count, bpp = layout.patch_count, layout.blades_per_patch
-    heights = model.rest_tip_z.numpy().reshape(count, bpp).mean(axis=1)
-    up = np.tile(np.float32([0.0, 0.0, 1.0]), (count, 1))
+    rest = model.rest_tip_z.numpy().reshape(count, bpp).astype(np.float64)
+    heights = rest.mean(axis=1)
+    t, blade_tuft = _tufts(model, per_edge)
+    tufts = t * t
+    members = np.zeros((tufts, bpp))
+    members[blade_tuft, np.arange(bpp)] = 1.0
+    n = members.sum(axis=1)
+    weight = np.tile(n / bpp, count)
+    lengths = (rest @ members.T) / np.maximum(n, 1.0)
+    lengths = np.where(n[None, :] > 0, lengths, heights[:, None]).ravel()
+    centers = layout.patch_centers().astype(np.float64)
+    roots = model.root.numpy()[:, :2].astype(np.float64).reshape(count, bpp, 2)
+    feet = np.einsum('jb,pbk->pjk', members, roots) / np.maximum(n, 1.0)[None, :, None]
+    j = np.arange(tufts)
+    ps = model.config.patch_size
+    offs = np.stack([((j % t) + 0.5) / t - 0.5, ((j // t) + 0.5) / t - 0.5], axis=1) * ps
+    feet = np.where(n[None, :, None] > 0, feet, centers[:, None, :] + offs[None, :, :])
+    nodes = np.zeros((2, count * tufts, 3), np.float32)
+    nodes[0, :, :2] = feet.reshape(-1, 2)
     base = np.zeros((count, 3), np.float32)
-    base[:, :2] = layout.patch_centers()
+    base[:, :2] = centers
     d = model.device
     wp.load_module('grass_sim.kernels.billboard', device=d)
+
+    def up(k: int) -> wp.array:
+        return wp.array(np.tile(np.float32([0.0, 0.0, 1.0]), (k, 1)), dtype=wp.vec3, device=d)
+
     return BillboardState(
-        slope=wp.array(up, dtype=wp.vec3, device=d),
-        slope_switch=wp.array(up, dtype=wp.vec3, device=d),
+        slope=up(count),
         height=wp.array(heights.astype(np.float32), dtype=wp.float32, device=d),
-        base=wp.array(base, dtype=wp.vec3, device=d))
+        base=wp.array(base, dtype=wp.vec3, device=d), tufts=tufts,
+        tuft_nodes=wp.array(nodes, dtype=wp.vec3, device=d),
+        tuft_len=wp.array(lengths.astype(np.float32), dtype=wp.float32, device=d),
+        weight=wp.array(weight.astype(np.float32), dtype=wp.float32, device=d),
+        blade_tuft=wp.array(blade_tuft, dtype=wp.int32, device=d),
+        tuft_dir=up(count * tufts), tuft_lodge=up(count * tufts),
+        dir_switch=up(count * tufts), lodge_switch=up(count * tufts),
+        hit=wp.zeros(count * tufts, dtype=wp.int32, device=d),
+        tuft_force=wp.zeros(count * tufts, dtype=wp.vec3, device=d),
+        moving=wp.zeros(count, dtype=wp.int32, device=d),
+        unsettled=np.zeros(count, dtype=bool))
 
 
 def reset_billboards(billboards: BillboardState) -> None:
-    """Every billboard back upright."""
-    up = np.tile(np.float32([0.0, 0.0, 1.0]), (billboards.slope.shape[0], 1))
-    billboards.slope.assign(up)
-    billboards.slope_switch.assign(up)
+    """Every billboard and tuft back upright, none springing back."""
+    for a in (billboards.slope, billboards.tuft_dir, billboards.tuft_lodge,
+              billboards.dir_switch, billboards.lodge_switch):
+        a.assign(np.tile(np.float32([0.0, 0.0, 1.0]), (a.shape[0], 1)))
+    billboards.hit.zero_()
+    billboards.tuft_force.zero_()
+    billboards.unsettled[:] = False
 
 
 def _ids(ids: np.ndarray, device: str) -> wp.array:
@@ -73,26 +156,33 @@ def _ids(ids: np.ndarray, device: str) -> wp.array:
 
 def to_billboard(model: GrassModel, state: GrassState, billboards: BillboardState,
                  ids: np.ndarray) -> None:
-    """Eqs. 15-18: the listed patches' slopes from their blades (blades left as they are)."""
-    wp.launch(blades_to_billboard, dim=ids.size,
-              inputs=[_ids(ids, model.device), model.layout.blades_per_patch, state.nodes,
-                      model.segments, model.rest_dir, billboards.slope,
-                      billboards.slope_switch], device=model.device)
+    """Eqs. 15-18: the listed patches' tufts (and their switch copies) from their blades, and
+    the drawn slope from the tufts (blades left as they are)."""
+    d, bb = model.device, billboards
+    listed = _ids(ids, d)
+    wp.launch(blades_to_tufts, dim=ids.size * bb.tufts,
+              inputs=[listed, model.layout.blades_per_patch, bb.tufts, bb.blade_tuft,
+                      state.nodes, model.segments, model.rest_tip_z, model.rest_dir,
+                      state.lodge, bb.tuft_dir, bb.tuft_lodge, bb.dir_switch, bb.lodge_switch],
+              device=d)
+    wp.launch(tuft_slopes, dim=ids.size, inputs=[listed, bb.tufts, bb.weight, bb.tuft_dir,
+                                                 bb.slope], device=d)
 
 
 def to_blades(model: GrassModel, state: GrassState, billboards: BillboardState,
               ids: np.ndarray, clearance: float) -> None:
-    """Eq. 19: the listed patches' blades follow their billboard's change since they left
-    blade level (writes `state.nodes` and `state.lodge` of those blades).
+    """Eq. 19: the listed patches' blades follow their tufts' change since they left blade
+    level (writes `state.nodes` and `state.lodge` of those blades).
 
     Args:
         clearance: Lowest height of a blade vertex over the ground [m].
     """
-    bpp = model.layout.blades_per_patch
-    wp.launch(billboard_to_blades, dim=ids.size * bpp,
-              inputs=[_ids(ids, model.device), 0, bpp, state.nodes, model.segments,
-                      model.length, state.lodge, billboards.slope, billboards.slope_switch,
-                      clearance], device=model.device)
+    bpp, bb = model.layout.blades_per_patch, billboards
+    wp.launch(tufts_to_blades, dim=ids.size * bpp,
+              inputs=[_ids(ids, model.device), bpp, bb.tufts, bb.blade_tuft, state.nodes,
+                      model.segments, model.length, model.rest_tip_z, state.lodge,
+                      bb.tuft_dir, bb.tuft_lodge, bb.dir_switch, bb.lodge_switch, clearance],
+              device=model.device)
 
 
 def vehicle_boxes(model: GrassModel, control: VehicleControl, depth: int
@@ -106,42 +196,105 @@ def vehicle_boxes(model: GrassModel, control: VehicleControl, depth: int
     return center, axes, tree.half[nodes].astype(np.float64)
 
 
-def tilt(model: GrassModel, state: GrassState, billboards: BillboardState,
-         blade_level: np.ndarray, controls: Sequence[VehicleControl], depth: int,
-         gain: float, clearance: float) -> None:
-    """Eq. 14: every billboard patch (not at `blade_level`) whose skeleton line meets a box of
-    a vehicle's tree cut at `depth` tilts (writes `billboards.slope`, and `state.patch_flat`
-    of those patches).
+def reach_mask(model: GrassModel, control: VehicleControl) -> np.ndarray:
+    """(patches_y, patches_x) bool: patches whose tufts may meet the vehicle (its root box's
+    map-frame AABB, widened by the longest blade [m]), or none if the box is above the grass."""
+    reach = model.max_length
+    mask = np.zeros(model.layout.patches[::-1], dtype=bool)
+    center, axes, half = vehicle_boxes(model, control, 0)
+    ext = (np.abs(axes) * half[:, :, None]).sum(axis=1)
+    lo, hi = center - ext, center + ext
+    for a, b in zip(lo, hi):
+        if a[2] <= reach and b[2] >= 0.0:
+            x0, x1, y0, y1 = model.layout.patch_range(a[:2] - reach, b[:2] + reach)
+            mask[y0:y1, x0:x1] = True
+    return mask
+
+
+def tree_depth(config: SolverConfig) -> tuple[int, int]:
+    """(max_depth, exact) of the descent a blade's collision makes at the solver's precision:
+    a numeric depth, or `exact` (the mesh); any other precision descends to depth 8."""
+    p = config.precision
+    if isinstance(p, int) and not isinstance(p, bool):
+        return min(p, EXACT_DEPTH), int(p >= EXACT_DEPTH)
+    return 8, 0
+
+
+class TuftContact:
+    """What the tufts' contact test needs per vehicle: the vehicles' OBB trees placed in the
+    map frame for this step (the model's static tree arrays with their own placed copies, so
+    the solver's are left alone) and a control array (`core.control.control_row`)."""
+
+    def __init__(self, model: GrassModel):
+        d = model.device
+        self.trees = []
+        for veh in model.vehicles:
+            src, tree = veh.arrays, ObbTreeArrays()
+            for name in ('vehicle_center', 'vehicle_axes', 'vehicle_eqn', 'half', 'left',
+                         'right', 'depth', 'children_inside', 'mesh'):
+                setattr(tree, name, getattr(src, name))
+            n = src.half.shape[0]
+            tree.center = wp.zeros(n, dtype=wp.vec3, device=d)
+            tree.axes = wp.zeros(n, dtype=wp.mat33, device=d)
+            tree.eqn = wp.zeros(n, dtype=wp.vec3, device=d)
+            tree.lo = wp.zeros(n, dtype=wp.vec3, device=d)
+            tree.hi = wp.zeros(n, dtype=wp.vec3, device=d)
+            self.trees.append(tree)
+        self.rows = np.zeros((len(model.vehicles) + 1, CONTROL_WIDTH), np.float32)
+        self.control = wp.zeros(self.rows.shape, dtype=wp.float32, device=d)
+        self.device = d
+
+    def place(self, controls: Sequence[VehicleControl]) -> None:
+        """This step's control rows, and each listed vehicle's tree in the map frame."""
+        self.rows[:] = 0.0
+        for c in controls:
+            self.rows[c.index] = control_row(c)
+        self.control.assign(self.rows)
+        for c in controls:
+            tree = self.trees[c.index]
+            wp.launch(place_boxes, dim=tree.half.shape[0], inputs=[tree, self.control, c.index],
+                      device=self.device)
+
+
+def billboard_step(model: GrassModel, state: GrassState, billboards: BillboardState,
+                   contact: TuftContact, blade_level: np.ndarray,
+                   controls: Sequence[VehicleControl], config: SolverConfig,
+                   dt: float) -> None:
+    """Eq. 14 as a blade's contact, then lodging and spring-back, for every billboard patch
+    (not at `blade_level`) a vehicle may reach or whose tufts still spring back (writes the
+    tufts, `billboards.slope` and `state.patch_flat` of those patches).
 
     Args:
         blade_level: (patches_y, patches_x) bool, the patches simulated as blades this step.
-        gain: Scale of eq. 14's tilt per step.
-        clearance: Lowest height of a billboard's top over the ground [m].
+        config: The solver's precision, eqn_min, spring_tau, plasticity and ground clearance.
+        dt: Step [s].
     """
-    if blade_level.all() or not controls:
-        return
-    reach = model.max_length
-    mask = np.zeros(blade_level.shape, dtype=bool)
-    boxes = []
+    bb, d = billboards, model.device
+    billboard = ~blade_level.ravel()
+    jobs = []
     for c in controls:
-        center, axes, half = vehicle_boxes(model, c, depth)
-        ext = (np.abs(axes) * half[:, :, None]).sum(axis=1)
-        lo, hi = center - ext, center + ext
-        keep = (lo[:, 2] <= reach) & (hi[:, 2] >= 0.0)
-        for a, b in zip(lo[keep], hi[keep]):
-            x0, x1, y0, y1 = model.layout.patch_range(a[:2] - reach, b[:2] + reach)
-            mask[y0:y1, x0:x1] = True
-        boxes.append((center[keep], axes[keep], half[keep]))
-    ids = np.flatnonzero((mask & ~blade_level).ravel())
+        ids = np.flatnonzero(reach_mask(model, c).ravel() & billboard)
+        if ids.size:
+            jobs.append((c, ids))
+    listed = bb.unsettled & billboard
+    if jobs:
+        contact.place([c for c, _ in jobs])
+        depth, exact = tree_depth(config)
+        for c, ids in jobs:
+            listed[ids] = True
+            wp.launch(press_tufts, dim=ids.size * bb.tufts, inputs=[
+                _ids(ids, d), bb.tufts, bb.tuft_len, bb.tuft_dir, bb.tuft_nodes,
+                contact.control, c.index, contact.trees[c.index], depth, exact, config.eqn_min,
+                config.ground_clearance, bb.hit, bb.tuft_force], device=d)
+    ids = np.flatnonzero(listed)
     if ids.size == 0:
         return
-    center, axes, half = (np.concatenate(parts).astype(np.float32) for parts in zip(*boxes))
-    d = model.device
-    wp.launch(billboard_tilt, dim=ids.size, inputs=[
-        _ids(ids, d), billboards.base, billboards.height,
-        wp.array(center, dtype=wp.vec3, device=d), wp.array(axes, dtype=wp.mat33, device=d),
-        wp.array(half, dtype=wp.vec3, device=d), len(center), gain, clearance,
-        billboards.slope, state.patch_flat], device=d)
+    alpha = 1.0 - math.exp(-dt / config.spring_tau)
+    wp.launch(settle_tufts, dim=ids.size, inputs=[
+        _ids(ids, d), bb.tufts, bb.tuft_len, bb.weight, bb.tuft_dir, bb.tuft_lodge, bb.hit,
+        bb.tuft_force, alpha, config.plasticity, SETTLE_EPS, bb.slope, state.patch_flat,
+        bb.moving], device=d)
+    bb.unsettled[ids] = bb.moving.numpy()[ids] != 0
 
 
 # -- the stage -------------------------------------------------------------------------------
@@ -161,8 +314,9 @@ class LodStage:
         self.field = model.config
         self._shape = model.layout.patches[::-1]
         self._centers = model.layout.patch_centers().astype(np.float64)
-        self.billboards = new_billboards(model)
-        """Per-patch billboard arrays (`grass_sim.core.lod_transfer.BillboardState`)."""
+        self.billboards = new_billboards(model, config.billboard_tufts)
+        """Per-patch billboard arrays and their tufts (`BillboardState`)."""
+        self._contact = TuftContact(model)
         self._blade = np.ones(self._shape, dtype=bool)
         self._before = np.zeros(model.layout.patch_count, dtype=bool)
         self._levels: PatchLevels | None = None
@@ -222,25 +376,31 @@ class LodStage:
         Args:
             clearance: Lowest height of a blade vertex over the ground [m].
         """
+        bb = self.billboards
         if plan.leave.size:
-            to_billboard(model, state, self.billboards, plan.leave)
+            to_billboard(model, state, bb, plan.leave)
+            # a patch left springing back goes on springing back as a billboard
+            bb.unsettled[plan.leave] = state.unsettled[plan.leave]
         if plan.enter.size:
-            to_blades(model, state, self.billboards, plan.enter, clearance)
+            to_blades(model, state, bb, plan.enter, clearance)
+            bb.unsettled[plan.enter] = False
             state.unsettled[plan.enter] = True   # the solver sums their patch_flat again
         self._blade = plan.blade_level
         state.unsettled[~plan.blade_level.ravel()] = False
         self._before = state.unsettled.copy()
 
     def finish(self, plan: LodPlan, model: GrassModel, state: GrassState,
-               controls: Sequence[VehicleControl], clearance: float) -> None:
-        """After the solver (and `state.patch_flat` brought up to date): eq. 14 on billboards,
-        eqs. 15-18 on drawn blade patches that moved (their billboard follows them).
+               controls: Sequence[VehicleControl], config: SolverConfig, dt: float) -> None:
+        """After the solver (and `state.patch_flat` brought up to date): the billboards' contact,
+        lodging and spring-back (`billboard_step`), eqs. 15-18 on drawn blade patches that moved
+        (their billboard follows them).
 
         Args:
-            clearance: Lowest height over the ground [m] of a blade vertex or billboard top.
+            config: The solver's configuration (precision, spring_tau, plasticity, clearance).
+            dt: Step [s].
         """
-        tilt(model, state, self.billboards, plan.blade_level, controls,
-             self.config.billboard_depth, self.config.billboard_gain, clearance)
+        billboard_step(model, state, self.billboards, self._contact, plan.blade_level,
+                       controls, config, dt)
         moved = (self._before | state.unsettled).reshape(self._shape) & plan.blade_level
         moved &= plan.levels.billboard_alpha > 0.0
         if moved.any():

@@ -216,7 +216,8 @@ class Simulation:
                 # The transfers read the flattened fractions; without levels they are summed
                 # when an output reads them (`snapshot`), once however many steps went by.
                 self.solver.refresh(self._state)
-                self.lod.finish(plan, self.model, self._state, controls, clearance)
+                self.lod.finish(plan, self.model, self._state, controls, self.solver.config,
+                                float(dt))
             if wait:
                 self.wait()
         self._steps += 1

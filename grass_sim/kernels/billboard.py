@@ -1,137 +1,259 @@
 """Billboard tussocks (paper §3.3.2 (2), eq. 14) and the state transfers of §3.3.3 (eqs. 15-19).
 
-A billboard-level patch is one tussock whose state is a slope vector `slope` per patch, in units
-of the patch's mean rest height `height` [m]: the billboard's skeleton line runs from the patch
-centre on the ground `base` (map frame, z = 0) to `base + height * slope`, and the rest slope
-`slope_b0` is straight up, (0, 0, 1); slope.z is the tip height over the rest height.
-`slope_switch` holds the slope the patch had when it last left blade level.
+A billboard-level patch is drawn as one tussock with a slope vector `slope` per patch, in units
+of the patch's mean rest height (rest (0, 0, 1), slope.z = tip height over rest height). It is
+simulated through its **tufts**: a T x T grid of straight skeleton lines per patch (tuft t of
+patch p is p * T^2 + ty * T + tx), one for the blades planted in each sub-square of the patch,
+standing on their mean root (map frame, z = 0), as long as their mean rest tip height [m],
+with a unit direction `tuft_dir` and a lodged rest direction `tuft_lodge`.
+A tuft is a straight one-segment stand-in for its blades, and it follows the blades' rules:
 
-Readings of the garbled or underspecified equations (the constants are parameters):
-  (14) slope' = slope + gain * D_hat * R / |D| for every vehicle box the skeleton line meets,
-       D from the box centre to the billboard's centre (the line's midpoint), R half the box's
-       diagonal: the closer, the flatter. The sum is then renormalised to the slope's length before
-       the tilt (a billboard bends, never stretches), its height never rises (a vehicle presses
-       grass down, never lifts it) and stays >= clearance / height (above the ground).
-  (15-18) slope_i = (B_i - A_i) / |B_i - A_i|, off_i = slope_i - slope_i0 (slope_i0 the blade's
-       rest direction), off = mean of off_i over all blades of the patch (all of them are
-       simulated, so the mean runs over n_max, not only the K drawn), slope_b = slope_b0 + off
-       (eq. 18 without the factor height_b, which the drawing applies).
-  (19) the paper rebuilds blades from the billboard alone; we keep every blade's state while its
-       patch is a billboard, so eq. 19 applies the change of the billboard since the patch left
-       blade level, off = slope - slope_switch (the paper's slope_b - slope_b0 for a patch that
-       was at rest when it switched), as the push on each blade's tip: its lean follows
-       slope_i + off, its tip height scales by slope.z / slope_switch.z (never up; for blades
-       at rest that is the paper's slope_i0 + off to within their rest lean, cos 0.15 = 0.989,
-       and blades already lying on the ground cannot take more than their share), and the blade
-       is laid straight along that unit direction with its length kept (eq. 13's rule), lodged
-       there. With off = 0 the blades are left exactly as they were: nothing pops, and a
-       trampled patch stays trampled across any number of switches.
-The patch's flattened fraction f follows the same scale at billboard level:
-1 - f' = (1 - f) * slope'.z / slope.z, i.e. f = 1 - slope.z for a patch that switched at rest,
-and the blades' patch mean after eq. 19 matches the billboard's (no jump in the trampling map).
+  (14) contact. The paper tests the billboard's skeleton line against the vehicle's OBB and
+       tilts it by D_hat * R / |D|, which flattens whatever the root box covers (the strip
+       between a tank's tracks too). Here each tuft's line is tested exactly as a blade's
+       segment is (`collide.descend_tree` down the vehicle's OBB tree to the solver's
+       precision, or the mesh itself at `exact`), so a billboard is flattened only where the
+       blades would be touched. A tuft that meets the vehicle is pressed along its lean (the
+       direction of travel for an upright one) to the highest tip height at which it clears the
+       vehicle (bisection, never up, never below the ground clearance): the quasi-static end of
+       eqs. 10-13, where a blade bends under the contact force until the contact ends.
+  Not modelled at billboard level: the force propagation of §3.3.1 (blades beside a track,
+       deformed indirectly, end up flattened a little more at blade level).
+  Spring-back and lodging, as `deform.deform_blades` does for blades with the same
+       SolverConfig `spring_tau` and `plasticity`: a pressed tuft keeps `plasticity` of its tilt
+       as lodging, lodge' = normalize((1 - plasticity) up + plasticity dir) when lower (lodging
+       never stands back up); a tuft not in contact springs back toward its lodge by
+       alpha = 1 - exp(-dt / spring_tau), dir' = normalize(dir + alpha (lodge - dir)) (eq. 13's
+       length-preserving step for one segment), and snaps onto it within settle_eps [m].
+  (15-18) blades -> billboard, per tuft: the tuft's tip height ratio is the mean of its blades'
+       tip height / rest tip height (so the weighted mean over the tufts, weight = the tuft's
+       share of the patch's blades, is the patch's flattened fraction exactly as the trampling
+       map defines it: no jump), its lean the mean of the blades' offsets off_i = slope_i -
+       slope_i0 (eq. 16); its lodge the same means of the blades' lodging directions. The drawn
+       slope is eq. 18's slope_b0 + off with off the weighted mean tuft offset (= the weighted
+       mean of the tufts' directions), without the factor height_b, which the drawing applies.
+  (19) billboard -> blades: we keep every blade's state while its patch is a billboard, so eq. 19
+       applies each tuft's change since the patch left blade level (the tuft's direction and
+       lodge at the switch are kept): off = dir - dir_switch pushes each of its blades' tips,
+       the blades' tip heights scale by dir.z / dir_switch.z (their mean then matches the tuft's)
+       and their lodges by lodge.z / lodge_switch.z (never up), and each blade is laid straight
+       along its new direction with its length kept and every vertex at or above the ground
+       clearance (eq. 13's walk, `deform.place_vertex`). A tuft unchanged since the switch leaves
+       its blades exactly as they were: nothing pops, and a trampled patch stays trampled
+       across any number of switches.
 """
 
 import warp as wp
 
-from grass_sim.kernels.deform import horizontal_dir
-from grass_sim.kernels.geometry import patch_blade, segment_hits_obb
+from grass_sim.kernels.collide import control_to_vehicle, descend_tree, exact_hits
+from grass_sim.kernels.deform import horizontal_dir, place_vertex
+from grass_sim.kernels.trampling import blade_flattened
+from grass_sim.kernels.types import COL_ACTIVE, COL_SPEED, COL_TRAVEL, ObbTreeArrays
 
 wp.set_module_options({'enable_backward': False})
 
+PRESS_STEPS = wp.constant(10)
+"""Bisection steps of a pressed tuft's tip height: the height is found to 2^-10 of its range."""
+
 
 @wp.func
-def press_slope(s: wp.vec3, push: wp.vec3, z_min: float) -> wp.vec3:
-    """Eq. 14's tilted slope: s + push renormalised to |s|, z never above s.z nor below z_min."""
-    size = wp.length(s)
-    t = s + push
-    if wp.length(t) < 1.0e-9 or size < 1.0e-9:
-        return s
-    n = size * wp.normalize(t)
-    z = wp.min(s[2], wp.max(n[2], wp.min(z_min, size)))
-    h = horizontal_dir(n, push)
-    return wp.sqrt(wp.max(size * size - z * z, 0.0)) * h + wp.vec3(0.0, 0.0, z)
+def laid(z: float, lean: wp.vec3) -> wp.vec3:
+    """Unit direction with vertical component z leaning along horizontal unit `lean`."""
+    return wp.sqrt(wp.max(1.0 - z * z, 0.0)) * lean + wp.vec3(0.0, 0.0, z)
+
+
+@wp.func
+def tuft_contact(nodes: wp.array2d(dtype=wp.vec3), t: int,
+                 control: wp.array2d(dtype=wp.float32), vehicle: int, tree: ObbTreeArrays,
+                 max_depth: int, exact: int, eqn_min: float) -> wp.vec4:
+    """Tuft t's line (nodes[0, t] -> nodes[1, t]) against the vehicle, as a blade segment's
+    collision tests it (`collide.collide_blade`): (sum of the hit normals, hit count)."""
+    a = nodes[0, t]
+    b = nodes[1, t]
+    lo = wp.min(a, b)
+    hi = wp.max(a, b)
+    if lo[0] > tree.hi[0][0] or lo[1] > tree.hi[0][1] or lo[2] > tree.hi[0][2] \
+            or hi[0] < tree.lo[0][0] or hi[1] < tree.lo[0][1] or hi[2] < tree.lo[0][2]:
+        return wp.vec4(0.0, 0.0, 0.0, 0.0)
+    if exact != 0:
+        w2v = control_to_vehicle(control, vehicle)
+        return exact_hits(nodes, t, 1, w2v, wp.quat_inverse(w2v.q), tree.mesh)
+    return descend_tree(nodes, t, 1, lo, hi, tree, max_depth, eqn_min)
 
 
 @wp.kernel
-def billboard_tilt(patch_list: wp.array(dtype=wp.int32), base: wp.array(dtype=wp.vec3),
-                   height: wp.array(dtype=wp.float32), box_center: wp.array(dtype=wp.vec3),
-                   box_axes: wp.array(dtype=wp.mat33), box_half: wp.array(dtype=wp.vec3),
-                   box_count: int, gain: float, clearance: float,
-                   slope: wp.array(dtype=wp.vec3), patch_flat: wp.array(dtype=wp.float32)):
-    """Eq. 14 for the listed billboard patches against vehicle boxes in the map frame.
-
-    Boxes are a centre, rows u v w and half extents [m] (a cut of the vehicle's OBB tree, placed
-    by its pose). The patch's standing fraction 1 - flattened scales with slope.z, so a value
-    the blades left at the switch carries on without a jump.
-    """
-    p = patch_list[wp.tid()]
-    s = slope[p]
-    h = height[p]
-    a = base[p]
-    tip = a + h * s
-    mid = a + (0.5 * h) * s
-    push = wp.vec3(0.0, 0.0, 0.0)
-    hit = int(0)
-    for j in range(box_count):
-        if segment_hits_obb(a, tip, box_center[j], box_axes[j], box_half[j]):
-            d = mid - box_center[j]
-            dist = wp.max(wp.length(d), 1.0e-6)
-            push += (gain * wp.length(box_half[j]) / (dist * dist)) * d
-            hit = 1
-    if hit == 0:
+def press_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
+                tuft_len: wp.array(dtype=wp.float32), tuft_dir: wp.array(dtype=wp.vec3),
+                nodes: wp.array2d(dtype=wp.vec3), control: wp.array2d(dtype=wp.float32),
+                vehicle: int, tree: ObbTreeArrays, max_depth: int, exact: int, eqn_min: float,
+                clearance: float, hit: wp.array(dtype=wp.int32),
+                tuft_force: wp.array(dtype=wp.vec3)):
+    """Eq. 14 as a blade's contact (module docstring): the listed patches' tufts against one
+    vehicle (placed tree, map frame); a tuft that meets it is pressed down until it clears it
+    and marked `hit`. nodes[0, t] holds tuft t's base [m]; nodes[1, t] is scratch (its tip)."""
+    q = wp.tid()
+    t = patch_list[q // tufts] * tufts + q % tufts
+    if control[vehicle, COL_ACTIVE] == 0.0:
         return
-    s_new = press_slope(s, push, clearance / wp.max(h, 1.0e-6))
-    scale = wp.clamp(s_new[2] / wp.max(s[2], 1.0e-9), 0.0, 1.0)
-    patch_flat[p] = wp.clamp(1.0 - (1.0 - patch_flat[p]) * scale, 0.0, 1.0)
-    slope[p] = s_new
+    size = tuft_len[t]
+    a = nodes[0, t]
+    d = tuft_dir[t]
+    nodes[1, t] = a + size * d
+    r = tuft_contact(nodes, t, control, vehicle, tree, max_depth, exact, eqn_min)
+    if r[3] == 0.0:
+        return
+    # eq. 7's force, as `collide.collide_blade` gives a blade (never lifting)
+    n = wp.vec3(r[0], r[1], r[2]) / r[3]
+    n = wp.vec3(n[0], n[1], wp.min(n[2], 0.0))
+    tuft_force[t] = tuft_force[t] + control[vehicle, COL_SPEED] * n
+    travel = wp.vec3(control[vehicle, COL_TRAVEL + 0], control[vehicle, COL_TRAVEL + 1], 0.0)
+    lean = horizontal_dir(d, travel)
+    z_lo = wp.min(clearance / wp.max(size, 1.0e-6), d[2])
+    z_hi = d[2]
+    for _ in range(PRESS_STEPS):
+        z = 0.5 * (z_lo + z_hi)
+        nodes[1, t] = a + size * laid(z, lean)
+        if tuft_contact(nodes, t, control, vehicle, tree, max_depth, exact, eqn_min)[3] > 0.0:
+            z_hi = z
+        else:
+            z_lo = z
+    tuft_dir[t] = laid(z_lo, lean)
+    hit[t] = 1
 
 
 @wp.kernel
-def blades_to_billboard(patch_list: wp.array(dtype=wp.int32), blades_per_patch: int,
-                        nodes: wp.array2d(dtype=wp.vec3), segments: int,
-                        rest_dir: wp.array(dtype=wp.vec3), slope: wp.array(dtype=wp.vec3),
-                        slope_switch: wp.array(dtype=wp.vec3)):
-    """Eqs. 15-18: each listed patch's billboard slope from its blades' mean tip offset."""
+def settle_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
+                 tuft_len: wp.array(dtype=wp.float32), weight: wp.array(dtype=wp.float32),
+                 tuft_dir: wp.array(dtype=wp.vec3), tuft_lodge: wp.array(dtype=wp.vec3),
+                 hit: wp.array(dtype=wp.int32), tuft_force: wp.array(dtype=wp.vec3),
+                 alpha: float, plasticity: float,
+                 settle_eps: float, slope: wp.array(dtype=wp.vec3),
+                 patch_flat: wp.array(dtype=wp.float32), moving: wp.array(dtype=wp.int32)):
+    """Lodging of pressed tufts, spring-back of the others (module docstring), then the patch's
+    drawn slope (eq. 18) and flattened fraction (weighted mean of 1 - dir.z); one thread per
+    listed patch. moving[p] = 1 where a tuft of p changed, else 0."""
     p = patch_list[wp.tid()]
-    off = wp.vec3(0.0, 0.0, 0.0)
-    for i in range(blades_per_patch):
-        b = p * blades_per_patch + i
-        v = nodes[segments, b] - nodes[0, b]
-        off += v / wp.max(wp.length(v), 1.0e-9) - rest_dir[b]
-    s = wp.vec3(0.0, 0.0, 1.0) + off / float(blades_per_patch)
+    up = wp.vec3(0.0, 0.0, 1.0)
+    changed = int(0)
+    s = wp.vec3(0.0, 0.0, 0.0)
+    flat = float(0.0)
+    for j in range(tufts):
+        t = p * tufts + j
+        d = tuft_dir[t]
+        rest = tuft_lodge[t]
+        if hit[t] != 0:
+            hit[t] = 0
+            tuft_force[t] = wp.vec3(0.0, 0.0, 0.0)
+            cand = wp.normalize((1.0 - plasticity) * up + plasticity * d)
+            if cand[2] < rest[2]:
+                tuft_lodge[t] = cand
+            changed = 1
+        elif not (d == rest):
+            n = wp.normalize(d + alpha * (rest - d))
+            if wp.length(n - rest) * tuft_len[t] < settle_eps:
+                n = rest
+            d = n
+            tuft_dir[t] = d
+            changed = 1
+        w = weight[t]
+        s += w * d
+        flat += w * wp.clamp(1.0 - d[2], 0.0, 1.0)
+    moving[p] = changed
     slope[p] = s
-    slope_switch[p] = s
+    patch_flat[p] = flat
 
 
 @wp.kernel
-def billboard_to_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_patch: int,
-                        nodes: wp.array2d(dtype=wp.vec3), segments: int,
-                        length: wp.array(dtype=wp.float32), lodge: wp.array(dtype=wp.vec3),
-                        slope: wp.array(dtype=wp.vec3), slope_switch: wp.array(dtype=wp.vec3),
-                        clearance: float):
-    """Eq. 19: push the listed patches' blades by the billboard's offset since the switch.
+def blades_to_tufts(patch_list: wp.array(dtype=wp.int32), blades_per_patch: int, tufts: int,
+                    blade_tuft: wp.array(dtype=wp.int32), nodes: wp.array2d(dtype=wp.vec3),
+                    segments: int, rest_tip_z: wp.array(dtype=wp.float32),
+                    rest_dir: wp.array(dtype=wp.vec3), lodge: wp.array(dtype=wp.vec3),
+                    tuft_dir: wp.array(dtype=wp.vec3), tuft_lodge: wp.array(dtype=wp.vec3),
+                    dir_switch: wp.array(dtype=wp.vec3), lodge_switch: wp.array(dtype=wp.vec3)):
+    """Eqs. 15-18 per tuft (module docstring): one thread per tuft of the listed patches; the
+    switch copies are set too. A tuft without blades stays upright."""
+    q = wp.tid()
+    p = patch_list[q // tufts]
+    j = q % tufts
+    up = wp.vec3(0.0, 0.0, 1.0)
+    z = float(0.0)
+    zl = float(0.0)
+    off = wp.vec3(0.0, 0.0, 0.0)
+    off_l = wp.vec3(0.0, 0.0, 0.0)
+    count = int(0)
+    for i in range(blades_per_patch):
+        if blade_tuft[i] == j:
+            b = p * blades_per_patch + i
+            v = nodes[segments, b] - nodes[0, b]
+            z += 1.0 - blade_flattened(v[2], rest_tip_z[b])
+            zl += wp.clamp(lodge[b][2] / wp.max(rest_dir[b][2], 1.0e-6), 0.0, 1.0)
+            off += v / wp.max(wp.length(v), 1.0e-9) - rest_dir[b]
+            off_l += lodge[b] - rest_dir[b]
+            count += 1
+    d = up
+    dl = up
+    if count > 0:
+        n = float(count)
+        d = laid(z / n, horizontal_dir(off, off_l))
+        dl = laid(zl / n, horizontal_dir(off_l, off))
+    t = p * tufts + j
+    tuft_dir[t] = d
+    tuft_lodge[t] = dl
+    dir_switch[t] = d
+    lodge_switch[t] = dl
 
-    A blade whose patch's offset is zero is not touched. Otherwise its tip height scales by
-    slope.z / slope_switch.z (never rises; tip >= clearance [m] unless already lower), it leans
-    toward the horizontal part of slope_i + off, and it is laid straight along that unit
-    direction d:
-    V_k = A + k (L / n) d, with `lodge` taking d if d is lower (lodging never stands back up).
-    """
-    b = patch_blade(wp.tid() + start, patch_list, blades_per_patch)
-    p = b // blades_per_patch
-    off = slope[p] - slope_switch[p]
-    if off[0] == 0.0 and off[1] == 0.0 and off[2] == 0.0:
+
+@wp.kernel
+def tufts_to_blades(patch_list: wp.array(dtype=wp.int32), blades_per_patch: int, tufts: int,
+                    blade_tuft: wp.array(dtype=wp.int32), nodes: wp.array2d(dtype=wp.vec3),
+                    segments: int, length: wp.array(dtype=wp.float32),
+                    rest_tip_z: wp.array(dtype=wp.float32), lodge: wp.array(dtype=wp.vec3),
+                    tuft_dir: wp.array(dtype=wp.vec3), tuft_lodge: wp.array(dtype=wp.vec3),
+                    dir_switch: wp.array(dtype=wp.vec3), lodge_switch: wp.array(dtype=wp.vec3),
+                    clearance: float):
+    """Eq. 19 per blade of the listed patches (module docstring): each blade follows its tuft's
+    change since the switch; a blade whose tuft did not change is not touched."""
+    q = wp.tid()
+    p = patch_list[q // blades_per_patch]
+    i = q % blades_per_patch
+    b = p * blades_per_patch + i
+    t = p * tufts + blade_tuft[i]
+    off = tuft_dir[t] - dir_switch[t]
+    off_l = tuft_lodge[t] - lodge_switch[t]
+    if tuft_dir[t] == dir_switch[t] and tuft_lodge[t] == lodge_switch[t]:
         return
+    size = length[b]
+    rest_z = wp.max(rest_tip_z[b], 1.0e-6)
+    # lodging: scaled by the tuft's, never up
+    old_l = lodge[b]
+    kl = wp.min(tuft_lodge[t][2] / wp.max(lodge_switch[t][2], 1.0e-9), 1.0)
+    new_l = laid(old_l[2] * kl, horizontal_dir(old_l + off_l, old_l))
+    if new_l[2] < old_l[2]:
+        lodge[b] = new_l
+    # the tip: its height ratio scaled by the tuft's (no higher than its lodged rest pose)
     root = nodes[0, b]
     v = nodes[segments, b] - root
-    size = length[b]
-    z_now = v[2] / size
-    scale = wp.clamp(slope[p][2] / wp.max(slope_switch[p][2], 1.0e-9), 0.0, 1.0)
-    z = wp.min(z_now, wp.max(z_now * scale, clearance / size))
-    lean = horizontal_dir(v / wp.max(wp.length(v), 1.0e-9) + off, v)
-    d = wp.sqrt(wp.max(1.0 - z * z, 0.0)) * lean + wp.vec3(0.0, 0.0, z)
+    r = 1.0 - blade_flattened(v[2], rest_z)
+    k = tuft_dir[t][2] / wp.max(dir_switch[t][2], 1.0e-9)
+    r_new = wp.clamp(r * k, 0.0, 1.0)
+    if k > 1.0:
+        r_new = wp.min(r_new, wp.max(r, lodge[b][2] * size / rest_z))
+    z = wp.clamp(r_new * rest_z / size, clearance / size, 1.0)
+    d = laid(z, horizontal_dir(v / wp.max(wp.length(v), 1.0e-9) + off, v))
     seg = size / float(segments)
-    for k in range(1, segments + 1):
-        nodes[k, b] = root + (float(k) * seg) * d
-    if d[2] < lodge[b][2]:
-        lodge[b] = d
+    prev = root
+    for s in range(1, segments + 1):
+        prev = place_vertex(prev, prev + seg * d, seg, clearance, d)
+        nodes[s, b] = prev
+
+
+@wp.kernel
+def tuft_slopes(patch_list: wp.array(dtype=wp.int32), tufts: int,
+                weight: wp.array(dtype=wp.float32), tuft_dir: wp.array(dtype=wp.vec3),
+                slope: wp.array(dtype=wp.vec3)):
+    """Eq. 18: each listed patch's drawn slope, the weighted mean of its tufts' directions."""
+    p = patch_list[wp.tid()]
+    s = wp.vec3(0.0, 0.0, 0.0)
+    for j in range(tufts):
+        s += weight[p * tufts + j] * tuft_dir[p * tufts + j]
+    slope[p] = s

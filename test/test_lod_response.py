@@ -1,0 +1,143 @@
+"""One response at every level of detail (issue 13): blades and billboards (tufts) flatten the
+same patches as much, billboards spring back and lodge with the solver's spring_tau and
+plasticity, and eq. 19 keeps every vertex at or above the ground clearance.
+
+Field 8 m x 4 m at 256 blades per cell (16 blades per patch, 4 x 4 tufts); the built-in tank
+drives along +x at y = 0 from fully outside the field to fully beyond it, so its tracks run
+along y = +-1.45 and the strip between them (|y| < 0.9) lies under the hull, above the grass.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
+from grass_sim.core.control import VehiclePose
+from grass_sim.core.lod import LodConfig
+from grass_sim.core.simulation import Simulation
+from grass_sim.tolerances import GROUND_CLEARANCE
+
+FIELD = FieldConfig(size=(8.0, 4.0), blades_per_cell=256)
+BLADES = LodConfig(blade_far=100.0, billboard_far=101.0, ground_near=102.0, ground_far=103.0,
+                   blades_near_vehicles=False)
+"""Every patch at blade level (the viewpoint is within 100 m of all of them)."""
+BILLBOARDS = LodConfig(blade_far=0.0, billboard_far=0.01, ground_near=200.0, ground_far=201.0,
+                       blades_near_vehicles=False)
+"""Every patch at billboard level (further than 0.01 m from the viewpoint)."""
+
+
+def make_sim(lod: LodConfig, **solver) -> Simulation:
+    return Simulation(FIELD, [VehicleSpec()], SolverConfig(**solver), device='cpu', lod=lod,
+                      threads=2)
+
+
+def drive(sim: Simulation, x0: float = -8.0, x1: float = 8.0, speed: float = 5.0,
+          dt: float = 0.02) -> None:
+    steps = int(round((x1 - x0) / (speed * dt)))
+    for k in range(steps + 1):
+        sim.step({'tank': VehiclePose.from_xy_yaw(x0 + speed * dt * k, 0.0, 0.0, speed=speed)},
+                 dt)
+
+
+def settle(sim: Simulation, steps: int = 300) -> None:
+    for _ in range(steps):
+        sim.step({}, 0.02)
+        if not sim.state.unsettled.any() and not sim.lod.billboards.unsettled.any():
+            return
+
+
+def patch_y() -> np.ndarray:
+    """Map-frame y of each patch row's centre [m]."""
+    ps = FIELD.patch_size
+    return FIELD.origin[1] + (np.arange(int(FIELD.size[1] / ps)) + 0.5) * ps
+
+
+def passes(**solver) -> tuple[np.ndarray, np.ndarray]:
+    """The same pass at blade level and at billboard level: per-patch flattened fractions."""
+    out = []
+    for lod in (BLADES, BILLBOARDS):
+        sim = make_sim(lod, **solver)
+        drive(sim)
+        settle(sim)
+        levels = sim.patch_levels()
+        assert levels.simulated.all() if lod is BLADES else not levels.simulated.any()
+        out.append(sim.patch_flattened().copy())
+    return out[0], out[1]
+
+
+def test_blade_and_billboard_levels_flatten_the_same_patches():
+    # Force propagation (§3.3.1) is not modelled at billboard level, so it is off for both.
+    blades, boards = passes(max_generations=0)
+    touched = (blades > 0.02) | (boards > 0.02)
+    diff = np.abs(blades - boards)[touched]
+    assert touched.sum() > 100
+    assert np.mean(diff <= 0.10) >= 0.97           # within 10 points, nearly every patch
+    assert diff.max() <= 0.15
+    y = patch_y()
+    between = np.abs(y) < 0.8                      # under the hull, above the grass
+    assert boards[between].max() < 0.02 and blades[between].max() < 0.02
+    tracks = np.abs(np.abs(y) - 1.45) < 0.2
+    assert boards[tracks].mean() > 0.8 and blades[tracks].mean() > 0.8
+
+
+def test_billboards_spring_back_and_lodge_with_the_solvers_plasticity():
+    """A tuft pressed down to unit direction d (vertical part z) lodges at normalize((1 - p) up
+    + p d), vertical part ((1 - p) + p z) / sqrt(p^2 + (1 - p)^2 + 2 p (1 - p) z), and springs
+    back to it once the vehicle has gone (the blades' rule, `deform_blades`)."""
+    for p in (0.9, 0.5):
+        sim = make_sim(BILLBOARDS, plasticity=p, max_generations=0)
+        bb = sim.lod.billboards
+        z_min = np.ones(bb.tuft_dir.shape[0])
+        for k in range(161):
+            sim.step({'tank': VehiclePose.from_xy_yaw(-8.0 + 0.1 * k, 0.0, 0.0, speed=5.0)},
+                     0.02)
+            z_min = np.minimum(z_min, bb.tuft_dir.numpy()[:, 2])
+        pressed = z_min < 0.5
+        assert pressed.sum() > 1000
+        settle(sim)
+        assert not bb.unsettled.any()
+        z = bb.tuft_dir.numpy()[:, 2]
+        zm = z_min[pressed]
+        expected = ((1 - p) + p * zm) / np.sqrt(p * p + (1 - p) ** 2 + 2 * p * (1 - p) * zm)
+        np.testing.assert_allclose(z[pressed], expected, atol=0.01)
+        assert (z[pressed] > zm + 0.05).all()          # it sprang back up from the press
+        np.testing.assert_array_equal(bb.tuft_dir.numpy(), bb.tuft_lodge.numpy())
+
+
+def test_a_trampled_patch_keeps_its_flattening_through_the_levels():
+    sim = make_sim(BLADES)
+    drive(sim)
+    settle(sim)
+    flat0 = sim.patch_flattened().copy()
+    assert flat0.max() > 0.8
+    sim.lod.config = BILLBOARDS                        # the viewpoint's bands: all billboards
+    sim.lod._levels = None
+    sim.step({}, 0.02)
+    assert not sim.patch_levels().simulated.any()
+    np.testing.assert_allclose(sim.patch_flattened(), flat0, atol=0.10)
+    sim.lod.config = BLADES
+    sim.lod._levels = None
+    sim.step({}, 0.02)
+    assert sim.patch_levels().simulated.all()
+    np.testing.assert_allclose(sim.patch_flattened(), flat0, atol=0.10)
+
+
+@pytest.mark.parametrize('precision', [3, 'exact'])
+def test_eq_19_keeps_every_vertex_above_the_clearance(precision):
+    from grass_sim.config import EXACT_DEPTH
+    sim = make_sim(BLADES, precision=EXACT_DEPTH if precision == 'exact' else precision)
+    sim.lod.config = BILLBOARDS
+    sim.lod._levels = None
+    drive(sim, -8.0, 0.0)                              # tracks pressed at billboard level
+    levels = sim.patch_levels()
+    heights = sim.lod.billboards.height.numpy().reshape(levels.slope.shape[:2])
+    assert (heights * levels.slope[..., 2] >= GROUND_CLEARANCE - 1e-6).all()
+    tufts = sim.lod.billboards.tuft_dir.numpy()[:, 2] * sim.lod.billboards.tuft_len.numpy()
+    assert tufts.min() >= GROUND_CLEARANCE - 1e-6 and tufts.min() < 0.01
+    sim.lod.config = BLADES
+    sim.lod._levels = None
+    sim.step({}, 0.02)                                 # eq. 19 back to blades
+    z = sim.blade_vertices()[:, 1:, 2]
+    assert z.min() >= GROUND_CLEARANCE - 1e-6
+    assert sim.blade_vertices()[:, -1, 2].min() < 0.02      # pressed ones came back low
