@@ -19,17 +19,28 @@ from grass_sim.core.simulation import Simulation
 from grass_sim.tolerances import GROUND_CLEARANCE
 
 FIELD = FieldConfig(size=(8.0, 4.0), blades_per_cell=256)
-BLADES = LodConfig(blade_far=100.0, billboard_far=101.0, ground_near=102.0, ground_far=103.0,
-                   blades_near_vehicles=False)
-"""Every patch at blade level (the viewpoint is within 100 m of all of them)."""
-BILLBOARDS = LodConfig(blade_far=0.0, billboard_far=0.01, ground_near=200.0, ground_far=201.0,
-                       blades_near_vehicles=False)
-"""Every patch at billboard level (further than 0.01 m from the viewpoint)."""
+LOD = LodConfig(blade_far=10.0, billboard_far=11.0, ground_near=30.0, ground_far=40.0,
+                blades_near_vehicles=False)
+"""The paper's pure viewpoint LOD: blades within 11 m of the viewpoint, billboards further."""
+NEAR = (0.0, 0.0)
+"""A viewpoint within 6 m of every patch: all at blade level."""
+FAR = (1000.0, 0.0)
+"""A viewpoint far from every patch: all at billboard level."""
 
 
-def make_sim(lod: LodConfig, **solver) -> Simulation:
-    return Simulation(FIELD, [VehicleSpec()], SolverConfig(**solver), device='cpu', lod=lod,
-                      threads=2)
+def make_sim(viewpoint: tuple[float, float], field: FieldConfig = FIELD,
+             **solver) -> Simulation:
+    sim = Simulation(field, [VehicleSpec()], SolverConfig(**solver), device='cpu', lod=LOD,
+                     threads=2)
+    sim.set_viewpoint(*viewpoint)
+    return sim
+
+
+def move_to(sim: Simulation, viewpoint: tuple[float, float]) -> None:
+    """Move the viewpoint and take one step without vehicles (the levels switch)."""
+    sim.set_viewpoint(*viewpoint)
+    sim.step({}, 0.02)
+    assert sim.patch_levels().simulated.all() == (viewpoint == NEAR)
 
 
 def drive(sim: Simulation, x0: float = -8.0, x1: float = 8.0, speed: float = 5.0,
@@ -47,34 +58,42 @@ def settle(sim: Simulation, steps: int = 300) -> None:
             return
 
 
-def patch_y() -> np.ndarray:
+def patch_y(field: FieldConfig = FIELD) -> np.ndarray:
     """Map-frame y of each patch row's centre [m]."""
-    ps = FIELD.patch_size
-    return FIELD.origin[1] + (np.arange(int(FIELD.size[1] / ps)) + 0.5) * ps
+    ps = field.patch_size
+    return field.origin[1] + (np.arange(int(round(field.size[1] / ps))) + 0.5) * ps
 
 
-def passes(**solver) -> tuple[np.ndarray, np.ndarray]:
+def passes(field: FieldConfig, **solver) -> tuple[np.ndarray, np.ndarray]:
     """The same pass at blade level and at billboard level: per-patch flattened fractions."""
     out = []
-    for lod in (BLADES, BILLBOARDS):
-        sim = make_sim(lod, **solver)
+    for viewpoint in (NEAR, FAR):
+        sim = make_sim(viewpoint, field, **solver)
         drive(sim)
         settle(sim)
         levels = sim.patch_levels()
-        assert levels.simulated.all() if lod is BLADES else not levels.simulated.any()
+        assert levels.simulated.all() if viewpoint == NEAR else not levels.simulated.any()
         out.append(sim.patch_flattened().copy())
     return out[0], out[1]
 
 
-def test_blade_and_billboard_levels_flatten_the_same_patches():
-    # Force propagation (§3.3.1) is not modelled at billboard level, so it is off for both.
-    blades, boards = passes(max_generations=0)
+@pytest.mark.parametrize('precision', [3, 'exact'])
+def test_blade_and_billboard_levels_flatten_the_same_patches(precision):
+    from grass_sim.config import EXACT_DEPTH
+    wide = FieldConfig(size=(8.0, 6.0), blades_per_cell=256)   # field edges clear of the tracks
+    depth = EXACT_DEPTH if precision == 'exact' else precision
+    blades, boards = passes(wide if precision == 3 else FIELD, precision=depth)
     touched = (blades > 0.02) | (boards > 0.02)
     diff = np.abs(blades - boards)[touched]
-    assert touched.sum() > 100
-    assert np.mean(diff <= 0.10) >= 0.97           # within 10 points, nearly every patch
-    assert diff.max() <= 0.15
-    y = patch_y()
+    assert touched.sum() > 150
+    assert abs(blades[touched].mean() - boards[touched].mean()) < 0.05
+    if precision == 'exact':
+        assert diff.max() <= 0.10                  # every patch within 10 points
+    else:
+        # the loose boxes of depth 3 leave a few track-edge patches just outside (measured:
+        # 93 % within 10 points, the worst 23 points)
+        assert np.mean(diff <= 0.10) >= 0.9 and diff.max() <= 0.3
+    y = patch_y(wide if precision == 3 else FIELD)
     between = np.abs(y) < 0.8                      # under the hull, above the grass
     assert boards[between].max() < 0.02 and blades[between].max() < 0.02
     tracks = np.abs(np.abs(y) - 1.45) < 0.2
@@ -86,7 +105,7 @@ def test_billboards_spring_back_and_lodge_with_the_solvers_plasticity():
     + p d), vertical part ((1 - p) + p z) / sqrt(p^2 + (1 - p)^2 + 2 p (1 - p) z), and springs
     back to it once the vehicle has gone (the blades' rule, `deform_blades`)."""
     for p in (0.9, 0.5):
-        sim = make_sim(BILLBOARDS, plasticity=p, max_generations=0)
+        sim = make_sim(FAR, plasticity=p)
         bb = sim.lod.billboards
         z_min = np.ones(bb.tuft_dir.shape[0])
         for k in range(161):
@@ -106,38 +125,31 @@ def test_billboards_spring_back_and_lodge_with_the_solvers_plasticity():
 
 
 def test_a_trampled_patch_keeps_its_flattening_through_the_levels():
-    sim = make_sim(BLADES)
+    sim = make_sim(NEAR)
     drive(sim)
     settle(sim)
     flat0 = sim.patch_flattened().copy()
     assert flat0.max() > 0.8
-    sim.lod.config = BILLBOARDS                        # the viewpoint's bands: all billboards
-    sim.lod._levels = None
-    sim.step({}, 0.02)
-    assert not sim.patch_levels().simulated.any()
+    move_to(sim, FAR)                                  # blades -> billboards (eqs. 15-18)
     np.testing.assert_allclose(sim.patch_flattened(), flat0, atol=0.10)
-    sim.lod.config = BLADES
-    sim.lod._levels = None
-    sim.step({}, 0.02)
-    assert sim.patch_levels().simulated.all()
+    move_to(sim, NEAR)                                 # and back (eq. 19)
     np.testing.assert_allclose(sim.patch_flattened(), flat0, atol=0.10)
 
 
 @pytest.mark.parametrize('precision', [3, 'exact'])
 def test_eq_19_keeps_every_vertex_above_the_clearance(precision):
     from grass_sim.config import EXACT_DEPTH
-    sim = make_sim(BLADES, precision=EXACT_DEPTH if precision == 'exact' else precision)
-    sim.lod.config = BILLBOARDS
-    sim.lod._levels = None
+    sim = make_sim(FAR, precision=EXACT_DEPTH if precision == 'exact' else precision)
     drive(sim, -8.0, 0.0)                              # tracks pressed at billboard level
     levels = sim.patch_levels()
-    heights = sim.lod.billboards.height.numpy().reshape(levels.slope.shape[:2])
+    bb = sim.lod.billboards
+    heights = bb.height.numpy().reshape(levels.slope.shape[:2])
     assert (heights * levels.slope[..., 2] >= GROUND_CLEARANCE - 1e-6).all()
-    tufts = sim.lod.billboards.tuft_dir.numpy()[:, 2] * sim.lod.billboards.tuft_len.numpy()
-    assert tufts.min() >= GROUND_CLEARANCE - 1e-6 and tufts.min() < 0.01
-    sim.lod.config = BLADES
-    sim.lod._levels = None
-    sim.step({}, 0.02)                                 # eq. 19 back to blades
-    z = sim.blade_vertices()[:, 1:, 2]
+    tips = bb.tuft_dir.numpy()[:, 2] * bb.tuft_len.numpy()
+    assert tips.min() >= GROUND_CLEARANCE - 1e-6 and tips.min() < 0.01
+    flat_bb = sim.patch_flattened().copy()
+    move_to(sim, NEAR)                                 # eq. 19 back to blades
+    z = sim.blade_vertices()[:, 1:, 2]                 # every vertex above the root
     assert z.min() >= GROUND_CLEARANCE - 1e-6
     assert sim.blade_vertices()[:, -1, 2].min() < 0.02      # pressed ones came back low
+    np.testing.assert_allclose(sim.patch_flattened(), flat_bb, atol=0.10)

@@ -30,6 +30,7 @@ from grass_sim.errors import ParameterError
 from grass_sim.kernels.billboard import (
     blades_to_tufts,
     press_tufts,
+    push_tufts,
     settle_tufts,
     tuft_slopes,
     tufts_to_blades,
@@ -256,6 +257,58 @@ class TuftContact:
                       device=self.device)
 
 
+def generations(config: SolverConfig, speeds: Sequence[float]) -> int:
+    """Generations the propagated force can live, as the solver counts them (att^(g-1) F_max
+    > L, at most max_generations; `SolverTrample.generations`)."""
+    f_max = float(sum(speeds))
+    att, life = config.attenuation, config.life_threshold
+    if config.max_generations == 0 or att == 0.0 or f_max <= life:
+        return 0
+    if att >= 1.0 or life == 0.0:
+        return config.max_generations
+    g = math.ceil(math.log(life / f_max) / math.log(att))
+    return int(min(config.max_generations, max(1, g)))
+
+
+def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
+    """mask grown by r patches along each axis (a square window), bool."""
+    out = mask.copy()
+    for _ in range(r):
+        grown = out.copy()
+        grown[1:] |= out[:-1]
+        grown[:-1] |= out[1:]
+        wide = grown.copy()
+        wide[:, 1:] |= grown[:, :-1]
+        wide[:, :-1] |= grown[:, 1:]
+        out = wide
+    return out
+
+
+def _propagate(model: GrassModel, billboards: BillboardState, jobs: list,
+               billboard: np.ndarray, listed: np.ndarray, config: SolverConfig) -> None:
+    """The pressed tufts' force spread over the tuft grid (`billboard.push_tufts`) to the
+    billboard patches within reach of the pressed ones; adds those to `listed`."""
+    g = generations(config, [math.hypot(*c.velocity[:2].tolist()) for c, _ in jobs])
+    if g == 0:
+        return
+    bb, layout = billboards, model.layout
+    t = math.isqrt(bb.tufts)
+    ratio = layout.side / t                       # blade steps per tuft step
+    pressed = np.zeros(layout.patch_count, dtype=bool)
+    for _, ids in jobs:
+        pressed[ids] = True
+    grown = _dilate(pressed.reshape(layout.patches[::-1]), math.ceil(g / layout.side))
+    ids = np.flatnonzero(grown.ravel() & billboard)
+    listed[ids] = True
+    cfg = config
+    tip = cfg.weight_m / 6.0 + cfg.weight_a + cfg.weight_b + cfg.weight_c
+    wp.launch(push_tufts, dim=ids.size * bb.tufts, inputs=[
+        _ids(ids, model.device), t, layout.patches[0], layout.patches[1],
+        int(math.floor(g / ratio)), float(ratio), float(g), cfg.attenuation,
+        cfg.life_threshold, cfg.bend_gain, tip, cfg.ground_clearance, bb.tuft_len,
+        bb.tuft_dir, bb.tuft_nodes, bb.hit, bb.tuft_force], device=model.device)
+
+
 def billboard_step(model: GrassModel, state: GrassState, billboards: BillboardState,
                    contact: TuftContact, blade_level: np.ndarray,
                    controls: Sequence[VehicleControl], config: SolverConfig,
@@ -286,6 +339,7 @@ def billboard_step(model: GrassModel, state: GrassState, billboards: BillboardSt
                 _ids(ids, d), bb.tufts, bb.tuft_len, bb.tuft_dir, bb.tuft_nodes,
                 contact.control, c.index, contact.trees[c.index], depth, exact, config.eqn_min,
                 config.ground_clearance, bb.hit, bb.tuft_force], device=d)
+        _propagate(model, billboards, jobs, billboard, listed, config)
     ids = np.flatnonzero(listed)
     if ids.size == 0:
         return

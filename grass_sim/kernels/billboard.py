@@ -46,7 +46,7 @@ A tuft is a straight one-segment stand-in for its blades, and it follows the bla
 import warp as wp
 
 from grass_sim.kernels.collide import control_to_vehicle, descend_tree, exact_hits
-from grass_sim.kernels.deform import horizontal_dir, place_vertex
+from grass_sim.kernels.deform import bend_base, horizontal_dir, place_vertex
 from grass_sim.kernels.trampling import blade_flattened
 from grass_sim.kernels.types import COL_ACTIVE, COL_SPEED, COL_TRAVEL, ObbTreeArrays
 
@@ -107,7 +107,12 @@ def press_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
     n = wp.vec3(n[0], n[1], wp.min(n[2], 0.0))
     tuft_force[t] = tuft_force[t] + control[vehicle, COL_SPEED] * n
     travel = wp.vec3(control[vehicle, COL_TRAVEL + 0], control[vehicle, COL_TRAVEL + 1], 0.0)
+    # the blade's n_hat (eq. 10): the contact normal's part across the tuft, else its lean,
+    # else the direction of travel
+    perp = n - wp.dot(n, d) * d
     lean = horizontal_dir(d, travel)
+    if wp.length(perp) > 1.0e-6:
+        lean = horizontal_dir(perp, lean)
     z_lo = wp.min(clearance / wp.max(size, 1.0e-6), d[2])
     z_hi = d[2]
     for _ in range(PRESS_STEPS):
@@ -257,3 +262,82 @@ def tuft_slopes(patch_list: wp.array(dtype=wp.int32), tufts: int,
     for j in range(tufts):
         s += weight[p * tufts + j] * tuft_dir[p * tufts + j]
     slope[p] = s
+
+
+@wp.func
+def line_push(gx: int, gy: int, sx: int, sy: int, side: int, patches_x: int, patches_y: int,
+              max_k: int, ratio: float, att: float, life: float, hit: wp.array(dtype=wp.int32),
+              tuft_force: wp.array(dtype=wp.vec3)) -> wp.vec4:
+    """The nearest tuft pressed this step on the tuft-grid line from tuft (gx, gy) toward
+    (sx, sy), within max_k tufts: if its force's component along the line points back here and
+    stays alive (> life) all the way, (att^d times that component as a vector, d) with d the
+    distance in blade steps (ratio per tuft step), else zeros."""
+    for k in range(1, max_k + 1):
+        x = gx + k * sx
+        y = gy + k * sy
+        if x < 0 or y < 0 or x >= patches_x * side or y >= patches_y * side:
+            return wp.vec4(0.0, 0.0, 0.0, 0.0)
+        n = ((y // side) * patches_x + x // side) * side * side + (y % side) * side + x % side
+        if hit[n] == 1:
+            f = tuft_force[n]
+            c = -(f[0] * float(sx) + f[1] * float(sy))     # the component pointing back here
+            d = float(k) * ratio
+            if c <= 0.0 or wp.pow(att, d - 1.0) * c <= life:
+                return wp.vec4(0.0, 0.0, 0.0, 0.0)
+            w = c * wp.pow(att, d)
+            return wp.vec4(-float(sx) * w, -float(sy) * w, 0.0, d)
+    return wp.vec4(0.0, 0.0, 0.0, 0.0)
+
+
+@wp.kernel
+def push_tufts(patch_list: wp.array(dtype=wp.int32), side: int, patches_x: int, patches_y: int,
+               max_k: int, ratio: float, generations: float, att: float, life: float,
+               scale: float, tip_weight: float, clearance: float,
+               tuft_len: wp.array(dtype=wp.float32), tuft_dir: wp.array(dtype=wp.vec3),
+               nodes: wp.array2d(dtype=wp.vec3), hit: wp.array(dtype=wp.int32),
+               tuft_force: wp.array(dtype=wp.vec3)):
+    """Force propagation (paper §3.3.1) over the tufts of the listed patches, as
+    `propagate` spreads it over the blade grid: along each grid axis a pressed tuft's force
+    component reaches the tufts it points at, attenuated by att per blade step (`ratio` blade
+    steps per tuft step), while alive (> life) and within `generations` blade steps; the nearest
+    line(s) win, as the first generation to reach a blade does. A reached tuft bends as a
+    propagated blade does (eqs. 10-12 with num = 1: offset scale bend_gain [s], tip weight P(1))
+    and is marked hit = 2 (it lodges). Reads hit == 1 only, writes hit = 2: order-free."""
+    q = wp.tid()
+    tufts = side * side
+    p = patch_list[q // tufts]
+    j = q % tufts
+    t = p * tufts + j
+    if hit[t] != 0:
+        return
+    gx = (p % patches_x) * side + j % side
+    gy = (p // patches_x) * side + j // side
+    best = generations + 0.5
+    f = wp.vec3(0.0, 0.0, 0.0)
+    for a in range(4):
+        sx = int(0)
+        sy = int(0)
+        if a == 0:
+            sx = -1
+        elif a == 1:
+            sx = 1
+        elif a == 2:
+            sy = -1
+        else:
+            sy = 1
+        r = line_push(gx, gy, sx, sy, side, patches_x, patches_y, max_k, ratio, att, life, hit,
+                      tuft_force)
+        if r[3] > 0.0 and r[3] <= best:
+            if r[3] < best:
+                f = wp.vec3(0.0, 0.0, 0.0)
+                best = r[3]
+            f += wp.vec3(r[0], r[1], r[2])
+    if wp.length(f) == 0.0:
+        return
+    size = tuft_len[t]
+    a0 = nodes[0, t]
+    tip = a0 + size * tuft_dir[t]
+    base = bend_base(a0, tip, f, 1, f, scale)
+    new = place_vertex(a0, tip + tip_weight * base, size, clearance, f)
+    tuft_dir[t] = wp.normalize(new - a0)
+    hit[t] = 2
