@@ -23,8 +23,9 @@ A tuft is a straight one-segment stand-in for its blades, and it follows the bla
        SolverConfig `spring_tau` and `plasticity`: a pressed tuft keeps `plasticity` of its tilt
        as lodging, lodge' = normalize((1 - plasticity) up + plasticity dir) when lower (lodging
        never stands back up); a tuft not in contact springs back toward its lodge by
-       alpha = 1 - exp(-dt / spring_tau), dir' = normalize(dir + alpha (lodge - dir)) (eq. 13's
-       length-preserving step for one segment), and snaps onto it within settle_eps [m].
+       alpha = 1 - exp(-dt / spring_tau): its height dir.z and its horizontal lean each go
+       alpha of the way (its length kept, as eq. 13 keeps a blade's), and it snaps onto the
+       lodge within settle_eps [m].
   (15-18) blades -> billboard, per tuft: the tuft's tip height ratio is the mean of its blades'
        tip height / rest tip height (so the weighted mean over the tufts, weight = the tuft's
        share of the patch's blades, is the patch's flattened fraction exactly as the trampling
@@ -154,7 +155,11 @@ def settle_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
                 tuft_lodge[t] = cand
             changed = 1
         elif not (d == rest):
-            n = wp.normalize(d + alpha * (rest - d))
+            # height and lean each go alpha of the way (a chord between two leans would lift
+            # a lying tuft above both)
+            h = horizontal_dir(d, rest)
+            n = laid(d[2] + alpha * (rest[2] - d[2]),
+                     horizontal_dir(h + alpha * (horizontal_dir(rest, h) - h), h))
             if wp.length(n - rest) * tuft_len[t] < settle_eps:
                 n = rest
             d = n
@@ -302,7 +307,8 @@ def push_tufts(patch_list: wp.array(dtype=wp.int32), side: int, patches_x: int, 
     steps per tuft step), while alive (> life) and within `generations` blade steps; the nearest
     line(s) win, as the first generation to reach a blade does. A reached tuft bends as a
     propagated blade does (eqs. 10-12 with num = 1: offset scale bend_gain [s], tip weight P(1))
-    and is marked hit = 2 (it lodges). Reads hit == 1 only, writes hit = 2: order-free."""
+    and is marked hit = 2 (it lodges); its height never rises. Reads hit == 1 only, writes
+    hit = 2: the result does not depend on thread order."""
     q = wp.tid()
     tufts = side * side
     p = patch_list[q // tufts]
@@ -338,6 +344,7 @@ def push_tufts(patch_list: wp.array(dtype=wp.int32), side: int, patches_x: int, 
     a0 = nodes[0, t]
     tip = a0 + size * tuft_dir[t]
     base = bend_base(a0, tip, f, 1, f, scale)
-    new = place_vertex(a0, tip + tip_weight * base, size, clearance, f)
-    tuft_dir[t] = wp.normalize(new - a0)
+    new = wp.normalize(place_vertex(a0, tip + tip_weight * base, size, clearance, f) - a0)
+    # a push bends the tuft over, never lifts it (a vehicle presses grass down)
+    tuft_dir[t] = laid(wp.min(new[2], tuft_dir[t][2]), horizontal_dir(new, tuft_dir[t]))
     hit[t] = 2
