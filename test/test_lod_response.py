@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
+from grass_sim.config import EXACT_DEPTH, FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.core.control import VehiclePose
 from grass_sim.core.lod import LodConfig
 from grass_sim.core.simulation import Simulation
@@ -28,9 +28,9 @@ FAR = (1000.0, 0.0)
 """A viewpoint far from every patch: all at billboard level."""
 
 
-def make_sim(viewpoint: tuple[float, float], field: FieldConfig = FIELD,
+def make_sim(viewpoint: tuple[float, float], field: FieldConfig = FIELD, device: str = 'cpu',
              **solver) -> Simulation:
-    sim = Simulation(field, [VehicleSpec()], SolverConfig(**solver), device='cpu', lod=LOD,
+    sim = Simulation(field, [VehicleSpec()], SolverConfig(**solver), device=device, lod=LOD,
                      threads=2)
     sim.set_viewpoint(*viewpoint)
     return sim
@@ -79,7 +79,6 @@ def passes(field: FieldConfig, **solver) -> tuple[np.ndarray, np.ndarray]:
 
 @pytest.mark.parametrize('precision', [3, 'exact'])
 def test_blade_and_billboard_levels_flatten_the_same_patches(precision):
-    from grass_sim.config import EXACT_DEPTH
     wide = FieldConfig(size=(8.0, 6.0), blades_per_cell=256)   # field edges clear of the tracks
     depth = EXACT_DEPTH if precision == 'exact' else precision
     blades, boards = passes(wide if precision == 3 else FIELD, precision=depth)
@@ -100,12 +99,12 @@ def test_blade_and_billboard_levels_flatten_the_same_patches(precision):
     assert boards[tracks].mean() > 0.8 and blades[tracks].mean() > 0.8
 
 
-def test_billboards_spring_back_and_lodge_with_the_solvers_plasticity():
+def test_billboards_spring_back_and_lodge_with_the_solvers_plasticity(device):
     """A tuft pressed down to unit direction d (vertical part z) lodges at normalize((1 - p) up
     + p d), vertical part ((1 - p) + p z) / sqrt(p^2 + (1 - p)^2 + 2 p (1 - p) z), and springs
     back to it once the vehicle has gone (the blades' rule, `deform_blades`)."""
     for p in (0.9, 0.5):
-        sim = make_sim(FAR, plasticity=p)
+        sim = make_sim(FAR, device=device, plasticity=p)
         bb = sim.lod.billboards
         z_min = np.ones(bb.tuft_dir.shape[0])
         for k in range(161):
@@ -124,8 +123,8 @@ def test_billboards_spring_back_and_lodge_with_the_solvers_plasticity():
         np.testing.assert_array_equal(bb.tuft_dir.numpy(), bb.tuft_lodge.numpy())
 
 
-def test_a_trampled_patch_keeps_its_flattening_through_the_levels():
-    sim = make_sim(NEAR)
+def test_a_trampled_patch_keeps_its_flattening_through_the_levels(device):
+    sim = make_sim(NEAR, device=device)
     drive(sim)
     settle(sim)
     flat0 = sim.patch_flattened().copy()
@@ -137,9 +136,9 @@ def test_a_trampled_patch_keeps_its_flattening_through_the_levels():
 
 
 @pytest.mark.parametrize('precision', [3, 'exact'])
-def test_eq_19_keeps_every_vertex_above_the_clearance(precision):
-    from grass_sim.config import EXACT_DEPTH
-    sim = make_sim(FAR, precision=EXACT_DEPTH if precision == 'exact' else precision)
+def test_eq_19_keeps_every_vertex_above_the_clearance(precision, device):
+    sim = make_sim(FAR, device=device,
+                   precision=EXACT_DEPTH if precision == 'exact' else precision)
     drive(sim, -8.0, 0.0)                              # tracks pressed at billboard level
     levels = sim.patch_levels()
     bb = sim.lod.billboards

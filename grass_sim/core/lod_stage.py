@@ -4,11 +4,14 @@
 `LodStage` keeps what the levels carry from step to step: the viewpoint (an input), the
 blade-level mask of the last step and the billboard arrays (`BillboardState`). Per step the
 simulation plans the levels (`grass_sim.core.lod.plan_levels`, a pure function), calls
-`LodStage.begin` with the plan before the solver and `LodStage.finish` after it. The transfer
-functions each launch one kernel of `grass_sim.kernels.billboard` (which documents the readings
-of eqs. 14-19) on the arrays they are handed: the field's model (read only), the grass state and
-the billboards. Patch ids are flat (row-major, row = y). Positions are in the map frame [m];
-slopes in units of a patch's mean rest height.
+`LodStage.begin` with the plan before the solver and `LodStage.finish` after it. A billboard
+patch is simulated through its tufts (`grass_sim.kernels.billboard` documents the model and the
+readings of eqs. 14-19): `billboard_step` tests them against the vehicles at the solver's
+precision, spreads the force (§3.3.1), lodges and springs them back with the solver's
+plasticity and spring_tau; `to_billboard` and `to_blades` move the state between blades and
+tufts. They launch kernels on the arrays they are handed: the field's model (read only), the
+grass state and the billboards; nothing is kept on the solver. Patch ids are flat (row-major,
+row = y). Positions are in the map frame [m]; slopes in units of a patch's mean rest height.
 """
 
 from __future__ import annotations
