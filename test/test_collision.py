@@ -21,9 +21,10 @@ from grass_sim.core.control import VehicleControl, VehiclePose
 from grass_sim.core.model import build_model
 from grass_sim.core.simulation import Simulation
 from grass_sim.core.state import new_state
-from grass_sim.kernels.billboard import billboard_to_blades
+from grass_sim.kernels.billboard import tufts_to_blades
 from grass_sim.kernels.collide import collide_patches
 from grass_sim.solver.solver import SolverTrample
+from grass_sim.tolerances import GROUND_CLEARANCE
 from grass_sim.vehicle.tank import tank_parts
 
 FIELD = FieldConfig(size=(6.0, 4.0), blades_per_cell=256)
@@ -422,22 +423,26 @@ def test_patch_boxes_follow_blades_that_moved_out_of_contact():
 
 
 def test_patch_boxes_follow_blades_laid_on_a_new_pose_without_moving():
-    """A patch coming back from a billboard (eq. 19, `billboard_to_blades`) gets its blades
-    laid straight onto a new lodged pose and is marked unsettled; the bending then finds
-    them settled and moves nothing. The box kept from before must not be used when the tank
-    comes: the hits are those of a simulation that never saw the upright field."""
+    """A patch coming back from a billboard (eq. 19, `tufts_to_blades`) whose tufts settled
+    on a new lodge gets its blades laid straight onto a new lodged pose and is marked
+    unsettled; the bending then finds them settled and moves nothing. The box kept from before
+    must not be used when the tank comes: the hits are those of a simulation that never saw
+    the upright field."""
     yaw = 0.3
     sim = tank_sim()
     sim.step({'tank': TANK_POSE}, 0.05)            # the boxes of the upright patches kept
     model, state = sim.model, sim.state
     count, bpp = model.layout.patch_count, model.layout.blades_per_patch
     up = np.tile(np.float32([0.0, 0.0, 1.0]), (count, 1))
-    slope = up + np.float32(0.9) * np.float32([-math.sin(yaw), math.cos(yaw), 0.0])
-    slope[:, 2] = 0.55                              # every patch tilted toward the tank's left
-    wp.launch(billboard_to_blades, dim=count * bpp, device='cpu', inputs=[
-        wp.array(np.arange(count, dtype=np.int32)), 0, bpp, state.nodes, model.segments,
-        model.length, state.lodge, wp.array(slope, dtype=wp.vec3),
-        wp.array(up, dtype=wp.vec3), 0.02])
+    tilt = np.float32([-0.9 * math.sin(yaw), 0.9 * math.cos(yaw), 0.55])
+    tilt = np.tile(tilt / np.linalg.norm(tilt), (count, 1))   # toward the tank's left
+    tuft = np.zeros(bpp, dtype=np.int32)           # one tuft per patch, settled on its lodge
+    wp.launch(tufts_to_blades, dim=count * bpp, device='cpu', inputs=[
+        wp.array(np.arange(count, dtype=np.int32)), bpp, 1, wp.array(tuft), state.nodes,
+        model.segments, model.length, model.rest_tip_z, state.lodge,
+        wp.array(tilt, dtype=wp.vec3), wp.array(tilt, dtype=wp.vec3),
+        wp.array(up, dtype=wp.vec3), wp.array(up, dtype=wp.vec3), GROUND_CLEARANCE])
+    assert (state.lodge.numpy()[:, 2] < 0.7).all()
     state.unsettled[:] = True                       # what LodStage.begin does
     nodes, lodge = state.nodes.numpy().copy(), state.lodge.numpy().copy()
     sim.step({}, 0.05)

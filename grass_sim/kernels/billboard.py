@@ -39,7 +39,10 @@ A tuft is a straight one-segment stand-in for its blades, and it follows the bla
        the blades' tip heights scale by dir.z / dir_switch.z (their mean then matches the tuft's)
        and their lodges by lodge.z / lodge_switch.z (never up), and each blade is laid straight
        along its new direction with its length kept and every vertex at or above the ground
-       clearance (eq. 13's walk, `deform.place_vertex`). A tuft unchanged since the switch leaves
+       clearance (eq. 13's walk, `deform.place_vertex`); where the tuft has settled on its lodge,
+       its blades are laid exactly on their lodged rest pose instead (settled, as
+       `deform.deform_blades` leaves them), unless that would put a vertex under the ground
+       clearance. A tuft unchanged since the switch leaves
        its blades exactly as they were: nothing pops, and a trampled patch stays trampled
        across any number of switches.
 """
@@ -240,8 +243,17 @@ def tufts_to_blades(patch_list: wp.array(dtype=wp.int32), blades_per_patch: int,
     new_l = laid(old_l[2] * kl, horizontal_dir(old_l + off_l, old_l))
     if new_l[2] < old_l[2]:
         lodge[b] = new_l
-    # the tip: its height ratio scaled by the tuft's (no higher than its lodged rest pose)
     root = nodes[0, b]
+    seg = size / float(segments)
+    if tuft_dir[t] == tuft_lodge[t]:
+        # a settled tuft: its blades settled on their lodged rest pose, exactly as
+        # `deform_blades` leaves a settled blade (so they do not move in the next step)
+        rest = lodge[b]
+        if rest[2] * seg >= clearance:
+            for s in range(1, segments + 1):
+                nodes[s, b] = root + (float(s) * seg) * rest
+            return
+    # the tip: its height ratio scaled by the tuft's (no higher than its lodged rest pose)
     v = nodes[segments, b] - root
     r = 1.0 - blade_flattened(v[2], rest_z)
     k = tuft_dir[t][2] / wp.max(dir_switch[t][2], 1.0e-9)
@@ -250,7 +262,6 @@ def tufts_to_blades(patch_list: wp.array(dtype=wp.int32), blades_per_patch: int,
         r_new = wp.min(r_new, wp.max(r, lodge[b][2] * size / rest_z))
     z = wp.clamp(r_new * rest_z / size, clearance / size, 1.0)
     d = laid(z, horizontal_dir(v / wp.max(wp.length(v), 1.0e-9) + off, v))
-    seg = size / float(segments)
     prev = root
     for s in range(1, segments + 1):
         prev = place_vertex(prev, prev + seg * d, seg, clearance, d)
