@@ -165,9 +165,10 @@ def to_billboard(model: GrassModel, state: GrassState, billboards: BillboardStat
     d, bb = model.device, billboards
     listed = _ids(ids, d)
     wp.launch(blades_to_tufts, dim=ids.size * bb.tufts,
-              inputs=[listed, model.layout.blades_per_patch, bb.tufts, bb.blade_tuft,
-                      state.nodes, model.segments, model.rest_tip_z, model.rest_dir,
-                      state.lodge, bb.tuft_dir, bb.tuft_lodge, bb.dir_switch, bb.lodge_switch],
+              inputs=[listed, model.layout.blades_per_patch, model.layout.side,
+                      math.isqrt(bb.tufts), state.nodes, model.segments, model.rest_tip_z,
+                      model.rest_dir, state.lodge, bb.tuft_dir, bb.tuft_lodge, bb.dir_switch,
+                      bb.lodge_switch],
               device=d)
     wp.launch(tuft_slopes, dim=ids.size, inputs=[listed, bb.tufts, bb.weight, bb.tuft_dir,
                                                  bb.slope], device=d)

@@ -177,26 +177,32 @@ def settle_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
 
 
 @wp.kernel
-def blades_to_tufts(patch_list: wp.array(dtype=wp.int32), blades_per_patch: int, tufts: int,
-                    blade_tuft: wp.array(dtype=wp.int32), nodes: wp.array2d(dtype=wp.vec3),
+def blades_to_tufts(patch_list: wp.array(dtype=wp.int32), blades_per_patch: int, side: int,
+                    per_edge: int, nodes: wp.array2d(dtype=wp.vec3),
                     segments: int, rest_tip_z: wp.array(dtype=wp.float32),
                     rest_dir: wp.array(dtype=wp.vec3), lodge: wp.array(dtype=wp.vec3),
                     tuft_dir: wp.array(dtype=wp.vec3), tuft_lodge: wp.array(dtype=wp.vec3),
                     dir_switch: wp.array(dtype=wp.vec3), lodge_switch: wp.array(dtype=wp.vec3)):
-    """Eqs. 15-18 per tuft (module docstring): one thread per tuft of the listed patches; the
+    """Eqs. 15-18 per tuft (module docstring): one thread per tuft of the listed patches, over
+    the blades of its sub-square (slots lx with lx * per_edge // side == tx, likewise y); the
     switch copies are set too. A tuft without blades stays upright."""
+    tufts = per_edge * per_edge
     q = wp.tid()
     p = patch_list[q // tufts]
     j = q % tufts
+    tx = j % per_edge
+    ty = j // per_edge
     up = wp.vec3(0.0, 0.0, 1.0)
     z = float(0.0)
     zl = float(0.0)
     off = wp.vec3(0.0, 0.0, 0.0)
     off_l = wp.vec3(0.0, 0.0, 0.0)
     count = int(0)
-    for i in range(blades_per_patch):
-        if blade_tuft[i] == j:
-            b = p * blades_per_patch + i
+    for ly in range((ty * side + per_edge - 1) // per_edge,
+                    ((ty + 1) * side + per_edge - 1) // per_edge):
+        for lx in range((tx * side + per_edge - 1) // per_edge,
+                        ((tx + 1) * side + per_edge - 1) // per_edge):
+            b = p * blades_per_patch + ly * side + lx
             v = nodes[segments, b] - nodes[0, b]
             z += 1.0 - blade_flattened(v[2], rest_tip_z[b])
             zl += wp.clamp(lodge[b][2] / wp.max(rest_dir[b][2], 1.0e-6), 0.0, 1.0)
