@@ -315,6 +315,10 @@ def _check_marker_array(msg: MarkerArray) -> dict[str, list[Marker]]:
         assert m.header.frame_id == 'map'
         layers.setdefault(m.ns, []).append(m)
         n = len(m.points)
+        if m.ns == 'vehicles':
+            assert m.type == Marker.MESH_RESOURCE and n == 0
+            assert m.mesh_resource.startswith('file://')
+            continue
         assert n > 0
         if m.type == Marker.LINE_LIST:
             assert n % 2 == 0
@@ -332,20 +336,26 @@ def _check_marker_array(msg: MarkerArray) -> dict[str, list[Marker]]:
     return layers
 
 
+def _full(msg: MarkerArray) -> bool:
+    return bool(msg.markers) and msg.markers[0].action == Marker.DELETEALL
+
+
 def test_marker_array_layers(driven: Harness) -> None:
-    first = driven.receive(MarkerArray, '/grass_sim/markers', RELIABLE, timeout=5.0)
+    # A late joiner gets a full refresh (DELETEALL, then every tile) within markers.refresh_s.
+    first = driven.receive(MarkerArray, '/grass_sim/markers', RELIABLE, done=_full, timeout=8.0)
     layers = _check_marker_array(first)
     assert set(layers) == {'blades', 'billboards', 'ground', 'vehicles'}
-    assert [m.id for m in layers['blades']] == [0]
+    tiles = driven.node._markers.tiles    # noqa: SLF001
+    ids = [m.id for m in layers['blades']]
+    assert len(ids) == len(set(ids)) and all(0 <= i < tiles.count for i in ids)
     assert sorted(m.id for m in layers['vehicles']) == [0, 1]
-    assert layers['blades'][0].type == Marker.LINE_LIST
-    assert len(layers['blades'][0].points) == 2 * 4 * (len(layers['blades'][0].points) // 8)
+    assert all(m.type == Marker.LINE_LIST and len(m.points) % 8 == 0 for m in layers['blades'])
     tank = next(m for m in layers['vehicles'] if m.id == 0)
     assert tank.pose.position.x == pytest.approx(driven.end)
     assert tank.pose.position.y == pytest.approx(TANK_Y)
     stamp = first.markers[0].header.stamp
-    second = driven.receive(MarkerArray, '/grass_sim/markers', RELIABLE,
-                            done=lambda m: m.markers[0].header.stamp != stamp)
+    second = driven.receive(MarkerArray, '/grass_sim/markers', RELIABLE, timeout=8.0,
+                            done=lambda m: _full(m) and m.markers[0].header.stamp != stamp)
     again = _check_marker_array(second)
     assert {(ns, m.id) for ns, ms in again.items() for m in ms} == \
         {(ns, m.id) for ns, ms in layers.items() for m in ms}

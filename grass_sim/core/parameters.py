@@ -188,6 +188,10 @@ STATIC_PARAMS: tuple[ParamDef, ...] = (
              'Most blades drawn as lines; when the blade level holds more, the patches nearest'
              ' the viewpoint keep their blades and the others are drawn as billboards.',
              int_range=(0, 5_000_000)),
+    ParamDef('markers.refresh_s', 2.0,
+             'Full marker refresh period [s] (DELETEALL and every tile, for late joiners);'
+             ' between refreshes only changed tiles are sent; 0 = every MarkerArray is full.',
+             float_range=(0.0, 3600.0)),
     # Session recording.
     ParamDef('record.path', '',
              'Record the session to this MCAP file (rosbag2 layout); empty = off.', True),

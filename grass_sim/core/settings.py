@@ -57,6 +57,8 @@ class MarkerLod:
 
     max_blades: int = 25_000
     """Most blades drawn as lines."""
+    refresh_s: float = 2.0
+    """Full refresh period of the marker tiles [s]; 0 = every MarkerArray is full."""
 
 
 @dataclass(frozen=True)
@@ -252,9 +254,13 @@ def _rates(values: Mapping[str, Any]) -> Rates:
 
 
 def _markers(values: Mapping[str, Any]) -> MarkerLod:
-    lod = MarkerLod(max_blades=_int(values, 'markers.max_blades'))
+    lod = MarkerLod(max_blades=_int(values, 'markers.max_blades'),
+                    refresh_s=_float(values, 'markers.refresh_s'))
     if lod.max_blades < 0:
         raise ParameterError(f'markers.max_blades must be >= 0, got {lod.max_blades!r}')
+    if not math.isfinite(lod.refresh_s) or lod.refresh_s < 0.0:
+        raise ParameterError(
+            f'markers.refresh_s must be a finite number of seconds >= 0, got {lod.refresh_s!r}')
     return lod
 
 

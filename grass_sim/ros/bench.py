@@ -7,10 +7,15 @@ Both run the node in this process, in a private rclpy context on its own ROS dom
 localhost-only discovery, so they neither see nor disturb a running graph.
 
 * `markers`: the default node (default field, `markers.max_blades` 25,000 = 100,000 segments)
-  after the tank drove 3 m into the field; `GrassSimNode._publish_markers` (capture under the
-  simulation lock, numpy geometry, CDR, `publish(bytes)`) timed at 10 Hz with one raw
+  after the tank drove 3 m into the field; then `bytes_per_s`: the tank drives on at 5 m/s
+  for 4 s at the default rates (50 Hz steps, markers at 10 Hz, the viewpoint following it)
+  and the serialized bytes of the MarkerArrays published on ~/markers (marker tiles: full
+  refreshes every `markers.refresh_s` and changed tiles between) per second of the drive;
+  then `GrassSimNode._publish_markers` (capture under the simulation lock, numpy geometry,
+  tile diff, CDR, `publish(bytes)`) timed at 10 Hz with the tank still, with one raw
   subscriber in another process (as RViz would be) receiving them; also the median of each
-  phase. `ms_per_step_*` holds the same figures as `ms_per_marker_*`.
+  phase. `ms_per_step_*` holds the same figures as `ms_per_marker_*`; `blade_segments` and
+  `points` are those of a full redraw.
 * `pose_to_map`: the default node spun by a SingleThreadedExecutor with the thread switch
   interval `grass_node` sets (as `grass_node` runs it), a probe node on its own executor
   thread publishing tank poses at 50 Hz (a 10 m circle at 5 m/s) and receiving the maps.
@@ -136,11 +141,15 @@ def _time_phases(node: Any, count: int) -> dict[str, float]:
 
     phases: dict[str, list[float]] = {'capture': [], 'geometry': [], 'encode': [],
                                       'publish': []}
+    markers = node._markers    # noqa: SLF001
     for _ in range(count):
         t0 = time.perf_counter()
         scene = node.marker_scene()
         t1 = time.perf_counter()
-        specs = node._markers.specs(scene, node._outputs.header())    # noqa: SLF001
+        header = node._outputs.header()    # noqa: SLF001
+        [specs] = markers.stream_specs(scene, header, node._marker_tiles,    # noqa: SLF001
+                                       [node._marker_streams['live']],     # noqa: SLF001
+                                       header.sec * 1_000_000_000 + header.nanosec)
         t2 = time.perf_counter()
         data = cdr.encode_marker_array(specs)
         t3 = time.perf_counter()
@@ -150,6 +159,42 @@ def _time_phases(node: Any, count: int) -> dict[str, float]:
             phases[key].append((b - a) * 1e3)
         time.sleep(max(0.0, 1.0 / MARKER_RATE_HZ - (time.perf_counter() - t0)))
     return {f'ms_{key}_median': round(float(np.median(v)), 3) for key, v in phases.items()}
+
+
+def _drive_bytes(node: Any, seconds: float) -> dict[str, Any]:
+    """Drive the tank on at SPEED [m/s] for `seconds` of simulated time at the default rates
+    (a step every 1 / sim_rate_hz, markers every 1 / MARKER_RATE_HZ, viewpoint following the
+    tank), the markers published as the node does and paced at MARKER_RATE_HZ of wall time
+    (the refresh period runs on the node clock); returns bytes_per_s (serialized MarkerArray
+    bytes on ~/markers per second of the drive), the full refreshes and message sizes."""
+    from grass_sim.core.control import VehiclePose
+
+    sim = node.simulation
+    dt = 1.0 / node.settings.rates.sim_hz
+    per_marker = int(round(1.0 / (MARKER_RATE_HZ * dt)))
+    stream = node._marker_streams['live']    # noqa: SLF001
+    x = float(sim.vehicle_pose(sim.vehicle_names[0]).position[0])
+    start_bytes, start_full = node._outputs.marker_bytes, stream.full_refreshes    # noqa: SLF001
+    sizes = []
+    published = 0
+    for k in range(int(round(seconds / dt))):
+        x += SPEED * dt
+        pose = VehiclePose.from_xy_yaw(x, 0.0, 0.0, speed=SPEED)
+        with node._sim_lock:    # noqa: SLF001
+            sim.step({name: pose for name in sim.vehicle_names}, dt)
+            node._apply_viewpoint()    # noqa: SLF001
+        if (k + 1) % per_marker == 0:
+            t0 = time.perf_counter()
+            before = node._outputs.marker_bytes    # noqa: SLF001
+            node._publish_markers()    # noqa: SLF001
+            sizes.append(node._outputs.marker_bytes - before)    # noqa: SLF001
+            published += 1
+            time.sleep(max(0.0, 1.0 / MARKER_RATE_HZ - (time.perf_counter() - t0)))
+    total = node._outputs.marker_bytes - start_bytes    # noqa: SLF001
+    return {'bytes_per_s': int(round(total / (published / MARKER_RATE_HZ))),
+            'drive_s': seconds, 'drive_messages': published,
+            'full_refreshes': stream.full_refreshes - start_full,
+            'message_bytes_median': int(np.median(sizes)), 'message_bytes_max': max(sizes)}
 
 
 LISTENER = """
@@ -224,6 +269,7 @@ def bench_markers(device: str, quick: bool) -> list[dict]:
                        and time.monotonic() < deadline):
                     time.sleep(0.05)
                 _time_markers(node, 3)                          # warm-up
+                driven = _drive_bytes(node, 1.0 if quick else 4.0)
                 times = _time_markers(node, 20 if quick else 100)
                 phases = _time_phases(node, 10 if quick else 30)
                 specs = node.marker_specs()
@@ -238,7 +284,7 @@ def bench_markers(device: str, quick: bool) -> list[dict]:
                       ms_per_marker_p99=round(float(np.percentile(t, 99)), 3),
                       blade_segments=0 if blades is None else len(blades.points) // 2,
                       points=sum(len(s.points) for s in specs), rate_hz=MARKER_RATE_HZ,
-                      **received, **phases)]
+                      **driven, **received, **phases)]
 
 
 # ---- pose to map ----------------------------------------------------------------------------

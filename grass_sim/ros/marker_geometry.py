@@ -157,8 +157,8 @@ def billboard_quads(centers: np.ndarray, size: float, heights: np.ndarray,
         heights: (B,) mean rest height per patch [m].
         flattened: (B,) flattened fraction per patch in [0, 1] (the top colour).
         alpha: (B,) vertex alpha per patch in [0, 1].
-        view_xy: Viewpoint (x, y), map frame [m]; the quads are perpendicular to the line
-            from it (a patch at the viewpoint faces +y).
+        view_xy: Viewpoint (x, y), map frame [m], or one per quad ((B, 2)); the quads are
+            perpendicular to the line from it (a patch at the viewpoint faces +y).
         slope: (B, 3) billboard slope in units of the height (top edge = bottom edge +
             height * slope, rest (0, 0, 1)); None: upright, lowered as the patch flattens.
 
@@ -172,7 +172,7 @@ def billboard_quads(centers: np.ndarray, size: float, heights: np.ndarray,
     # float32 until the last copy (a few micrometres at 100 m): this runs at 10 Hz on
     # ~20,000 quads, and every pass over the arrays counts.
     c = np.asarray(centers, np.float32)
-    offset = c - np.asarray(view_xy[:2], np.float32)
+    offset = c - np.asarray(view_xy, np.float32)[..., :2]
     d2 = np.einsum('ij,ij->i', offset, offset)
     away = d2 > 1e-18
     scale = np.where(away, 0.5 * size / np.sqrt(np.where(away, d2, 1.0)), 0.0)

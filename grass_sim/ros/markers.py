@@ -30,6 +30,11 @@ layers are `grass_sim.ros.marker_geometry`'s (re-exported here). The offline rep
 from __future__ import annotations
 
 from dataclasses import dataclass
+import hashlib
+import math
+import os
+from pathlib import Path
+import tempfile
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -52,6 +57,13 @@ from grass_sim.ros.marker_geometry import (  # noqa: F401 - re-exported: replay 
     ROOT_COLOR,
     UPRIGHT_COLOR,
     VEHICLE_COLOR,
+)
+from grass_sim.ros.marker_tiles import (
+    split_by_tile,
+    TileContents,
+    TileGrid,
+    TileMarker,
+    TileStream,
 )
 
 NAMESPACES = ('blades', 'billboards', 'ground', 'vehicles')
@@ -80,6 +92,71 @@ def vehicle_markers(header: cdr.HeaderSpec, poses: Mapping[str, VehiclePose | No
     return specs
 
 
+def export_vehicle_mesh(points: np.ndarray, folder: Path | None = None) -> Path:
+    """Write a vehicle's triangles (vehicle frame [m]) once to a binary STL file and return
+    its path; the name is the hash of the triangles, so an existing file is reused.
+
+    The folder is `$XDG_CACHE_HOME/grass_sim/meshes` (default `~/.cache/...`), or a folder
+    in the temporary directory when that cannot be written.
+
+    Args:
+        points: (3 T, 3) triangle vertices in the vehicle frame [m].
+        folder: Where to write; None: as above.
+    """
+    import trimesh
+
+    points = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
+    name = hashlib.sha1(points.tobytes()).hexdigest()[:16] + '.stl'
+    cache = Path(os.environ.get('XDG_CACHE_HOME') or Path.home() / '.cache')
+    folders = [folder] if folder is not None else [
+        cache / 'grass_sim' / 'meshes', Path(tempfile.gettempdir()) / 'grass_sim_meshes']
+    error: OSError | None = None
+    for where in folders:
+        path = Path(where) / name
+        if path.is_file() and path.stat().st_size > 0:
+            return path
+        mesh = trimesh.Trimesh(vertices=points, faces=np.arange(len(points)).reshape(-1, 3),
+                               process=False)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            partial = path.with_suffix(f'.{os.getpid()}.part')
+            mesh.export(partial, file_type='stl')
+            os.replace(partial, path)
+            return path
+        except OSError as exc:
+            error = exc
+    raise OSError(f'cannot write the vehicle mesh {name}: {error}')
+
+
+def vehicle_mesh_markers(header: cdr.HeaderSpec, poses: Mapping[str, VehiclePose | None],
+                         uris: Mapping[str, str]) -> list[cdr.MarkerSpec]:
+    """One MESH_RESOURCE marker per placed vehicle, namespace `vehicles`, id = its index in
+    `poses`, posed in the map frame; `uris` gives each vehicle's `file://` mesh."""
+    specs = []
+    for index, (name, pose) in enumerate(poses.items()):
+        if pose is not None:
+            specs.append(cdr.MarkerSpec(
+                header=header, ns='vehicles', id=index, type=cdr.MESH_RESOURCE,
+                pose=cdr.PoseSpec(tuple(map(float, pose.position)),
+                                  tuple(map(float, pose.orientation))),
+                color=VEHICLE_COLOR, mesh_resource=uris[name]))
+    return specs
+
+
+ALPHA_STEPS = 16
+"""Tiled markers round vertex alphas up to multiples of 1 / ALPHA_STEPS, so that a tile in a
+fading band is resent only when its alpha moves by a step, not at every viewpoint move."""
+FACING_STEP = math.radians(10.0)
+"""Tiled billboards of one tile all face the direction from the tile's centre to the
+viewpoint, rounded to this step [rad]: a tile is resent when that direction turns by a step."""
+
+
+def quantized_alpha(alpha: np.ndarray) -> np.ndarray:
+    """`alpha` rounded up to a multiple of 1 / ALPHA_STEPS (0 stays 0), float32."""
+    return (np.ceil(np.asarray(alpha, np.float32) * ALPHA_STEPS - 1e-4)
+            / ALPHA_STEPS).clip(0.0, 1.0).astype(np.float32)
+
+
 # ---- blade selection -------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -102,23 +179,38 @@ class BladeSelection:
 
 
 def select_blades(levels: PatchLevels, blades_per_patch: int, draw_order: np.ndarray,
-                  max_blades: int) -> BladeSelection:
+                  max_blades: int, patch_tile: np.ndarray | None = None) -> BladeSelection:
     """The blades to draw: K of eq. 3 per level-0 patch, nearest patches first.
 
     As many patches as fit in `max_blades` (the last one possibly with fewer than its K, so
     that exactly `max_blades` are drawn when the blade level holds more).
+
+    With `patch_tile` (the marker tile of each flat patch index) whole tiles are taken,
+    nearest tile first (a tile's distance is that of its nearest candidate patch), and the
+    patches are grouped tile by tile (in index order within a tile): the set of drawn blades
+    then changes only where a tile enters or leaves it, not along a moving circle, so the
+    marker tiles stay unchanged while the viewpoint moves inside a tile.
 
     Args:
         levels: Levels and K per patch (K is 0 in culled cells).
         blades_per_patch: n, blades in a patch.
         draw_order: A permutation of a patch's local blade indices; the first K are drawn.
         max_blades: Most blades in total.
+        patch_tile: Tile of each flat patch index (int64), or None: patch by patch.
     """
     count = levels.blade_count.ravel()
     candidates = np.flatnonzero((levels.level.ravel() == 0) & (count > 0))
     k = count[candidates].astype(np.int64)
-    if k.sum() > max_blades:
-        order = np.argsort(levels.distance.ravel()[candidates], kind='stable')
+    distance = levels.distance.ravel()[candidates]
+    if patch_tile is not None and len(candidates):
+        tiles = patch_tile[candidates]
+        nearest = np.full(int(tiles.max()) + 1, np.inf)
+        np.minimum.at(nearest, tiles, distance)
+        # Patch order within a tile (candidates are ascending) so its lines keep their order.
+        order = np.lexsort((tiles, nearest[tiles]))
+        candidates, k = candidates[order], k[order]
+    elif k.sum() > max_blades:
+        order = np.argsort(distance, kind='stable')
         candidates, k = candidates[order], k[order]
     total = np.cumsum(k)
     kept = int(np.searchsorted(total, max_blades, side='right'))
@@ -184,6 +276,17 @@ class GrassMarkers:
             for name in sim.vehicle_names}
         self._levels_key: tuple | None = None
         self._levels: PatchLevels | None = None
+        self.tiles = TileGrid.for_field(self.field)
+        """The marker tiles (`grass_sim.ros.marker_tiles`)."""
+        self.patch_tile = self.tiles.tile_of_patch(np.arange(len(self.centers)))
+        self._mesh_uris: dict[str, str] | None = None
+
+    def mesh_uris(self) -> dict[str, str]:
+        """`file://` URI of each vehicle's mesh file, exported on first use."""
+        if self._mesh_uris is None:
+            self._mesh_uris = {name: export_vehicle_mesh(points).resolve().as_uri()
+                               for name, points in self.vehicle_points.items()}
+        return self._mesh_uris
 
     def levels(self, sim: Any, lod: LodConfig, viewpoint: Sequence[float]
                ) -> tuple[PatchLevels, tuple[float, float, float]]:
@@ -213,7 +316,8 @@ class GrassMarkers:
         snap = sim.snapshot()
         levels, view = self.levels(sim, lod, viewpoint)
         config = snap.lod if snap.lod is not None else lod
-        selection = select_blades(levels, self.blades_per_patch, self.draw_order, max_blades)
+        selection = select_blades(levels, self.blades_per_patch, self.draw_order, max_blades,
+                                  self.patch_tile)
         nodes = snap.blade_nodes(selection.ids)
         rest = self.rest_tip_z[selection.ids]
         flat = np.clip(1.0 - nodes[-1, :, 2] / np.maximum(rest, 1e-6), 0.0, 1.0)
@@ -269,3 +373,114 @@ class GrassMarkers:
                           scene.levels.cell_visible, tuple(self.field.origin),
                           self.field.cell_size)
         return ground(grid.data, grid.origin, grid.resolution, fade=fade)
+
+    # ---- tiles -------------------------------------------------------------------------------
+
+    def tile_markers(self, scene: MarkerScene) -> dict[tuple[str, int], TileMarker]:
+        """The grass of `scene` per (namespace, tile): blades, billboards, ground.
+
+        Same primitives as `specs`, but alphas rounded up to 1 / ALPHA_STEPS and every
+        billboard of a tile facing the tile's rounded direction to the viewpoint (see
+        ALPHA_STEPS, FACING_STEP), so that a tile changes only when its grass does.
+        """
+        out: dict[tuple[str, int], TileMarker] = {}
+        line = (self.line_width, 0.0, 0.0)
+        for ns, kind, scale, tiles, per, (points, colors) in (
+                ('blades', cdr.LINE_LIST, line, *self._tile_blades(scene)),
+                ('billboards', cdr.TRIANGLE_LIST, (1.0, 1.0, 1.0), *self._tile_billboards(scene)),
+                ('ground', cdr.TRIANGLE_LIST, (1.0, 1.0, 1.0), *self._tile_ground(scene))):
+            for tile, part in split_by_tile(tiles, per):
+                out[(ns, tile)] = TileMarker(kind, scale, points[part], colors[part])
+        return out
+
+    def _tile_blades(self, scene: MarkerScene):
+        sel = scene.selection
+        nodes, flat = scene.blade_nodes, scene.blade_flat
+        alpha = quantized_alpha(np.repeat(scene.levels.blade_alpha.ravel()[sel.patches],
+                                          sel.counts))
+        tiles = np.repeat(self.patch_tile[sel.patches], sel.counts)
+        finite = np.isfinite(nodes).all(axis=(0, 2))
+        if not finite.all():
+            nodes, flat, alpha, tiles = nodes[:, finite], flat[finite], alpha[finite], \
+                tiles[finite]
+        per = 2 * (nodes.shape[0] - 1)
+        return tiles, per, blade_lines(nodes, flat, alpha, node_major=True)
+
+    def _tile_billboards(self, scene: MarkerScene):
+        levels = scene.levels
+        alpha = levels.billboard_alpha.ravel().copy()
+        alpha[scene.selection.cut] = 1.0
+        ids = np.flatnonzero(alpha > 0.0)
+        ids = ids[np.argsort(self.patch_tile[ids], kind='stable')]     # tile by tile
+        slope = None
+        if levels.slope is not None:
+            slope = levels.slope.reshape(-1, 3)[ids]
+            is_cut = np.zeros(alpha.shape, dtype=bool)
+            is_cut[scene.selection.cut] = True
+            cut = is_cut[ids]
+            if cut.any():    # simulated as blades near the viewpoint: no billboard state
+                f = np.clip(scene.patch_flat[ids[cut]], 0.0, 1.0)
+                slope[cut] = 0.0
+                slope[cut, 2] = 1.0 - 0.9 * f
+        tiles = self.patch_tile[ids]
+        centers = self.centers[ids]
+        # One facing direction per tile: from its centre towards the viewpoint, rounded.
+        offset = self.tiles.tile_center(tiles) - np.asarray(scene.viewpoint[:2])
+        angle = np.round(np.arctan2(offset[:, 1], offset[:, 0]) / FACING_STEP) * FACING_STEP
+        view = centers - np.stack([np.cos(angle), np.sin(angle)], axis=1)
+        points, colors = billboard_quads(centers, self.patch_size, self.heights[ids],
+                                         scene.patch_flat[ids], quantized_alpha(alpha[ids]),
+                                         view, slope)
+        if len(points) != 6 * len(ids):         # quads with a non-finite corner left out
+            corners = np.asarray(slope if slope is not None else np.zeros((len(ids), 3)))
+            tiles = tiles[np.isfinite(corners).all(axis=1)]
+        return tiles, 6, (points, colors)
+
+    def _tile_ground(self, scene: MarkerScene):
+        lod, grid = scene.lod, scene.grid
+        fade = GroundFade(scene.viewpoint[:2], lod.ground_near, lod.ground_far,
+                          scene.levels.cell_visible, tuple(self.field.origin),
+                          self.field.cell_size)
+        points, colors = ground(grid.data, grid.origin, grid.resolution, fade=fade)
+        colors = colors.copy()
+        colors[:, 3] = quantized_alpha(colors[:, 3])
+        quads6 = points.reshape(-1, 6, 3)
+        middle = 0.5 * (quads6[:, 0] + quads6[:, 2])          # bottom left + top right
+        tiles = self.tiles.tile_of_point(middle[:, 0], middle[:, 1])
+        order = np.argsort(tiles, kind='stable')
+        if len(order):
+            points = quads6[order].reshape(-1, 3)
+            colors = colors.reshape(-1, 6, 4)[order].reshape(-1, 4)
+        return tiles[order], 6, (points, colors)
+
+    def stream_specs(self, scene: MarkerScene, header: cdr.HeaderSpec, contents: TileContents,
+                     streams: Sequence[TileStream], now_ns: int
+                     ) -> list[list[cdr.MarkerSpec]]:
+        """The markers of one update for each viewer of `streams` (see
+        `grass_sim.ros.marker_tiles`): `contents` is updated from `scene` once, then each
+        stream gets a full refresh (DELETEALL, every tile) when due, else the changed tiles
+        and a DELETE per tile that left the drawn area; vehicles are MESH_RESOURCE markers,
+        posed in every update.
+
+        Args:
+            scene: What to draw.
+            header: Stamp and frame of the markers.
+            contents: The tiles drawn so far (updated in place).
+            streams: One per viewer (updated in place).
+            now_ns: Node-clock time of the update [ns] (for the refresh period).
+        """
+        contents.update(self.tile_markers(scene))
+        vehicles = vehicle_mesh_markers(header, scene.poses, self.mesh_uris())
+        out = []
+        for stream in streams:
+            full, send, gone = stream.plan(contents, now_ns)
+            specs = [cdr.MarkerSpec(header=header, action=cdr.DELETEALL)] if full else []
+            specs.extend(cdr.MarkerSpec(header=header, ns=ns, id=tile, action=cdr.DELETE)
+                         for ns, tile in gone)
+            for key in send:
+                m = contents.markers[key]
+                specs.append(cdr.MarkerSpec(header=header, ns=key[0], id=key[1], type=m.type,
+                                            scale=m.scale, points=m.points, colors=m.colors))
+            specs.extend(vehicles)
+            out.append(specs)
+        return out

@@ -57,7 +57,7 @@ from grass_sim.config import precision_name
 from grass_sim.core.simulation import Simulation
 from grass_sim.errors import GrassSimError
 from grass_sim.io import cdr
-from grass_sim.ros import inputs, markers, params
+from grass_sim.ros import inputs, marker_tiles, markers, params
 from grass_sim.ros.main import main
 from grass_sim.ros.outputs import finish_recording, MAP_QOS, MARKER_QOS, NodeOutputs, STATS_QOS
 from grass_sim.ros.recording import CLOCK_INPUT_QOS, NodeRecording
@@ -99,6 +99,9 @@ class GrassSimNode(Node):
                                map_resolution=s.map_resolution,
                                lod=s.lod if s.lod_enabled else None, limits=s.inputs)
         self._markers = markers.GrassMarkers(self._sim, float(np.mean(s.field.width_range)))
+        self._marker_tiles = marker_tiles.TileContents()
+        self._marker_streams = {key: marker_tiles.TileStream(s.markers.refresh_s)
+                                for key in ('live', 'record')}
         self._sim_lock = threading.Lock()
         # The step and the outputs run on worker threads (see `Worker`); the callbacks only
         # hand work over. Separate groups keep that true under a MultiThreadedExecutor too.
@@ -385,9 +388,29 @@ class GrassSimNode(Node):
         scene = self.marker_scene()
         return self._markers.specs(scene, self._outputs.header())
 
+    def marker_updates(self, record: bool = False) -> list[list[cdr.MarkerSpec]]:
+        """The markers of one update in tiles: the live topic's, then (with `record`) the
+        recording's; each is a full refresh (DELETEALL, every tile) every
+        `markers.refresh_s` of node clock and at its first, else the changed tiles and a
+        DELETE per tile no longer drawn; vehicles are MESH_RESOURCE markers
+        (`GrassMarkers.stream_specs`)."""
+        scene = self.marker_scene()
+        header = self._outputs.header()
+        refresh = self._settings.markers.refresh_s
+        keys = ('live', 'record') if record else ('live',)
+        for key in keys:
+            self._marker_streams[key].refresh_s = refresh
+        return self._markers.stream_specs(
+            scene, header, self._marker_tiles, [self._marker_streams[k] for k in keys],
+            header.sec * 1_000_000_000 + header.nanosec)
+
     def _publish_markers(self) -> None:
-        """Build the MarkerArray, publish it raw, maybe record it (`NodeOutputs`)."""
-        self._outputs.publish_markers(self.marker_specs)
+        """Build the marker updates, publish them raw, maybe record them (`NodeOutputs`);
+        a recording that refused its update starts again with a full refresh."""
+        recorded = self._outputs.publish_markers(self.marker_updates)
+        if not recorded and self._recording is not None and self._recording.markers_due():
+            self._marker_streams['record'] = marker_tiles.TileStream(
+                self._settings.markers.refresh_s)
 
     def step_rate(self, now: int | None = None) -> tuple[float, bool]:
         """(steps per second of node clock [Hz], whether that is short of `sim_rate_hz`);

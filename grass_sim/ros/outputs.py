@@ -4,7 +4,8 @@
 * `~/trampling_map` (`nav_msgs/OccupancyGrid`, MAP_QOS) encoded as CDR bytes and published
   raw, in version order: a map older than the last one published is dropped.
 * `~/markers` (`visualization_msgs/MarkerArray`, MARKER_QOS) encoded from `cdr.MarkerSpec`s
-  and published raw.
+  and published raw: marker tiles, changed ones only between full refreshes
+  (`grass_sim.ros.marker_tiles`); the recording gets a delta stream of its own.
 * `~/stats` (`std_msgs/String`, STATS_QOS): one JSON object with sorted keys.
 
 With a `NodeRecording`, each published message is recorded too; a failing recording call is
@@ -70,6 +71,8 @@ class NodeOutputs:
         self._map_version_published: int | None = None
         self.map_load_ns = self._now()
         """The maps' `map_load_time` [ns]: the start, or the last reset of the grass."""
+        self.marker_bytes = 0
+        """Serialized bytes of every MarkerArray published on `~/markers` so far."""
 
     def _now(self) -> int:
         return self._node.get_clock().now().nanoseconds
@@ -111,18 +114,33 @@ class NodeOutputs:
                 self.record(self.recording.map, data, stamp)
         return stamp
 
-    def publish_markers(self, build: Callable[[], list[cdr.MarkerSpec]]) -> None:
-        """Build the markers with `build()`, encode them as MarkerArray CDR with numpy, publish
-        them raw and maybe record them; `marker_ms` [ms] times all of it."""
+    def publish_markers(self, build: Callable[[bool], list[list[cdr.MarkerSpec]]]) -> bool:
+        """Build the markers with `build(record)`, encode them as MarkerArray CDR with numpy,
+        publish them raw and maybe record them; `marker_ms` [ms] times all of it.
+
+        `build(record)` returns the live topic's markers first and, when `record` is true (a
+        recording wants a MarkerArray now), the recording's second (the marker tiles keep
+        one delta stream per viewer, `grass_sim.ros.marker_tiles`). `marker_bytes` counts
+        the serialized bytes published on `~/markers`.
+
+        Returns:
+            Whether the recording's markers were queued (False when none were asked for, or
+            the recording refused them: its stream must then start again with a full one).
+        """
         t0 = time.perf_counter()
-        specs = build()
+        record = self.recording is not None and self.recording.markers_due()
+        built = build(record)
+        specs = built[0]
         data = cdr.encode_marker_array(specs)
         self.marker_pub.publish(data)
+        self.marker_bytes += len(data)
         self._counts.marker_ms = (time.perf_counter() - t0) * 1e3
         self._counts.marker_points = sum(len(s.points) for s in specs)
         self._counts.markers_published += 1
-        if self.recording is not None:
-            self.record(self.recording.markers, data)
+        if record and len(built) > 1:
+            return bool(self.record(self.recording.markers,
+                                    cdr.encode_marker_array(built[1])))
+        return False
 
     def publish_stats(self, stats: dict[str, Any]) -> None:
         """Publish (and record) the stats object as JSON with sorted keys."""
@@ -131,13 +149,15 @@ class NodeOutputs:
         if self.recording is not None:
             self.record(self.recording.stats, text)
 
-    def record(self, write: Callable[..., Any], *args: Any) -> None:
-        """Call a recording method; an error (disk full, file closed) is logged, not raised."""
+    def record(self, write: Callable[..., Any], *args: Any) -> Any:
+        """Call a recording method and return its result; an error (disk full, file closed)
+        is logged, not raised (then None is returned)."""
         try:
-            write(*args)
+            return write(*args)
         except (GrassSimError, OSError, ValueError) as exc:
             self._counts.record_errors += 1
             self._node.get_logger().error(f'recording: {exc}', throttle_duration_sec=5.0)
+            return None
 
 
 def finish_recording(recording: NodeRecording | None, logger: Any) -> None:

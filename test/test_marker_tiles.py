@@ -1,0 +1,190 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Marker tiles: the scene a viewer rebuilds from the delta stream (ADD / DELETE / DELETEALL
+per (ns, id), as RViz applies them) equals a full redraw; unchanged tiles are not resent,
+tiles leaving the drawn area are deleted, full refreshes come every markers.refresh_s, the
+vehicles' mesh file loads in trimesh, and bad markers.refresh_s values are refused."""
+
+from __future__ import annotations
+
+import math
+from urllib.parse import unquote, urlparse
+
+import numpy as np
+import pytest
+import trimesh
+
+from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
+from grass_sim.core.control import VehiclePose
+from grass_sim.core.lod import LodConfig
+from grass_sim.core.parameters import all_params
+from grass_sim.core.settings import settings_from_values
+from grass_sim.core.simulation import Simulation
+from grass_sim.errors import ParameterError
+from grass_sim.io import cdr
+from grass_sim.ros import markers
+from grass_sim.ros.marker_tiles import TileContents, TileGrid, TileMarker, TileStream
+from grass_sim.vehicle import load_vehicle_mesh
+
+LOD = LodConfig(blade_far=2.0, billboard_far=3.0, ground_near=5.0, ground_far=7.0)
+MAX_BLADES = 3000
+HEADER = cdr.HeaderSpec.from_nanoseconds(1, 'map')
+
+
+@pytest.fixture(scope='module')
+def sim() -> Simulation:
+    return Simulation(FieldConfig(size=(10.0, 10.0), blades_per_cell=256), [VehicleSpec()],
+                      SolverConfig(precision=3), device='cpu')
+
+
+def apply(scene: dict, specs: list[cdr.MarkerSpec]) -> None:
+    """Apply one MarkerArray to a viewer's scene as RViz does."""
+    for s in specs:
+        if s.action == cdr.DELETEALL:
+            scene.clear()
+        elif s.action == cdr.DELETE:
+            scene.pop((s.ns, s.id), None)
+        else:
+            scene[(s.ns, s.id)] = s
+
+
+def segments(points: np.ndarray) -> np.ndarray:
+    """LINE_LIST points as sorted rows of (start, end) segments."""
+    rows = np.asarray(points, np.float64).reshape(-1, 6)
+    return rows[np.lexsort(rows.T[::-1])]
+
+
+def drive(sim: Simulation, builder, stream: TileStream, contents: TileContents, steps: int,
+          viewer: dict, x0: float = -3.0, t0: float = 0.0):
+    """Drive the tank along +x, an update every 5 steps; yields (update specs, scene)."""
+    for k in range(steps):
+        pose = VehiclePose.from_xy_yaw(x0 + 0.1 * k, 0.0, 0.0, speed=5.0)
+        sim.step({'tank': pose}, 0.02)
+        if k % 5 == 4:
+            now = int((t0 + 0.02 * (k + 1)) * 1e9)
+            scene = builder.capture(sim, LOD, (x0 + 0.1 * k, 0.0, 0.0), MAX_BLADES)
+            [specs] = builder.stream_specs(scene, HEADER, contents, [stream], now)
+            before = dict(viewer)
+            apply(viewer, specs)
+            yield specs, scene, before
+
+
+def test_stream_rebuilds_the_full_redraw(sim: Simulation) -> None:
+    sim.reset()
+    builder = markers.GrassMarkers(sim, 0.005)
+    stream, contents, viewer = TileStream(refresh_s=100.0), TileContents(), {}
+    deltas = 0
+    for specs, scene, _ in drive(sim, builder, stream, contents, 40, viewer):
+        deltas += specs[0].action != cdr.DELETEALL
+        full = {s.ns: s for s in builder.specs(scene, HEADER)}   # the one-marker redraw
+        blades = [s for (ns, _), s in viewer.items() if ns == 'blades']
+        got = np.concatenate([s.points for s in blades])
+        assert got.shape == full['blades'].points.shape
+        np.testing.assert_allclose(segments(got), segments(full['blades'].points), atol=1e-6)
+        # Every tile's lines lie in that tile (brute force over the tile squares).
+        for s in blades:
+            roots = s.points[0::8]
+            edge = builder.tiles.tile_size
+            tx, ty = s.id % builder.tiles.tiles_x, s.id // builder.tiles.tiles_x
+            x0, y0 = sim.field.origin[0] + tx * edge, sim.field.origin[1] + ty * edge
+            assert np.all((roots[:, 0] >= x0 - 0.5) & (roots[:, 0] <= x0 + edge + 0.5))
+            assert np.all((roots[:, 1] >= y0 - 0.5) & (roots[:, 1] <= y0 + edge + 0.5))
+        # Billboards: the same quads' bottom edges' midpoints (patch centres) as the redraw.
+        quads = np.concatenate([s.points for (ns, _), s in viewer.items()
+                                if ns == 'billboards'])
+        assert len(quads) == len(full['billboards'].points)
+        mid = lambda p: np.sort(np.round(0.5 * (p[0::6] + p[1::6]), 6), axis=0)   # noqa: E731
+        np.testing.assert_allclose(mid(quads), mid(full['billboards'].points), atol=1e-5)
+        # Vehicles: one mesh marker at the tank's pose.
+        tank = viewer[('vehicles', 0)]
+        assert tank.type == cdr.MESH_RESOURCE
+        assert tank.pose.position == pytest.approx(scene.poses['tank'].position)
+    assert deltas == 7
+
+
+def test_unchanged_tiles_are_not_resent(sim: Simulation) -> None:
+    sim.reset()
+    builder = markers.GrassMarkers(sim, 0.005)
+    stream, contents, viewer = TileStream(refresh_s=100.0), TileContents(), {}
+    sent = 0
+    for specs, _, before in drive(sim, builder, stream, contents, 30, viewer):
+        if specs[0].action == cdr.DELETEALL:
+            continue
+        for s in specs:
+            if s.action == cdr.ADD and s.ns != 'vehicles':
+                sent += 1
+                old = before.get((s.ns, s.id))
+                assert old is None or not (
+                    np.array_equal(old.points, s.points) and np.array_equal(old.colors, s.colors))
+    assert sent > 0
+    # No step, same viewpoint: nothing of the grass is sent again.
+    scene = builder.capture(sim, LOD, (-0.1, 0.0, 0.0), MAX_BLADES)
+    builder.stream_specs(scene, HEADER, contents, [stream], 2 * 10**9)
+    [again] = builder.stream_specs(scene, HEADER, contents, [stream], 3 * 10**9)
+    assert [s.ns for s in again] == ['vehicles']
+
+
+def test_tiles_leaving_the_drawn_area_are_deleted(sim: Simulation) -> None:
+    sim.reset()
+    builder = markers.GrassMarkers(sim, 0.005)
+    stream, contents, viewer = TileStream(refresh_s=100.0), TileContents(), {}
+    near = builder.capture(sim, LOD, (-3.0, -3.0, 0.0), MAX_BLADES)
+    apply(viewer, builder.stream_specs(near, HEADER, contents, [stream], 0)[0])
+    far = builder.capture(sim, LOD, (3.0, 3.0, 0.0), MAX_BLADES)
+    [specs] = builder.stream_specs(far, HEADER, contents, [stream], 10**8)
+    deleted = {(s.ns, s.id) for s in specs if s.action == cdr.DELETE}
+    old_blades = {key for key in viewer if key[0] == 'blades'}
+    apply(viewer, specs)
+    new_blades = {key for key in viewer if key[0] == 'blades'}
+    assert old_blades - new_blades and old_blades - new_blades <= deleted
+    # The tiles drawn as blades around the new viewpoint: within blade reach of it.
+    centers = builder.tiles.tile_center([key[1] for key in new_blades])
+    reach = LOD.billboard_far + builder.tiles.tile_size
+    assert np.all(np.hypot(centers[:, 0] - 3.0, centers[:, 1] - 3.0) < reach)
+
+
+def test_full_refresh_every_refresh_s() -> None:
+    contents = TileContents()
+    contents.update({('ground', 3): TileMarker(cdr.TRIANGLE_LIST, (1.0, 1.0, 1.0),
+                                               np.zeros((6, 3)), np.ones((6, 4), np.float32))})
+    stream = TileStream(refresh_s=2.0)
+    full = [t for t in np.arange(0.0, 6.0, 0.1)
+            if stream.plan(contents, int(round(t * 1e9)))[0]]
+    assert full == pytest.approx([0.0, 2.0, 4.0])
+    assert stream.plan(contents, 10**9)[0]          # the clock went back: full again
+    every = TileStream(refresh_s=0.0)
+    assert all(every.plan(contents, k * 10**8)[0] for k in range(5))
+
+
+def test_vehicle_mesh_file_loads_with_the_tank_triangles(sim: Simulation, tmp_path) -> None:
+    builder = markers.GrassMarkers(sim, 0.005)
+    triangles = len(load_vehicle_mesh('builtin:tank').faces)
+    path = markers.export_vehicle_mesh(builder.vehicle_points['tank'], tmp_path)
+    assert len(trimesh.load(path, force='mesh').faces) == triangles
+    uri = builder.mesh_uris()['tank']
+    loaded = trimesh.load(unquote(urlparse(uri).path), force='mesh')
+    assert urlparse(uri).scheme == 'file' and len(loaded.faces) == triangles
+    # Vertices in the vehicle frame: the mesh's own bounds.
+    np.testing.assert_allclose(loaded.bounds, load_vehicle_mesh('builtin:tank').bounds,
+                               atol=1e-5)
+
+
+@pytest.mark.parametrize('value', [-1.0, math.nan, math.inf])
+def test_bad_refresh_s_is_a_one_line_error(value: float) -> None:
+    values = {p.name: p.default for p in all_params(['tank'])}
+    values['markers.refresh_s'] = value
+    with pytest.raises(ParameterError, match='markers.refresh_s') as info:
+        settings_from_values(values)
+    assert '\n' not in str(info.value)
+
+
+def test_tile_grid_maps_cells_both_ways() -> None:
+    grid = TileGrid(cells_x=7, cells_y=5, tile_cells=2, patches_per_cell=2)
+    assert (grid.tiles_x, grid.tiles_y, grid.count) == (4, 3, 12)
+    seen = []
+    for tile in range(grid.count):
+        rows, cols = grid.cells_of(tile)
+        assert np.all(grid.tile_of(rows, cols) == tile)
+        seen.extend(zip(rows.tolist(), cols.tolist()))
+    assert sorted(seen) == [(r, c) for r in range(5) for c in range(7)]
+    # Patch (row 5, col 9) of 2 x 2 patches per cell is in cell (2, 4): tile 1 * 4 + 2.
+    assert grid.tile_of_patch(5 * 14 + 9) == 6
