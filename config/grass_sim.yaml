@@ -75,7 +75,8 @@ grass_sim:
     lod.fov: 6.283185307179586           # [rad], 2 pi = no culling
     lod.blades_near_vehicles: true
     lod.vehicle_radius: 6.0              # [m]
-    markers.max_blades: 25000            # beyond: the nearest patches keep their blades
+    markers.max_blades: 25000            # beyond: the nearest tiles keep their blades
+    markers.refresh_s: 2.0               # full marker refresh period [s]; changed tiles between
 
     # Session recording to MCAP (rosbag2 layout); '' = off. record.path is read-only.
     record.path: ''

@@ -149,7 +149,17 @@ def test_max_blades_keeps_the_nearest_patches(context) -> None:
         levels = n.simulation.patch_levels()
         level0 = (levels.level.ravel() == 0) & (levels.blade_count.ravel() > 0)
         cut = np.setdiff1d(np.flatnonzero(level0), drawn)
-        assert cut.size and d[drawn].max() <= d[cut].min() + 1e-6   # nearest first
+        # Nearest marker tiles first (whole tiles, so that tiles stay stable as the
+        # viewpoint moves): a tile's distance is that of its nearest blade-level patch.
+        tile = n._markers.patch_tile                                 # noqa: SLF001
+        nearest = {t: d[level0 & (tile == t)].min() for t in np.unique(tile[level0])}
+        cut_tiles = set(tile[cut].tolist()) - set(tile[drawn].tolist())
+        assert cut.size and cut_tiles
+        assert max(nearest[t] for t in set(tile[drawn].tolist())) \
+            <= min(nearest[t] for t in cut_tiles) + 1e-6
+        # Every patch within the drawn tiles' nearest reach is drawn.
+        reach = min(nearest[t] for t in cut_tiles)
+        assert np.all(np.isin(np.flatnonzero(level0 & (d < reach - 1.5)), drawn))
         bb = found['billboards'][0]
         centers = 0.5 * (bb.points[0::6, :2] + bb.points[1::6, :2])  # bottom-edge midpoints
         patch = (np.floor((centers[:, 1] - ORIGIN) / PATCH) * 48
@@ -261,10 +271,11 @@ def test_expected_namespaces_arrive(context) -> None:
         end = time.monotonic() + 30.0   # bounded; discovery can be slow on a loaded machine
         while time.monotonic() < end and tank.get_subscription_count() == 0:
             executor.spin_once(timeout_sec=0.02)
-        # Until a MarkerArray with every layer arrives (the vehicle's after the first step
-        # that had its pose; arrays from before it lack it).
+        # Until a full refresh (DELETEALL, then every tile: at most markers.refresh_s apart)
+        # with every layer arrives (the vehicle's after the first step that had its pose).
         while time.monotonic() < end and not (
-                got and {m.ns for m in got[-1].markers[1:]} >= want):
+                got and got[-1].markers[0].action == Marker.DELETEALL
+                and {m.ns for m in got[-1].markers[1:]} >= want):
             msg = PoseStamped()
             msg.header.frame_id, msg.header.stamp = 'map', n.get_clock().now().to_msg()
             msg.pose.position.x, msg.pose.orientation.w = 0.5, 1.0
@@ -277,6 +288,8 @@ def test_expected_namespaces_arrive(context) -> None:
         for m in markers[1:]:
             if m.type == Marker.LINE_LIST:
                 assert len(m.points) % 2 == 0
+            elif m.ns == 'vehicles':
+                assert m.type == Marker.MESH_RESOURCE and m.mesh_resource.startswith('file://')
             else:
                 assert m.type == Marker.TRIANGLE_LIST and len(m.points) % 3 == 0
             assert len(m.colors) in (0, len(m.points)) and m.id >= 0
