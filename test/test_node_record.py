@@ -210,8 +210,20 @@ def test_outputs_and_parameters_are_recorded(session) -> None:
     assert len(stats) >= 2 and stats[-1]['steps'] > 50
     times = [m.log_time for m, _ in topics['/grass_sim/markers']]
     assert len(times) >= 2 and min(np.diff(times)) >= 0.45e9          # record.marker_rate_hz
-    assert {m.ns for m in topics['/grass_sim/markers'][-1][1].markers[1:]} >= {
-        'blades', 'ground', 'vehicles'}
+    # The recording's own update stream: a full refresh first; replayed in order as RViz
+    # applies it (per (ns, id)), it draws every layer.
+    recorded = [msg for _, msg in topics['/grass_sim/markers']]
+    assert recorded[0].markers[0].action == 3                         # DELETEALL
+    scene: dict = {}
+    for msg in recorded:
+        for m in msg.markers:
+            if m.action == 3:
+                scene.clear()
+            elif m.action == 2:
+                scene.pop((m.ns, m.id), None)
+            else:
+                scene[(m.ns, m.id)] = m
+    assert {ns for ns, _ in scene} >= {'blades', 'ground', 'vehicles'}
     (message, params), = topics['/grass_sim/parameters']
     assert message.log_time <= min(m.log_time for m, _ in maps)    # written first
     values = yaml.safe_load(params.data)['/grass_sim']['ros__parameters']
