@@ -1,8 +1,10 @@
 # SPDX-License-Identifier: Apache-2.0
 """Marker tiles: the scene a viewer rebuilds from the delta stream (ADD / DELETE / DELETEALL
-per (ns, id), as RViz applies them) equals a full redraw; unchanged tiles are not resent,
-tiles leaving the drawn area are deleted, full refreshes come every markers.refresh_s, the
-vehicles' mesh file loads in trimesh, and bad markers.refresh_s values are refused."""
+per (ns, id), as RViz applies them) equals a full redraw (within the movement threshold
+between full refreshes, exactly at them; blades with 2 segments and one colour per marker);
+unchanged tiles are not resent, tiles leaving the drawn area are deleted, full refreshes come
+every markers.refresh_s, a marker is resent only past the movement threshold, the vehicles'
+mesh file loads in trimesh, and bad markers.refresh_s values are refused."""
 
 from __future__ import annotations
 
@@ -22,7 +24,13 @@ from grass_sim.core.simulation import Simulation
 from grass_sim.errors import ParameterError
 from grass_sim.io import cdr
 from grass_sim.ros import markers
-from grass_sim.ros.marker_tiles import TileContents, TileGrid, TileMarker, TileStream
+from grass_sim.ros.marker_tiles import (
+    MOVE_THRESHOLD,
+    TileContents,
+    TileGrid,
+    TileMarker,
+    TileStream,
+)
 from grass_sim.vehicle import load_vehicle_mesh
 
 LOD = LodConfig(blade_far=2.0, billboard_far=3.0, ground_near=5.0, ground_far=7.0)
@@ -54,11 +62,14 @@ def segments(points: np.ndarray) -> np.ndarray:
 
 
 def drive(sim: Simulation, builder, stream: TileStream, contents: TileContents, steps: int,
-          viewer: dict, x0: float = -3.0, t0: float = 0.0):
-    """Drive the tank along +x, an update every 5 steps; yields (update specs, scene)."""
+          viewer: dict, x0: float = -3.0, t0: float = 0.0, note: bool = True):
+    """Drive the tank along +x, an update every 5 steps (each step noted to the builder
+    unless `note` is False); yields (update specs, scene, viewer before the update)."""
     for k in range(steps):
         pose = VehiclePose.from_xy_yaw(x0 + 0.1 * k, 0.0, 0.0, speed=5.0)
         sim.step({'tank': pose}, 0.02)
+        if note:
+            builder.note_step(sim)
         if k % 5 == 4:
             now = int((t0 + 0.02 * (k + 1)) * 1e9)
             scene = builder.capture(sim, LOD, (x0 + 0.1 * k, 0.0, 0.0), MAX_BLADES)
@@ -68,23 +79,46 @@ def drive(sim: Simulation, builder, stream: TileStream, contents: TileContents, 
             yield specs, scene, before
 
 
-def test_stream_rebuilds_the_full_redraw(sim: Simulation) -> None:
+def blades_by_root(points: np.ndarray, per: int) -> np.ndarray:
+    """(k, per, 3) blades of LINE_LIST points, sorted by their root (which never moves)."""
+    blades = np.asarray(points, np.float64).reshape(-1, per, 3)
+    return blades[np.lexsort(blades[:, 0].T[::-1])]
+
+
+@pytest.mark.parametrize('note', [True, False])
+def test_stream_rebuilds_the_full_redraw(sim: Simulation, note: bool) -> None:
     sim.reset()
     builder = markers.GrassMarkers(sim, 0.005)
-    stream, contents, viewer = TileStream(refresh_s=100.0), TileContents(), {}
+    stream, contents, viewer = TileStream(refresh_s=0.5), TileContents(), {}
     deltas = 0
-    for specs, scene, _ in drive(sim, builder, stream, contents, 40, viewer):
-        deltas += specs[0].action != cdr.DELETEALL
+    for specs, scene, _ in drive(sim, builder, stream, contents, 40, viewer, note=note):
+        full_refresh = specs[0].action == cdr.DELETEALL
+        deltas += not full_refresh
         full = {s.ns: s for s in builder.specs(scene, HEADER)}   # the one-marker redraw
         blades = [s for (ns, _), s in viewer.items() if ns == 'blades']
-        got = np.concatenate([s.points for s in blades])
-        assert got.shape == full['blades'].points.shape
-        np.testing.assert_allclose(segments(got), segments(full['blades'].points), atol=1e-6)
+        got = blades_by_root(np.concatenate([s.points for s in blades]), 4)
+        # The redraw's 4 segments per blade (8 points: nodes 0-1, 1-2, 2-3, 3-4); the
+        # tiles draw 2 of them: nodes 0-2, 2-4.
+        redraw = blades_by_root(full['blades'].points, 8)
+        want = redraw[:, [0, 3, 3, 7]]
+        assert got.shape == want.shape
+        tolerance = 1e-6 if full_refresh else MOVE_THRESHOLD + 1e-6
+        moved = np.linalg.norm(got - want, axis=2)
+        assert moved.max() <= tolerance
+        # One colour per marker, alpha = the redraw's vertex alpha Kp rounded up to quarters.
+        alpha = blades_by_root(np.concatenate([
+            np.column_stack([s.points[:, :2], np.full(len(s.points), s.color[3])])
+            for s in blades]), 4)[:, 0, 2]
+        assert all(s.colors is None or len(s.colors) == 0 for s in blades)
+        redraw_alpha = full['blades'].colors[0::8, 3][
+            np.lexsort(full['blades'].points.reshape(-1, 8, 3)[:, 0].T[::-1])]
+        assert np.all((alpha >= redraw_alpha - 1e-6) & (alpha <= redraw_alpha + 0.25 + 1e-6))
         # Every tile's lines lie in that tile (brute force over the tile squares).
         for s in blades:
-            roots = s.points[0::8]
+            roots = s.points[0::4]
             edge = builder.tiles.tile_size
-            tx, ty = s.id % builder.tiles.tiles_x, s.id // builder.tiles.tiles_x
+            tile = s.id // markers.BLADE_MARKERS_PER_TILE
+            tx, ty = tile % builder.tiles.tiles_x, tile // builder.tiles.tiles_x
             x0, y0 = sim.field.origin[0] + tx * edge, sim.field.origin[1] + ty * edge
             assert np.all((roots[:, 0] >= x0 - 0.5) & (roots[:, 0] <= x0 + edge + 0.5))
             assert np.all((roots[:, 1] >= y0 - 0.5) & (roots[:, 1] <= y0 + edge + 0.5))
@@ -98,7 +132,34 @@ def test_stream_rebuilds_the_full_redraw(sim: Simulation) -> None:
         tank = viewer[('vehicles', 0)]
         assert tank.type == cdr.MESH_RESOURCE
         assert tank.pose.position == pytest.approx(scene.poses['tank'].position)
-    assert deltas == 7
+    assert deltas == 6                      # 8 updates, full ones at 0.1 s and 0.6 s
+
+
+def test_a_marker_is_resent_past_the_movement_threshold() -> None:
+    contents, stream = TileContents(), TileStream(refresh_s=100.0)
+    points = np.zeros((4, 3))
+
+    def put(dz: float, items=(1, 2)) -> None:
+        moved = points.copy()
+        moved[3, 2] = dz                    # the last vertex (a tip) moves up by dz [m]
+        contents.put_tile(('blades', 0), {('blades', 5): TileMarker(
+            cdr.LINE_LIST, (0.01, 0.0, 0.0), moved, None, (0.2, 0.5, 0.1, 1.0),
+            np.array(items))}, MOVE_THRESHOLD)
+
+    put(0.0)
+    assert stream.plan(contents, 0)[1] == [('blades', 5)]          # the first: full
+    put(0.6 * MOVE_THRESHOLD)                                     # within: not resent
+    assert stream.plan(contents, 10**8)[1] == [] and contents.pending
+    put(1.2 * MOVE_THRESHOLD)           # 1.2 threshold from what the viewer holds: resent
+    assert stream.plan(contents, 2 * 10**8)[1] == [('blades', 5)]
+    assert not contents.pending
+    held = contents.markers[('blades', 5)].points[3, 2]
+    assert held == pytest.approx(1.2 * MOVE_THRESHOLD)
+    put(held, items=(1, 3))                  # other blades, same place: resent
+    assert stream.plan(contents, 3 * 10**8)[1] == [('blades', 5)]
+    put(held + 0.1 * MOVE_THRESHOLD, items=(1, 3))
+    contents.put_tile(('blades', 0), {}, MOVE_THRESHOLD)         # the tile left: deleted
+    assert stream.plan(contents, 4 * 10**8)[2] == [('blades', 5)]
 
 
 def test_unchanged_tiles_are_not_resent(sim: Simulation) -> None:
@@ -137,7 +198,8 @@ def test_tiles_leaving_the_drawn_area_are_deleted(sim: Simulation) -> None:
     new_blades = {key for key in viewer if key[0] == 'blades'}
     assert old_blades - new_blades and old_blades - new_blades <= deleted
     # The tiles drawn as blades around the new viewpoint: within blade reach of it.
-    centers = builder.tiles.tile_center([key[1] for key in new_blades])
+    centers = builder.tiles.tile_center([key[1] // markers.BLADE_MARKERS_PER_TILE
+                                         for key in new_blades])
     reach = LOD.billboard_far + builder.tiles.tile_size
     assert np.all(np.hypot(centers[:, 0] - 3.0, centers[:, 1] - 3.0) < reach)
 

@@ -103,6 +103,26 @@ def test_marker_array_bytes_match_for_several_markers(count: int) -> None:
     _assert_same_message(ours, reference, padding)
 
 
+@pytest.mark.parametrize('frame_id', STRINGS[:5])
+def test_fast_marker_array_path_matches_serialize_message(frame_id: str) -> None:
+    # Without `padding` the markers are written in cached chunks: the same bytes, checked
+    # against rclpy with the padding (where the reference leaves bytes undefined) masked.
+    rng = np.random.default_rng(len(frame_id))
+    specs = []
+    for i, (ns, mesh) in enumerate(itertools.product(STRINGS, ['', 'file:///tmp/a.stl'])):
+        spec = _random_spec(rng, frame_id=frame_id, ns=ns, count=i % 5,
+                            with_colors=bool(i % 3 == 0), text='t' * (i % 4), marker_id=i)
+        spec.mesh_resource = mesh
+        specs.append(spec)
+    padding: list[tuple[int, int]] = []
+    slow = cdr.encode_marker_array(specs, padding=padding)
+    fast = cdr.encode_marker_array(specs)
+    reference = MarkerArray(markers=[_to_ros_marker(s) for s in specs])
+    _assert_same_message(fast, reference, padding)
+    assert fast == slow
+    assert all(cdr.encode_marker(s) == cdr.encode_marker(s, padding=[]) for s in specs)
+
+
 def test_empty_marker_array_and_default_marker() -> None:
     assert cdr.encode_marker_array([]) == bytes(serialize_message(MarkerArray()))
     padding: list[tuple[int, int]] = []

@@ -34,7 +34,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from grass_sim.config import EXACT_DEPTH, FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.core.lod import LodConfig
 from grass_sim.errors import ParameterError
-from grass_sim.ros import params
+from grass_sim.ros import markers, params
 from grass_sim.ros.node import GrassSimNode, main, MAP_QOS
 
 REPO = Path(__file__).resolve().parents[1]
@@ -347,9 +347,12 @@ def test_marker_array_layers(driven: Harness) -> None:
     assert set(layers) == {'blades', 'billboards', 'ground', 'vehicles'}
     tiles = driven.node._markers.tiles    # noqa: SLF001
     ids = [m.id for m in layers['blades']]
-    assert len(ids) == len(set(ids)) and all(0 <= i < tiles.count for i in ids)
+    per_tile = markers.BLADE_MARKERS_PER_TILE        # (tile, colour band, alpha step) each
+    assert len(ids) == len(set(ids)) and all(0 <= i // per_tile < tiles.count for i in ids)
+    # One uniform colour per blade marker, no per-vertex colours; 2 segments per blade.
+    assert all(len(m.colors) == 0 for m in layers['blades'])
     assert sorted(m.id for m in layers['vehicles']) == [0, 1]
-    assert all(m.type == Marker.LINE_LIST and len(m.points) % 8 == 0 for m in layers['blades'])
+    assert all(m.type == Marker.LINE_LIST and len(m.points) % 4 == 0 for m in layers['blades'])
     tank = next(m for m in layers['vehicles'] if m.id == 0)
     assert tank.pose.position.x == pytest.approx(driven.end)
     assert tank.pose.position.y == pytest.approx(TANK_Y)

@@ -27,6 +27,7 @@ This module imports neither rclpy nor message packages.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+import functools
 import struct
 from typing import Sequence
 
@@ -196,9 +197,64 @@ def _colors_buffer(colors: np.ndarray | None, count: int) -> np.ndarray:
     return array
 
 
+def _cdr_string(text: str) -> bytes:
+    """A CDR string from a 4-aligned offset, padded with zeros to a multiple of 4."""
+    data = text.encode('utf-8') + b'\x00'
+    out = struct.pack('<I', len(data)) + data
+    return out + b'\x00' * (-len(out) % 4)
+
+
+@functools.lru_cache(maxsize=256)
+def _marker_names(frame_id: str, ns: str) -> bytes:
+    """Header frame_id and ns strings of a marker, each padded for the next 4-aligned field."""
+    return _cdr_string(frame_id) + _cdr_string(ns)
+
+
+@functools.lru_cache(maxsize=64)
+def _marker_tail(text: str, mesh_resource: str) -> bytes:
+    """Everything after a marker's colours (from a 4-aligned offset): texture_resource, an
+    empty texture, no uv_coordinates, text, mesh_resource, an empty mesh_file, False."""
+    empty = _cdr_string('')
+    return (empty + struct.pack('<iI', 0, 0) + empty + empty + struct.pack('<II', 0, 0)
+            + _cdr_string(text) + _cdr_string(mesh_resource) + empty
+            + struct.pack('<I?', 0, False))
+
+
+_MARKER_FIELDS = struct.Struct('<7d3d4fiI?')
+
+
+def _write_marker_fast(writer: _CdrWriter, marker: MarkerSpec, points: np.ndarray,
+                       colors: np.ndarray) -> None:
+    """`_write_marker` in a few chunks: the strings and the constant tail are cached and the
+    fixed fields packed at once (the same bytes; no padding ranges recorded)."""
+    writer.align(4)
+    h = marker.header
+    names = _marker_names(h.frame_id, marker.ns)
+    chunks = writer._chunks    # noqa: SLF001 - the writer's own buffer
+    chunks.append(struct.pack('<iI', h.sec, h.nanosec))
+    chunks.append(names)
+    chunks.append(struct.pack('<iii', marker.id, marker.type, marker.action))
+    offset = writer._offset + 8 + len(names) + 12    # noqa: SLF001
+    if offset % 8:
+        chunks.append(b'\x00' * 4)
+        offset += 4
+    chunks.append(_MARKER_FIELDS.pack(*marker.pose.position, *marker.pose.orientation,
+                                      *marker.scale, *marker.color, *marker.lifetime,
+                                      bool(marker.frame_locked)))
+    writer._offset = offset + _MARKER_FIELDS.size    # noqa: SLF001
+    writer.sequence(points, len(points), 8)
+    writer.sequence(colors, len(colors), 4)
+    tail = _marker_tail(marker.text, marker.mesh_resource)
+    writer.align(4)
+    writer.raw(tail)
+
+
 def _write_marker(writer: _CdrWriter, marker: MarkerSpec) -> None:
     points = _points_buffer(marker.points)
     colors = _colors_buffer(marker.colors, len(points))
+    if writer._padding is None:    # noqa: SLF001
+        _write_marker_fast(writer, marker, points, colors)
+        return
     writer.header(marker.header)
     writer.string(marker.ns)
     writer.pack('iii', 4, marker.id, marker.type, marker.action)

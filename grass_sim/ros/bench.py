@@ -8,14 +8,16 @@ localhost-only discovery, so they neither see nor disturb a running graph.
 
 * `markers`: the default node (default field, `markers.max_blades` 25,000 = 100,000 segments)
   after the tank drove 3 m into the field; then `bytes_per_s`: the tank drives on at 5 m/s
-  for 4 s at the default rates (50 Hz steps, markers at 10 Hz, the viewpoint following it)
-  and the serialized bytes of the MarkerArrays published on ~/markers (marker tiles: full
-  refreshes every `markers.refresh_s` and changed tiles between) per second of the drive;
-  then `GrassSimNode._publish_markers` (capture under the simulation lock, numpy geometry,
-  tile diff, CDR, `publish(bytes)`) timed at 10 Hz with the tank still, with one raw
+  for 4 s of simulated time at the default rates (50 Hz steps, markers at 10 Hz, the
+  viewpoint following it) and the serialized bytes of the MarkerArrays published on ~/markers
+  for a viewer joining at the start (marker tiles: full refreshes every `markers.refresh_s`
+  of simulated time and changed markers between) per simulated second, independent of wall
+  time; `ms_build_drive_median` is the tiles' update per MarkerArray during that drive; then
+  `GrassSimNode._publish_markers` (capture under the simulation lock, numpy geometry, tile
+  update, CDR, `publish(bytes)`) timed at 10 Hz with the tank still, with one raw
   subscriber in another process (as RViz would be) receiving them; also the median of each
   phase. `ms_per_step_*` holds the same figures as `ms_per_marker_*`; `blade_segments` and
-  `points` are those of a full redraw.
+  `points` are those of a full one-marker redraw (`marker_specs`).
 * `pose_to_map`: the default node spun by a SingleThreadedExecutor with the thread switch
   interval `grass_node` sets (as `grass_node` runs it), a probe node on its own executor
   thread publishing tank poses at 50 Hz (a 10 m circle at 5 m/s) and receiving the maps.
@@ -163,38 +165,52 @@ def _time_phases(node: Any, count: int) -> dict[str, float]:
 
 def _drive_bytes(node: Any, seconds: float) -> dict[str, Any]:
     """Drive the tank on at SPEED [m/s] for `seconds` of simulated time at the default rates
-    (a step every 1 / sim_rate_hz, markers every 1 / MARKER_RATE_HZ, viewpoint following the
-    tank), the markers published as the node does and paced at MARKER_RATE_HZ of wall time
-    (the refresh period runs on the node clock); returns bytes_per_s (serialized MarkerArray
-    bytes on ~/markers per second of the drive), the full refreshes and message sizes."""
+    (a step every 1 / sim_rate_hz, markers every 1 / MARKER_RATE_HZ of simulated time,
+    viewpoint following the tank), the markers built and published as the node does for a
+    viewer joining at the start of the drive (its own `TileStream`: a full refresh first,
+    then every `markers.refresh_s` of simulated time). Everything runs on simulated time, so
+    a loaded machine changes no byte count.
+
+    Returns:
+        bytes_per_s (serialized MarkerArray bytes published on ~/markers per simulated
+        second), full_refreshes, message sizes, and ms_build_drive_median (the tiles' update
+        and the messages' specs per update, `GrassMarkers.stream_specs`, during the drive).
+    """
     from grass_sim.core.control import VehiclePose
+    from grass_sim.io import cdr
+    from grass_sim.ros.marker_tiles import TileStream
 
     sim = node.simulation
     dt = 1.0 / node.settings.rates.sim_hz
     per_marker = int(round(1.0 / (MARKER_RATE_HZ * dt)))
-    stream = node._marker_streams['live']    # noqa: SLF001
+    stream = TileStream(node.settings.markers.refresh_s)
     x = float(sim.vehicle_pose(sim.vehicle_names[0]).position[0])
-    start_bytes, start_full = node._outputs.marker_bytes, stream.full_refreshes    # noqa: SLF001
-    sizes = []
-    published = 0
-    for k in range(int(round(seconds / dt))):
+    sizes, build_ms = [], []
+    steps = int(round(seconds / dt))
+    for k in range(steps):
         x += SPEED * dt
         pose = VehiclePose.from_xy_yaw(x, 0.0, 0.0, speed=SPEED)
         with node._sim_lock:    # noqa: SLF001
             sim.step({name: pose for name in sim.vehicle_names}, dt)
+            node._markers.note_step(sim)    # noqa: SLF001 - as the node's step does
             node._apply_viewpoint()    # noqa: SLF001
         if (k + 1) % per_marker == 0:
+            scene = node.marker_scene()
+            header = node._outputs.header()    # noqa: SLF001
             t0 = time.perf_counter()
-            before = node._outputs.marker_bytes    # noqa: SLF001
-            node._publish_markers()    # noqa: SLF001
-            sizes.append(node._outputs.marker_bytes - before)    # noqa: SLF001
-            published += 1
-            time.sleep(max(0.0, 1.0 / MARKER_RATE_HZ - (time.perf_counter() - t0)))
-    total = node._outputs.marker_bytes - start_bytes    # noqa: SLF001
-    return {'bytes_per_s': int(round(total / (published / MARKER_RATE_HZ))),
-            'drive_s': seconds, 'drive_messages': published,
-            'full_refreshes': stream.full_refreshes - start_full,
-            'message_bytes_median': int(np.median(sizes)), 'message_bytes_max': max(sizes)}
+            [specs] = node._markers.stream_specs(    # noqa: SLF001
+                scene, header, node._marker_tiles, [stream],    # noqa: SLF001
+                int(round((k + 1) * dt * 1e9)))
+            build_ms.append((time.perf_counter() - t0) * 1e3)
+            data = cdr.encode_marker_array(specs)
+            node._outputs.marker_pub.publish(data)    # noqa: SLF001
+            sizes.append(len(data))
+    drive_s = steps * dt
+    return {'bytes_per_s': int(round(sum(sizes) / drive_s)),
+            'drive_s': round(drive_s, 3), 'drive_messages': len(sizes),
+            'full_refreshes': stream.full_refreshes,
+            'message_bytes_median': int(np.median(sizes)), 'message_bytes_max': max(sizes),
+            'ms_build_drive_median': round(float(np.median(build_ms)), 3)}
 
 
 LISTENER = """

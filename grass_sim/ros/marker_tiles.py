@@ -6,21 +6,27 @@
 * `TileGrid`: a tile is `tile_cells` x `tile_cells` culling cells of the field (default 1 x 1,
   i.e. 1 m x 1 m on the default field), numbered row-major from the field's lower-left
   corner: tile = ty * tiles_x + tx, with tx = cell column // tile_cells, ty = cell row //
-  tile_cells. A tile is the `id` of its marker in each grass namespace (`blades`,
-  `billboards`, `ground`); the last tile of a row or column may hold fewer cells.
-* `TileContents`: what each (ns, id) marker draws now, with a version that changes only when
-  its geometry or colours change (compared exactly with the last build).
+  tile_cells. A tile is the `id` of its marker in `billboards` and `ground`; `blades` have
+  several markers per tile (ids tile * BLADE_MARKERS_PER_TILE + ..., see
+  `grass_sim.ros.markers`); the last tile of a row or column may hold fewer cells.
+* `TileContents`: what each (ns, id) marker draws now, grouped by (ns, tile), with a version
+  that changes only when what a viewer should hold changes: a rebuilt marker that draws the
+  same items in the same colours, every vertex within MOVE_THRESHOLD (5 mm) of the one held,
+  keeps the old one (`compare`, `put_tile`); a full refresh rebuilds exactly.
 * `TileStream`: what one viewer (the live topic, the recording) was sent: a full refresh
   (DELETEALL, then every marker) at its first message and every `refresh_s` of node clock,
   else only the markers whose version changed (ADD, which RViz treats as MODIFY for a known
   (ns, id)) and a DELETE for each marker that is no longer drawn.
+
+Which tiles are rebuilt at all, and how the blades are split into markers, is
+`grass_sim.ros.markers.GrassMarkers.stream_specs`'s.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 import math
-from typing import Iterable
+from typing import Any, Iterable
 
 import numpy as np
 
@@ -132,9 +138,17 @@ def split_by_tile(tiles: np.ndarray, per_item: int) -> Iterable[tuple[int, slice
             for s, e in zip(starts, ends)]
 
 
+MOVE_THRESHOLD = 0.005
+"""[m] Between full refreshes a rebuilt marker is resent only when one of its vertices moved
+further than this from where the viewer holds it (or what it draws or its colours changed):
+grass springing back by a few millimetres per update is not resent at 10 Hz. A full refresh
+sends every marker exactly, so a viewer is never more than this off, and not for longer than
+`markers.refresh_s`."""
+
+
 @dataclass
 class TileMarker:
-    """What one (ns, id) marker draws: vertices [m, map frame] and per-vertex colours."""
+    """What one (ns, id) marker draws: vertices [m, map frame] and colours."""
 
     type: int
     """Marker type (LINE_LIST, TRIANGLE_LIST)."""
@@ -142,33 +156,97 @@ class TileMarker:
     """Marker scale (line width [m] in x for LINE_LIST)."""
     points: np.ndarray
     """(N, 3) float64 vertices."""
-    colors: np.ndarray
-    """(N, 4) float32 colours."""
+    colors: np.ndarray | None
+    """(N, 4) float32 per-vertex colours, or None: `color` for all."""
+    color: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    """Uniform colour (r, g, b, a) when `colors` is None."""
+    items: np.ndarray | None = None
+    """What it draws (blade or patch indices, in vertex order): a marker drawing other items
+    is always resent, whatever the distance."""
     version: int = 0
-    """Changes whenever points or colours change."""
+    """Changes whenever what the viewer should hold changes."""
+
+
+SAME, CLOSE, CHANGED = 0, 1, 2
+"""`compare` verdicts: bit-identical, within the movement threshold, changed."""
+
+
+def compare(old: TileMarker | None, new: TileMarker, threshold: float) -> int:
+    """SAME, CLOSE (same items and colours, every vertex within `threshold` [m] of the old
+    one) or CHANGED."""
+    if (old is None or old.type != new.type or old.scale != new.scale
+            or old.color != new.color or old.points.shape != new.points.shape
+            or (old.items is None) != (new.items is None)
+            or (old.items is not None and not np.array_equal(old.items, new.items))
+            or (old.colors is None) != (new.colors is None)
+            or (old.colors is not None and not np.array_equal(old.colors, new.colors))):
+        return CHANGED
+    if np.array_equal(old.points, new.points):
+        return SAME
+    if threshold <= 0.0:
+        return CHANGED
+    with np.errstate(invalid='ignore'):
+        moved = np.einsum('ij,ij->i', old.points - new.points, old.points - new.points)
+    return CLOSE if bool(np.all(moved <= threshold * threshold)) else CHANGED
 
 
 @dataclass
 class TileContents:
-    """The markers drawn now per (ns, id), each with a version (see the module docstring)."""
+    """The markers drawn now per (ns, id), each with a version (see the module docstring),
+    grouped by (ns, tile); `memo` is what the builder (`GrassMarkers.stream_specs`) keeps of
+    the last update to rebuild only the tiles that can have changed."""
 
     markers: dict[tuple[str, int], TileMarker] = field(default_factory=dict)
+    by_tile: dict[tuple[str, int], list[tuple[str, int]]] = field(default_factory=dict)
+    """Marker keys of each (ns, tile)."""
+    pending: set[tuple[str, int]] = field(default_factory=set)
+    """(ns, tile) whose markers were kept within the movement threshold: what the viewers
+    hold lags the exact geometry, so the builder looks at them again at every update."""
+    memo: dict[str, Any] = field(default_factory=dict)
     _counter: int = 0
 
     def update(self, new: dict[tuple[str, int], TileMarker]) -> None:
-        """Replace the contents by `new`; a marker keeps its version if nothing changed."""
-        out = {}
+        """Replace all contents by `new` (one marker per tile, id = tile); a marker keeps its
+        version if nothing changed."""
+        tiles: dict[tuple[str, int], dict[tuple[str, int], TileMarker]] = {}
         for key, marker in new.items():
-            old = self.markers.get(key)
-            if (old is not None and old.type == marker.type and old.scale == marker.scale
-                    and np.array_equal(old.points, marker.points)
-                    and np.array_equal(old.colors, marker.colors)):
-                out[key] = old
-            else:
+            tiles.setdefault(key, {})[key] = marker
+        for ns_tile in list(self.by_tile):
+            if ns_tile not in tiles:
+                self.put_tile(ns_tile, {}, 0.0)
+        for ns_tile, markers in tiles.items():
+            self.put_tile(ns_tile, markers, 0.0)
+
+    def put_tile(self, ns_tile: tuple[str, int], new: dict[tuple[str, int], TileMarker],
+                 threshold: float) -> None:
+        """Replace the markers of one (ns, tile) by `new` ({} removes them): a marker that
+        is the same, or within `threshold` [m] (see `compare`), keeps the old one and its
+        version; the others get a new version."""
+        for key in self.by_tile.pop(ns_tile, []):
+            if key not in new:
+                del self.markers[key]
+        lags = False
+        for key, marker in new.items():
+            verdict = compare(self.markers.get(key), marker, threshold)
+            if verdict == CHANGED:
                 self._counter += 1
                 marker.version = self._counter
-                out[key] = marker
-        self.markers = out
+                self.markers[key] = marker
+            lags |= verdict == CLOSE
+        if new:
+            self.by_tile[ns_tile] = list(new)
+        if lags:
+            self.pending.add(ns_tile)
+        else:
+            self.pending.discard(ns_tile)
+
+    def tiles_of(self, ns: str) -> np.ndarray:
+        """Tiles of namespace `ns` that hold markers, int64."""
+        return np.array([t for n, t in self.by_tile if n == ns], np.int64)
+
+    def pending_of(self, ns: str) -> np.ndarray:
+        """Tiles of namespace `ns` whose markers lag (see `pending`), int64."""
+        return np.array([t for n, t in self.pending if n == ns], np.int64)
 
 
 @dataclass

@@ -19,6 +19,13 @@ computed for drawing alone from the same bands and the viewpoint given:
 * nothing of the grass in cells culled by the field of view (their alphas and K are 0).
 * `vehicles` (TRIANGLE_LIST): each placed vehicle's mesh at its pose.
 
+`GrassMarkers.stream_specs` sends the same layers in marker tiles (`grass_sim.ros.marker_tiles`),
+rebuilding only the tiles that can have changed since the last update (`note_step` after every
+step collects the patches the solver touched): blades as one uniformly coloured LINE_LIST per
+(tile, colour band, alpha step) with TILE_BLADE_SEGMENTS segments per blade, billboards facing
+their tile's rounded direction (FACING_STEP), alphas in steps (ALPHA_STEPS, BLADE_ALPHA_STEPS),
+and a marker resent only past MOVE_THRESHOLD or when what it draws changed.
+
 All coordinates are in the map frame [m]. `MarkerScene` is what `GrassMarkers.capture` copies
 from the simulation's snapshot (call it under the simulation's lock; it never sets the
 simulation's viewpoint, an input); `GrassMarkers.specs` then builds the
@@ -30,6 +37,7 @@ layers are `grass_sim.ros.marker_geometry`'s (re-exported here). The offline rep
 from __future__ import annotations
 
 from dataclasses import dataclass
+import functools
 import hashlib
 import math
 import os
@@ -59,6 +67,7 @@ from grass_sim.ros.marker_geometry import (  # noqa: F401 - re-exported: replay 
     VEHICLE_COLOR,
 )
 from grass_sim.ros.marker_tiles import (
+    MOVE_THRESHOLD,
     split_by_tile,
     TileContents,
     TileGrid,
@@ -146,15 +155,54 @@ def vehicle_mesh_markers(header: cdr.HeaderSpec, poses: Mapping[str, VehiclePose
 ALPHA_STEPS = 16
 """Tiled markers round vertex alphas up to multiples of 1 / ALPHA_STEPS, so that a tile in a
 fading band is resent only when its alpha moves by a step, not at every viewpoint move."""
-FACING_STEP = math.radians(10.0)
+FACING_STEP = math.radians(30.0)
 """Tiled billboards of one tile all face the direction from the tile's centre to the
 viewpoint, rounded to this step [rad]: a tile is resent when that direction turns by a step."""
 
 
+BLADE_BANDS = 4
+"""Colour bands of the tiled blades: a blade's band is its flattening colour step
+(`color_level`, COLOR_LEVELS steps) in BLADE_BANDS groups. The blades of a tile are drawn as
+one LINE_LIST per (band, alpha step), with one uniform `color` and no per-vertex `colors`:
+24 bytes per point instead of 40, and a band is resent only when its own blades move."""
+BLADE_ALPHA_STEPS = 4
+"""The tiled blades' alpha Kp (eq. 2) is rounded up to whole 1 / BLADE_ALPHA_STEPS: few
+markers per tile (each costs its header, pose and name in every message it is in)."""
+TILE_BLADE_SEGMENTS = 2
+"""Segments of each blade in the marker tiles (root -> middle node -> tip for the 4 segments
+of precision 3): the blades move wherever a vehicle is, so their bytes are most of what the
+tiles send; two segments per blade (4 points, 96 bytes) keep every blade and its bend, at
+half the bytes of all of its segments. `specs` (the one-marker redraw) draws them all."""
+BLADE_MARKERS_PER_TILE = BLADE_BANDS * (BLADE_ALPHA_STEPS + 1)
+"""Blade marker ids per tile: id = tile * BLADE_MARKERS_PER_TILE + alpha step * BLADE_BANDS
++ band (alpha steps 0..BLADE_ALPHA_STEPS)."""
+
+
+def drawn_nodes(segments: int) -> np.ndarray:
+    """Indices of the blade nodes the marker tiles draw: TILE_BLADE_SEGMENTS segments (or
+    all, when a blade has fewer) from the root to the tip, evenly spaced in node index."""
+    count = min(segments, TILE_BLADE_SEGMENTS)
+    return np.unique(np.round(np.linspace(0, segments, count + 1)).astype(np.intp))
+
+
+def alpha_steps(alpha: np.ndarray, steps: int = ALPHA_STEPS) -> np.ndarray:
+    """`alpha` in [0, 1] rounded up to whole 1 / `steps` (0 stays 0), int8."""
+    out = np.ceil(np.nan_to_num(np.asarray(alpha, np.float32)) * steps - 1e-4)
+    return out.clip(0, steps).astype(np.int8)
+
+
 def quantized_alpha(alpha: np.ndarray) -> np.ndarray:
     """`alpha` rounded up to a multiple of 1 / ALPHA_STEPS (0 stays 0), float32."""
-    return (np.ceil(np.asarray(alpha, np.float32) * ALPHA_STEPS - 1e-4)
-            / ALPHA_STEPS).clip(0.0, 1.0).astype(np.float32)
+    return (alpha_steps(alpha) / np.float32(ALPHA_STEPS)).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=BLADE_MARKERS_PER_TILE)
+def blade_band_color(band: int, step: int) -> tuple[float, float, float, float]:
+    """Uniform colour of a tiled blade marker: halfway from the root colour to the tip
+    colour at the middle of colour band `band`, alpha `step` / BLADE_ALPHA_STEPS (Kp, eq. 2)."""
+    tip = grass_color(np.float32((band + 0.5) / BLADE_BANDS))
+    rgb = 0.5 * (ROOT_COLOR[:3] + tip[:3])
+    return (float(rgb[0]), float(rgb[1]), float(rgb[2]), step / BLADE_ALPHA_STEPS)
 
 
 # ---- blade selection -------------------------------------------------------------------------
@@ -250,6 +298,8 @@ class MarkerScene:
     """The trampling map (`grass_sim.core.trampling_map.TramplingMap`)."""
     poses: dict[str, VehiclePose | None]
     """Last pose per vehicle."""
+    noted: int = 0
+    """`GrassMarkers.note_step` count the scene is as of (which moved patches it shows)."""
 
 
 class GrassMarkers:
@@ -280,6 +330,11 @@ class GrassMarkers:
         """The marker tiles (`grass_sim.ros.marker_tiles`)."""
         self.patch_tile = self.tiles.tile_of_patch(np.arange(len(self.centers)))
         self._mesh_uris: dict[str, str] | None = None
+        # Patches moved by the steps (`note_step`): the note count when each last moved.
+        self._moved_at = np.zeros(len(self.centers), np.int64)
+        self._noted = 0
+        self._noted_state: Any = sim.state
+        self._synced: tuple[int, int] = (-1, 0)   # (sim steps, notes) at the last capture
 
     def mesh_uris(self) -> dict[str, str]:
         """`file://` URI of each vehicle's mesh file, exported on first use."""
@@ -322,8 +377,9 @@ class GrassMarkers:
         rest = self.rest_tip_z[selection.ids]
         flat = np.clip(1.0 - nodes[-1, :, 2] / np.maximum(rest, 1e-6), 0.0, 1.0)
         poses = {name: snap.poses.get(name) for name in self.vehicle_points}
+        noted = self._sync_steps(snap, sim.state)
         return MarkerScene(view, config, levels, selection, nodes, flat, snap.patch_flat,
-                           snap.trampling_map, poses)
+                           snap.trampling_map, poses, noted)
 
     def specs(self, scene: MarkerScene, header: cdr.HeaderSpec) -> list[cdr.MarkerSpec]:
         """Return the markers: DELETEALL, blades, billboards, ground, vehicles.
@@ -376,91 +432,48 @@ class GrassMarkers:
 
     # ---- tiles -------------------------------------------------------------------------------
 
-    def tile_markers(self, scene: MarkerScene) -> dict[tuple[str, int], TileMarker]:
-        """The grass of `scene` per (namespace, tile): blades, billboards, ground.
+    def note_step(self, sim: Any) -> None:
+        """Remember the patches the last `sim.step` may have moved: call after every step
+        (under the simulation's lock), so that `stream_specs` rebuilds only their tiles.
 
-        Same primitives as `specs`, but alphas rounded up to 1 / ALPHA_STEPS and every
-        billboard of a tile facing the tile's rounded direction to the viewpoint (see
-        ALPHA_STEPS, FACING_STEP), so that a tile changes only when its grass does.
+        The host-culled step lists the patches it deformed (`solver.cache(state).touched`:
+        the unsettled ones, those hit and the propagation domain, blade level only); the
+        state guard repairs only those, and a level-of-detail transfer marks the patches it
+        writes unsettled before the solver runs, so they are listed too. After a resident
+        (CUDA) step, which lists nothing on the host, every patch counts as moved. numpy over
+        the listed patches only; no loop over blades.
         """
-        out: dict[tuple[str, int], TileMarker] = {}
-        line = (self.line_width, 0.0, 0.0)
-        for ns, kind, scale, tiles, per, (points, colors) in (
-                ('blades', cdr.LINE_LIST, line, *self._tile_blades(scene)),
-                ('billboards', cdr.TRIANGLE_LIST, (1.0, 1.0, 1.0), *self._tile_billboards(scene)),
-                ('ground', cdr.TRIANGLE_LIST, (1.0, 1.0, 1.0), *self._tile_ground(scene))):
-            for tile, part in split_by_tile(tiles, per):
-                out[(ns, tile)] = TileMarker(kind, scale, points[part], colors[part])
-        return out
+        self._noted += 1
+        cache = sim.solver.cache(sim.state)
+        if cache.last_resident or sim.state is not self._noted_state:
+            self._moved_at[:] = self._noted
+            self._noted_state = sim.state
+        else:
+            self._moved_at[cache.touched] = self._noted
 
-    def _tile_blades(self, scene: MarkerScene):
-        sel = scene.selection
-        nodes, flat = scene.blade_nodes, scene.blade_flat
-        alpha = quantized_alpha(np.repeat(scene.levels.blade_alpha.ravel()[sel.patches],
-                                          sel.counts))
-        tiles = np.repeat(self.patch_tile[sel.patches], sel.counts)
-        finite = np.isfinite(nodes).all(axis=(0, 2))
-        if not finite.all():
-            nodes, flat, alpha, tiles = nodes[:, finite], flat[finite], alpha[finite], \
-                tiles[finite]
-        per = 2 * (nodes.shape[0] - 1)
-        return tiles, per, blade_lines(nodes, flat, alpha, node_major=True)
+    def forget_steps(self) -> None:
+        """Count every patch as moved (after a reset or a state replacement)."""
+        self._noted += 1
+        self._moved_at[:] = self._noted
 
-    def _tile_billboards(self, scene: MarkerScene):
-        levels = scene.levels
-        alpha = levels.billboard_alpha.ravel().copy()
-        alpha[scene.selection.cut] = 1.0
-        ids = np.flatnonzero(alpha > 0.0)
-        ids = ids[np.argsort(self.patch_tile[ids], kind='stable')]     # tile by tile
-        slope = None
-        if levels.slope is not None:
-            slope = levels.slope.reshape(-1, 3)[ids]
-            is_cut = np.zeros(alpha.shape, dtype=bool)
-            is_cut[scene.selection.cut] = True
-            cut = is_cut[ids]
-            if cut.any():    # simulated as blades near the viewpoint: no billboard state
-                f = np.clip(scene.patch_flat[ids[cut]], 0.0, 1.0)
-                slope[cut] = 0.0
-                slope[cut, 2] = 1.0 - 0.9 * f
-        tiles = self.patch_tile[ids]
-        centers = self.centers[ids]
-        # One facing direction per tile: from its centre towards the viewpoint, rounded.
-        offset = self.tiles.tile_center(tiles) - np.asarray(scene.viewpoint[:2])
-        angle = np.round(np.arctan2(offset[:, 1], offset[:, 0]) / FACING_STEP) * FACING_STEP
-        view = centers - np.stack([np.cos(angle), np.sin(angle)], axis=1)
-        points, colors = billboard_quads(centers, self.patch_size, self.heights[ids],
-                                         scene.patch_flat[ids], quantized_alpha(alpha[ids]),
-                                         view, slope)
-        if len(points) != 6 * len(ids):         # quads with a non-finite corner left out
-            corners = np.asarray(slope if slope is not None else np.zeros((len(ids), 3)))
-            tiles = tiles[np.isfinite(corners).all(axis=1)]
-        return tiles, 6, (points, colors)
-
-    def _tile_ground(self, scene: MarkerScene):
-        lod, grid = scene.lod, scene.grid
-        fade = GroundFade(scene.viewpoint[:2], lod.ground_near, lod.ground_far,
-                          scene.levels.cell_visible, tuple(self.field.origin),
-                          self.field.cell_size)
-        points, colors = ground(grid.data, grid.origin, grid.resolution, fade=fade)
-        colors = colors.copy()
-        colors[:, 3] = quantized_alpha(colors[:, 3])
-        quads6 = points.reshape(-1, 6, 3)
-        middle = 0.5 * (quads6[:, 0] + quads6[:, 2])          # bottom left + top right
-        tiles = self.tiles.tile_of_point(middle[:, 0], middle[:, 1])
-        order = np.argsort(tiles, kind='stable')
-        if len(order):
-            points = quads6[order].reshape(-1, 3)
-            colors = colors.reshape(-1, 6, 4)[order].reshape(-1, 4)
-        return tiles[order], 6, (points, colors)
+    def _sync_steps(self, snap: Any, state: Any) -> int:
+        """Check that every step since the last capture was noted (`note_step`), else count
+        every patch as moved; returns the note count the scene is as of."""
+        expected = self._synced[0] + (self._noted - self._synced[1])
+        if snap.step != expected or state is not self._noted_state:
+            self.forget_steps()
+            self._noted_state = state
+        self._synced = (snap.step, self._noted)
+        return self._noted
 
     def stream_specs(self, scene: MarkerScene, header: cdr.HeaderSpec, contents: TileContents,
                      streams: Sequence[TileStream], now_ns: int
                      ) -> list[list[cdr.MarkerSpec]]:
         """The markers of one update for each viewer of `streams` (see
-        `grass_sim.ros.marker_tiles`): `contents` is updated from `scene` once, then each
-        stream gets a full refresh (DELETEALL, every tile) when due, else the changed tiles
-        and a DELETE per tile that left the drawn area; vehicles are MESH_RESOURCE markers,
-        posed in every update.
+        `grass_sim.ros.marker_tiles`): `contents` is updated from `scene` once, rebuilding
+        only the tiles that can have changed (`_update_tiles`), then each stream gets a full
+        refresh (DELETEALL, every marker) when due, else the changed markers and a DELETE
+        per marker no longer drawn; vehicles are MESH_RESOURCE markers, posed in every update.
 
         Args:
             scene: What to draw.
@@ -469,7 +482,8 @@ class GrassMarkers:
             streams: One per viewer (updated in place).
             now_ns: Node-clock time of the update [ns] (for the refresh period).
         """
-        contents.update(self.tile_markers(scene))
+        exact = any(stream.full_due(now_ns) for stream in streams)
+        self._update_tiles(scene, contents, 0.0 if exact else MOVE_THRESHOLD)
         vehicles = vehicle_mesh_markers(header, scene.poses, self.mesh_uris())
         out = []
         for stream in streams:
@@ -480,7 +494,208 @@ class GrassMarkers:
             for key in send:
                 m = contents.markers[key]
                 specs.append(cdr.MarkerSpec(header=header, ns=key[0], id=key[1], type=m.type,
-                                            scale=m.scale, points=m.points, colors=m.colors))
+                                            scale=m.scale, points=m.points, colors=m.colors,
+                                            color=m.color))
             specs.extend(vehicles)
             out.append(specs)
         return out
+
+    def _update_tiles(self, scene: MarkerScene, contents: TileContents,
+                      threshold: float) -> None:
+        """Rebuild the tiles of `contents` that can have changed since its last update.
+
+        Which those are, by numpy over per-patch (per-block) arrays kept in `contents.memo`:
+        blade tiles holding a patch moved since (`note_step`) or whose drawn blade count K or
+        alpha step changed (draw-set membership, level changes), billboard tiles where a
+        patch's alpha step, facing step, flattened fraction or slope changed, ground tiles
+        where a block's colour or alphas changed, and, when `threshold` is 0 (a full refresh
+        is due: exact), every tile kept within the movement threshold before
+        (`contents.pending`). The others keep their markers. A first update, or one with
+        other contents than the last, rebuilds everything.
+
+        Args:
+            scene: What to draw (its `noted` says which moved patches it shows).
+            contents: The markers (updated in place).
+            threshold: Movement threshold [m] (`marker_tiles.compare`); 0 = exact.
+        """
+        memo = contents.memo
+        fresh = memo.get('builder') is not self or memo.get('upto') is None
+        if fresh:
+            memo.clear()
+            memo['builder'] = self
+        moved = None if fresh else self._moved_at > memo['upto']
+        memo['upto'] = scene.noted
+        self._update_blades(scene, contents, memo, moved, threshold)
+        self._update_billboards(scene, contents, memo, threshold)
+        self._update_ground(scene, contents, memo)
+
+    def _dirty(self, contents: TileContents, ns: str, tiles: np.ndarray, everything: bool,
+               drawn: np.ndarray, exact: bool) -> np.ndarray:
+        """Tiles to rebuild: `tiles`, the lagging ones when `exact` (a full refresh), and
+        (`everything`) all drawn and held.
+
+        A lagging tile that did not change again since it was last compared stays within the
+        movement threshold of what the viewers hold, so between full refreshes it is looked
+        at again only when it changes (then against what the viewers hold)."""
+        parts = [tiles, contents.pending_of(ns) if exact else np.zeros(0, np.int64)]
+        if everything:
+            parts += [drawn, contents.tiles_of(ns)]
+        return np.unique(np.concatenate([np.asarray(p, np.int64) for p in parts]))
+
+    def _put(self, contents: TileContents, ns: str, dirty: np.ndarray,
+             built: dict[int, dict[tuple[str, int], TileMarker]], threshold: float) -> None:
+        for tile in dirty.tolist():
+            contents.put_tile((ns, tile), built.get(tile, {}), threshold)
+
+    def _update_blades(self, scene: MarkerScene, contents: TileContents, memo: dict,
+                       moved: np.ndarray | None, threshold: float) -> None:
+        """Blades per (tile, colour band, alpha step): one LINE_LIST with one colour each
+        (`blade_band`)."""
+        sel = scene.selection
+        count = len(self.centers)
+        k = np.zeros(count, np.int64)
+        k[sel.patches] = sel.counts
+        steps = np.zeros(count, np.int8)
+        steps[sel.patches] = alpha_steps(scene.levels.blade_alpha.ravel()[sel.patches],
+                                         BLADE_ALPHA_STEPS)
+        old = memo.get('blades')
+        memo['blades'] = (k, steps)
+        drawn_tiles = self.patch_tile[sel.patches]
+        if old is None or moved is None:
+            dirty = self._dirty(contents, 'blades', drawn_tiles, True, drawn_tiles, True)
+        else:
+            changed = (k != old[0]) | (steps != old[1]) | (moved & ((k > 0) | (old[0] > 0)))
+            dirty = self._dirty(contents, 'blades', self.patch_tile[np.flatnonzero(changed)],
+                                False, drawn_tiles, threshold <= 0.0)
+        if not len(dirty):
+            return
+        blade_tile = np.repeat(drawn_tiles, sel.counts)
+        pick = np.flatnonzero(np.isin(blade_tile, dirty))
+        nodes = scene.blade_nodes[:, pick]
+        finite = np.isfinite(nodes).all(axis=(0, 2))
+        if not finite.all():
+            pick, nodes = pick[finite], nodes[:, finite]
+        step = np.repeat(steps[sel.patches], sel.counts)[pick].astype(np.int64)
+        band = color_level(scene.blade_flat[pick]) * BLADE_BANDS // COLOR_LEVELS
+        tiles = blade_tile[pick]
+        ids = tiles * BLADE_MARKERS_PER_TILE + step * BLADE_BANDS + band
+        order = np.argsort(ids, kind='stable')          # selection order within a marker
+        nodes = nodes[drawn_nodes(nodes.shape[0] - 1)]
+        pairs = np.empty((len(pick), nodes.shape[0] - 1, 2, 3), np.float64)
+        pairs[:, :, 0] = nodes[:-1].transpose(1, 0, 2)
+        pairs[:, :, 1] = nodes[1:].transpose(1, 0, 2)
+        pairs = pairs[order].reshape(-1, 3)
+        ids, blades = ids[order], sel.ids[pick][order]
+        per = 2 * (nodes.shape[0] - 1)
+        line = (self.line_width, 0.0, 0.0)
+        built: dict[int, dict[tuple[str, int], TileMarker]] = {}
+        for marker_id, part in split_by_tile(ids, per):
+            tile, rest = divmod(marker_id, BLADE_MARKERS_PER_TILE)
+            items = blades[part.start // per:part.stop // per]
+            built.setdefault(tile, {})[('blades', marker_id)] = TileMarker(
+                cdr.LINE_LIST, line, pairs[part], None,
+                blade_band_color(rest % BLADE_BANDS, rest // BLADE_BANDS), items)
+        self._put(contents, 'blades', dirty, built, threshold)
+
+    def _update_billboards(self, scene: MarkerScene, contents: TileContents, memo: dict,
+                           threshold: float) -> None:
+        """Billboards per tile (id = tile), every quad of a tile facing the tile's rounded
+        direction to the viewpoint (FACING_STEP)."""
+        levels = scene.levels
+        alpha = levels.billboard_alpha.ravel().copy()
+        alpha[scene.selection.cut] = 1.0
+        ids = np.flatnonzero(alpha > 0.0)
+        tiles = self.patch_tile[ids]
+        slope = np.zeros((len(ids), 3), np.float32)
+        slope[:, 2] = np.nan     # no slope known: upright, lowered as the patch flattens
+        if levels.slope is not None:
+            slope = levels.slope.reshape(-1, 3)[ids].astype(np.float32)
+            is_cut = np.zeros(alpha.shape, dtype=bool)
+            is_cut[scene.selection.cut] = True
+            cut = is_cut[ids]
+            if cut.any():    # simulated as blades near the viewpoint: no billboard state
+                f = np.clip(scene.patch_flat[ids[cut]], 0.0, 1.0)
+                slope[cut] = 0.0
+                slope[cut, 2] = 1.0 - 0.9 * f
+        # One facing direction per tile: from its centre towards the viewpoint, rounded.
+        offset = self.tiles.tile_center(tiles) - np.asarray(scene.viewpoint[:2])
+        facing = np.round(np.arctan2(offset[:, 1], offset[:, 0]) / FACING_STEP)
+        sig = np.zeros((len(self.centers), 6), np.float32)
+        sig[ids, 0] = alpha_steps(alpha[ids])
+        sig[ids, 1] = facing
+        sig[ids, 2] = scene.patch_flat[ids]
+        sig[ids, 3:] = np.nan_to_num(slope, nan=-7.0, posinf=-8.0, neginf=-9.0)
+        old = memo.get('billboards')
+        memo['billboards'] = sig
+        if old is None:
+            dirty = self._dirty(contents, 'billboards', tiles, True, tiles, True)
+        else:
+            changed = np.flatnonzero((sig != old).any(axis=1))
+            dirty = self._dirty(contents, 'billboards', self.patch_tile[changed], False, tiles,
+                                threshold <= 0.0)
+        if not len(dirty):
+            return
+        pick = np.flatnonzero(np.isin(tiles, dirty))
+        pick = pick[np.argsort(tiles[pick], kind='stable')]      # tile by tile
+        ids, tiles, facing, slope = ids[pick], tiles[pick], facing[pick], slope[pick]
+        angle = facing * FACING_STEP
+        centers = self.centers[ids]
+        view = centers - np.stack([np.cos(angle), np.sin(angle)], axis=1)
+        given = None if levels.slope is None else slope
+        points, colors = billboard_quads(centers, self.patch_size, self.heights[ids],
+                                         scene.patch_flat[ids], quantized_alpha(alpha[ids]),
+                                         view, given)
+        if len(points) != 6 * len(ids):         # quads with a non-finite corner left out
+            finite = np.isfinite(slope).all(axis=1) if given is not None else \
+                np.ones(len(ids), bool)
+            ids, tiles = ids[finite], tiles[finite]
+        built: dict[int, dict[tuple[str, int], TileMarker]] = {}
+        for tile, part in split_by_tile(tiles, 6):
+            built[tile] = {('billboards', tile): TileMarker(
+                cdr.TRIANGLE_LIST, (1.0, 1.0, 1.0), points[part], colors[part],
+                items=ids[part.start // 6:part.stop // 6])}
+        self._put(contents, 'billboards', dirty, built, threshold)
+
+    def _update_ground(self, scene: MarkerScene, contents: TileContents, memo: dict) -> None:
+        """Ground blocks per tile (id = tile), alphas in ALPHA_STEPS: exact (blocks do not
+        move; their colours and alphas are already in steps)."""
+        lod, grid = scene.lod, scene.grid
+        fade = GroundFade(scene.viewpoint[:2], lod.ground_near, lod.ground_far,
+                          scene.levels.cell_visible, tuple(self.field.origin),
+                          self.field.cell_size)
+        points, colors = ground(grid.data, grid.origin, grid.resolution, fade=fade)
+        colors = colors.copy()
+        colors[:, 3] = quantized_alpha(colors[:, 3])
+        quads6 = points.reshape(-1, 6, 3)
+        middle = 0.5 * (quads6[:, 0] + quads6[:, 2])          # bottom left + top right
+        tiles = self.tiles.tile_of_point(middle[:, 0], middle[:, 1])
+        # Each block by the map cell under its middle: (row, col) -> one flat key.
+        rows, cols = grid.data.shape
+        r = np.clip(np.floor((middle[:, 1] - grid.origin[1]) / grid.resolution), 0, rows - 1)
+        c = np.clip(np.floor((middle[:, 0] - grid.origin[0]) / grid.resolution), 0, cols - 1)
+        block = (r * cols + c).astype(np.int64)
+        sig = np.zeros((rows * cols, 24), np.float32)
+        sig[block] = colors.reshape(-1, 24)
+        sig[block, 3] += 2.0      # present (alpha 0 quads exist where a corner is > 0)
+        block_tile = np.full(rows * cols, -1, np.int64)
+        block_tile[block] = tiles
+        old = memo.get('ground')
+        memo['ground'] = (sig, block_tile)
+        if old is None or old[0].shape != sig.shape:
+            dirty = self._dirty(contents, 'ground', tiles, True, tiles, True)
+        else:
+            changed = np.flatnonzero((sig != old[0]).any(axis=1))
+            now, before = block_tile[changed], old[1][changed]
+            dirty = self._dirty(contents, 'ground', np.where(now >= 0, now, before), False,
+                                tiles, True)
+        if not len(dirty):
+            return
+        pick = np.flatnonzero(np.isin(tiles, dirty))
+        pick = pick[np.argsort(tiles[pick], kind='stable')]
+        points = quads6[pick].reshape(-1, 3)
+        colors = colors.reshape(-1, 6, 4)[pick].reshape(-1, 4)
+        built: dict[int, dict[tuple[str, int], TileMarker]] = {}
+        for tile, part in split_by_tile(tiles[pick], 6):
+            built[tile] = {('ground', tile): TileMarker(
+                cdr.TRIANGLE_LIST, (1.0, 1.0, 1.0), points[part], colors[part])}
+        self._put(contents, 'ground', dirty, built, 0.0)

@@ -302,6 +302,7 @@ class GrassSimNode(Node):
         with self._sim_lock:
             self._apply_viewpoint()            # no-op unless the core has a lod
             report = self._sim.step(poses, dt)
+            self._markers.note_step(self._sim)   # the marker tiles to rebuild
             self._apply_viewpoint()            # a followed vehicle moved
             grid = self._sim.trampling_map()
         published = self._publish_map(grid, if_changed=True)
@@ -352,6 +353,7 @@ class GrassSimNode(Node):
             return
         self._reset_pending = False
         self._sim.reset()
+        self._markers.forget_steps()
         self._apply_viewpoint()            # a followed vehicle has no pose any more
         self._scheduler.restart_rate()     # the clock jumped: the rate starts again
         self._inputs.forget_poses()
