@@ -62,7 +62,7 @@ from grass_sim.config import precision_name
 from grass_sim.core.simulation import Simulation
 from grass_sim.errors import GrassSimError
 from grass_sim.io import cdr
-from grass_sim.ros import inputs, markers, params
+from grass_sim.ros import inputs, marker_tiles, markers, params
 from grass_sim.ros.main import main
 from grass_sim.ros.outputs import (
     finish_recording,
@@ -113,6 +113,9 @@ class GrassSimNode(Node):
                                lod=s.lod if s.lod_enabled else None, limits=s.inputs,
                                map_max_cells=s.maps.max_cells)
         self._markers = markers.GrassMarkers(self._sim, float(np.mean(s.field.width_range)))
+        self._marker_tiles = marker_tiles.TileContents()
+        self._marker_streams = {key: marker_tiles.TileStream(s.markers.refresh_s)
+                                for key in ('live', 'record')}
         self._sim_lock = threading.Lock()
         # The step and the outputs run on worker threads (see `Worker`); the callbacks only
         # hand work over. Separate groups keep that true under a MultiThreadedExecutor too.
@@ -314,6 +317,7 @@ class GrassSimNode(Node):
         with self._sim_lock:
             self._apply_viewpoint()            # no-op unless the core has a lod
             report = self._sim.step(poses, dt)
+            self._markers.note_step(self._sim)   # the marker tiles to rebuild
             self._apply_viewpoint()            # a followed vehicle moved
             grid = self._sim.trampling_map()
         published = self._publish_map(grid, if_changed=True)
@@ -366,6 +370,7 @@ class GrassSimNode(Node):
             return
         self._reset_pending = False
         self._sim.reset()
+        self._markers.forget_steps()
         self._apply_viewpoint()            # a followed vehicle has no pose any more
         self._scheduler.restart_rate()     # the clock jumped: the rate starts again
         self._inputs.forget_poses()
@@ -422,9 +427,29 @@ class GrassSimNode(Node):
         scene = self.marker_scene()
         return self._markers.specs(scene, self._outputs.header())
 
+    def marker_updates(self, record: bool = False) -> list[list[cdr.MarkerSpec]]:
+        """The markers of one update in tiles: the live topic's, then (with `record`) the
+        recording's; each is a full refresh (DELETEALL, every tile) every
+        `markers.refresh_s` of node clock and at its first, else the changed tiles and a
+        DELETE per tile no longer drawn; vehicles are MESH_RESOURCE markers
+        (`GrassMarkers.stream_specs`)."""
+        scene = self.marker_scene()
+        header = self._outputs.header()
+        refresh = self._settings.markers.refresh_s
+        keys = ('live', 'record') if record else ('live',)
+        for key in keys:
+            self._marker_streams[key].refresh_s = refresh
+        return self._markers.stream_specs(
+            scene, header, self._marker_tiles, [self._marker_streams[k] for k in keys],
+            header.sec * 1_000_000_000 + header.nanosec)
+
     def _publish_markers(self) -> None:
-        """Build the MarkerArray, publish it raw, maybe record it (`NodeOutputs`)."""
-        self._outputs.publish_markers(self.marker_specs)
+        """Build the marker updates, publish them raw, maybe record them (`NodeOutputs`);
+        a recording that refused its update starts again with a full refresh."""
+        recorded = self._outputs.publish_markers(self.marker_updates)
+        if not recorded and self._recording is not None and self._recording.markers_due():
+            self._marker_streams['record'] = marker_tiles.TileStream(
+                self._settings.markers.refresh_s)
 
     def step_rate(self, now: int | None = None) -> tuple[float, bool]:
         """(steps per second of node clock [Hz], whether that is short of `sim_rate_hz`);
