@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from grass_sim.config import FieldConfig, VehicleSpec
+from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.core.control import VehiclePose
 from grass_sim.core.lod import (
     billboard_weight,
@@ -34,7 +34,9 @@ FAR = (-5.5, -5.5)
 
 
 def make_sim(lod: LodConfig | None, device: str = 'cpu') -> Simulation:
-    return Simulation(FIELD, [VehicleSpec()], device=device, lod=lod, threads=2)
+    # precision 3, the default these level-transfer tests were measured at
+    return Simulation(FIELD, [VehicleSpec()], SolverConfig(precision=3), device=device, lod=lod,
+                      threads=2)
 
 
 def drive(sim: Simulation, x0: float = -4.0, x1: float = 4.0, *, speed: float = 5.0,

@@ -26,6 +26,7 @@ import warp as wp
 
 from grass_sim.config import EXACT_DEPTH, SolverConfig
 from grass_sim.core.control import control_row, VehicleControl
+from grass_sim.core.culling import descent_terminal
 from grass_sim.core.lod import compute_levels, LodConfig, LodPlan, PatchLevels, plan_levels
 from grass_sim.core.model import GrassModel
 from grass_sim.core.state import GrassState
@@ -216,13 +217,6 @@ def reach_mask(model: GrassModel, control: VehicleControl) -> np.ndarray:
     return mask
 
 
-def tree_depth(config: SolverConfig) -> tuple[int, int]:
-    """(max_depth, exact) of the descent a blade's collision makes at the solver's precision:
-    a numeric depth, or `exact` (the mesh); any other precision descends to depth 8."""
-    p = config.precision
-    if isinstance(p, int) and not isinstance(p, bool):
-        return min(p, EXACT_DEPTH), int(p >= EXACT_DEPTH)
-    return 8, 0
 
 
 class TuftContact:
@@ -245,9 +239,25 @@ class TuftContact:
             tree.lo = wp.zeros(n, dtype=wp.vec3, device=d)
             tree.hi = wp.zeros(n, dtype=wp.vec3, device=d)
             self.trees.append(tree)
+        self._trees = [veh.tree for veh in model.vehicles]
+        self._terminal: dict[tuple, list[wp.array]] = {}
         self.rows = np.zeros((len(model.vehicles) + 1, CONTROL_WIDTH), np.float32)
         self.control = wp.zeros(self.rows.shape, dtype=wp.float32, device=d)
         self.device = d
+
+    def use_precision(self, config: SolverConfig) -> None:
+        """Give the trees the terminal flags of the solver's precision (`descent_terminal`:
+        where a blade's descent stops), so a tuft meets what a blade segment would; kept per
+        (precision, precision_size)."""
+        key = (config.precision, config.precision_size)
+        flags = self._terminal.get(key)
+        if flags is None:
+            flags = self._terminal[key] = [
+                wp.array(descent_terminal(t, config.precision, config.precision_size)
+                         .astype(np.int32), dtype=wp.int32, device=self.device)
+                for t in self._trees]
+        for tree, f in zip(self.trees, flags):
+            tree.terminal = f
 
     def place(self, controls: Sequence[VehicleControl]) -> None:
         """This step's control rows, and each listed vehicle's tree in the map frame."""
@@ -335,13 +345,14 @@ def billboard_step(model: GrassModel, state: GrassState, billboards: BillboardSt
             jobs.append((c, ids))
     listed = bb.unsettled & billboard
     if jobs:
+        contact.use_precision(config)
         contact.place([c for c, _ in jobs])
-        depth, exact = tree_depth(config)
+        exact = int(config.precision >= EXACT_DEPTH)
         for c, ids in jobs:
             listed[ids] = True
             wp.launch(press_tufts, dim=ids.size * bb.tufts, inputs=[
                 _ids(ids, d), bb.tufts, bb.tuft_len, bb.tuft_dir, bb.tuft_nodes,
-                contact.control, c.index, contact.trees[c.index], depth, exact, config.eqn_min,
+                contact.control, c.index, contact.trees[c.index], exact, config.eqn_min,
                 config.ground_clearance, bb.hit, bb.tuft_force], device=d)
         _propagate(model, billboards, jobs, billboard, listed, config)
     ids = np.flatnonzero(listed)

@@ -49,10 +49,10 @@ A tuft is a straight one-segment stand-in for its blades, and it follows the bla
 
 import warp as wp
 
-from grass_sim.kernels.collide import control_to_vehicle, descend_tree, exact_hits
+from grass_sim.kernels.collide import contact_motion, control_to_vehicle, descend_tree, exact_hits
 from grass_sim.kernels.deform import bend_base, horizontal_dir, place_vertex
 from grass_sim.kernels.trampling import blade_flattened
-from grass_sim.kernels.types import COL_ACTIVE, COL_SPEED, COL_TRAVEL, ObbTreeArrays
+from grass_sim.kernels.types import COL_ACTIVE, ObbTreeArrays
 
 wp.set_module_options({'enable_backward': False})
 
@@ -69,7 +69,7 @@ def laid(z: float, lean: wp.vec3) -> wp.vec3:
 @wp.func
 def tuft_contact(nodes: wp.array2d(dtype=wp.vec3), t: int,
                  control: wp.array2d(dtype=wp.float32), vehicle: int, tree: ObbTreeArrays,
-                 max_depth: int, exact: int, eqn_min: float) -> wp.vec4:
+                 exact: int, eqn_min: float) -> wp.vec4:
     """Tuft t's line (nodes[0, t] -> nodes[1, t]) against the vehicle, as a blade segment's
     collision tests it (`collide.collide_blade`): (sum of the hit normals, hit count)."""
     a = nodes[0, t]
@@ -82,14 +82,14 @@ def tuft_contact(nodes: wp.array2d(dtype=wp.vec3), t: int,
     if exact != 0:
         w2v = control_to_vehicle(control, vehicle)
         return exact_hits(nodes, t, 1, w2v, wp.quat_inverse(w2v.q), tree.mesh)
-    return descend_tree(nodes, t, 1, lo, hi, tree, max_depth, eqn_min)
+    return descend_tree(nodes, t, 1, lo, hi, tree, eqn_min)
 
 
 @wp.kernel
 def press_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
                 tuft_len: wp.array(dtype=wp.float32), tuft_dir: wp.array(dtype=wp.vec3),
                 nodes: wp.array2d(dtype=wp.vec3), control: wp.array2d(dtype=wp.float32),
-                vehicle: int, tree: ObbTreeArrays, max_depth: int, exact: int, eqn_min: float,
+                vehicle: int, tree: ObbTreeArrays, exact: int, eqn_min: float,
                 clearance: float, hit: wp.array(dtype=wp.int32),
                 tuft_force: wp.array(dtype=wp.vec3)):
     """Eq. 14 as a blade's contact (module docstring): the listed patches' tufts against one
@@ -103,14 +103,17 @@ def press_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
     a = nodes[0, t]
     d = tuft_dir[t]
     nodes[1, t] = a + size * d
-    r = tuft_contact(nodes, t, control, vehicle, tree, max_depth, exact, eqn_min)
+    r = tuft_contact(nodes, t, control, vehicle, tree, exact, eqn_min)
     if r[3] == 0.0:
         return
     # eq. 7's force, as `collide.collide_blade` gives a blade (never lifting)
     n = wp.vec3(r[0], r[1], r[2]) / r[3]
     n = wp.vec3(n[0], n[1], wp.min(n[2], 0.0))
-    tuft_force[t] = tuft_force[t] + control[vehicle, COL_SPEED] * n
-    travel = wp.vec3(control[vehicle, COL_TRAVEL + 0], control[vehicle, COL_TRAVEL + 1], 0.0)
+    # with the speed and direction of the contact point (v + w x r, `collide.contact_motion`),
+    # taken at the tuft's middle
+    motion = contact_motion(control, vehicle, a + (0.5 * size) * d)
+    tuft_force[t] = tuft_force[t] + motion[3] * n
+    travel = wp.vec3(motion[0], motion[1], 0.0)
     # the blade's n_hat (eq. 10): the contact normal's part across the tuft, else its lean,
     # else the direction of travel
     perp = n - wp.dot(n, d) * d
@@ -122,7 +125,7 @@ def press_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
     for _ in range(PRESS_STEPS):
         z = 0.5 * (z_lo + z_hi)
         nodes[1, t] = a + size * laid(z, lean)
-        if tuft_contact(nodes, t, control, vehicle, tree, max_depth, exact, eqn_min)[3] > 0.0:
+        if tuft_contact(nodes, t, control, vehicle, tree, exact, eqn_min)[3] > 0.0:
             z_hi = z
         else:
             z_lo = z
@@ -163,7 +166,8 @@ def settle_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
             h = horizontal_dir(d, rest)
             n = laid(d[2] + alpha * (rest[2] - d[2]),
                      horizontal_dir(h + alpha * (horizontal_dir(rest, h) - h), h))
-            if wp.length(n - rest) * tuft_len[t] < settle_eps:
+            # (a step float32 rounding leaves where it was would repeat for ever: snap too)
+            if wp.length(n - rest) * tuft_len[t] < settle_eps or n == d:
                 n = rest
             d = n
             tuft_dir[t] = d
