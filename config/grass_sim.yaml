@@ -30,6 +30,8 @@ grass_sim:
     vehicles.tank.scale: [1.0, 1.0, 1.0]
     vehicles.tank.offset: [0.0, 0.0, 0.0]
     vehicles.tank.qos: sensor_data       # sensor_data or reliable
+    vehicles.tank.mass_kg: -1.0          # [kg]; -1 = the built-in vehicle's (tank 60 t)
+    vehicles.tank.running_gear: ''       # tracked or wheeled; empty = the built-in's
 
     # Solver (run time).
     precision: auto                      # auto (boxes down to precision_size), depth 0..8 or exact
@@ -41,6 +43,34 @@ grass_sim:
     bending.weights: [1.0, 0.25, 0.5, 0.05]   # m, a, b, c
     bending.spring_tau: 0.25             # [s]
     bending.plasticity: 0.9
+
+    # Slow model (grass_sim.core.recovery): lodging past a yield, re-erection, damage.
+    grass.profile: temperate_meadow    # or sports_turf
+    # grass.<constant>: -1 keeps the profile's value (see ros2 param describe).
+    grass.pressure_ref_pa: -1.0
+    grass.speed_ref_mps: -1.0
+    grass.speed_gain_wheeled: -1.0
+    grass.speed_gain_tracked: -1.0
+    grass.slip_gain: -1.0
+    grass.yield_severity: -1.0
+    grass.lodge_max_deg: -1.0
+    grass.lodge_scale: -1.0
+    grass.damage_rate: -1.0
+    grass.mpc_tracked: -1.0
+    grass.mpc_mass_ref_kg: -1.0
+    grass.mpc_mass_exp: -1.0
+    grass.mpc_turn: -1.0
+    grass.mpc_min: -1.0
+    grass.mpc_max: -1.0
+    grass.pass_gap_s: -1.0
+    grass.onset_h: -1.0
+    grass.joint_angle_deg: -1.0
+    grass.joint_duration_h: -1.0
+    grass.joints: -1
+    grass.break_damage: -1.0
+    grass.regrowth_days: -1.0
+    grass.stiffness_loss: -1.0
+    grass.update_interval_s: -1.0
 
     # Rates (run time) [Hz]; 0 turns the periodic output off. The map is also published
     # after every simulation step that changed it.

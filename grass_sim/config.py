@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import math
 from typing import Any
 
+from grass_sim.core.recovery import RecoveryProfile, RUNNING_GEARS, vehicle_defaults
 from grass_sim.errors import ParameterError
 from grass_sim.tolerances import CELL_ROUNDING, GROUND_CLEARANCE
 
@@ -218,6 +219,10 @@ class SolverConfig:
     """An equivalent normal shorter than this is replaced by the hit box face's normal."""
     ground_clearance: float = GROUND_CLEARANCE
     """Lowest height a blade vertex may take [m] (the pressed mat of grass)."""
+    recovery: RecoveryProfile = field(default_factory=RecoveryProfile)
+    """Constants of the slow model: yield, lodging, re-erection, damage (`grass.profile`,
+    `grass.<constant>`; `grass_sim.core.recovery`). `plasticity` caps the lodged angle at that
+    share of the contact tilt."""
 
     def __post_init__(self) -> None:
         _check_types(self, '')
@@ -248,6 +253,8 @@ class SolverConfig:
         if not (0.0 <= self.ground_clearance < 0.05):
             raise ParameterError(
                 f'ground_clearance must be in [0, 0.05) m, got {self.ground_clearance!r}')
+        if not isinstance(self.recovery, RecoveryProfile):
+            raise ParameterError('recovery must be a grass_sim.core.recovery.RecoveryProfile')
 
     def replace(self, **changes: Any) -> 'SolverConfig':
         """Return a copy with some fields changed (validated again)."""
@@ -270,3 +277,28 @@ class VehicleSpec:
     """Most triangles in an OBB-tree leaf."""
     extra: dict = field(default_factory=dict, compare=False)
     """Adapter data (topic, message type, ...) that the core ignores."""
+    mass_kg: float | None = None
+    """Vehicle mass [kg] (the ground pressure of the slow model); None: the built-in vehicle's
+    (`core.recovery.BUILTIN_VEHICLES`: tank 60 t), else 1 t."""
+    running_gear: str | None = None
+    """`tracked` or `wheeled` (speed raises a wheeled vehicle's impact far more); None: the
+    built-in vehicle's, else wheeled."""
+
+    def __post_init__(self) -> None:
+        if self.mass_kg is not None and not (_real(self.mass_kg) and self.mass_kg > 0):
+            raise ParameterError(f'vehicle {self.name}: mass_kg must be a finite number > 0 kg, '
+                                 f'got {self.mass_kg!r}')
+        if self.running_gear is not None and self.running_gear not in RUNNING_GEARS:
+            raise ParameterError(f'vehicle {self.name}: running_gear must be tracked or wheeled,'
+                                 f' got {self.running_gear!r}')
+
+    @property
+    def resolved_mass_kg(self) -> float:
+        """The mass [kg], given or the default for the mesh."""
+        return float(self.mass_kg) if self.mass_kg is not None else vehicle_defaults(self.mesh)[0]
+
+    @property
+    def tracked(self) -> bool:
+        """Whether the running gear, given or the mesh's default, is tracked."""
+        gear = self.running_gear or vehicle_defaults(self.mesh)[1]
+        return gear == 'tracked'

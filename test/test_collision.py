@@ -392,6 +392,9 @@ def step_alike_fresh(sim: Simulation, lodge: np.ndarray) -> Simulation:
     fresh = tank_sim()
     fresh.state.nodes.assign(sim.state.nodes.numpy())
     fresh.state.lodge.assign(lodge)
+    for name in ('lodged', 'damage', 'contact_time', 'passes', 'pass_peak', 'recovering'):
+        getattr(fresh.state, name).assign(getattr(sim.state, name))   # the grass's memory
+    fresh.state.time = sim.state.time
     hits = []
     for s in (sim, fresh):
         s.step({'tank': TANK_POSE}, 0.05)

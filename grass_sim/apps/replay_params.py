@@ -27,6 +27,7 @@ from grass_sim.config import (
 )
 from grass_sim.core.inputs import InputLimits
 from grass_sim.core.parameters import all_params
+from grass_sim.core.recovery import PROFILE_FIELDS, PROFILES
 from grass_sim.core.settings import MapOutputs, settings_from_values, vehicle_names
 from grass_sim.errors import ParameterError
 from grass_sim.io.params_file import read_param_file
@@ -156,6 +157,10 @@ def params_yaml(params: ReplayParams, vehicles: list[VehicleSpec]) -> str:
     values['precision'] = precision_name(s.precision)
     values.update({name: getattr(s, key) for name, key in _SOLVER_KEYS.items()})
     values['bending.weights'] = [s.weight_m, s.weight_a, s.weight_b, s.weight_c]
+    values['grass.profile'] = s.recovery.name
+    named = PROFILES.get(s.recovery.name)
+    values.update({f'grass.{k}': getattr(s.recovery, k) for k in PROFILE_FIELDS
+                   if named is None or getattr(s.recovery, k) != getattr(named, k)})
     values.update({'sim_rate_hz': params.sim_rate_hz, 'map_rate_hz': params.map_rate_hz,
                    'marker_rate_hz': params.marker_rate_hz,
                    'map.resolution': params.map_resolution,
@@ -169,6 +174,7 @@ def params_yaml(params: ReplayParams, vehicles: list[VehicleSpec]) -> str:
         p = f'vehicles.{v.name}.'
         values.update({p + 'topic': v.extra['topic'], p + 'type': kinds[v.extra['type']],
                        p + 'mesh': v.mesh, p + 'scale': list(v.scale),
-                       p + 'offset': list(v.offset)})
+                       p + 'offset': list(v.offset), p + 'mass_kg': v.resolved_mass_kg,
+                       p + 'running_gear': 'tracked' if v.tracked else 'wheeled'})
     return yaml.safe_dump({'grass_sim': {'ros__parameters': values}}, sort_keys=False)
 

@@ -37,6 +37,10 @@ class VehicleModel:
     """Upper corner of the mesh's bounding box, (3,) vehicle frame [m]."""
     triangles: np.ndarray
     """Triangle vertices, (T, 3, 3) float32, vehicle frame [m] (drawing)."""
+    mass_kg: float = 60_000.0
+    """Mass [kg] (`VehicleSpec.resolved_mass_kg`): the ground pressure of the slow model."""
+    tracked: bool = True
+    """Tracked (True) or wheeled running gear (`VehicleSpec.running_gear`)."""
 
 
 def with_terminal(arrays: ObbTreeArrays, terminal: np.ndarray, device: str) -> ObbTreeArrays:
@@ -92,7 +96,8 @@ def _vehicle_model(spec: VehicleSpec, device: str) -> VehicleModel:
     arrays.mesh = wmesh.id
     lo, hi = np.asarray(mesh.bounds, dtype=np.float64)
     return VehicleModel(spec.name, tree, arrays, wmesh, lo, hi,
-                        np.asarray(mesh.triangles, dtype=np.float32))
+                        np.asarray(mesh.triangles, dtype=np.float32),
+                        spec.resolved_mass_kg, spec.tracked)
 
 
 def _available_bytes(device: str) -> int:

@@ -18,6 +18,7 @@ from typing import Any, Iterable
 from grass_sim.config import FieldConfig, precision_name, SolverConfig, VehicleSpec
 from grass_sim.core.inputs import InputLimits
 from grass_sim.core.lod import LodConfig
+from grass_sim.core.recovery import PROFILE_FIELDS, PROFILES
 from grass_sim.core.trampling_map import DEFAULT_LOCAL_SIZE, DEFAULT_MAX_CELLS
 
 MESSAGE_TYPES = ('PoseStamped', 'Odometry')
@@ -38,6 +39,35 @@ _SOLVER_FIELD_PARAMS = {
     'weight_': 'bending.weights', 'spring_tau': 'bending.spring_tau',
     'plasticity': 'bending.plasticity', 'precision_size': 'precision_size'}
 """SolverConfig field (prefix of its error messages) -> parameter name."""
+
+GRASS_PARAM_TEXT = {
+    'pressure_ref_pa': 'Ground pressure of severity 1 [Pa].',
+    'speed_ref_mps': 'Contact speed of the speed term\'s reference [m/s].',
+    'speed_gain_wheeled': 'Severity x (1 + gain) at the reference speed, wheeled.',
+    'speed_gain_tracked': 'Severity x (1 + gain) at the reference speed, tracked.',
+    'slip_gain': 'Severity x (1 + gain |sin slip angle|) (turning, sliding).',
+    'yield_severity': 'Severity below which a touch is elastic only.',
+    'lodge_max_deg': 'Largest lodged angle from the rest direction [deg].',
+    'lodge_scale': 'Excess severity for 1 - 1/e of the largest lodged angle in one pass.',
+    'damage_rate': 'Damage of one pass = 1 - exp(-rate * excess severity).',
+    'mpc_tracked': 'Multipass coefficient - 1 of a tracked vehicle of mpc_mass_ref_kg.',
+    'mpc_mass_ref_kg': 'Mass of the multipass reference vehicle [kg].',
+    'mpc_mass_exp': 'Exponent of the mass in the tracked multipass term.',
+    'mpc_turn': 'Multipass coefficient added by a sharp turn at mpc_mass_ref_kg.',
+    'mpc_min': 'Smallest multipass coefficient (8 passes / 1 pass).',
+    'mpc_max': 'Largest multipass coefficient (8 passes / 1 pass).',
+    'pass_gap_s': 'Contacts closer than this belong to one pass [s].',
+    'onset_h': 'Delay from the last contact to the start of re-erection [h].',
+    'joint_angle_deg': 'Bend one stem joint (pulvinus) can make [deg].',
+    'joint_duration_h': 'Time one joint takes for its bend [h].',
+    'joints': 'Stem joints bending at once per shoot.',
+    'break_damage': 'Damage at and above which a blade is broken (stays down).',
+    'regrowth_days': 'Time constant of the regrowth of damage [days].',
+    'stiffness_loss': 'A blade of damage D is (1 - stiffness_loss D) as stiff.',
+    'update_interval_s': 'Vehicle steps update the re-erection at most this often [s].',
+}
+"""`grass.<constant>` parameters: one line each (sources: `grass_sim.core.recovery`)."""
+assert tuple(GRASS_PARAM_TEXT) == PROFILE_FIELDS
 
 _FIELD = FieldConfig()
 _SOLVER = SolverConfig()
@@ -124,8 +154,18 @@ STATIC_PARAMS: tuple[ParamDef, ...] = (
     ParamDef('bending.spring_tau', _SOLVER.spring_tau,
              'Time constant of the elastic spring-back [s]; > 0.', float_range=(0.0, 1000.0)),
     ParamDef('bending.plasticity', _SOLVER.plasticity,
-             'Share of a contact tilt kept as lodging after the vehicle left.',
+             'Largest share of a contact tilt kept as lodging (past the yield; grass.*).',
              float_range=(0.0, 1.0)),
+    # -- Slow model (grass_sim.core.recovery): named profile, per-constant overrides. ------
+    ParamDef('grass.profile', 'temperate_meadow',
+             'Grass profile of the slow model (lodging, re-erection, damage): '
+             + ', '.join(PROFILES) + '; grass.<constant> overrides one constant.'),
+    *(ParamDef(f'grass.{name}', -1 if name == 'joints' else -1.0,
+               f'{text} -1 = the profile\'s value.',
+               int_range=(-1, 8) if name == 'joints' else None,
+               float_range=None if name == 'joints' else (-1.0, 1.0e9))
+      for name, text in GRASS_PARAM_TEXT.items()),
+    # -- end of the slow model's block. -------------------------------------------------------
     # Rates: may change at run time; 0 turns the periodic output off.
     ParamDef('sim_rate_hz', 50.0, 'Simulation step rate [Hz].', float_range=(1.0, 1000.0)),
     ParamDef('map_rate_hz', 2.0,
@@ -236,6 +276,12 @@ def vehicle_params(name: str) -> tuple[ParamDef, ...]:
                  'Mesh offset after scaling, vehicle frame [m].', True),
         ParamDef(prefix + 'qos', 'sensor_data', 'Subscription QoS: sensor_data or reliable.',
                  True),
+        # The slow model's load (grass_sim.core.recovery).
+        ParamDef(prefix + 'mass_kg', -1.0,
+                 'Vehicle mass [kg] (ground pressure); -1 = the built-in vehicle\'s (tank 60 t),'
+                 ' else 1 t.', True, float_range=(-1.0, 1.0e7)),
+        ParamDef(prefix + 'running_gear', '',
+                 'tracked or wheeled; empty = the built-in vehicle\'s, else wheeled.', True),
     )
 
 

@@ -20,6 +20,12 @@ from grass_sim.core.parameters import (
     QOS_CHOICES,
     VIEWPOINT_MODES,
 )
+from grass_sim.core.recovery import (
+    PROFILE_FIELDS,
+    profile_named,
+    RecoveryProfile,
+    RUNNING_GEARS,
+)
 from grass_sim.core.trampling_map import DEFAULT_LOCAL_SIZE, DEFAULT_MAX_CELLS
 from grass_sim.errors import ParameterError
 
@@ -201,7 +207,8 @@ def solver_from_values(values: Mapping[str, Any],
         'bend_gain': _float(values, 'bending.gain'),
         'weight_m': m, 'weight_a': a, 'weight_b': b, 'weight_c': c,
         'spring_tau': _float(values, 'bending.spring_tau'),
-        'plasticity': _float(values, 'bending.plasticity')}
+        'plasticity': _float(values, 'bending.plasticity'),
+        'recovery': recovery_from_values(values)}
     try:
         return (base or SolverConfig()).replace(**changes)
     except ParameterError as exc:
@@ -210,6 +217,26 @@ def solver_from_values(values: Mapping[str, Any],
             if text.startswith(key):
                 raise ParameterError(f'{name}: {text}') from None
         raise
+
+
+def recovery_from_values(values: Mapping[str, Any]) -> RecoveryProfile:
+    """Return the slow model's profile: `grass.profile` with each `grass.<constant>` that is
+    not -1 put in its place; raise `ParameterError` naming the parameter if bad. Absent names
+    take their defaults (the profile's values)."""
+    name = values.get('grass.profile', 'temperate_meadow')
+    if not isinstance(name, str):
+        raise ParameterError(f'grass.profile must be a string, got {name!r}')
+    profile = profile_named(name.strip())
+    changes: dict[str, Any] = {}
+    for key in PROFILE_FIELDS:
+        full = f'grass.{key}'
+        if full not in values:
+            continue
+        value = _int(values, full) if key == 'joints' else _float(values, full)
+        if value == -1:
+            continue
+        changes[key] = value
+    return profile.replace(**changes) if changes else profile
 
 
 def vehicle_names(values: Mapping[str, Any]) -> tuple[str, ...]:
@@ -237,9 +264,18 @@ def vehicle_from_values(values: Mapping[str, Any], name: str) -> VehicleSpec:
     scale = _vector(values, prefix + 'scale', 3)
     if any(s == 0.0 for s in scale):
         raise ParameterError(f'{prefix}scale must not contain 0, got {scale!r}')
+    mass = _float(values, prefix + 'mass_kg') if prefix + 'mass_kg' in values else -1.0
+    if mass != -1.0 and mass <= 0.0:
+        raise ParameterError(f'{prefix}mass_kg must be > 0 kg or -1 (default), got {mass!r}')
+    gear = _str(values, prefix + 'running_gear').strip() \
+        if prefix + 'running_gear' in values else ''
+    if gear and gear not in RUNNING_GEARS:
+        raise ParameterError(f'{prefix}running_gear must be tracked, wheeled or empty; '
+                             f'got {gear!r}')
     return VehicleSpec(
         name=name, mesh=_str(values, prefix + 'mesh'), scale=scale,
         offset=_vector(values, prefix + 'offset', 3),
+        mass_kg=None if mass == -1.0 else mass, running_gear=gear or None,
         extra={'topic': topic, 'type': _choice(values, prefix + 'type', MESSAGE_TYPES),
                'qos': _choice(values, prefix + 'qos', QOS_CHOICES)})
 

@@ -34,6 +34,7 @@ from grass_sim.core.trampling_map import (
     coarsening_factor,
     DEFAULT_MAX_CELLS,
     MapSampler,
+    TrackAgeMap,
     TRAMPLED_FRACTION,
     TramplingMap,
 )
@@ -315,8 +316,48 @@ class Simulation:
         self._state = state
         self._advance()
 
+    def advance(self, seconds: float) -> StepReport:
+        """Let `seconds` [s] of simulated time pass with no vehicle on the grass: the elastic
+        deflection decays, the lodged blades re-erect and the damage regrows (closed form in
+        time, `grass_sim.core.recovery`), so one advance(72 * 3600) gives what 72 of an hour
+        or 4,320 vehicle-free steps of 60 s give. Only the patches still springing back or
+        recovering are visited; upright untouched grass costs nothing.
+
+        Raises:
+            ParameterError: seconds is not a finite number >= 0.
+        """
+        if isinstance(seconds, bool) or not (isinstance(seconds, (int, float))
+                                             and np.isfinite(seconds) and seconds >= 0):
+            raise ParameterError(f'advance needs a finite number of seconds >= 0, got '
+                                 f'{seconds!r}')
+        if seconds == 0:
+            return StepReport(0.0, 0, 0)
+        with wp.ScopedDevice(self.device):
+            self.solver.recover(self._state, self._state.time + float(seconds), force=True)
+        return self.step({}, float(seconds))
+
+    def damage_map(self) -> TramplingMap:
+        """Damage on the trampling map's grid: mean D of a cell's blades now, 0..100 (percent
+        broken), -1 no grass (`grass_sim.core.recovery`)."""
+        with wp.ScopedDevice(self.device):
+            damage, _ = self.solver.slow_maps(self._state)
+        return TramplingMap(self._sampler.sample(damage), self._sampler.origin,
+                            self._sampler.resolution, self._version)
+
+    def track_age_map(self) -> TrackAgeMap:
+        """Hours since the last direct contact of any blade of each cell (the freshest one in
+        a cell of several patches), -1 never touched or no grass; trampling map grid."""
+        with wp.ScopedDevice(self.device):
+            _, age = self.solver.slow_maps(self._state)
+        values = np.where(age >= 0.0, age, np.nan)
+        grid, inside = self._sampler.reduce(values, 'min')
+        data = np.full(grid.shape, -1.0, dtype=np.float32)
+        data[inside] = grid[inside]
+        return TrackAgeMap(data, self._sampler.origin, self._sampler.resolution)
+
     def reset(self) -> None:
-        """All grass back to rest, the map cleared, time 0, velocity estimates forgotten."""
+        """All grass back to rest, the map cleared, time 0, velocity estimates forgotten; the
+        slow state too (no lodging, no damage, never touched)."""
         with wp.ScopedDevice(self.device):
             reset_state(self.model, self._state)
             if self.lod is not None:

@@ -1,4 +1,5 @@
-"""State: the time-varying arrays of a field (blade vertices, lodging, contact buffers)."""
+"""State: the time-varying arrays of a field (blade vertices, lodging, contact buffers) and the
+slow per-blade variables of the recovery model (`grass_sim.core.recovery`)."""
 
 from __future__ import annotations
 
@@ -44,6 +45,21 @@ class GrassState:
     """Host: patches with blades still moving (springing back or in contact), bool (P,)."""
     unsettled_dev: wp.array | None = None
     """Device copy of `unsettled` kept by the resident step, int32 (P,)."""
+    lodged: wp.array | None = None
+    """Slow state: lodged angle from the rest direction left by the last contact, theta_c
+    [rad], float32 (the current angle is closed form in time: `kernels.recovery.lodged_at`)."""
+    damage: wp.array | None = None
+    """Slow state: damage (broken fraction) left by the last contact, D_c in [0, 1], float32
+    (regrowing since: `kernels.recovery.damage_at`)."""
+    contact_time: wp.array | None = None
+    """Slow state: simulation time of the last direct contact [s], -1 never, float32."""
+    passes: wp.array | None = None
+    """Slow state: passes past the yield severity so far, int32."""
+    pass_peak: wp.array | None = None
+    """Slow state: peak severity of the last pass (dimensionless), float32."""
+    recovering: wp.array | None = None
+    """Per patch: 1 while a blade is lodged or damaged (re-erection or regrowth to do), int32
+    (P,); the recovery kernels visit only these patches."""
     time: float = 0.0
     """Simulation time [s]."""
     solver_cache: object | None = None
@@ -67,13 +83,20 @@ def new_state(model: GrassModel) -> GrassState:
         patch_flat=wp.zeros(model.layout.patch_count, dtype=wp.float32, device=d),
         unsettled=np.zeros(model.layout.patch_count, dtype=bool),
         unsettled_dev=wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d),
+        lodged=wp.zeros(n, dtype=wp.float32, device=d),
+        damage=wp.zeros(n, dtype=wp.float32, device=d),
+        contact_time=wp.zeros(n, dtype=wp.float32, device=d),
+        passes=wp.zeros(n, dtype=wp.int32, device=d),
+        pass_peak=wp.zeros(n, dtype=wp.float32, device=d),
+        recovering=wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d),
     )
     reset_state(model, state)
     return state
 
 
 def reset_state(model: GrassModel, state: GrassState) -> None:
-    """Every blade back upright at rest, no lodging, map cleared, time 0."""
+    """Every blade back upright at rest, no lodging, no damage, never touched, map cleared,
+    time 0."""
     wp.launch(reset_blades, dim=model.blade_count,
               inputs=[model.root, model.length, model.rest_dir, model.segments],
               outputs=[state.nodes, state.lodge, state.gen, state.force, state.num],
@@ -81,5 +104,11 @@ def reset_state(model: GrassModel, state: GrassState) -> None:
     state.patch_flat.zero_()
     state.unsettled[:] = False
     state.unsettled_dev.zero_()
+    state.lodged.zero_()
+    state.damage.zero_()
+    state.contact_time.fill_(-1.0)
+    state.passes.zero_()
+    state.pass_peak.zero_()
+    state.recovering.zero_()
     state.time = 0.0
     state.solver_cache = None

@@ -70,6 +70,21 @@ class TramplingMap:
         return float(np.count_nonzero(self.data >= threshold)) * self.resolution ** 2
 
 
+@dataclass(frozen=True)
+class TrackAgeMap:
+    """Hours since the last contact per cell, map frame (`Simulation.track_age_map`).
+
+    Attributes:
+        data: (height, width) float32 [h], row index = y; -1 never touched or no grass.
+        origin: Map-frame (x, y) of the lower-left corner of cell (0, 0) [m].
+        resolution: Edge of a map cell [m].
+    """
+
+    data: np.ndarray
+    origin: tuple[float, float]
+    resolution: float
+
+
 class MapSampler:
     """Turns the per-patch flattened fractions into a map grid at a chosen resolution."""
 
@@ -109,8 +124,23 @@ class MapSampler:
         [row0, row0 + height), which may reach outside the field: those cells are -1, as are
         cells with only non-finite fractions (see `sample`).
         """
+        values, inside = self.reduce_window(patch_flat, col0, row0, width, height)
+        out = np.full((height, width), NO_GRASS, dtype=np.int8)
+        out[inside] = np.clip(np.rint(100.0 * values[inside]), 0, 100).astype(np.int8)
+        return out
+
+    def reduce(self, per_patch: np.ndarray, how: str = 'mean') -> tuple[np.ndarray, np.ndarray]:
+        """Per-patch values (P,) onto the whole field's map grid (`reduce_window`)."""
+        return self.reduce_window(per_patch, 0, 0, self.width, self.height, how)
+
+    def reduce_window(self, per_patch: np.ndarray, col0: int, row0: int, width: int,
+                      height: int, how: str = 'mean') -> tuple[np.ndarray, np.ndarray]:
+        """Per-patch values (P,) onto a window of the map grid (see `sample_window`):
+        ((height, width) float64 values, bool mask of the cells that have one). Several
+        patches per cell give their `mean` or `min` (non-finite values count as none); a cell
+        smaller than a patch takes its patch's."""
         py, px = self._patches
-        grid = np.asarray(patch_flat, dtype=np.float64).reshape(py, px)
+        grid = np.asarray(per_patch, dtype=np.float64).reshape(py, px)
         k = self._block
         if k >= 1:
             pad = np.full((height * k, width * k), np.nan)
@@ -123,7 +153,10 @@ class MapSampler:
             finite = np.isfinite(blocks)
             counts = finite.sum(axis=(1, 3))
             inside = counts > 0
-            values = np.where(finite, blocks, 0.0).sum(axis=(1, 3)) / np.maximum(counts, 1)
+            if how == 'min':
+                values = np.where(finite, blocks, np.inf).min(axis=(1, 3))
+            else:
+                values = np.where(finite, blocks, 0.0).sum(axis=(1, 3)) / np.maximum(counts, 1)
         else:
             res, ps = self.resolution, self._patch_size
             rows = np.floor((row0 + np.arange(height) + 0.5) * res / ps).astype(np.int64)
@@ -132,9 +165,7 @@ class MapSampler:
             in_cols = (cols >= 0) & (cols < px)
             values = grid[np.clip(rows, 0, py - 1)[:, None], np.clip(cols, 0, px - 1)[None, :]]
             inside = in_rows[:, None] & in_cols[None, :] & np.isfinite(values)
-        out = np.full((height, width), NO_GRASS, dtype=np.int8)
-        out[inside] = np.clip(np.rint(100.0 * values[inside]), 0, 100).astype(np.int8)
-        return out
+        return values, inside
 
     def window_of(self, x0: float, y0: float, x1: float, y1: float
                   ) -> tuple[int, int, int, int]:

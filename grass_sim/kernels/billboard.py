@@ -154,11 +154,15 @@ def settle_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
         d = tuft_dir[t]
         rest = tuft_lodge[t]
         if hit[t] != 0:
+            # Only a tuft the vehicle itself pressed (hit 1) lodges; one the spread force
+            # reached (hit 2) is bent elastically and springs back, as a blade reached by
+            # propagation does (`recovery.lodge_after_contact` loads directly hit blades only).
+            if hit[t] == 1:
+                cand = wp.normalize((1.0 - plasticity) * up + plasticity * d)
+                if cand[2] < rest[2]:
+                    tuft_lodge[t] = cand
             hit[t] = 0
             tuft_force[t] = wp.vec3(0.0, 0.0, 0.0)
-            cand = wp.normalize((1.0 - plasticity) * up + plasticity * d)
-            if cand[2] < rest[2]:
-                tuft_lodge[t] = cand
             changed = 1
         elif not (d == rest):
             # height and lean each go alpha of the way (a chord between two leans would lift

@@ -12,16 +12,24 @@ Blades reached this step (gen >= 0) bend under their force:
        V'_k = V'_{k-1} + L * normalize(V_k + off_k - V'_{k-1}).
 Every other blade of the listed patches springs back toward its lodged rest pose (a straight
 blade along `lodge`) by the factor alpha = 1 - exp(-dt / tau), with the same length-preserving
-walk. A blade that was reached keeps `plasticity` of its tilt as lodging (`lodge` leans further,
-never back: slow recovery is a later model). No vertex goes below `clearance`. In exact mode a
-vertex found inside a vehicle mesh lays the rest of the blade flat on the ground.
+walk. A directly hit blade whose pass is past the yield severity is lodged (`lodge` set from the
+lodged angle, at most `plasticity` of its tilt) and damaged, and a damaged blade bends more
+(stiffness x (1 - stiffness_loss D)): `kernels.recovery`, constants in `core.recovery`.
+No vertex goes below `clearance`. In exact mode a vertex found inside a vehicle mesh lays the
+rest of the blade flat on the ground.
 """
 
 import warp as wp
 
 from grass_sim.kernels.collide import control_to_vehicle
 from grass_sim.kernels.geometry import gated_blade
-from grass_sim.kernels.types import BladeContacts, COL_ACTIVE, SCALAR_SPRING
+from grass_sim.kernels.recovery import (
+    damaged_stiffness,
+    lodge_after_contact,
+    RecoveryParams,
+    SlowBlades,
+)
+from grass_sim.kernels.types import BladeContacts, COL_ACTIVE, SCALAR_SPRING, SCALAR_TIME
 
 wp.set_module_options({'enable_backward': False})
 
@@ -115,7 +123,9 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
                   mesh_ids: wp.array(dtype=wp.uint64), control: wp.array2d(dtype=wp.float32),
                   mesh_lo: wp.array(dtype=wp.vec3), mesh_hi: wp.array(dtype=wp.vec3),
                   inside_dist: float, settle_eps: float, moving: wp.array(dtype=wp.int32),
-                  gate: wp.array(dtype=wp.int32), use_gate: int):
+                  gate: wp.array(dtype=wp.int32), use_gate: int, slow: SlowBlades,
+                  prof: RecoveryParams, vehicle_load: wp.array(dtype=wp.vec3),
+                  hit_count: wp.array(dtype=wp.int32), blade_area: float):
     """Bend reached blades (eqs. 10-13), spring the others back, update lodging.
 
     Reached blades leave with gen = -1 (unreached again), so the next step starts clean.
@@ -150,7 +160,8 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
     base = wp.vec3(0.0, 0.0, 0.0)
     if reached:
         base = bend_base(root, nodes[segments, b], contacts.force[b], contacts.num[b], travel,
-                         bend_gain / stiffness[b])
+                         bend_gain / (stiffness[b] * damaged_stiffness(
+                             b, slow, prof, step_scalars[SCALAR_TIME])))
     prev = root
     flat = int(0)
     fall = wp.vec3(1.0, 0.0, 0.0)
@@ -176,11 +187,11 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
         nodes[k, b] = v
         prev = v
     if reached or flat != 0:
-        d = wp.normalize(prev - root)
-        r0 = rest_dir[b]
-        cand = wp.normalize((1.0 - plasticity) * r0 + plasticity * d)
-        if cand[2] < rest[2]:
-            lodge[b] = cand
+        # Lodging past the yield, per-pass severity, damage (`kernels.recovery`).
+        lodge[b] = lodge_after_contact(b, g0, wp.normalize(prev - root), rest_dir[b], rest,
+                                       plasticity, contacts, slow, prof,
+                                       step_scalars[SCALAR_TIME], control, vehicle_load,
+                                       hit_count, blade_area, b // blades_per_patch)
         moving[b // blades_per_patch] = 1
     else:
         if wp.length(prev - (root + (float(segments) * seg) * rest)) < settle_eps:

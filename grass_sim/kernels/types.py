@@ -40,6 +40,9 @@ CONTROL_WIDTH = 30
 SCALAR_SPRING = wp.constant(0)
 """Column of the step-scalars row (the control array's last row): the spring-back factor
 1 - exp(-dt / spring_tau), dimensionless."""
+SCALAR_TIME = wp.constant(1)
+"""Column of the step-scalars row: the simulation time at the end of the step [s] (float32:
+the slow model's clock, `kernels.recovery`)."""
 
 BOX_PAD = wp.constant(1.0e-5)
 """Padding of each placed tree box's map-frame AABB [m] (`place_boxes`): float32 rounding of

@@ -42,7 +42,7 @@ class HostStep:
         # empty touches no blade either), so the masks can come from the placed boxes.
         reaching = [c for c in controls
                     if not self.cull or self._culler.root_reaches_field(c)]
-        self.write_controls(reaching, dt)
+        self.write_controls(reaching, dt, state.time + dt)
         self._placed.clear()
         self._keep_bounds(state)
         contact = np.zeros(self._patch_shape, dtype=bool)
@@ -143,6 +143,10 @@ class HostStep:
         if near is not None:
             hit = self._patch_hit.numpy().reshape(self._patch_shape) != 0
             self._patch_hit.zero_()
+            hit_ids = np.flatnonzero(hit.ravel())
+            self._hit_listed.fill_(int(hit_ids.size))
+            self.count_hits(state, sched.upload(hit_ids, 'hits'), hit_ids.size,
+                            self._hit_listed, 0)
             domain = dilate(hit if overlap else _pushing(hit, moving, masks), reach)
             if self.blade_level is not None:
                 domain &= self.blade_level

@@ -40,7 +40,7 @@ class ResidentStep:
         state.time += dt
         moving = [c for c in controls if self._culler.root_reaches_field(c)]
         stats.generations = self.generations(self.contact_speeds(moving))
-        self.write_controls(moving, dt)
+        self.write_controls(moving, dt, state.time)
         if not model.device.startswith('cuda'):
             self._resident_launches(state, stats.generations)
         else:
@@ -91,6 +91,7 @@ class ResidentStep:
         wp.launch(mark_domain, dim=count, inputs=[
             self._patch_hit, radius, px, py, state.unsettled_dev, self._active, counts, nveh,
             domain, active], device=model.device)
+        self.count_hits(state, domain, count, counts, nveh)
         self.propagate(state, domain, count, generations, gate=self._listed(nveh))
         self.deform(state, active, count, 0.0, gate=self._listed(nveh + 1))
         wp.launch(finish_patches, dim=count, inputs=[self._moving, self._active,

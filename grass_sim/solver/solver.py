@@ -29,8 +29,15 @@ from grass_sim.kernels.deform import deform_blades
 from grass_sim.kernels.geometry import GATE_MASK, GATE_NONE
 from grass_sim.kernels.guard import find_nonfinite, restore_blades
 from grass_sim.kernels.propagate import propagate_frontier, propagate_generation
+from grass_sim.kernels.recovery import (
+    CONTACT_FLOOR,
+    count_hits,
+    patch_slow_maps,
+    recover_patches,
+    RecoveryParams,
+)
 from grass_sim.kernels.trampling import mark_listed, patch_flattened
-from grass_sim.kernels.types import CONTROL_WIDTH, ObbTreeArrays, SCALAR_SPRING
+from grass_sim.kernels.types import CONTROL_WIDTH, ObbTreeArrays, SCALAR_SPRING, SCALAR_TIME
 from grass_sim.solver.host_step import HostStep
 from grass_sim.solver.resident_step import ResidentStep
 from grass_sim.solver.scheduling import Scheduler
@@ -48,7 +55,7 @@ n of a device-built list (`SolverTrample._listed`)."""
 KERNEL_MODULES = ('grass_sim.kernels.collide', 'grass_sim.kernels.culling',
                   'grass_sim.kernels.propagate', 'grass_sim.kernels.deform',
                   'grass_sim.kernels.trampling', 'grass_sim.kernels.resident',
-                  'grass_sim.kernels.guard')
+                  'grass_sim.kernels.guard', 'grass_sim.kernels.recovery')
 
 
 class SolverTrample(HostStep, ResidentStep):
@@ -128,6 +135,16 @@ class SolverTrample(HostStep, ResidentStep):
         self._touched_count = wp.zeros(1, dtype=wp.int32, device=d)
         self._bad = wp.zeros(count, dtype=wp.int32, device=d)
         self._bad_count = wp.zeros(1, dtype=wp.int32, device=d)
+        # The slow model (`kernels.recovery`): per vehicle (mass, tracked, floor area) and this
+        # step's count of directly hit blades (the contact area), the ground area per blade.
+        self._vehicle_load = wp.array(
+            [(m.mass_kg, float(m.tracked),
+              CONTACT_FLOOR * float((m.hi[0] - m.lo[0]) * (m.hi[1] - m.lo[1]))) for m in v]
+            or [(1.0, 0.0, 1.0)], dtype=wp.vec3, device=d)
+        self._hit_count = wp.zeros(rows, dtype=wp.int32, device=d)
+        self._hit_listed = wp.zeros(1, dtype=wp.int32, device=d)
+        self._blade_area = model.config.cell_size ** 2 / model.config.blades_per_cell
+        self._profiles: dict = {}
 
     def _launch(self, kernel, patches: wp.array, count: int, inputs: list,
                 gate: Gate = None) -> None:
@@ -179,6 +196,7 @@ class SolverTrample(HostStep, ResidentStep):
         """
         resident = self.resident and self.blade_level is None and self.cull
         self.cache(state).last_resident = resident
+        self.recover(state, state.time + dt)
         if resident:
             return self.step_resident(state, controls, dt)
         return self._host_step(state, controls, dt)
@@ -281,13 +299,15 @@ class SolverTrample(HostStep, ResidentStep):
             return list(gate)
         return [gate, GATE_MASK]
 
-    def write_controls(self, active: list[VehicleControl], dt: float) -> None:
-        """Put this step's vehicle inputs and dt into the device control array."""
+    def write_controls(self, active: list[VehicleControl], dt: float, now: float = 0.0) -> None:
+        """Put this step's vehicle inputs, dt and the time at its end (now [s], the slow
+        model's clock) into the device control array."""
         rows = self._control_rows
         rows[:] = 0.0
         for c in active:
             rows[c.index] = control_row(c)
         rows[-1, SCALAR_SPRING] = 1.0 - math.exp(-dt / self.config.spring_tau)
+        rows[-1, SCALAR_TIME] = now
         self._copy_controls()
 
     def _set_row(self, control: VehicleControl) -> None:
@@ -421,7 +441,73 @@ class SolverTrample(HostStep, ResidentStep):
                 self._scalars, cfg.plasticity, cfg.ground_clearance,
                 int(cfg.precision >= EXACT_DEPTH), len(model.vehicles),
                 self._mesh_ids, self._control, self._mesh_lo, self._mesh_hi,
-                1.5 * model.max_length, SETTLE_EPS, self._moving, *self._gate_args(gate)]
+                1.5 * model.max_length, SETTLE_EPS, self._moving, *self._gate_args(gate),
+                self.cache(state).slow, self.recovery_params(), self._vehicle_load,
+                self._hit_count, self._blade_area]
+
+    # -- the slow model ----------------------------------------------------------------------
+
+    def recovery_params(self) -> RecoveryParams:
+        """The current profile as the kernels take it (one struct per profile)."""
+        profile = self.config.recovery
+        params = self._profiles.get(profile)
+        if params is None:
+            params = RecoveryParams()
+            for key, value in profile.kernel_values().items():
+                setattr(params, key, float(value))
+            params = self._profiles[profile] = params
+        return params
+
+    def count_hits(self, state: GrassState, patches: wp.array, capacity: int,
+                   count: wp.array, slot: int) -> None:
+        """Count each vehicle's directly hit blades in the first count[slot] listed patches
+        (after the collision, before the deformation): the contact area of its ground
+        pressure. One thread a patch, in one launch on the calling thread."""
+        self._hit_count.zero_()
+        if not capacity:
+            return
+        rest = [self.model.layout.blades_per_patch, self.cache(state).contacts, self._hit_count]
+        if self._cpu:                   # a recorded launch: little Python work per step
+            self._sched.launches.launch(count_hits, 'hits', capacity, [patches, count, slot],
+                                        rest)
+        else:
+            wp.launch(count_hits, dim=capacity, inputs=[patches, count, slot, *rest],
+                      device=self.model.device)
+
+    def recover(self, state: GrassState, now: float, *, force: bool = False) -> None:
+        """Bring re-erection up to simulation time now [s] on the recovering patches
+        (`kernels.recovery.recover_patches`); without `force` only once `update_interval_s`
+        has passed since the last time. Upright untouched patches are not visited."""
+        cache = self.cache(state)
+        if not force and now - cache.recovered_at < self.config.recovery.update_interval_s:
+            return
+        cache.recovered_at = now
+        model = self.model
+        if self._cpu:
+            ids = np.flatnonzero(state.recovering.numpy())
+            if ids.size == 0:
+                return
+            patches, dim, use_list = self._sched.upload(ids, 'recover'), ids.size, 1
+        else:
+            patches, dim, use_list = self._no_gate, model.layout.patch_count, 0
+        wp.launch(recover_patches, dim=dim, inputs=[
+            patches, use_list, model.layout.blades_per_patch, model.segments, state.nodes,
+            model.length, model.rest_dir, state.lodge, cache.slow, self.recovery_params(),
+            float(now), cache.stale, cache.bounds_valid], device=model.device)
+        cache.stale_any = True
+        cache.collided.clear()          # blades may have moved: no collision is reused
+
+    def slow_maps(self, state: GrassState) -> tuple[np.ndarray, np.ndarray]:
+        """Per patch at the state's time: (mean damage D in [0, 1], hours since the latest
+        direct contact or -1 never), each (P,) float32 (one thread a patch)."""
+        model = self.model
+        count = model.layout.patch_count
+        damage = wp.empty(count, dtype=wp.float32, device=model.device)
+        age = wp.empty(count, dtype=wp.float32, device=model.device)
+        wp.launch(patch_slow_maps, dim=count, inputs=[
+            model.layout.blades_per_patch, self.cache(state).slow, self.recovery_params(),
+            float(state.time), damage, age], device=model.device)
+        return damage.numpy(), age.numpy()
 
 
 

@@ -7,6 +7,7 @@ solver kept of another state, or of this state's earlier blades, can leak into i
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+import math
 import weakref
 
 import numpy as np
@@ -14,6 +15,7 @@ import warp as wp
 
 from grass_sim.core.model import GrassModel
 from grass_sim.core.state import GrassState
+from grass_sim.kernels.recovery import SlowBlades
 from grass_sim.kernels.types import BladeContacts
 
 
@@ -39,6 +41,10 @@ class SolverCache:
     contacts: BladeContacts
     """The state's contact buffers as the kernels take them, one instance for the state's
     lifetime (recorded launches replay it; a new one would be recorded anew)."""
+    slow: SlowBlades | None = None
+    """The state's slow arrays as the kernels take them (one instance for its lifetime)."""
+    recovered_at: float = -math.inf
+    """Simulation time [s] up to which the re-erection was last brought (`recover`)."""
     bounds_kept: bool = False
     """False until the host step first keeps boxes (and after a step that moved blades
     without keeping them): then every box is dropped before use."""
@@ -76,7 +82,7 @@ def cache_of(state: GrassState, model: GrassModel, solver: object) -> SolverCach
         bounds_hi=wp.zeros(count, dtype=wp.vec3, device=d),
         bounds_valid=wp.zeros(count, dtype=wp.int32, device=d),
         stale=cache.stale if inherit else wp.zeros(count, dtype=wp.int32, device=d),
-        contacts=contacts_of(state),
+        contacts=contacts_of(state), slow=slow_of(state),
         stale_any=inherit and cache.stale_any)
     state.solver_cache = new
     return new
@@ -92,3 +98,15 @@ def contacts_of(state: GrassState) -> BladeContacts:
     contacts.hit_vehicle = state.hit_vehicle
     contacts.travel_dir = state.travel_dir
     return contacts
+
+
+def slow_of(state: GrassState) -> SlowBlades:
+    """A struct of `state`'s slow arrays (the arrays themselves, not copies)."""
+    slow = SlowBlades()
+    slow.lodged = state.lodged
+    slow.damage = state.damage
+    slow.contact_time = state.contact_time
+    slow.passes = state.passes
+    slow.pass_peak = state.pass_peak
+    slow.recovering = state.recovering
+    return slow
