@@ -9,8 +9,11 @@ the viewpoint fixed 2 m off the field's south edge looking north (90 degree fiel
 for each precision 0..6 and `exact` the milliseconds per step (simulation only, no drawing) and
 the blades it marks touched (hit, `state.num > 0`, the union over the run) against `exact`:
 `touched_vs_exact` = touched / touched at exact, `exact_recall` = share of exact's touched blades
-that this precision touches too. Quick mode: a 6 m x 6 m field at 256 blades per cell (9,216
-blades, 128 steps per precision).
+that this precision touches too, and `max_penetration_m`, the worst depth [m] of a blade point
+(vertices and 8 points along each segment) inside the tank, measured on the host
+(`grass_sim.bench.penetration`, independent of the kernels) every `PENETRATION_EVERY` steps
+while the tank is over the field (not timed). Quick mode: a 6 m x 6 m field at 256 blades per
+cell (9,216 blades, 128 steps per precision).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import math
 
 import numpy as np
 
+from grass_sim.bench.penetration import max_penetration
 from grass_sim.bench.registry import scenario, summarize
 from grass_sim.config import EXACT_DEPTH, FieldConfig, precision_name, SolverConfig, VehicleSpec
 from grass_sim.core.control import VehiclePose
@@ -33,6 +37,8 @@ DT = 0.02
 """Step [s]."""
 TANK_HALF_LENGTH = 3.6
 """Half the built-in tank's length, muzzle included [m]."""
+PENETRATION_EVERY = 16
+"""Steps between two penetration measurements (`max_penetration_m`)."""
 
 
 def table1_field(quick: bool) -> FieldConfig:
@@ -42,19 +48,24 @@ def table1_field(quick: bool) -> FieldConfig:
     return FieldConfig(size=(16.0, 16.0), blades_per_cell=1024)
 
 
-def drive_through(sim, warmup: int = 5) -> tuple[list[float], np.ndarray]:
-    """The fixed path, edge to edge; (per-step wall times [ms] after warmup, touched blades)."""
+def drive_through(sim, warmup: int = 5) -> tuple[list[float], np.ndarray, float]:
+    """The fixed path, edge to edge; (per-step wall times [ms] after warmup, touched blades,
+    worst penetration [m] of the steps measured while the tank overlaps the field)."""
     half = 0.5 * sim.field.size[0] + TANK_HALF_LENGTH
     steps = int(math.ceil(2.0 * half / (SPEED * DT)))
     touched = np.zeros(sim.model.blade_count, dtype=bool)
     times = []
+    worst = 0.0
     for k in range(steps + 1):
-        pose = VehiclePose.from_xy_yaw(-half + SPEED * DT * k, 0.0, 0.0, speed=SPEED)
+        x = -half + SPEED * DT * k
+        pose = VehiclePose.from_xy_yaw(x, 0.0, 0.0, speed=SPEED)
         report = sim.step({name: pose for name in sim.vehicle_names}, DT)
         touched |= sim.state.num.numpy() > 0
         if k >= warmup:
             times.append(report.step_ms)
-    return times, touched
+        if k % PENETRATION_EVERY == 0 and abs(x - sim.field.center[0]) < half:
+            worst = max(worst, max_penetration(sim, sim.solver_config.ground_clearance))
+    return times, touched, worst
 
 
 @scenario('paper_table1')
@@ -74,13 +85,14 @@ def bench_paper_table1(device: str, quick: bool) -> list[dict]:
     exact = runs[EXACT_DEPTH][1]
     rows = []
     for depth in DEPTHS:
-        times, touched = runs[depth]
+        times, touched, worst = runs[depth]
         name = precision_name(depth)
         extra = {'precision': 'exact' if depth >= EXACT_DEPTH else depth,
                  'touched_blades': int(touched.sum()),
                  'touched_vs_exact': round(float(touched.sum()) / max(1, int(exact.sum())), 4),
                  'exact_recall': round(float((touched & exact).sum()) / max(1, int(exact.sum())),
                                        4),
+                 'max_penetration_m': round(worst, 5),
                  'lod': True}
         if depth in PAPER_FPS:
             extra['paper_fps'] = PAPER_FPS[depth]

@@ -29,7 +29,8 @@ class VehicleModel:
     """Device arrays of the tree and the mesh id, as the collide kernels take them (one
     instance per vehicle: recorded launches replay it)."""
     mesh: wp.Mesh
-    """Warp mesh of the triangles (winding numbers on) for the exact-mode inside test."""
+    """Warp mesh of the triangles (vehicle frame): exact-mode collision and the inside test
+    (`kernels.penetration`)."""
     lo: np.ndarray
     """Lower corner of the mesh's bounding box, (3,) vehicle frame [m]."""
     hi: np.ndarray
@@ -60,7 +61,7 @@ def _vehicle_model(spec: VehicleSpec, device: str) -> VehicleModel:
     axes = np.ascontiguousarray(tree.axes, dtype=np.float32)
     points = wp.array(np.asarray(mesh.vertices, np.float32), dtype=wp.vec3, device=device)
     indices = wp.array(np.asarray(mesh.faces, np.int32).ravel(), dtype=wp.int32, device=device)
-    wmesh = wp.Mesh(points=points, indices=indices, support_winding_number=True)
+    wmesh = wp.Mesh(points=points, indices=indices)
     arrays = ObbTreeArrays()
     arrays.vehicle_center = wp.array(tree.center, dtype=wp.vec3, device=device)
     arrays.vehicle_axes = wp.array(axes, dtype=wp.mat33, device=device)

@@ -13,15 +13,16 @@ Blades reached this step (gen >= 0) bend under their force:
 Every other blade of the listed patches springs back toward its lodged rest pose (a straight
 blade along `lodge`) by the factor alpha = 1 - exp(-dt / tau), with the same length-preserving
 walk. A blade that was reached keeps `plasticity` of its tilt as lodging (`lodge` leans further,
-never back: slow recovery is a later model). No vertex goes below `clearance`. In exact mode a
-vertex found inside a vehicle mesh lays the rest of the blade flat on the ground.
+never back: slow recovery is a later model). No vertex goes below `clearance`. A blade left
+with a point inside a vehicle mesh is pressed down to the ground (`penetration.press_out`) and
+lodges like a hit blade.
 """
 
 import warp as wp
 
-from grass_sim.kernels.collide import control_to_vehicle
 from grass_sim.kernels.geometry import gated_blade
-from grass_sim.kernels.types import BladeContacts, COL_ACTIVE, SCALAR_SPRING
+from grass_sim.kernels.penetration import press_out
+from grass_sim.kernels.types import BladeContacts, SCALAR_SPRING
 
 wp.set_module_options({'enable_backward': False})
 
@@ -60,29 +61,6 @@ def place_vertex(prev: wp.vec3, target: wp.vec3, seg: float, clearance: float,
 
 
 @wp.func
-def inside_vehicle(p: wp.vec3, vehicle_count: int, mesh_ids: wp.array(dtype=wp.uint64),
-                   control: wp.array2d(dtype=wp.float32), lo: wp.array(dtype=wp.vec3),
-                   hi: wp.array(dtype=wp.vec3), max_dist: float) -> bool:
-    """Is map-frame point p inside any vehicle's (watertight) mesh?
-
-    Only points within max_dist [m] of the surface are classified (a blade vertex cannot be
-    deeper inside a vehicle than a blade is long); the bound keeps the closest-point search short.
-    """
-    for i in range(vehicle_count):
-        if control[i, COL_ACTIVE] == 0.0:
-            continue
-        q = wp.transform_point(control_to_vehicle(control, i), p)
-        a = lo[i]
-        c = hi[i]
-        if q[0] > a[0] and q[1] > a[1] and q[2] > a[2] and q[0] < c[0] and q[1] < c[1] \
-                and q[2] < c[2]:
-            r = wp.mesh_query_point_sign_winding_number(mesh_ids[i], q, max_dist)
-            if r.result and r.sign < 0.0:
-                return True
-    return False
-
-
-@wp.func
 def bend_base(a: wp.vec3, tip: wp.vec3, f: wp.vec3, count: int, travel: wp.vec3,
               scale: float) -> wp.vec3:
     """Eq. 10 base offset [m] for force f on blade root a, tip `tip`, `count` hit segments."""
@@ -103,6 +81,19 @@ def bend_base(a: wp.vec3, tip: wp.vec3, f: wp.vec3, count: int, travel: wp.vec3,
     return (mag / float(wp.max(count, 1))) * scale * n_hat
 
 
+@wp.func
+def lodge_pressed(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int,
+                  rest_dir: wp.array(dtype=wp.vec3), lodge: wp.array(dtype=wp.vec3),
+                  plasticity: float):
+    """A bent blade keeps `plasticity` of its tilt as lodging, leaning further, never back."""
+    root = nodes[0, b]
+    d = wp.normalize(nodes[segments, b] - root)
+    r0 = rest_dir[b]
+    cand = wp.normalize((1.0 - plasticity) * r0 + plasticity * d)
+    if cand[2] < lodge[b][2]:
+        lodge[b] = cand
+
+
 @wp.kernel
 def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_patch: int,
                   nodes: wp.array2d(dtype=wp.vec3), segments: int,
@@ -114,7 +105,7 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
                   plasticity: float, clearance: float, exact: int, vehicle_count: int,
                   mesh_ids: wp.array(dtype=wp.uint64), control: wp.array2d(dtype=wp.float32),
                   mesh_lo: wp.array(dtype=wp.vec3), mesh_hi: wp.array(dtype=wp.vec3),
-                  inside_dist: float, settle_eps: float, moving: wp.array(dtype=wp.int32),
+                  near_margin: float, settle_eps: float, moving: wp.array(dtype=wp.int32),
                   gate: wp.array(dtype=wp.int32), use_gate: int):
     """Bend reached blades (eqs. 10-13), spring the others back, update lodging.
 
@@ -122,8 +113,13 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
 
     A blade in contact under zero force (hit by a vehicle standing still: EqF = |V| EqN = 0,
     eq. 7) is held: eq. 10 moves it by nothing, so it keeps its pose and lodging to the bit
-    (not re-projected by eq. 13 each step). Exact precision excepted, where a blade inside the
-    mesh still falls flat.
+    (not re-projected by eq. 13 each step), unless it is inside the vehicle.
+
+    Every blade bent or springing back, and every held one, is then pressed out of the vehicle
+    meshes (`press_out`: a blade with no point inside is left as it is, to the bit); one pressed
+    lodges like a hit blade. A blade settled on its rest pose is not tested, but at `exact`
+    (there a blade wholly inside a mesh meets no triangle, so it is not hit). near_margin [m]:
+    a blade whose root is further outside a vehicle's mesh box cannot reach the mesh.
 
     A blade springing back whose tip is within settle_eps [m] of its lodged rest pose snaps onto
     it. Every blade whose pose changed marks its patch as moving (`moving[patch] = 1`): a patch
@@ -136,26 +132,33 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
     root = nodes[0, b]
     g0 = contacts.gen[b]
     reached = g0 >= 0
+    rest = lodge[b]
+    seg = length[b] / float(segments)
+    travel = contacts.travel_dir[b]
     if reached:
         contacts.gen[b] = -1    # the contact ends with this step: no generation leaks on
         if g0 == 0 and exact == 0:
             if wp.length_sq(contacts.force[b]) == 0.0:
-                return  # held by a vehicle standing still
-    rest = lodge[b]
-    seg = length[b] / float(segments)
+                # Held by a vehicle standing still, unless inside it.
+                if press_out(nodes, b, segments, seg, clearance, travel, vehicle_count,
+                             mesh_ids, control, mesh_lo, mesh_hi, near_margin) != 0:
+                    lodge_pressed(nodes, b, segments, rest_dir, lodge, plasticity)
+                    moving[b // blades_per_patch] = 1
+                return
     if not reached:
         if nodes[segments, b] == root + (float(segments) * seg) * rest:
-            return  # settled on its lodged pose: the common case in an active patch
-    travel = contacts.travel_dir[b]
+            # Settled on its lodged pose: the common case in an active patch.
+            if exact != 0:
+                if press_out(nodes, b, segments, seg, clearance, travel, vehicle_count,
+                             mesh_ids, control, mesh_lo, mesh_hi, near_margin) != 0:
+                    lodge_pressed(nodes, b, segments, rest_dir, lodge, plasticity)
+                    moving[b // blades_per_patch] = 1
+            return
     base = wp.vec3(0.0, 0.0, 0.0)
     if reached:
         base = bend_base(root, nodes[segments, b], contacts.force[b], contacts.num[b], travel,
                          bend_gain / stiffness[b])
     prev = root
-    flat = int(0)
-    fall = wp.vec3(1.0, 0.0, 0.0)
-    if exact != 0:      # only a blade laid flat inside a vehicle (exact mode) falls this way
-        fall = horizontal_dir(nodes[segments, b] - root, travel)
     for k in range(1, segments + 1):
         v = nodes[k, b]
         target = v
@@ -164,23 +167,13 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
             target = v + (wm * s * s * s / 6.0 + wa * s * s + wb * s + wc) * base
         else:
             target = v + alpha * (root + (float(k) * seg) * rest - v)
-        if flat != 0:
-            target = prev + seg * fall - wp.vec3(0.0, 0.0, 1.0)
         v = place_vertex(prev, target, seg, clearance, travel)
-        if exact != 0 and flat == 0:
-            if inside_vehicle(v, vehicle_count, mesh_ids, control, mesh_lo, mesh_hi,
-                              inside_dist):
-                flat = 1
-                v = place_vertex(prev, prev + 0.1 * seg * fall - wp.vec3(0.0, 0.0, seg), seg,
-                                 clearance, travel)
         nodes[k, b] = v
         prev = v
+    flat = press_out(nodes, b, segments, seg, clearance, travel, vehicle_count, mesh_ids,
+                     control, mesh_lo, mesh_hi, near_margin)
     if reached or flat != 0:
-        d = wp.normalize(prev - root)
-        r0 = rest_dir[b]
-        cand = wp.normalize((1.0 - plasticity) * r0 + plasticity * d)
-        if cand[2] < rest[2]:
-            lodge[b] = cand
+        lodge_pressed(nodes, b, segments, rest_dir, lodge, plasticity)
         moving[b // blades_per_patch] = 1
     else:
         if wp.length(prev - (root + (float(segments) * seg) * rest)) < settle_eps:

@@ -40,6 +40,15 @@ the moved box never lets a segment that meets the box miss its AABB."""
 SLAB_EPS = wp.constant(1.0e-9)
 """Below this |component| a segment direction counts as parallel to a slab [m]
 (`geometry.slab_hits`); also the floor of the triangle test's scale."""
+PRESS_SLACK = wp.constant(1.0e-4)
+"""Height above the ground clearance [m] below which no point counts as inside a vehicle
+(`kernels.penetration`): the ground bounds the vehicle, and a blade lying at the clearance is
+pressed as far as it can go, even under a mesh whose bottom reaches the ground. The slack
+absorbs the float32 rounding of a vertex placed at the clearance."""
+CROSS_STEP = wp.constant(1.0e-5)
+"""Step past a surface crossing [m] before the next ray query (`kernels.penetration`): the
+same surface is not counted twice, and a crossing on an edge shared by two triangles counts
+once."""
 TRIANGLE_TOL = wp.constant(1.0e-7)
 """Barycentric and segment-parameter slack of the segment-triangle test, dimensionless: hits
 on an edge or an end point count."""

@@ -114,6 +114,9 @@ class SolverTrample(HostStep, ResidentStep):
         """Optional (patches_y, patches_x) bool mask of patches simulated as blades; None = all.
         Patches outside it are left to the level-of-detail layer (billboards)."""
         self.last_stats = StepStats()
+        self.press_out = True
+        """Press blades out of the vehicle meshes after the bending (`kernels.penetration`);
+        False only to compare against a step without it (tests)."""
         # The state guard (`repair`): per-patch flags and a count of the patches found with
         # non-finite blades.
         self._touched_count = wp.zeros(1, dtype=wp.int32, device=d)
@@ -379,7 +382,7 @@ class SolverTrample(HostStep, ResidentStep):
                 self.cache(state).contacts, state.lodge,
                 cfg.bend_gain, cfg.weight_m, cfg.weight_a, cfg.weight_b, cfg.weight_c,
                 self._scalars, cfg.plasticity, cfg.ground_clearance,
-                int(cfg.precision >= EXACT_DEPTH), len(model.vehicles),
+                int(cfg.precision >= EXACT_DEPTH), len(model.vehicles) if self.press_out else 0,
                 self._mesh_ids, self._control, self._mesh_lo, self._mesh_hi,
                 1.5 * model.max_length, SETTLE_EPS, self._moving, *self._gate_args(gate)]
 
