@@ -115,11 +115,14 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
     eq. 7) is held: eq. 10 moves it by nothing, so it keeps its pose and lodging to the bit
     (not re-projected by eq. 13 each step), unless it is inside the vehicle.
 
-    Every blade bent or springing back, and every held one, is then pressed out of the vehicle
-    meshes (`press_out`: a blade with no point inside is left as it is, to the bit); one pressed
-    lodges like a hit blade. A blade settled on its rest pose is not tested, but at `exact`
-    (there a blade wholly inside a mesh meets no triangle, so it is not hit). near_margin [m]:
-    a blade whose root is further outside a vehicle's mesh box cannot reach the mesh.
+    Every blade bent (reached) or held is then pressed out of the vehicle meshes (`press_out`:
+    a blade with no point inside is left as it is, to the bit); one pressed lodges like a hit
+    blade. At numeric precisions a blade inside a mesh is inside a terminal box of the tree, so
+    it is hit: blades springing back are not tested (one that rises into a vehicle is hit, and
+    pressed, the next step; a step's rise under a track is a few millimetres, measured).
+    At `exact` every blade near a vehicle is, settled ones too: there a blade wholly inside a
+    mesh meets no triangle, so it is not hit. near_margin [m]: a blade whose root is further
+    outside a vehicle's mesh box cannot reach the mesh.
 
     A blade springing back whose tip is within settle_eps [m] of its lodged rest pose snaps onto
     it. Every blade whose pose changed marks its patch as moving (`moving[patch] = 1`): a patch
@@ -170,8 +173,10 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
         v = place_vertex(prev, target, seg, clearance, travel)
         nodes[k, b] = v
         prev = v
-    flat = press_out(nodes, b, segments, seg, clearance, travel, vehicle_count, mesh_ids,
-                     control, mesh_lo, mesh_hi, near_margin)
+    flat = int(0)
+    if reached or exact != 0:
+        flat = press_out(nodes, b, segments, seg, clearance, travel, vehicle_count, mesh_ids,
+                         control, mesh_lo, mesh_hi, near_margin)
     if reached or flat != 0:
         lodge_pressed(nodes, b, segments, rest_dir, lodge, plasticity)
         moving[b // blades_per_patch] = 1

@@ -117,6 +117,11 @@ def first_inside(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, cleara
     plane = clearance + PRESS_SLACK
     first = int(0)
     root = nodes[0, b]
+    top = root[2]
+    for k in range(1, segments + 1):
+        top = wp.max(top, nodes[k, b][2])
+    if top <= plane:
+        return 0                # a blade flat at the clearance: nothing of it can count
     for i in range(vehicle_count):
         if control[i, COL_ACTIVE] == 0.0:
             continue
@@ -127,8 +132,26 @@ def first_inside(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, cleara
         if a[0] < bl[0] - margin or a[1] < bl[1] - margin or a[2] < bl[2] - margin \
                 or a[0] > bh[0] + margin or a[1] > bh[1] + margin or a[2] > bh[2] + margin:
             continue
+        # Broad phase: the blade's box against the triangles' boxes (Warp's mesh BVH, one
+        # query). With no triangle near, no segment crosses the surface: every point of the
+        # blade has the root's winding number.
+        blo = a
+        bhi = a
+        for k in range(1, segments + 1):
+            c = wp.transform_point(xf, nodes[k, b])
+            blo = wp.min(blo, c)
+            bhi = wp.max(bhi, c)
+        if blo[0] > bh[0] or blo[1] > bh[1] or blo[2] > bh[2] or bhi[0] < bl[0] \
+                or bhi[1] < bl[1] or bhi[2] < bl[2]:
+            continue
         mesh = mesh_ids[i]
         w = winding_below(mesh, a, bl[2])
+        face = int(0)
+        near = wp.mesh_query_aabb(mesh, blo, bhi)
+        if not wp.mesh_query_next(near, face):
+            if w > 0:
+                first = 1
+            continue
         za = root[2]
         last = segments
         if first > 0:
