@@ -58,7 +58,9 @@ def test_same_seed_same_inputs_bit_identical(sims, precision):
         runs.append(snapshot(sim))
     moved = np.abs(runs[0]['nodes'] - new_state(sims[0].model).nodes.numpy()).max()
     assert moved > 0.1, 'the drive should bend grass'
-    assert most >= 4096, 'launches this large are split over the two threads'
+    # Shares hold at least SHARE_MIN (1,024) blades: 2,048 already split over two threads (at
+    # exact, blades pressed out of the tank settle on the ground: about 4,000 deform at most).
+    assert most >= 2048, 'launches this large are split over the two threads'
     for other in runs[1:]:
         for key in runs[0]:
             assert np.array_equal(runs[0][key], other[key]), key

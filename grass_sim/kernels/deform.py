@@ -20,9 +20,10 @@ lodges like a hit blade.
 
 import warp as wp
 
+from grass_sim.kernels.collide import control_to_vehicle
 from grass_sim.kernels.geometry import gated_blade
-from grass_sim.kernels.penetration import press_out
-from grass_sim.kernels.types import BladeContacts, SCALAR_SPRING
+from grass_sim.kernels.penetration import press_out, segment_inside, winding_below
+from grass_sim.kernels.types import BladeContacts, COL_ACTIVE, PRESS_SLACK, SCALAR_SPRING
 
 wp.set_module_options({'enable_backward': False})
 
@@ -58,6 +59,43 @@ def place_vertex(prev: wp.vec3, target: wp.vec3, seg: float, clearance: float,
             v = prev + seg * h
             v = wp.vec3(v[0], v[1], wp.max(v[2], clearance))
     return v
+
+
+@wp.func
+def spring_enters(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, rest: wp.vec3,
+                  seg: float, alpha: float, clearance: float, travel: wp.vec3,
+                  vehicle_count: int, mesh_ids: wp.array(dtype=wp.uint64),
+                  control: wp.array2d(dtype=wp.float32), lo: wp.array(dtype=wp.vec3),
+                  hi: wp.array(dtype=wp.vec3), margin: float) -> bool:
+    """Would this step's spring-back (the walk of `deform_blades`, not written) carry blade b
+    into a vehicle mesh above the clearance plane (`kernels.penetration`)? Map frame [m]."""
+    plane = clearance + PRESS_SLACK
+    root = nodes[0, b]
+    for i in range(vehicle_count):
+        if control[i, COL_ACTIVE] == 0.0:
+            continue
+        xf = control_to_vehicle(control, i)
+        a = wp.transform_point(xf, root)
+        bl = lo[i]
+        bh = hi[i]
+        if a[0] < bl[0] - margin or a[1] < bl[1] - margin or a[2] < bl[2] - margin \
+                or a[0] > bh[0] + margin or a[1] > bh[1] + margin or a[2] > bh[2] + margin:
+            continue
+        mesh = mesh_ids[i]
+        w = winding_below(mesh, a, bl[2])
+        prev = root
+        for k in range(1, segments + 1):
+            v = nodes[k, b]
+            v = place_vertex(prev, v + alpha * (root + (float(k) * seg) * rest - v), seg,
+                             clearance, travel)
+            c = wp.transform_point(xf, v)
+            r = segment_inside(mesh, a, c, w, prev[2], v[2], plane)
+            if r[0] != 0:
+                return True
+            w = r[1]
+            a = c
+            prev = v
+    return False
 
 
 @wp.func
@@ -113,16 +151,19 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
 
     A blade in contact under zero force (hit by a vehicle standing still: EqF = |V| EqN = 0,
     eq. 7) is held: eq. 10 moves it by nothing, so it keeps its pose and lodging to the bit
-    (not re-projected by eq. 13 each step), unless it is inside the vehicle.
+    (not re-projected by eq. 13 each step).
 
-    Every blade bent (reached) or held is then pressed out of the vehicle meshes (`press_out`:
-    a blade with no point inside is left as it is, to the bit); one pressed lodges like a hit
-    blade. At numeric precisions a blade inside a mesh is inside a terminal box of the tree, so
-    it is hit: blades springing back are not tested (one that rises into a vehicle is hit, and
-    pressed, the next step; a step's rise under a track is a few millimetres, measured).
-    At `exact` every blade near a vehicle is, settled ones too: there a blade wholly inside a
-    mesh meets no triangle, so it is not hit. near_margin [m]: a blade whose root is further
-    outside a vehicle's mesh box cannot reach the mesh.
+    Every blade bent (reached) is then pressed out of the vehicle meshes (`press_out`: a blade
+    with no point inside is left as it is, to the bit); one pressed lodges like a hit blade. A
+    held blade is not (a vehicle standing still moves no grass, eq. 7; grass under a vehicle
+    that has never moved stays as it was until the vehicle moves). A blade springing back
+    stays where it is (its patch kept active) if this step's spring-back would carry it into a
+    vehicle (`spring_enters`): grass under a standing vehicle stays down instead of rising and
+    being pressed again every step. At `exact` a settled
+    blade near a vehicle is tested too: there a blade wholly inside a mesh meets no triangle, so
+    it is not hit (at numeric precisions it is inside a terminal box, so it is hit).
+    near_margin [m]: a blade whose root is further outside a vehicle's mesh box cannot reach
+    the mesh.
 
     A blade springing back whose tip is within settle_eps [m] of its lodged rest pose snaps onto
     it. Every blade whose pose changed marks its patch as moving (`moving[patch] = 1`): a patch
@@ -142,12 +183,7 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
         contacts.gen[b] = -1    # the contact ends with this step: no generation leaks on
         if g0 == 0 and exact == 0:
             if wp.length_sq(contacts.force[b]) == 0.0:
-                # Held by a vehicle standing still, unless inside it.
-                if press_out(nodes, b, segments, seg, clearance, travel, vehicle_count,
-                             mesh_ids, control, mesh_lo, mesh_hi, near_margin) != 0:
-                    lodge_pressed(nodes, b, segments, rest_dir, lodge, plasticity)
-                    moving[b // blades_per_patch] = 1
-                return
+                return  # held by a vehicle standing still
     if not reached:
         if nodes[segments, b] == root + (float(segments) * seg) * rest:
             # Settled on its lodged pose: the common case in an active patch.
@@ -156,6 +192,14 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
                              mesh_ids, control, mesh_lo, mesh_hi, near_margin) != 0:
                     lodge_pressed(nodes, b, segments, rest_dir, lodge, plasticity)
                     moving[b // blades_per_patch] = 1
+            return
+    if not reached:
+        if spring_enters(nodes, b, segments, rest, seg, alpha, clearance, travel, vehicle_count,
+                         mesh_ids, control, mesh_lo, mesh_hi, near_margin):
+            # Held down where it lies: springing back would carry it into a vehicle (under a
+            # standing vehicle a pressed blade would otherwise rise and be pressed again). Its
+            # patch stays active, so it springs back once the vehicle has gone.
+            moving[b // blades_per_patch] = 1
             return
     base = wp.vec3(0.0, 0.0, 0.0)
     if reached:
@@ -174,7 +218,7 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
         nodes[k, b] = v
         prev = v
     flat = int(0)
-    if reached or exact != 0:
+    if reached:
         flat = press_out(nodes, b, segments, seg, clearance, travel, vehicle_count, mesh_ids,
                          control, mesh_lo, mesh_hi, near_margin)
     if reached or flat != 0:

@@ -132,9 +132,7 @@ def first_inside(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, cleara
         if a[0] < bl[0] - margin or a[1] < bl[1] - margin or a[2] < bl[2] - margin \
                 or a[0] > bh[0] + margin or a[1] > bh[1] + margin or a[2] > bh[2] + margin:
             continue
-        # Broad phase: the blade's box against the triangles' boxes (Warp's mesh BVH, one
-        # query). With no triangle near, no segment crosses the surface: every point of the
-        # blade has the root's winding number.
+        # The blade's box (vehicle frame) against the mesh's.
         blo = a
         bhi = a
         for k in range(1, segments + 1):
@@ -146,12 +144,6 @@ def first_inside(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, cleara
             continue
         mesh = mesh_ids[i]
         w = winding_below(mesh, a, bl[2])
-        face = int(0)
-        near = wp.mesh_query_aabb(mesh, blo, bhi)
-        if not wp.mesh_query_next(near, face):
-            if w > 0:
-                first = 1
-            continue
         za = root[2]
         last = segments
         if first > 0:
