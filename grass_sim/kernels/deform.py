@@ -156,10 +156,13 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
     Every blade bent (reached) is then pressed out of the vehicle meshes (`press_out`: a blade
     with no point inside is left as it is, to the bit); one pressed lodges like a hit blade. A
     held blade is not (a vehicle standing still moves no grass, eq. 7; grass under a vehicle
-    that has never moved stays as it was until the vehicle moves). A blade springing back
-    stays where it is (its patch kept active) if this step's spring-back would carry it into a
-    vehicle (`spring_enters`): grass under a standing vehicle stays down instead of rising and
-    being pressed again every step. At `exact` a settled
+    that has never moved stays as it was until the vehicle moves). At `exact` a blade springing
+    back stays where it is (its patch kept active) if this step's spring-back would carry it
+    into a vehicle (`spring_enters`). At numeric precisions it is not tested (that would cost
+    a walk and a ray per segment for every springing blade near a vehicle: about 3x the default
+    scene's step, measured): one that rises into a vehicle is inside a terminal box, so it is
+    hit and pressed the next step, or held there by a vehicle standing still (a step's rise
+    under a track is a few millimetres, measured 1-3 mm). At `exact` a settled
     blade near a vehicle is tested too: there a blade wholly inside a mesh meets no triangle, so
     it is not hit (at numeric precisions it is inside a terminal box, so it is hit).
     near_margin [m]: a blade whose root is further outside a vehicle's mesh box cannot reach
@@ -193,7 +196,7 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
                     lodge_pressed(nodes, b, segments, rest_dir, lodge, plasticity)
                     moving[b // blades_per_patch] = 1
             return
-    if not reached:
+    if not reached and exact != 0:
         if spring_enters(nodes, b, segments, rest, seg, alpha, clearance, travel, vehicle_count,
                          mesh_ids, control, mesh_lo, mesh_hi, near_margin):
             # Held down where it lies: springing back would carry it into a vehicle (under a
