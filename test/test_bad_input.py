@@ -212,9 +212,14 @@ def box_sim(tmp_path_factory):
     box.apply_translation((0.0, 0.0, 0.6))
     path = tmp_path_factory.mktemp('box') / 'box.stl'
     box.export(path)
-    return Simulation(FieldConfig(size=(6.0, 4.0), blades_per_cell=64),
-                      [VehicleSpec(name='box', mesh=str(path))], SolverConfig(precision=0),
-                      device='cpu', threads=1)
+    sim = Simulation(FieldConfig(size=(6.0, 4.0), blades_per_cell=64),
+                     [VehicleSpec(name='box', mesh=str(path))], SolverConfig(precision=0),
+                     device='cpu', threads=1)
+    # The blades under the box stand inside it: with the penetration pass on, the first
+    # pushing step lays them under the box, out of its reach (test_penetration.py tests that);
+    # here they must stay under its bottom face, step after step.
+    sim.solver.press_out = False
+    return sim
 
 
 def _speed_under_box(sim):
