@@ -16,7 +16,7 @@ import trimesh
 
 from grass_sim import FieldConfig, Simulation, SolverConfig, VehiclePose, VehicleSpec
 from grass_sim.bench.penetration import max_penetration
-from grass_sim.config import EXACT_DEPTH
+from grass_sim.config import AUTO_DEPTH, EXACT_DEPTH
 from grass_sim.solver.solver import SolverTrample
 from grass_sim.vehicle.tank import tank_parts, TRACK_BOTTOM_Z
 
@@ -24,8 +24,8 @@ FIELD = FieldConfig(size=(3.0, 2.0), blades_per_cell=256)
 CLEARANCE = SolverConfig().ground_clearance
 SAMPLES = 8
 """Points per segment, ends included."""
-PRECISIONS = [3, 5, 8, EXACT_DEPTH]
-"""Every precision from today's default up (add `auto` here when it exists)."""
+PRECISIONS = [AUTO_DEPTH, 3, 5, 8, EXACT_DEPTH]
+"""Every precision from the default (`auto`) up."""
 
 
 def _winding(points: np.ndarray, tris: np.ndarray) -> np.ndarray:

@@ -171,15 +171,7 @@ def _rover_stl(tmp_path) -> str:
     return str(path)
 
 
-NEEDS_HOLD = pytest.mark.xfail(
-    strict=True, reason='auto presses blades only while a segment crosses a box: a blade '
-    'wholly inside a wheel springs back, exact holds it by its inside test (issue 13, "No '
-    'blade left inside", another change); remove once that covers auto')
-
-
-@pytest.mark.parametrize('vehicle', [pytest.param('tank', marks=NEEDS_HOLD),
-                                     pytest.param('rover', marks=NEEDS_HOLD), 'tractor',
-                                     pytest.param('file', marks=NEEDS_HOLD)])
+@pytest.mark.parametrize('vehicle', ['tank', 'rover', 'tractor', 'file'])
 def test_the_default_precision_gives_the_exact_map(vehicle, tmp_path):
     if vehicle == 'tank':
         case = ('builtin:tank', FieldConfig(size=(6.0, 4.0), blades_per_cell=256),

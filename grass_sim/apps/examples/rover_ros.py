@@ -44,8 +44,6 @@ FRAME = 'map'
 CHILD_FRAME = 'rover/base_link'
 VEHICLE = 'rover'
 """The rover's name in grass_node's `vehicles`."""
-PRECISION = 'exact'
-"""grass_node's `precision` for the rover (see `write_node_params`)."""
 ODOM_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 """Reliable, keep last 10 (grass_node subscribes reliable too: `vehicles.rover.qos`)."""
 
@@ -163,10 +161,8 @@ def write_node_params(path: Path, *, mesh: Path, device: str, record: Path | Non
         f'vehicles.{VEHICLE}.mesh': str(mesh),
         'frame_id': FRAME,
         'device': device,
-        # Triangle-exact collision: at the default `auto` (and at depth 3) the 0.33 m wheels
-        # leave only faint tracks (at most ~20 % flattened against ~85 % exact): a blade
-        # wholly inside a wheel's box springs back, exact holds it (its inside test).
-        'precision': PRECISION,
+        # precision: the default, `auto` (boxes no longer than a blade; blades pressed into a
+        # wheel are laid down by the penetration pass), as a user would run it
     }
     if record is not None:
         values['record.path'] = str(record)
