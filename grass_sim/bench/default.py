@@ -65,15 +65,20 @@ def drive_interleaved(sims: list, *, speed: float = 5.0, dt: float = 0.02, steps
 @scenario('dense')
 def bench_dense(device: str, quick: bool) -> list[dict]:
     """Brute-force baseline: the default scene with every blade's segments tested against the
-    OBB tree every step (no cell, patch or kept-box culling); `tested_blades` counts them."""
+    OBB tree every step (no cell, patch or kept-box culling); `tested_blades` counts them.
+    One row at the default precision (`auto`), one at precision 3: each compares with the
+    `default` scenario's row of the same precision."""
     from grass_sim.core.simulation import Simulation
 
     field = FieldConfig(size=(12.0, 12.0)) if quick else FieldConfig()
-    sim = Simulation(field, [VehicleSpec()], SolverConfig(precision=3), device=device,
-                     cull=False)
-    times = drive_straight(sim, steps=5 if quick else 20, warmup=2)
-    return [summarize('dense_baseline_precision3', field.blade_count, sim.device, times,
-                      precision=3, tested_blades=sim.solver.last_stats.contact_blades)]
+    rows = []
+    for label, cfg in (('auto', SolverConfig()), ('precision3', SolverConfig(precision=3))):
+        sim = Simulation(field, [VehicleSpec()], cfg, device=device, cull=False)
+        times = drive_straight(sim, steps=5 if quick else 20, warmup=2)
+        rows.append(summarize(f'dense_baseline_{label}', field.blade_count, sim.device, times,
+                              precision='auto' if label == 'auto' else 3,
+                              tested_blades=sim.solver.last_stats.contact_blades))
+    return rows
 
 
 @scenario('obb_tree')
