@@ -15,21 +15,29 @@ blade along `lodge`) by the factor alpha = 1 - exp(-dt / tau), with the same len
 walk. A directly hit blade whose pass is past the yield severity is lodged (`lodge` set from the
 lodged angle, at most `plasticity` of its tilt) and damaged, and a damaged blade bends more
 (stiffness x (1 - stiffness_loss D)): `kernels.recovery`, constants in `core.recovery`.
-No vertex goes below `clearance`. In exact mode a vertex found inside a vehicle mesh lays the
-rest of the blade flat on the ground.
+No vertex goes below `clearance`. A blade left with a point inside a vehicle mesh is pressed
+down to the ground (`penetration.press_out`); it lodges by the same rule (only a direct hit
+lodges: one pressed without a hit is elastic only).
 """
 
 import warp as wp
 
 from grass_sim.kernels.collide import control_to_vehicle
 from grass_sim.kernels.geometry import gated_blade
+from grass_sim.kernels.penetration import press_out, segment_inside, winding_below
 from grass_sim.kernels.recovery import (
     damaged_stiffness,
     lodge_after_contact,
     RecoveryParams,
     SlowBlades,
 )
-from grass_sim.kernels.types import BladeContacts, COL_ACTIVE, SCALAR_SPRING, SCALAR_TIME
+from grass_sim.kernels.types import (
+    BladeContacts,
+    COL_ACTIVE,
+    PRESS_SLACK,
+    SCALAR_SPRING,
+    SCALAR_TIME,
+)
 
 wp.set_module_options({'enable_backward': False})
 
@@ -68,25 +76,39 @@ def place_vertex(prev: wp.vec3, target: wp.vec3, seg: float, clearance: float,
 
 
 @wp.func
-def inside_vehicle(p: wp.vec3, vehicle_count: int, mesh_ids: wp.array(dtype=wp.uint64),
-                   control: wp.array2d(dtype=wp.float32), lo: wp.array(dtype=wp.vec3),
-                   hi: wp.array(dtype=wp.vec3), max_dist: float) -> bool:
-    """Is map-frame point p inside any vehicle's (watertight) mesh?
-
-    Only points within max_dist [m] of the surface are classified (a blade vertex cannot be
-    deeper inside a vehicle than a blade is long); the bound keeps the closest-point search short.
-    """
+def spring_enters(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, rest: wp.vec3,
+                  seg: float, alpha: float, clearance: float, travel: wp.vec3,
+                  vehicle_count: int, mesh_ids: wp.array(dtype=wp.uint64),
+                  control: wp.array2d(dtype=wp.float32), lo: wp.array(dtype=wp.vec3),
+                  hi: wp.array(dtype=wp.vec3), margin: float) -> bool:
+    """Would this step's spring-back (the walk of `deform_blades`, not written) carry blade b
+    into a vehicle mesh above the clearance plane (`kernels.penetration`)? Map frame [m]."""
+    plane = clearance + PRESS_SLACK
+    root = nodes[0, b]
     for i in range(vehicle_count):
         if control[i, COL_ACTIVE] == 0.0:
             continue
-        q = wp.transform_point(control_to_vehicle(control, i), p)
-        a = lo[i]
-        c = hi[i]
-        if q[0] > a[0] and q[1] > a[1] and q[2] > a[2] and q[0] < c[0] and q[1] < c[1] \
-                and q[2] < c[2]:
-            r = wp.mesh_query_point_sign_winding_number(mesh_ids[i], q, max_dist)
-            if r.result and r.sign < 0.0:
+        xf = control_to_vehicle(control, i)
+        a = wp.transform_point(xf, root)
+        bl = lo[i]
+        bh = hi[i]
+        if a[0] < bl[0] - margin or a[1] < bl[1] - margin or a[2] < bl[2] - margin \
+                or a[0] > bh[0] + margin or a[1] > bh[1] + margin or a[2] > bh[2] + margin:
+            continue
+        mesh = mesh_ids[i]
+        w = winding_below(mesh, a, bl[2])
+        prev = root
+        for k in range(1, segments + 1):
+            v = nodes[k, b]
+            v = place_vertex(prev, v + alpha * (root + (float(k) * seg) * rest - v), seg,
+                             clearance, travel)
+            c = wp.transform_point(xf, v)
+            r = segment_inside(mesh, a, c, w, prev[2], v[2], plane)
+            if r[0] != 0:
                 return True
+            w = r[1]
+            a = c
+            prev = v
     return False
 
 
@@ -122,7 +144,7 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
                   plasticity: float, clearance: float, exact: int, vehicle_count: int,
                   mesh_ids: wp.array(dtype=wp.uint64), control: wp.array2d(dtype=wp.float32),
                   mesh_lo: wp.array(dtype=wp.vec3), mesh_hi: wp.array(dtype=wp.vec3),
-                  inside_dist: float, settle_eps: float, moving: wp.array(dtype=wp.int32),
+                  near_margin: float, settle_eps: float, moving: wp.array(dtype=wp.int32),
                   gate: wp.array(dtype=wp.int32), use_gate: int, slow: SlowBlades,
                   prof: RecoveryParams, vehicle_load: wp.array(dtype=wp.vec3),
                   hit_count: wp.array(dtype=wp.int32), blade_area: float):
@@ -132,8 +154,24 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
 
     A blade in contact under zero force (hit by a vehicle standing still: EqF = |V| EqN = 0,
     eq. 7) is held: eq. 10 moves it by nothing, so it keeps its pose and lodging to the bit
-    (not re-projected by eq. 13 each step). Exact precision excepted, where a blade inside the
-    mesh still falls flat.
+    (not re-projected by eq. 13 each step).
+
+    Every blade bent (reached) is then pressed out of the vehicle meshes (`press_out`: a blade
+    with no point inside is left as it is, to the bit); one pressed lodges by the recovery rule
+    of a reached blade (`lodge_after_contact`: a direct hit past the yield lodges, a propagated
+    or unreached one is elastic only). A held blade is not (a vehicle standing still moves no
+    grass, eq. 7; grass under a vehicle that has never moved stays as it was until the vehicle
+    moves). At `exact` a blade springing
+    back stays where it is (its patch kept active) if this step's spring-back would carry it
+    into a vehicle (`spring_enters`). At numeric precisions it is not tested (that would cost
+    a walk and a ray per segment for every springing blade near a vehicle: about 3x the default
+    scene's step, measured): one that rises into a vehicle is inside a terminal box, so it is
+    hit and pressed the next step, or held there by a vehicle standing still (a step's rise
+    under a track is a few millimetres, measured 1-3 mm). At `exact` a settled
+    blade near a vehicle is tested too: there a blade wholly inside a mesh meets no triangle, so
+    it is not hit (at numeric precisions it is inside a terminal box, so it is hit).
+    near_margin [m]: a blade whose root is further outside a vehicle's mesh box cannot reach
+    the mesh.
 
     A blade springing back whose tip is within settle_eps [m] of its lodged rest pose snaps onto
     it. Every blade whose pose changed marks its patch as moving (`moving[patch] = 1`): a patch
@@ -146,27 +184,38 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
     root = nodes[0, b]
     g0 = contacts.gen[b]
     reached = g0 >= 0
+    rest = lodge[b]
+    seg = length[b] / float(segments)
+    travel = contacts.travel_dir[b]
     if reached:
         contacts.gen[b] = -1    # the contact ends with this step: no generation leaks on
         if g0 == 0 and exact == 0:
             if wp.length_sq(contacts.force[b]) == 0.0:
                 return  # held by a vehicle standing still
-    rest = lodge[b]
-    seg = length[b] / float(segments)
     if not reached:
         if nodes[segments, b] == root + (float(segments) * seg) * rest:
-            return  # settled on its lodged pose: the common case in an active patch
-    travel = contacts.travel_dir[b]
+            # Settled on its lodged pose: the common case in an active patch.
+            if exact != 0:
+                if press_out(nodes, b, segments, seg, clearance, travel, vehicle_count,
+                             mesh_ids, control, mesh_lo, mesh_hi, near_margin) != 0:
+                    # Pressed without a hit: elastic only (`lodge_after_contact`), its rest
+                    # pose unchanged; `spring_enters` holds it while the vehicle is there.
+                    moving[b // blades_per_patch] = 1
+            return
+    if not reached and exact != 0:
+        if spring_enters(nodes, b, segments, rest, seg, alpha, clearance, travel, vehicle_count,
+                         mesh_ids, control, mesh_lo, mesh_hi, near_margin):
+            # Held down where it lies: springing back would carry it into a vehicle (under a
+            # standing vehicle a pressed blade would otherwise rise and be pressed again). Its
+            # patch stays active, so it springs back once the vehicle has gone.
+            moving[b // blades_per_patch] = 1
+            return
     base = wp.vec3(0.0, 0.0, 0.0)
     if reached:
         base = bend_base(root, nodes[segments, b], contacts.force[b], contacts.num[b], travel,
                          bend_gain / (stiffness[b] * damaged_stiffness(
                              b, slow, prof, step_scalars[SCALAR_TIME])))
     prev = root
-    flat = int(0)
-    fall = wp.vec3(1.0, 0.0, 0.0)
-    if exact != 0:      # only a blade laid flat inside a vehicle (exact mode) falls this way
-        fall = horizontal_dir(nodes[segments, b] - root, travel)
     for k in range(1, segments + 1):
         v = nodes[k, b]
         target = v
@@ -175,21 +224,18 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
             target = v + (wm * s * s * s / 6.0 + wa * s * s + wb * s + wc) * base
         else:
             target = v + alpha * (root + (float(k) * seg) * rest - v)
-        if flat != 0:
-            target = prev + seg * fall - wp.vec3(0.0, 0.0, 1.0)
         v = place_vertex(prev, target, seg, clearance, travel)
-        if exact != 0 and flat == 0:
-            if inside_vehicle(v, vehicle_count, mesh_ids, control, mesh_lo, mesh_hi,
-                              inside_dist):
-                flat = 1
-                v = place_vertex(prev, prev + 0.1 * seg * fall - wp.vec3(0.0, 0.0, seg), seg,
-                                 clearance, travel)
         nodes[k, b] = v
         prev = v
+    flat = int(0)
+    if reached:
+        flat = press_out(nodes, b, segments, seg, clearance, travel, vehicle_count, mesh_ids,
+                         control, mesh_lo, mesh_hi, near_margin)
     if reached or flat != 0:
-        # Lodging past the yield, per-pass severity, damage (`kernels.recovery`).
-        lodge[b] = lodge_after_contact(b, g0, wp.normalize(prev - root), rest_dir[b], rest,
-                                       plasticity, contacts, slow, prof,
+        # Lodging past the yield, per-pass severity, damage (`kernels.recovery`), from the
+        # blade's tip direction after the press-out.
+        lodge[b] = lodge_after_contact(b, g0, wp.normalize(nodes[segments, b] - root),
+                                       rest_dir[b], rest, plasticity, contacts, slow, prof,
                                        step_scalars[SCALAR_TIME], control, vehicle_load,
                                        hit_count, blade_area, b // blades_per_patch)
         moving[b // blades_per_patch] = 1
