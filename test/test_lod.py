@@ -167,7 +167,11 @@ def test_a_pass_at_billboard_level_carries_over_to_the_blades():
     drive(sim, -3.0, 3.0)                               # over the same grass, as billboards
     away = sim.patch_levels()
     flat_bb = sim.patch_flattened().copy()
-    assert (away.slope[..., 2] <= slope0[..., 2] + 1e-6).all()
+    # Recovery model: a tuft touched only elastically (reached by the spread force, or below
+    # the yield) springs back to its lodge, and a tuft's lodge and dir at the switch are two
+    # float32 means of its blades (lodge z ratio, tip height ratio) that agree only to rounding
+    # (measured <= 2e-5 apart), so the slope may end that much above where blades left it.
+    assert (away.slope[..., 2] <= slope0[..., 2] + 1e-4).all()
     assert (away.slope[near, 2] < slope0[near, 2] - 0.05).any()    # eq. 14 pressed them
     sim.set_viewpoint(*TRACK)
     sim.step({}, 0.02)

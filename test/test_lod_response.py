@@ -15,6 +15,7 @@ import pytest
 from grass_sim.config import EXACT_DEPTH, FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.core.control import VehiclePose
 from grass_sim.core.lod import LodConfig
+from grass_sim.core.recovery import RecoveryProfile
 from grass_sim.core.simulation import Simulation
 from grass_sim.tolerances import GROUND_CLEARANCE
 
@@ -96,31 +97,56 @@ def test_blade_and_billboard_levels_flatten_the_same_patches(precision):
     between = np.abs(y) < 0.8                      # under the hull, above the grass
     assert boards[between].max() < 0.02 and blades[between].max() < 0.02
     tracks = np.abs(np.abs(y) - 1.45) < 0.2
-    assert boards[tracks].mean() > 0.8 and blades[tracks].mean() > 0.8
+    # Recovery model (`core.recovery`): a directly hit blade or tuft lodges at theta = min(
+    # lodge_max (1 - exp(-e / lodge_scale)), 0.9 x its tilt), between the tank's theta_1
+    # (severity ~0.9-1: e / lodge_scale ~ 1.8, theta_1 ~ 71 deg, flattened 1 - cos = 0.67) and
+    # 0.9 x 90 deg = 81 deg (0.84); the old fixed plasticity (0.89) no longer holds.
+    assert boards[tracks].mean() > 0.7 and blades[tracks].mean() > 0.7
+
+
+def press_far(device: str, **solver) -> tuple[Simulation, np.ndarray]:
+    """The tank over billboards (no force propagation: every tuft below is pressed by the
+    tank itself); (the simulation, each tuft's lowest dir.z during the pass)."""
+    sim = make_sim(FAR, device=device, max_generations=0, **solver)
+    bb = sim.lod.billboards
+    z_min = np.ones(bb.tuft_dir.shape[0])
+    for k in range(161):
+        sim.step({'tank': VehiclePose.from_xy_yaw(-8.0 + 0.1 * k, 0.0, 0.0, speed=5.0)}, 0.02)
+        z_min = np.minimum(z_min, bb.tuft_dir.numpy()[:, 2])
+    return sim, z_min
 
 
 def test_billboards_spring_back_and_lodge_with_the_solvers_plasticity(device):
-    """A tuft pressed down to unit direction d (vertical part z) lodges at normalize((1 - p) up
-    + p d), vertical part ((1 - p) + p z) / sqrt(p^2 + (1 - p)^2 + 2 p (1 - p) z), and springs
-    back to it once the vehicle has gone (the blades' rule, `deform_blades`)."""
+    """The recovery model's rule for a directly hit blade (`core.recovery`, first pass): a tuft
+    pressed to tilt a = acos(z_min) from upright past the yield lodges at theta = min(lodge_max
+    (1 - exp(-e / lodge_scale)), lodge_max, plasticity a) and springs back to it once the vehicle
+    has gone. A profile of tiny lodge_scale makes theta_1 = lodge_max for any e > 0 (the tank's
+    severity is ~1, e / lodge_scale ~ 1000), so the expectation is the profile's constants and
+    the geometry alone: z = cos(min(lodge_max, plasticity a))."""
+    profile = RecoveryProfile(lodge_scale=1e-3)
     for p in (0.9, 0.5):
-        sim = make_sim(FAR, device=device, plasticity=p)
+        sim, z_min = press_far(device, plasticity=p, recovery=profile)
         bb = sim.lod.billboards
-        z_min = np.ones(bb.tuft_dir.shape[0])
-        for k in range(161):
-            sim.step({'tank': VehiclePose.from_xy_yaw(-8.0 + 0.1 * k, 0.0, 0.0, speed=5.0)},
-                     0.02)
-            z_min = np.minimum(z_min, bb.tuft_dir.numpy()[:, 2])
         pressed = z_min < 0.5
         assert pressed.sum() > 1000
         settle(sim)
         assert not bb.unsettled.any()
         z = bb.tuft_dir.numpy()[:, 2]
         zm = z_min[pressed]
-        expected = ((1 - p) + p * zm) / np.sqrt(p * p + (1 - p) ** 2 + 2 * p * (1 - p) * zm)
-        np.testing.assert_allclose(z[pressed], expected, atol=0.01)
+        theta = np.minimum(np.radians(profile.lodge_max_deg), p * np.arccos(np.clip(zm, -1, 1)))
+        np.testing.assert_allclose(z[pressed], np.cos(theta), atol=0.01)
         assert (z[pressed] > zm + 0.05).all()          # it sprang back up from the press
         np.testing.assert_array_equal(bb.tuft_dir.numpy(), bb.tuft_lodge.numpy())
+
+
+def test_billboards_below_the_yield_are_elastic(device):
+    """A touch below the yield severity lodges nothing (`core.recovery`): every pressed tuft
+    springs back upright."""
+    sim, z_min = press_far(device, recovery=RecoveryProfile(yield_severity=1e3))
+    assert (z_min < 0.5).sum() > 1000
+    settle(sim)
+    np.testing.assert_array_equal(sim.lod.billboards.tuft_lodge.numpy()[:, 2], 1.0)
+    np.testing.assert_array_equal(sim.lod.billboards.tuft_dir.numpy()[:, 2], 1.0)
 
 
 def test_a_trampled_patch_keeps_its_flattening_through_the_levels(device):

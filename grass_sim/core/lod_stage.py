@@ -40,6 +40,7 @@ from grass_sim.kernels.billboard import (
     tufts_to_blades,
 )
 from grass_sim.kernels.collide import place_boxes
+from grass_sim.kernels.recovery import CONTACT_FLOOR, RecoveryParams
 from grass_sim.kernels.types import CONTROL_WIDTH, ObbTreeArrays
 from grass_sim.tolerances import SETTLE_EPS
 
@@ -81,6 +82,11 @@ class BillboardState:
     steps)."""
     tuft_force: wp.array
     """Contact force of the pressed tufts this step (eq. 7) [m/s], vec3 scratch (0 between)."""
+    tuft_vehicle: wp.array
+    """Vehicle that pressed each tuft this step, int32 scratch (read where hit == 1)."""
+    tuft_load: wp.array
+    """Each pressed tuft's severity per unit ground pressure [1/Pa], float32 scratch
+    (`billboard.press_tufts`)."""
     moving: wp.array
     """Patches whose tufts changed this step, int32 (P,) scratch."""
     unsettled: np.ndarray
@@ -141,6 +147,8 @@ def new_billboards(model: GrassModel, per_edge: int = 4) -> BillboardState:
         dir_switch=up(count * tufts), lodge_switch=up(count * tufts),
         hit=wp.zeros(count * tufts, dtype=wp.int32, device=d),
         tuft_force=wp.zeros(count * tufts, dtype=wp.vec3, device=d),
+        tuft_vehicle=wp.zeros(count * tufts, dtype=wp.int32, device=d),
+        tuft_load=wp.zeros(count * tufts, dtype=wp.float32, device=d),
         moving=wp.zeros(count, dtype=wp.int32, device=d),
         unsettled=np.zeros(count, dtype=bool))
 
@@ -153,6 +161,14 @@ def reset_billboards(billboards: BillboardState) -> None:
     billboards.hit.zero_()
     billboards.tuft_force.zero_()
     billboards.unsettled[:] = False
+
+
+def _tuft_area(model: GrassModel, billboards: BillboardState) -> float:
+    """Ground area of one tuft [m^2]: its patch's area over the tufts (the blades' area per
+    blade, `cell_size^2 / blades_per_cell`, times blades per patch)."""
+    field = model.config
+    return (field.cell_size ** 2 / field.blades_per_cell * model.layout.blades_per_patch
+            / billboards.tufts)
 
 
 def _ids(ids: np.ndarray, device: str) -> wp.array:
@@ -244,6 +260,24 @@ class TuftContact:
         self.rows = np.zeros((len(model.vehicles) + 1, CONTROL_WIDTH), np.float32)
         self.control = wp.zeros(self.rows.shape, dtype=wp.float32, device=d)
         self.device = d
+        # The tufts' lodging severity, as the solver's blades take it (`kernels.recovery`):
+        # per vehicle (mass [kg], tracked, floor area [m^2]) and this step's pressed tufts.
+        self.vehicle_load = wp.array(
+            [(m.mass_kg, float(m.tracked),
+              CONTACT_FLOOR * float((m.hi[0] - m.lo[0]) * (m.hi[1] - m.lo[1])))
+             for m in model.vehicles] or [(1.0, 0.0, 1.0)], dtype=wp.vec3, device=d)
+        self.hit_count = wp.zeros(len(model.vehicles) + 1, dtype=wp.int32, device=d)
+        self._profiles: dict = {}
+
+    def recovery_params(self, config: SolverConfig) -> RecoveryParams:
+        """The solver's recovery profile as the kernels take it (kept per profile)."""
+        params = self._profiles.get(config.recovery)
+        if params is None:
+            params = RecoveryParams()
+            for key, value in config.recovery.kernel_values().items():
+                setattr(params, key, float(value))
+            self._profiles[config.recovery] = params
+        return params
 
     def use_precision(self, config: SolverConfig) -> None:
         """Give the trees the terminal flags of the solver's precision (`descent_terminal`:
@@ -348,12 +382,15 @@ def billboard_step(model: GrassModel, state: GrassState, billboards: BillboardSt
         contact.use_precision(config)
         contact.place([c for c, _ in jobs])
         exact = int(config.precision >= EXACT_DEPTH)
+        contact.hit_count.zero_()
         for c, ids in jobs:
             listed[ids] = True
             wp.launch(press_tufts, dim=ids.size * bb.tufts, inputs=[
                 _ids(ids, d), bb.tufts, bb.tuft_len, bb.tuft_dir, bb.tuft_nodes,
                 contact.control, c.index, contact.trees[c.index], exact, config.eqn_min,
-                config.ground_clearance, bb.hit, bb.tuft_force], device=d)
+                config.ground_clearance, bb.hit, bb.tuft_force, contact.recovery_params(config),
+                contact.vehicle_load, bb.tuft_vehicle, bb.tuft_load, contact.hit_count],
+                device=d)
         _propagate(model, billboards, jobs, billboard, listed, config)
     ids = np.flatnonzero(listed)
     if ids.size == 0:
@@ -362,7 +399,8 @@ def billboard_step(model: GrassModel, state: GrassState, billboards: BillboardSt
     wp.launch(settle_tufts, dim=ids.size, inputs=[
         _ids(ids, d), bb.tufts, bb.tuft_len, bb.weight, bb.tuft_dir, bb.tuft_lodge, bb.hit,
         bb.tuft_force, alpha, config.plasticity, SETTLE_EPS, bb.slope, state.patch_flat,
-        bb.moving], device=d)
+        bb.moving, contact.recovery_params(config), contact.vehicle_load, bb.tuft_vehicle,
+        bb.tuft_load, contact.hit_count, _tuft_area(model, bb)], device=d)
     bb.unsettled[ids] = bb.moving.numpy()[ids] != 0
 
 

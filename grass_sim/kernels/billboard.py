@@ -20,9 +20,16 @@ A tuft is a straight one-segment stand-in for its blades, and it follows the bla
   Not modelled at billboard level: the force propagation of §3.3.1 (blades beside a track,
        deformed indirectly, end up flattened a little more at blade level).
   Spring-back and lodging, as `deform.deform_blades` does for blades with the same
-       SolverConfig `spring_tau` and `plasticity`: a pressed tuft keeps `plasticity` of its tilt
-       as lodging, lodge' = normalize((1 - plasticity) up + plasticity dir) when lower (lodging
-       never stands back up); a tuft not in contact springs back toward its lodge by
+       SolverConfig `spring_tau`, `plasticity` and recovery profile: only a tuft the vehicle
+       pressed itself lodges (one the spread force reached is elastic, as a blade reached by
+       propagation is), and only past the yield: its severity is a directly hit blade's
+       (`recovery.contact_severity`: ground pressure m g / max(hit tufts x tuft area, floor
+       area), the contact point's speed and slip), its lodged angle a blade's first pass,
+       theta = min(lodge_max (1 - exp(-e / lodge_scale)), lodge_max, plasticity x its tilt)
+       (`recovery.pass_lodge_angle`, `plastic_cap`), lodge' = the direction theta from up
+       toward its lean when lower (lodging never stands back up). Tufts keep no slow state
+       (pass count, damage, re-erection: those are the blades'); a tuft not in contact
+       springs back toward its lodge by
        alpha = 1 - exp(-dt / spring_tau): its height dir.z and its horizontal lean each go
        alpha of the way (its length kept, as eq. 13 keeps a blade's), and it snaps onto the
        lodge within settle_eps [m].
@@ -51,8 +58,15 @@ import warp as wp
 
 from grass_sim.kernels.collide import contact_motion, control_to_vehicle, descend_tree, exact_hits
 from grass_sim.kernels.deform import bend_base, horizontal_dir, place_vertex
+from grass_sim.kernels.recovery import (
+    GRAVITY,
+    lodge_dir,
+    pass_lodge_angle,
+    plastic_cap,
+    RecoveryParams,
+)
 from grass_sim.kernels.trampling import blade_flattened
-from grass_sim.kernels.types import COL_ACTIVE, ObbTreeArrays
+from grass_sim.kernels.types import COL_ACTIVE, COL_ROTATION, ObbTreeArrays
 
 wp.set_module_options({'enable_backward': False})
 
@@ -91,10 +105,16 @@ def press_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
                 nodes: wp.array2d(dtype=wp.vec3), control: wp.array2d(dtype=wp.float32),
                 vehicle: int, tree: ObbTreeArrays, exact: int, eqn_min: float,
                 clearance: float, hit: wp.array(dtype=wp.int32),
-                tuft_force: wp.array(dtype=wp.vec3)):
+                tuft_force: wp.array(dtype=wp.vec3), prof: RecoveryParams,
+                vehicle_load: wp.array(dtype=wp.vec3), tuft_vehicle: wp.array(dtype=wp.int32),
+                tuft_load: wp.array(dtype=wp.float32), hit_count: wp.array(dtype=wp.int32)):
     """Eq. 14 as a blade's contact (module docstring): the listed patches' tufts against one
     vehicle (placed tree, map frame); a tuft that meets it is pressed down until it clears it
-    and marked `hit`. nodes[0, t] holds tuft t's base [m]; nodes[1, t] is scratch (its tip)."""
+    and marked `hit`. nodes[0, t] holds tuft t's base [m]; nodes[1, t] is scratch (its tip).
+
+    For the lodging (`settle_tufts`) a pressed tuft records the vehicle (`tuft_vehicle`) and
+    its severity per unit ground pressure [1/Pa] (`tuft_load`: the speed and slip terms of
+    `recovery.contact_severity` at its contact point), and counts into hit_count[vehicle]."""
     q = wp.tid()
     t = patch_list[q // tufts] * tufts + q % tufts
     if control[vehicle, COL_ACTIVE] == 0.0:
@@ -131,6 +151,19 @@ def press_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
             z_lo = z
     tuft_dir[t] = laid(z_lo, lean)
     hit[t] = 1
+    # the severity's speed and slip terms, as `recovery.contact_severity` takes them for a blade
+    load = vehicle_load[vehicle]
+    gain = prof.speed_gain_wheeled
+    if load[1] != 0.0:
+        gain = prof.speed_gain_tracked
+    u = motion[3] / prof.speed_ref
+    heading = wp.vec3(control[vehicle, COL_ROTATION + 0], control[vehicle, COL_ROTATION + 3], 0.0)
+    slip = float(0.0)
+    if wp.length(heading) > 1.0e-6 and wp.length(travel) > 1.0e-6:
+        slip = wp.abs(wp.cross(wp.normalize(heading), wp.normalize(travel))[2])
+    tuft_vehicle[t] = vehicle
+    tuft_load[t] = (1.0 + gain * u * u) * (1.0 + prof.slip_gain * slip) / prof.pressure_ref
+    wp.atomic_add(hit_count, vehicle, 1)
 
 
 @wp.kernel
@@ -140,10 +173,17 @@ def settle_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
                  hit: wp.array(dtype=wp.int32), tuft_force: wp.array(dtype=wp.vec3),
                  alpha: float, plasticity: float,
                  settle_eps: float, slope: wp.array(dtype=wp.vec3),
-                 patch_flat: wp.array(dtype=wp.float32), moving: wp.array(dtype=wp.int32)):
+                 patch_flat: wp.array(dtype=wp.float32), moving: wp.array(dtype=wp.int32),
+                 prof: RecoveryParams, vehicle_load: wp.array(dtype=wp.vec3),
+                 tuft_vehicle: wp.array(dtype=wp.int32), tuft_load: wp.array(dtype=wp.float32),
+                 hit_count: wp.array(dtype=wp.int32), tuft_area: float):
     """Lodging of pressed tufts, spring-back of the others (module docstring), then the patch's
     drawn slope (eq. 18) and flattened fraction (weighted mean of 1 - dir.z); one thread per
-    listed patch. moving[p] = 1 where a tuft of p changed, else 0."""
+    listed patch. moving[p] = 1 where a tuft of p changed, else 0.
+
+    tuft_area [m^2]: ground area of one tuft (its share of the patch); the pressure of vehicle
+    v is m g / max(hit_count[v] tuft_area, floor area), as a blade's
+    (`recovery.contact_severity`)."""
     p = patch_list[wp.tid()]
     up = wp.vec3(0.0, 0.0, 1.0)
     changed = int(0)
@@ -158,9 +198,17 @@ def settle_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
             # reached (hit 2) is bent elastically and springs back, as a blade reached by
             # propagation does (`recovery.lodge_after_contact` loads directly hit blades only).
             if hit[t] == 1:
-                cand = wp.normalize((1.0 - plasticity) * up + plasticity * d)
-                if cand[2] < rest[2]:
-                    tuft_lodge[t] = cand
+                v = tuft_vehicle[t]
+                load = vehicle_load[v]
+                area = wp.max(float(hit_count[v]) * tuft_area, load[2])
+                e = tuft_load[t] * load[0] * GRAVITY / area - prof.yield_severity
+                if e > 0.0:
+                    # a blade's first pass (`recovery.lodge_after_contact`, mult 1): tufts keep
+                    # no pass count, damage or re-erection
+                    theta = plastic_cap(pass_lodge_angle(e, 1.0, prof), d, up, plasticity)
+                    cand = lodge_dir(up, d, theta)
+                    if cand[2] < rest[2]:
+                        tuft_lodge[t] = cand
             hit[t] = 0
             tuft_force[t] = wp.vec3(0.0, 0.0, 0.0)
             changed = 1
@@ -332,7 +380,8 @@ def push_tufts(patch_list: wp.array(dtype=wp.int32), side: int, patches_x: int, 
     steps per tuft step), while alive (> life) and within `generations` blade steps; the nearest
     line(s) win, as the first generation to reach a blade does. A reached tuft bends as a
     propagated blade does (eqs. 10-12 with num = 1: offset scale bend_gain [s], tip weight P(1))
-    and is marked hit = 2 (it lodges); its height never rises. Reads hit == 1 only, writes
+    and is marked hit = 2 (elastic: it springs back, it does not lodge); its height never
+    rises. Reads hit == 1 only, writes
     hit = 2: the result does not depend on thread order."""
     q = wp.tid()
     tufts = side * side

@@ -162,6 +162,19 @@ def multipass_exponent(mass: float, tracked: float, slip: float, prof: RecoveryP
 
 
 @wp.func
+def pass_lodge_angle(e: float, mult: float, prof: RecoveryParams) -> float:
+    """Lodged angle [rad] of a pass of excess severity e > 0 (n-th pass factor mult):
+    min(lodge_max (1 - exp(-e / lodge_scale)) mult, lodge_max) (`core.recovery`)."""
+    return wp.min(prof.lodge_max * (1.0 - wp.exp(-e / prof.lodge_scale)) * mult, prof.lodge_max)
+
+
+@wp.func
+def plastic_cap(theta: float, tip_dir: wp.vec3, r0: wp.vec3, plasticity: float) -> float:
+    """theta [rad], at most `plasticity` of the tilt of tip_dir from rest direction r0."""
+    return wp.min(theta, plasticity * wp.acos(wp.clamp(wp.dot(tip_dir, r0), -1.0, 1.0)))
+
+
+@wp.func
 def lodge_after_contact(b: int, gen: int, tip_dir: wp.vec3, r0: wp.vec3, lodge_now: wp.vec3,
                         plasticity: float, contacts: BladeContacts, slow: SlowBlades,
                         prof: RecoveryParams, now: float,
@@ -208,14 +221,12 @@ def lodge_after_contact(b: int, gen: int, tip_dir: wp.vec3, r0: wp.vec3, lodge_n
         if n > 1:
             load = vehicle_load[v]
             mult = wp.pow(float(n), multipass_exponent(load[0], load[1], sev[1], prof))
-        target = wp.min(prof.lodge_max * (1.0 - wp.exp(-e / prof.lodge_scale)) * mult,
-                        prof.lodge_max)
+        target = pass_lodge_angle(e, mult, prof)
         if target > theta:
             # At most plasticity of the blade's tilt; lodging only ever lowers the rest pose
             # (a slightly tilted blade leaning across its rest lean would otherwise stand
             # more upright than at rest).
-            target = wp.min(target, plasticity * wp.acos(wp.clamp(wp.dot(tip_dir, r0), -1.0,
-                                                                  1.0)))
+            target = plastic_cap(target, tip_dir, r0, plasticity)
             if target > theta and lodge_dir(r0, tip_dir, target)[2] < lodge_now[2]:
                 theta = target
                 toward = tip_dir
