@@ -22,7 +22,12 @@ import warp as wp
 
 from grass_sim.kernels.collide import control_to_vehicle
 from grass_sim.kernels.geometry import gated_blade
-from grass_sim.kernels.penetration import press_out, segment_inside, winding_below
+from grass_sim.kernels.penetration import (
+    press_out,
+    segment_inside,
+    VehicleFloors,
+    winding_below,
+)
 from grass_sim.kernels.types import BladeContacts, COL_ACTIVE, PRESS_SLACK, SCALAR_SPRING
 
 wp.set_module_options({'enable_backward': False})
@@ -143,6 +148,7 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
                   plasticity: float, clearance: float, exact: int, vehicle_count: int,
                   mesh_ids: wp.array(dtype=wp.uint64), control: wp.array2d(dtype=wp.float32),
                   mesh_lo: wp.array(dtype=wp.vec3), mesh_hi: wp.array(dtype=wp.vec3),
+                  floors: VehicleFloors,
                   near_margin: float, settle_eps: float, moving: wp.array(dtype=wp.int32),
                   gate: wp.array(dtype=wp.int32), use_gate: int):
     """Bend reached blades (eqs. 10-13), spring the others back, update lodging.
@@ -192,7 +198,7 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
             # Settled on its lodged pose: the common case in an active patch.
             if exact != 0:
                 if press_out(nodes, b, segments, seg, clearance, travel, vehicle_count,
-                             mesh_ids, control, mesh_lo, mesh_hi, near_margin) != 0:
+                             mesh_ids, control, mesh_lo, mesh_hi, near_margin, floors) != 0:
                     lodge_pressed(nodes, b, segments, rest_dir, lodge, plasticity)
                     moving[b // blades_per_patch] = 1
             return
@@ -223,7 +229,7 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
     flat = int(0)
     if reached:
         flat = press_out(nodes, b, segments, seg, clearance, travel, vehicle_count, mesh_ids,
-                         control, mesh_lo, mesh_hi, near_margin)
+                         control, mesh_lo, mesh_hi, near_margin, floors)
     if reached or flat != 0:
         lodge_pressed(nodes, b, segments, rest_dir, lodge, plasticity)
         moving[b // blades_per_patch] = 1

@@ -34,6 +34,37 @@ from grass_sim.kernels.types import COL_ACTIVE, CROSS_STEP, PRESS_SLACK
 
 wp.set_module_options({'enable_backward': False})
 
+@wp.struct
+class VehicleFloors:
+    """Every vehicle's floor grid (`grass_sim.vehicle.floor_grid`: per cell of its footprint
+    the lowest z of the triangles over it, vehicle frame [m]), concatenated."""
+
+    z: wp.array(dtype=wp.float32)
+    """The grids one after another, each row-major (y, x) [m]."""
+    grid: wp.array(dtype=wp.vec3)
+    """Per vehicle: x0, y0 of cell (0, 0)'s lower-left corner [m] and 1 / cell edge [1/m]."""
+    dims: wp.array(dtype=wp.vec3i)
+    """Per vehicle: nx, ny and the grid's first index in `z`."""
+
+
+@wp.func
+def floor_under(floors: VehicleFloors, i: int, blo: wp.vec3, bhi: wp.vec3) -> float:
+    """The lowest triangle z [m] over the cells that the xy box [blo, bhi] (vehicle i's frame)
+    meets: no point of the box lower than it can be inside the mesh (module notes)."""
+    g = floors.grid[i]
+    n = floors.dims[i]
+    i0 = wp.clamp(int(wp.floor((blo[0] - g[0]) * g[2])), 0, n[0] - 1)
+    i1 = wp.clamp(int(wp.floor((bhi[0] - g[0]) * g[2])), 0, n[0] - 1)
+    j0 = wp.clamp(int(wp.floor((blo[1] - g[1]) * g[2])), 0, n[1] - 1)
+    j1 = wp.clamp(int(wp.floor((bhi[1] - g[1]) * g[2])), 0, n[1] - 1)
+    low = float(1.0e30)
+    for j in range(j0, j1 + 1):
+        row = n[2] + j * n[0]
+        for c in range(i0, i1 + 1):
+            low = wp.min(low, floors.z[row + c])
+    return low
+
+
 MAX_CROSSINGS = 16
 """Surface crossings followed along one ray; a ray crossing more is taken as inside past the
 last one it followed (conservative: the blade is pressed)."""
@@ -107,12 +138,13 @@ def segment_inside(mesh: wp.uint64, a: wp.vec3, c: wp.vec3, w_a: int, za: float,
 def first_inside(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, clearance: float,
                  vehicle_count: int, mesh_ids: wp.array(dtype=wp.uint64),
                  control: wp.array2d(dtype=wp.float32), lo: wp.array(dtype=wp.vec3),
-                 hi: wp.array(dtype=wp.vec3), margin: float) -> int:
+                 hi: wp.array(dtype=wp.vec3), margin: float, floors: VehicleFloors) -> int:
     """The first segment k (1..segments: from vertex k-1 to k) of blade b with a point inside
     a vehicle mesh above the clearance plane (see the module notes), else 0.
 
     A vehicle whose mesh box, grown by `margin` [m] (at least the blade's reach), does not hold
-    the blade's root is skipped after one transform.
+    the blade's root is skipped after one transform; one whose floor grid lies above the
+    blade's top wherever the blade is (`floor_under`) before any ray query.
     """
     plane = clearance + PRESS_SLACK
     first = int(0)
@@ -142,6 +174,8 @@ def first_inside(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, cleara
         if blo[0] > bh[0] or blo[1] > bh[1] or blo[2] > bh[2] or bhi[0] < bl[0] \
                 or bhi[1] < bl[1] or bhi[2] < bl[2]:
             continue
+        if floor_under(floors, i, blo, bhi) >= bhi[2]:
+            continue            # the grass between the tracks, beside a wheel: no ray needed
         mesh = mesh_ids[i]
         w = winding_below(mesh, a, bl[2])
         za = root[2]
@@ -189,7 +223,8 @@ def lay_down(nodes: wp.array2d(dtype=wp.vec3), b: int, start: int, segments: int
 def press_out(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, seg: float,
               clearance: float, fallback: wp.vec3, vehicle_count: int,
               mesh_ids: wp.array(dtype=wp.uint64), control: wp.array2d(dtype=wp.float32),
-              lo: wp.array(dtype=wp.vec3), hi: wp.array(dtype=wp.vec3), margin: float) -> int:
+              lo: wp.array(dtype=wp.vec3), hi: wp.array(dtype=wp.vec3), margin: float,
+              floors: VehicleFloors) -> int:
     """Press blade b out of every vehicle mesh; 1 if it moved (then it lies on the ground from
     some vertex on), 0 if no point of it was inside (then it is untouched, to the bit).
 
@@ -199,7 +234,7 @@ def press_out(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, seg: floa
     clearance, which no mesh reaches: see the module notes).
     """
     k = first_inside(nodes, b, segments, clearance, vehicle_count, mesh_ids, control, lo, hi,
-                     margin)
+                     margin, floors)
     if k == 0:
         return 0
     root = nodes[0, b]
@@ -217,7 +252,7 @@ def press_out(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, seg: floa
         if start == 0:
             break
         k = first_inside(nodes, b, segments, clearance, vehicle_count, mesh_ids, control, lo,
-                         hi, margin)
+                         hi, margin, floors)
         if k == 0:
             break
         start = wp.min(start - 1, k - 1)

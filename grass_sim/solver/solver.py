@@ -28,6 +28,7 @@ from grass_sim.kernels.collide import clear_contacts, collide_segments, place_bo
 from grass_sim.kernels.deform import deform_blades
 from grass_sim.kernels.geometry import GATE_MASK, GATE_NONE
 from grass_sim.kernels.guard import find_nonfinite, restore_blades
+from grass_sim.kernels.penetration import VehicleFloors
 from grass_sim.kernels.propagate import propagate_frontier, propagate_generation
 from grass_sim.kernels.trampling import mark_listed, patch_flattened
 from grass_sim.kernels.types import CONTROL_WIDTH, ObbTreeArrays, SCALAR_SPRING
@@ -38,6 +39,7 @@ from grass_sim.solver.state_cache import cache_of, SolverCache
 from grass_sim.solver.stats import StepStats
 from grass_sim.tolerances import SETTLE_EPS
 from grass_sim.vehicle import ObbTree
+from grass_sim.vehicle.floor_grid import floor_grid
 
 __all__ = ['SolverTrample', 'StepStats']
 
@@ -82,6 +84,7 @@ class SolverTrample(HostStep, ResidentStep):
         self._mesh_ids = wp.array([m.mesh.id for m in v] or [0], dtype=wp.uint64, device=d)
         self._mesh_lo = wp.array([m.lo for m in v] or [[0, 0, 0]], dtype=wp.vec3, device=d)
         self._mesh_hi = wp.array([m.hi for m in v] or [[0, 0, 0]], dtype=wp.vec3, device=d)
+        self._floors = vehicle_floors([m.triangles for m in v], d)
         # How far from its origin a vehicle can meet a blade [m]: the farthest corner of its
         # mesh box plus the longest blade (bounds |r| of a contact point, see `contact_speeds`).
         self._contact_radius = [
@@ -423,9 +426,23 @@ class SolverTrample(HostStep, ResidentStep):
                 cfg.bend_gain, cfg.weight_m, cfg.weight_a, cfg.weight_b, cfg.weight_c,
                 self._scalars, cfg.plasticity, cfg.ground_clearance,
                 int(cfg.precision >= EXACT_DEPTH), len(model.vehicles) if self.press_out else 0,
-                self._mesh_ids, self._control, self._mesh_lo, self._mesh_hi,
+                self._mesh_ids, self._control, self._mesh_lo, self._mesh_hi, self._floors,
                 1.5 * model.max_length, SETTLE_EPS, self._moving, *self._gate_args(gate)]
 
 
-
-
+def vehicle_floors(triangles: list[np.ndarray], device: str) -> VehicleFloors:
+    """The vehicles' floor grids (`vehicle.floor_grid`) as the penetration pass takes them:
+    one struct for all vehicles (a grid of one cell for none)."""
+    grids, meta, dims, offset = [], [], [], 0
+    for tri in triangles:
+        z, (x0, y0, cell) = floor_grid(tri)
+        grids.append(z.ravel())
+        meta.append((x0, y0, 1.0 / cell))
+        dims.append((z.shape[1], z.shape[0], offset))
+        offset += z.size
+    out = VehicleFloors()
+    out.z = wp.array(np.concatenate(grids) if grids else np.zeros(1, np.float32),
+                     dtype=wp.float32, device=device)
+    out.grid = wp.array(meta or [(0.0, 0.0, 1.0)], dtype=wp.vec3, device=device)
+    out.dims = wp.array(dims or [(1, 1, 0)], dtype=wp.vec3i, device=device)
+    return out
