@@ -170,13 +170,25 @@ def test_a_pass_at_billboard_level_carries_over_to_the_blades():
     # Recovery model: a tuft touched only elastically (reached by the spread force, or below
     # the yield) springs back to its lodge, and a tuft's lodge and dir at the switch are two
     # float32 means of its blades (lodge z ratio, tip height ratio) that agree only to rounding
-    # (measured <= 2e-5 apart), so the slope may end that much above where blades left it.
+    # (measured 1.6e-5 apart), so the slope may end that much above where blades left it.
     assert (away.slope[..., 2] <= slope0[..., 2] + 1e-4).all()
     assert (away.slope[near, 2] < slope0[near, 2] - 0.05).any()    # eq. 14 pressed them
     sim.set_viewpoint(*TRACK)
     sim.step({}, 0.02)
-    assert np.all(tips(sim) <= tips0 + 1e-5)
+    # An elastic tuft the pass pushed over to the far side of its lodge (its lodge unchanged)
+    # hands its blades that push (eq. 19); springing back to their lodge they swing over the top
+    # (the spring-back pulls the vertices toward the lodged pose, segment lengths kept), so their
+    # tips may pass above their lodged height on the way. Those blades (tip leaning away from
+    # their lodge, measured 56 of 36864) are checked once the grass has settled.
+    lean = sim.blade_vertices()[:, -1, :2] - sim.blade_vertices()[:, 0, :2]
+    lodge = sim.state.lodge.numpy()
+    across = (lean * lodge[:, :2]).sum(axis=1) < 0.0
+    assert across.mean() < 0.01
+    assert np.all(tips(sim)[~across] <= tips0[~across] + 1e-5)
     np.testing.assert_allclose(sim.patch_flattened()[near], flat_bb[near], atol=0.05)
+    settle(sim)
+    assert not sim.state.unsettled.any()
+    assert np.all(tips(sim) <= tips0 + 1e-5)            # no blade lodges higher than before
 
 
 def test_map_does_not_depend_on_the_viewpoint_near_vehicles(device):

@@ -100,9 +100,13 @@ class RecoveryProfile:
     # -- lodging -------------------------------------------------------------------------------
     lodge_max_deg: float = 85.0
     """Largest lodged angle from the rest direction [deg] (grass pressed flat)."""
-    lodge_scale: float = 0.5
-    """Excess severity for 1 - 1/e of lodge_max in one pass. Assumed (a tank flattens meadow
-    grass in one pass: Kane et al.'s M1A1 impacts)."""
+    lodge_scale: float = 0.2
+    """Excess severity for 1 - 1/e of lodge_max in one pass. Assumed, set so that one pass
+    lays meadow grass down where field studies see it: a tank (s ~ 0.9) flattens it (~84 deg;
+    Kane et al.'s M1A1 impacts), a 1 t car's wheels (s ~ 0.5-1) lodge it 75-84 deg and a 70 kg
+    walker (~23 kPa on one foot, s ~ 0.23) leaves a visible trail (~50 deg; Cole 1995's
+    trampling passes reduce cover from the first). At 0.5 the car's tracks lodged a median
+    57 deg and faded below 10 % flattened in their map cells."""
     # -- damage and multipass ------------------------------------------------------------------
     damage_rate: float = 0.1
     """D of one pass = 1 - exp(-rate * excess severity): one tank pass breaks ~9 % of blades;
