@@ -90,14 +90,22 @@ def vehicle_markers(header: cdr.HeaderSpec, poses: Mapping[str, VehiclePose | No
         poses: Last pose per vehicle name (None: not placed yet, left out), map frame.
         points: Triangle vertices per vehicle, (3 T, 3) in the vehicle frame [m].
     """
+    return _posed_vehicles(header, poses, lambda name: {'type': cdr.TRIANGLE_LIST,
+                                                        'points': points[name]})
+
+
+def _posed_vehicles(header: cdr.HeaderSpec, poses: Mapping[str, VehiclePose | None],
+                    shape) -> list[cdr.MarkerSpec]:
+    """One marker per placed vehicle, namespace `vehicles`, id = its index in `poses`, posed
+    in the map frame; `shape(name)` gives its type and geometry fields."""
     specs = []
     for index, (name, pose) in enumerate(poses.items()):
         if pose is not None:
             specs.append(cdr.MarkerSpec(
-                header=header, ns='vehicles', id=index, type=cdr.TRIANGLE_LIST,
+                header=header, ns='vehicles', id=index,
                 pose=cdr.PoseSpec(tuple(map(float, pose.position)),
                                   tuple(map(float, pose.orientation))),
-                color=VEHICLE_COLOR, points=points[name]))
+                color=VEHICLE_COLOR, **shape(name)))
     return specs
 
 
@@ -141,15 +149,8 @@ def vehicle_mesh_markers(header: cdr.HeaderSpec, poses: Mapping[str, VehiclePose
                          uris: Mapping[str, str]) -> list[cdr.MarkerSpec]:
     """One MESH_RESOURCE marker per placed vehicle, namespace `vehicles`, id = its index in
     `poses`, posed in the map frame; `uris` gives each vehicle's `file://` mesh."""
-    specs = []
-    for index, (name, pose) in enumerate(poses.items()):
-        if pose is not None:
-            specs.append(cdr.MarkerSpec(
-                header=header, ns='vehicles', id=index, type=cdr.MESH_RESOURCE,
-                pose=cdr.PoseSpec(tuple(map(float, pose.position)),
-                                  tuple(map(float, pose.orientation))),
-                color=VEHICLE_COLOR, mesh_resource=uris[name]))
-    return specs
+    return _posed_vehicles(header, poses, lambda name: {'type': cdr.MESH_RESOURCE,
+                                                        'mesh_resource': uris[name]})
 
 
 ALPHA_STEPS = 16
