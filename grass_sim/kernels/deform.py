@@ -25,6 +25,7 @@ import warp as wp
 from grass_sim.kernels.collide import control_to_vehicle
 from grass_sim.kernels.geometry import gated_blade
 from grass_sim.kernels.penetration import (
+    near_box,
     press_out,
     segment_inside,
     VehicleFloors,
@@ -97,8 +98,7 @@ def spring_enters(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, rest:
         a = wp.transform_point(xf, root)
         bl = lo[i]
         bh = hi[i]
-        if a[0] < bl[0] - margin or a[1] < bl[1] - margin or a[2] < bl[2] - margin \
-                or a[0] > bh[0] + margin or a[1] > bh[1] + margin or a[2] > bh[2] + margin:
+        if not near_box(a, bl, bh, margin):
             continue
         mesh = mesh_ids[i]
         w = winding_below(mesh, a, bl[2])

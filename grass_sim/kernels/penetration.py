@@ -65,6 +65,13 @@ def floor_under(floors: VehicleFloors, i: int, blo: wp.vec3, bhi: wp.vec3) -> fl
     return low
 
 
+@wp.func
+def near_box(a: wp.vec3, lo: wp.vec3, hi: wp.vec3, margin: float) -> bool:
+    """Is point a within `margin` [m] of the box [lo, hi] along every axis (same frame)?"""
+    return not (a[0] < lo[0] - margin or a[1] < lo[1] - margin or a[2] < lo[2] - margin
+                or a[0] > hi[0] + margin or a[1] > hi[1] + margin or a[2] > hi[2] + margin)
+
+
 MAX_CROSSINGS = 16
 """Surface crossings followed along one ray; a ray crossing more is taken as inside past the
 last one it followed (conservative: the blade is pressed)."""
@@ -161,8 +168,7 @@ def first_inside(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, cleara
         a = wp.transform_point(xf, root)
         bl = lo[i]
         bh = hi[i]
-        if a[0] < bl[0] - margin or a[1] < bl[1] - margin or a[2] < bl[2] - margin \
-                or a[0] > bh[0] + margin or a[1] > bh[1] + margin or a[2] > bh[2] + margin:
+        if not near_box(a, bl, bh, margin):
             continue
         # The blade's box (vehicle frame) against the mesh's.
         blo = a
