@@ -410,16 +410,7 @@ class GrassMarkers:
         alpha = levels.billboard_alpha.ravel().copy()
         alpha[scene.selection.cut] = 1.0
         ids = np.flatnonzero(alpha > 0.0)
-        slope = None
-        if levels.slope is not None:
-            slope = levels.slope.reshape(-1, 3)[ids]
-            is_cut = np.zeros(alpha.shape, dtype=bool)
-            is_cut[scene.selection.cut] = True
-            cut = is_cut[ids]
-            if cut.any():    # simulated as blades near the viewpoint: no billboard state
-                f = np.clip(scene.patch_flat[ids[cut]], 0.0, 1.0)
-                slope[cut] = 0.0
-                slope[cut, 2] = 1.0 - 0.9 * f
+        slope = billboard_slopes(levels, scene, ids, alpha.shape)
         return billboard_quads(self.centers[ids], self.patch_size, self.heights[ids],
                                scene.patch_flat[ids], alpha[ids], scene.viewpoint[:2], slope)
 
@@ -607,17 +598,12 @@ class GrassMarkers:
         alpha[scene.selection.cut] = 1.0
         ids = np.flatnonzero(alpha > 0.0)
         tiles = self.patch_tile[ids]
-        slope = np.zeros((len(ids), 3), np.float32)
-        slope[:, 2] = np.nan     # no slope known: upright, lowered as the patch flattens
-        if levels.slope is not None:
-            slope = levels.slope.reshape(-1, 3)[ids].astype(np.float32)
-            is_cut = np.zeros(alpha.shape, dtype=bool)
-            is_cut[scene.selection.cut] = True
-            cut = is_cut[ids]
-            if cut.any():    # simulated as blades near the viewpoint: no billboard state
-                f = np.clip(scene.patch_flat[ids[cut]], 0.0, 1.0)
-                slope[cut] = 0.0
-                slope[cut, 2] = 1.0 - 0.9 * f
+        known = billboard_slopes(levels, scene, ids, alpha.shape)
+        if known is None:
+            slope = np.zeros((len(ids), 3), np.float32)
+            slope[:, 2] = np.nan     # no slope known: upright, lowered as the patch flattens
+        else:
+            slope = known.astype(np.float32)
         # One facing direction per tile: from its centre towards the viewpoint, rounded.
         offset = self.tiles.tile_center(tiles) - np.asarray(scene.viewpoint[:2])
         facing = np.round(np.arctan2(offset[:, 1], offset[:, 0]) / FACING_STEP)
@@ -700,3 +686,21 @@ class GrassMarkers:
             built[tile] = {('ground', tile): TileMarker(
                 cdr.TRIANGLE_LIST, (1.0, 1.0, 1.0), points[part], colors[part])}
         self._put(contents, 'ground', dirty, built, 0.0)
+
+
+def billboard_slopes(levels, scene, ids: np.ndarray, shape: tuple) -> np.ndarray | None:
+    """The drawn slope (eq. 18) of the listed patches `ids`, (K, 3), or None when the levels
+    carry none. A patch of the selection's cut is simulated as blades near the viewpoint and has
+    no billboard state: it stands upright, lowered as it flattens. `shape` is the patch
+    arrays' flat shape."""
+    if levels.slope is None:
+        return None
+    slope = levels.slope.reshape(-1, 3)[ids]
+    is_cut = np.zeros(shape, dtype=bool)
+    is_cut[scene.selection.cut] = True
+    cut = is_cut[ids]
+    if cut.any():
+        f = np.clip(scene.patch_flat[ids[cut]], 0.0, 1.0)
+        slope[cut] = 0.0
+        slope[cut, 2] = 1.0 - 0.9 * f
+    return slope
