@@ -71,6 +71,9 @@ grass_sim:
     grass.regrowth_days: -1.0
     grass.stiffness_loss: -1.0
     grass.update_interval_s: -1.0
+    # Slow time (run time): simulated seconds per clock second while no vehicle drives;
+    # 60 = an hour of recovery a minute. Under use_sim_time the elapsed time is sim time.
+    recovery.time_scale: 1.0
 
     # Rates (run time) [Hz]; 0 turns the periodic output off. The map is also published
     # after every simulation step that changed it.

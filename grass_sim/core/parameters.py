@@ -21,6 +21,9 @@ from grass_sim.core.lod import LodConfig
 from grass_sim.core.recovery import PROFILE_FIELDS, PROFILES
 from grass_sim.core.trampling_map import DEFAULT_LOCAL_SIZE, DEFAULT_MAX_CELLS
 
+DEFAULT_TIME_SCALE = 1.0
+"""Default of `recovery.time_scale`: the slow state keeps to the clock."""
+
 MESSAGE_TYPES = ('PoseStamped', 'Odometry')
 """Accepted values of `vehicles.<name>.type`."""
 
@@ -165,6 +168,11 @@ STATIC_PARAMS: tuple[ParamDef, ...] = (
                int_range=(-1, 8) if name == 'joints' else None,
                float_range=None if name == 'joints' else (-1.0, 1.0e9))
       for name, text in GRASS_PARAM_TEXT.items()),
+    ParamDef('recovery.time_scale', DEFAULT_TIME_SCALE,
+             'Simulated seconds per second of node clock while no vehicle drives (idle): the'
+             ' slow state (re-erection, regrowth) advances elapsed clock x this; > 0. 60 shows'
+             ' an hour of recovery a minute. Vehicles always run in clock time.',
+             float_range=(0.0, 1.0e9)),
     # -- end of the slow model's block. -------------------------------------------------------
     # Rates: may change at run time; 0 turns the periodic output off.
     ParamDef('sim_rate_hz', 50.0, 'Simulation step rate [Hz].', float_range=(1.0, 1000.0)),

@@ -16,6 +16,7 @@ from grass_sim.core.parameters import (
     _LIMITS,
     _NAME_RE,
     _SOLVER_FIELD_PARAMS,
+    DEFAULT_TIME_SCALE,
     MESSAGE_TYPES,
     QOS_CHOICES,
     VIEWPOINT_MODES,
@@ -126,6 +127,9 @@ class NodeSettings:
     """Bounds on vehicle inputs (structural)."""
     maps: MapOutputs = MapOutputs()
     """Extents of the global and local trampling maps (structural)."""
+    time_scale: float = DEFAULT_TIME_SCALE
+    """`recovery.time_scale`: simulated seconds per clock second while no vehicle drives
+    (run time; `grass_sim.core.slow_time`)."""
 
 
 def _float(values: Mapping[str, Any], name: str) -> float:
@@ -377,7 +381,20 @@ def settings_from_values(values: Mapping[str, Any],
         viewpoint=_viewpoint(values, names), markers=_markers(values),
         lod=lod_from_values(values), lod_enabled=_bool(values, 'lod.enabled'),
         record=_recording(values), inputs=_limits(values),
-        maps=_map_outputs(values, names, resolution))
+        maps=_map_outputs(values, names, resolution), time_scale=time_scale_from_values(values))
+
+
+def time_scale_from_values(values: Mapping[str, Any]) -> float:
+    """`recovery.time_scale` (absent: the default 1); raise `ParameterError` unless it is a
+    finite number > 0."""
+    if 'recovery.time_scale' not in values:
+        return DEFAULT_TIME_SCALE
+    value = values['recovery.time_scale']
+    if isinstance(value, bool) or not isinstance(value, (int, float)) \
+            or not math.isfinite(value) or value <= 0.0:
+        raise ParameterError(f'recovery.time_scale must be a finite number > 0 (simulated '
+                             f'seconds per clock second), got {value!r}')
+    return float(value)
 
 
 def _map_outputs(values: Mapping[str, Any], names: tuple[str, ...],

@@ -226,3 +226,80 @@ def coarsen(data: np.ndarray, factor: int) -> np.ndarray:
     pad = np.full((ch * factor, cw * factor), NO_GRASS, dtype=np.int8)
     pad[:h, :w] = data
     return pad.reshape(ch, factor, cw, factor).max(axis=(1, 3))
+
+
+TRACK_AGE_MAX_H = 100
+"""Largest value of a quantised track age map: 100 = 100 hours or more since the last contact."""
+
+
+def quantise_track_age(hours: np.ndarray) -> np.ndarray:
+    """The OccupancyGrid cells of a track age map: hours since the last contact [h] to int8.
+
+    A cell's value is the WHOLE hours since the last direct contact, floor(hours), clipped to
+    0..TRACK_AGE_MAX_H: 0 = touched less than an hour ago (a fresh track), 47 = 47 h to 48 h
+    ago, 100 = 100 h or more (re-erection of the default profile is over after ~60 h); -1 =
+    never touched or no grass (a negative or non-finite input).
+    """
+    hours = np.asarray(hours, dtype=np.float64)
+    known = np.isfinite(hours) & (hours >= 0.0)
+    out = np.full(hours.shape, NO_GRASS, dtype=np.int8)
+    out[known] = np.minimum(np.floor(hours[known]), TRACK_AGE_MAX_H).astype(np.int8)
+    return out
+
+
+def regrid(values: np.ndarray, origin: tuple[float, float], resolution: float,
+           like: TramplingMap, how: str) -> np.ndarray:
+    """Per-cell values of a map of the field's grid (cell (0, 0) at `origin`, edge
+    `resolution` [m], NaN = no value) on the grid of `like`: a window of the same grid,
+    possibly coarsened by a whole factor f (the global trampling map, `coarsen`), possibly
+    reaching beyond the field (the local map). A coarse cell takes the `max` or the `min` of
+    the values of its f x f cells; NaN where none has one (and outside the field).
+
+    Returns:
+        (like.height, like.width) float64.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    ratio = like.resolution / resolution
+    f = int(round(ratio))
+    if f < 1 or abs(ratio - f) > 1e-6:
+        raise ParameterError(f'regrid: a {like.resolution:g} m grid is no whole multiple of '
+                             f'the {resolution:g} m map grid')
+    col0 = int(round((like.origin[0] - origin[0]) / resolution))
+    row0 = int(round((like.origin[1] - origin[1]) / resolution))
+    h, w = like.height * f, like.width * f
+    fine = np.full((h, w), np.nan)
+    ra, rb = max(row0, 0), min(row0 + h, values.shape[0])
+    ca, cb = max(col0, 0), min(col0 + w, values.shape[1])
+    if ra < rb and ca < cb:
+        fine[ra - row0:rb - row0, ca - col0:cb - col0] = values[ra:rb, ca:cb]
+    blocks = fine.reshape(like.height, f, like.width, f)
+    has = np.isfinite(blocks).any(axis=(1, 3))
+    fill = -np.inf if how == 'max' else np.inf
+    reduce = np.max if how == 'max' else np.min
+    out = reduce(np.where(np.isfinite(blocks), blocks, fill), axis=(1, 3))
+    return np.where(has, out, np.nan)
+
+
+def slow_maps_on(like: TramplingMap, damage: TramplingMap,
+                 track_age: TrackAgeMap) -> tuple[TramplingMap, TramplingMap]:
+    """`Simulation.damage_map()` and `Simulation.track_age_map()` (whole field) on the grid
+    of the trampling map `like` (same origin, resolution and size): what
+    `/grass_sim/damage_map` and `/grass_sim/track_age_map` carry beside
+    `/grass_sim/trampling_map`.
+
+    A coarse cell's damage is the MAX of its cells (as the trampling map's: a dead spot is
+    never averaged away); its track age the MIN (the freshest contact). Damage stays 0..100
+    percent (-1 no grass); the track age is quantised by `quantise_track_age` (whole hours,
+    0..100, -1 never touched or no grass). Both carry `like.version`.
+    """
+    d = damage.data.astype(np.float64)
+    d[damage.data < 0] = np.nan
+    dmg = regrid(d, damage.origin, damage.resolution, like, 'max')
+    dmg_data = np.full(dmg.shape, NO_GRASS, dtype=np.int8)
+    known = np.isfinite(dmg)
+    dmg_data[known] = dmg[known].astype(np.int8)
+    a = track_age.data.astype(np.float64)
+    a[track_age.data < 0] = np.nan
+    age = regrid(a, track_age.origin, track_age.resolution, like, 'min')
+    return (TramplingMap(dmg_data, like.origin, like.resolution, like.version),
+            TramplingMap(quantise_track_age(age), like.origin, like.resolution, like.version))

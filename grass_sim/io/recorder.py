@@ -10,6 +10,8 @@ share (`SessionWriter` does the rosbag2-compatible MCAP: profile `ros2`, `ros2ms
   replay: the original log time), publish time = its source time when known;
 * outputs go under the node's topics (default node `/grass_sim`): `/grass_sim/trampling_map`
   (`nav_msgs/msg/OccupancyGrid`, offered latched like Nav2's map_server),
+  `/grass_sim/damage_map` and `/grass_sim/track_age_map` (the same type and QoS, on the
+  trampling map's grid),
   `/grass_sim/local_trampling_map` (the same type, offered reliable volatile keep-last 1,
   `qos.LOCAL_MAP`), `/grass_sim/markers`
   (`visualization_msgs/msg/MarkerArray`, optionally rate-limited in log time, or off),
@@ -72,6 +74,8 @@ class RecorderTopics:
 
     map: str = '/grass_sim/trampling_map'
     local_map: str = '/grass_sim/local_trampling_map'
+    damage_map: str = '/grass_sim/damage_map'
+    track_age_map: str = '/grass_sim/track_age_map'
     markers: str = '/grass_sim/markers'
     stats: str = '/grass_sim/stats'
     parameters: str = '/grass_sim/parameters'
@@ -82,6 +86,7 @@ class RecorderTopics:
         """Topics of a node with this fully qualified name, e.g. `/ns/grass_sim` (`~/x`)."""
         base = '/' + node_name.strip('/')
         return cls(map=f'{base}/trampling_map', local_map=f'{base}/local_trampling_map',
+                   damage_map=f'{base}/damage_map', track_age_map=f'{base}/track_age_map',
                    markers=f'{base}/markers',
                    stats=f'{base}/stats', parameters=f'{base}/parameters')
 
@@ -156,8 +161,9 @@ class SessionRecorder:
         self._last_marker_ns: int | None = None
         self._inputs: set[str] = set()
         self._outputs: set[str] = set()
-        self.counts = {'inputs': 0, 'maps': 0, 'local_maps': 0, 'markers': 0, 'stats': 0,
-                       'clock': 0, 'parameters': 0}
+        self.counts = {'inputs': 0, 'maps': 0, 'local_maps': 0, 'damage_maps': 0,
+                       'track_age_maps': 0, 'markers': 0, 'stats': 0, 'clock': 0,
+                       'parameters': 0}
         """Messages recorded per kind."""
 
     def _write(self, topic: str, type_name: str, qos_profile: dict, data: bytes,
@@ -217,21 +223,41 @@ class SessionRecorder:
 
     # -- outputs ------------------------------------------------------------------------------
 
+    def _record_grid(self, topic: str, qos_profile: dict, kind: str,
+                     grid: TramplingMap | bytes, time_ns: int, frame_id: str,
+                     map_load_time_ns: int) -> None:
+        """Write an OccupancyGrid: a `TramplingMap` (encoded here, stamped `time_ns`) or the
+        CDR the node published (written as it is)."""
+        data = grid if isinstance(grid, (bytes, bytearray, memoryview)) else \
+            occupancy_grid_bytes(grid, time_ns, frame_id, map_load_time_ns)
+        self._write(topic, OCCUPANCY_GRID, qos_profile, bytes(data), time_ns, kind)
+
     def record_map(self, grid: TramplingMap | bytes, time_ns: int, *, frame_id: str = 'map',
                    map_load_time_ns: int = 0) -> None:
         """Write the trampling map: a `TramplingMap` (encoded here, stamped `time_ns`) or the
         OccupancyGrid CDR the node published (written as it is)."""
-        data = grid if isinstance(grid, (bytes, bytearray, memoryview)) else \
-            occupancy_grid_bytes(grid, time_ns, frame_id, map_load_time_ns)
-        self._write(self.topics.map, OCCUPANCY_GRID, MAP_LATCHED, bytes(data), time_ns, 'maps')
+        self._record_grid(self.topics.map, MAP_LATCHED, 'maps', grid, time_ns, frame_id,
+                          map_load_time_ns)
 
     def record_local_map(self, grid: TramplingMap | bytes, time_ns: int, *,
                          frame_id: str = 'map', map_load_time_ns: int = 0) -> None:
         """Write the local (rolling) trampling map, as `record_map` does the global one."""
-        data = grid if isinstance(grid, (bytes, bytearray, memoryview)) else \
-            occupancy_grid_bytes(grid, time_ns, frame_id, map_load_time_ns)
-        self._write(self.topics.local_map, OCCUPANCY_GRID, LOCAL_MAP, bytes(data), time_ns,
-                    'local_maps')
+        self._record_grid(self.topics.local_map, LOCAL_MAP, 'local_maps', grid, time_ns,
+                          frame_id, map_load_time_ns)
+
+    def record_damage_map(self, grid: TramplingMap | bytes, time_ns: int, *,
+                          frame_id: str = 'map', map_load_time_ns: int = 0) -> None:
+        """Write the damage map (on the trampling map's grid, offered with its QoS), as
+        `record_map` does the trampling map."""
+        self._record_grid(self.topics.damage_map, MAP_LATCHED, 'damage_maps', grid, time_ns,
+                          frame_id, map_load_time_ns)
+
+    def record_track_age_map(self, grid: TramplingMap | bytes, time_ns: int, *,
+                             frame_id: str = 'map', map_load_time_ns: int = 0) -> None:
+        """Write the quantised track age map (`trampling_map.quantise_track_age`, on the
+        trampling map's grid, offered with its QoS), as `record_map` does the trampling map."""
+        self._record_grid(self.topics.track_age_map, MAP_LATCHED, 'track_age_maps', grid,
+                          time_ns, frame_id, map_load_time_ns)
 
     def markers_due(self, time_ns: int) -> bool:
         """Whether a MarkerArray at `time_ns` would be recorded (lets callers skip building it)."""

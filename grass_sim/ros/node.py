@@ -15,6 +15,11 @@
   bag loop) resets the grass. The outputs are built on a second worker thread
   (`grass_sim.ros.workers`); the ROS callbacks only hand work over, so a
   SingleThreadedExecutor (what `grass_node` uses) never waits on a step.
+* slow time (`recovery.time_scale`, default 1, run time): while no vehicle drives (every pose
+  older than 0.5 s, or none yet), a step of dt of node clock lets dt x time_scale of simulated
+  time pass for the slow state (`grass_sim.core.slow_time.scaled_step`), so a night of
+  re-erection plays in a minute at 600; vehicles always run in clock time. Under
+  `use_sim_time` dt is sim-clock time (a paused clock pauses the grass).
 * levels of detail (`lod.*`, on by default): the simulation is built with a
   `grass_sim.core.lod.LodConfig`. The viewpoint (x, y, heading) is an input: set from the
   parameters when they change, from the viewpoint topic as it comes, and from the followed
@@ -27,6 +32,11 @@
   volatile) at `map_rate_hz` (after every step that changed the map when that is 0): a
   `map.local_size` square at `map.resolution` centred on `map.local_vehicle`, once that
   vehicle has a pose (`Simulation.local_trampling_map`);
+  `~/damage_map` and `~/track_age_map` (the same type, QoS, frame and grid as
+  `~/trampling_map`, at `map_rate_hz`, after every step that changed the map when that is 0,
+  and after a reset): `Simulation.damage_map()` (percent damaged, 0..100) and
+  `Simulation.track_age_map()` quantised to whole hours since the last contact, 0..100
+  (100 = 100 h or more), -1 never touched or no grass (`slow_maps`);
   `~/markers` (`visualization_msgs/MarkerArray`, built as CDR bytes with numpy by
   `grass_sim.ros.markers` and published raw) at `marker_rate_hz`, following the levels;
   `~/stats` (`std_msgs/String` holding one JSON object, `grass_sim.ros.stats`) at 1 Hz, all
@@ -59,7 +69,10 @@ from rclpy.qos import qos_profile_sensor_data
 from rosgraph_msgs.msg import Clock as ClockMessage
 
 from grass_sim.config import precision_name
+from grass_sim.core.inputs import POSE_TIMEOUT_S
 from grass_sim.core.simulation import Simulation
+from grass_sim.core.slow_time import is_idle, scaled_step
+from grass_sim.core.trampling_map import slow_maps_on
 from grass_sim.errors import GrassSimError
 from grass_sim.io import cdr
 from grass_sim.ros import inputs, marker_tiles, markers, params
@@ -145,6 +158,7 @@ class GrassSimNode(Node):
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self._publish_map()
+        self._publish_slow_maps()
         self._log_ready()
 
     # -- set-up -------------------------------------------------------------------------------
@@ -314,9 +328,11 @@ class GrassSimNode(Node):
         if dt is None:
             return
         poses, arrivals = self._inputs.take(now)
+        idle = is_idle(self._inputs.flow()[1], now, POSE_TIMEOUT_S)
         with self._sim_lock:
             self._apply_viewpoint()            # no-op unless the core has a lod
-            report = self._sim.step(poses, dt)
+            # Idle, the slow state runs at recovery.time_scale (grass_sim.core.slow_time).
+            report = scaled_step(self._sim, poses, dt, self._settings.time_scale, idle)
             self._markers.note_step(self._sim)   # the marker tiles to rebuild
             self._apply_viewpoint()            # a followed vehicle moved
             grid = self._sim.trampling_map()
@@ -327,6 +343,7 @@ class GrassSimNode(Node):
             self._counts.map_followed(arrivals, published, self.latency_log)
             if self._settings.rates.map_hz == 0.0:
                 self._publish_local_map()
+                self._publish_slow_maps()
         self._counts.stepped(report)
         self._scheduler.stepped(now)
         if report.skipped:
@@ -377,6 +394,7 @@ class GrassSimNode(Node):
         self._counts.resets += 1
         self._outputs.map_loaded()
         self._publish_map(self._sim.trampling_map())
+        self._outputs.publish_slow_maps(*self._slow_maps_locked())
 
     # -- outputs ------------------------------------------------------------------------------
 
@@ -390,9 +408,29 @@ class GrassSimNode(Node):
         return self._outputs.publish_map(grid, if_changed)
 
     def _publish_maps(self) -> None:
-        """The periodic map job: the global map, then the local one."""
+        """The periodic map job: the global map, the local one, the damage and track age
+        maps."""
         self._publish_map()
         self._publish_local_map()
+        self._publish_slow_maps()
+
+    def _slow_maps_locked(self) -> tuple[Any, Any]:
+        """(damage, quantised track age) on the grid of the trampling map now (caller holds
+        the simulation lock); see `slow_maps`."""
+        return slow_maps_on(self._sim.trampling_map(), self._sim.damage_map(),
+                            self._sim.track_age_map())
+
+    def slow_maps(self) -> tuple[Any, Any]:
+        """What `~/damage_map` and `~/track_age_map` publish now, each a `TramplingMap` on the
+        grid of `~/trampling_map` (`grass_sim.core.trampling_map.slow_maps_on`): damage
+        0..100 percent, track age in whole hours 0..100 (100 = 100 h or more); -1 no grass
+        (and never touched for the age). The caller must not hold the simulation lock."""
+        with self._sim_lock:
+            return self._slow_maps_locked()
+
+    def _publish_slow_maps(self) -> int:
+        """Publish (and record) the damage and track age maps; returns their stamp [ns]."""
+        return self._outputs.publish_slow_maps(*self.slow_maps())
 
     def local_map(self) -> Any:
         """The local trampling map around `map.local_vehicle` (a `TramplingMap`), or None

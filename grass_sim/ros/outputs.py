@@ -5,6 +5,10 @@
   raw, in version order: a map older than the last one published is dropped.
 * `~/local_trampling_map` (`nav_msgs/OccupancyGrid`, LOCAL_MAP_QOS): the rolling window
   around one vehicle, encoded and published the same way.
+* `~/damage_map` and `~/track_age_map` (`nav_msgs/OccupancyGrid`, MAP_QOS, the trampling map's
+  grid and frame): percent damaged (0..100, -1 no grass) and whole hours since the last
+  contact (0..100, 100 = 100 h or more, -1 never touched or no grass;
+  `grass_sim.core.trampling_map.quantise_track_age`).
 * `~/markers` (`visualization_msgs/MarkerArray`, MARKER_QOS) encoded from `cdr.MarkerSpec`s
   and published raw: marker tiles, changed ones only between full refreshes
   (`grass_sim.ros.marker_tiles`); the recording gets a delta stream of its own.
@@ -63,8 +67,8 @@ class NodeOutputs:
 
     def __init__(self, node: Node, frame_id: Callable[[], str], counts: NodeCounters,
                  recording: NodeRecording | None) -> None:
-        """Create `~/trampling_map`, `~/local_trampling_map`, `~/markers` and `~/stats` on
-        `node`.
+        """Create `~/trampling_map`, `~/local_trampling_map`, `~/damage_map`,
+        `~/track_age_map`, `~/markers` and `~/stats` on `node`.
 
         Args:
             node: The node publishing (its clock stamps the headers [ns]).
@@ -77,6 +81,9 @@ class NodeOutputs:
         self.map_pub = node.create_publisher(OccupancyGrid, '~/trampling_map', MAP_QOS)
         self.local_map_pub = node.create_publisher(OccupancyGrid, '~/local_trampling_map',
                                                    LOCAL_MAP_QOS)
+        self.damage_map_pub = node.create_publisher(OccupancyGrid, '~/damage_map', MAP_QOS)
+        self.track_age_map_pub = node.create_publisher(OccupancyGrid, '~/track_age_map',
+                                                       MAP_QOS)
         self.marker_pub = node.create_publisher(MarkerArray, '~/markers', MARKER_QOS)
         self.stats_pub = node.create_publisher(String, '~/stats', STATS_QOS)
         self._map_lock = threading.Lock()
@@ -127,11 +134,27 @@ class NodeOutputs:
         OccupancyGrid CDR; returns its header stamp [ns]."""
         with self._map_lock:
             stamp = self._now()
-            data = self._grid_bytes(grid, stamp)
-            self.local_map_pub.publish(data)
-            if self.recording is not None:
-                self.record(self.recording.local_map, data, stamp)
+            self._publish_grid(self.local_map_pub, 'local_map', grid, stamp)
         return stamp
+
+    def publish_slow_maps(self, damage: Any, track_age: Any) -> int:
+        """Publish (and record) the damage and the quantised track age maps (each a
+        `TramplingMap` on the trampling map's grid, `trampling_map.slow_maps_on`) as raw
+        OccupancyGrid CDR, both stamped now; returns that stamp [ns]."""
+        with self._map_lock:
+            stamp = self._now()
+            self._publish_grid(self.damage_map_pub, 'damage_map', damage, stamp)
+            self._publish_grid(self.track_age_map_pub, 'track_age_map', track_age, stamp)
+            self._counts.slow_maps_published += 1
+        return stamp
+
+    def _publish_grid(self, pub: Any, record: str, grid: Any, stamp: int) -> None:
+        """Encode `grid` stamped `stamp` [ns], publish it on `pub`, record it with the
+        recording's method `record` (caller holds the map lock)."""
+        data = self._grid_bytes(grid, stamp)
+        pub.publish(data)
+        if self.recording is not None:
+            self.record(getattr(self.recording, record), data, stamp)
 
     def _grid_bytes(self, grid: Any, stamp: int) -> bytes:
         origin = cdr.PoseSpec((float(grid.origin[0]), float(grid.origin[1]), 0.0))

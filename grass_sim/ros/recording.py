@@ -3,7 +3,8 @@
 
 With `record.path` set, the session goes to a rosbag2-compatible MCAP file through
 `grass_sim.io.recorder.SessionRecorder`: every vehicle input as received (raw bytes; log time
-= receive time, or the node clock under `use_sim_time`), every published map, markers
+= receive time, or the node clock under `use_sim_time`), every published map (trampling,
+local, damage, track age), markers
 (`record.markers`, at most `record.marker_rate_hz`), stats, `/clock` under sim time and the
 parameters in effect at start (parameter-file YAML). Nothing is recorded while the node
 clock reads 0 (sim time before the first `/clock`). The node closes the file on shutdown;
@@ -166,15 +167,25 @@ class NodeRecording:
         if stamp > 0 and self.now() is not None:
             self._submit(stamp, self.recorder.record_clock, stamp, size=len(data))
 
+    def _grid(self, write: Callable[..., Any], data: bytes, stamp: int) -> None:
+        if stamp > 0 and self.now() is not None:
+            self._submit(stamp, write, data, stamp, size=len(data))
+
     def map(self, data: bytes, stamp: int) -> None:
         """Record a published OccupancyGrid (its CDR) stamped `stamp` [ns]."""
-        if stamp > 0 and self.now() is not None:
-            self._submit(stamp, self.recorder.record_map, data, stamp, size=len(data))
+        self._grid(self.recorder.record_map, data, stamp)
 
     def local_map(self, data: bytes, stamp: int) -> None:
         """Record a published local OccupancyGrid (its CDR) stamped `stamp` [ns]."""
-        if stamp > 0 and self.now() is not None:
-            self._submit(stamp, self.recorder.record_local_map, data, stamp, size=len(data))
+        self._grid(self.recorder.record_local_map, data, stamp)
+
+    def damage_map(self, data: bytes, stamp: int) -> None:
+        """Record a published damage map (OccupancyGrid CDR) stamped `stamp` [ns]."""
+        self._grid(self.recorder.record_damage_map, data, stamp)
+
+    def track_age_map(self, data: bytes, stamp: int) -> None:
+        """Record a published track age map (OccupancyGrid CDR) stamped `stamp` [ns]."""
+        self._grid(self.recorder.record_track_age_map, data, stamp)
 
     def markers_due(self) -> bool:
         """Whether a MarkerArray published now would be recorded."""

@@ -48,6 +48,8 @@ class NodeCounters:
     """Resets of the grass (backward clock jumps) since the start."""
     maps_published: int = 0
     """Trampling maps published since the start."""
+    slow_maps_published: int = 0
+    """Pairs of damage and track age maps published since the start."""
     markers_published: int = 0
     """MarkerArrays published since the start."""
     marker_ms: float = 0.0
@@ -119,6 +121,7 @@ def node_stats(counters: NodeCounters, *, stamp_ns: int, device: str, precision:
         'resets': counters.resets,
         'repaired_patches': repaired_patches,
         'maps_published': counters.maps_published,
+        'slow_maps_published': counters.slow_maps_published,
         'markers_published': counters.markers_published,
         'marker_ms': counters.marker_ms,
         'marker_points': counters.marker_points,

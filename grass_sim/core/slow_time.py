@@ -1,0 +1,139 @@
+"""Slow time: the node's `recovery.time_scale` and the replay's `--recover-for / --snapshots`.
+
+* `scaled_step` is the one rule the node (and the replay of a node's parameters) steps by:
+  while a vehicle drives, a step covers dt of clock time, as always (contacts, passes and the
+  elastic spring-back are physics of seconds); while none drives (idle: no vehicle pose
+  accepted within `POSE_TIMEOUT_S` of clock, or no vehicle at all), a step covers
+  dt x `recovery.time_scale` of simulated time: the step itself takes min(1, scale) x dt with
+  the vehicles where they stand, and a scale above 1 adds `Simulation.advance((scale - 1) dt)`
+  (re-erection and regrowth in closed form). At a scale of 1 nothing changes.
+* `parse_duration` / `format_duration`: '30min', '1h', '48h', '2d', '90s' or plain seconds.
+* `snapshot_times`: the times after the end of a replay at which `grass-sim replay` writes
+  the maps (`--recover-for`, `--snapshots`).
+
+No rclpy; times in seconds unless a name says otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Any, Mapping, Sequence
+
+from grass_sim.errors import ParameterError
+
+__all__ = ['format_duration', 'is_idle', 'parse_duration', 'scaled_step', 'snapshot_times']
+
+_UNITS = {'s': 1.0, 'sec': 1.0, 'min': 60.0, 'm': 60.0, 'h': 3600.0, 'd': 86400.0}
+"""Duration units [s]: seconds, minutes (`min`, `m`), hours, days."""
+
+_DURATION_RE = re.compile(r'^\s*([0-9]*\.?[0-9]+(?:[eE][+-]?[0-9]+)?)\s*([a-z]*)\s*$')
+
+
+def parse_duration(text: Any, what: str = 'duration') -> float:
+    """Seconds of a duration: '30min', '1h', '48h', '2d', '90s', '1.5h' or a plain number of
+    seconds ('3600', or an int / float).
+
+    Raises:
+        ParameterError: not a finite duration >= 0 with one of the units s, min, h, d (one
+            line naming `what`).
+    """
+    if isinstance(text, bool):
+        raise ParameterError(f'{what} must be a duration like 30min, 1h, 2d or seconds, '
+                             f'got {text!r}')
+    if isinstance(text, (int, float)):
+        seconds = float(text)
+    else:
+        match = _DURATION_RE.match(str(text).lower())
+        if match is None or match.group(2) not in ('', *_UNITS):
+            raise ParameterError(f'{what} must be a duration like 30min, 1h, 2d or seconds '
+                                 f'(units s, min, h, d), got {text!r}')
+        seconds = float(match.group(1)) * _UNITS.get(match.group(2), 1.0)
+    if not math.isfinite(seconds) or seconds < 0.0:
+        raise ParameterError(f'{what} must be a finite duration >= 0, got {text!r}')
+    return seconds
+
+
+def format_duration(seconds: float) -> str:
+    """A short name of a duration for file names and titles: the largest of d, h, min, s that
+    divides it whole ('2d', '12h', '30min', '90s'), else seconds ('1.5s')."""
+    for unit, size in (('d', 86400.0), ('h', 3600.0), ('min', 60.0)):
+        count = seconds / size
+        if count >= 1.0 and abs(count - round(count)) < 1e-9:
+            return f'{int(round(count))}{unit}'
+    if abs(seconds - round(seconds)) < 1e-9:
+        return f'{int(round(seconds))}s'
+    return f'{seconds:g}s'
+
+
+def snapshot_times(recover_for: Any = None, snapshots: Any = None) -> list[float]:
+    """The times after the end of a replay [s], ascending, at which the maps are written.
+
+    Args:
+        recover_for: How long the grass recovers after the replay (`--recover-for`); None:
+            until the last snapshot.
+        snapshots: Comma-separated durations ('1h,12h,48h') or a sequence of them; None: one
+            snapshot at `recover_for`.
+
+    Returns:
+        [] when both are None; otherwise the snapshot times, always ending at recover_for.
+
+    Raises:
+        ParameterError: a bad duration, a snapshot at 0 or beyond `recover_for` (one line).
+    """
+    if recover_for is None and snapshots is None:
+        return []
+    total = None if recover_for is None else parse_duration(recover_for, '--recover-for')
+    times: list[float] = []
+    if snapshots is not None:
+        items = snapshots.split(',') if isinstance(snapshots, str) else list(snapshots)
+        if not [i for i in items if str(i).strip()]:
+            raise ParameterError(f'--snapshots must list durations like 1h,12h,48h, got '
+                                 f'{snapshots!r}')
+        for item in items:
+            if isinstance(item, str) and not item.strip():
+                raise ParameterError(f'--snapshots has an empty entry: {snapshots!r}')
+            t = parse_duration(item, '--snapshots')
+            if t <= 0.0:
+                raise ParameterError(f'--snapshots must be after the end of the replay '
+                                     f'(> 0), got {item!r}')
+            times.append(t)
+    if total is None:
+        total = max(times)
+    if total <= 0.0:
+        raise ParameterError(f'--recover-for must be > 0, got {recover_for!r}')
+    beyond = [t for t in times if t > total]
+    if beyond:
+        raise ParameterError(f'--snapshots {format_duration(beyond[0])} is beyond '
+                             f'--recover-for {format_duration(total)}')
+    return sorted(set(times) | {total})
+
+
+def is_idle(last_pose_ns: int | None, now_ns: int, pose_timeout_s: float) -> bool:
+    """Whether no vehicle drives at `now_ns` [ns]: no pose accepted yet (`last_pose_ns` None)
+    or the newest one more than `pose_timeout_s` [s] before now."""
+    return last_pose_ns is None or now_ns - last_pose_ns > pose_timeout_s * 1e9
+
+
+def scaled_step(sim: Any, poses: Mapping[str, Any] | Sequence, dt: float, time_scale: float,
+                idle: bool, *, wait: bool = True) -> Any:
+    """One step of `dt` [s] of clock time under `recovery.time_scale` (module docstring).
+
+    Args:
+        sim: The `Simulation`.
+        poses: The vehicles' poses for the step (`Simulation.step`).
+        dt: Clock time the step covers [s].
+        time_scale: Simulated seconds per clock second while idle (> 0).
+        idle: Whether no vehicle drives (`is_idle`).
+        wait: Passed to `Simulation.step` (an advance always waits).
+
+    Returns:
+        The `StepReport` of the vehicle step (its `step_ms` including the advance).
+    """
+    if not idle or time_scale == 1.0:
+        return sim.step(poses, dt, wait=wait)
+    report = sim.step(poses, dt * min(1.0, time_scale), wait=wait)
+    if time_scale > 1.0:
+        extra = sim.advance(dt * (time_scale - 1.0))
+        report.step_ms += extra.step_ms
+    return report
