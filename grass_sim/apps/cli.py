@@ -60,9 +60,14 @@ def _format_summary(summary: dict) -> str:
             ('blades', 'blades'), ('steps', 'steps'), ('bag_duration_s', 'bag duration [s]'),
             ('wall_time_s', 'wall time [s]'), ('ms_per_step_median', 'ms/step (median)'),
             ('realtime_factor', 'real-time factor'), ('trampled_area_m2', 'area trampled [m^2]'),
-            ('png', 'map picture'), ('mcap', 'session MCAP')]
-    return '\n'.join(f'{label:<22} {_text(summary[k])}' for k, label in keys
-                     if summary.get(k) is not None)
+            ('png', 'map picture'), ('panels_png', 'map panels'), ('mcap', 'session MCAP')]
+    lines = [f'{label:<22} {_text(summary[k])}' for k, label in keys
+             if summary.get(k) is not None]
+    for snap in summary.get('snapshots') or []:
+        lines.append(f'{"after " + snap["label"]:<22} trampled {snap["trampled_area_m2"]} m^2, '
+                     f'damaged {snap["damaged_area_m2"]} m^2'
+                     + (f', {snap["png"]}' if snap.get('png') else ''))
+    return '\n'.join(lines)
 
 
 def _text(value: object) -> str:
@@ -108,7 +113,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     out, png = _replay_outputs(bag, args.out, args.png)
     summary = replay_bag(bag, out=out, png=png, params=args.params,
                          meshes=_mesh_args(args.mesh), device=args.device,
-                         progress=not args.json, markers=args.markers)
+                         progress=not args.json, markers=args.markers,
+                         recover_for=args.recover_for, snapshots=args.snapshots)
     _print_warnings(summary.warnings)
     result = summary.to_dict()
     print(json.dumps(result) if args.json else _format_summary(result), file=_out(args))
@@ -284,6 +290,13 @@ def _add_replay(sub) -> None:
     p.add_argument('--json', action='store_true', help='print the summary as one JSON object')
     p.add_argument('--markers', action='store_true',
                    help='also write /grass_sim/markers (marker_rate_hz, default 1 Hz)')
+    p.add_argument('--recover-for', metavar='DURATION',
+                   help='after the bag, let the grass recover this long (30min, 1h, 48h, 2d '
+                   'or seconds) and write every map at its end (and at --snapshots)')
+    p.add_argument('--snapshots', metavar='T1,T2,...',
+                   help='times after the end of the bag (e.g. 1h,12h,48h, none beyond '
+                   '--recover-for, which defaults to the last) at which every map goes to the '
+                   'MCAP and the panels trampling | damage | track age to <png stem>_<T>.png')
     p.set_defaults(func=cmd_replay)
 
 

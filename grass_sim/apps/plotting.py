@@ -67,3 +67,59 @@ def save_map_png(grid: TramplingMap, path: str | Path, *,
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+PANELS = (('trampling', 'flattened [%]', 'YlGn_r'), ('damage', 'damaged [%]', 'OrRd'),
+          ('track age', 'hours since last contact (100 = 100 h or more)', 'viridis'))
+"""The three panels of `save_panels_png`: title, colour bar label, colour map."""
+
+
+def save_panels_png(grids: tuple[TramplingMap, TramplingMap, TramplingMap], path: str | Path,
+                    *, title: str = 'Grass', tracks: Mapping[str, np.ndarray] | None = None,
+                    field_rect: tuple[float, float, float, float] | None = None) -> Path:
+    """Write three maps of one grid side by side as a PNG: trampling | damage | track age.
+
+    Args:
+        grids: (trampling map, damage map, quantised track age map), each int8 0..100 with
+            -1 (grey) no value, as the OccupancyGrids carry them
+            (`grass_sim.core.trampling_map.slow_maps_on`).
+        path: Output file; parent folders are created.
+        title: Figure title.
+        tracks: Optional vehicle paths, name -> (K, 2) map-frame xy [m], drawn on each panel.
+        field_rect: (x0, y0, x1, y1) field outline in the map frame [m].
+    """
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, axes = plt.subplots(1, 3, figsize=(15.0, 5.2), dpi=110)
+    for ax, grid, (name, label, cmap_name) in zip(axes, grids, PANELS):
+        data = np.ma.masked_less(grid.data.astype(np.float32), 0)
+        x0, y0 = grid.origin
+        extent = (x0, x0 + grid.width * grid.resolution, y0,
+                  y0 + grid.height * grid.resolution)
+        cmap = matplotlib.colormaps[cmap_name].with_extremes(bad='#dddddd')
+        im = ax.imshow(data, origin='lower', extent=extent, cmap=cmap, vmin=0, vmax=100,
+                       interpolation='nearest')
+        fig.colorbar(im, ax=ax, label=label, shrink=0.8)
+        if field_rect is not None:
+            fx0, fy0, fx1, fy1 = field_rect
+            ax.plot([fx0, fx1, fx1, fx0, fx0], [fy0, fy0, fy1, fy1, fy0], color='black',
+                    lw=1.0)
+        for i, xy in enumerate((tracks or {}).values()):
+            xy = np.asarray(xy, dtype=np.float64)
+            if xy.size:
+                ax.plot(xy[:, 0], xy[:, 1], lw=0.6, ls='--', color=f'C{(i + 1) % 10}')
+        ax.set_title(name)
+        ax.set_xlabel('x [m] (map frame)')
+        ax.set_aspect('equal')
+        ax.set_xlim(extent[0], extent[1])
+        ax.set_ylim(extent[2], extent[3])
+    axes[0].set_ylabel('y [m] (map frame)')
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path

@@ -16,10 +16,18 @@ PNG of the trampling map out. No rclpy.
   0), as the node does.
 * Output MCAP (via `SessionRecorder`): the vehicle input topics as raw bytes with their
   original log and publish times, `/grass_sim/trampling_map` (OccupancyGrid) every 1 /
-  map_rate_hz (default 2 Hz) of bag time plus the final map, `/grass_sim/parameters` (the
+  map_rate_hz (default 2 Hz) of bag time plus the final map, with each of them
+  `/grass_sim/local_trampling_map`, `/grass_sim/damage_map` and `/grass_sim/track_age_map`
+  (the node's, on the trampling map's grid), `/grass_sim/parameters` (the
   effective parameters as a node parameter file) and, with `markers=True`, a small
   `/grass_sim/markers` MarkerArray (ground coloured by the map, vehicle meshes) every
   1 / marker_rate_hz of bag time (default 1 Hz; the node's 10 Hz would make the file large).
+* Recovery after the bag (`recover_for`, `snapshots`; `--recover-for 48h --snapshots
+  1h,12h,48h`): the grass is left alone for that long (`Simulation.advance`, from snapshot
+  to snapshot), and every map is written at each snapshot, stamped bag end + t, with its
+  PNG panels (trampling | damage | track age) `<png stem>_<t>.png`.
+* Slow time: a parameter file's `recovery.time_scale` is applied as the node applies it
+  (while no vehicle drives, `grass_sim.core.slow_time.scaled_step`).
 * Parameters: a node parameter file (`replay_params`); outputs: `replay_outputs`.
 * Stepping: `iter_steps` is a generator of (bag time, step report), one per step;
   `replay_bag` loads the bag, drives it, records, draws the PNG and shows progress.
@@ -42,7 +50,12 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from grass_sim.apps.replay_outputs import marker_array_bytes, ReplayOutputs, save_png
+from grass_sim.apps.replay_outputs import (
+    marker_array_bytes,
+    ReplayOutputs,
+    save_panels,
+    save_png,
+)
 from grass_sim.apps.replay_params import (
     absolute_topic,
     DEFAULT_MAP_RATE_HZ,
@@ -65,7 +78,8 @@ from grass_sim.core.inputs import (
     POSE_TIMEOUT_S,
     PoseGate,
 )
-from grass_sim.core.trampling_map import TramplingMap
+from grass_sim.core.slow_time import is_idle, scaled_step, snapshot_times
+from grass_sim.core.trampling_map import slow_maps_on, TramplingMap
 from grass_sim.errors import BagError
 from grass_sim.io.bag_reader import open_bag
 from grass_sim.io.pose_topics import pose_messages, pose_tracks, PoseMessage, PoseTrack
@@ -155,6 +169,11 @@ class _Driver:
         self._next = 0
         self._accepted_at: int | None = None
 
+    def idle(self, t_ns: int) -> bool:
+        """Whether this vehicle does not drive at bag time `t_ns` [ns] (`slow_time.is_idle`:
+        no pose accepted within POSE_TIMEOUT_S), once `pose(t_ns)` was asked."""
+        return is_idle(self._accepted_at, t_ns, POSE_TIMEOUT_S)
+
     def pose(self, t_ns: int) -> VehiclePose | None:
         """The pose for a step at bag time `t_ns` [ns] (held still after POSE_TIMEOUT_S)."""
         messages, gate = self._messages, self.gate
@@ -213,23 +232,43 @@ class ReplaySummary:
     """`/grass_sim/local_trampling_map` messages (with each global map once the followed
     vehicle has a pose)."""
     markers_written: int = 0
+    slow_maps_written: int = 0
+    """Pairs of `/grass_sim/damage_map` and `/grass_sim/track_age_map` messages (with each
+    global map)."""
     mcap: str | None = None
     png: str | None = None
     local_png: str | None = None
     """PNG of the final local map beside `png` (`<png stem>_local.png`), None without `png` or
     while the followed vehicle had no pose."""
+    panels_png: str | None = None
+    """PNG panels trampling | damage | track age at the end of the bag beside `png`
+    (`<png stem>_panels.png`), None without `png`."""
+    recovered_for_s: float = 0.0
+    """Simulated time the grass recovered after the end of the bag (`--recover-for`) [s]."""
+    snapshots: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+    """One per `--snapshots` time after the end of the bag: `after_s` [s], `label` ('12h'),
+    `stamp_ns` (bag end + after_s), `trampled_area_m2`, `damaged_area_m2` (>= 50 %),
+    `png` (its panels, `<png stem>_<label>.png`, or None)."""
     warnings: list[str] = dataclasses.field(default_factory=list)
     inputs: dict[str, dict[str, int]] = dataclasses.field(default_factory=dict)
     """Per vehicle, what its input counted: the keys of the node's `/grass_sim/stats`
     `vehicles` entry (`received`, `applied`, `rejected`, `dropped_frame`, ...)."""
     map: TramplingMap | None = dataclasses.field(default=None, repr=False)
-    """The final trampling map (not in `to_dict`)."""
+    """The trampling map at the end of the bag (not in `to_dict`)."""
+    slow: tuple[TramplingMap, TramplingMap] | None = dataclasses.field(default=None,
+                                                                      repr=False)
+    """(damage, quantised track age) maps at the end of the bag, on the grid of `map` (not in
+    `to_dict`)."""
+    snapshot_maps: list[tuple[TramplingMap, TramplingMap, TramplingMap]] = dataclasses.field(
+        default_factory=list, repr=False)
+    """(trampling, damage, track age) maps at each of `snapshots` (not in `to_dict`)."""
     step_ms: list[float] = dataclasses.field(default_factory=list, repr=False)
     """Wall time of each core step [ms] (not in `to_dict`)."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary."""
-        out = {k: v for k, v in self.__dict__.items() if k not in ('map', 'step_ms')}
+        out = {k: v for k, v in self.__dict__.items()
+               if k not in ('map', 'step_ms', 'slow', 'snapshot_maps')}
         out['vehicles'] = sorted(self.topics.values())
         return out
 
@@ -265,12 +304,13 @@ def _load(bag: str | os.PathLike, params: ReplayParams | str | os.PathLike | Non
 
 
 def iter_steps(sim: Any, drivers: list[_Driver], times: np.ndarray,
-               dt_s: float) -> Iterator[tuple[int, Any]]:
+               dt_s: float, time_scale: float = 1.0) -> Iterator[tuple[int, Any]]:
     """Step `sim` at each of `times` [ns] with the drivers' poses.
 
     Each step is queued (on a GPU the steps queue up; reading a map back waits for them).
     Vehicles the core skipped are counted in their driver's input counts, as the node counts
-    them.
+    them. While no vehicle drives, a step lets dt x `time_scale` of simulated time pass, as
+    the node does (`grass_sim.core.slow_time.scaled_step`; 1: plain steps).
 
     Yields:
         (bag time [ns], the core's `StepReport`), one per step, right after it is queued.
@@ -278,7 +318,8 @@ def iter_steps(sim: Any, drivers: list[_Driver], times: np.ndarray,
     by_name = {d.name: d for d in drivers}
     for t in times.tolist():
         poses = {d.name: p for d in drivers if (p := d.pose(t)) is not None}
-        report = sim.step(poses, dt_s, wait=False)
+        idle = all(d.idle(t) for d in drivers)
+        report = scaled_step(sim, poses, dt_s, time_scale, idle, wait=False)
         for name, _ in report.skipped:
             by_name[name].gate.counts['skipped_by_core'] += 1
         yield t, report
@@ -298,7 +339,8 @@ def _drive(sim: Any, drivers: list[_Driver], times: np.ndarray, params: ReplayPa
 
     step_ms: list[float] = []
     with progress(len(times), 'replaying', show_progress) as bar:
-        for t, report in iter_steps(sim, drivers, times, _step_dt_s(times, params.sim_rate_hz)):
+        for t, report in iter_steps(sim, drivers, times, _step_dt_s(times, params.sim_rate_hz),
+                                    params.time_scale):
             step_ms.append(report.step_ms)
             outputs.after_step(sim, t)
             bar.update(1)
@@ -307,24 +349,54 @@ def _drive(sim: Any, drivers: list[_Driver], times: np.ndarray, params: ReplayPa
     return step_ms
 
 
+def _recover(sim: Any, after_s: list[tuple[float, str]], outputs: ReplayOutputs,
+             t_end_ns: int, show_progress: bool) -> list[tuple[float, str, tuple]]:
+    """After the bag: advance `sim` snapshot by snapshot (one `Simulation.advance` from each
+    to the next), writing every map at bag end + each time (`outputs.maps_now`); returns
+    (time after the bag [s], its name, (trampling, damage, track age) maps) per snapshot."""
+    from grass_sim.apps.scenarios import progress
+
+    done, last = [], 0.0
+    with progress(len(after_s), 'recovering', show_progress) as bar:
+        for t, label in after_s:
+            sim.advance(t - last)
+            last = t
+            done.append((t, label, outputs.maps_now(sim, t_end_ns + int(round(t * 1e9)))))
+            bar.update(1)
+    return done
+
+
+def _suffixed(png: Path, suffix: str) -> Path:
+    """`png` with `_<suffix>` added to its stem."""
+    return png.with_name(f'{png.stem}_{suffix}{png.suffix}')
+
+
 def replay_bag(bag: str | os.PathLike, *, out: str | os.PathLike | None = None,
                png: str | os.PathLike | None = None,
                params: ReplayParams | str | os.PathLike | None = None,
                meshes: Mapping[str, str] | None = None, device: str = 'cpu',
                progress: bool = True, markers: bool = False,
-               duration_s: float | None = None) -> ReplaySummary:
+               duration_s: float | None = None, recover_for: Any = None,
+               snapshots: Any = None) -> ReplaySummary:
     """Replay a bag's vehicle poses through the simulator (see the module docstring).
 
     Args:
         bag: rosbag2 MCAP file or bag directory.
         out: Session MCAP to write (inputs, maps, parameters, markers); None writes none.
-        png: PNG of the final map to write; None writes none.
+        png: PNG of the final map to write (and, beside it, `<stem>_panels.png`: trampling
+            | damage | track age); None writes none.
         params: `ReplayParams`, or a node parameter file; None: the node's defaults.
         meshes: Topic -> mesh path (or `builtin:tank`), overriding the parameters.
         device: Warp device: 'cpu', 'cuda' or 'auto'.
         progress: Show a progress bar when stderr is a terminal.
         markers: Also write `/grass_sim/markers` at `marker_rate_hz` of bag time.
         duration_s: Replay only the first `duration_s` of bag time (None: all) [s].
+        recover_for: After the bag, let the grass recover this long with no vehicle ('48h',
+            '2d', '30min', seconds; `slow_time.parse_duration`); None: not at all, or until
+            the last of `snapshots`.
+        snapshots: Times after the end of the bag ('1h,12h,48h' or a list) at which every
+            map is written to `out` (stamped bag end + t) and, with `png`, the panels to
+            `<png stem>_<t>.png`; None: one at `recover_for`.
 
     Returns:
         The summary, with the final map in `summary.map`.
@@ -332,11 +404,13 @@ def replay_bag(bag: str | os.PathLike, *, out: str | os.PathLike | None = None,
     Raises:
         BagError: The bag cannot be read, or no usable pose is left in it.
         OutputError: `out` or `png` cannot be written (checked before anything runs).
-        ParameterError, MeshError, FieldTooLargeError: Bad parameters or mesh.
+        ParameterError, MeshError, FieldTooLargeError: Bad parameters, mesh, durations or
+            snapshots (checked before anything runs).
     """
     from grass_sim.core.simulation import Simulation
 
     t_start = time.perf_counter()
+    after_s = snapshot_times(recover_for, snapshots)    # bad durations: before the replay
     for path, what in ((out, 'output MCAP'), (png, 'map PNG')):
         if path is not None:                 # before the replay, not after it
             check_writable(path, what)
@@ -352,24 +426,42 @@ def replay_bag(bag: str | os.PathLike, *, out: str | os.PathLike | None = None,
     outputs = ReplayOutputs(Path(out) if out is not None else None, contents,
                             [s.extra['topic'] for s in specs], params, markers, int(times[0]),
                             local_vehicle_of(params, [s.name for s in specs]))
+    t_end = int(times[-1])
     try:
         if outputs.recorder is not None:
             outputs.recorder.record_parameters(params_yaml(params, specs), int(times[0]))
         t_loop = time.perf_counter()
         step_ms = _drive(sim, drivers, times, params, outputs, progress)
         loop_s = time.perf_counter() - t_loop
+        grid = sim.trampling_map()
+        slow = slow_maps_on(grid, sim.damage_map(), sim.track_age_map())
+        local = outputs.local_trampling_map(sim)
+        outputs.inputs_until(None)           # every input before the maps after the bag
+        recovered = _recover(sim, after_s, outputs, t_end, progress)
     finally:
         outputs.finish()
-    grid = sim.trampling_map()
-    local_png = None
+    local_png = panels_png = None
+    tracks = {d.name: d.track for d in drivers}
+    snaps = []
+    for t, label, maps in recovered:
+        snap_png = None
+        if png is not None:
+            snap_png = _suffixed(Path(png), label)
+            save_panels(snap_png, maps, params.field, tracks, t_end, str(bag),
+                        f'{label} after its end')
+        snaps.append({'after_s': _round(t), 'label': label,
+                      'stamp_ns': t_end + int(round(t * 1e9)),
+                      'trampled_area_m2': _round(maps[0].trampled_area()),
+                      'damaged_area_m2': _round(maps[1].trampled_area()),
+                      'png': None if snap_png is None else str(snap_png)})
     if png is not None:
-        tracks = {d.name: d.track for d in drivers}
-        save_png(Path(png), grid, params.field, tracks, int(times[-1]), str(bag))
-        local = outputs.local_trampling_map(sim)
+        save_png(Path(png), grid, params.field, tracks, t_end, str(bag))
+        panels_png = _suffixed(Path(png), 'panels')
+        save_panels(panels_png, (grid, *slow), params.field, tracks, t_end, str(bag),
+                    'at its end')
         if local is not None:
-            local_png = Path(png).with_name(Path(png).stem + '_local' + Path(png).suffix)
-            save_png(local_png, local, params.field, tracks, int(times[-1]), str(bag),
-                     local=True)
+            local_png = _suffixed(Path(png), 'local')
+            save_png(local_png, local, params.field, tracks, t_end, str(bag), local=True)
     stepped_s = len(times) * dt_ns / 1e9
     return ReplaySummary(
         bag=str(bag), device=sim.device, blades=params.field.blade_count, steps=len(times),
@@ -380,8 +472,11 @@ def replay_bag(bag: str | os.PathLike, *, out: str | os.PathLike | None = None,
         realtime_factor=_round(stepped_s / max(loop_s, 1e-9)),
         trampled_area_m2=_round(grid.trampled_area()),
         topics={s.extra['topic']: s.name for s in specs}, maps_written=outputs.maps,
-        local_maps_written=outputs.local_maps,
+        local_maps_written=outputs.local_maps, slow_maps_written=outputs.slow_maps,
         local_png=None if local_png is None else str(local_png),
+        panels_png=None if panels_png is None else str(panels_png),
+        recovered_for_s=_round(after_s[-1][0] if after_s else 0.0), snapshots=snaps,
         markers_written=outputs.markers, mcap=None if out is None else str(out),
-        png=None if png is None else str(png), warnings=warnings, map=grid,
+        png=None if png is None else str(png), warnings=warnings, map=grid, slow=slow,
+        snapshot_maps=[maps for _, _, maps in recovered],
         step_ms=step_ms, inputs={d.name: d.gate.report() for d in drivers})

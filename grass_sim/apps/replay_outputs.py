@@ -1,8 +1,10 @@
 # SPDX-License-Identifier: Apache-2.0
-"""What a replay writes: the session MCAP (the vehicle inputs as recorded, trampling maps,
-markers) and the PNG of the final map.
+"""What a replay writes: the session MCAP (the vehicle inputs as recorded, trampling, local,
+damage and track age maps, markers), the PNG of the final map and the PNG panels (trampling |
+damage | track age).
 
-Maps are written every 1 / map_rate_hz of bag time from the first step, plus the final map;
+Maps are written every 1 / map_rate_hz of bag time from the first step, plus the final map
+(and, with `--recover-for`, at each snapshot time after the end of the bag);
 markers at `marker_rate_hz` of bag time when they are on. Times are integer nanoseconds of
 bag time, positions metres in the field frame.
 """
@@ -17,7 +19,7 @@ import numpy as np
 from grass_sim.apps.replay_params import ReplayParams
 from grass_sim.config import FieldConfig
 from grass_sim.core.snapshot import Snapshot
-from grass_sim.core.trampling_map import TramplingMap
+from grass_sim.core.trampling_map import slow_maps_on, TramplingMap
 from grass_sim.io.bag_contents import BagContents
 from grass_sim.io.pose_topics import PoseTrack
 
@@ -66,7 +68,7 @@ class ReplayOutputs:
         """
         from grass_sim.io.recorder import SessionRecorder
 
-        self.maps = self.markers = self.local_maps = 0
+        self.maps = self.markers = self.local_maps = self.slow_maps = 0
         self._local_vehicle, self._local_size = local_vehicle, params.maps.local_size
         self._inputs = [m for m in contents.messages if m.topic in set(topics)]
         self._next = 0
@@ -89,20 +91,34 @@ class ReplayOutputs:
 
     def after_step(self, sim: Any, t_ns: int) -> None:
         """Write what is due once the step at bag time `t_ns` [ns] is queued: the inputs
-        logged until then, the map, the markers."""
+        logged until then, the maps, the markers."""
         self.inputs_until(t_ns)
         if self._map_period is not None and t_ns >= self._next_map:
-            self.map(sim.trampling_map(), t_ns)
-            self.local_map(sim, t_ns)
+            self.maps_now(sim, t_ns)
             self._next_map, self._last_map = self._next_map + self._map_period, t_ns
         if self._markers_on and self.markers_due(t_ns):
             self.marker(sim, t_ns)
 
     def final_map(self, sim: Any, t_end_ns: int) -> None:
-        """The map after the last step at `t_end_ns` [ns], unless it was just written."""
+        """The maps after the last step at `t_end_ns` [ns], unless they were just written."""
         if self._last_map != t_end_ns:
-            self.map(sim.trampling_map(), t_end_ns)
-            self.local_map(sim, t_end_ns)
+            self.maps_now(sim, t_end_ns)
+
+    def maps_now(self, sim: Any, t_ns: int) -> tuple[TramplingMap, TramplingMap, TramplingMap]:
+        """Count (and write) every map of `sim` now, stamped `t_ns` [ns]: the trampling map,
+        the local one, the damage and the track age maps on the trampling map's grid; returns
+        (trampling, damage, quantised track age) maps."""
+        grid = sim.trampling_map()
+        self.map(grid, t_ns)
+        self.local_map(sim, t_ns)
+        damage, age = slow_maps_on(grid, sim.damage_map(), sim.track_age_map())
+        self.slow_maps += 1
+        if self.recorder is not None:
+            self.recorder.record_damage_map(damage, t_ns, frame_id=self._frame,
+                                            map_load_time_ns=self._t0)
+            self.recorder.record_track_age_map(age, t_ns, frame_id=self._frame,
+                                               map_load_time_ns=self._t0)
+        return grid, damage, age
 
     def local_trampling_map(self, sim: Any) -> TramplingMap | None:
         """The local map around the followed vehicle now; None while it has no pose."""
@@ -178,3 +194,18 @@ def save_png(path: Path, grid: TramplingMap, field_config: FieldConfig,
         crop = (x0, y0, x0 + grid.width * grid.resolution, y0 + grid.height * grid.resolution)
     save_map_png(grid, path, tracks=xy, field_rect=rect, crop=crop,
                  title=f'{title}, replay of {Path(bag).name}')
+
+
+def save_panels(path: Path, grids: tuple[TramplingMap, TramplingMap, TramplingMap],
+                field_config: FieldConfig, tracks: Mapping[str, PoseTrack], t_end_ns: int,
+                bag: str, when: str) -> None:
+    """The PNG panels trampling | damage | track age of one moment (`when`, for the title),
+    each vehicle's track up to bag time `t_end_ns` [ns] drawn on them."""
+    from grass_sim.apps.plotting import save_panels_png
+
+    x0, y0 = field_config.origin
+    cx, cy = field_config.cells
+    rect = (x0, y0, x0 + cx * field_config.cell_size, y0 + cy * field_config.cell_size)
+    xy = {name: t.position[t.log_time_ns <= t_end_ns, :2] for name, t in tracks.items()}
+    save_panels_png(grids, path, tracks=xy, field_rect=rect,
+                    title=f'Replay of {Path(bag).name}, {when}')

@@ -4,7 +4,7 @@ flat values through the node's own conversion, and written back as a parameter f
 
 A node parameter file (`grass_sim:` or `/**:` then `ros__parameters:`) is read with PyYAML;
 the keys used are `field.*`, `precision`, `propagation.*`, `bending.*`, `map.resolution`,
-`map.max_cells`, `map.local_size`, `map.local_vehicle`,
+`map.max_cells`, `map.local_size`, `map.local_vehicle`, `grass.*`, `recovery.time_scale`,
 `sim_rate_hz`, `map_rate_hz`, `marker_rate_hz`, `frame_id`, `vehicles` and
 `vehicles.<name>.{topic,type,mesh,scale,offset}`; the node's other keys are accepted and
 ignored, anything else gives a warning. Rates are in Hz of bag time, lengths in metres.
@@ -26,7 +26,7 @@ from grass_sim.config import (
     VehicleSpec,
 )
 from grass_sim.core.inputs import InputLimits
-from grass_sim.core.parameters import all_params
+from grass_sim.core.parameters import all_params, DEFAULT_TIME_SCALE
 from grass_sim.core.recovery import PROFILE_FIELDS, PROFILES
 from grass_sim.core.settings import MapOutputs, settings_from_values, vehicle_names
 from grass_sim.errors import ParameterError
@@ -75,6 +75,9 @@ class ReplayParams:
     maps: MapOutputs = dataclasses.field(default_factory=MapOutputs)
     """`map.max_cells`, `map.local_size`, `map.local_vehicle` (empty: the first vehicle, also
     when the vehicles come from the bag)."""
+    time_scale: float = DEFAULT_TIME_SCALE
+    """`recovery.time_scale`: simulated seconds per second of bag time while no vehicle drives
+    (`grass_sim.core.slow_time`), as the node ran."""
 
 
 def absolute_topic(topic: str, node: str = 'grass_sim') -> str:
@@ -129,7 +132,7 @@ def params_from_values(values: Mapping[str, Any], source: str = '',
         marker_rate_hz=(settings.rates.marker_hz if 'marker_rate_hz' in values
                         else DEFAULT_MARKER_RATE_HZ),
         frame_id=settings.frame_id, vehicles=vehicles, source=source, limits=settings.inputs,
-        maps=maps)
+        maps=maps, time_scale=settings.time_scale)
 
 
 def local_vehicle_of(params: ReplayParams, names: list[str]) -> str:
@@ -168,6 +171,7 @@ def params_yaml(params: ReplayParams, vehicles: list[VehicleSpec]) -> str:
                    'map.local_size': params.maps.local_size,
                    'map.local_vehicle': local_vehicle_of(params, [v.name for v in vehicles]),
                    'frame_id': params.frame_id,
+                   'recovery.time_scale': params.time_scale,
                    'vehicles': [v.name for v in vehicles]})
     kinds = {t: k for k, t in MESSAGE_TYPES.items()}
     for v in vehicles:

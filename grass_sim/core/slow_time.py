@@ -66,8 +66,17 @@ def format_duration(seconds: float) -> str:
     return f'{seconds:g}s'
 
 
-def snapshot_times(recover_for: Any = None, snapshots: Any = None) -> list[float]:
-    """The times after the end of a replay [s], ascending, at which the maps are written.
+def _label(text: Any, seconds: float) -> str:
+    """The name of a snapshot: the duration as written ('48h', '30min'), or
+    `format_duration` of plain seconds."""
+    if isinstance(text, str) and _DURATION_RE.match(text.lower()).group(2):   # parsed before
+        return re.sub(r'\s+', '', text.lower())
+    return format_duration(seconds)
+
+
+def snapshot_times(recover_for: Any = None, snapshots: Any = None) -> list[tuple[float, str]]:
+    """The times after the end of a replay at which the maps are written: (seconds, name),
+    ascending, the name as written ('48h' stays '48h'; plain seconds get `format_duration`).
 
     Args:
         recover_for: How long the grass recovers after the replay (`--recover-for`); None:
@@ -76,7 +85,7 @@ def snapshot_times(recover_for: Any = None, snapshots: Any = None) -> list[float
             snapshot at `recover_for`.
 
     Returns:
-        [] when both are None; otherwise the snapshot times, always ending at recover_for.
+        [] when both are None; otherwise the snapshots, always ending at recover_for.
 
     Raises:
         ParameterError: a bad duration, a snapshot at 0 or beyond `recover_for` (one line).
@@ -84,7 +93,7 @@ def snapshot_times(recover_for: Any = None, snapshots: Any = None) -> list[float
     if recover_for is None and snapshots is None:
         return []
     total = None if recover_for is None else parse_duration(recover_for, '--recover-for')
-    times: list[float] = []
+    named: dict[float, str] = {}
     if snapshots is not None:
         items = snapshots.split(',') if isinstance(snapshots, str) else list(snapshots)
         if not [i for i in items if str(i).strip()]:
@@ -97,16 +106,17 @@ def snapshot_times(recover_for: Any = None, snapshots: Any = None) -> list[float
             if t <= 0.0:
                 raise ParameterError(f'--snapshots must be after the end of the replay '
                                      f'(> 0), got {item!r}')
-            times.append(t)
+            named.setdefault(t, _label(item, t))
     if total is None:
-        total = max(times)
-    if total <= 0.0:
+        total = max(named)
+    elif total <= 0.0:
         raise ParameterError(f'--recover-for must be > 0, got {recover_for!r}')
-    beyond = [t for t in times if t > total]
+    beyond = [named[t] for t in sorted(named) if t > total]
     if beyond:
-        raise ParameterError(f'--snapshots {format_duration(beyond[0])} is beyond '
-                             f'--recover-for {format_duration(total)}')
-    return sorted(set(times) | {total})
+        raise ParameterError(f'--snapshots {beyond[0]} is beyond --recover-for '
+                             f'{_label(recover_for, total)}')
+    named.setdefault(total, _label(recover_for, total))
+    return sorted(named.items())
 
 
 def is_idle(last_pose_ns: int | None, now_ns: int, pose_timeout_s: float) -> bool:
