@@ -166,11 +166,15 @@ def test_file_follows_the_rosbag2_rules(session) -> None:
         '/tank/pose': POSE, '/rover/pose': ODOM,
         '/grass_sim/trampling_map': 'nav_msgs/msg/OccupancyGrid',
         '/grass_sim/local_trampling_map': 'nav_msgs/msg/OccupancyGrid',
+        '/grass_sim/damage_map': 'nav_msgs/msg/OccupancyGrid',
+        '/grass_sim/track_age_map': 'nav_msgs/msg/OccupancyGrid',
         '/grass_sim/markers': 'visualization_msgs/msg/MarkerArray',
         '/grass_sim/stats': 'std_msgs/msg/String',
         '/grass_sim/parameters': 'std_msgs/msg/String'}        # no /clock on wall time
     assert types['/tank/pose'][1][0]['reliability'] == 'reliable'    # the test publisher's
     assert types['/grass_sim/trampling_map'][1] == [qos.MAP_LATCHED]
+    assert types['/grass_sim/damage_map'][1] == types['/grass_sim/track_age_map'][1] == [
+        qos.MAP_LATCHED]
     local = types['/grass_sim/local_trampling_map'][1]
     assert [(p['reliability'], p['durability'], p['depth']) for p in local] == [
         ('reliable', 'volatile', 1)]
@@ -210,6 +214,19 @@ def test_outputs_and_parameters_are_recorded(session) -> None:
         assert stamp == message.log_time and t_start <= stamp <= t_end
     last = np.asarray(maps[-1][1].data, np.int8)
     assert last.max() >= 25                                   # trampled
+    # The damage and track age maps, recorded as published: on the trampling map's grid,
+    # the track touched within the 1.5 s session (0 whole hours old), the rest never (-1).
+    damage, age = topics['/grass_sim/damage_map'], topics['/grass_sim/track_age_map']
+    assert len(damage) == len(age) >= 2
+    for message, grid in damage + age:
+        stamp = grid.header.stamp.sec * 10**9 + grid.header.stamp.nanosec
+        assert stamp == message.log_time and t_start <= stamp <= t_end
+    _, final = maps[-1]
+    for _, grid in (damage[-1], age[-1]):
+        assert (grid.info.width, grid.info.height) == (final.info.width, final.info.height)
+        assert grid.info.origin.position.x == final.info.origin.position.x
+    ages = np.asarray(age[-1][1].data, np.int8)
+    assert set(np.unique(ages)) == {-1, 0} and (ages == 0).sum() > 50
     stats = [json.loads(msg.data) for _, msg in topics['/grass_sim/stats']]
     assert len(stats) >= 2 and stats[-1]['steps'] > 50
     times = [m.log_time for m, _ in topics['/grass_sim/markers']]
