@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: Apache-2.0
 """`grass-sim play` into the node with `use_sim_time` gives the offline replay's map (issue 4).
 
-`bags/straight_tank.mcap` (the tank at 5 m/s along y = 0 for 5 s) is played in real time by
+`bags/straight_tank.mcap` (the tank at 5 m/s along y = 0 for 5 s) is played at half speed by
 `grass_sim.ros.play.BagPlayer` (raw bytes, the bag's QoS, `/clock` at 100 Hz) into a
 GrassSimNode with `use_sim_time`, in this process; the same bag goes through
 `grass_sim.apps.replay.replay_bag` with the same parameter file (a 12 m x 12 m field at 256 blades
@@ -62,7 +62,9 @@ def play_into_node(context, params_file: Path) -> tuple[np.ndarray, dict]:
     node = GrassSimNode(context=context, parameter_overrides=[
         Parameter(k, value=v) for k, v in {**values, 'use_sim_time': True,
                                            'device': 'cpu'}.items()])
-    player = BagPlayer(BAG, context=context, clock_hz=100.0)
+    # Half speed: the node (50 Hz of sim time) then has 40 ms of wall time a step, so a loaded
+    # 2-core machine keeps up (at full speed under load 4 it took 123 of the ~250 steps).
+    player = BagPlayer(BAG, context=context, clock_hz=100.0, rate=0.5)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     executor.add_node(player.node)
@@ -78,7 +80,7 @@ def play_into_node(context, params_file: Path) -> tuple[np.ndarray, dict]:
         thread.start()
         while thread.is_alive():
             executor.spin_once(timeout_sec=0.005)
-        end = time.monotonic() + 0.5                        # the last poses and the clock
+        end = time.monotonic() + 1.0                        # the last poses and the clock
         while time.monotonic() < end:
             executor.spin_once(timeout_sec=0.005)
         thread.join()
