@@ -271,7 +271,7 @@ def no_planting(monkeypatch):
     def plant(*_args, **_kwargs):
         raise AssertionError('must refuse before allocating or planting')
 
-    monkeypatch.setattr(grass_sim.core.model, 'plant_blades', plant)
+    monkeypatch.setattr(grass_sim.core.model, 'plant_tile', plant)
 
 
 def _check_too_large(exc_info):

@@ -440,8 +440,9 @@ def test_patch_boxes_follow_blades_laid_on_a_new_pose_without_moving():
     tilt = np.float32([-0.9 * math.sin(yaw), 0.9 * math.cos(yaw), 0.55])
     tilt = np.tile(tilt / np.linalg.norm(tilt), (count, 1))   # toward the tank's left
     tuft = np.zeros(bpp, dtype=np.int32)           # one tuft per patch, settled on its lodge
+    every = wp.array(np.arange(count, dtype=np.int32))     # grid patch = its storage, here
     wp.launch(tufts_to_blades, dim=count * bpp, device='cpu', inputs=[
-        wp.array(np.arange(count, dtype=np.int32)), bpp, 1, wp.array(tuft), state.nodes,
+        every, every, bpp, 1, wp.array(tuft), state.nodes,
         model.segments, model.length, model.rest_tip_z, state.lodge,
         wp.array(tilt, dtype=wp.vec3), wp.array(tilt, dtype=wp.vec3),
         wp.array(up, dtype=wp.vec3), wp.array(up, dtype=wp.vec3), GROUND_CLEARANCE])

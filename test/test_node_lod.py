@@ -103,12 +103,15 @@ def cell_of(x, y) -> tuple[np.ndarray, np.ndarray]:
 
 
 def blade_ids(node: GrassSimNode, blades) -> np.ndarray:
-    """Blade index of each LINE_LIST blade, found by its root (the blade's first point)."""
-    roots = node.simulation.model.host_root
+    """Blade of each LINE_LIST blade, found by its root (the blade's first point), as grid
+    patch * N + local index (storage is tile-major: `grass_sim.core.residency`)."""
+    model = node.simulation.model
+    roots = model.host_root
     index = {(float(x), float(y)): i for i, (x, y, _) in enumerate(roots)}
     first = blades.points[0::SEGMENT_POINTS]
-    return np.array([index[(float(np.float32(x)), float(np.float32(y)))]
-                     for x, y, _ in first])
+    stored = np.array([index[(float(np.float32(x)), float(np.float32(y)))]
+                       for x, y, _ in first], dtype=np.int64)
+    return model.pool.grid_index()[stored // N] * N + stored % N
 
 
 # ---- blades: eq. 3 -------------------------------------------------------------------------

@@ -76,7 +76,8 @@ def test_the_simulation_steps_by_the_plan(device):
     plan = plan_levels(FIELD, LOD, sim.lod.viewpoint, [control(-2.0, 0.0)],
                        sim.state.unsettled, first)
     sim.step({'tank': pose}, 0.02)
-    np.testing.assert_array_equal(sim.solver.blade_level, plan.blade_level)
+    np.testing.assert_array_equal(sim.model.pool.to_grid(sim.solver.blade_level),
+                                  plan.blade_level.ravel())
     np.testing.assert_array_equal(sim.patch_levels().simulated, plan.blade_level)
 
 

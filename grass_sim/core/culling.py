@@ -101,7 +101,9 @@ class ContactCuller:
         A vehicle standing still gets its last mask again (it depends on the pose alone).
 
         Returns:
-            (mask, cells): mask is a read-only (patches_y, patches_x) bool array; cells counts
+            (mask, cells): mask is a read-only (patch_count,) bool array over the resident
+            patches (`grass_sim.core.residency`; the caller has made the vehicle's reach
+            resident); cells counts
             the cells whose blade bounding box overlaps the vehicle's root box (§3.2 step 2).
         """
         last = self.cached(control, precision, size)
@@ -129,6 +131,10 @@ class ContactCuller:
         """Keep a mask computed elsewhere (`contact_window`) as this pose's (made read-only)."""
         mask.flags.writeable = False
         self._masks[control.index] = (self._key(control, precision, size), mask, cells)
+
+    def forget(self) -> None:
+        """Drop the remembered masks (the resident patches changed: they index storage)."""
+        self._masks.clear()
 
     def _key(self, control: VehicleControl, precision: int, size: float) -> tuple:
         return (control.rotation.tobytes(), control.position.tobytes(), precision,
@@ -164,6 +170,29 @@ class ContactCuller:
                                                         corners.max(axis=0)[:2] + reach)
         return cells, ((x0, x1, y0, y1) if x0 < x1 and y0 < y1 else None), cut
 
+    def reach_window(self, control: VehicleControl, margin: int
+                     ) -> tuple[int, int, int, int] | None:
+        """The grid patch window [x0, x1) x [y0, y1) whose blades the vehicle can touch at
+        this pose, whatever the precision (the box around its root box and all its tree's
+        boxes, grown by the longest blade [m]), grown by `margin` patches (the propagation's
+        reach) and clipped to the field; None when it is above the grass, below the ground or
+        off the field. The tiles under it must be resident before the step
+        (`Simulation`)."""
+        i = control.index
+        corners = np.concatenate([self._reach_corners[i], self._corners[i][0]]) \
+            @ control.rotation.T + control.position
+        lo, hi = corners.min(axis=0), corners.max(axis=0)
+        reach = self.model.max_length
+        if lo[2] > reach or hi[2] < 0.0:
+            return None
+        layout = self.model.layout
+        px, py = layout.patches
+        x0, x1, y0, y1 = layout.patch_range(lo[:2] - reach, hi[:2] + reach)
+        if x0 >= x1 or y0 >= y1:
+            return None
+        return (max(0, x0 - margin), min(px, x1 + margin), max(0, y0 - margin),
+                min(py, y1 + margin))
+
     @property
     def shadow_margin(self) -> float:
         """How far [m] a patch's centre may lie outside a box's shadow rectangle with a blade
@@ -194,11 +223,11 @@ class ContactCuller:
         model = self.model
         tree = model.vehicles[control.index].tree
         reach = model.max_length
-        px, py = model.layout.patches
-        mask = np.zeros((py, px), dtype=bool)
+        pool = model.pool
+        mask = np.zeros(pool.capacity, dtype=bool)
         if not self.cull:
             cx, cy = model.config.cells
-            return ~mask, cx * cy
+            return pool.live(), cx * cy
         cells = self._root_cells(control)
         if cells == 0:
             return mask, 0
@@ -228,8 +257,8 @@ class ContactCuller:
         margin = self.shadow_margin
         shadow = ((np.abs(dx * ux + dy * uy) <= ext[:, 0, None, None] + margin)
                   & (np.abs(dy * ux - dx * uy) <= ext[:, 1, None, None] + margin))
-        mask[y0:y1, x0:x1] = (shadow & near_x[:, None, :] & near_y[:, :, None]).any(axis=0)
-        return mask, cells
+        flags = (shadow & near_x[:, None, :] & near_y[:, :, None]).any(axis=0)
+        return pool.window_mask(x0, x1, y0, y1, flags), cells
 
     def root_reaches_field(self, control: VehicleControl) -> bool:
         """Can the vehicle's root box meet any blade (a few host flops, no device work)?"""

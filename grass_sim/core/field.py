@@ -1,10 +1,14 @@
 """Field layout: where every blade stands and how blades, patches and cells are indexed.
 
 NumPy in, NumPy out, no Warp. The field is a global grid of blades (`blade_grid` columns along x,
-rows along y) tiled into square patches and cells (paper §2). Blades are stored patch-major:
-blade index = patch * blades_per_patch + local, with patch = py * patches_x + px and
-local = ly * side + lx, so that a patch's blades are contiguous (a later change can allocate
-patches lazily) while the 4-neighbourhood of the global grid stays an index computation.
+rows along y) tiled into square patches and cells (paper §2). A grid patch (px, py) has the flat
+grid index py * patches_x + px (the order of every per-patch output). Blades are planted per
+tile (`grass_sim.core.tiles`, 8 x 8 cells): `plant_tile` draws a tile's blades from a random
+stream seeded by (seed, tx, ty), so a blade's rest state is a pure function of the seed and its
+place, whatever else was planted. Storage is tile-major (`grass_sim.core.residency`): a resident
+tile's patches are contiguous, patch-major inside the tile (local patch = lpy * w + lpx for a
+tile w patches wide), and a patch's blades are contiguous: blade = resident patch *
+blades_per_patch + ly * side + lx.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from grass_sim.config import FieldConfig
+from grass_sim.core.tiles import TileGrid
 
 
 @dataclass(frozen=True)
@@ -106,17 +111,40 @@ class BladeArrays:
     """Blade widths, (N,) float32 [m] (drawing only)."""
 
 
-def plant_blades(config: FieldConfig) -> BladeArrays:
-    """Plant one blade per grid slot, jittered inside its slot, from `config.seed`.
+def tile_patches(config: FieldConfig, tx: int, ty: int) -> tuple[int, int, int, int]:
+    """(gx0, gy0, w, h): the first grid patch of tile (tx, ty) and its width and height in
+    patches (the last tiles along an axis are cut by the field's edge)."""
+    ppt = TileGrid(config).patches_per_tile
+    px, py = FieldLayout(config).patches
+    gx0, gy0 = tx * ppt, ty * ppt
+    return gx0, gy0, min(ppt, px - gx0), min(ppt, py - gy0)
+
+
+def max_blade_length(config: FieldConfig) -> float:
+    """The longest a blade of this field can be [m]: the top of `height_range` over
+    cos(lean_max), a bound of the planted lengths that does not depend on which tiles are
+    planted (culling and contact reach use it)."""
+    return float(np.float32(config.height_range[1] / np.cos(config.lean_max)))
+
+
+def plant_tile(config: FieldConfig, tx: int, ty: int) -> BladeArrays:
+    """Plant tile (tx, ty)'s blades, one per grid slot jittered inside it, in storage order
+    (patch-major inside the tile), from a random stream seeded by (seed, tx, ty).
 
     Blade heights, widths and stiffnesses are uniform in their configured ranges; the rest
     direction leans by a uniform angle in [0, lean_max] toward a uniform azimuth. The blade's
     length is its rest height divided by cos(lean), so `height_range` bounds the rest tip height.
     """
     layout = FieldLayout(config)
-    rng = np.random.default_rng(config.seed)
-    gx, gy = layout.grid_coords()
+    s = layout.side
+    gx0, gy0, w, h = tile_patches(config, tx, ty)
+    local = np.arange(s * s)
+    patch = np.arange(w * h)
+    gx = (gx0 + patch[:, None] % w) * s + local[None, :] % s
+    gy = (gy0 + patch[:, None] // w) * s + local[None, :] // s
+    gx, gy = gx.ravel(), gy.ravel()
     n = gx.size
+    rng = np.random.default_rng([config.seed, tx, ty])
     spacing = layout.blade_spacing
     ox, oy = config.origin
     jitter = rng.uniform(0.05, 0.95, size=(n, 2))
@@ -135,6 +163,29 @@ def plant_blades(config: FieldConfig) -> BladeArrays:
         stiffness=rng.uniform(*config.stiffness_range, size=n).astype(np.float32),
         width=rng.uniform(*config.width_range, size=n).astype(np.float32),
     )
+
+
+def plant_tiles(config: FieldConfig, tiles: list[tuple[int, int]]) -> BladeArrays:
+    """`plant_tile` of each listed (tx, ty), concatenated in that order."""
+    parts = [plant_tile(config, tx, ty) for tx, ty in tiles]
+    if not parts:
+        z3, z1 = np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
+        return BladeArrays(z3, z1, z3.copy(), z1.copy(), z1.copy())
+    return BladeArrays(*(np.concatenate([getattr(p, name) for p in parts])
+                         for name in ('root', 'length', 'rest_dir', 'stiffness', 'width')))
+
+
+def all_tiles(config: FieldConfig) -> list[tuple[int, int]]:
+    """Every tile (tx, ty) of the field, row by row (ty, then tx): the storage order of a
+    field made resident whole."""
+    tx, ty = TileGrid(config).tiles
+    return [(x, y) for y in range(ty) for x in range(tx)]
+
+
+def plant_blades(config: FieldConfig) -> BladeArrays:
+    """Every blade of the field (`plant_tile` of every tile, in `all_tiles` order: the
+    storage order of a field made resident whole). Small fields only."""
+    return plant_tiles(config, all_tiles(config))
 
 
 def bytes_per_blade(segments: int) -> int:

@@ -91,6 +91,8 @@ class BillboardState:
     """Patches whose tufts changed this step, int32 (P,) scratch."""
     unsettled: np.ndarray
     """Host: billboard patches whose tufts still spring back, bool (P,)."""
+    store: np.ndarray
+    """The resident patch of every grid patch, int32 (P,) (`_store`)."""
 
 
 def _tufts(model: GrassModel, per_edge: int) -> tuple[int, np.ndarray]:
@@ -108,7 +110,8 @@ def new_billboards(model: GrassModel, per_edge: int = 4) -> BillboardState:
     loads the billboard kernels."""
     layout = model.layout
     count, bpp = layout.patch_count, layout.blades_per_patch
-    rest = model.rest_tip_z.numpy().reshape(count, bpp).astype(np.float64)
+    store = _store(model)
+    rest = model.rest_tip_z.numpy().reshape(-1, bpp)[store].astype(np.float64)
     heights = rest.mean(axis=1)
     t, blade_tuft = _tufts(model, per_edge)
     tufts = t * t
@@ -119,7 +122,7 @@ def new_billboards(model: GrassModel, per_edge: int = 4) -> BillboardState:
     lengths = (rest @ members.T) / np.maximum(n, 1.0)
     lengths = np.where(n[None, :] > 0, lengths, heights[:, None]).ravel()
     centers = layout.patch_centers().astype(np.float64)
-    roots = model.root.numpy()[:, :2].astype(np.float64).reshape(count, bpp, 2)
+    roots = model.root.numpy()[:, :2].astype(np.float64).reshape(-1, bpp, 2)[store]
     feet = np.einsum('jb,pbk->pjk', members, roots) / np.maximum(n, 1.0)[None, :, None]
     j = np.arange(tufts)
     ps = model.config.patch_size
@@ -150,7 +153,7 @@ def new_billboards(model: GrassModel, per_edge: int = 4) -> BillboardState:
         tuft_vehicle=wp.zeros(count * tufts, dtype=wp.int32, device=d),
         tuft_load=wp.zeros(count * tufts, dtype=wp.float32, device=d),
         moving=wp.zeros(count, dtype=wp.int32, device=d),
-        unsettled=np.zeros(count, dtype=bool))
+        unsettled=np.zeros(count, dtype=bool), store=store)
 
 
 def reset_billboards(billboards: BillboardState) -> None:
@@ -175,6 +178,16 @@ def _ids(ids: np.ndarray, device: str) -> wp.array:
     return wp.array(ids.astype(np.int32), dtype=wp.int32, device=device)
 
 
+def _store(model: GrassModel) -> np.ndarray:
+    """(patches_y * patches_x,) int32: the resident patch of every grid patch. The levels
+    work on the whole grid, so a field with levels of detail is resident whole
+    (`Simulation`); the billboards are indexed by grid patch, the blades by resident patch."""
+    store = model.pool.resident_of_grid()
+    if (store < 0).any():
+        raise RuntimeError('levels of detail need the whole field resident')
+    return store
+
+
 def to_billboard(model: GrassModel, state: GrassState, billboards: BillboardState,
                  ids: np.ndarray) -> None:
     """Eqs. 15-18: the listed patches' tufts (and their switch copies) from their blades, and
@@ -182,7 +195,8 @@ def to_billboard(model: GrassModel, state: GrassState, billboards: BillboardStat
     d, bb = model.device, billboards
     listed = _ids(ids, d)
     wp.launch(blades_to_tufts, dim=ids.size * bb.tufts,
-              inputs=[listed, model.layout.blades_per_patch, model.layout.side,
+              inputs=[listed, _ids(bb.store[ids], d), model.layout.blades_per_patch,
+                      model.layout.side,
                       math.isqrt(bb.tufts), state.nodes, model.segments, model.rest_tip_z,
                       model.rest_dir, state.lodge, bb.tuft_dir, bb.tuft_lodge, bb.dir_switch,
                       bb.lodge_switch],
@@ -201,7 +215,8 @@ def to_blades(model: GrassModel, state: GrassState, billboards: BillboardState,
     """
     bpp, bb = model.layout.blades_per_patch, billboards
     wp.launch(tufts_to_blades, dim=ids.size * bpp,
-              inputs=[_ids(ids, model.device), bpp, bb.tufts, bb.blade_tuft, state.nodes,
+              inputs=[_ids(ids, model.device), _ids(bb.store[ids], model.device), bpp,
+                      bb.tufts, bb.blade_tuft, state.nodes,
                       model.segments, model.length, model.rest_tip_z, state.lodge,
                       bb.tuft_dir, bb.tuft_lodge, bb.dir_switch, bb.lodge_switch, clearance],
               device=model.device)
@@ -397,7 +412,8 @@ def billboard_step(model: GrassModel, state: GrassState, billboards: BillboardSt
         return
     alpha = 1.0 - math.exp(-dt / config.spring_tau)
     wp.launch(settle_tufts, dim=ids.size, inputs=[
-        _ids(ids, d), bb.tufts, bb.tuft_len, bb.weight, bb.tuft_dir, bb.tuft_lodge, bb.hit,
+        _ids(ids, d), _ids(bb.store[ids], d), bb.tufts, bb.tuft_len, bb.weight, bb.tuft_dir,
+        bb.tuft_lodge, bb.hit,
         bb.tuft_force, alpha, config.plasticity, SETTLE_EPS, bb.slope, state.patch_flat,
         bb.moving, contact.recovery_params(config), contact.vehicle_load, bb.tuft_vehicle,
         bb.tuft_load, contact.hit_count, _tuft_area(model, bb)], device=d)
@@ -471,8 +487,10 @@ class LodStage:
     # -- the step ------------------------------------------------------------------------------
 
     def plan(self, controls: Sequence[VehicleControl], unsettled: np.ndarray) -> LodPlan:
-        """`plan_levels` for the current viewpoint and the last step's blade level."""
-        return plan_levels(self.field, self.config, self.viewpoint, controls, unsettled,
+        """`plan_levels` for the current viewpoint and the last step's blade level
+        (`unsettled`: the state's, per resident patch)."""
+        return plan_levels(self.field, self.config, self.viewpoint, controls,
+                           unsettled[self.billboards.store],
                            self._blade, levels=self.levels(), centers=self._centers)
 
     def begin(self, plan: LodPlan, model: GrassModel, state: GrassState,
@@ -484,17 +502,18 @@ class LodStage:
             clearance: Lowest height of a blade vertex over the ground [m].
         """
         bb = self.billboards
+        store = bb.store                          # grid patch -> resident patch
         if plan.leave.size:
             to_billboard(model, state, bb, plan.leave)
             # a patch left springing back goes on springing back as a billboard
-            bb.unsettled[plan.leave] = state.unsettled[plan.leave]
+            bb.unsettled[plan.leave] = state.unsettled[store[plan.leave]]
         if plan.enter.size:
             to_blades(model, state, bb, plan.enter, clearance)
             bb.unsettled[plan.enter] = False
-            state.unsettled[plan.enter] = True   # the solver sums their patch_flat again
+            state.unsettled[store[plan.enter]] = True   # the solver sums their patch_flat again
         self._blade = plan.blade_level
-        state.unsettled[~plan.blade_level.ravel()] = False
-        self._before = state.unsettled.copy()
+        state.unsettled[store[~plan.blade_level.ravel()]] = False
+        self._before = state.unsettled[store]
 
     def finish(self, plan: LodPlan, model: GrassModel, state: GrassState,
                controls: Sequence[VehicleControl], config: SolverConfig, dt: float) -> None:
@@ -508,7 +527,8 @@ class LodStage:
         """
         billboard_step(model, state, self.billboards, self._contact, plan.blade_level,
                        controls, config, dt)
-        moved = (self._before | state.unsettled).reshape(self._shape) & plan.blade_level
+        unsettled = state.unsettled[self.billboards.store]
+        moved = (self._before | unsettled).reshape(self._shape) & plan.blade_level
         moved &= plan.levels.billboard_alpha > 0.0
         if moved.any():
             to_billboard(model, state, self.billboards, np.flatnonzero(moved.ravel()))

@@ -1,6 +1,9 @@
-"""Model: the static arrays of a simulation, the field's blades and the vehicles' OBB trees.
+"""Model: the static arrays of a simulation, the resident blades and the vehicles' OBB trees.
 
-Built once (`build_model`), on one Warp device; nothing here changes during a step.
+Built once (`build_model`), on one Warp device; nothing here changes during a step. The blade
+arrays hold the resident tiles (`grass_sim.core.residency`) in storage order; a tile made
+resident (`GrassModel.make_resident`) is planted from the seed (`field.plant_tile`) into its
+storage block, and the arrays grow by doubling when the pool's capacity does.
 """
 
 from __future__ import annotations
@@ -12,7 +15,15 @@ import numpy as np
 import warp as wp
 
 from grass_sim.config import FieldConfig, VehicleSpec
-from grass_sim.core.field import bytes_per_blade, FieldLayout, plant_blades
+from grass_sim.core.field import (
+    all_tiles,
+    bytes_per_blade,
+    FieldLayout,
+    max_blade_length,
+    plant_tile,
+    tile_patches,
+)
+from grass_sim.core.residency import DeviceTables, Slot, TilePool
 from grass_sim.errors import FieldTooLargeError
 from grass_sim.kernels.types import ObbTreeArrays
 from grass_sim.vehicle import load_vehicle_mesh, ObbTree
@@ -115,23 +126,33 @@ def _available_bytes(device: str) -> int:
     return int(os.sysconf('SC_PAGE_SIZE') * os.sysconf('SC_AVPHYS_PAGES'))
 
 
-def check_field_fits(config: FieldConfig, device: str) -> int:
-    """Raise FieldTooLargeError unless the field's arrays fit; return the bytes it needs."""
+def check_field_fits(config: FieldConfig, device: str, blades: int | None = None) -> int:
+    """Raise FieldTooLargeError unless `blades` resident blades (default: the whole field)
+    fit on `device`; return the bytes they need."""
     # Host staging of the planted arrays roughly doubles the peak on CPU.
-    need = config.blade_count * bytes_per_blade(config.segments) * 2
+    n = config.blade_count if blades is None else blades
+    need = n * bytes_per_blade(config.segments) * 2
     have = _available_bytes(device)
     if need > 0.8 * have:
+        what = 'field' if blades is None else 'resident tiles'
         raise FieldTooLargeError(
-            f'field of {config.blade_count:,} blades needs about {need:,} bytes on {device}, '
-            f'only {have:,} available; shrink field.size or field.blades_per_cell')
+            f'{what} of {n:,} blades needs about {need:,} bytes on {device}, '
+            f'only {have:,} available; shrink field.size or field.blades_per_cell'
+            + ('' if blades is None else ', or drive over less of the field'))
     return need
+
+
+_BLADE_ARRAYS = (('root', wp.vec3), ('length', wp.float32), ('rest_dir', wp.vec3),
+                 ('stiffness', wp.float32), ('rest_tip_z', wp.float32))
 
 
 @dataclass
 class GrassModel:
-    """Static blade arrays of a field plus its vehicles, on `device`.
+    """Static blade arrays of the resident tiles plus the vehicles, on `device`.
 
-    Blade arrays are indexed in storage order (see `FieldLayout`); lengths are blade_count.
+    Blade arrays are indexed in storage order (`grass_sim.core.residency`); their length is
+    `blade_count` (the pool's capacity in blades; storage not in use holds zero-length blades
+    that no list ever names).
     """
 
     config: FieldConfig
@@ -152,13 +173,28 @@ class GrassModel:
     host_width: np.ndarray
     """Blade widths, (N,) float32 [m] (drawing only)."""
     max_length: float
-    """Longest blade [m]: how far a blade can reach from its root."""
+    """Longest a blade can be [m] (`field.max_blade_length`): how far a blade can reach from
+    its root."""
     vehicles: list[VehicleModel]
+    pool: TilePool | None = None
+    """Which tiles are resident, and where (`grass_sim.core.residency`)."""
+    tables: DeviceTables | None = None
+    """Device copies of the pool's tables."""
 
     @property
     def blade_count(self) -> int:
-        """Blades in the field."""
-        return self.config.blade_count
+        """Blades in storage (resident capacity)."""
+        return self.pool.capacity * self.layout.blades_per_patch
+
+    @property
+    def patch_count(self) -> int:
+        """Patches in storage (resident capacity)."""
+        return self.pool.capacity
+
+    @property
+    def resident_blades(self) -> int:
+        """Blades of the resident tiles."""
+        return int(self.pool.live().sum()) * self.layout.blades_per_patch
 
     @property
     def segments(self) -> int:
@@ -172,23 +208,85 @@ class GrassModel:
                 return i
         raise KeyError(name)
 
+    def make_resident(self, tiles: list[tuple[int, int]]) -> tuple[list[Slot], int]:
+        """Plant the listed tiles (tx, ty) that are not resident into storage blocks.
 
-def build_model(config: FieldConfig, vehicles: list[VehicleSpec], device: str) -> GrassModel:
-    """Plant the field, load the vehicles and upload everything to `device`."""
-    check_field_fits(config, device)
-    blades = plant_blades(config)
-    rest_tip_z = blades.length * blades.rest_dir[:, 2]
-    return GrassModel(
-        config=config,
-        layout=FieldLayout(config),
-        device=device,
-        root=wp.array(blades.root, dtype=wp.vec3, device=device),
-        length=wp.array(blades.length, dtype=wp.float32, device=device),
-        rest_dir=wp.array(blades.rest_dir, dtype=wp.vec3, device=device),
-        stiffness=wp.array(blades.stiffness, dtype=wp.float32, device=device),
-        rest_tip_z=wp.array(rest_tip_z.astype(np.float32), dtype=wp.float32, device=device),
-        host_root=blades.root,
-        host_width=blades.width,
-        max_length=float(blades.length.max()),
-        vehicles=[_vehicle_model(v, device) for v in vehicles],
-    )
+        Returns:
+            (slots, old_capacity): the blocks filled, and the capacity [patches] before (the
+            arrays were reallocated, copied and lengthened when it differs from
+            `patch_count`; the caller then grows the state and the solver's buffers).
+        """
+        old = self.pool.capacity
+        todo = [t for t in tiles if not self.pool.is_resident(*t)]
+        if not todo:
+            return [], old
+        bpp = self.layout.blades_per_patch
+        _, _, ws, hs = zip(*(self._tile_dims(t) for t in todo))
+        check_field_fits(self.config, self.device,
+                         self.resident_blades + bpp * int(np.dot(ws, hs)))
+        slots = self.pool.add(todo)
+        if self.pool.capacity != old:
+            self._grow(old)
+        for slot in slots:
+            self._plant(slot)
+        self.tables.update()
+        return slots, old
+
+    def _tile_dims(self, tile: tuple[int, int]) -> tuple[int, int, int, int]:
+        return tile_patches(self.config, *tile)
+
+    def _grow(self, old_patches: int) -> None:
+        """Reallocate the blade arrays at the pool's capacity, keeping the first
+        `old_patches` patches' blades; the new storage holds zero-length upright blades."""
+        bpp = self.layout.blades_per_patch
+        n_old, n = old_patches * bpp, self.pool.capacity * bpp
+        for name, dtype in _BLADE_ARRAYS:
+            new = wp.zeros(n, dtype=dtype, device=self.device)
+            if name == 'rest_dir':
+                new.fill_(wp.vec3(0.0, 0.0, 1.0))
+            if n_old:
+                wp.copy(new, getattr(self, name), count=n_old)
+            setattr(self, name, new)
+        root = np.zeros((n, 3), np.float32)
+        root[:n_old] = self.host_root[:n_old]
+        width = np.zeros(n, np.float32)
+        width[:n_old] = self.host_width[:n_old]
+        self.host_root, self.host_width = root, width
+
+    def _plant(self, slot: Slot) -> None:
+        """Plant one block's tile and write its blades into storage."""
+        bpp = self.layout.blades_per_patch
+        blades = plant_tile(self.config, *self.pool.tile_xy(slot.tile))
+        b0 = slot.base * bpp
+        values = {'root': blades.root, 'length': blades.length, 'rest_dir': blades.rest_dir,
+                  'stiffness': blades.stiffness,
+                  'rest_tip_z': (blades.length * blades.rest_dir[:, 2]).astype(np.float32)}
+        for name, dtype in _BLADE_ARRAYS:
+            src = wp.array(values[name], dtype=dtype, device=self.device)
+            wp.copy(getattr(self, name), src, dest_offset=b0, count=src.shape[0])
+        self.host_root[b0:b0 + len(blades.root)] = blades.root
+        self.host_width[b0:b0 + len(blades.width)] = blades.width
+
+
+def build_model(config: FieldConfig, vehicles: list[VehicleSpec], device: str,
+                resident: str = 'all') -> GrassModel:
+    """Load the vehicles and upload them to `device`; with resident='all' plant every tile
+    of the field now (storage in `field.all_tiles` order), with 'lazy' none (tiles become
+    resident when first needed, `GrassModel.make_resident`)."""
+    if resident not in ('all', 'lazy'):
+        raise ValueError(f"resident must be 'all' or 'lazy', got {resident!r}")
+    if resident == 'all':
+        check_field_fits(config, device)
+    empty = {name: wp.zeros(0, dtype=dtype, device=device) for name, dtype in _BLADE_ARRAYS}
+    pool = TilePool(config)
+    model = GrassModel(
+        config=config, layout=FieldLayout(config), device=device, **empty,
+        host_root=np.zeros((0, 3), np.float32), host_width=np.zeros(0, np.float32),
+        max_length=max_blade_length(config),
+        vehicles=[_vehicle_model(v, device) for v in vehicles], pool=pool,
+        tables=DeviceTables(pool, device))
+    if resident == 'all':
+        pool.reserve(config.blade_count // model.layout.blades_per_patch)
+        model._grow(0)
+        model.make_resident(all_tiles(config))
+    return model

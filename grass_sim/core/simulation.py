@@ -14,6 +14,7 @@ once per step.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
 import logging
 import time
 from typing import Mapping, Sequence
@@ -23,12 +24,14 @@ import warp as wp
 
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.core.control import VehicleControl, VehiclePose
+from grass_sim.core.field import bytes_per_blade
 from grass_sim.core.inputs import InputLimits, VelocityEstimate
 from grass_sim.core.lod import LodConfig, PatchLevels
 from grass_sim.core.lod_stage import LodStage
 from grass_sim.core.model import build_model, check_field_fits, GrassModel
+from grass_sim.core.residency import PatchGrid
 from grass_sim.core.snapshot import make_snapshot, Snapshot, SnapshotValidity
-from grass_sim.core.state import GrassState, new_state, reset_state
+from grass_sim.core.state import GrassState, new_state, reset_patches, reset_state
 from grass_sim.core.tiles import TileBox, TileGrid, union
 from grass_sim.core.trampling_map import (
     coarsening_factor,
@@ -94,6 +97,31 @@ class StepReport:
     them (`SolverTrample.repair`); 0 normally."""
 
 
+ALL_RESIDENT_BLADES = 4 * 1024 * 1024
+"""Fields of at most this many blades are resident whole at build with residency 'auto'."""
+
+MAX_LAZY_SIZE = 10_000.0
+"""Largest field edge [m] a lazily resident field may have (10 km x 10 km: 10^11 blades
+nominal at the default density); a larger field is resident whole (and refused for memory)."""
+
+
+def resolve_residency(residency: str, field: FieldConfig, lod: object) -> str:
+    """'all' or 'lazy' for a `Simulation`'s `residency` argument (see there)."""
+    if residency not in ('auto', 'all', 'lazy'):
+        raise ParameterError(f"residency must be 'auto', 'all' or 'lazy', got {residency!r}")
+    if lod is not None:
+        if residency == 'lazy':
+            raise ParameterError("levels of detail need residency 'all' (or 'auto')")
+        return 'all'
+    fits = max(c * field.cell_size for c in field.cells) <= MAX_LAZY_SIZE + 1e-6
+    if residency == 'lazy' and not fits:
+        raise ParameterError(f'a lazily resident field is at most {MAX_LAZY_SIZE:,.0f} m a '
+                             f'side, got field.size {tuple(field.size)}')
+    if residency == 'auto':
+        return 'all' if field.blade_count <= ALL_RESIDENT_BLADES or not fits else 'lazy'
+    return residency
+
+
 def resolve_device(device: str | None) -> str:
     """'auto' or None picks CUDA when present, else CPU; 'cuda' fails clearly without a GPU."""
     wp.init()
@@ -117,7 +145,8 @@ class Simulation:
                  solver: SolverConfig | None = None, *, device: str | None = 'auto',
                  map_resolution: float | None = None, threads: int | None = None,
                  cull: bool = True, lod: LodConfig | None = None,
-                 limits: InputLimits | None = None, map_max_cells: int = DEFAULT_MAX_CELLS):
+                 limits: InputLimits | None = None, map_max_cells: int = DEFAULT_MAX_CELLS,
+                 residency: str = 'auto'):
         """Build the model, allocate the state and load the kernels (not deferred to step 1).
 
         Args:
@@ -135,6 +164,13 @@ class Simulation:
                 (a pose jump) re-seeds it there.
             map_max_cells: Most cells of the global trampling map (`trampling_map()`); a
                 bigger trampled area is published coarser (see `trampling_map`).
+            residency: Which tiles' blades are in storage (`grass_sim.core.residency`):
+                'all' plants the whole field now; 'lazy' plants a tile when a vehicle's reach
+                first needs it (memory and cost follow the vehicles: any field size); 'auto'
+                (the default) is 'all' for fields of at most `ALL_RESIDENT_BLADES` blades,
+                with levels of detail (which need the whole field) and beyond
+                `MAX_LAZY_SIZE` (10 km) a side, else 'lazy'. Results are the same either
+                way, blade by blade.
         """
         field = field or FieldConfig()
         vehicles = [VehicleSpec()] if vehicles is None else list(vehicles)
@@ -142,7 +178,11 @@ class Simulation:
         if len(set(names)) != len(names):
             raise ParameterError(f'vehicle names must be unique, got {names}')
         self.device = resolve_device(device)
-        check_field_fits(field, self.device)        # before anything allocates for the field
+        residency = resolve_residency(residency, field, lod)
+        self.residency = residency
+        """'all' (every tile planted at build) or 'lazy' (tiles planted when first needed)."""
+        if residency == 'all':
+            check_field_fits(field, self.device)    # before anything allocates for the field
         self._sampler = MapSampler(field, map_resolution)
         if isinstance(map_max_cells, bool) or not isinstance(map_max_cells, int) \
                 or map_max_cells < 1:
@@ -152,7 +192,7 @@ class Simulation:
         self.tiles = TileGrid(field)
         """The field's tiles (`grass_sim.core.tiles`): the global map grows by them."""
         with wp.ScopedDevice(self.device):
-            self.model: GrassModel = build_model(field, vehicles, self.device)
+            self.model: GrassModel = build_model(field, vehicles, self.device, residency)
             self.solver = SolverTrample(self.model, solver or SolverConfig(), threads=threads,
                                         cull=cull)
             self._state: GrassState = new_state(self.model)
@@ -169,7 +209,8 @@ class Simulation:
         self._map_version = 0
         self._trampled: TileBox | None = None
         self._maps = _MapCache()
-        self._global_last: tuple | None = None     # (window, factor, patch_flat) and cells
+        self._global_last: tuple | None = None     # (window, factor, resident flat)
+        self._resident_flat = np.zeros(0, np.float32)   # of the last snapshot, per patch
         self._global_data: np.ndarray | None = None    # of the last global map built
         self._steps = 0
         self._version = 0
@@ -264,11 +305,14 @@ class Simulation:
                 estimate.elapsed += dt
         clearance = self.solver.config.ground_clearance
         with wp.ScopedDevice(self.device):
+            if self.residency == 'lazy':
+                self._plant_reach(controls)
             plan = None if self.lod is None else self.lod.plan(controls, self._state.unsettled)
             if plan is not None:
                 self.lod.begin(plan, self.model, self._state, clearance)
             # What the solver takes from the plan: the patches it simulates as blades.
-            self.solver.blade_level = None if plan is None else plan.blade_level
+            self.solver.blade_level = None if plan is None \
+                else self.model.pool.from_grid(plan.blade_level)
             stats: StepStats = self.solver.step(self._state, controls, float(dt))
             repaired = self.solver.repair(self._state).size
             if plan is not None:
@@ -287,6 +331,62 @@ class Simulation:
                         'step at t = %.3f s', repaired, self._state.time)
         return StepReport((time.perf_counter() - t0) * 1e3, stats.active_blades,
                           stats.contact_blades, skipped, teleported, repaired)
+
+    def _plant_reach(self, controls: list[VehicleControl]) -> None:
+        """Make the tiles every vehicle can reach this step resident (`make_resident`)."""
+        pool = self.model.pool
+        tiles: list[tuple[int, int]] = []
+        for window in self.solver.reach_windows(controls):
+            tiles += [t for t in pool.tiles_in(*window) if t not in tiles]
+        if tiles:
+            self.make_resident(tiles)
+
+    def make_resident(self, tiles: Sequence[tuple[int, int]]) -> int:
+        """Plant the listed tiles (tx, ty) (`grass_sim.core.tiles`) that are not resident, at
+        rest, into storage (the state's and solver's arrays grow with the model's); a step
+        does this itself for the tiles its vehicles can reach. Returns the tiles planted.
+
+        Raises:
+            FieldTooLargeError: The resident tiles would need more memory than the device
+                has (the message names the bytes).
+        """
+        with wp.ScopedDevice(self.device):
+            slots, old = self.model.make_resident(list(tiles))
+            if not slots:
+                return 0
+            if self.model.patch_count != old:
+                self.solver.grow(self._state, old)
+            for slot in slots:
+                reset_patches(self.model, self._state, slot.base, slot.base + slot.count)
+        return len(slots)
+
+    def require_patches(self, patches: np.ndarray) -> bool:
+        """Make the tiles of the listed flat grid patches (py * patches_x + px) resident, as
+        drawing them needs their blades (`grass_sim.ros.markers`); True if any was planted
+        (the snapshot is then taken anew)."""
+        if self.residency == 'all' or len(patches) == 0:
+            return False
+        px = self.model.layout.patches[0]
+        p = np.asarray(patches, dtype=np.int64)
+        k = self.model.pool.ppt
+        tiles = np.unique(np.stack([(p % px) // k, (p // px) // k], axis=1), axis=0)
+        todo = [(int(x), int(y)) for x, y in tiles if not self.model.pool.is_resident(x, y)]
+        if not todo:
+            return False
+        self.make_resident(todo)
+        self._advance()
+        return True
+
+    @property
+    def resident_tiles(self) -> int:
+        """Tiles whose blades are in storage now (`grass_sim.core.residency`)."""
+        return self.model.pool.resident_tiles
+
+    @property
+    def resident_bytes(self) -> int:
+        """Bytes of blade arrays in storage on the device (model and state, the pool's
+        capacity: `field.bytes_per_blade` each)."""
+        return self.model.blade_count * bytes_per_blade(self.model.segments)
 
     def wait(self) -> None:
         """Block until every queued step has finished (see `step(..., wait=False)`)."""
@@ -341,6 +441,7 @@ class Simulation:
         broken), -1 no grass (`grass_sim.core.recovery`)."""
         with wp.ScopedDevice(self.device):
             damage, _ = self.solver.slow_maps(self._state)
+        damage = PatchGrid(self.model.pool, damage, 0.0)
         return TramplingMap(self._sampler.sample(damage), self._sampler.origin,
                             self._sampler.resolution, self._version)
 
@@ -349,7 +450,9 @@ class Simulation:
         a cell of several patches), -1 never touched or no grass; trampling map grid."""
         with wp.ScopedDevice(self.device):
             _, age = self.solver.slow_maps(self._state)
-        values = np.where(age >= 0.0, age, np.nan)
+        age = self.model.pool.to_grid(age, -1.0) if self.residency == 'all' \
+            else PatchGrid(self.model.pool, age, -1.0)
+        values = np.where(np.asarray(age) >= 0.0, age, np.nan)
         grid, inside = self._sampler.reduce(values, 'min')
         data = np.full(grid.shape, -1.0, dtype=np.float32)
         data[inside] = grid[inside]
@@ -388,21 +491,33 @@ class Simulation:
             return self._snapshot
         with wp.ScopedDevice(self.device):
             self.solver.refresh(self._state)      # the fractions of the patches that moved
-            patch_flat = self._state.patch_flat.numpy().copy()
+            flat = self._state.patch_flat.numpy().copy()
             levels = None if self.lod is None else self.lod.patch_levels()
-        data = self._sampler.sample(patch_flat)
-        self._note_trampled(patch_flat)
-        if self._map is None or not np.array_equal(data, self._map.data):
-            self._map_version += 1
-            self._map = TramplingMap(data, self._sampler.origin, self._sampler.resolution,
-                                     self._map_version)
+        self._resident_flat = flat
+        self._note_trampled(flat)
+        if self.residency == 'all':
+            patch_flat = self.model.pool.to_grid(flat, 0.0)
+            field_map = self._field_map(patch_flat)
+        else:
+            patch_flat = PatchGrid(self.model.pool, flat, 0.0)
+            field_map = partial(self._field_map, patch_flat)
         poses = {name: self._poses.get(name) for name in self.vehicle_names}
         self._snapshot = make_snapshot(
-            self._version, self._steps, self._state.time, self._map, patch_flat, poses,
+            self._version, self._steps, self._state.time, field_map, patch_flat, poses,
             None if self.lod is None else self.lod.config,
             None if self.lod is None else self.lod.viewpoint, levels, self._state.nodes,
             self._validity)
         return self._snapshot
+
+    def _field_map(self, patch_flat) -> TramplingMap:
+        """The whole field's map (the snapshot's `trampling_map`), a new version only when its
+        content changed."""
+        data = self._sampler.sample(patch_flat)
+        if self._map is None or not np.array_equal(data, self._map.data):
+            self._map_version += 1
+            self._map = TramplingMap(data, self._sampler.origin, self._sampler.resolution,
+                                     self._map_version)
+        return self._map
 
     # -- level of detail -----------------------------------------------------------------------
 
@@ -436,11 +551,12 @@ class Simulation:
         px, py = self.model.layout.patches
         return self.snapshot().patch_flat.reshape(py, px)
 
-    def _note_trampled(self, patch_flat: np.ndarray) -> None:
-        """Grow the trampled tile window by the tiles of patches flattened now."""
-        hit = patch_flat >= TRAMPLED_FRACTION          # NaN compares False: not trampled
+    def _note_trampled(self, flat: np.ndarray) -> None:
+        """Grow the trampled tile window by the tiles of patches flattened now (`flat`: per
+        resident patch)."""
+        hit = flat >= TRAMPLED_FRACTION          # NaN compares False: not trampled
         if hit.any():
-            self._trampled = union(self._trampled, self.tiles.box_of(self.tiles.tile_mask(hit)))
+            self._trampled = union(self._trampled, self.model.pool.tile_box(hit))
 
     @property
     def trampled_tiles(self) -> TileBox | None:
@@ -542,25 +658,28 @@ class Simulation:
                               self._sampler.cell_origin(window[0], window[1]),
                               self._sampler.resolution * factor)
 
-    def _global_update(self, patch_flat: np.ndarray, box: TileBox,
+    def _global_update(self, patch_flat, box: TileBox,
                        window: tuple[int, int, int, int], factor: int) -> np.ndarray:
         """The global map's cells: rebuilt whole when its window or factor changed, else only
-        the coarse cells over the tiles whose patches changed since the last build, so the
-        cost follows the vehicles, not the trampled area."""
+        the coarse cells over the tiles whose patches changed since the last build (compared
+        per resident patch), so the cost follows the vehicles, not the trampled area."""
         last = self._global_last
-        self._global_last = (window, factor, patch_flat)
+        flat = self._resident_flat
+        self._global_last = (window, factor, flat)
         if last is None or last[0] != window or last[1] != factor:
             data = self._sampler.sample_coarse(patch_flat, window, factor)
             self._global_data = data
             return data
-        old = last[2]
-        moved = ~((patch_flat == old) | (np.isnan(patch_flat) & np.isnan(old)))
+        old = np.zeros_like(flat)
+        n = min(old.size, last[2].size)
+        old[:n] = last[2][:n]
+        moved = ~((flat == old) | (np.isnan(flat) & np.isnan(old)))
         if not moved.any():
             return self._global_data
         data = self._global_data.copy()
         col0, row0, width, height = window
         ch, cw = data.shape
-        for ty, tx in np.argwhere(self.tiles.tile_mask(moved)):
+        for tx, ty in self.model.pool.tiles_of(moved):
             if not (box[0] <= tx < box[1] and box[2] <= ty < box[3]):
                 continue                  # below the trampled threshold, outside the map
             c, r, w, h = self._sampler.window_of(
@@ -578,7 +697,8 @@ class Simulation:
         return data
 
     def blade_vertices(self) -> np.ndarray:
-        """All blade vertices, (blade_count, segments + 1, 3) float32, map frame [m]."""
+        """All stored blades' vertices, (model.blade_count, segments + 1, 3) float32, map frame
+        [m], in storage order (`grass_sim.core.residency`; roots `model.host_root`)."""
         return np.ascontiguousarray(self.snapshot().blade_nodes().transpose(1, 0, 2))
 
     def blade_segments(self, center_xy: Sequence[float], radius: float,
@@ -595,10 +715,8 @@ class Simulation:
         if x0 >= x1 or y0 >= y1:
             n = self.model.segments + 1
             return np.zeros((0, n, 3), np.float32), np.zeros(0, np.float32)
-        px, _ = layout.patches
-        patches = (np.arange(y0, y1)[:, None] * px + np.arange(x0, x1)[None, :]).ravel()
-        bpp = layout.blades_per_patch
-        ids = (patches[:, None] * bpp + np.arange(bpp)[None, :]).ravel()
+        patches = self.model.pool.window(x0, x1, y0, y1).ravel()
+        ids = self.model.pool.blades_of(patches[patches >= 0])
         d2 = ((self.model.host_root[ids, :2] - c) ** 2).sum(axis=1)
         keep = d2 <= radius * radius
         ids, d2 = ids[keep], d2[keep]
@@ -616,7 +734,7 @@ class Simulation:
         if not hasattr(self, '_patch_heights'):
             bpp = self.model.layout.blades_per_patch
             tips = self.model.rest_tip_z.numpy().reshape(-1, bpp)
-            self._patch_heights = tips.mean(axis=1).astype(np.float32)
+            self._patch_heights = self.model.pool.to_grid(tips.mean(axis=1).astype(np.float32))
             self._patch_centers = self.model.layout.patch_centers()
         return (self._patch_centers, self.model.config.patch_size,
                 self.snapshot().patch_flat.astype(np.float32), self._patch_heights)

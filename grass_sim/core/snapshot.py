@@ -83,12 +83,11 @@ class Snapshot:
     """Steps since construction or the last reset."""
     time: float
     """Simulated time [s]."""
-    trampling_map: TramplingMap
-    """The trampling map of the whole field at the map resolution (its own version increases
-    when its content changes); `Simulation.trampling_map()` gives the published global map
-    (the trampled tiles) and `local_trampling_map` the rolling window."""
+    _field_map: object = field(repr=False, compare=False)
     patch_flat: np.ndarray
-    """(P,) float32 mean flattened fraction per patch, flat patch order, in [0, 1]."""
+    """(P,) float32 mean flattened fraction per patch, flat grid patch order, in [0, 1]: an
+    array, or for a lazily resident field a `grass_sim.core.residency.PatchGrid` (windows and
+    flat indices read from the resident patches; the whole grid only on request)."""
     poses: Mapping[str, VehiclePose | None]
     """Last applied pose per vehicle (model order; None before the first)."""
     lod: LodConfig | None
@@ -99,6 +98,18 @@ class Snapshot:
     """Levels, weights, billboard slopes and blade-level mask (`LodStage.patch_levels`)."""
     _nodes: wp.array2d = field(repr=False, compare=False)
     _validity: SnapshotValidity = field(repr=False, compare=False)
+
+    @property
+    def trampling_map(self) -> TramplingMap:
+        """The trampling map of the whole field at the map resolution (its own version
+        increases when its content changes); `Simulation.trampling_map()` gives the published
+        global map (the trampled tiles) and `local_trampling_map` the rolling window. For a
+        lazily resident field it is built on first use (the whole field: small fields)."""
+        value = self._field_map
+        if callable(value):
+            value = value()
+            object.__setattr__(self, '_field_map', value)
+        return value
 
     def blade_nodes(self, ids: np.ndarray | None = None) -> np.ndarray:
         """Vertices of the blades `ids` (all when None), (segments + 1, k, 3) float32 [m],
@@ -114,12 +125,15 @@ class Snapshot:
         return gather_nodes(self._nodes, np.asarray(ids))
 
 
-def make_snapshot(version: int, step: int, time: float, grid: TramplingMap,
+def make_snapshot(version: int, step: int, time: float, grid: object,
                   patch_flat: np.ndarray, poses: Mapping[str, VehiclePose | None],
                   lod: LodConfig | None, viewpoint: tuple[float, float, float] | None,
                   levels: PatchLevels | None, nodes: wp.array2d,
                   validity: SnapshotValidity) -> Snapshot:
-    """A `Snapshot` of copies made by the caller; arrays and mapping made read-only."""
-    return Snapshot(version, step, float(time), grid, frozen(patch_flat),
+    """A `Snapshot` of copies made by the caller; arrays and mapping made read-only. `grid` is
+    the field's `TramplingMap` or a callable that builds it."""
+    if isinstance(patch_flat, np.ndarray):
+        frozen(patch_flat)
+    return Snapshot(version, step, float(time), grid, patch_flat,
                     MappingProxyType(dict(poses)), lod, viewpoint, frozen_levels(levels),
                     nodes, validity)

@@ -14,7 +14,8 @@ from grass_sim.kernels.deform import reset_blades
 
 @dataclass
 class GrassState:
-    """Per-blade arrays (length blade_count, storage order) and per-patch results.
+    """Per-blade arrays (length `GrassModel.blade_count`, storage order) and per-patch results
+    (length `GrassModel.patch_count`, resident patch order: `grass_sim.core.residency`).
 
     The solver updates a state in place: each kernel reads and writes its own blade only, except
     propagation, which reads generation g - 1 and writes blades of generation -1, so no second
@@ -80,15 +81,15 @@ def new_state(model: GrassModel) -> GrassState:
         normal=wp.zeros(n, dtype=wp.vec3, device=d),
         hit_vehicle=wp.full(n, -1, dtype=wp.int32, device=d),
         travel_dir=wp.zeros(n, dtype=wp.vec3, device=d),
-        patch_flat=wp.zeros(model.layout.patch_count, dtype=wp.float32, device=d),
-        unsettled=np.zeros(model.layout.patch_count, dtype=bool),
-        unsettled_dev=wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d),
+        patch_flat=wp.zeros(model.patch_count, dtype=wp.float32, device=d),
+        unsettled=np.zeros(model.patch_count, dtype=bool),
+        unsettled_dev=wp.zeros(model.patch_count, dtype=wp.int32, device=d),
         lodged=wp.zeros(n, dtype=wp.float32, device=d),
         damage=wp.zeros(n, dtype=wp.float32, device=d),
         contact_time=wp.zeros(n, dtype=wp.float32, device=d),
         passes=wp.zeros(n, dtype=wp.int32, device=d),
         pass_peak=wp.zeros(n, dtype=wp.float32, device=d),
-        recovering=wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d),
+        recovering=wp.zeros(model.patch_count, dtype=wp.int32, device=d),
     )
     reset_state(model, state)
     return state
@@ -97,18 +98,82 @@ def new_state(model: GrassModel) -> GrassState:
 def reset_state(model: GrassModel, state: GrassState) -> None:
     """Every blade back upright at rest, no lodging, no damage, never touched, map cleared,
     time 0."""
-    wp.launch(reset_blades, dim=model.blade_count,
-              inputs=[model.root, model.length, model.rest_dir, model.segments],
-              outputs=[state.nodes, state.lodge, state.gen, state.force, state.num],
-              device=model.device)
+    reset_blade_range(model, state, 0, model.blade_count)
     state.patch_flat.zero_()
     state.unsettled[:] = False
     state.unsettled_dev.zero_()
-    state.lodged.zero_()
-    state.damage.zero_()
-    state.contact_time.fill_(-1.0)
-    state.passes.zero_()
-    state.pass_peak.zero_()
     state.recovering.zero_()
     state.time = 0.0
     state.solver_cache = None
+
+
+def reset_blade_range(model: GrassModel, state: GrassState, b0: int, b1: int) -> None:
+    """Blades [b0, b1) of storage upright at rest, no lodging, no damage, never touched."""
+    if b1 <= b0:
+        return
+    d = model.device
+    wp.launch(reset_blades, dim=b1 - b0,
+              inputs=[model.root[b0:b1], model.length[b0:b1], model.rest_dir[b0:b1],
+                      model.segments],
+              outputs=[state.nodes[:, b0:b1], state.lodge[b0:b1], state.gen[b0:b1],
+                       state.force[b0:b1], state.num[b0:b1]],
+              device=d)
+    state.normal[b0:b1].zero_()
+    state.hit_vehicle[b0:b1].fill_(-1)
+    state.travel_dir[b0:b1].zero_()
+    state.lodged[b0:b1].zero_()
+    state.damage[b0:b1].zero_()
+    state.contact_time[b0:b1].fill_(-1.0)
+    state.passes[b0:b1].zero_()
+    state.pass_peak[b0:b1].zero_()
+
+
+def reset_patches(model: GrassModel, state: GrassState, p0: int, p1: int) -> None:
+    """Resident patches [p0, p1) (a tile just planted into storage) at rest: their blades
+    (`reset_blade_range`), flattened fractions, flags, and what the solver's cache keeps of
+    them (no kept box, nothing stale)."""
+    bpp = model.layout.blades_per_patch
+    reset_blade_range(model, state, p0 * bpp, p1 * bpp)
+    state.patch_flat[p0:p1].zero_()
+    state.unsettled[p0:p1] = False
+    state.unsettled_dev[p0:p1].zero_()
+    state.recovering[p0:p1].zero_()
+    cache = state.solver_cache
+    if cache is not None:
+        cache.bounds_valid[p0:p1].zero_()
+        cache.stale[p0:p1].zero_()
+
+
+_BLADE_FIELDS = ('lodge', 'force', 'gen', 'num', 'normal', 'hit_vehicle', 'travel_dir',
+                 'lodged', 'damage', 'contact_time', 'passes', 'pass_peak')
+_PATCH_FIELDS = ('patch_flat', 'unsettled_dev', 'recovering')
+
+
+def grow_state(model: GrassModel, state: GrassState, old_patches: int) -> None:
+    """Reallocate `state`'s arrays at the model's (grown) capacity, keeping the first
+    `old_patches` patches' values; the new storage is at rest. The solver's cache of the state
+    is dropped (it holds the old arrays; `SolverTrample.grow` hands on what it must keep)."""
+    d = model.device
+    bpp = model.layout.blades_per_patch
+    n_old, n = old_patches * bpp, model.blade_count
+    nodes = wp.zeros((model.segments + 1, n), dtype=wp.vec3, device=d)
+    for k in range(model.segments + 1):
+        if n_old:
+            wp.copy(nodes[k], state.nodes[k], count=n_old)
+    state.nodes = nodes
+    for name in _BLADE_FIELDS:
+        old = getattr(state, name)
+        new = wp.zeros(n, dtype=old.dtype, device=d)
+        if n_old:
+            wp.copy(new, old, count=n_old)
+        setattr(state, name, new)
+    for name in _PATCH_FIELDS:
+        old = getattr(state, name)
+        new = wp.zeros(model.patch_count, dtype=old.dtype, device=d)
+        if old_patches:
+            wp.copy(new, old, count=old_patches)
+        setattr(state, name, new)
+    unsettled = np.zeros(model.patch_count, dtype=bool)
+    unsettled[:old_patches] = state.unsettled[:old_patches]
+    state.unsettled = unsettled
+    reset_blade_range(model, state, n_old, n)

@@ -13,6 +13,7 @@ import math
 import numpy as np
 
 from grass_sim.config import FieldConfig
+from grass_sim.core.residency import grid_window
 from grass_sim.errors import ParameterError
 
 NO_GRASS = -1
@@ -135,12 +136,12 @@ class MapSampler:
 
     def reduce_window(self, per_patch: np.ndarray, col0: int, row0: int, width: int,
                       height: int, how: str = 'mean') -> tuple[np.ndarray, np.ndarray]:
-        """Per-patch values (P,) onto a window of the map grid (see `sample_window`):
+        """Per-patch values (P,) in grid order (an array or a `residency.PatchGrid`) onto a
+        window of the map grid (see `sample_window`):
         ((height, width) float64 values, bool mask of the cells that have one). Several
         patches per cell give their `mean` or `min` (non-finite values count as none); a cell
         smaller than a patch takes its patch's."""
         py, px = self._patches
-        grid = np.asarray(per_patch, dtype=np.float64).reshape(py, px)
         k = self._block
         if k >= 1:
             pad = np.full((height * k, width * k), np.nan)
@@ -148,7 +149,8 @@ class MapSampler:
             ra, rb = max(r0, 0), min(r0 + height * k, py, self.height * k)
             ca, cb = max(c0, 0), min(c0 + width * k, px, self.width * k)
             if ra < rb and ca < cb:
-                pad[ra - r0:rb - r0, ca - c0:cb - c0] = grid[ra:rb, ca:cb]
+                pad[ra - r0:rb - r0, ca - c0:cb - c0] = grid_window(per_patch, ra, rb, ca, cb,
+                                                                    py, px)
             blocks = pad.reshape(height, k, width, k)
             finite = np.isfinite(blocks)
             counts = finite.sum(axis=(1, 3))
@@ -163,7 +165,11 @@ class MapSampler:
             cols = np.floor((col0 + np.arange(width) + 0.5) * res / ps).astype(np.int64)
             in_rows = (rows >= 0) & (rows < py)
             in_cols = (cols >= 0) & (cols < px)
-            values = grid[np.clip(rows, 0, py - 1)[:, None], np.clip(cols, 0, px - 1)[None, :]]
+            rows, cols = np.clip(rows, 0, py - 1), np.clip(cols, 0, px - 1)
+            ra, ca = int(rows.min(initial=0)), int(cols.min(initial=0))
+            grid = grid_window(per_patch, ra, int(rows.max(initial=0)) + 1, ca,
+                               int(cols.max(initial=0)) + 1, py, px)
+            values = grid[(rows - ra)[:, None], (cols - ca)[None, :]]
             inside = in_rows[:, None] & in_cols[None, :] & np.isfinite(values)
         return values, inside
 

@@ -167,7 +167,8 @@ def press_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
 
 
 @wp.kernel
-def settle_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
+def settle_tufts(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(dtype=wp.int32),
+                 tufts: int,
                  tuft_len: wp.array(dtype=wp.float32), weight: wp.array(dtype=wp.float32),
                  tuft_dir: wp.array(dtype=wp.vec3), tuft_lodge: wp.array(dtype=wp.vec3),
                  hit: wp.array(dtype=wp.int32), tuft_force: wp.array(dtype=wp.vec3),
@@ -179,7 +180,8 @@ def settle_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
                  hit_count: wp.array(dtype=wp.int32), tuft_area: float):
     """Lodging of pressed tufts, spring-back of the others (module docstring), then the patch's
     drawn slope (eq. 18) and flattened fraction (weighted mean of 1 - dir.z); one thread per
-    listed patch. moving[p] = 1 where a tuft of p changed, else 0.
+    listed patch p (grid patch index; store_list holds its resident patch, where its
+    flattened fraction is written). moving[p] = 1 where a tuft of p changed, else 0.
 
     tuft_area [m^2]: ground area of one tuft (its share of the patch); the pressure of vehicle
     v is m g / max(hit_count[v] tuft_area, floor area), as a blade's
@@ -229,11 +231,12 @@ def settle_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
         flat += w * wp.clamp(1.0 - d[2], 0.0, 1.0)
     moving[p] = changed
     slope[p] = s
-    patch_flat[p] = flat
+    patch_flat[store_list[wp.tid()]] = flat
 
 
 @wp.kernel
-def blades_to_tufts(patch_list: wp.array(dtype=wp.int32), blades_per_patch: int, side: int,
+def blades_to_tufts(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(dtype=wp.int32),
+                    blades_per_patch: int, side: int,
                     per_edge: int, nodes: wp.array2d(dtype=wp.vec3),
                     segments: int, rest_tip_z: wp.array(dtype=wp.float32),
                     rest_dir: wp.array(dtype=wp.vec3), lodge: wp.array(dtype=wp.vec3),
@@ -241,10 +244,12 @@ def blades_to_tufts(patch_list: wp.array(dtype=wp.int32), blades_per_patch: int,
                     dir_switch: wp.array(dtype=wp.vec3), lodge_switch: wp.array(dtype=wp.vec3)):
     """Eqs. 15-18 per tuft (module docstring): one thread per tuft of the listed patches, over
     the blades of its sub-square (slots lx with lx * per_edge // side == tx, likewise y); the
-    switch copies are set too. A tuft without blades stays upright."""
+    switch copies are set too. A tuft without blades stays upright. patch_list holds grid
+    patches (the tufts' index), store_list their resident patches (the blades')."""
     tufts = per_edge * per_edge
     q = wp.tid()
     p = patch_list[q // tufts]
+    r = store_list[q // tufts]
     j = q % tufts
     tx = j % per_edge
     ty = j // per_edge
@@ -258,7 +263,7 @@ def blades_to_tufts(patch_list: wp.array(dtype=wp.int32), blades_per_patch: int,
                     ((ty + 1) * side + per_edge - 1) // per_edge):
         for lx in range((tx * side + per_edge - 1) // per_edge,
                         ((tx + 1) * side + per_edge - 1) // per_edge):
-            b = p * blades_per_patch + ly * side + lx
+            b = r * blades_per_patch + ly * side + lx
             v = nodes[segments, b] - nodes[0, b]
             z += 1.0 - blade_flattened(v[2], rest_tip_z[b])
             zl += wp.clamp(lodge[b][2] / wp.max(rest_dir[b][2], 1.0e-6), 0.0, 1.0)
@@ -279,7 +284,8 @@ def blades_to_tufts(patch_list: wp.array(dtype=wp.int32), blades_per_patch: int,
 
 
 @wp.kernel
-def tufts_to_blades(patch_list: wp.array(dtype=wp.int32), blades_per_patch: int, tufts: int,
+def tufts_to_blades(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(dtype=wp.int32),
+                    blades_per_patch: int, tufts: int,
                     blade_tuft: wp.array(dtype=wp.int32), nodes: wp.array2d(dtype=wp.vec3),
                     segments: int, length: wp.array(dtype=wp.float32),
                     rest_tip_z: wp.array(dtype=wp.float32), lodge: wp.array(dtype=wp.vec3),
@@ -287,11 +293,12 @@ def tufts_to_blades(patch_list: wp.array(dtype=wp.int32), blades_per_patch: int,
                     dir_switch: wp.array(dtype=wp.vec3), lodge_switch: wp.array(dtype=wp.vec3),
                     clearance: float):
     """Eq. 19 per blade of the listed patches (module docstring): each blade follows its tuft's
-    change since the switch; a blade whose tuft did not change is not touched."""
+    change since the switch; a blade whose tuft did not change is not touched. patch_list holds
+    grid patches (the tufts' index), store_list their resident patches (the blades')."""
     q = wp.tid()
     p = patch_list[q // blades_per_patch]
     i = q % blades_per_patch
-    b = p * blades_per_patch + i
+    b = store_list[q // blades_per_patch] * blades_per_patch + i
     t = p * tufts + blade_tuft[i]
     off = tuft_dir[t] - dir_switch[t]
     off_l = tuft_lodge[t] - lodge_switch[t]

@@ -12,11 +12,12 @@ wp.set_module_options({'enable_backward': False})
 
 
 @wp.kernel
-def cull_window(x0: int, y0: int, width: int, patches_x: int, origin_x: float,
+def cull_window(x0: int, y0: int, width: int, origin_x: float,
                 origin_y: float, patch_size: float, reach: float, margin: float,
                 cut: wp.array(dtype=wp.int32), cut_count: int, tree: ObbTreeArrays,
                 mask: wp.array(dtype=wp.int32)):
-    """mask[p] = 1 for each patch p of the window (x0, y0, `width` patches wide) whose blades
+    """mask[i] = 1 for the i-th grid patch of the window (x0, y0, `width` patches wide, row by
+    row: i = (py - y0) * width + px - x0) whose blades
     can reach one of the tree's `cut` boxes (as placed this step) that comes down to grass
     height (`reach` [m], the longest blade), else 0: the patch lies within `reach` of the box's
     map-frame bounds and within `margin` [m] of the rectangle holding its shadow
@@ -64,4 +65,4 @@ def cull_window(x0: int, y0: int, width: int, patches_x: int, origin_x: float,
                 wp.abs(dy * ux - dx * uy) <= ext_v + margin:
             hit = 1
             break
-    mask[py * patches_x + px] = hit
+    mask[i] = hit

@@ -5,9 +5,10 @@ blade not yet reached (gen = -1) looks at its four grid neighbours of generation
 alive (|force| > L). Each such parent's force is split into its two grid-axis components; the
 component pointing at this blade reaches it attenuated by att (reconstructed reading of the
 garbled step 3: EF' = EF_own + att * EF_k, EF_own = 0 for a blade not yet reached). A blade is
-reached once (no re-visits: ancestors and earlier generations are skipped), across patch and cell
-borders, since the grid is global. Reads touch only generation g - 1 and writes only blades of
-generation -1, so the result does not depend on thread order.
+reached once (no re-visits: ancestors and earlier generations are skipped), across patch, cell
+and tile borders (through the tile table's neighbour patches; a tile that is not resident is at
+rest and ends the grid like the field's edge). Reads touch only generation g - 1 and writes only
+blades of generation -1, so the result does not depend on thread order.
 """
 
 import warp as wp
@@ -30,42 +31,76 @@ def parent_push(nb: int, g: int, life: float, contacts: BladeContacts) -> wp.vec
 
 
 @wp.func
-def gather_blade(b: int, lx: int, ly: int, px: int, py: int, side: int, blades_per_patch: int,
-                 patches_x: int, patches_y: int, g: int, att: float, life: float,
-                 contacts: BladeContacts) -> int:
-    """Give blade b (slot lx, ly of patch px, py) generation g if an alive parent pushes at it.
+def neighbour_blade(b: int, lx: int, ly: int, patch: int, direction: int, side: int,
+                    blades_per_patch: int, neighbours: wp.array2d(dtype=wp.int32)) -> int:
+    """The grid neighbour of blade b (slot lx, ly of resident patch `patch`) in `direction`
+    (0 -x, 1 +x, 2 -y, 3 +y), or -1 past the field's edge or into a tile that is not resident
+    (its blades are at rest). Inside the patch it is b -+ 1 (x) or b -+ side (y); across a
+    patch edge, the matching blade of the neighbour patch (`residency.TilePool.neighbours`)."""
+    nb = int(-1)
+    if direction == 0:
+        if lx > 0:
+            nb = b - 1
+        else:
+            q = neighbours[patch, 0]
+            if q >= 0:
+                nb = q * blades_per_patch + ly * side + side - 1
+    elif direction == 1:
+        if lx < side - 1:
+            nb = b + 1
+        else:
+            q = neighbours[patch, 1]
+            if q >= 0:
+                nb = q * blades_per_patch + ly * side
+    elif direction == 2:
+        if ly > 0:
+            nb = b - side
+        else:
+            q = neighbours[patch, 2]
+            if q >= 0:
+                nb = q * blades_per_patch + (side - 1) * side + lx
+    else:
+        if ly < side - 1:
+            nb = b + side
+        else:
+            q = neighbours[patch, 3]
+            if q >= 0:
+                nb = q * blades_per_patch + lx
+    return nb
 
-    Neighbours inside the patch are b -+ 1 (x) and b -+ side (y); across a patch edge they are
-    the matching blade of the next patch, so no grid-to-storage division is needed per
-    neighbour. Returns 1 if the blade was reached.
+
+@wp.func
+def gather_blade(b: int, lx: int, ly: int, patch: int, side: int, blades_per_patch: int,
+                 neighbours: wp.array2d(dtype=wp.int32), g: int, att: float, life: float,
+                 contacts: BladeContacts) -> int:
+    """Give blade b (slot lx, ly of resident patch `patch`) generation g if an alive parent
+    pushes at it (its grid neighbours: `neighbour_blade`). Returns 1 if the blade was reached.
     """
     if contacts.gen[b] != -1:
         return 0
-    row = patches_x * blades_per_patch
-    edge = (side - 1) * side
     fx = float(0.0)
     fy = float(0.0)
     reached = int(0)
-    if lx > 0 or px > 0:
-        nb = wp.where(lx > 0, b - 1, b - blades_per_patch + side - 1)
+    nb = neighbour_blade(b, lx, ly, patch, 0, side, blades_per_patch, neighbours)
+    if nb >= 0:
         f = parent_push(nb, g, life, contacts)
         if f[0] > 0.0:
             fx += att * f[0]
             reached = 1
-    if lx < side - 1 or px < patches_x - 1:
-        nb = wp.where(lx < side - 1, b + 1, b + blades_per_patch - side + 1)
+    nb = neighbour_blade(b, lx, ly, patch, 1, side, blades_per_patch, neighbours)
+    if nb >= 0:
         f = parent_push(nb, g, life, contacts)
         if f[0] < 0.0:
             fx += att * f[0]
             reached = 1
-    if ly > 0 or py > 0:
-        nb = wp.where(ly > 0, b - side, b - row + edge)
+    nb = neighbour_blade(b, lx, ly, patch, 2, side, blades_per_patch, neighbours)
+    if nb >= 0:
         f = parent_push(nb, g, life, contacts)
         if f[1] > 0.0:
             fy += att * f[1]
             reached = 1
-    if ly < side - 1 or py < patches_y - 1:
-        nb = wp.where(ly < side - 1, b + side, b + row - edge)
+    nb = neighbour_blade(b, lx, ly, patch, 3, side, blades_per_patch, neighbours)
+    if nb >= 0:
         f = parent_push(nb, g, life, contacts)
         if f[1] < 0.0:
             fy += att * f[1]
@@ -79,21 +114,22 @@ def gather_blade(b: int, lx: int, ly: int, px: int, py: int, side: int, blades_p
 
 
 @wp.func
-def gather_at(b: int, blades_per_patch: int, side: int, patches_x: int, patches_y: int,
-              g: int, att: float, life: float, contacts: BladeContacts) -> int:
+def gather_at(b: int, blades_per_patch: int, side: int,
+              neighbours: wp.array2d(dtype=wp.int32), g: int, att: float, life: float,
+              contacts: BladeContacts) -> int:
     """`gather_blade` for blade b given by its index alone."""
     patch = b // blades_per_patch
     local = b - patch * blades_per_patch
     ly = local // side
-    py = patch // patches_x
-    return gather_blade(b, local - ly * side, ly, patch - py * patches_x, py, side,
-                        blades_per_patch, patches_x, patches_y, g, att, life, contacts)
+    return gather_blade(b, local - ly * side, ly, patch, side, blades_per_patch, neighbours,
+                        g, att, life, contacts)
 
 
 @wp.kernel
 def propagate_generation(patch_list: wp.array(dtype=wp.int32), start: int,
-                         blades_per_patch: int, side: int, patches_x: int, patches_y: int,
-                         g: int, att: float, life: float, contacts: BladeContacts,
+                         blades_per_patch: int, side: int,
+                         neighbours: wp.array2d(dtype=wp.int32), g: int, att: float,
+                         life: float, contacts: BladeContacts,
                          gate: wp.array(dtype=wp.int32), use_gate: int,
                          frontier: wp.array(dtype=wp.int32)):
     """Give generation g to every unreached blade of the listed patches that an alive
@@ -104,24 +140,24 @@ def propagate_generation(patch_list: wp.array(dtype=wp.int32), start: int,
         return
     if contacts.gen[b] != -1:
         return
-    if gather_at(b, blades_per_patch, side, patches_x, patches_y, g, att, life,
-                 contacts) != 0:
+    if gather_at(b, blades_per_patch, side, neighbours, g, att, life, contacts) != 0:
         frontier[b // blades_per_patch] = 1
 
 
 @wp.func
-def visit(nb: int, blades_per_patch: int, side: int, patches_x: int, patches_y: int, g: int,
-          att: float, life: float, contacts: BladeContacts,
+def visit(nb: int, blades_per_patch: int, side: int, neighbours: wp.array2d(dtype=wp.int32),
+          g: int, att: float, life: float, contacts: BladeContacts,
           in_domain: wp.array(dtype=wp.int32), out: wp.array2d(dtype=wp.int32), slot: int,
           n: int) -> int:
-    """Gather at candidate nb (if unreached and in the domain); append it to out[slot] if it
-    was reached. Returns the new length n."""
+    """Gather at candidate nb (if any, unreached and in the domain); append it to out[slot]
+    if it was reached. Returns the new length n."""
+    if nb < 0:
+        return n
     if contacts.gen[nb] != -1:
         return n
     if in_domain[nb // blades_per_patch] == 0:
         return n
-    if gather_at(nb, blades_per_patch, side, patches_x, patches_y, g, att, life,
-                 contacts) != 0:
+    if gather_at(nb, blades_per_patch, side, neighbours, g, att, life, contacts) != 0:
         out[slot, n] = nb
         return n + 1
     return n
@@ -129,8 +165,9 @@ def visit(nb: int, blades_per_patch: int, side: int, patches_x: int, patches_y: 
 
 @wp.kernel
 def propagate_frontier(patch_list: wp.array(dtype=wp.int32), count: int,
-                       blades_per_patch: int, side: int, patches_x: int, patches_y: int,
-                       generations: int, att: float, life: float, contacts: BladeContacts,
+                       blades_per_patch: int, side: int,
+                       neighbours: wp.array2d(dtype=wp.int32), generations: int,
+                       att: float, life: float, contacts: BladeContacts,
                        in_domain: wp.array(dtype=wp.int32),
                        frontier: wp.array2d(dtype=wp.int32)):
     """Every generation over the listed patches (the domain, in_domain[p] = 1 for them) in one
@@ -154,8 +191,6 @@ def propagate_frontier(patch_list: wp.array(dtype=wp.int32), count: int,
                 if wp.length(contacts.force[b]) > life:
                     frontier[0, n] = b
                     n += 1
-    row = patches_x * blades_per_patch
-    edge = (side - 1) * side
     for g in range(1, generations + 1):
         cur = (g - 1) % 2
         nxt = g % 2
@@ -166,24 +201,11 @@ def propagate_frontier(patch_list: wp.array(dtype=wp.int32), count: int,
             local = f - patch * blades_per_patch
             ly = local // side
             lx = local - ly * side
-            py = patch // patches_x
-            px = patch - py * patches_x
-            if lx > 0 or px > 0:
-                nb = wp.where(lx > 0, f - 1, f - blades_per_patch + side - 1)
-                m = visit(nb, blades_per_patch, side, patches_x, patches_y, g, att, life,
-                          contacts, in_domain, frontier, nxt, m)
-            if lx < side - 1 or px < patches_x - 1:
-                nb = wp.where(lx < side - 1, f + 1, f + blades_per_patch - side + 1)
-                m = visit(nb, blades_per_patch, side, patches_x, patches_y, g, att, life,
-                          contacts, in_domain, frontier, nxt, m)
-            if ly > 0 or py > 0:
-                nb = wp.where(ly > 0, f - side, f - row + edge)
-                m = visit(nb, blades_per_patch, side, patches_x, patches_y, g, att, life,
-                          contacts, in_domain, frontier, nxt, m)
-            if ly < side - 1 or py < patches_y - 1:
-                nb = wp.where(ly < side - 1, f + side, f + row - edge)
-                m = visit(nb, blades_per_patch, side, patches_x, patches_y, g, att, life,
-                          contacts, in_domain, frontier, nxt, m)
+            for direction in range(4):
+                nb = neighbour_blade(f, lx, ly, patch, direction, side, blades_per_patch,
+                                     neighbours)
+                m = visit(nb, blades_per_patch, side, neighbours, g, att, life, contacts,
+                          in_domain, frontier, nxt, m)
         if m == 0:
             break
         # Only alive blades push on (parent_push): the dead ones need no visit.

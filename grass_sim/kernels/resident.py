@@ -17,20 +17,24 @@ wp.set_module_options({'enable_backward': False})
 
 @wp.kernel
 def gate_vehicle(box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
-                 origin_x: float, origin_y: float, patch_size: float, patches_x: int,
-                 reach: float, control: wp.array2d(dtype=wp.float32), vehicle: int,
+                 origin_x: float, origin_y: float, patch_size: float,
+                 patch_xy: wp.array2d(dtype=wp.int32), reach: float,
+                 control: wp.array2d(dtype=wp.float32), vehicle: int,
                  counts: wp.array(dtype=wp.int32), patch_list: wp.array(dtype=wp.int32)):
-    """List the patches with a blade that can reach the vehicle's root box (map frame):
-    appended to patch_list, counted in counts[vehicle]."""
+    """List the resident patches with a blade that can reach the vehicle's root box (map
+    frame): appended to patch_list, counted in counts[vehicle]. patch_xy[p] is resident patch
+    p's grid patch (-1 for storage not in use, `residency.TilePool`)."""
     p = wp.tid()
     if control[vehicle, COL_ACTIVE] == 0.0:
+        return
+    px = patch_xy[p, 0]
+    py = patch_xy[p, 1]
+    if px < 0:
         return
     lo = box_lo[0]
     hi = box_hi[0]
     if lo[2] > reach or hi[2] < 0.0:
         return
-    py = p // patches_x
-    px = p - py * patches_x
     x0 = origin_x + float(px) * patch_size
     y0 = origin_y + float(py) * patch_size
     if x0 + patch_size >= lo[0] - reach and x0 <= hi[0] + reach and \
@@ -38,26 +42,46 @@ def gate_vehicle(box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3
         patch_list[wp.atomic_add(counts, vehicle, 1)] = p
 
 
+@wp.func
+def resident_patch(gx: int, gy: int, patches_x: int, patches_y: int, per_tile: int,
+                   tiles_x: int, tile_base: wp.array(dtype=wp.int32)) -> int:
+    """The resident patch of grid patch (gx, gy), -1 outside the field or not resident
+    (`residency.TilePool.lookup`)."""
+    if gx < 0 or gy < 0 or gx >= patches_x or gy >= patches_y:
+        return -1
+    tx = gx // per_tile
+    ty = gy // per_tile
+    base = tile_base[ty * tiles_x + tx]
+    if base < 0:
+        return -1
+    w = wp.min(per_tile, patches_x - tx * per_tile)
+    return base + (gy - ty * per_tile) * w + gx - tx * per_tile
+
+
 @wp.kernel
-def mark_domain(patch_hit: wp.array(dtype=wp.int32), radius: int, patches_x: int,
-                patches_y: int, unsettled: wp.array(dtype=wp.int32),
+def mark_domain(patch_hit: wp.array(dtype=wp.int32), radius: int,
+                patch_xy: wp.array2d(dtype=wp.int32), patches_x: int, patches_y: int,
+                per_tile: int, tiles_x: int, tile_base: wp.array(dtype=wp.int32),
+                unsettled: wp.array(dtype=wp.int32),
                 active: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32),
                 domain_slot: int, domain_list: wp.array(dtype=wp.int32),
                 active_list: wp.array(dtype=wp.int32)):
     """List the domain (patches within `radius` patches of a hit) in domain_list and the active
     patches (domain or still moving) in active_list, counted in counts[domain_slot] and
-    counts[domain_slot + 1]; active[p] = 1 marks the active ones."""
+    counts[domain_slot + 1]; active[p] = 1 marks the active ones. Neighbours are found on the
+    grid through the tile table (`resident_patch`): those not resident are at rest."""
     p = wp.tid()
-    py = p // patches_x
-    px = p - py * patches_x
+    px = patch_xy[p, 0]
+    py = patch_xy[p, 1]
     near = int(0)
-    for dy in range(-radius, radius + 1):
-        for dx in range(-radius, radius + 1):
-            qx = px + dx
-            qy = py + dy
-            if qx >= 0 and qy >= 0 and qx < patches_x and qy < patches_y:
-                if patch_hit[qy * patches_x + qx] != 0:
-                    near = 1
+    if px >= 0:
+        for dy in range(-radius, radius + 1):
+            for dx in range(-radius, radius + 1):
+                q = resident_patch(px + dx, py + dy, patches_x, patches_y, per_tile, tiles_x,
+                                   tile_base)
+                if q >= 0:
+                    if patch_hit[q] != 0:
+                        near = 1
     if near != 0:
         domain_list[wp.atomic_add(counts, domain_slot, 1)] = p
     if near != 0 or unsettled[p] != 0:

@@ -318,6 +318,8 @@ class GrassMarkers:
         self.field = sim.field
         self.blades_per_patch = model.layout.blades_per_patch
         self.rest_tip_z = np.asarray(model.rest_tip_z.numpy(), np.float32).copy()
+        self._rest_version: int | None = model.pool.version
+        self._store = model.pool.resident_of_grid()
         self.centers, self.patch_size, _, self.heights = sim.patch_state()
         self.draw_order = (sim.lod.draw_order if sim.lod is not None else
                            np.random.default_rng(self.field.seed).permutation(
@@ -374,8 +376,11 @@ class GrassMarkers:
         config = snap.lod if snap.lod is not None else lod
         selection = select_blades(levels, self.blades_per_patch, self.draw_order, max_blades,
                                   self.patch_tile)
-        nodes = snap.blade_nodes(selection.ids)
-        rest = self.rest_tip_z[selection.ids]
+        if sim.require_patches(selection.patches):    # the drawn area made resident
+            snap = sim.snapshot()
+        stored = self._stored(sim, selection.ids)
+        nodes = snap.blade_nodes(stored)
+        rest = self.rest_tip_z[stored]
         flat = np.clip(1.0 - nodes[-1, :, 2] / np.maximum(rest, 1e-6), 0.0, 1.0)
         poses = {name: snap.poses.get(name) for name in self.vehicle_points}
         noted = self._sync_steps(snap, sim.state)
@@ -422,6 +427,19 @@ class GrassMarkers:
                           self.field.cell_size)
         return ground(grid.data, grid.origin, grid.resolution, fade=fade)
 
+    def _stored(self, sim: Any, ids: np.ndarray) -> np.ndarray:
+        """Storage indices (`grass_sim.core.residency`) of blades named by grid patch and local
+        index (grid patch * blades_per_patch + local, the selection's ids); the tables are
+        read again when the resident tiles changed."""
+        pool = sim.model.pool
+        if self._rest_version != pool.version:
+            self._store = pool.resident_of_grid()
+            self.rest_tip_z = np.asarray(sim.model.rest_tip_z.numpy(), np.float32).copy()
+            self._rest_version = pool.version
+        bpp = self.blades_per_patch
+        ids = np.asarray(ids, np.int64)
+        return self._store[ids // bpp].astype(np.int64) * bpp + ids % bpp
+
     # ---- tiles -------------------------------------------------------------------------------
 
     def note_step(self, sim: Any) -> None:
@@ -441,7 +459,8 @@ class GrassMarkers:
             self._moved_at[:] = self._noted
             self._noted_state = sim.state
         else:
-            self._moved_at[cache.touched] = self._noted
+            grid = sim.model.pool.grid_index()[cache.touched]
+            self._moved_at[grid[grid >= 0]] = self._noted
 
     def forget_steps(self) -> None:
         """Count every patch as moved (after a reset or a state replacement)."""

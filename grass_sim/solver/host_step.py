@@ -18,7 +18,6 @@ import warp as wp
 
 from grass_sim.config import EXACT_DEPTH
 from grass_sim.core.control import VehicleControl
-from grass_sim.core.culling import dilate
 from grass_sim.core.state import GrassState
 from grass_sim.kernels.collide import collide_patches, collide_segments, rearm_contacts
 from grass_sim.kernels.culling import cull_window
@@ -99,14 +98,16 @@ class HostStep:
                 cut_dev = self._cuts[key] = wp.array(cut, dtype=wp.int32,
                                                      device=self.model.device)
             cfg, ps = self.model.config, self.model.config.patch_size
-            px = self.model.layout.patches[0]
+            size = (x1 - x0) * (y1 - y0)
+            if self._mask_flags.shape[0] < size:
+                self._mask_flags = wp.zeros(2 * size, dtype=wp.int32, device=self.model.device)
             self._sched.launches.launch(cull_window, f'mask{control.index}',
-                                  (x1 - x0) * (y1 - y0), [x0, y0, x1 - x0], [
-                px, cfg.origin[0], cfg.origin[1], ps, self.model.max_length,
+                                        size, [x0, y0, x1 - x0], [
+                cfg.origin[0], cfg.origin[1], ps, self.model.max_length,
                 culler.shadow_margin + CULL_SLACK, cut_dev, cut.size,
                 self.model.vehicles[control.index].arrays, self._mask_flags])
-            flags = self._mask_flags.numpy().reshape(self._patch_shape)
-            mask[y0:y1, x0:x1] = flags[y0:y1, x0:x1] != 0
+            flags = self._mask_flags.numpy()[:size].reshape(y1 - y0, x1 - x0) != 0
+            mask = self.model.pool.window_mask(x0, x1, y0, y1, flags)
         culler.remember(control, precision, mask, cells, size)
         return mask, cells
 
@@ -120,6 +121,7 @@ class HostStep:
         so the schedule changes no bit of the state.
         """
         model, bpp = self.model, self.model.layout.blades_per_patch
+        dilate = model.pool.dilate
         level = None if self.blade_level is None else self.blade_level.ravel()
         contact_ids = np.flatnonzero(contact.ravel())
         stats.contact_blades = contact_ids.size * bpp
@@ -141,7 +143,7 @@ class HostStep:
         for f in futures:
             f.result()
         if near is not None:
-            hit = self._patch_hit.numpy().reshape(self._patch_shape) != 0
+            hit = self._patch_hit.numpy() != 0
             self._patch_hit.zero_()
             hit_ids = np.flatnonzero(hit.ravel())
             self._hit_listed.fill_(int(hit_ids.size))
@@ -242,7 +244,7 @@ class HostStep:
         directions finds candidates (any NaN or infinity makes it non-finite; the bending
         places each vertex from the one below, so a non-finite vertex the step wrote reaches
         the tip), an exact test of every vertex confirms them."""
-        count, bpp = self.model.layout.patch_count, self.model.layout.blades_per_patch
+        count, bpp = self.model.patch_count, self.model.layout.blades_per_patch
         nodes = state.nodes.numpy().reshape(self.model.segments + 1, count, bpp * 3)
         lodge = state.lodge.numpy().reshape(count, bpp * 3)
         with np.errstate(over='ignore', invalid='ignore'):

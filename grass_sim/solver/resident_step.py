@@ -65,9 +65,10 @@ class ResidentStep:
         idle past its length, so one captured graph serves every step.
         """
         model, layout = self.model, self.model.layout
-        count = layout.patch_count
+        count = model.patch_count
         ox, oy = model.config.origin
         px, py = layout.patches
+        pool, tables = model.pool, model.tables
         nveh = len(model.vehicles)
         lists, counts = self._lists_dev, self._counts
         counts.zero_()
@@ -76,7 +77,7 @@ class ResidentStep:
             self.place(c)
             a = model.vehicles[c.index].arrays
             wp.launch(gate_vehicle, dim=count, inputs=[
-                a.lo, a.hi, ox, oy, model.config.patch_size, px,
+                a.lo, a.hi, ox, oy, model.config.patch_size, tables.patch_xy,
                 model.max_length, self._control, c.index, counts, lists[c.index]],
                 device=model.device)
         accumulate = nveh > 1
@@ -89,7 +90,8 @@ class ResidentStep:
         radius = math.ceil(generations / layout.side)
         domain, active = lists[nveh], lists[nveh + 1]
         wp.launch(mark_domain, dim=count, inputs=[
-            self._patch_hit, radius, px, py, state.unsettled_dev, self._active, counts, nveh,
+            self._patch_hit, radius, tables.patch_xy, px, py, pool.ppt, pool.tiles_x,
+            tables.tile_base, state.unsettled_dev, self._active, counts, nveh,
             domain, active], device=model.device)
         self.count_hits(state, domain, count, counts, nveh)
         self.propagate(state, domain, count, generations, gate=self._listed(nveh))

@@ -63,6 +63,13 @@ class Scheduler:
         # (idle past the list's length), not one thread per listed blade (0: no cap).
         self._max_blocks = 4 * wp.get_device(device).sm_count if cuda else 0
 
+    def resize(self, patch_count: int) -> None:
+        """Storage grew to `patch_count` patches: lists and recorded launches start anew (they
+        hold the old arrays)."""
+        self.patch_count = patch_count
+        self._lists.clear()
+        self.launches = RecordedLaunches(self.device)
+
     def launch(self, kernel, patches: wp.array, count: int, inputs: list,
                strided: bool = False) -> None:
         """Launch `kernel` over the blades of `count` listed patches, split over CPU threads.

@@ -21,9 +21,9 @@ import warp as wp
 
 from grass_sim.config import AUTO_DEPTH, EXACT_DEPTH, SolverConfig
 from grass_sim.core.control import control_row, VehicleControl
-from grass_sim.core.culling import ContactCuller, CULL_DEPTH, descent_terminal, dilate
+from grass_sim.core.culling import ContactCuller, CULL_DEPTH, descent_terminal
 from grass_sim.core.model import GrassModel, with_terminal
-from grass_sim.core.state import GrassState
+from grass_sim.core.state import GrassState, grow_state
 from grass_sim.kernels.collide import clear_contacts, collide_segments, place_boxes
 from grass_sim.kernels.deform import deform_blades
 from grass_sim.kernels.geometry import GATE_MASK, GATE_NONE
@@ -42,7 +42,7 @@ from grass_sim.kernels.types import CONTROL_WIDTH, ObbTreeArrays, SCALAR_SPRING,
 from grass_sim.solver.host_step import HostStep
 from grass_sim.solver.resident_step import ResidentStep
 from grass_sim.solver.scheduling import Scheduler
-from grass_sim.solver.state_cache import cache_of, SolverCache
+from grass_sim.solver.state_cache import cache_of, grow_cache, SolverCache
 from grass_sim.solver.stats import StepStats
 from grass_sim.tolerances import SETTLE_EPS
 from grass_sim.vehicle import ObbTree
@@ -80,12 +80,10 @@ class SolverTrample(HostStep, ResidentStep):
         self.cull = cull
         self.model = model
         self.config = config or SolverConfig()
-        self._sched = Scheduler(model.device, model.layout.patch_count,
+        self._sched = Scheduler(model.device, model.patch_count,
                                 model.layout.blades_per_patch, threads)
         for name in KERNEL_MODULES:
             wp.load_module(name, device=model.device)
-        px, py = model.layout.patches
-        self._patch_shape = (py, px)
         v = model.vehicles
         d = model.device
         self._mesh_ids = wp.array([m.mesh.id for m in v] or [0], dtype=wp.uint64, device=d)
@@ -97,15 +95,8 @@ class SolverTrample(HostStep, ResidentStep):
         self._contact_radius = [
             float(np.linalg.norm(np.maximum(np.abs(m.lo), np.abs(m.hi)))) + model.max_length
             for m in v]
-        self._moving = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
-        self._patch_hit = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
-        self._frontier = wp.zeros(model.layout.patch_count, dtype=wp.int32, device=d)
-        # CPU propagation (`propagate_frontier`): the domain's patches, the blade frontiers.
-        cpu = self._cpu = not d.startswith('cuda')
-        self._in_domain = wp.zeros(model.layout.patch_count if cpu else 1, dtype=wp.int32,
-                                   device=d)
-        self._frontier_blades = wp.zeros((2, model.blade_count if cpu else 1),
-                                         dtype=wp.int32, device=d)
+        self._cpu = not d.startswith('cuda')
+        self._alloc_patch_buffers()
         self._culler = ContactCuller(model, cull)
         self._no_gate = wp.zeros(1, dtype=wp.int32, device=d)
         rows = max(1, len(v))
@@ -116,13 +107,8 @@ class SolverTrample(HostStep, ResidentStep):
                                       device='cpu', pinned=True) if cuda else self._control
         self._control_rows = self._control_host.numpy()
         self._scalars = self._control[rows]
-        count = model.layout.patch_count
-        # Resident step: per-step patch lists built on the device (one per vehicle, the
-        # propagation domain, the active patches) and their lengths (vehicles, domain, active).
-        self._lists_dev = wp.zeros((len(v) + 2, count), dtype=wp.int32, device=d)
-        self._counts = wp.zeros(len(v) + 2, dtype=wp.int32, device=d)
-        self._active = wp.zeros(count, dtype=wp.int32, device=d)
-        self._mask_flags = wp.zeros(count, dtype=wp.int32, device=d)
+        self._mask_flags = wp.zeros(1, dtype=wp.int32, device=d)
+        """The host step's window flags (`cull_window`), grown to the largest window."""
         self._cuts: dict[tuple, wp.array] = {}
         self._trees: dict[tuple, tuple[ObbTreeArrays, int]] = {}
         """Per vehicle and precision: its `ObbTreeArrays` with that precision's terminal flags
@@ -130,7 +116,8 @@ class SolverTrample(HostStep, ResidentStep):
         self._placed: set[int] = set()
         """Vehicles whose boxes this host step has placed already."""
         self.blade_level: np.ndarray | None = None
-        """Optional (patches_y, patches_x) bool mask of patches simulated as blades; None = all.
+        """Optional (patch_count,) bool mask of the resident patches simulated as blades; None =
+        all.
         Patches outside it are left to the level-of-detail layer (billboards)."""
         self.last_stats = StepStats()
         self.press_out = True
@@ -139,7 +126,6 @@ class SolverTrample(HostStep, ResidentStep):
         # The state guard (`repair`): per-patch flags and a count of the patches found with
         # non-finite blades.
         self._touched_count = wp.zeros(1, dtype=wp.int32, device=d)
-        self._bad = wp.zeros(count, dtype=wp.int32, device=d)
         self._bad_count = wp.zeros(1, dtype=wp.int32, device=d)
         # The slow model (`kernels.recovery`): per vehicle (mass, tracked, floor area) and this
         # step's count of directly hit blades (the contact area), the ground area per blade.
@@ -151,6 +137,57 @@ class SolverTrample(HostStep, ResidentStep):
         self._hit_listed = wp.zeros(1, dtype=wp.int32, device=d)
         self._blade_area = model.config.cell_size ** 2 / model.config.blades_per_cell
         self._profiles: dict = {}
+
+    def _alloc_patch_buffers(self) -> None:
+        """The per-patch and per-blade scratch buffers, at the model's storage capacity
+        (`grass_sim.core.residency`); again after it grew (`grow`)."""
+        model, d = self.model, self.model.device
+        count, cpu = model.patch_count, self._cpu
+        self._patch_shape = (count,)
+        self._moving = wp.zeros(count, dtype=wp.int32, device=d)
+        self._patch_hit = wp.zeros(count, dtype=wp.int32, device=d)
+        self._frontier = wp.zeros(count, dtype=wp.int32, device=d)
+        # CPU propagation (`propagate_frontier`): the domain's patches, the blade frontiers.
+        self._in_domain = wp.zeros(count if cpu else 1, dtype=wp.int32, device=d)
+        self._frontier_blades = wp.zeros((2, model.blade_count if cpu else 1),
+                                         dtype=wp.int32, device=d)
+        # Resident step: per-step patch lists built on the device (one per vehicle, the
+        # propagation domain, the active patches) and their lengths (vehicles, domain, active).
+        nveh = len(model.vehicles)
+        self._lists_dev = wp.zeros((nveh + 2, max(1, count)), dtype=wp.int32, device=d)
+        self._counts = wp.zeros(nveh + 2, dtype=wp.int32, device=d)
+        self._active = wp.zeros(count, dtype=wp.int32, device=d)
+        self._bad = wp.zeros(count, dtype=wp.int32, device=d)
+        self._capacity = count
+
+    def grow(self, state: GrassState, old_patches: int) -> None:
+        """The model's storage grew from `old_patches` patches (`GrassModel.make_resident`):
+        reallocate the scratch buffers and `state`'s arrays (`state.grow_state`), and hand
+        the state's cache (kept patch boxes, stale flags, the last collisions) on at the new
+        capacity (captured graphs and recorded launches, which hold the old arrays, are
+        dropped)."""
+        old = state.solver_cache
+        self._culler.forget()
+        if state.nodes.shape[1] != self.model.blade_count:
+            grow_state(self.model, state, old_patches)
+        if self._capacity != self.model.patch_count:
+            self._sched.resize(self.model.patch_count)
+            self._alloc_patch_buffers()
+        state.solver_cache = None
+        if old is not None and old.owner() is state:
+            grow_cache(state, self.model, old, old_patches)
+
+    def reach_windows(self, controls: list[VehicleControl]) -> list[tuple[int, int, int, int]]:
+        """The grid patch windows the vehicles can touch this step, propagation included
+        (`ContactCuller.reach_window` grown by the most generations' reach, in patches): the
+        tiles under them must be resident before `step`."""
+        margin = math.ceil(self.config.max_generations / self.model.layout.side) + 1
+        out = []
+        for c in controls:
+            w = self._culler.reach_window(c, margin)
+            if w is not None:
+                out.append(w)
+        return out
 
     def _launch(self, kernel, patches: wp.array, count: int, inputs: list,
                 gate: Gate = None) -> None:
@@ -226,7 +263,7 @@ class SolverTrample(HostStep, ResidentStep):
         cache = self.cache(state)
         if cache.last_resident:
             slot = len(model.vehicles) + 1
-            patches, capacity = self._lists_dev[slot], model.layout.patch_count
+            patches, capacity = self._lists_dev[slot], model.patch_count
             count, slot_index = self._counts, slot
         else:
             ids = cache.touched
@@ -272,7 +309,7 @@ class SolverTrample(HostStep, ResidentStep):
             return
         cache.stale_any = False
         model = self.model
-        wp.launch(patch_flattened, dim=model.layout.patch_count, inputs=[
+        wp.launch(patch_flattened, dim=model.patch_count, inputs=[
             model.layout.blades_per_patch, state.nodes, model.segments, model.rest_tip_z,
             cache.stale, state.patch_flat], device=model.device)
 
@@ -397,14 +434,14 @@ class SolverTrample(HostStep, ResidentStep):
                   domain: np.ndarray | None = None) -> None:
         """Spread the direct forces for `generations` generations over the listed patches.
 
-        With `domain` (the listed patches as a (patches_y, patches_x) mask, host path), each
+        With `domain` (the listed patches as a (patch_count,) mask, host path), each
         generation after the first runs only on the patches next to those the previous one
         reached, and propagation stops as soon as a generation reaches nothing; on CPU all
         generations then run in one launch that visits only the neighbours of the blades the
         previous generation reached (`propagate_frontier`), with the same result.
         """
         model, cfg = self.model, self.config
-        px, py = model.layout.patches
+        neighbours = model.tables.neighbours
         contacts = self.cache(state).contacts
         if domain is not None and not model.device.startswith('cuda'):
             if generations > 0:
@@ -412,20 +449,20 @@ class SolverTrample(HostStep, ResidentStep):
                 ids = np.flatnonzero(domain.ravel())
                 flags[ids] = 1
                 self._sched.launches.launch(propagate_frontier, 'propagate', 1, [patches, count], [
-                    model.layout.blades_per_patch, model.layout.side, px, py,
+                    model.layout.blades_per_patch, model.layout.side, neighbours,
                     generations, cfg.attenuation, cfg.life_threshold, contacts, self._in_domain,
                     self._frontier_blades])
                 flags[ids] = 0
             return
         for g in range(1, generations + 1):
             self._launch(propagate_generation, patches, count, [
-                model.layout.side, px, py, g, cfg.attenuation, cfg.life_threshold,
+                model.layout.side, neighbours, g, cfg.attenuation, cfg.life_threshold,
                 contacts, *self._gate_args(gate), self._frontier], gate)
             if domain is None or g == generations:
                 continue
-            reached = self._frontier.numpy().reshape(self._patch_shape) != 0
+            reached = self._frontier.numpy() != 0
             self._frontier.zero_()
-            ids = np.flatnonzero((dilate(reached, 1) & domain).ravel())
+            ids = np.flatnonzero(model.pool.dilate(reached, 1) & domain)
             if ids.size == 0:
                 break
             patches, count = self._sched.upload(ids, 'frontier'), ids.size
@@ -495,7 +532,7 @@ class SolverTrample(HostStep, ResidentStep):
                 return
             patches, dim, use_list = self._sched.upload(ids, 'recover'), ids.size, 1
         else:
-            patches, dim, use_list = self._no_gate, model.layout.patch_count, 0
+            patches, dim, use_list = self._no_gate, model.patch_count, 0
         wp.launch(recover_patches, dim=dim, inputs=[
             patches, use_list, model.layout.blades_per_patch, model.segments, state.nodes,
             model.length, model.rest_dir, state.lodge, cache.slow, self.recovery_params(),
@@ -504,10 +541,10 @@ class SolverTrample(HostStep, ResidentStep):
         cache.collided.clear()          # blades may have moved: no collision is reused
 
     def slow_maps(self, state: GrassState) -> tuple[np.ndarray, np.ndarray]:
-        """Per patch at the state's time: (mean damage D in [0, 1], hours since the latest
-        direct contact or -1 never), each (P,) float32 (one thread a patch)."""
+        """Per resident patch at the state's time: (mean damage D in [0, 1], hours since the
+        latest direct contact or -1 never), each (patch_count,) float32 (one thread a patch)."""
         model = self.model
-        count = model.layout.patch_count
+        count = model.patch_count
         damage = wp.empty(count, dtype=wp.float32, device=model.device)
         age = wp.empty(count, dtype=wp.float32, device=model.device)
         wp.launch(patch_slow_maps, dim=count, inputs=[

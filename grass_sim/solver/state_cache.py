@@ -23,7 +23,7 @@ from grass_sim.kernels.types import BladeContacts
 class SolverCache:
     """The per-state memo of one solver: kept patch boxes, stale flags, the last collisions.
 
-    Every per-patch array has length `layout.patch_count` (flat patch index).
+    Every per-patch array has length `GrassModel.patch_count` (resident patch index).
     """
 
     owner: weakref.ref
@@ -72,7 +72,7 @@ def cache_of(state: GrassState, model: GrassModel, solver: object) -> SolverCach
     cache = state.solver_cache
     if cache is not None and cache.owner() is state and cache.solver() is solver:
         return cache
-    count, d = model.layout.patch_count, model.device
+    count, d = model.patch_count, model.device
     # Another solver's cache of this very state hands on its stale flags (they describe the
     # state's patch_flat, whoever stepped it); everything else starts empty.
     inherit = cache is not None and cache.owner() is state
@@ -85,6 +85,26 @@ def cache_of(state: GrassState, model: GrassModel, solver: object) -> SolverCach
         contacts=contacts_of(state), slow=slow_of(state),
         stale_any=inherit and cache.stale_any)
     state.solver_cache = new
+    return new
+
+
+def grow_cache(state: GrassState, model: GrassModel, old: SolverCache,
+               old_patches: int) -> SolverCache:
+    """A cache of `state` (whose arrays grew, `state.grow_state`) that keeps what `old` knew
+    of its first `old_patches` patches: kept boxes, stale flags, the last collisions and the
+    recovery clock; the new patches start with no box and nothing stale. Captured graphs are
+    not kept (they hold the old arrays)."""
+    solver = old.solver()
+    new = cache_of(state, model, solver)
+    for name in ('bounds_lo', 'bounds_hi', 'bounds_valid', 'stale'):
+        if old_patches:
+            wp.copy(getattr(new, name), getattr(old, name), count=old_patches)
+    new.recovered_at = old.recovered_at
+    new.bounds_kept = old.bounds_kept
+    new.stale_any = old.stale_any
+    new.host_steps = old.host_steps
+    new.collided = dict(old.collided)
+    new.last_resident = old.last_resident
     return new
 
 

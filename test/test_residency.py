@@ -1,0 +1,127 @@
+"""Sparse residency (`grass_sim.core.residency`): tiles planted per tile from the seed, storage
+tile-major, tiles made resident when a vehicle's reach first needs them.
+
+A field run lazily resident must give, blade by blade (matched by grid patch and local index),
+what the same field resident whole gives, on the host-culled and the device-resident path; a
+drive over a field much larger than what it touches keeps only the swept tiles resident.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from grass_sim import FieldConfig, Simulation, SolverConfig, VehiclePose, VehicleSpec
+from grass_sim.core.field import plant_tile, tile_patches
+from grass_sim.core.tiles import TileGrid
+from grass_sim.errors import FieldTooLargeError
+from grass_sim.solver.solver import SolverTrample
+
+FIELD = FieldConfig(size=(40.0, 20.0), blades_per_cell=256)
+TANK = [VehicleSpec('tank', scale=(0.5, 0.5, 0.5))]
+BLADE_ARRAYS = ('nodes', 'lodge', 'force', 'gen', 'num', 'normal', 'hit_vehicle', 'travel_dir',
+                'lodged', 'damage', 'contact_time', 'passes', 'pass_peak')
+
+
+def curve(sim: Simulation, steps: int = 60, x0: float = -15.0) -> None:
+    """A tank curving along x, then a few steps with no vehicle."""
+    for k in range(steps):
+        t = 0.02 * k
+        sim.step({'tank': VehiclePose.from_xy_yaw(x0 + 5.0 * t, math.sin(t), 0.2 * t,
+                                                  speed=5.0)}, 0.02)
+    for _ in range(5):
+        sim.step({}, 0.02)
+
+
+def make(residency: str, resident: bool, field: FieldConfig = FIELD) -> Simulation:
+    sim = Simulation(field, TANK, SolverConfig(precision=3), device='cpu', threads=1,
+                     residency=residency)
+    if resident:
+        sim.solver = SolverTrample(sim.model, sim.solver_config, threads=1, resident=True)
+    return sim
+
+
+def by_identity(sim: Simulation, grid_patches: np.ndarray) -> np.ndarray:
+    """Storage indices of the blades of the listed grid patches (patch by patch, local order)."""
+    pool = sim.model.pool
+    return pool.blades_of(pool.resident_of_grid()[grid_patches])
+
+
+@pytest.mark.parametrize('resident', [False, True], ids=['host_step', 'resident_step'])
+def test_lazy_residency_gives_the_all_resident_results_blade_by_blade(resident):
+    full, lazy = make('all', resident), make('lazy', resident)
+    assert lazy.resident_tiles == 0 and full.resident_tiles == TileGrid(FIELD).tile_count
+    for sim in (full, lazy):
+        curve(sim)
+    assert 0 < lazy.resident_tiles < full.resident_tiles
+    grid = lazy.model.pool.grid_index()
+    touched = np.sort(grid[grid >= 0])
+    a, b = by_identity(full, touched), by_identity(lazy, touched)
+    for name in BLADE_ARRAYS:
+        x, y = getattr(full.state, name).numpy(), getattr(lazy.state, name).numpy()
+        same = np.array_equal(x[:, a], y[:, b]) if name == 'nodes' else \
+            np.array_equal(x[a], y[b])
+        assert same, name
+    hit = full.state.contact_time.numpy()[a] >= 0.0
+    assert hit.sum() > 1000, 'the drive should touch blades'
+    # Every blade of the tiles never made resident is still at rest in the full field.
+    rest = np.setdiff1d(np.arange(full.model.layout.patch_count), touched)
+    others = by_identity(full, rest)
+    nodes = full.state.nodes.numpy()[:, others]
+    root, length = full.model.host_root[others], full.model.length.numpy()[others]
+    rest_dir = full.model.rest_dir.numpy()[others]
+    np.testing.assert_allclose(nodes[-1], root + length[:, None] * rest_dir, atol=1e-6)
+    for bounds in ('field', None):
+        ma, mb = full.trampling_map(bounds), lazy.trampling_map(bounds)
+        assert np.array_equal(ma.data, mb.data) and ma.origin == mb.origin
+    assert full.trampling_map().trampled_area() > 1.0
+
+
+def test_a_tile_is_planted_from_the_seed_and_its_place_alone():
+    """A blade's rest state is a pure function of the seed and its place: planting a tile
+    again, or after others, gives the same blades; another tile or seed gives others."""
+    a = plant_tile(FIELD, 2, 1)
+    plant_tile(FIELD, 0, 0)
+    again = plant_tile(FIELD, 2, 1)
+    for name in ('root', 'length', 'rest_dir', 'stiffness', 'width'):
+        assert np.array_equal(getattr(a, name), getattr(again, name)), name
+    assert (plant_tile(FIELD.replace(seed=8), 2, 1).length != a.length).mean() > 0.99
+    # Every root inside its own patch of the tile (patch-major inside the tile).
+    gx0, gy0, w, h = tile_patches(FIELD, 2, 1)
+    bpp = 16
+    patch = np.arange(len(a.root)) // bpp
+    ps = FIELD.patch_size
+    ox, oy = FIELD.origin
+    x0 = ox + (gx0 + patch % w) * ps
+    y0 = oy + (gy0 + patch // w) * ps
+    assert np.all((a.root[:, 0] > x0 - 1e-5) & (a.root[:, 0] < x0 + ps + 1e-5))
+    assert np.all((a.root[:, 1] > y0 - 1e-5) & (a.root[:, 1] < y0 + ps + 1e-5))
+    assert len(a.root) == w * h * bpp
+
+
+def test_a_drive_over_a_large_field_keeps_only_the_swept_tiles_resident():
+    big = FieldConfig(size=(2000.0, 2000.0), blades_per_cell=256)       # 1e9 blades nominal
+    sim = make('auto', False, big)
+    assert sim.residency == 'lazy' and sim.resident_tiles == 0
+    curve(sim, steps=100)
+    # The tank (about 4 m x 2 m at half scale) sweeps about 10 m along x near the centre,
+    # within one tile row of 8 m (two where it crosses y = 0, the tile edge at the centre):
+    # the tiles its reach touched, with a tile's margin at most.
+    reach = sim.model.max_length + 4.0
+    span = 10.0 + 2 * reach
+    most = (math.ceil(span / 8.0) + 1) * (math.ceil((2 + 2 * reach) / 8.0) + 1)
+    assert 2 <= sim.resident_tiles <= most
+    assert sim.resident_bytes <= 2 * sim.resident_tiles * 8 * 8 * 256 * 168
+    area = sim.trampling_map().trampled_area()
+    assert area > 1.0
+
+
+def test_resident_tiles_that_would_not_fit_are_refused_with_the_bytes(monkeypatch):
+    sim = make('lazy', False)
+    import grass_sim.core.model as model_module
+    monkeypatch.setattr(model_module, '_available_bytes', lambda device: 5_000_000)
+    with pytest.raises(FieldTooLargeError, match=r'resident tiles of [\d,]+ blades needs '
+                                                 r'about [\d,]+ bytes'):
+        curve(sim, steps=2)
