@@ -106,9 +106,10 @@ def test_a_drive_over_a_large_field_keeps_only_the_swept_tiles_resident():
     sim = make('auto', False, big)
     assert sim.residency == 'lazy' and sim.resident_tiles == 0
     curve(sim, steps=100)
-    # The tank (about 4 m x 2 m at half scale) sweeps about 10 m along x near the centre,
-    # within one tile row of 8 m (two where it crosses y = 0, the tile edge at the centre):
-    # the tiles its reach touched, with a tile's margin at most.
+    # The half-scale tank (3.4 m x 1.8 m) sweeps x from -15 to -5 m and y from 0 to 1 m
+    # (tile edges every 8 m from the origin at -1000 m: at x = -16, -8, 0 and y = 0): within
+    # the tiles of that sweep grown by the tank's extent and the blades' reach (`reach`),
+    # a tile more each way at most.
     reach = sim.model.max_length + 4.0
     span = 10.0 + 2 * reach
     most = (math.ceil(span / 8.0) + 1) * (math.ceil((2 + 2 * reach) / 8.0) + 1)
@@ -125,3 +126,33 @@ def test_resident_tiles_that_would_not_fit_are_refused_with_the_bytes(monkeypatc
     with pytest.raises(FieldTooLargeError, match=r'resident tiles of [\d,]+ blades needs '
                                                  r'about [\d,]+ bytes'):
         curve(sim, steps=2)
+
+
+def test_a_10_km_field_is_accepted_and_built_with_no_blade_planted():
+    """10 km x 10 km at the default density (10^11 blades nominal): nothing of the field is
+    planted or allocated at build but the tile table (one int32 per 8 m tile); a step plants
+    the tiles under the vehicle's reach alone."""
+    field = FieldConfig(size=(10_000.0, 10_000.0))
+    assert field.blade_count == 102_400_000_000
+    sim = Simulation(field, TANK, device='cpu', threads=1)
+    assert sim.residency == 'lazy' and sim.resident_tiles == 0 and sim.model.blade_count == 0
+    assert sim.model.pool.tile_base.size == 1250 * 1250
+    sim.step({'tank': VehiclePose.from_xy_yaw(0.0, 0.0, 0.0, speed=5.0)}, 0.02)
+    # The half-scale tank (3.4 m x 1.8 m) at the field's centre, a tile corner: it
+    # reaches and tramples the 4 tiles around it (the global map: 2 x 2 tiles at 0.25 m).
+    assert sim.resident_tiles == 4
+    assert sim.trampling_map().data.shape == (64, 64)
+
+
+def test_huge_field_bench_tramples_the_same_cells_on_both_fields():
+    from grass_sim.bench import registry as bench
+
+    rows = {r['name']: r for r in bench.run(['huge_field'], 'cpu', quick=True,
+                                            note=lambda line: None)['scenarios']}
+    small, big = rows['huge_field_16m'], rows['huge_field_1km']
+    assert big['blades'] == 1_024_000_000 and big['residency'] == 'lazy'
+    assert small['residency'] == 'all' and small['resident_tiles'] == 4
+    assert big['same_trampled_cells'] and big['trampled_cells'] == small['trampled_cells'] > 0
+    assert 0 < big['resident_tiles'] <= small['resident_tiles']
+    for row in (small, big):
+        assert row['resident_bytes'] > 0 and row['build_s'] >= 0.0

@@ -20,7 +20,7 @@ SCENARIOS: dict[str, Callable[[str, bool], list[dict]]] = {}
 """Registered scenarios by name, in registration order."""
 SCENARIO_MODULES: tuple[str, ...] = (
     'grass_sim.bench.default', 'grass_sim.bench.replay', 'grass_sim.bench.lod',
-    'grass_sim.bench.recovery',
+    'grass_sim.bench.recovery', 'grass_sim.bench.huge_field',
     'grass_sim.ros.bench', 'grass_sim.ros.bench_load')
 """Modules that register their scenarios when imported, in the order they run."""
 
