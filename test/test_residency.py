@@ -156,3 +156,89 @@ def test_huge_field_bench_tramples_the_same_cells_on_both_fields():
     assert 0 < big['resident_tiles'] <= small['resident_tiles']
     for row in (small, big):
         assert row['resident_bytes'] > 0 and row['build_s'] >= 0.0
+
+
+# -- tiles going back to the procedural pool ------------------------------------------------
+
+def straight(sim: Simulation, y: float, steps: int = 60) -> None:
+    """The tank along +x at height y from x = -15 m, then 3 s with no vehicle (the elastic
+    deflections spring back and settle)."""
+    for k in range(steps):
+        sim.step({'tank': VehiclePose.from_xy_yaw(-15.0 + 0.1 * k, y, 0.0, speed=5.0)}, 0.02)
+    for _ in range(150):
+        sim.step({}, 0.02)
+
+
+def resident_tiles(sim: Simulation) -> set[tuple[int, int]]:
+    pool = sim.model.pool
+    return {pool.tile_xy(s.tile) for s in pool.slots if s.tile >= 0}
+
+
+def assert_same_blades(full: Simulation, lazy: Simulation) -> int:
+    """Every blade resident in `lazy` equals its twin of `full`; returns how many were hit."""
+    grid = lazy.model.pool.grid_index()
+    patches = np.sort(grid[grid >= 0])
+    a, b = by_identity(full, patches), by_identity(lazy, patches)
+    for name in BLADE_ARRAYS:
+        x, y = getattr(full.state, name).numpy(), getattr(lazy.state, name).numpy()
+        same = np.array_equal(x[:, a], y[:, b]) if name == 'nodes' else \
+            np.array_equal(x[a], y[b])
+        assert same, name
+    return int((full.state.contact_time.numpy()[a] >= 0.0).sum())
+
+
+def test_settled_tiles_go_back_to_the_pool_and_come_back_as_they_were():
+    """The tank along y = -0.5 m makes the tile row below y = -2 m (a tile edge) resident (its
+    reach and the propagation's margin) without lodging a blade there: once the grass has
+    settled those tiles are released, the trampled ones (lodged, recovering) kept. Driven over
+    again, the released tiles are planted anew and every blade ends as in the field resident
+    whole, which never released anything."""
+    full, lazy = make('all', False), make('lazy', False)
+    lazy.release_every = 0                        # released by hand below
+    for sim in (full, lazy):
+        straight(sim, -0.5)
+    assert resident_tiles(lazy) == {(0, 0), (1, 0), (0, 1), (1, 1)}
+    assert lazy.release_settled() == 2
+    assert resident_tiles(lazy) == {(0, 1), (1, 1)}           # the trampled row
+    assert assert_same_blades(full, lazy) > 1000
+    # The released blades are at rest in the full field (within float32 rounding).
+    released = np.flatnonzero(full.model.pool.grid_index() >= 0)
+    low = released[full.model.pool.patch_xy[released, 1] < full.model.pool.ppt]
+    ids = full.model.pool.blades_of(low)
+    rest = full.model.host_root[ids] + full.model.length.numpy()[ids, None] \
+        * full.model.rest_dir.numpy()[ids]
+    np.testing.assert_allclose(full.state.nodes.numpy()[-1, ids], rest, atol=1e-6)
+    for sim in (full, lazy):
+        straight(sim, -2.5)                        # over the released row
+    assert resident_tiles(lazy) == {(0, 0), (1, 0), (0, 1), (1, 1)}
+    assert assert_same_blades(full, lazy) > 2000
+    assert np.array_equal(full.trampling_map('field').data, lazy.trampling_map('field').data)
+
+
+def test_recovered_tiles_are_released_by_advance_and_the_map_keeps_its_extent():
+    """With the recovery model, trampled tiles stay until their blades have re-erected and
+    regrown; advancing 400 days (closed form) brings them back, and they leave storage; the
+    global map keeps the trampled box, now upright (0)."""
+    sim = make('lazy', False)
+    sim.release_every = 0
+    straight(sim, -0.5)
+    box = sim.trampled_tiles
+    assert box is not None and sim.trampling_map().data.max() > 50
+    sim.step({}, 0.02)
+    assert sim.release_settled() >= 1 and sim.resident_tiles >= 2      # lodged: kept
+    sim.advance(400 * 86400.0)
+    assert sim.resident_tiles == 0
+    grid = sim.trampling_map()
+    assert sim.trampled_tiles == box and grid.data.shape == (32, 64)
+    assert grid.data.max() == 0
+
+
+def test_a_step_checks_for_settled_tiles_every_release_every_steps():
+    sim = make('lazy', False)
+    sim.release_every = 40
+    for k in range(39):
+        sim.step({'tank': VehiclePose.from_xy_yaw(-15.0 + 0.1 * k, -0.5, 0.0, speed=5.0)},
+                 0.02)
+    assert sim.resident_tiles == 4
+    sim.step({}, 0.02)                          # step 40: the untouched row leaves
+    assert sim.resident_tiles < 4

@@ -232,6 +232,12 @@ class GrassModel:
         self.tables.update()
         return slots, old
 
+    def release(self, tiles: list[int]) -> None:
+        """Free the storage blocks of the listed flat tile indices (their blades go back to
+        the procedural pool; the block's blades are left as they are, no list names them)."""
+        self.pool.release(tiles)
+        self.tables.update()
+
     def _tile_dims(self, tile: tuple[int, int]) -> tuple[int, int, int, int]:
         return tile_patches(self.config, *tile)
 

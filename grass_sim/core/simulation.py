@@ -100,6 +100,10 @@ class StepReport:
 ALL_RESIDENT_BLADES = 4 * 1024 * 1024
 """Fields of at most this many blades are resident whole at build with residency 'auto'."""
 
+RELEASE_EVERY = 50
+"""Default `Simulation.release_every`: a check for settled tiles every 50 steps (1 s at
+50 Hz), not every step."""
+
 MAX_LAZY_SIZE = 10_000.0
 """Largest field edge [m] a lazily resident field may have (10 km x 10 km: 10^11 blades
 nominal at the default density); a larger field is resident whole (and refused for memory)."""
@@ -203,6 +207,9 @@ class Simulation:
         """Input bounds (read at every step)."""
         self.repaired_patches = 0
         """Patches the state guard restored since construction (see `StepReport`)."""
+        self.release_every = RELEASE_EVERY
+        """Steps between two checks for settled tiles to release (`release_settled`; lazy
+        residency only); 0 never."""
         self._velocity = {n: VelocityEstimate() for n in names}
         self._poses: dict[str, VehiclePose] = {}
         self._map: TramplingMap | None = None
@@ -211,6 +218,7 @@ class Simulation:
         self._maps = _MapCache()
         self._global_last: tuple | None = None     # (window, factor, resident flat)
         self._resident_flat = np.zeros(0, np.float32)   # of the last snapshot, per patch
+        self._released: set[tuple[int, int]] = set()    # tiles released since the global map
         self._global_data: np.ndarray | None = None    # of the last global map built
         self._steps = 0
         self._version = 0
@@ -324,6 +332,9 @@ class Simulation:
             if wait:
                 self.wait()
         self._steps += 1
+        if self.residency == 'lazy' and self.release_every \
+                and self._steps % self.release_every == 0:
+            self.release_settled(controls)
         self._advance()
         if repaired:
             self.repaired_patches += repaired
@@ -376,6 +387,36 @@ class Simulation:
         self.make_resident(todo)
         self._advance()
         return True
+
+    def release_settled(self, controls: Sequence[VehicleControl] = ()) -> int:
+        """Give the tiles whose blades are all as planted again back to the procedural pool
+        (lazy residency; `SolverTrample.settled_patches`: at rest upright, with the recovery
+        model re-erected and regrown), but for those a vehicle of `controls` can reach now.
+        Their storage is reused by the next tiles planted; planted again, they are at rest as
+        they were. A recovered blade's pass count (its multipass memory) goes with it, as for
+        a tile never touched. A step calls this every `release_every` steps. Returns the
+        tiles released."""
+        if self.residency != 'lazy':
+            return 0
+        pool = self.model.pool
+        with wp.ScopedDevice(self.device):
+            settled = self.solver.settled_patches(self._state)
+        keep = set()
+        for window in self.solver.reach_windows(list(controls)):
+            x0, x1, y0, y1 = window
+            k = pool.ppt
+            keep.update(ty * pool.tiles_x + tx for ty in range((y0 // k), (y1 - 1) // k + 1)
+                        for tx in range(x0 // k, (x1 - 1) // k + 1))
+        free = [s.tile for s in pool.slots if s.tile >= 0 and s.tile not in keep
+                and settled[s.base:s.base + s.count].all()]
+        if not free:
+            return 0
+        self._released.update(pool.tile_xy(t) for t in free)
+        with wp.ScopedDevice(self.device):
+            self.model.release(free)
+            self.solver.forget_patches(self._state)
+        self._advance()
+        return len(free)
 
     @property
     def resident_tiles(self) -> int:
@@ -434,7 +475,9 @@ class Simulation:
             return StepReport(0.0, 0, 0)
         with wp.ScopedDevice(self.device):
             self.solver.recover(self._state, self._state.time + float(seconds), force=True)
-        return self.step({}, float(seconds))
+        report = self.step({}, float(seconds))
+        self.release_settled()
+        return report
 
     def damage_map(self) -> TramplingMap:
         """Damage on the trampling map's grid: mean D of a cell's blades now, 0..100 (percent
@@ -666,6 +709,7 @@ class Simulation:
         last = self._global_last
         flat = self._resident_flat
         self._global_last = (window, factor, flat)
+        released, self._released = self._released, set()
         if last is None or last[0] != window or last[1] != factor:
             data = self._sampler.sample_coarse(patch_flat, window, factor)
             self._global_data = data
@@ -674,12 +718,13 @@ class Simulation:
         n = min(old.size, last[2].size)
         old[:n] = last[2][:n]
         moved = ~((flat == old) | (np.isnan(flat) & np.isnan(old)))
-        if not moved.any():
+        tiles = {(int(tx), int(ty)) for tx, ty in self.model.pool.tiles_of(moved)} | released
+        if not tiles:
             return self._global_data
         data = self._global_data.copy()
         col0, row0, width, height = window
         ch, cw = data.shape
-        for tx, ty in self.model.pool.tiles_of(moved):
+        for tx, ty in sorted(tiles):
             if not (box[0] <= tx < box[1] and box[2] <= ty < box[3]):
                 continue                  # below the trampled threshold, outside the map
             c, r, w, h = self._sampler.window_of(

@@ -10,6 +10,13 @@ culled step: the lists hold exactly its patch sets.
 
 import warp as wp
 
+from grass_sim.kernels.recovery import (
+    damage_at,
+    DAMAGE_EPS,
+    lodged_at,
+    RecoveryParams,
+    SlowBlades,
+)
 from grass_sim.kernels.types import COL_ACTIVE
 
 wp.set_module_options({'enable_backward': False})
@@ -102,3 +109,38 @@ def finish_patches(moving: wp.array(dtype=wp.int32), active: wp.array(dtype=wp.i
     patch_hit[p] = 0
     if active[p] != 0:
         stale[p] = 1
+
+
+@wp.kernel
+def patch_at_rest(blades_per_patch: int, segments: int, nodes: wp.array2d(dtype=wp.vec3),
+                  root: wp.array(dtype=wp.vec3), length: wp.array(dtype=wp.float32),
+                  rest_dir: wp.array(dtype=wp.vec3), lodge: wp.array(dtype=wp.vec3),
+                  slow: SlowBlades, prof: RecoveryParams, now: float, tolerance: float,
+                  at_rest: wp.array(dtype=wp.int32)):
+    """at_rest[p] = 1 when every blade of resident patch p is as planted (`reset_blades`):
+    its vertices within `tolerance` [m] of the upright rest pose, its lodged rest direction
+    its rest direction, and, with the recovery model at time now [s], re-erected (theta(now)
+    = 0) and regrown (D(now) <= DAMAGE_EPS; the patch not `recovering`); else 0. Such a
+    tile can go back to the procedural pool (`Simulation.release_settled`)."""
+    p = wp.tid()
+    ok = int(1)
+    if slow.recovering[p] != 0:
+        ok = 0
+    for i in range(blades_per_patch):
+        if ok == 0:
+            break
+        b = p * blades_per_patch + i
+        r0 = rest_dir[b]
+        if wp.length(lodge[b] - r0) > 1.0e-6:
+            ok = 0
+        tc = slow.contact_time[b]
+        if tc >= 0.0:
+            d_c = slow.damage[b]
+            if lodged_at(slow.lodged[b], d_c, now - tc, prof) > 0.0 or \
+                    damage_at(d_c, now - tc, prof) > DAMAGE_EPS:
+                ok = 0
+        seg = length[b] / float(segments)
+        for k in range(1, segments + 1):
+            if wp.length(nodes[k, b] - (root[b] + (float(k) * seg) * r0)) > tolerance:
+                ok = 0
+    at_rest[p] = ok

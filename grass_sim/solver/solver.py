@@ -37,6 +37,7 @@ from grass_sim.kernels.recovery import (
     recover_patches,
     RecoveryParams,
 )
+from grass_sim.kernels.resident import patch_at_rest
 from grass_sim.kernels.trampling import mark_listed, patch_flattened
 from grass_sim.kernels.types import CONTROL_WIDTH, ObbTreeArrays, SCALAR_SPRING, SCALAR_TIME
 from grass_sim.solver.host_step import HostStep
@@ -49,6 +50,10 @@ from grass_sim.vehicle import ObbTree
 from grass_sim.vehicle.floor_grid import floor_grid
 
 __all__ = ['SolverTrample', 'StepStats']
+
+REST_TOLERANCE = 1.0e-6
+"""How far [m] a blade vertex may lie from its planted rest pose for its tile to count as
+settled (`settled_patches`): float32 rounding of the rest pose, far below SETTLE_EPS."""
 
 Gate = wp.array | tuple[wp.array, int] | None
 """Which listed patches a launch covers: all (None), those of a per-patch mask, or the first
@@ -176,6 +181,17 @@ class SolverTrample(HostStep, ResidentStep):
         state.solver_cache = None
         if old is not None and old.owner() is state:
             grow_cache(state, self.model, old, old_patches)
+
+    def forget_patches(self, state: GrassState) -> None:
+        """Tiles left storage (`GrassModel.release`): drop what names their patches (the
+        remembered contact masks, the state's reusable collisions); their flags are cleared
+        (they were settled)."""
+        self._culler.forget()
+        cache = self.cache(state)
+        cache.collided.clear()
+        live = self.model.pool.live()
+        state.unsettled &= live
+        state.recovering.assign(state.recovering.numpy() * live.astype(np.int32))
 
     def reach_windows(self, controls: list[VehicleControl]) -> list[tuple[int, int, int, int]]:
         """The grid patch windows the vehicles can touch this step, propagation included
@@ -539,6 +555,23 @@ class SolverTrample(HostStep, ResidentStep):
             float(now), cache.stale, cache.bounds_valid], device=model.device)
         cache.stale_any = True
         cache.collided.clear()          # blades may have moved: no collision is reused
+
+    def settled_patches(self, state: GrassState) -> np.ndarray:
+        """(patch_count,) bool: the resident patches whose blades are all as planted at the
+        state's time (`kernels.resident.patch_at_rest`: at rest upright, re-erected and
+        regrown) and not marked moving on either path; one thread a patch."""
+        model = self.model
+        count = model.patch_count
+        if count == 0:
+            return np.zeros(0, dtype=bool)
+        flags = wp.empty(count, dtype=wp.int32, device=model.device)
+        wp.launch(patch_at_rest, dim=count, inputs=[
+            model.layout.blades_per_patch, model.segments, state.nodes, model.root,
+            model.length, model.rest_dir, state.lodge, self.cache(state).slow,
+            self.recovery_params(), float(state.time), REST_TOLERANCE, flags],
+            device=model.device)
+        moving = state.unsettled | (state.unsettled_dev.numpy() != 0)
+        return (flags.numpy() != 0) & ~moving
 
     def slow_maps(self, state: GrassState) -> tuple[np.ndarray, np.ndarray]:
         """Per resident patch at the state's time: (mean damage D in [0, 1], hours since the
