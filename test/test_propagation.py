@@ -26,10 +26,12 @@ def model(device):
 
 
 def index(model, gx, gy):
-    """Storage index of grid slot (gx, gy): patch-major, row-major inside a patch."""
+    """Storage index of grid slot (gx, gy): its resident patch (the tile table,
+    `grass_sim.core.residency`; this field is one tile, so patch-major over the grid) times
+    the blades per patch, plus its slot, row-major inside the patch."""
     side = model.layout.side
-    px, _ = model.layout.patches
-    return ((gy // side) * px + gx // side) * side * side + (gy % side) * side + gx % side
+    patch = model.pool.lookup(np.asarray(gx) // side, np.asarray(gy) // side).astype(np.int64)
+    return patch * side * side + (np.asarray(gy) % side) * side + np.asarray(gx) % side
 
 
 def grids(model, state):

@@ -242,3 +242,49 @@ def test_a_step_checks_for_settled_tiles_every_release_every_steps():
     assert sim.resident_tiles == 4
     sim.step({}, 0.02)                          # step 40: the untouched row leaves
     assert sim.resident_tiles < 4
+
+
+# -- propagation across a tile edge ---------------------------------------------------------
+
+def test_propagation_crosses_a_tile_edge_and_stops_at_a_tile_not_resident():
+    """Generation k of a blade pushing +x next to the edge between tiles 0 and 1 carries
+    att^k of its force into tile 1 (§3.3.1, through the neighbour table), as inside a tile;
+    with tile 1 not resident its blades are at rest: nothing crosses."""
+    import warp as wp
+
+    from grass_sim.core.model import build_model
+    from grass_sim.core.state import new_state
+
+    field = FieldConfig(size=(12.0, 4.0), blades_per_cell=256)       # tiles of 128 x 64 slots
+    side = 4
+    edge = 8 * 16                                # first grid column of tile 1
+    for resident in ('all', 'lazy'):
+        model = build_model(field, [], 'cpu', resident)
+        if resident == 'lazy':
+            model.make_resident([(0, 0)])
+        solver = SolverTrample(model, SolverConfig(attenuation=0.5, life_threshold=0.5),
+                               threads=1)
+        state = new_state(model)
+        pool = model.pool
+
+        def at(gx, gy, pool=pool):
+            patch = int(pool.lookup(np.array(gx // side), np.array(gy // side)))
+            return -1 if patch < 0 else patch * side * side + (gy % side) * side + gx % side
+
+        gen, force = state.gen.numpy(), state.force.numpy()
+        gen[at(edge - 2, 9)] = 0
+        force[at(edge - 2, 9)] = (8.0, 0.0, 0.0)
+        state.gen.assign(gen)
+        state.force.assign(force)
+        ids = np.flatnonzero(pool.live()).astype(np.int32)
+        solver.propagate(state, wp.array(ids, dtype=wp.int32), len(ids), 8)
+        gen, force = state.gen.numpy(), state.force.numpy()
+        assert gen[at(edge - 1, 9)] == 1 and force[at(edge - 1, 9)][0] == 4.0
+        if resident == 'all':
+            for k, f in ((2, 2.0), (3, 1.0), (4, 0.5)):
+                b = at(edge - 2 + k, 9)
+                assert gen[b] == k and np.allclose(force[b], (f, 0.0, 0.0), rtol=1e-6, atol=0)
+            assert gen[at(edge + 3, 9)] == -1          # generation 4 (0.5 = L) is dead
+        else:
+            assert at(edge, 9) == -1                   # tile 1 is not in storage
+            assert (gen >= 0).sum() == 2              # the ancestor and its one child

@@ -76,7 +76,8 @@ class FieldLayout:
         return x0, x1, y0, y1
 
     def patch_centers(self) -> np.ndarray:
-        """Centres of all patches in index order, (P, 2) float32, map frame [m]."""
+        """Centres of all patches in grid order (py * patches_x + px), (P, 2) float32, map
+        frame [m] (the whole field: small fields)."""
         px, py = self.patches
         ox, oy = self.config.origin
         ps = self.config.patch_size
@@ -85,7 +86,9 @@ class FieldLayout:
         return c.astype(np.float32)
 
     def grid_coords(self) -> tuple[np.ndarray, np.ndarray]:
-        """Global grid coordinates (gx, gy) of every blade in storage order, int64 (N,)."""
+        """Global grid coordinates (gx, gy) of every blade, int64 (N,), in grid patch order
+        (blade = grid patch * blades_per_patch + local; storage is tile-major, see
+        `grass_sim.core.residency`)."""
         px, py = self.patches
         s = self.side
         local = np.arange(s * s)

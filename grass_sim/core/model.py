@@ -21,7 +21,6 @@ from grass_sim.core.field import (
     FieldLayout,
     max_blade_length,
     plant_tile,
-    tile_patches,
 )
 from grass_sim.core.residency import DeviceTables, Slot, TilePool
 from grass_sim.errors import FieldTooLargeError
@@ -127,8 +126,9 @@ def _available_bytes(device: str) -> int:
 
 
 def check_field_fits(config: FieldConfig, device: str, blades: int | None = None) -> int:
-    """Raise FieldTooLargeError unless `blades` resident blades (default: the whole field)
-    fit on `device`; return the bytes they need."""
+    """Raise FieldTooLargeError unless the arrays of `blades` blades (default: the whole
+    field; else the resident storage about to be allocated) fit on `device`; return the
+    bytes they need."""
     # Host staging of the planted arrays roughly doubles the peak on CPU.
     n = config.blade_count if blades is None else blades
     need = n * bytes_per_blade(config.segments) * 2
@@ -221,9 +221,9 @@ class GrassModel:
         if not todo:
             return [], old
         bpp = self.layout.blades_per_patch
-        _, _, ws, hs = zip(*(self._tile_dims(t) for t in todo))
-        check_field_fits(self.config, self.device,
-                         self.resident_blades + bpp * int(np.dot(ws, hs)))
+        grown = self.pool.capacity_after(todo)
+        if grown != old:        # the new arrays are allocated while the old ones still exist
+            check_field_fits(self.config, self.device, grown * bpp)
         slots = self.pool.add(todo)
         if self.pool.capacity != old:
             self._grow(old)
@@ -237,9 +237,6 @@ class GrassModel:
         the procedural pool; the block's blades are left as they are, no list names them)."""
         self.pool.release(tiles)
         self.tables.update()
-
-    def _tile_dims(self, tile: tuple[int, int]) -> tuple[int, int, int, int]:
-        return tile_patches(self.config, *tile)
 
     def _grow(self, old_patches: int) -> None:
         """Reallocate the blade arrays at the pool's capacity, keeping the first

@@ -65,6 +65,7 @@ class TilePool:
         self.neighbours = np.full((0, 4), -1, dtype=np.int32)
         self.version = 0
         """Increases whenever a tile becomes resident or leaves."""
+        self._frozen: tuple[int, np.ndarray] | None = None
 
     # -- tiles -------------------------------------------------------------------------------
 
@@ -72,6 +73,15 @@ class TilePool:
     def resident_tiles(self) -> int:
         """Tiles in storage now."""
         return int(sum(1 for s in self.slots if s.tile >= 0))
+
+    def frozen_table(self) -> np.ndarray:
+        """A read-only copy of `tile_base` as of now (one copy per version: snapshots share
+        it)."""
+        if self._frozen is None or self._frozen[0] != self.version:
+            table = self.tile_base.copy()
+            table.setflags(write=False)
+            self._frozen = (self.version, table)
+        return self._frozen[1]
 
     def tile_xy(self, tile: int) -> tuple[int, int]:
         """(tx, ty) of a flat tile index."""
@@ -119,6 +129,20 @@ class TilePool:
             self._link()
             self.version += 1
         return out
+
+    def capacity_after(self, tiles: list[tuple[int, int]]) -> int:
+        """The capacity [patches] `add(tiles)` would leave (freed blocks reused first)."""
+        free = [s.count for s in self.slots if s.tile < 0]
+        used = self.used
+        for tx, ty in tiles:
+            if self.tile_base[ty * self.tiles_x + tx] >= 0:
+                continue
+            _, _, w, h = tile_patches(self.config, tx, ty)
+            if w * h in free:
+                free.remove(w * h)
+            else:
+                used += w * h
+        return self.capacity if used <= self.capacity else max(used, 2 * self.capacity)
 
     def release(self, tiles: list[int]) -> list[Slot]:
         """Free the storage blocks of the listed flat tile indices (back to the procedural
@@ -296,7 +320,7 @@ class PatchGrid:
         self._values = np.asarray(values)
         self._values.setflags(write=False)
         self._fill = fill
-        self._tile_base = pool.tile_base.copy()
+        self._tile_base = pool.frozen_table()
         self._k, self._tiles_x = pool.ppt, pool.tiles_x
         self._px, self._py = pool.layout.patches
         self.shape = (self._px * self._py,)

@@ -4,8 +4,8 @@ A tile is `cells_per_tile` x `cells_per_tile` culling cells (`TILE_CELLS` = 8 by
 8 m x 8 m with the default 1 m cells), counted from the field's lower-left corner
 (`FieldConfig.origin`, map frame): tile (tx, ty) holds cells [8 tx, 8 tx + 8) x [8 ty, 8 ty + 8).
 The last tile along an axis is cut by the field's edge when the cell count is not a multiple
-of `cells_per_tile`. The global trampling map covers whole tiles; sparse residency of the
-blades is to use the same tiles.
+of `cells_per_tile`. The global trampling map covers whole tiles, and the blades are planted
+and kept in storage by the same tiles (`grass_sim.core.residency`).
 
 NumPy only, no Warp.
 """
