@@ -288,3 +288,14 @@ def test_propagation_crosses_a_tile_edge_and_stops_at_a_tile_not_resident():
         else:
             assert at(edge, 9) == -1                   # tile 1 is not in storage
             assert (gen >= 0).sum() == 2              # the ancestor and its one child
+
+
+def test_blades_asked_for_by_place_are_planted_first():
+    """`blade_segments` around a point of a lazily resident field plants its tiles and gives
+    the blades the whole field holds there."""
+    full, lazy = make('all', False), make('lazy', False)
+    a, flat_a = full.blade_segments((3.0, 1.0), 0.5)
+    b, flat_b = lazy.blade_segments((3.0, 1.0), 0.5)
+    assert lazy.resident_tiles == 1 and len(a) > 100
+    assert np.array_equal(a, b) and np.array_equal(flat_a, flat_b)
+    assert np.linalg.norm(a[:, 0, :2] - (3.0, 1.0), axis=1).max() <= 0.5

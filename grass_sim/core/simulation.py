@@ -748,7 +748,8 @@ class Simulation:
 
     def blade_segments(self, center_xy: Sequence[float], radius: float,
                        max_blades: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Blades whose roots lie within radius [m] of a map-frame point, nearest first.
+        """Blades whose roots lie within radius [m] of a map-frame point, nearest first (their
+        tiles are made resident first with lazy residency: `require_patches`).
 
         Returns:
             (points, flattened): (k, segments + 1, 3) float32 vertices in the map frame and
@@ -760,6 +761,12 @@ class Simulation:
         if x0 >= x1 or y0 >= y1:
             n = self.model.segments + 1
             return np.zeros((0, n, 3), np.float32), np.zeros(0, np.float32)
+        if self.residency == 'lazy':
+            px = layout.patches[0]
+            k = self.model.pool.ppt
+            tx = np.arange(x0 // k, (x1 - 1) // k + 1) * k      # a patch of every tile
+            ty = np.arange(y0 // k, (y1 - 1) // k + 1) * k
+            self.require_patches((ty[:, None] * px + tx[None, :]).ravel())
         patches = self.model.pool.window(x0, x1, y0, y1).ravel()
         ids = self.model.pool.blades_of(patches[patches >= 0])
         d2 = ((self.model.host_root[ids, :2] - c) ** 2).sum(axis=1)
