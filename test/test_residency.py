@@ -187,13 +187,14 @@ def assert_same_blades(full: Simulation, lazy: Simulation) -> int:
     return int((full.state.contact_time.numpy()[a] >= 0.0).sum())
 
 
-def test_settled_tiles_go_back_to_the_pool_and_come_back_as_they_were():
+@pytest.mark.parametrize('resident', [False, True], ids=['host_step', 'resident_step'])
+def test_settled_tiles_go_back_to_the_pool_and_come_back_as_they_were(resident):
     """The tank along y = -0.5 m makes the tile row below y = -2 m (a tile edge) resident (its
     reach and the propagation's margin) without lodging a blade there: once the grass has
     settled those tiles are released, the trampled ones (lodged, recovering) kept. Driven over
     again, the released tiles are planted anew and every blade ends as in the field resident
     whole, which never released anything."""
-    full, lazy = make('all', False), make('lazy', False)
+    full, lazy = make('all', resident), make('lazy', resident)
     lazy.release_every = 0                        # released by hand below
     for sim in (full, lazy):
         straight(sim, -0.5)
