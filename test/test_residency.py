@@ -300,3 +300,17 @@ def test_blades_asked_for_by_place_are_planted_first():
     assert lazy.resident_tiles == 1 and len(a) > 100
     assert np.array_equal(a, b) and np.array_equal(flat_a, flat_b)
     assert np.linalg.norm(a[:, 0, :2] - (3.0, 1.0), axis=1).max() <= 0.5
+
+
+def test_drawn_tiles_are_planted_and_kept_while_drawn():
+    """The drawing names grid patches (`require_patches`, as the markers do): their tiles are
+    planted, kept by `release_settled` while they are the last drawn, released after."""
+    sim = make('lazy', False)
+    k = sim.model.pool.ppt
+    first, second = 0, 3 * k                      # a patch of tile (0, 0), one of tile (3, 0)
+    assert sim.require_patches(np.array([first, first + 1])) and sim.resident_tiles == 1
+    assert not sim.require_patches(np.array([first]))            # already resident
+    assert sim.release_settled() == 0 and sim.resident_tiles == 1
+    assert sim.require_patches(np.array([second]))
+    assert resident_tiles(sim) == {(0, 0), (3, 0)}
+    assert sim.release_settled() == 1 and resident_tiles(sim) == {(3, 0)}

@@ -219,6 +219,7 @@ class Simulation:
         self._global_last: tuple | None = None     # (window, factor, resident flat)
         self._resident_flat = np.zeros(0, np.float32)   # of the last snapshot, per patch
         self._released: set[tuple[int, int]] = set()    # tiles released since the global map
+        self._drawn: set[int] = set()       # tiles the last drawing needed (`require_patches`)
         self._global_data: np.ndarray | None = None    # of the last global map built
         self._steps = 0
         self._version = 0
@@ -381,6 +382,8 @@ class Simulation:
         p = np.asarray(patches, dtype=np.int64)
         k = self.model.pool.ppt
         tiles = np.unique(np.stack([(p % px) // k, (p // px) // k], axis=1), axis=0)
+        # Kept out of `release_settled` while drawn (else released and planted again in turn).
+        self._drawn = {int(y) * self.model.pool.tiles_x + int(x) for x, y in tiles}
         todo = [(int(x), int(y)) for x, y in tiles if not self.model.pool.is_resident(x, y)]
         if not todo:
             return False
@@ -391,7 +394,8 @@ class Simulation:
     def release_settled(self, controls: Sequence[VehicleControl] = ()) -> int:
         """Give the tiles whose blades are all as planted again back to the procedural pool
         (lazy residency; `SolverTrample.settled_patches`: at rest upright, with the recovery
-        model re-erected and regrown), but for those a vehicle of `controls` can reach now.
+        model re-erected and regrown), but for those a vehicle of `controls` can reach now
+        and those the last drawing needed (`require_patches`).
         Their storage is reused by the next tiles planted; planted again, they are at rest as
         they were. A recovered blade's pass count (its multipass memory) goes with it, as for
         a tile never touched. A step calls this every `release_every` steps. Returns the
@@ -401,7 +405,7 @@ class Simulation:
         pool = self.model.pool
         with wp.ScopedDevice(self.device):
             settled = self.solver.settled_patches(self._state)
-        keep = set()
+        keep = set(self._drawn)
         for window in self.solver.reach_windows(list(controls)):
             x0, x1, y0, y1 = window
             k = pool.ppt
