@@ -26,18 +26,39 @@ log_{4/3}(T / leaf_size)). On the built-in tank it separates the hull and turret
 tracks early, so the boxes of a cut at depth 4-8 cover much less of the grass layer under the
 vehicle than the median split's (which mixes both tracks and the hull down to depth ~8):
 collision precision then improves steadily with depth.
+
+How it runs: breadth first, one depth at a time, and within a depth the nodes with the same
+triangle count together, as (m, k, ...) stacks. Each stacked NumPy call (matrix products,
+reductions, the batched `np.linalg.eigh`, stable sorts) does per node exactly what the per-node
+call did, so the tree is the same bit for bit as a node-by-node build (test_obb_build_fast keeps
+that build as its reference); only the Python overhead per node is gone. The look-ahead nodes
+of `split='ground'` (the top LOOKAHEAD_DEPTH levels) are done one by one, their children's sort
+orders derived from the parent's in linear time instead of sorting each candidate child anew.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
 
 from grass_sim.errors import ParameterError
 
+_LOG = logging.getLogger('grass_sim')
+
+BUILDER_VERSION = 1
+"""Bumped whenever a change of this module changes the trees it builds (the on-disk tree cache,
+`vehicle.tree_cache`, keys on it so that no stale tree is ever loaded)."""
+
+PROGRESS_TRIANGLES = 20_000
+"""Meshes with more triangles than this log one line when their tree build starts."""
+
 _TIE = 1.0 - 1e-9
 """PCA axes replace the vehicle axes only if their box is smaller by more than this ratio."""
+
+_IDENTITY = np.eye(3)
+"""The vehicle frame's axes as box axes (rows)."""
 
 
 def _triangle_geometry(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -49,42 +70,51 @@ def _triangle_geometry(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return 0.5 * double, normals
 
 
-def _box_for_axes(points: np.ndarray, axes: np.ndarray,
-                  pad: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """Centre [m], padded half extents [m] and volume [m^3] of the box of `points` whose
-    axes are the rows of `axes`."""
-    proj = points @ axes.T
-    lo, hi = proj.min(0), proj.max(0)
+def _boxes_for_axes(points: np.ndarray, axes: np.ndarray,
+                    pad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Boxes of m point sets (m, n, 3) whose axes are the rows of `axes` ((3, 3) shared or
+    (m, 3, 3)): centres (m, 3) [m], padded half extents (m, 3) [m], volumes (m,) [m^3]."""
+    axes_t = np.swapaxes(axes, -1, -2)
+    proj = points @ axes_t
+    lo, hi = proj.min(axis=1), proj.max(axis=1)
     half = 0.5 * (hi - lo) + pad
-    return axes.T @ (0.5 * (lo + hi)), half, float(np.prod(half))
+    center = (axes_t @ (0.5 * (lo + hi))[..., None])[..., 0]
+    return center, half, np.prod(half, axis=-1)
 
 
 def _pca_axes(points: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Rows: the weighted principal axes of `points`, largest spread first, right-handed."""
-    total = weights.sum()
-    if not total > 0.0:
-        weights, total = np.ones(len(points)), float(len(points))
-    mean = weights @ points / total
-    dev = points - mean
-    cov = (dev * weights[:, None]).T @ dev / total
+    """(m, 3, 3): rows are the weighted principal axes of each of m point sets (m, n, 3),
+    largest spread first, right-handed; uniform weights for a set whose weights sum to 0."""
+    total = weights.sum(axis=1)
+    flat = ~(total > 0.0)
+    if flat.any():
+        weights, total = weights.copy(), total.copy()
+        weights[flat], total[flat] = 1.0, float(points.shape[1])
+    mean = (weights[:, None, :] @ points)[:, 0, :] / total[:, None]
+    dev = points - mean[:, None, :]
+    cov = np.swapaxes(dev * weights[:, :, None], 1, 2) @ dev / total[:, None, None]
     _, vecs = np.linalg.eigh(cov)
-    axes = vecs[:, ::-1].T.copy()
-    (ax, ay, az), (bx, by, bz) = axes[0], axes[1]
-    axes[2] = (ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx)  # u x v: right-handed
+    axes = np.swapaxes(vecs[:, :, ::-1], 1, 2).copy()
+    (ax, ay, az), (bx, by, bz) = np.moveaxis(axes[:, 0], 1, 0), np.moveaxis(axes[:, 1], 1, 0)
+    axes[:, 2, 0] = ay * bz - az * by            # u x v: right-handed
+    axes[:, 2, 1] = az * bx - ax * bz
+    axes[:, 2, 2] = ax * by - ay * bx
     return axes
 
 
-def _fit_obb(tris: np.ndarray, areas: np.ndarray,
-             pad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Oriented box of (k, 3, 3) triangles: centre (3,), axes (3, 3) rows, half (3,) [m]."""
-    points = tris.reshape(-1, 3)
-    identity = np.eye(3)
-    c_id, h_id, v_id = _box_for_axes(points, identity, pad)
-    pca = _pca_axes(points, np.repeat(areas / 3.0, 3))
-    c_pca, h_pca, v_pca = _box_for_axes(points, pca, pad)
-    if v_pca < _TIE * v_id:
-        return c_pca, pca, h_pca
-    return c_id, identity, h_id
+def _fit_obbs(tris: np.ndarray, areas: np.ndarray,
+              pad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Oriented boxes of m nodes of k triangles each, (m, k, 3, 3) with areas (m, k) [m^2]:
+    centres (m, 3), axes (m, 3, 3) rows, half extents (m, 3) [m]."""
+    m, k = areas.shape
+    points = tris.reshape(m, 3 * k, 3)
+    c_id, h_id, v_id = _boxes_for_axes(points, _IDENTITY, pad)
+    pca = _pca_axes(points, np.repeat(areas / 3.0, 3, axis=1))
+    c_pca, h_pca, v_pca = _boxes_for_axes(points, pca, pad)
+    use = v_pca < _TIE * v_id
+    return (np.where(use[:, None], c_pca, c_id),
+            np.where(use[:, None, None], pca, _IDENTITY),
+            np.where(use[:, None], h_pca, h_id))
 
 
 SPLITS = ('ground', 'sah', 'median', 'volume')
@@ -100,87 +130,132 @@ def _surface_area(extent: np.ndarray) -> np.ndarray:
     return ex * ey + ey * ez + ex * ez
 
 
+def _prefix_suffix(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Running bounds of sorted triangles (..., k, 3): prefix min/max and suffix min/max."""
+    return (np.minimum.accumulate(lo, axis=-2), np.maximum.accumulate(hi, axis=-2),
+            np.minimum.accumulate(lo[..., ::-1, :], axis=-2)[..., ::-1, :],
+            np.maximum.accumulate(hi[..., ::-1, :], axis=-2)[..., ::-1, :])
+
+
 def _sah_cost(lo: np.ndarray, hi: np.ndarray, cuts: np.ndarray, pad: float) -> np.ndarray:
     """Surface-area-heuristic cost of cutting sorted triangles at each of `cuts`.
 
     Args:
-        lo: (m, k, 3) per-triangle minimum in the parent's box axes [m], one row of triangles
-            per candidate axis, sorted along that axis.
-        hi: (m, k, 3) per-triangle maximum, same order [m].
+        lo: (..., k, 3) per-triangle minimum in the parent's box axes [m], one row of
+            triangles per candidate axis, sorted along that axis.
+        hi: (..., k, 3) per-triangle maximum, same order [m].
         cuts: (c,) sizes of the first child.
         pad: Box margin [m].
 
     Returns:
-        (m, c) cost: sum over the two children of (box surface area x triangle count) [m^2].
+        (..., c) cost: sum over the two children of (box surface area x triangle count) [m^2].
     """
-    k = lo.shape[1]
-    pre = np.maximum.accumulate(hi, axis=1) - np.minimum.accumulate(lo, axis=1)
-    suf = (np.maximum.accumulate(hi[:, ::-1], axis=1)
-           - np.minimum.accumulate(lo[:, ::-1], axis=1))[:, ::-1]
-    return (_surface_area(pre[:, cuts - 1] + 2.0 * pad) * cuts
-            + _surface_area(suf[:, cuts] + 2.0 * pad) * (k - cuts))
+    k = lo.shape[-2]
+    pre_lo, pre_hi, suf_lo, suf_hi = _prefix_suffix(lo, hi)
+    pre, suf = pre_hi - pre_lo, suf_hi - suf_lo
+    return (_surface_area(pre[..., cuts - 1, :] + 2.0 * pad) * cuts
+            + _surface_area(suf[..., cuts, :] + 2.0 * pad) * (k - cuts))
 
 
 def _volume_cost(lo: np.ndarray, hi: np.ndarray, cuts: np.ndarray, pad: float) -> np.ndarray:
-    """Summed volume of the two children's boxes for each cut, (m, c) [m^3] (see `_sah_cost`).
+    """Summed volume of the two children's boxes for each cut, (..., c) [m^3] (see
+    `_sah_cost`).
 
     Unlike SAH it ignores triangle counts, so it separates parts in space (a track from the
     hull above it) rather than following where the triangles are dense (the road wheels).
     """
-    pre = np.maximum.accumulate(hi, axis=1) - np.minimum.accumulate(lo, axis=1) + 2.0 * pad
-    suf = (np.maximum.accumulate(hi[:, ::-1], axis=1)
-           - np.minimum.accumulate(lo[:, ::-1], axis=1))[:, ::-1] + 2.0 * pad
-    return np.prod(pre[:, cuts - 1], axis=-1) + np.prod(suf[:, cuts], axis=-1)
+    pre_lo, pre_hi, suf_lo, suf_hi = _prefix_suffix(lo, hi)
+    pre, suf = pre_hi - pre_lo + 2.0 * pad, suf_hi - suf_lo + 2.0 * pad
+    return np.prod(pre[..., cuts - 1, :], axis=-1) + np.prod(suf[..., cuts, :], axis=-1)
 
 
 GROUND_HEIGHT = 0.4
 """With `split='ground'`: the height [m] below which a box can meet grass (vehicle frame)."""
 
 
+def _footprint(ext: np.ndarray, zmin: np.ndarray) -> np.ndarray:
+    """`_ground_cost` of boxes with (..., 3) full extents [m] and lowest points `zmin` [m]."""
+    return np.where(zmin < GROUND_HEIGHT, ext[..., 0] * ext[..., 1], 0.0) \
+        + 1e-3 * np.prod(ext, axis=-1)
+
+
 def _ground_cost(lo: np.ndarray, hi: np.ndarray, cuts: np.ndarray, pad: float) -> np.ndarray:
-    """Ground footprint of the children's boxes that reach grass height, per cut, (m, c) [m^2].
+    """Ground footprint of the children's boxes that reach grass height, per cut, (..., c)
+    [m^2] (arguments as `_sah_cost`).
 
     lo/hi are per-triangle bounds in the vehicle frame (z up). A child whose box comes below
     GROUND_HEIGHT costs its x-y extent; a small volume term orders the splits of parts that
     stay above the grass (turret, barrel). Grass collision only sees the low boxes, so this
     separates the running gear from the hull above it as early as possible.
     """
-    def footprint(ext: np.ndarray, zmin: np.ndarray) -> np.ndarray:
-        return np.where(zmin < GROUND_HEIGHT, ext[..., 0] * ext[..., 1], 0.0) \
-            + 1e-3 * np.prod(ext, axis=-1)
-
-    pre_lo = np.minimum.accumulate(lo, axis=1)
-    pre = np.maximum.accumulate(hi, axis=1) - pre_lo + 2.0 * pad
-    suf_lo = np.minimum.accumulate(lo[:, ::-1], axis=1)[:, ::-1]
-    suf = np.maximum.accumulate(hi[:, ::-1], axis=1)[:, ::-1] - suf_lo + 2.0 * pad
-    return (footprint(pre[:, cuts - 1], pre_lo[:, cuts - 1, 2])
-            + footprint(suf[:, cuts], suf_lo[:, cuts, 2]))
+    pre_lo, pre_hi, suf_lo, suf_hi = _prefix_suffix(lo, hi)
+    pre = pre_hi - pre_lo + 2.0 * pad
+    suf = suf_hi - suf_lo + 2.0 * pad
+    return (_footprint(pre[..., cuts - 1, :], pre_lo[..., cuts - 1, 2])
+            + _footprint(suf[..., cuts, :], suf_lo[..., cuts, 2]))
 
 
 LOOKAHEAD_DEPTH = 3
 """With `split='ground'`, nodes shallower than this choose their split looking one level ahead."""
 
 
-def _best_ground_cost(tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray,
-                      pad: float) -> float:
-    """Lowest `_ground_cost` over the one-level splits of a set of triangles."""
-    k = len(tris)
-    first = max(1, min(k // 2, math.ceil(BALANCE * k)))
-    if k < 2 or first > k - first:
-        return _node_ground_cost(tris, pad)
-    orders = np.argsort(centroids @ axes.T, axis=0, kind='stable').T
-    cuts = np.arange(first, k - first + 1)
-    return float(_ground_cost(tris.min(axis=1)[orders], tris.max(axis=1)[orders], cuts,
-                              pad).min())
+class _Lookahead:
+    """One look-ahead node's triangles, with what every candidate child reuses.
 
+    A child is a subset of the node's triangles, given as node-local indices in the child's
+    order. Its stable sort along each box axis (what `np.argsort(..., kind='stable')` of the
+    child's own projections gives) comes from the node's sorted order in linear time: the
+    members in the node's order, re-sorted by child position only within runs of equal
+    values. That holds when the child's projections equal the node's (the same rows of the
+    same matrix product), which is checked; otherwise the child is sorted anew.
+    """
 
-def _node_ground_cost(tris: np.ndarray, pad: float) -> float:
-    """`_ground_cost` of one box around `tris` (no split)."""
-    if not len(tris):
-        return 0.0
-    lo, hi = tris.reshape(-1, 3).min(axis=0), tris.reshape(-1, 3).max(axis=0)
-    ext = hi - lo + 2.0 * pad
-    return float((ext[0] * ext[1] if lo[2] < GROUND_HEIGHT else 0.0) + 1e-3 * np.prod(ext))
+    def __init__(self, tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray, pad: float):
+        self.tris, self.centroids, self.axes, self.pad = tris, centroids, axes, pad
+        self.lo, self.hi = tris.min(axis=1), tris.max(axis=1)
+        self.proj = centroids @ axes.T
+        self.order = np.argsort(self.proj, axis=0, kind='stable').T
+        sorted_proj = np.take_along_axis(self.proj.T, self.order, axis=1)
+        self.runs = np.zeros(self.order.shape, dtype=np.int64)
+        np.cumsum(sorted_proj[:, 1:] != sorted_proj[:, :-1], axis=1, out=self.runs[:, 1:])
+
+    def _child_orders(self, child: np.ndarray) -> np.ndarray:
+        """(3, c) stable sort orders of the child's centroids along the box axes."""
+        c = len(child)
+        proj = self.centroids[child] @ self.axes.T
+        if not np.array_equal(proj, self.proj[child]):
+            return np.argsort(proj, axis=0, kind='stable').T
+        position = np.full(len(self.proj), -1, dtype=np.int64)
+        position[child] = np.arange(c)
+        out = np.empty((3, c), dtype=np.int64)
+        for a in range(3):
+            pos = position[self.order[a]]
+            keep = pos >= 0
+            members, runs = pos[keep], self.runs[a][keep]
+            if np.all(runs[1:] != runs[:-1]):
+                out[a] = members
+            else:                       # ties: by child position within each run of equals
+                out[a] = np.sort(runs * c + members) % c
+        return out
+
+    def node_cost(self, child: np.ndarray) -> float:
+        """`_ground_cost` of one box around the child's triangles (no split)."""
+        if not len(child):
+            return 0.0
+        lo, hi = self.lo[child].min(axis=0), self.hi[child].max(axis=0)
+        ext = hi - lo + 2.0 * self.pad
+        return float((ext[0] * ext[1] if lo[2] < GROUND_HEIGHT else 0.0)
+                     + 1e-3 * np.prod(ext))
+
+    def best_cost(self, child: np.ndarray) -> float:
+        """Lowest `_ground_cost` over the one-level splits of the child."""
+        k = len(child)
+        first = max(1, min(k // 2, math.ceil(BALANCE * k)))
+        if k < 2 or first > k - first:
+            return self.node_cost(child)
+        members = child[self._child_orders(child)]
+        cuts = np.arange(first, k - first + 1)
+        return float(_ground_cost(self.lo[members], self.hi[members], cuts, self.pad).min())
 
 
 def _ground_lookahead(tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray,
@@ -205,51 +280,74 @@ def _ground_lookahead(tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray,
         # The parts that reach down to the grass against those that stay above it.
         candidates.append((np.concatenate([np.flatnonzero(low), np.flatnonzero(~low)]),
                            int(low.sum())))
+    node = _Lookahead(tris, centroids, axes, pad)
     best, best_cost = candidates[0], np.inf
     for order, c in candidates:
         lo, hi = order[:c], order[c:]
-        cost = (_best_ground_cost(tris[lo], centroids[lo], axes, pad)
-                + _best_ground_cost(tris[hi], centroids[hi], axes, pad)
-                + 0.5 * (_node_ground_cost(tris[lo], pad) + _node_ground_cost(tris[hi], pad)))
+        cost = (node.best_cost(lo) + node.best_cost(hi)
+                + 0.5 * (node.node_cost(lo) + node.node_cost(hi)))
         if cost < best_cost - 1e-12:
             best, best_cost = (order, c), cost
     return best
 
 
-def _split_order(tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray, half: np.ndarray,
-                 split: str, pad: float, depth: int = 0) -> tuple[np.ndarray, int]:
-    """How to split a node: a permutation of its triangles and the size of the first child.
+def _split_orders(tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray,
+                  half: np.ndarray, split: str, pad: float,
+                  depth: int) -> tuple[np.ndarray, np.ndarray]:
+    """How to split m nodes of k triangles each: permutations (m, k) of their triangles and
+    the sizes (m,) of the first children.
 
     Candidates are the box axes along which the triangle centroids spread, longest first.
     `split='median'`: sorted by centroid along the longest candidate, cut at the median
     (k // 2). `split='sah'`: sorted by centroid along a candidate and cut anywhere that leaves
     at least `BALANCE` of the triangles in each child, choosing the axis and cut of the
     smallest surface-area-heuristic cost (`_sah_cost`, boxes measured in the parent's axes);
-    near-ties go to the longer axis, then to the more balanced cut. In both, a half split by
-    count in the current order if all centroids coincide.
+    near-ties go to the longer axis, then to the more balanced cut (likewise 'volume' and
+    'ground', the latter looking one level ahead above LOOKAHEAD_DEPTH). In all, a half split
+    by count in the current order if all centroids coincide.
+
+    Args:
+        tris: (m, k, 3, 3) triangles [m]; centroids: (m, k, 3) [m]; axes: (m, 3, 3) box
+            axes (rows); half: (m, 3) half extents [m]; depth: the nodes' depth.
     """
-    k = len(centroids)
-    proj = centroids @ axes[np.argsort(-half, kind='stable')].T
-    spread = np.ptp(proj, axis=0) > 1e-12 * (1.0 + np.abs(proj).max(axis=0))
-    if not spread.any():
-        return np.arange(k), k // 2
-    orders = np.argsort(proj[:, spread], axis=0, kind='stable').T
+    m, k = centroids.shape[:2]
+    rows = np.arange(m)
+    by_length = np.take_along_axis(axes, np.argsort(-half, axis=1, kind='stable')[:, :, None],
+                                   axis=1)
+    proj = centroids @ np.swapaxes(by_length, 1, 2)
+    spread = np.ptp(proj, axis=1) > 1e-12 * (1.0 + np.abs(proj).max(axis=1))
+    perm = np.broadcast_to(np.arange(k), (m, k)).copy()
+    mid = np.full(m, k // 2, dtype=np.int64)
+    live = np.flatnonzero(spread.any(axis=1))
+    if not len(live):
+        return perm, mid
+    orders = np.argsort(np.swapaxes(proj, 1, 2), axis=-1, kind='stable')   # (m, 3, k)
     if split == 'median':
-        return orders[0], k // 2
-    local = tris @ axes.T
+        perm[live] = orders[live, np.argmax(spread[live], axis=1)]
+        return perm, mid
     first = max(1, min(k // 2, math.ceil(BALANCE * k)))
     cuts = np.arange(first, k - first + 1)
+    if split == 'ground' and depth < LOOKAHEAD_DEPTH and k > 64:
+        for j in live:
+            perm[j], mid[j] = _ground_lookahead(tris[j], centroids[j], axes[j],
+                                                orders[j][spread[j]], cuts, pad)
+        return perm, mid
     if split == 'ground':
-        if depth < LOOKAHEAD_DEPTH and k > 64:
-            return _ground_lookahead(tris, centroids, axes, orders, cuts, pad)
-        cost = _ground_cost(tris.min(axis=1)[orders], tris.max(axis=1)[orders], cuts, pad)
+        lo, hi = tris.min(axis=2), tris.max(axis=2)
+        cost_fn = _ground_cost
     else:
+        local = tris @ np.swapaxes(axes, 1, 2)[:, None]
+        lo, hi = local.min(axis=2), local.max(axis=2)
         cost_fn = _volume_cost if split == 'volume' else _sah_cost
-        cost = cost_fn(local.min(axis=1)[orders], local.max(axis=1)[orders], cuts, pad)
-    near = cost <= cost.min() * (1.0 + 1e-6)
-    rank = np.arange(len(orders))[:, None] * (k + 1.0) + np.abs(cuts - 0.5 * k)[None, :]
-    axis, cut = np.unravel_index(np.argmin(np.where(near, rank, np.inf)), cost.shape)
-    return orders[axis], int(cuts[cut])
+    at = rows[:, None, None], orders
+    cost = np.where(spread[:, :, None], cost_fn(lo[at], hi[at], cuts, pad), np.inf)
+    near = cost <= cost.min(axis=(1, 2))[:, None, None] * (1.0 + 1e-6)
+    rank = np.arange(3)[:, None] * (k + 1.0) + np.abs(cuts - 0.5 * k)[None, :]
+    pick = np.argmin(np.where(near, rank, np.inf).reshape(m, -1), axis=1)
+    axis, cut = np.unravel_index(pick, (3, len(cuts)))
+    perm[live] = orders[live, axis[live]]
+    mid[live] = cuts[cut[live]]
+    return perm, mid
 
 
 def check_inputs(vertices: np.ndarray, faces: np.ndarray, leaf_size: int, pad: float,
@@ -275,15 +373,21 @@ def check_inputs(vertices: np.ndarray, faces: np.ndarray, leaf_size: int, pad: f
                              f'min {faces.min()}, max {faces.max()}')
 
 
+_NODE_FIELDS = ('center', 'axes', 'half', 'eqn', 'area', 'left', 'right', 'depth', 'start',
+                'count')
+"""Keys of `build_nodes`' per-node arrays."""
+
+
 def build_nodes(vertices: np.ndarray, faces: np.ndarray, leaf_size: int, pad: float,
-                split: str) -> tuple[dict[str, list], np.ndarray, np.ndarray, np.ndarray]:
+                split: str) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
     """Build the hierarchy top-down, breadth first (see `ObbTree.build` for the arguments).
 
     Returns:
-        (nodes, triangles, normals, order): per-node lists `center`, `axes`, `half` [m],
-        `eqn`, `area` [m^2], `left`, `right`, `depth`, `start`, `count`; the (T, 3, 3)
-        float64 input triangles [m] and their (T, 3) unit normals, in input order; and the
-        (T,) permutation that makes every node's triangle range contiguous.
+        (nodes, triangles, normals, order): per-node arrays `center` (N, 3), `axes`
+        (N, 3, 3), `half` (N, 3) [m], `eqn` (N, 3), `area` (N,) [m^2] (float64), `left`,
+        `right`, `depth`, `start`, `count` (N,) (int64); the (T, 3, 3) float64 input
+        triangles [m] and their (T, 3) unit normals, in input order; and the (T,)
+        permutation that makes every node's triangle range contiguous.
 
     Raises:
         ParameterError: Naming `leaf_size`, `pad`, `split`, `vertices` or `faces` when
@@ -293,41 +397,61 @@ def build_nodes(vertices: np.ndarray, faces: np.ndarray, leaf_size: int, pad: fl
     face_idx = np.asarray(faces)
     check_inputs(verts, face_idx, leaf_size, pad, split)
     tris = verts[face_idx.astype(np.int64)]
+    if len(tris) > PROGRESS_TRIANGLES:
+        _LOG.info('building OBB tree of %d triangles (split %r, leaf size %d) ...',
+                  len(tris), split, leaf_size)
     areas, normals = _triangle_geometry(tris)
-    weighted = areas[:, None] * normals
-    centroids = tris.mean(axis=1)
+    mesh = (tris, areas, areas[:, None] * normals, tris.mean(axis=1))
     order = np.arange(len(tris))
-    nodes: dict[str, list] = {k: [] for k in ('center', 'axes', 'half', 'eqn', 'area',
-                                              'left', 'right', 'depth', 'start', 'count')}
-    _append_node(nodes, 0, len(tris), 0)
-    i = 0
-    while i < len(nodes['start']):
-        start, count = nodes['start'][i], nodes['count'][i]
-        idx = order[start:start + count]
-        center, axes, half = _fit_obb(tris[idx], areas[idx], float(pad))
-        total = areas[idx].sum()
-        nodes['center'].append(center)
-        nodes['axes'].append(axes)
-        nodes['half'].append(half)
-        nodes['area'].append(total)
-        nodes['eqn'].append(weighted[idx].sum(0) / total if total > 0.0 else np.zeros(3))
-        if count > leaf_size:
-            perm, mid = _split_order(tris[idx], centroids[idx], axes, half, split,
-                                     float(pad), depth=nodes['depth'][i])
-            order[start:start + count] = idx[perm]
-            nodes['left'].append(len(nodes['start']))
-            _append_node(nodes, start, mid, nodes['depth'][i] + 1)
-            nodes['right'].append(len(nodes['start']))
-            _append_node(nodes, start + mid, count - mid, nodes['depth'][i] + 1)
-        else:
-            nodes['left'].append(-1)
-            nodes['right'].append(-1)
-        i += 1
-    return nodes, tris, normals, order
+    cap = 2 * len(tris)                           # a binary tree of T leaves has 2T - 1 nodes
+    nodes = {'center': np.zeros((cap, 3)), 'axes': np.zeros((cap, 3, 3)),
+             'half': np.zeros((cap, 3)), 'eqn': np.zeros((cap, 3)), 'area': np.zeros(cap),
+             **{key: np.full(cap, -1, dtype=np.int64) for key in _NODE_FIELDS[5:]}}
+    nodes['start'][0], nodes['count'][0], nodes['depth'][0] = 0, len(tris), 0
+    level, size, depth = np.arange(1), 1, 0
+    while len(level):
+        counts = nodes['count'][level]
+        mids = np.zeros(len(level), dtype=np.int64)
+        for k in np.unique(counts):
+            at = np.flatnonzero(counts == k)
+            mids[at] = _build_group(nodes, level[at], int(k), mesh, order, leaf_size,
+                                    float(pad), split, depth)
+        inner = counts > leaf_size
+        parents, mids = level[inner], mids[inner]
+        kids = size + 2 * np.arange(len(parents))
+        nodes['left'][parents], nodes['right'][parents] = kids, kids + 1
+        nodes['start'][kids] = nodes['start'][parents]
+        nodes['count'][kids] = mids
+        nodes['start'][kids + 1] = nodes['start'][parents] + mids
+        nodes['count'][kids + 1] = nodes['count'][parents] - mids
+        depth += 1
+        level = np.arange(size, size + 2 * len(parents))
+        nodes['depth'][level] = depth
+        size += 2 * len(parents)
+    return {key: value[:size] for key, value in nodes.items()}, tris, normals, order
 
 
-def _append_node(nodes: dict[str, list], start: int, count: int, depth: int) -> None:
-    """Register a node's triangle range and depth; its box is fit when it is visited."""
-    nodes['start'].append(start)
-    nodes['count'].append(count)
-    nodes['depth'].append(depth)
+def _build_group(nodes: dict[str, np.ndarray], group: np.ndarray, k: int, mesh: tuple,
+                 order: np.ndarray, leaf_size: int, pad: float, split: str,
+                 depth: int) -> np.ndarray:
+    """Fit the boxes of the nodes `group`, all of `k` triangles and at `depth`, and split
+    those above `leaf_size` (reordering their ranges of `order` in place).
+
+    Returns:
+        (m,) the sizes of the first children (0 for leaves).
+    """
+    tris, areas, weighted, centroids = mesh
+    slots = nodes['start'][group][:, None] + np.arange(k)
+    idx = order[slots]
+    g_tris, g_areas = tris[idx], areas[idx]
+    center, axes, half = _fit_obbs(g_tris, g_areas, pad)
+    total = g_areas.sum(axis=1)
+    nodes['center'][group], nodes['axes'][group], nodes['half'][group] = center, axes, half
+    nodes['area'][group] = total
+    nodes['eqn'][group] = np.divide(weighted[idx].sum(axis=1), total[:, None],
+                                    out=np.zeros((len(group), 3)), where=total[:, None] > 0.0)
+    if k <= leaf_size:
+        return np.zeros(len(group), dtype=np.int64)
+    perm, mid = _split_orders(g_tris, centroids[idx], axes, half, split, pad, depth)
+    order[slots] = np.take_along_axis(idx, perm, axis=1)
+    return mid
