@@ -75,11 +75,17 @@ def _boxes_for_axes(points: np.ndarray, axes: np.ndarray,
     """Boxes of m point sets (m, n, 3) whose axes are the rows of `axes` ((3, 3) shared or
     (m, 3, 3)): centres (m, 3) [m], padded half extents (m, 3) [m], volumes (m,) [m^3]."""
     axes_t = np.swapaxes(axes, -1, -2)
-    proj = points @ axes_t
-    lo, hi = proj.min(axis=1), proj.max(axis=1)
+    proj = np.ascontiguousarray(np.swapaxes(points @ axes_t, 1, 2))   # (m, 3, n)
+    lo, hi = proj.min(axis=2), proj.max(axis=2)
     half = 0.5 * (hi - lo) + pad
     center = (axes_t @ (0.5 * (lo + hi))[..., None])[..., 0]
     return center, half, np.prod(half, axis=-1)
+
+
+def _vertex_bounds(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-triangle minimum and maximum over its 3 vertices, (..., 3, 3) -> 2 x (..., 3)."""
+    v0, v1, v2 = tris[..., 0, :], tris[..., 1, :], tris[..., 2, :]
+    return np.minimum(np.minimum(v0, v1), v2), np.maximum(np.maximum(v0, v1), v2)
 
 
 def _pca_axes(points: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -125,48 +131,67 @@ BALANCE = 0.25
 
 
 def _surface_area(extent: np.ndarray) -> np.ndarray:
-    """Half the surface area of boxes with (..., 3) full extents [m^2]."""
-    ex, ey, ez = extent[..., 0], extent[..., 1], extent[..., 2]
+    """Half the surface area of boxes with (..., 3, c) full extents [m^2]."""
+    ex, ey, ez = extent[..., 0, :], extent[..., 1, :], extent[..., 2, :]
     return ex * ey + ey * ez + ex * ez
 
 
-def _prefix_suffix(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Running bounds of sorted triangles (..., k, 3): prefix min/max and suffix min/max."""
-    return (np.minimum.accumulate(lo, axis=-2), np.maximum.accumulate(hi, axis=-2),
-            np.minimum.accumulate(lo[..., ::-1, :], axis=-2)[..., ::-1, :],
-            np.maximum.accumulate(hi[..., ::-1, :], axis=-2)[..., ::-1, :])
-
-
-def _sah_cost(lo: np.ndarray, hi: np.ndarray, cuts: np.ndarray, pad: float) -> np.ndarray:
-    """Surface-area-heuristic cost of cutting sorted triangles at each of `cuts`.
+def _running_bounds(lo: np.ndarray, hi: np.ndarray, first: int) -> tuple[np.ndarray, ...]:
+    """Bounds of the two children of sorted triangles for every cut from `first` to
+    k - `first` (the first child's size).
 
     Args:
-        lo: (..., k, 3) per-triangle minimum in the parent's box axes [m], one row of
+        lo, hi: (..., 3, k) per-triangle minimum and maximum [m], sorted along the last axis.
+        first: Smallest child size, 1 <= first <= k - first.
+
+    Returns:
+        (first child min, first child max, second child min, second child max), each
+        (..., 3, k - 2 first + 1) [m].
+    """
+    k = lo.shape[-1]
+    stop = k - first
+    count = k - 2 * first + 1
+    tail_lo, tail_hi = lo[..., first:][..., ::-1], hi[..., first:][..., ::-1]
+    return (np.minimum.accumulate(lo[..., :stop], axis=-1)[..., first - 1:],
+            np.maximum.accumulate(hi[..., :stop], axis=-1)[..., first - 1:],
+            np.minimum.accumulate(tail_lo, axis=-1)[..., ::-1][..., :count],
+            np.maximum.accumulate(tail_hi, axis=-1)[..., ::-1][..., :count])
+
+
+def _sah_cost(lo: np.ndarray, hi: np.ndarray, first: int, pad: float) -> np.ndarray:
+    """Surface-area-heuristic cost of cutting sorted triangles at each cut.
+
+    Args:
+        lo: (..., 3, k) per-triangle minimum in the parent's box axes [m], one row of
             triangles per candidate axis, sorted along that axis.
-        hi: (..., k, 3) per-triangle maximum, same order [m].
-        cuts: (c,) sizes of the first child.
+        hi: (..., 3, k) per-triangle maximum, same order [m].
+        first: The cuts are the first child's sizes first .. k - first.
         pad: Box margin [m].
 
     Returns:
         (..., c) cost: sum over the two children of (box surface area x triangle count) [m^2].
     """
-    k = lo.shape[-2]
-    pre_lo, pre_hi, suf_lo, suf_hi = _prefix_suffix(lo, hi)
-    pre, suf = pre_hi - pre_lo, suf_hi - suf_lo
-    return (_surface_area(pre[..., cuts - 1, :] + 2.0 * pad) * cuts
-            + _surface_area(suf[..., cuts, :] + 2.0 * pad) * (k - cuts))
+    k = lo.shape[-1]
+    cuts = np.arange(first, k - first + 1)
+    pre_lo, pre_hi, suf_lo, suf_hi = _running_bounds(lo, hi, first)
+    return (_surface_area(pre_hi - pre_lo + 2.0 * pad) * cuts
+            + _surface_area(suf_hi - suf_lo + 2.0 * pad) * (k - cuts))
 
 
-def _volume_cost(lo: np.ndarray, hi: np.ndarray, cuts: np.ndarray, pad: float) -> np.ndarray:
+def _volume_cost(lo: np.ndarray, hi: np.ndarray, first: int, pad: float) -> np.ndarray:
     """Summed volume of the two children's boxes for each cut, (..., c) [m^3] (see
     `_sah_cost`).
 
     Unlike SAH it ignores triangle counts, so it separates parts in space (a track from the
     hull above it) rather than following where the triangles are dense (the road wheels).
     """
-    pre_lo, pre_hi, suf_lo, suf_hi = _prefix_suffix(lo, hi)
-    pre, suf = pre_hi - pre_lo + 2.0 * pad, suf_hi - suf_lo + 2.0 * pad
-    return np.prod(pre[..., cuts - 1, :], axis=-1) + np.prod(suf[..., cuts, :], axis=-1)
+    pre_lo, pre_hi, suf_lo, suf_hi = _running_bounds(lo, hi, first)
+    return _volume(pre_hi - pre_lo + 2.0 * pad) + _volume(suf_hi - suf_lo + 2.0 * pad)
+
+
+def _volume(ext: np.ndarray) -> np.ndarray:
+    """Volume of boxes with (..., 3, c) full extents [m^3] (x * y first, then * z)."""
+    return ext[..., 0, :] * ext[..., 1, :] * ext[..., 2, :]
 
 
 GROUND_HEIGHT = 0.4
@@ -174,12 +199,13 @@ GROUND_HEIGHT = 0.4
 
 
 def _footprint(ext: np.ndarray, zmin: np.ndarray) -> np.ndarray:
-    """`_ground_cost` of boxes with (..., 3) full extents [m] and lowest points `zmin` [m]."""
-    return np.where(zmin < GROUND_HEIGHT, ext[..., 0] * ext[..., 1], 0.0) \
-        + 1e-3 * np.prod(ext, axis=-1)
+    """`_ground_cost` of boxes with (..., 3, c) full extents [m] and lowest points `zmin`
+    (..., c) [m]."""
+    area = ext[..., 0, :] * ext[..., 1, :]
+    return np.where(zmin < GROUND_HEIGHT, area, 0.0) + 1e-3 * (area * ext[..., 2, :])
 
 
-def _ground_cost(lo: np.ndarray, hi: np.ndarray, cuts: np.ndarray, pad: float) -> np.ndarray:
+def _ground_cost(lo: np.ndarray, hi: np.ndarray, first: int, pad: float) -> np.ndarray:
     """Ground footprint of the children's boxes that reach grass height, per cut, (..., c)
     [m^2] (arguments as `_sah_cost`).
 
@@ -188,11 +214,9 @@ def _ground_cost(lo: np.ndarray, hi: np.ndarray, cuts: np.ndarray, pad: float) -
     stay above the grass (turret, barrel). Grass collision only sees the low boxes, so this
     separates the running gear from the hull above it as early as possible.
     """
-    pre_lo, pre_hi, suf_lo, suf_hi = _prefix_suffix(lo, hi)
-    pre = pre_hi - pre_lo + 2.0 * pad
-    suf = suf_hi - suf_lo + 2.0 * pad
-    return (_footprint(pre[..., cuts - 1, :], pre_lo[..., cuts - 1, 2])
-            + _footprint(suf[..., cuts, :], suf_lo[..., cuts, 2]))
+    pre_lo, pre_hi, suf_lo, suf_hi = _running_bounds(lo, hi, first)
+    return (_footprint(pre_hi - pre_lo + 2.0 * pad, pre_lo[..., 2, :])
+            + _footprint(suf_hi - suf_lo + 2.0 * pad, suf_lo[..., 2, :]))
 
 
 LOOKAHEAD_DEPTH = 3
@@ -202,60 +226,65 @@ LOOKAHEAD_DEPTH = 3
 class _Lookahead:
     """One look-ahead node's triangles, with what every candidate child reuses.
 
-    A child is a subset of the node's triangles, given as node-local indices in the child's
-    order. Its stable sort along each box axis (what `np.argsort(..., kind='stable')` of the
-    child's own projections gives) comes from the node's sorted order in linear time: the
-    members in the node's order, re-sorted by child position only within runs of equal
-    values. That holds when the child's projections equal the node's (the same rows of the
-    same matrix product), which is checked; otherwise the child is sorted anew.
+    The candidates cut the node's triangles, in some order, into a first child (the first c)
+    and a second one (the rest). Each child's best one-level split needs its triangles in the
+    stable sort order of its own centroid projections along each box axis. Those come from
+    the node's sorted order in linear time: the node's order along axis a, with equal
+    projections put in candidate order, filtered to the child's members, is exactly the
+    child's stable sort (equal values keep the child's order, which is the candidate order).
+    That holds when the child's projections equal the node's (the same rows of the same
+    matrix product), which is checked for every child; otherwise the child is sorted anew.
     """
 
     def __init__(self, tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray, pad: float):
-        self.tris, self.centroids, self.axes, self.pad = tris, centroids, axes, pad
-        self.lo, self.hi = tris.min(axis=1), tris.max(axis=1)
+        self.centroids, self.axes, self.pad = centroids, axes, pad
+        lo, hi = _vertex_bounds(tris)
+        self.bounds = np.ascontiguousarray(np.concatenate([lo, hi], axis=1).T)   # (6, k)
         self.proj = centroids @ axes.T
-        self.order = np.argsort(self.proj, axis=0, kind='stable').T
-        sorted_proj = np.take_along_axis(self.proj.T, self.order, axis=1)
-        self.runs = np.zeros(self.order.shape, dtype=np.int64)
-        np.cumsum(sorted_proj[:, 1:] != sorted_proj[:, :-1], axis=1, out=self.runs[:, 1:])
+        proj_t = np.ascontiguousarray(self.proj.T)
+        self.sorted = np.argsort(proj_t, axis=1, kind='stable')
+        values = np.take_along_axis(proj_t, self.sorted, axis=1)
+        self.runs = np.zeros(self.sorted.shape, dtype=np.int64)
+        np.cumsum(values[:, 1:] != values[:, :-1], axis=1, out=self.runs[:, 1:])
 
-    def _child_orders(self, child: np.ndarray) -> np.ndarray:
-        """(3, c) stable sort orders of the child's centroids along the box axes."""
-        c = len(child)
-        proj = self.centroids[child] @ self.axes.T
-        if not np.array_equal(proj, self.proj[child]):
-            return np.argsort(proj, axis=0, kind='stable').T
-        position = np.full(len(self.proj), -1, dtype=np.int64)
-        position[child] = np.arange(c)
-        out = np.empty((3, c), dtype=np.int64)
-        for a in range(3):
-            pos = position[self.order[a]]
-            keep = pos >= 0
-            members, runs = pos[keep], self.runs[a][keep]
-            if np.all(runs[1:] != runs[:-1]):
-                out[a] = members
-            else:                       # ties: by child position within each run of equals
-                out[a] = np.sort(runs * c + members) % c
+    def sequences(self, order: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per box axis: the node's bounds (6, k) sorted along the axis, equal projections in
+        the order of `order`, and each of those triangles' position in `order` (k,)."""
+        k = len(order)
+        position = np.empty(k, dtype=np.int64)
+        position[order] = np.arange(k)
+        out = []
+        for sort, runs in zip(self.sorted, self.runs):
+            pos = position[sort]
+            if runs[-1] < k - 1:                        # ties: by position in `order`
+                resort = np.argsort(runs * k + pos)
+                sort, pos = sort[resort], pos[resort]
+            out.append((self.bounds[:, sort], pos))
         return out
 
     def node_cost(self, child: np.ndarray) -> float:
         """`_ground_cost` of one box around the child's triangles (no split)."""
         if not len(child):
             return 0.0
-        lo, hi = self.lo[child].min(axis=0), self.hi[child].max(axis=0)
+        lo, hi = self.bounds[:3, child].min(axis=1), self.bounds[3:, child].max(axis=1)
         ext = hi - lo + 2.0 * self.pad
         return float((ext[0] * ext[1] if lo[2] < GROUND_HEIGHT else 0.0)
                      + 1e-3 * np.prod(ext))
 
-    def best_cost(self, child: np.ndarray) -> float:
-        """Lowest `_ground_cost` over the one-level splits of the child."""
+    def best_cost(self, child: np.ndarray, sequences: list, cut: int, first_child: bool) -> float:
+        """Lowest `_ground_cost` over the one-level splits of a child: `child` lists its
+        triangles, the first `cut` of the candidate's order (`first_child`) or the rest."""
         k = len(child)
         first = max(1, min(k // 2, math.ceil(BALANCE * k)))
         if k < 2 or first > k - first:
             return self.node_cost(child)
-        members = child[self._child_orders(child)]
-        cuts = np.arange(first, k - first + 1)
-        return float(_ground_cost(self.lo[members], self.hi[members], cuts, self.pad).min())
+        proj = self.centroids[child] @ self.axes.T
+        if np.array_equal(proj, self.proj[child]):
+            rows = [bounds[:, (pos < cut) == first_child] for bounds, pos in sequences]
+        else:
+            rows = [self.bounds[:, child[order]]
+                    for order in np.argsort(proj, axis=0, kind='stable').T]
+        return float(min(_ground_cost(r[:3], r[3:], first, self.pad).min() for r in rows))
 
 
 def _ground_lookahead(tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray,
@@ -281,10 +310,12 @@ def _ground_lookahead(tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray,
         candidates.append((np.concatenate([np.flatnonzero(low), np.flatnonzero(~low)]),
                            int(low.sum())))
     node = _Lookahead(tris, centroids, axes, pad)
-    best, best_cost = candidates[0], np.inf
+    best, best_cost, seq_of = candidates[0], np.inf, (None, None)
     for order, c in candidates:
+        if seq_of[0] is not order:
+            seq_of = (order, node.sequences(order))
         lo, hi = order[:c], order[c:]
-        cost = (node.best_cost(lo) + node.best_cost(hi)
+        cost = (node.best_cost(lo, seq_of[1], c, True) + node.best_cost(hi, seq_of[1], c, False)
                 + 0.5 * (node.node_cost(lo) + node.node_cost(hi)))
         if cost < best_cost - 1e-12:
             best, best_cost = (order, c), cost
@@ -314,14 +345,14 @@ def _split_orders(tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray,
     rows = np.arange(m)
     by_length = np.take_along_axis(axes, np.argsort(-half, axis=1, kind='stable')[:, :, None],
                                    axis=1)
-    proj = centroids @ np.swapaxes(by_length, 1, 2)
-    spread = np.ptp(proj, axis=1) > 1e-12 * (1.0 + np.abs(proj).max(axis=1))
+    proj = np.ascontiguousarray(np.swapaxes(centroids @ np.swapaxes(by_length, 1, 2), 1, 2))
+    spread = proj.max(axis=2) - proj.min(axis=2) > 1e-12 * (1.0 + np.abs(proj).max(axis=2))
     perm = np.broadcast_to(np.arange(k), (m, k)).copy()
     mid = np.full(m, k // 2, dtype=np.int64)
     live = np.flatnonzero(spread.any(axis=1))
     if not len(live):
         return perm, mid
-    orders = np.argsort(np.swapaxes(proj, 1, 2), axis=-1, kind='stable')   # (m, 3, k)
+    orders = np.argsort(proj, axis=-1, kind='stable')                        # (m, 3, k)
     if split == 'median':
         perm[live] = orders[live, np.argmax(spread[live], axis=1)]
         return perm, mid
@@ -333,14 +364,14 @@ def _split_orders(tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray,
                                                 orders[j][spread[j]], cuts, pad)
         return perm, mid
     if split == 'ground':
-        lo, hi = tris.min(axis=2), tris.max(axis=2)
+        lo, hi = _vertex_bounds(tris)
         cost_fn = _ground_cost
     else:
-        local = tris @ np.swapaxes(axes, 1, 2)[:, None]
-        lo, hi = local.min(axis=2), local.max(axis=2)
+        lo, hi = _vertex_bounds(tris @ np.swapaxes(axes, 1, 2)[:, None])
         cost_fn = _volume_cost if split == 'volume' else _sah_cost
-    at = rows[:, None, None], orders
-    cost = np.where(spread[:, :, None], cost_fn(lo[at], hi[at], cuts, pad), np.inf)
+    lo, hi = np.swapaxes(lo, 1, 2), np.swapaxes(hi, 1, 2)                   # (m, 3, k)
+    at = rows[:, None, None, None], np.arange(3)[:, None], orders[:, :, None, :]
+    cost = np.where(spread[:, :, None], cost_fn(lo[at], hi[at], first, pad), np.inf)
     near = cost <= cost.min(axis=(1, 2))[:, None, None] * (1.0 + 1e-6)
     rank = np.arange(3)[:, None] * (k + 1.0) + np.abs(cuts - 0.5 * k)[None, :]
     pick = np.argmin(np.where(near, rank, np.inf).reshape(m, -1), axis=1)
