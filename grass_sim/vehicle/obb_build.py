@@ -262,29 +262,33 @@ class _Lookahead:
             out.append((self.bounds[:, sort], pos))
         return out
 
-    def node_cost(self, child: np.ndarray) -> float:
-        """`_ground_cost` of one box around the child's triangles (no split)."""
-        if not len(child):
-            return 0.0
-        lo, hi = self.bounds[:3, child].min(axis=1), self.bounds[3:, child].max(axis=1)
+    def _node_cost(self, rows: np.ndarray) -> float:
+        """`_ground_cost` of one box around triangles with (6, n) bounds (no split)."""
+        lo, hi = rows[:3].min(axis=1), rows[3:].max(axis=1)
         ext = hi - lo + 2.0 * self.pad
         return float((ext[0] * ext[1] if lo[2] < GROUND_HEIGHT else 0.0)
                      + 1e-3 * np.prod(ext))
 
-    def best_cost(self, child: np.ndarray, sequences: list, cut: int, first_child: bool) -> float:
-        """Lowest `_ground_cost` over the one-level splits of a child: `child` lists its
-        triangles, the first `cut` of the candidate's order (`first_child`) or the rest."""
+    def child_costs(self, child: np.ndarray, sequences: list, cut: int,
+                    first_child: bool) -> tuple[float, float]:
+        """`_ground_cost` of one box around a child, and the lowest over its one-level splits.
+
+        `child` lists the child's triangles: the first `cut` of the candidate's order
+        (`first_child`) or the rest; `sequences` is `sequences(order)`.
+        """
         k = len(child)
         first = max(1, min(k // 2, math.ceil(BALANCE * k)))
         if k < 2 or first > k - first:
-            return self.node_cost(child)
+            node = self._node_cost(self.bounds[:, child])
+            return node, node
         proj = self.centroids[child] @ self.axes.T
         if np.array_equal(proj, self.proj[child]):
             rows = [bounds[:, (pos < cut) == first_child] for bounds, pos in sequences]
         else:
             rows = [self.bounds[:, child[order]]
                     for order in np.argsort(proj, axis=0, kind='stable').T]
-        return float(min(_ground_cost(r[:3], r[3:], first, self.pad).min() for r in rows))
+        best = min(_ground_cost(r[:3], r[3:], first, self.pad).min() for r in rows)
+        return self._node_cost(rows[0]), float(best)
 
 
 def _ground_lookahead(tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray,
@@ -314,9 +318,9 @@ def _ground_lookahead(tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray,
     for order, c in candidates:
         if seq_of[0] is not order:
             seq_of = (order, node.sequences(order))
-        lo, hi = order[:c], order[c:]
-        cost = (node.best_cost(lo, seq_of[1], c, True) + node.best_cost(hi, seq_of[1], c, False)
-                + 0.5 * (node.node_cost(lo) + node.node_cost(hi)))
+        (box_lo, best_lo), (box_hi, best_hi) = (node.child_costs(order[:c], seq_of[1], c, True),
+                                                node.child_costs(order[c:], seq_of[1], c, False))
+        cost = best_lo + best_hi + 0.5 * (box_lo + box_hi)
         if cost < best_cost - 1e-12:
             best, best_cost = (order, c), cost
     return best
