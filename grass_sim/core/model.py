@@ -55,20 +55,23 @@ def with_terminal(arrays: ObbTreeArrays, terminal: np.ndarray, device: str) -> O
 
 
 _TREES: dict[tuple, tuple] = {}
-"""Loaded meshes and their trees by (source, scale, offset, leaf size): several vehicles with
-the same mesh, or a second Simulation in one process, build the tree once."""
+"""Loaded built-in meshes and their trees by (source, scale, offset, leaf size): several
+vehicles with the same mesh, or a second Simulation in one process, build the tree once. Mesh
+files go through `vehicle.tree_cache` (this process, keyed by the file's content, and disk)."""
 
 
 def _mesh_and_tree(spec: VehicleSpec) -> tuple:
     scale = tuple(spec.scale) if np.ndim(spec.scale) else (spec.scale,) * 3
+    if not str(spec.mesh).startswith('builtin:'):
+        from grass_sim.vehicle.tree_cache import file_mesh_and_tree
+
+        return file_mesh_and_tree(spec.mesh, scale=scale, offset=tuple(spec.offset),
+                                  leaf_size=spec.leaf_size)
     key = (str(spec.mesh), scale, tuple(spec.offset), spec.leaf_size)
-    if str(spec.mesh).startswith('builtin:') and key in _TREES:
-        return _TREES[key]
-    mesh = load_vehicle_mesh(spec.mesh, scale=scale, offset=tuple(spec.offset))
-    tree = ObbTree.build(mesh.vertices, mesh.faces, leaf_size=spec.leaf_size)
-    if str(spec.mesh).startswith('builtin:'):     # files may change on disk: load them anew
-        _TREES[key] = (mesh, tree)
-    return mesh, tree
+    if key not in _TREES:
+        mesh = load_vehicle_mesh(spec.mesh, scale=scale, offset=tuple(spec.offset))
+        _TREES[key] = (mesh, ObbTree.build(mesh.vertices, mesh.faces, leaf_size=spec.leaf_size))
+    return _TREES[key]
 
 
 def _vehicle_model(spec: VehicleSpec, device: str) -> VehicleModel:
