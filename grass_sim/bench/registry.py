@@ -21,6 +21,7 @@ SCENARIOS: dict[str, Callable[[str, bool], list[dict]]] = {}
 SCENARIO_MODULES: tuple[str, ...] = (
     'grass_sim.bench.default', 'grass_sim.bench.replay', 'grass_sim.bench.lod',
     'grass_sim.bench.recovery',
+    'grass_sim.bench.obb_build',
     'grass_sim.ros.bench', 'grass_sim.ros.bench_load')
 """Modules that register their scenarios when imported, in the order they run."""
 
