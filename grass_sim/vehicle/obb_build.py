@@ -246,6 +246,7 @@ class _Lookahead:
         values = np.take_along_axis(proj_t, self.sorted, axis=1)
         self.runs = np.zeros(self.sorted.shape, dtype=np.int64)
         np.cumsum(values[:, 1:] != values[:, :-1], axis=1, out=self.runs[:, 1:])
+        self.scratch = self.out = None
 
     def sequences(self, order: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per box axis: the node's bounds (6, k) sorted along the axis, equal projections in
@@ -264,10 +265,7 @@ class _Lookahead:
 
     def _node_cost(self, rows: np.ndarray) -> float:
         """`_ground_cost` of one box around triangles with (6, n) bounds (no split)."""
-        lo, hi = rows[:3].min(axis=1), rows[3:].max(axis=1)
-        ext = hi - lo + 2.0 * self.pad
-        return float((ext[0] * ext[1] if lo[2] < GROUND_HEIGHT else 0.0)
-                     + 1e-3 * np.prod(ext))
+        return self._box_cost(rows[:3].min(axis=1), rows[3:].max(axis=1))
 
     def child_costs(self, child: np.ndarray, sequences: list, cut: int,
                     first_child: bool) -> tuple[float, float]:
@@ -289,6 +287,68 @@ class _Lookahead:
                     for order in np.argsort(proj, axis=0, kind='stable').T]
         best = min(_ground_cost(r[:3], r[3:], first, self.pad).min() for r in rows)
         return self._node_cost(rows[0]), float(best)
+
+
+    def prepare(self, order: np.ndarray) -> dict:
+        """What every cut of the candidate order `order` reuses: `sequences(order)` (also as
+        Warp arrays for `child_split_costs`), the triangles' centroids and projections in
+        that order, and the running bounds of its prefixes and suffixes."""
+        import warp as wp
+
+        seqs = self.sequences(order)
+        ordered = self.bounds[:, order]
+        lo, hi = ordered[:3], ordered[3:]
+        return {'order': order, 'sequences': seqs,
+                'bounds': wp.array(np.stack([b for b, _ in seqs]), dtype=wp.float64,
+                                   device='cpu'),
+                'pos': wp.array(np.stack([q for _, q in seqs]), dtype=wp.int64, device='cpu'),
+                'centroids': self.centroids[order], 'proj': self.proj[order],
+                'pre': (np.minimum.accumulate(lo, axis=1), np.maximum.accumulate(hi, axis=1)),
+                'suf': (np.minimum.accumulate(lo[:, ::-1], axis=1)[:, ::-1],
+                        np.maximum.accumulate(hi[:, ::-1], axis=1)[:, ::-1])}
+
+    def candidate_costs(self, prep: dict, cut: int) -> tuple[list, list]:
+        """For the cut of `prep`'s order after `cut` triangles: the box cost of each child and
+        its best one-level split cost (as `child_costs`), computed by the `obb_split` kernel
+        for children whose projections equal the node's."""
+        import warp as wp
+
+        from grass_sim.kernels.obb_split import child_split_costs
+
+        order = prep['order']
+        k = len(order)
+        (pre_lo, pre_hi), (suf_lo, suf_hi) = prep['pre'], prep['suf']
+        boxes = [self._box_cost(pre_lo[:, cut - 1], pre_hi[:, cut - 1]),
+                 self._box_cost(suf_lo[:, cut], suf_hi[:, cut])]
+        parts = (slice(0, cut), slice(cut, k))
+        firsts = [max(1, min(n // 2, math.ceil(BALANCE * n))) for n in (cut, k - cut)]
+        splits = [n >= 2 and f <= n - f for n, f in zip((cut, k - cut), firsts)]
+        exact = [ok and np.array_equal(prep['centroids'][part] @ self.axes.T, prep['proj'][part])
+                 for ok, part in zip(splits, parts)]
+        if any(exact):
+            if self.scratch is None or self.scratch.shape[1] < k + 1:
+                self.scratch = wp.zeros((6, k + 1), dtype=wp.float64, device='cpu')
+                self.out = wp.zeros(6, dtype=wp.float64, device='cpu')
+            wp.launch(child_split_costs, dim=6, device='cpu',
+                      inputs=[prep['bounds'], prep['pos'], cut, firsts[0], firsts[1],
+                              2.0 * self.pad, GROUND_HEIGHT, self.scratch, self.out])
+            out = self.out.numpy().copy()
+        best = []
+        for child, part in enumerate(parts):
+            if not splits[child]:
+                best.append(boxes[child])
+            elif exact[child]:
+                best.append(float(out[3 * child:3 * child + 3].min()))
+            else:
+                best.append(self.child_costs(order[part], prep['sequences'], cut,
+                                             child == 0)[1])
+        return boxes, best
+
+    def _box_cost(self, lo: np.ndarray, hi: np.ndarray) -> float:
+        """`_ground_cost` of the box [lo, hi] (3,) [m] grown by the pad (no split)."""
+        ext = hi - lo + 2.0 * self.pad
+        return float((ext[0] * ext[1] if lo[2] < GROUND_HEIGHT else 0.0)
+                     + 1e-3 * np.prod(ext))
 
 
 def _ground_lookahead(tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray,
@@ -314,12 +374,11 @@ def _ground_lookahead(tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray,
         candidates.append((np.concatenate([np.flatnonzero(low), np.flatnonzero(~low)]),
                            int(low.sum())))
     node = _Lookahead(tris, centroids, axes, pad)
-    best, best_cost, seq_of = candidates[0], np.inf, (None, None)
+    best, best_cost, prep = candidates[0], np.inf, {'order': None}
     for order, c in candidates:
-        if seq_of[0] is not order:
-            seq_of = (order, node.sequences(order))
-        (box_lo, best_lo), (box_hi, best_hi) = (node.child_costs(order[:c], seq_of[1], c, True),
-                                                node.child_costs(order[c:], seq_of[1], c, False))
+        if prep['order'] is not order:
+            prep = node.prepare(order)
+        (box_lo, box_hi), (best_lo, best_hi) = node.candidate_costs(prep, c)
         cost = best_lo + best_hi + 0.5 * (box_lo + box_hi)
         if cost < best_cost - 1e-12:
             best, best_cost = (order, c), cost
