@@ -27,76 +27,55 @@ def footprint(lo0: wp.float64, lo1: wp.float64, lo2: wp.float64, hi0: wp.float64
     area = ex * ey
     volume = area * ez
     small = wp.float64(0.001) * volume
-    low = wp.float64(0.0)
-    if lo2 < ground:
-        low = area
-    return low + small
+    return wp.where(lo2 < ground, area, wp.float64(0.0)) + small
 
 
 @wp.kernel
 def child_split_costs(bounds: wp.array3d(dtype=wp.float64), pos: wp.array2d(dtype=wp.int64),
                       cut: wp.int64, first0: wp.int64, first1: wp.int64, pad2: wp.float64,
-                      ground: wp.float64, scratch: wp.array2d(dtype=wp.float64),
-                      out: wp.array(dtype=wp.float64)):
-    """Six threads: (child, axis) for child 0 (triangles at candidate positions < `cut`) and
-    child 1 (the rest), axis 0..2. `bounds[a]` (6, k): per-triangle min x, y, z and max x, y, z
-    [m] in the child's stable sort order along axis a (members of either child interleaved),
-    `pos[a]` their positions in the candidate order. out[tid] = the lowest cost over the cuts
-    first .. n - first of the child's n triangles (first0, first1): footprint of the first
-    part's box plus that of the second's."""
-    tid = wp.tid()
-    child = tid // 3
-    a = tid % 3
+                      ground: wp.float64, box: wp.array3d(dtype=wp.float64),
+                      count: wp.array2d(dtype=wp.int64), scratch: wp.array3d(dtype=wp.float64),
+                      out: wp.array2d(dtype=wp.float64)):
+    """Three threads, one per box axis a. `bounds[a]` (6, k): per-triangle min x, y, z and
+    max x, y, z [m] in the stable sort order along axis a, `pos[a]` their positions in the
+    candidate order: child 0 holds positions < `cut`, child 1 the rest. out[a, c] = the lowest
+    cost over the cuts first_c .. n_c - first_c of child c's n_c triangles (first0, first1):
+    the footprint of the first part's box plus that of the second's. `box` (3, 2, 6),
+    `count` (3, 2) and `scratch` (3, 2, k + 1) are work space."""
+    a = wp.tid()
     k = bounds.shape[2]
-    n = cut
-    if child == 1:
-        n = wp.int64(k) - cut
-    first = first0
-    if child == 1:
-        first = first1
     inf = wp.float64(1.0e300) * wp.float64(1.0e300)
-    lo0 = inf
-    lo1 = inf
-    lo2 = inf
-    hi0 = -inf
-    hi1 = -inf
-    hi2 = -inf
-    j = wp.int64(0)
-    for q in range(k):
-        member = pos[a, q] < cut
-        if child == 1:
-            member = not member
-        if member:
-            lo0 = wp.min(lo0, bounds[a, 0, q])
-            lo1 = wp.min(lo1, bounds[a, 1, q])
-            lo2 = wp.min(lo2, bounds[a, 2, q])
-            hi0 = wp.max(hi0, bounds[a, 3, q])
-            hi1 = wp.max(hi1, bounds[a, 4, q])
-            hi2 = wp.max(hi2, bounds[a, 5, q])
-            j = j + wp.int64(1)
-            if j >= first and j <= n - first:
-                scratch[tid, j] = footprint(lo0, lo1, lo2, hi0, hi1, hi2, pad2, ground)
-    lo0 = inf
-    lo1 = inf
-    lo2 = inf
-    hi0 = -inf
-    hi1 = -inf
-    hi2 = -inf
-    best = inf
-    for r in range(k):
+    for c in range(2):
+        for i in range(3):
+            box[a, c, i] = inf
+            box[a, c, 3 + i] = -inf
+        count[a, c] = wp.int64(0)
+        out[a, c] = inf
+    for q in range(k):                           # prefixes
+        c = wp.where(pos[a, q] < cut, 0, 1)
+        for i in range(3):
+            box[a, c, i] = wp.min(box[a, c, i], bounds[a, i, q])
+            box[a, c, 3 + i] = wp.max(box[a, c, 3 + i], bounds[a, 3 + i, q])
+        j = count[a, c] + wp.int64(1)
+        count[a, c] = j
+        scratch[a, c, j] = footprint(box[a, c, 0], box[a, c, 1], box[a, c, 2], box[a, c, 3],
+                                     box[a, c, 4], box[a, c, 5], pad2, ground)
+    for c in range(2):
+        for i in range(3):
+            box[a, c, i] = inf
+            box[a, c, 3 + i] = -inf
+    for r in range(k):                           # suffixes, and the cost of each cut
         q = k - 1 - r
-        member = pos[a, q] < cut
-        if child == 1:
-            member = not member
-        if member:
-            lo0 = wp.min(lo0, bounds[a, 0, q])
-            lo1 = wp.min(lo1, bounds[a, 1, q])
-            lo2 = wp.min(lo2, bounds[a, 2, q])
-            hi0 = wp.max(hi0, bounds[a, 3, q])
-            hi1 = wp.max(hi1, bounds[a, 4, q])
-            hi2 = wp.max(hi2, bounds[a, 5, q])
-            j = j - wp.int64(1)
-            if j >= first and j <= n - first:
-                cost = scratch[tid, j] + footprint(lo0, lo1, lo2, hi0, hi1, hi2, pad2, ground)
-                best = wp.min(best, cost)
-    out[tid] = best
+        c = wp.where(pos[a, q] < cut, 0, 1)
+        for i in range(3):
+            box[a, c, i] = wp.min(box[a, c, i], bounds[a, i, q])
+            box[a, c, 3 + i] = wp.max(box[a, c, 3 + i], bounds[a, 3 + i, q])
+        j = count[a, c] - wp.int64(1)
+        count[a, c] = j
+        n = wp.where(c == 0, cut, wp.int64(k) - cut)
+        first = wp.where(c == 0, first0, first1)
+        if j >= first and j <= n - first:
+            cost = scratch[a, c, j] + footprint(box[a, c, 0], box[a, c, 1], box[a, c, 2],
+                                                box[a, c, 3], box[a, c, 4], box[a, c, 5],
+                                                pad2, ground)
+            out[a, c] = wp.min(out[a, c], cost)

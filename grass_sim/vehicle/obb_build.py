@@ -38,6 +38,7 @@ orders derived from the parent's in linear time instead of sorting each candidat
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 import logging
 import math
 
@@ -246,7 +247,7 @@ class _Lookahead:
         values = np.take_along_axis(proj_t, self.sorted, axis=1)
         self.runs = np.zeros(self.sorted.shape, dtype=np.int64)
         np.cumsum(values[:, 1:] != values[:, :-1], axis=1, out=self.runs[:, 1:])
-        self.scratch = self.out = None
+        self.work = None
 
     def sequences(self, order: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per box axis: the node's bounds (6, k) sorted along the axis, equal projections in
@@ -307,10 +308,19 @@ class _Lookahead:
                 'suf': (np.minimum.accumulate(lo[:, ::-1], axis=1)[:, ::-1],
                         np.maximum.accumulate(hi[:, ::-1], axis=1)[:, ::-1])}
 
-    def candidate_costs(self, prep: dict, cut: int) -> tuple[list, list]:
+    def exact_parts(self, prep: dict, cut: int) -> list[bool]:
+        """For the cut of `prep`'s order after `cut` triangles: whether each child's centroid
+        projections (the matrix product a node-by-node build computes for it) equal the
+        node's rows, so that the sequences of `prep` hold the child's sort orders."""
+        parts = (slice(0, cut), slice(cut, len(prep['order'])))
+        return [np.array_equal(prep['centroids'][part] @ self.axes.T, prep['proj'][part])
+                for part in parts]
+
+    def candidate_costs(self, prep: dict, cut: int, exact) -> tuple[list, list]:
         """For the cut of `prep`'s order after `cut` triangles: the box cost of each child and
         its best one-level split cost (as `child_costs`), computed by the `obb_split` kernel
-        for children whose projections equal the node's."""
+        for children whose projections equal the node's (`exact`: `exact_parts`, or a
+        future of it, computed on another thread while the kernel runs)."""
         import warp as wp
 
         from grass_sim.kernels.obb_split import child_split_costs
@@ -323,22 +333,23 @@ class _Lookahead:
         parts = (slice(0, cut), slice(cut, k))
         firsts = [max(1, min(n // 2, math.ceil(BALANCE * n))) for n in (cut, k - cut)]
         splits = [n >= 2 and f <= n - f for n, f in zip((cut, k - cut), firsts)]
-        exact = [ok and np.array_equal(prep['centroids'][part] @ self.axes.T, prep['proj'][part])
-                 for ok, part in zip(splits, parts)]
-        if any(exact):
-            if self.scratch is None or self.scratch.shape[1] < k + 1:
-                self.scratch = wp.zeros((6, k + 1), dtype=wp.float64, device='cpu')
-                self.out = wp.zeros(6, dtype=wp.float64, device='cpu')
-            wp.launch(child_split_costs, dim=6, device='cpu',
+        if any(splits):
+            if self.work is None or self.work[2].shape[2] < k + 1:
+                self.work = (wp.zeros((3, 2, 6), dtype=wp.float64, device='cpu'),
+                             wp.zeros((3, 2), dtype=wp.int64, device='cpu'),
+                             wp.zeros((3, 2, k + 1), dtype=wp.float64, device='cpu'),
+                             wp.zeros((3, 2), dtype=wp.float64, device='cpu'))
+            wp.launch(child_split_costs, dim=3, device='cpu',
                       inputs=[prep['bounds'], prep['pos'], cut, firsts[0], firsts[1],
-                              2.0 * self.pad, GROUND_HEIGHT, self.scratch, self.out])
-            out = self.out.numpy().copy()
+                              2.0 * self.pad, GROUND_HEIGHT, *self.work])
+            out = self.work[3].numpy().T.copy()
+        exact = exact.result() if hasattr(exact, 'result') else exact
         best = []
         for child, part in enumerate(parts):
             if not splits[child]:
                 best.append(boxes[child])
             elif exact[child]:
-                best.append(float(out[3 * child:3 * child + 3].min()))
+                best.append(float(out[child].min()))
             else:
                 best.append(self.child_costs(order[part], prep['sequences'], cut,
                                              child == 0)[1])
@@ -374,14 +385,17 @@ def _ground_lookahead(tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray,
         candidates.append((np.concatenate([np.flatnonzero(low), np.flatnonzero(~low)]),
                            int(low.sum())))
     node = _Lookahead(tris, centroids, axes, pad)
-    best, best_cost, prep = candidates[0], np.inf, {'order': None}
-    for order, c in candidates:
-        if prep['order'] is not order:
-            prep = node.prepare(order)
-        (box_lo, box_hi), (best_lo, best_hi) = node.candidate_costs(prep, c)
-        cost = best_lo + best_hi + 0.5 * (box_lo + box_hi)
-        if cost < best_cost - 1e-12:
-            best, best_cost = (order, c), cost
+    best, best_cost, prep, checks = candidates[0], np.inf, {'order': None}, {}
+    with ThreadPoolExecutor(max_workers=1) as pool:   # NumPy checks beside the kernel
+        for i, (order, c) in enumerate(candidates):
+            if prep['order'] is not order:
+                prep = node.prepare(order)
+                checks = {j: pool.submit(node.exact_parts, prep, cj)
+                          for j, (o, cj) in enumerate(candidates) if o is order}
+            (box_lo, box_hi), (best_lo, best_hi) = node.candidate_costs(prep, c, checks[i])
+            cost = best_lo + best_hi + 0.5 * (box_lo + box_hi)
+            if cost < best_cost - 1e-12:
+                best, best_cost = (order, c), cost
     return best
 
 
