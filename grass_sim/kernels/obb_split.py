@@ -30,6 +30,26 @@ def footprint(lo0: wp.float64, lo1: wp.float64, lo2: wp.float64, hi0: wp.float64
     return wp.where(lo2 < ground, area, wp.float64(0.0)) + small
 
 
+@wp.func
+def sweep_step(bounds: wp.array3d(dtype=wp.float64), a: int, q: int, c: int,
+               box: wp.array3d(dtype=wp.float64)):
+    """Grow child c's running box (box[a, c]: min x, y, z, max x, y, z [m]) by triangle q."""
+    box[a, c, 0] = wp.min(box[a, c, 0], bounds[a, 0, q])
+    box[a, c, 1] = wp.min(box[a, c, 1], bounds[a, 1, q])
+    box[a, c, 2] = wp.min(box[a, c, 2], bounds[a, 2, q])
+    box[a, c, 3] = wp.max(box[a, c, 3], bounds[a, 3, q])
+    box[a, c, 4] = wp.max(box[a, c, 4], bounds[a, 4, q])
+    box[a, c, 5] = wp.max(box[a, c, 5], bounds[a, 5, q])
+
+
+@wp.func
+def box_footprint(box: wp.array3d(dtype=wp.float64), a: int, c: int, pad2: wp.float64,
+                  ground: wp.float64) -> wp.float64:
+    """`footprint` of child c's running box."""
+    return footprint(box[a, c, 0], box[a, c, 1], box[a, c, 2], box[a, c, 3], box[a, c, 4],
+                     box[a, c, 5], pad2, ground)
+
+
 @wp.kernel
 def child_split_costs(bounds: wp.array3d(dtype=wp.float64), pos: wp.array2d(dtype=wp.int64),
                       cut: wp.int64, first0: wp.int64, first1: wp.int64, pad2: wp.float64,
@@ -53,29 +73,24 @@ def child_split_costs(bounds: wp.array3d(dtype=wp.float64), pos: wp.array2d(dtyp
         out[a, c] = inf
     for q in range(k):                           # prefixes
         c = wp.where(pos[a, q] < cut, 0, 1)
-        for i in range(3):
-            box[a, c, i] = wp.min(box[a, c, i], bounds[a, i, q])
-            box[a, c, 3 + i] = wp.max(box[a, c, 3 + i], bounds[a, 3 + i, q])
+        sweep_step(bounds, a, q, c, box)
         j = count[a, c] + wp.int64(1)
         count[a, c] = j
-        scratch[a, c, j] = footprint(box[a, c, 0], box[a, c, 1], box[a, c, 2], box[a, c, 3],
-                                     box[a, c, 4], box[a, c, 5], pad2, ground)
+        scratch[a, c, j] = box_footprint(box, a, c, pad2, ground)
     for c in range(2):
         for i in range(3):
             box[a, c, i] = inf
             box[a, c, 3 + i] = -inf
+    n0 = cut
+    n1 = wp.int64(k) - cut
     for r in range(k):                           # suffixes, and the cost of each cut
         q = k - 1 - r
         c = wp.where(pos[a, q] < cut, 0, 1)
-        for i in range(3):
-            box[a, c, i] = wp.min(box[a, c, i], bounds[a, i, q])
-            box[a, c, 3 + i] = wp.max(box[a, c, 3 + i], bounds[a, 3 + i, q])
+        sweep_step(bounds, a, q, c, box)
         j = count[a, c] - wp.int64(1)
         count[a, c] = j
-        n = wp.where(c == 0, cut, wp.int64(k) - cut)
+        n = wp.where(c == 0, n0, n1)
         first = wp.where(c == 0, first0, first1)
         if j >= first and j <= n - first:
-            cost = scratch[a, c, j] + footprint(box[a, c, 0], box[a, c, 1], box[a, c, 2],
-                                                box[a, c, 3], box[a, c, 4], box[a, c, 5],
-                                                pad2, ground)
+            cost = scratch[a, c, j] + box_footprint(box, a, c, pad2, ground)
             out[a, c] = wp.min(out[a, c], cost)
