@@ -402,3 +402,23 @@ def test_lookahead_fallback_when_projections_differ(builtin_meshes, monkeypatch)
     new = ObbTree.build(mesh.vertices, mesh.faces)
     assert new.tri_order.tobytes() == ref.tri_order.tobytes()
     assert new.center.tobytes() == ref.center.tobytes()
+
+
+@pytest.mark.parametrize('pad', [0.0, 1e-4])
+def test_lookahead_kernel_costs_equal_numpy_costs(pad):
+    """The `obb_split` kernel's best split cost of each child equals, bit for bit, the NumPy
+    `_ground_cost` minimum over the child's sorted triangles (the node-by-node build's)."""
+    rng = np.random.default_rng(3)
+    k = 400
+    tris = np.round(rng.normal(size=(k, 3, 3)) * [1.5, 1.0, 0.6] + [0.0, 0.0, 0.5], 2)
+    centroids = tris.mean(axis=1)
+    axes = np.linalg.qr(rng.normal(size=(3, 3)))[0].T
+    node = obb_build._Lookahead(tris, centroids, axes, pad)
+    for order in (np.argsort(centroids[:, 0], kind='stable'), rng.permutation(k)):
+        prep = node.prepare(order)
+        for cut in (100, 173, 200, 300):
+            boxes, best = node.candidate_costs(prep, cut, [True, True])
+            for child, part in ((0, order[:cut]), (1, order[cut:])):
+                ref_best = _best_ground_cost(tris[part], centroids[part], axes, pad)
+                assert best[child] == ref_best            # exact float equality
+                assert boxes[child] == _node_ground_cost(tris[part], pad)
