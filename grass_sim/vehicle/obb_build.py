@@ -32,8 +32,10 @@ triangle count together, as (m, k, ...) stacks. Each stacked NumPy call (matrix 
 reductions, the batched `np.linalg.eigh`, stable sorts) does per node exactly what the per-node
 call did, so the tree is the same bit for bit as a node-by-node build (test_obb_build_fast keeps
 that build as its reference); only the Python overhead per node is gone. The look-ahead nodes
-of `split='ground'` (the top LOOKAHEAD_DEPTH levels) are done one by one, their children's sort
-orders derived from the parent's in linear time instead of sorting each candidate child anew.
+of `split='ground'` (the top LOOKAHEAD_DEPTH levels) are done one by one: their candidate
+children's sort orders come from the node's in linear time instead of sorting each child anew,
+and the sweeps that cost each child's splits run in a host Warp kernel
+(`kernels.obb_split`) doing the same float64 operations in the same order.
 """
 
 from __future__ import annotations
@@ -234,7 +236,9 @@ class _Lookahead:
     projections put in candidate order, filtered to the child's members, is exactly the
     child's stable sort (equal values keep the child's order, which is the candidate order).
     That holds when the child's projections equal the node's (the same rows of the same
-    matrix product), which is checked for every child; otherwise the child is sorted anew.
+    matrix product), which is checked for every child (`exact_parts`, on a worker thread);
+    otherwise the child is sorted anew (`child_costs`). The prefix and suffix sweeps over the
+    sorted children run in the host kernel `kernels.obb_split.child_split_costs`.
     """
 
     def __init__(self, tris: np.ndarray, centroids: np.ndarray, axes: np.ndarray, pad: float):
