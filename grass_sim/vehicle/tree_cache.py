@@ -107,6 +107,7 @@ def tree_key(vertices: np.ndarray, faces: np.ndarray, leaf_size: int, pad: float
 
 
 _FIELDS = tuple(f.name for f in fields(ObbTree))
+_INT_FIELDS = ('left', 'right', 'depth', 'tri_start', 'tri_count', 'tri_order')
 
 
 def _read(path: Path, key: str, vertices: np.ndarray, faces: np.ndarray) -> ObbTree:
@@ -118,10 +119,16 @@ def _read(path: Path, key: str, vertices: np.ndarray, faces: np.ndarray) -> ObbT
     tree = ObbTree(**arrays)
     n, t = tree.node_count, len(faces)
     tris = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]
-    if (tree.triangles.shape != (t, 3, 3) or tree.tri_order.shape != (t,)
+    kinds = {name: (np.int32 if name in _INT_FIELDS else np.float32) for name in _FIELDS}
+    if (any(getattr(tree, name).dtype != kinds[name] for name in _FIELDS)
+            or any(len(getattr(tree, name)) != n for name in _FIELDS[:10])
+            or tree.triangles.shape != (t, 3, 3) or tree.tri_order.shape != (t,)
             or not np.array_equal(np.sort(tree.tri_order), np.arange(t))
             or not np.array_equal(tree.triangles, tris[tree.tri_order].astype(np.float32))
-            or any(len(getattr(tree, name)) != n for name in _FIELDS[:10])):
+            or np.any((tree.left < -1) | (tree.left >= n) | (tree.right < -1)
+                      | (tree.right >= n))
+            or np.any((tree.tri_start < 0) | (tree.tri_count < 1)
+                      | (tree.tri_start + tree.tri_count > t))):
         raise ValueError('its arrays do not match the mesh')
     return tree
 
