@@ -30,67 +30,61 @@ def footprint(lo0: wp.float64, lo1: wp.float64, lo2: wp.float64, hi0: wp.float64
     return wp.where(lo2 < ground, area, wp.float64(0.0)) + small
 
 
-@wp.func
-def sweep_step(bounds: wp.array3d(dtype=wp.float64), a: int, q: int, c: int,
-               box: wp.array3d(dtype=wp.float64)):
-    """Grow child c's running box (box[a, c]: min x, y, z, max x, y, z [m]) by triangle q."""
-    box[a, c, 0] = wp.min(box[a, c, 0], bounds[a, 0, q])
-    box[a, c, 1] = wp.min(box[a, c, 1], bounds[a, 1, q])
-    box[a, c, 2] = wp.min(box[a, c, 2], bounds[a, 2, q])
-    box[a, c, 3] = wp.max(box[a, c, 3], bounds[a, 3, q])
-    box[a, c, 4] = wp.max(box[a, c, 4], bounds[a, 4, q])
-    box[a, c, 5] = wp.max(box[a, c, 5], bounds[a, 5, q])
-
-
-@wp.func
-def box_footprint(box: wp.array3d(dtype=wp.float64), a: int, c: int, pad2: wp.float64,
-                  ground: wp.float64) -> wp.float64:
-    """`footprint` of child c's running box."""
-    return footprint(box[a, c, 0], box[a, c, 1], box[a, c, 2], box[a, c, 3], box[a, c, 4],
-                     box[a, c, 5], pad2, ground)
-
-
 @wp.kernel
 def child_split_costs(bounds: wp.array3d(dtype=wp.float64), pos: wp.array2d(dtype=wp.int64),
                       cut: wp.int64, first0: wp.int64, first1: wp.int64, pad2: wp.float64,
-                      ground: wp.float64, box: wp.array3d(dtype=wp.float64),
-                      count: wp.array2d(dtype=wp.int64), scratch: wp.array3d(dtype=wp.float64),
+                      ground: wp.float64, scratch: wp.array3d(dtype=wp.float64),
                       out: wp.array2d(dtype=wp.float64)):
     """Three threads, one per box axis a. `bounds[a]` (6, k): per-triangle min x, y, z and
     max x, y, z [m] in the stable sort order along axis a, `pos[a]` their positions in the
     candidate order: child 0 holds positions < `cut`, child 1 the rest. out[a, c] = the lowest
     cost over the cuts first_c .. n_c - first_c of child c's n_c triangles (first0, first1):
-    the footprint of the first part's box plus that of the second's. `box` (3, 2, 6),
-    `count` (3, 2) and `scratch` (3, 2, k + 1) are work space."""
+    the footprint of the first part's box plus that of the second's (`scratch` (3, 2, k + 1)
+    holds the first parts' footprints)."""
     a = wp.tid()
     k = bounds.shape[2]
     inf = wp.float64(1.0e300) * wp.float64(1.0e300)
     for c in range(2):
-        for i in range(3):
-            box[a, c, i] = inf
-            box[a, c, 3 + i] = -inf
-        count[a, c] = wp.int64(0)
-        out[a, c] = inf
-    for q in range(k):                           # prefixes
-        c = wp.where(pos[a, q] < cut, 0, 1)
-        sweep_step(bounds, a, q, c, box)
-        j = count[a, c] + wp.int64(1)
-        count[a, c] = j
-        scratch[a, c, j] = box_footprint(box, a, c, pad2, ground)
-    for c in range(2):
-        for i in range(3):
-            box[a, c, i] = inf
-            box[a, c, 3 + i] = -inf
-    n0 = cut
-    n1 = wp.int64(k) - cut
-    for r in range(k):                           # suffixes, and the cost of each cut
-        q = k - 1 - r
-        c = wp.where(pos[a, q] < cut, 0, 1)
-        sweep_step(bounds, a, q, c, box)
-        j = count[a, c] - wp.int64(1)
-        count[a, c] = j
-        n = wp.where(c == 0, n0, n1)
-        first = wp.where(c == 0, first0, first1)
-        if j >= first and j <= n - first:
-            cost = scratch[a, c, j] + box_footprint(box, a, c, pad2, ground)
-            out[a, c] = wp.min(out[a, c], cost)
+        n = cut
+        first = first0
+        if c == 1:
+            n = wp.int64(k) - cut
+            first = first1
+        x0 = inf
+        x1 = inf
+        x2 = inf
+        y0 = -inf
+        y1 = -inf
+        y2 = -inf
+        j = wp.int64(0)
+        for q in range(k):                       # prefixes: the first part's box
+            if (pos[a, q] < cut) == (c == 0):
+                x0 = wp.min(x0, bounds[a, 0, q])
+                x1 = wp.min(x1, bounds[a, 1, q])
+                x2 = wp.min(x2, bounds[a, 2, q])
+                y0 = wp.max(y0, bounds[a, 3, q])
+                y1 = wp.max(y1, bounds[a, 4, q])
+                y2 = wp.max(y2, bounds[a, 5, q])
+                j = j + wp.int64(1)
+                scratch[a, c, j] = footprint(x0, x1, x2, y0, y1, y2, pad2, ground)
+        x0 = inf
+        x1 = inf
+        x2 = inf
+        y0 = -inf
+        y1 = -inf
+        y2 = -inf
+        best = inf
+        for r in range(k):                       # suffixes, and the cost of each cut
+            q = k - 1 - r
+            if (pos[a, q] < cut) == (c == 0):
+                x0 = wp.min(x0, bounds[a, 0, q])
+                x1 = wp.min(x1, bounds[a, 1, q])
+                x2 = wp.min(x2, bounds[a, 2, q])
+                y0 = wp.max(y0, bounds[a, 3, q])
+                y1 = wp.max(y1, bounds[a, 4, q])
+                y2 = wp.max(y2, bounds[a, 5, q])
+                j = j - wp.int64(1)
+                if j >= first and j <= n - first:
+                    cost = scratch[a, c, j] + footprint(x0, x1, x2, y0, y1, y2, pad2, ground)
+                    best = wp.min(best, cost)
+        out[a, c] = best

@@ -338,15 +338,13 @@ class _Lookahead:
         firsts = [max(1, min(n // 2, math.ceil(BALANCE * n))) for n in (cut, k - cut)]
         splits = [n >= 2 and f <= n - f for n, f in zip((cut, k - cut), firsts)]
         if any(splits):
-            if self.work is None or self.work[2].shape[2] < k + 1:
-                self.work = (wp.zeros((3, 2, 6), dtype=wp.float64, device='cpu'),
-                             wp.zeros((3, 2), dtype=wp.int64, device='cpu'),
-                             wp.zeros((3, 2, k + 1), dtype=wp.float64, device='cpu'),
+            if self.work is None or self.work[0].shape[2] < k + 1:
+                self.work = (wp.zeros((3, 2, k + 1), dtype=wp.float64, device='cpu'),
                              wp.zeros((3, 2), dtype=wp.float64, device='cpu'))
             wp.launch(child_split_costs, dim=3, device='cpu',
                       inputs=[prep['bounds'], prep['pos'], cut, firsts[0], firsts[1],
                               2.0 * self.pad, GROUND_HEIGHT, *self.work])
-            out = self.work[3].numpy().T.copy()
+            out = self.work[1].numpy().T.copy()
         exact = exact.result() if hasattr(exact, 'result') else exact
         best = []
         for child, part in enumerate(parts):
