@@ -216,7 +216,7 @@ def test_ctrl_c_exits_cleanly(bag):
         assert 'Ctrl-C stops' in line, line
         time.sleep(0.5)
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=10)
+        _, err = proc.communicate(timeout=60)   # generous: a loaded machine is slow
     finally:
         if proc.poll() is None:
             proc.kill()
