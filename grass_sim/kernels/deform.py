@@ -153,7 +153,7 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
                   near_margin: float, settle_eps: float, moving: wp.array(dtype=wp.int32),
                   gate: wp.array(dtype=wp.int32), use_gate: int, slow: SlowBlades,
                   prof: RecoveryParams, vehicle_load: wp.array(dtype=wp.vec3),
-                  hit_count: wp.array(dtype=wp.int32), blade_area: float):
+                  hit_count: wp.array(dtype=wp.int32), blade_area: float, per_patch: int):
     """Bend reached blades (eqs. 10-13), spring the others back, update lodging.
 
     Reached blades leave with gen = -1 (unreached again), so the next step starts clean.
@@ -182,74 +182,85 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
     A blade springing back whose tip is within settle_eps [m] of its lodged rest pose snaps onto
     it. Every blade whose pose changed marks its patch as moving (`moving[patch] = 1`): a patch
     left unmarked is exactly as it was, and stays so until something touches it.
+
+    per_patch != 0: a thread per listed patch (launch index = listed patch), looping over its
+    blades (CPU: a Warp CPU thread copies every argument of this kernel, about 2 KB, before
+    its first blade, several times the work of a settled blade); 0: a thread per blade (GPU).
+    Every blade's result is its own, so both give the same bits.
     """
-    b = gated_blade(wp.tid() + start, patch_list, blades_per_patch, gate, use_gate)
-    if b < 0:
-        return
-    alpha = step_scalars[SCALAR_SPRING]
-    root = nodes[0, b]
-    g0 = contacts.gen[b]
-    reached = g0 >= 0
-    rest = lodge[b]
-    seg = length[b] / float(segments)
-    travel = contacts.travel_dir[b]
-    if reached:
-        contacts.gen[b] = -1    # the contact ends with this step: no generation leaks on
-        if g0 == 0 and exact == 0:
-            if wp.length_sq(contacts.force[b]) == 0.0:
-                return  # held by a vehicle standing still
-    if not reached:
-        if nodes[segments, b] == root + (float(segments) * seg) * rest:
-            # Settled on its lodged pose: the common case in an active patch.
-            if exact != 0:
-                if press_out(nodes, b, segments, seg, clearance, travel, vehicle_count,
-                             mesh_ids, control, mesh_lo, mesh_hi, near_margin, floors) != 0:
-                    # Pressed without a hit: elastic only (`lodge_after_contact`), its rest
-                    # pose unchanged; `spring_enters` holds it while the vehicle is there.
-                    moving[b // blades_per_patch] = 1
-            return
-    if not reached and exact != 0:
-        if spring_enters(nodes, b, segments, rest, seg, alpha, clearance, travel, vehicle_count,
-                         mesh_ids, control, mesh_lo, mesh_hi, near_margin):
-            # Held down where it lies: springing back would carry it into a vehicle (under a
-            # standing vehicle a pressed blade would otherwise rise and be pressed again). Its
-            # patch stays active, so it springs back once the vehicle has gone.
-            moving[b // blades_per_patch] = 1
-            return
-    base = wp.vec3(0.0, 0.0, 0.0)
-    if reached:
-        base = bend_base(root, nodes[segments, b], contacts.force[b], contacts.num[b], travel,
-                         bend_gain / (stiffness[b] * damaged_stiffness(
-                             b, slow, prof, step_scalars[SCALAR_TIME])))
-    prev = root
-    for k in range(1, segments + 1):
-        v = nodes[k, b]
-        target = v
+    first = wp.tid() + start
+    lanes = int(1)
+    if per_patch != 0:
+        first = first * blades_per_patch
+        lanes = blades_per_patch
+    for lane in range(first, first + lanes):
+        b = gated_blade(lane, patch_list, blades_per_patch, gate, use_gate)
+        if b < 0:
+            continue
+        alpha = step_scalars[SCALAR_SPRING]
+        root = nodes[0, b]
+        g0 = contacts.gen[b]
+        reached = g0 >= 0
+        rest = lodge[b]
+        seg = length[b] / float(segments)
+        travel = contacts.travel_dir[b]
         if reached:
-            s = float(k) / float(segments)
-            target = v + (wm * s * s * s / 6.0 + wa * s * s + wb * s + wc) * base
+            contacts.gen[b] = -1    # the contact ends with this step: no generation leaks on
+            if g0 == 0 and exact == 0:
+                if wp.length_sq(contacts.force[b]) == 0.0:
+                    continue  # held by a vehicle standing still
+        if not reached:
+            if nodes[segments, b] == root + (float(segments) * seg) * rest:
+                # Settled on its lodged pose: the common case in an active patch.
+                if exact != 0:
+                    if press_out(nodes, b, segments, seg, clearance, travel, vehicle_count,
+                                 mesh_ids, control, mesh_lo, mesh_hi, near_margin, floors) != 0:
+                        # Pressed without a hit: elastic only (`lodge_after_contact`), its rest
+                        # pose unchanged; `spring_enters` holds it while the vehicle is there.
+                        moving[b // blades_per_patch] = 1
+                continue
+        if not reached and exact != 0:
+            if spring_enters(nodes, b, segments, rest, seg, alpha, clearance, travel,
+                             vehicle_count, mesh_ids, control, mesh_lo, mesh_hi, near_margin):
+                # Held down where it lies: springing back would carry it into a vehicle (under a
+                # standing vehicle a pressed blade would otherwise rise and be pressed again). Its
+                # patch stays active, so it springs back once the vehicle has gone.
+                moving[b // blades_per_patch] = 1
+                continue
+        base = wp.vec3(0.0, 0.0, 0.0)
+        if reached:
+            base = bend_base(root, nodes[segments, b], contacts.force[b], contacts.num[b], travel,
+                             bend_gain / (stiffness[b] * damaged_stiffness(
+                                 b, slow, prof, step_scalars[SCALAR_TIME])))
+        prev = root
+        for k in range(1, segments + 1):
+            v = nodes[k, b]
+            target = v
+            if reached:
+                s = float(k) / float(segments)
+                target = v + (wm * s * s * s / 6.0 + wa * s * s + wb * s + wc) * base
+            else:
+                target = v + alpha * (root + (float(k) * seg) * rest - v)
+            v = place_vertex(prev, target, seg, clearance, travel)
+            nodes[k, b] = v
+            prev = v
+        flat = int(0)
+        if reached:
+            flat = press_out(nodes, b, segments, seg, clearance, travel, vehicle_count, mesh_ids,
+                             control, mesh_lo, mesh_hi, near_margin, floors)
+        if reached or flat != 0:
+            # Lodging past the yield, per-pass severity, damage (`kernels.recovery`), from the
+            # blade's tip direction after the press-out.
+            lodge[b] = lodge_after_contact(b, g0, wp.normalize(nodes[segments, b] - root),
+                                           rest_dir[b], rest, plasticity, contacts, slow, prof,
+                                           step_scalars[SCALAR_TIME], control, vehicle_load,
+                                           hit_count, blade_area, b // blades_per_patch)
+            moving[b // blades_per_patch] = 1
         else:
-            target = v + alpha * (root + (float(k) * seg) * rest - v)
-        v = place_vertex(prev, target, seg, clearance, travel)
-        nodes[k, b] = v
-        prev = v
-    flat = int(0)
-    if reached:
-        flat = press_out(nodes, b, segments, seg, clearance, travel, vehicle_count, mesh_ids,
-                         control, mesh_lo, mesh_hi, near_margin, floors)
-    if reached or flat != 0:
-        # Lodging past the yield, per-pass severity, damage (`kernels.recovery`), from the
-        # blade's tip direction after the press-out.
-        lodge[b] = lodge_after_contact(b, g0, wp.normalize(nodes[segments, b] - root),
-                                       rest_dir[b], rest, plasticity, contacts, slow, prof,
-                                       step_scalars[SCALAR_TIME], control, vehicle_load,
-                                       hit_count, blade_area, b // blades_per_patch)
-        moving[b // blades_per_patch] = 1
-    else:
-        if wp.length(prev - (root + (float(segments) * seg) * rest)) < settle_eps:
-            for k in range(1, segments + 1):
-                nodes[k, b] = root + (float(k) * seg) * rest
-        moving[b // blades_per_patch] = 1
+            if wp.length(prev - (root + (float(segments) * seg) * rest)) < settle_eps:
+                for k in range(1, segments + 1):
+                    nodes[k, b] = root + (float(k) * seg) * rest
+            moving[b // blades_per_patch] = 1
 
 
 @wp.kernel

@@ -130,9 +130,9 @@ class HostStep:
         near = dilate(contact, reach).ravel() if contact_ids.size else None
         self._moving.zero_()
         sched, pool = self._sched, self._sched.pool
-        inputs = self._deform_inputs(state)
+        inputs = self._deform_inputs(state, per_patch=True)
         far = deque(sched.jobs(deform_blades, np.flatnonzero(active & ~near), 'far', inputs,
-                               2 * sched.threads) if near is not None else [])
+                               2 * sched.threads, per_patch=True) if near is not None else [])
         here, futures = sched.share(self._collide_jobs(state, moving, masks, contact_ids,
                                                        overlap))
         far_done = pool.submit(drain, far) if far and pool is not None else None
@@ -160,7 +160,7 @@ class HostStep:
         # waits long for the other at the end.
         rest = deque(sched.jobs(deform_blades,
                                 np.flatnonzero(active if near is None else active & near),
-                                'near', inputs, 2 * sched.threads))
+                                'near', inputs, 2 * sched.threads, per_patch=True))
         rest_done = pool.submit(drain, rest) if pool is not None else None
         drain(far)                     # what the pool thread has not taken yet
         drain(rest)

@@ -438,8 +438,10 @@ class SolverTrample(HostStep, ResidentStep):
         self._moving.zero_()
         self._launch(deform_blades, patches, count, self._deform_inputs(state, gate), gate)
 
-    def _deform_inputs(self, state: GrassState, gate: Gate = None) -> list:
-        """`deform_blades` inputs after the patch list (see `deform`)."""
+    def _deform_inputs(self, state: GrassState, gate: Gate = None,
+                       per_patch: bool = False) -> list:
+        """`deform_blades` inputs after the patch list (see `deform`); `per_patch`: a thread
+        per listed patch (`Scheduler.jobs(per_patch=True)`), else a thread per blade."""
         model, cfg = self.model, self.config
         return [state.nodes, model.segments, model.length, model.rest_dir, model.stiffness,
                 self.cache(state).contacts, state.lodge,
@@ -449,7 +451,7 @@ class SolverTrample(HostStep, ResidentStep):
                 self._mesh_ids, self._control, self._mesh_lo, self._mesh_hi, self._floors,
                 1.5 * model.max_length, SETTLE_EPS, self._moving, *self._gate_args(gate),
                 self.cache(state).slow, self.recovery_params(), self._vehicle_load,
-                self._hit_count, self._blade_area]
+                self._hit_count, self._blade_area, int(per_patch)]
 
     # -- the slow model ----------------------------------------------------------------------
 
