@@ -39,6 +39,12 @@ MAX_DESCENT_DEPTH = STACK_SIZE - 1
 """Deepest node a descent reaches: the host marks every node this deep terminal
 (`SolverTrample`'s terminal flags), so the stack never overflows."""
 Stack = wp.types.vector(length=STACK_SIZE, dtype=wp.int32)
+StackBoxes = wp.types.vector(length=6 * STACK_SIZE, dtype=wp.float32)
+FRONTIER_SIZE = 48
+"""Most nodes a patch's frontier holds (`collide_patches`); a patch with more descends from
+the root."""
+FrontierNodes = wp.types.vector(length=FRONTIER_SIZE, dtype=wp.int32)
+FrontierBoxes = wp.types.vector(length=6 * FRONTIER_SIZE, dtype=wp.float32)
 
 
 @wp.func
@@ -105,32 +111,32 @@ def sphere_misses_box(mid: wp.vec3, radius: float, center: wp.vec3, axes: wp.mat
         wp.abs(q[2]) > half[2] + radius
 
 
-@wp.func
-def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp.vec3,
-                 hi: wp.vec3, tree: ObbTreeArrays, eqn_min: float) -> wp.vec4:
-    """All segments of blade b down the tree at once; returns (sum of normals, hit count).
+@wp.struct
+class Descent:
+    """A blade's descent so far (`descend_subtree`): what its segments have met."""
 
-    A segment enters a node only if it met the parent's box; its descent ends at the first
-    terminal node (`tree.terminal`: leaf, precision depth or, at `auto`, size) it meets, in
-    depth-first left-to-right order. The blade's AABB [lo, hi] against each node's AABB
-    rejects whole subtrees cheaply. An inner
-    node whose box holds both children's (`children_inside`) is passed through untested: a
-    segment meeting a child meets it too, so the hits are the same (tested). The normal
-    of a terminal node is the direction of its EqN (eq. 8: the node acts as a single face, and
-    a face's normal is a unit vector, so |EqF| = |V| whatever the node's size), or where the
-    node's faces cancel (|EqN| < eqn_min) the outward normal of the box face nearest to the
-    segment's midpoint. Map frame throughout.
-    """
-    mid = 0.5 * (lo + hi)
-    radius = 0.5 * wp.length(hi - lo)
+    acc: wp.vec3
+    """Sum of the normals of the terminal nodes met (map frame)."""
+    count: int
+    """Segments that met a terminal node."""
+    open_mask: int
+    """Bit s set while segment s has met no terminal node."""
+
+
+@wp.func
+def descend_subtree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp.vec3,
+                    hi: wp.vec3, mid: wp.vec3, radius: float, tree: ObbTreeArrays,
+                    eqn_min: float, start: int, state: Descent) -> Descent:
+    """`descend_tree` from node `start` (its ancestors passed), carrying `state` on: the
+    terminal nodes met are added to it in the same depth-first left-to-right order."""
     stack_node = Stack()
     stack_mask = Stack()
-    stack_node[0] = 0
+    stack_node[0] = start
     stack_mask[0] = (1 << segments) - 1
     sp = int(1)
-    open_mask = (1 << segments) - 1
-    acc = wp.vec3(0.0, 0.0, 0.0)
-    count = int(0)
+    open_mask = state.open_mask
+    acc = state.acc
+    count = state.count
     while sp > 0 and open_mask != 0:
         sp -= 1
         node = stack_node[sp]
@@ -185,7 +191,42 @@ def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp
             stack_node[sp + 1] = tree.left[node]
             stack_mask[sp + 1] = push
             sp += 2
-    return wp.vec4(acc[0], acc[1], acc[2], float(count))
+    out = Descent()
+    out.acc = acc
+    out.count = count
+    out.open_mask = open_mask
+    return out
+
+
+@wp.func
+def fresh_descent(segments: int) -> Descent:
+    """A descent that has met nothing yet."""
+    out = Descent()
+    out.acc = wp.vec3(0.0, 0.0, 0.0)
+    out.count = 0
+    out.open_mask = (1 << segments) - 1
+    return out
+
+
+@wp.func
+def descend_tree(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, lo: wp.vec3,
+                 hi: wp.vec3, tree: ObbTreeArrays, eqn_min: float) -> wp.vec4:
+    """All segments of blade b down the tree at once; returns (sum of normals, hit count).
+
+    A segment enters a node only if it met the parent's box; its descent ends at the first
+    terminal node (`tree.terminal`: leaf, precision depth or, at `auto`, size) it meets, in
+    depth-first left-to-right order. The blade's AABB [lo, hi] against each node's AABB
+    rejects whole subtrees cheaply. An inner
+    node whose box holds both children's (`children_inside`) is passed through untested: a
+    segment meeting a child meets it too, so the hits are the same (tested). The normal
+    of a terminal node is the direction of its EqN (eq. 8: the node acts as a single face, and
+    a face's normal is a unit vector, so |EqF| = |V| whatever the node's size), or where the
+    node's faces cancel (|EqN| < eqn_min) the outward normal of the box face nearest to the
+    segment's midpoint. Map frame throughout.
+    """
+    d = descend_subtree(nodes, b, segments, lo, hi, 0.5 * (lo + hi), 0.5 * wp.length(hi - lo),
+                        tree, eqn_min, 0, fresh_descent(segments))
+    return wp.vec4(d.acc[0], d.acc[1], d.acc[2], float(d.count))
 
 
 @wp.func
@@ -282,29 +323,23 @@ def clear_contact(b: int, contacts: BladeContacts):
 
 
 @wp.func
-def collide_blade(b: int, blades_per_patch: int, nodes: wp.array2d(dtype=wp.vec3),
-                  segments: int, control: wp.array2d(dtype=wp.float32), vehicle: int,
-                  tree: ObbTreeArrays, exact: int, eqn_min: float,
-                  accumulate: int, contacts: BladeContacts,
-                  patch_hit: wp.array(dtype=wp.int32)):
-    """Blade b against one vehicle (see `collide_segments`)."""
-    if accumulate == 0:         # what clear_contacts would do (gen is -1 between steps)
-        clear_contact(b, contacts)
+def blade_bounds(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int) -> wp.mat33:
+    """Rows: the lower and upper corner of blade b's vertices' box (map frame [m]), and 0."""
     lo = nodes[0, b]
     hi = lo
     for k in range(1, segments + 1):
         q = nodes[k, b]
         lo = wp.min(lo, q)
         hi = wp.max(hi, q)
-    if not boxes_overlap(lo, hi, tree.lo[0], tree.hi[0]):
-        return
-    hits = wp.vec4(0.0, 0.0, 0.0, 0.0)
-    if exact != 0:
-        world_to_vehicle = control_to_vehicle(control, vehicle)
-        hits = exact_hits(nodes, b, segments, world_to_vehicle,
-                          wp.quat_inverse(world_to_vehicle.q), tree.mesh)
-    else:
-        hits = descend_tree(nodes, b, segments, lo, hi, tree, eqn_min)
+    return wp.mat33(lo[0], lo[1], lo[2], hi[0], hi[1], hi[2], 0.0, 0.0, 0.0)
+
+
+@wp.func
+def record_hits(b: int, blades_per_patch: int, control: wp.array2d(dtype=wp.float32),
+                vehicle: int, lo: wp.vec3, hi: wp.vec3, hits: wp.vec4,
+                contacts: BladeContacts, patch_hit: wp.array(dtype=wp.int32)):
+    """Write blade b's contact with `vehicle` from its descent's hits (sum of normals, count;
+    see `collide_segments`); nothing for no hit. lo, hi: the blade's box (map frame [m])."""
     count = int(hits[3])
     if count > 0:
         n_world = wp.vec3(hits[0], hits[1], hits[2]) / float(count)
@@ -322,6 +357,30 @@ def collide_blade(b: int, blades_per_patch: int, nodes: wp.array2d(dtype=wp.vec3
         contacts.hit_vehicle[b] = vehicle
         contacts.travel_dir[b] = travel
         patch_hit[b // blades_per_patch] = 1
+
+
+@wp.func
+def collide_blade(b: int, blades_per_patch: int, nodes: wp.array2d(dtype=wp.vec3),
+                  segments: int, control: wp.array2d(dtype=wp.float32), vehicle: int,
+                  tree: ObbTreeArrays, exact: int, eqn_min: float,
+                  accumulate: int, contacts: BladeContacts,
+                  patch_hit: wp.array(dtype=wp.int32)):
+    """Blade b against one vehicle (see `collide_segments`)."""
+    if accumulate == 0:         # what clear_contacts would do (gen is -1 between steps)
+        clear_contact(b, contacts)
+    box = blade_bounds(nodes, b, segments)
+    lo = box[0]
+    hi = box[1]
+    if not boxes_overlap(lo, hi, tree.lo[0], tree.hi[0]):
+        return
+    hits = wp.vec4(0.0, 0.0, 0.0, 0.0)
+    if exact != 0:
+        world_to_vehicle = control_to_vehicle(control, vehicle)
+        hits = exact_hits(nodes, b, segments, world_to_vehicle,
+                          wp.quat_inverse(world_to_vehicle.q), tree.mesh)
+    else:
+        hits = descend_tree(nodes, b, segments, lo, hi, tree, eqn_min)
+    record_hits(b, blades_per_patch, control, vehicle, lo, hi, hits, contacts, patch_hit)
 
 
 @wp.kernel
@@ -370,6 +429,15 @@ def collide_patches(patch_list: wp.array(dtype=wp.int32), start: int, blades_per
     as `collide_segments` does for a blade it misses). The box is kept in bounds_lo/hi[p] and
     reused while bounds_valid[p] != 0; the caller clears it for every patch whose blades may
     have moved since (the box is the exact min/max of the vertices, so reuse changes nothing).
+    At a numeric precision the patch's box also gives, once for all its blades, its frontier:
+    the first nodes below the passed-through ones (`descend_tree`: inner nodes holding their
+    children) that a segment inside the box can enter, in depth-first left-to-right order,
+    each with the intersection of its own and its ancestors' AABBs. A descent passes through
+    such a node testing only its AABB and hands its segments on unchanged, so it enters a
+    listed node exactly when the blade's box meets every AABB on the way, i.e. (per axis,
+    lo <= min hi and max lo <= hi) the intersection: each blade's descents start at the listed
+    nodes it meets so (`descend_subtree`), which finds the same terminal nodes in the same
+    order, so the same sums, without passing the upper tree again per blade.
     """
     if control[vehicle, COL_ACTIVE] == 0.0:
         return
@@ -389,13 +457,88 @@ def collide_patches(patch_list: wp.array(dtype=wp.int32), start: int, blades_per
         bounds_hi[p] = hi
         bounds_valid[p] = 1
     # (At `exact` the host marks only the root terminal: it holds every triangle.)
-    if tree_may_touch(lo, hi, tree):
+    if not tree_may_touch(lo, hi, tree):
+        if accumulate == 0:
+            for b in range(b0, b0 + blades_per_patch):
+                clear_contact(b, contacts)
+    elif exact != 0:
         for b in range(b0, b0 + blades_per_patch):
             collide_blade(b, blades_per_patch, nodes, segments, control, vehicle, tree, exact,
                           eqn_min, accumulate, contacts, patch_hit)
-    elif accumulate == 0:
+    else:
+        # The patch's frontier (local vectors, written and read in place: a Warp function
+        # would take them by value).
+        front_nodes = FrontierNodes()
+        front_boxes = FrontierBoxes()
+        stack_node = Stack()
+        stack_box = StackBoxes()
+        stack_node[0] = 0
+        for k in range(3):
+            stack_box[k] = -1.0e30
+            stack_box[3 + k] = 1.0e30
+        sp = int(1)
+        count = int(0)
+        while sp > 0:
+            sp -= 1
+            node = stack_node[sp]
+            clip_lo = wp.max(wp.vec3(stack_box[6 * sp], stack_box[6 * sp + 1],
+                                     stack_box[6 * sp + 2]), tree.lo[node])
+            clip_hi = wp.min(wp.vec3(stack_box[6 * sp + 3], stack_box[6 * sp + 4],
+                                     stack_box[6 * sp + 5]), tree.hi[node])
+            if not boxes_overlap(lo, hi, clip_lo, clip_hi):
+                continue
+            if tree.terminal[node] != 0 or tree.children_inside[node] == 0 \
+                    or sp + 2 > STACK_SIZE:
+                if count == FRONTIER_SIZE:
+                    count = -1
+                    break
+                front_nodes[count] = node
+                for k in range(3):
+                    front_boxes[6 * count + k] = clip_lo[k]
+                    front_boxes[6 * count + 3 + k] = clip_hi[k]
+                count += 1
+                continue
+            stack_node[sp] = tree.right[node]
+            stack_node[sp + 1] = tree.left[node]
+            for k in range(3):
+                stack_box[6 * sp + k] = clip_lo[k]
+                stack_box[6 * sp + 3 + k] = clip_hi[k]
+                stack_box[6 * sp + 6 + k] = clip_lo[k]
+                stack_box[6 * sp + 9 + k] = clip_hi[k]
+            sp += 2
+        root_open = tree.terminal[0] == 0 and tree.children_inside[0] != 0
         for b in range(b0, b0 + blades_per_patch):
-            clear_contact(b, contacts)
+            if accumulate == 0:         # as in `collide_blade`
+                clear_contact(b, contacts)
+            box = blade_bounds(nodes, b, segments)
+            blo = box[0]
+            bhi = box[1]
+            if not boxes_overlap(blo, bhi, tree.lo[0], tree.hi[0]):
+                continue
+            if count < 0:
+                hits = descend_tree(nodes, b, segments, blo, bhi, tree, eqn_min)
+                record_hits(b, blades_per_patch, control, vehicle, blo, bhi, hits, contacts,
+                            patch_hit)
+                continue
+            mid = 0.5 * (blo + bhi)
+            radius = 0.5 * wp.length(bhi - blo)
+            if root_open:
+                # The root's own pass-through test (`descend_subtree`).
+                if sphere_misses_box(mid, radius, tree.center[0], tree.axes[0], tree.half[0]):
+                    continue
+            d = fresh_descent(segments)
+            for f in range(count):
+                if d.open_mask == 0:
+                    break
+                if boxes_overlap(blo, bhi, wp.vec3(front_boxes[6 * f], front_boxes[6 * f + 1],
+                                                   front_boxes[6 * f + 2]),
+                                 wp.vec3(front_boxes[6 * f + 3], front_boxes[6 * f + 4],
+                                         front_boxes[6 * f + 5])):
+                    d = descend_subtree(nodes, b, segments, blo, bhi, mid, radius, tree,
+                                        eqn_min, front_nodes[f], d)
+            record_hits(b, blades_per_patch, control, vehicle, blo, bhi,
+                        wp.vec4(d.acc[0], d.acc[1], d.acc[2], float(d.count)), contacts,
+                        patch_hit)
 
 
 @wp.kernel
