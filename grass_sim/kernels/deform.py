@@ -23,7 +23,7 @@ lodges: one pressed without a hit is elastic only).
 import warp as wp
 
 from grass_sim.kernels.collide import control_to_vehicle
-from grass_sim.kernels.geometry import gated_blade
+from grass_sim.kernels.geometry import GATE_COUNT, GATE_MASK, gated_blade
 from grass_sim.kernels.penetration import (
     near_box,
     press_out,
@@ -183,20 +183,32 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
     it. Every blade whose pose changed marks its patch as moving (`moving[patch] = 1`): a patch
     left unmarked is exactly as it was, and stays so until something touches it.
 
-    per_patch != 0: a thread per listed patch (launch index = listed patch), looping over its
-    blades (CPU: a Warp CPU thread copies every argument of this kernel, about 2 KB, before
-    its first blade, several times the work of a settled blade); 0: a thread per blade (GPU).
-    Every blade's result is its own, so both give the same bits.
+    per_patch != 0: a thread per listed patch (launch index = listed patch, gated per patch as
+    `geometry.gated_blade` gates its blades), looping over its blades (CPU: a Warp CPU thread
+    copies every argument of this kernel, about 2 KB, before its first blade, several times
+    the work of a settled blade, and the patch of each blade costs an integer division);
+    0: a thread per blade (GPU). Every blade's result is its own, so both give the same bits.
     """
-    first = wp.tid() + start
+    first = int(0)
     lanes = int(1)
+    patch = int(0)
     if per_patch != 0:
-        first = first * blades_per_patch
+        q = wp.tid() + start
+        if use_gate == GATE_COUNT:
+            if q >= gate[0]:
+                return
+        patch = patch_list[q]
+        if use_gate == GATE_MASK:
+            if gate[patch] == 0:
+                return
+        first = patch * blades_per_patch
         lanes = blades_per_patch
-    for lane in range(first, first + lanes):
-        b = gated_blade(lane, patch_list, blades_per_patch, gate, use_gate)
-        if b < 0:
-            continue
+    else:
+        first = gated_blade(wp.tid() + start, patch_list, blades_per_patch, gate, use_gate)
+        if first < 0:
+            return
+        patch = first // blades_per_patch
+    for b in range(first, first + lanes):
         alpha = step_scalars[SCALAR_SPRING]
         root = nodes[0, b]
         g0 = contacts.gen[b]
@@ -217,7 +229,7 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
                                  mesh_ids, control, mesh_lo, mesh_hi, near_margin, floors) != 0:
                         # Pressed without a hit: elastic only (`lodge_after_contact`), its rest
                         # pose unchanged; `spring_enters` holds it while the vehicle is there.
-                        moving[b // blades_per_patch] = 1
+                        moving[patch] = 1
                 continue
         if not reached and exact != 0:
             if spring_enters(nodes, b, segments, rest, seg, alpha, clearance, travel,
@@ -225,7 +237,7 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
                 # Held down where it lies: springing back would carry it into a vehicle (under a
                 # standing vehicle a pressed blade would otherwise rise and be pressed again). Its
                 # patch stays active, so it springs back once the vehicle has gone.
-                moving[b // blades_per_patch] = 1
+                moving[patch] = 1
                 continue
         base = wp.vec3(0.0, 0.0, 0.0)
         if reached:
@@ -254,13 +266,13 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
             lodge[b] = lodge_after_contact(b, g0, wp.normalize(nodes[segments, b] - root),
                                            rest_dir[b], rest, plasticity, contacts, slow, prof,
                                            step_scalars[SCALAR_TIME], control, vehicle_load,
-                                           hit_count, blade_area, b // blades_per_patch)
-            moving[b // blades_per_patch] = 1
+                                           hit_count, blade_area, patch)
+            moving[patch] = 1
         else:
             if wp.length(prev - (root + (float(segments) * seg) * rest)) < settle_eps:
                 for k in range(1, segments + 1):
                     nodes[k, b] = root + (float(k) * seg) * rest
-            moving[b // blades_per_patch] = 1
+            moving[patch] = 1
 
 
 @wp.kernel
