@@ -18,13 +18,22 @@ class RecordedLaunches:
         self.device = device
         self.limit = limit
         self._recorded: dict[tuple, tuple] = {}
+        self._last_inputs: tuple[list, tuple] | None = None
+        """(inputs, their key) of the last launch."""
 
     def launch(self, kernel, slot: str, dim: int, head: list, inputs: list) -> None:
         """`wp.launch(kernel, dim, head + inputs)` from a recorded launch: packing a kernel's
         arguments is Python work under the GIL on every launch, updating only the changed ones
         much less. One record per kernel, slot (so threads never share one) and inputs;
-        arrays and struct instances count by identity, so build a struct once and reuse it."""
-        key = (kernel.key, slot, tuple(id(x) if isinstance(x, wp.array) else x for x in inputs))
+        arrays and struct instances count by identity, so build a struct once and reuse it.
+        The key of the last inputs list is kept: the shares of a job launch the same list."""
+        last = self._last_inputs            # one read: another thread may replace it
+        if last is not None and last[0] is inputs:
+            inputs_key = last[1]
+        else:
+            inputs_key = tuple(id(x) if isinstance(x, wp.array) else x for x in inputs)
+            self._last_inputs = (inputs, inputs_key)
+        key = (kernel.key, slot, inputs_key)
         entry = self._recorded.get(key)
         if entry is None:
             if len(self._recorded) > self.limit:

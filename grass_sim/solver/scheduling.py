@@ -59,6 +59,8 @@ class Scheduler:
         self.launches = RecordedLaunches(device)
         """Recorded launches, replayed with new leading arguments."""
         self._lists: dict[str, wp.array] = {}
+        # NumPy views of the CPU buffers, made once (`wp.array.numpy()` costs microseconds).
+        self._views: dict[str, np.ndarray] = {}
         # Launches over a device list's capacity run as this many blocks striding over it
         # (idle past the list's length), not one thread per listed blade (0: no cap).
         self._max_blocks = 4 * wp.get_device(device).sm_count if cuda else 0
@@ -128,5 +130,6 @@ class Scheduler:
         if buf is None:
             buf = self._lists[slot] = wp.empty(self.patch_count, dtype=wp.int32,
                                                device=self.device)
-        buf.numpy()[:patch_ids.size] = patch_ids
+            self._views[slot] = buf.numpy()
+        self._views[slot][:patch_ids.size] = patch_ids
         return buf
