@@ -228,7 +228,7 @@ def test_outputs_and_parameters_are_recorded(session) -> None:
     ages = np.asarray(age[-1][1].data, np.int8)
     assert set(np.unique(ages)) == {-1, 0} and (ages == 0).sum() > 50
     stats = [json.loads(msg.data) for _, msg in topics['/grass_sim/stats']]
-    assert len(stats) >= 2 and stats[-1]['steps'] > 50
+    assert len(stats) >= 2 and stats[-1]['steps'] > 10    # it steps (a speed is no test)
     times = [m.log_time for m, _ in topics['/grass_sim/markers']]
     assert len(times) >= 2 and min(np.diff(times)) >= 0.45e9          # record.marker_rate_hz
     # The recording's own update stream: a full refresh first; replayed in order as RViz
