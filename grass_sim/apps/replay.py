@@ -79,7 +79,7 @@ from grass_sim.core.inputs import (
     PoseGate,
 )
 from grass_sim.core.slow_time import is_idle, scaled_step, snapshot_times
-from grass_sim.core.trampling_map import slow_maps_on, TramplingMap
+from grass_sim.core.trampling_map import TramplingMap
 from grass_sim.errors import BagError
 from grass_sim.io.bag_reader import open_bag
 from grass_sim.io.pose_topics import pose_messages, pose_tracks, PoseMessage, PoseTrack
@@ -434,7 +434,7 @@ def replay_bag(bag: str | os.PathLike, *, out: str | os.PathLike | None = None,
         step_ms = _drive(sim, drivers, times, params, outputs, progress)
         loop_s = time.perf_counter() - t_loop
         grid = sim.trampling_map()
-        slow = slow_maps_on(grid, sim.damage_map(), sim.track_age_map())
+        slow = sim.slow_maps(grid)
         local = outputs.local_trampling_map(sim)
         outputs.inputs_until(None)           # every input before the maps after the bag
         recovered = _recover(sim, after_s, outputs, t_end, progress)

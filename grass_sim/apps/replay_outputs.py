@@ -19,7 +19,7 @@ import numpy as np
 from grass_sim.apps.replay_params import ReplayParams
 from grass_sim.config import FieldConfig
 from grass_sim.core.snapshot import Snapshot
-from grass_sim.core.trampling_map import slow_maps_on, TramplingMap
+from grass_sim.core.trampling_map import TramplingMap
 from grass_sim.io.bag_contents import BagContents
 from grass_sim.io.pose_topics import PoseTrack
 
@@ -111,7 +111,7 @@ class ReplayOutputs:
         grid = sim.trampling_map()
         self.map(grid, t_ns)
         self.local_map(sim, t_ns)
-        damage, age = slow_maps_on(grid, sim.damage_map(), sim.track_age_map())
+        damage, age = sim.slow_maps(grid)
         self.slow_maps += 1
         if self.recorder is not None:
             self.recorder.record_damage_map(damage, t_ns, frame_id=self._frame,

@@ -37,6 +37,7 @@ from grass_sim.core.trampling_map import (
     coarsening_factor,
     DEFAULT_MAX_CELLS,
     MapSampler,
+    slow_maps_window,
     TrackAgeMap,
     TRAMPLED_FRACTION,
     TramplingMap,
@@ -483,27 +484,66 @@ class Simulation:
         self.release_settled()
         return report
 
-    def damage_map(self) -> TramplingMap:
-        """Damage on the trampling map's grid: mean D of a cell's blades now, 0..100 (percent
-        broken), -1 no grass (`grass_sim.core.recovery`)."""
+    def _slow_per_patch(self) -> tuple[object, object]:
+        """(mean damage D in [0, 1], hours since the last contact or NaN never) per patch in
+        grid order, read from the resident patches (`SolverTrample.slow_maps`)."""
         with wp.ScopedDevice(self.device):
-            damage, _ = self.solver.slow_maps(self._state)
-        damage = PatchGrid(self.model.pool, damage, 0.0)
-        return TramplingMap(self._sampler.sample(damage), self._sampler.origin,
-                            self._sampler.resolution, self._version)
+            damage, age = self.solver.slow_maps(self._state)
+        age = np.where(age >= 0.0, age, np.nan).astype(np.float32)
+        if self.residency == 'all':
+            pool = self.model.pool
+            return pool.to_grid(damage, 0.0), pool.to_grid(age, np.nan)
+        return PatchGrid(self.model.pool, damage, 0.0), PatchGrid(self.model.pool, age, np.nan)
 
-    def track_age_map(self) -> TrackAgeMap:
+    def _slow_cells(self, bounds: Sequence[float] | None, what: str
+                    ) -> tuple[int, int, int, int]:
+        if bounds is None:
+            self._whole_field(what)
+            return 0, 0, self._sampler.width, self._sampler.height
+        col0, row0, w, h = self._cells_of(bounds)
+        if w * h > self.map_max_cells:
+            raise ParameterError(
+                f'a {w} x {h} cell window exceeds map.max_cells = {self.map_max_cells:,}')
+        return col0, row0, w, h
+
+    def damage_map(self, bounds: Sequence[float] | None = None) -> TramplingMap:
+        """Damage on the trampling map's grid: mean D of a cell's blades now, 0..100 (percent
+        broken), -1 no grass (`grass_sim.core.recovery`).
+
+        Args:
+            bounds: None: the whole field (refused for a lazily resident field of more than
+                `map_max_cells` cells); (x0, y0, x1, y1) [m]: the cells covering that
+                map-frame rectangle, as `trampling_map(bounds)`.
+        """
+        col0, row0, w, h = self._slow_cells(bounds, 'damage_map')
+        damage, _ = self._slow_per_patch()
+        return TramplingMap(self._sampler.sample_window(damage, col0, row0, w, h),
+                            self._sampler.cell_origin(col0, row0), self._sampler.resolution,
+                            self._version)
+
+    def track_age_map(self, bounds: Sequence[float] | None = None) -> TrackAgeMap:
         """Hours since the last direct contact of any blade of each cell (the freshest one in
-        a cell of several patches), -1 never touched or no grass; trampling map grid."""
-        with wp.ScopedDevice(self.device):
-            _, age = self.solver.slow_maps(self._state)
-        age = self.model.pool.to_grid(age, -1.0) if self.residency == 'all' \
-            else PatchGrid(self.model.pool, age, -1.0)
-        values = np.where(np.asarray(age) >= 0.0, age, np.nan)
-        grid, inside = self._sampler.reduce(values, 'min')
+        a cell of several patches), -1 never touched or no grass; trampling map grid.
+        `bounds` as for `damage_map`."""
+        col0, row0, w, h = self._slow_cells(bounds, 'track_age_map')
+        _, age = self._slow_per_patch()
+        grid, inside = self._sampler.reduce_window(age, col0, row0, w, h, 'min')
         data = np.full(grid.shape, -1.0, dtype=np.float32)
         data[inside] = grid[inside]
-        return TrackAgeMap(data, self._sampler.origin, self._sampler.resolution)
+        return TrackAgeMap(data, self._sampler.cell_origin(col0, row0),
+                           self._sampler.resolution)
+
+    def slow_maps(self, like: TramplingMap | None = None
+                  ) -> tuple[TramplingMap, TramplingMap]:
+        """What `/grass_sim/damage_map` and `/grass_sim/track_age_map` carry: the damage
+        (0..100 percent, -1 no grass) and the track age (whole hours 0..100, -1 never touched
+        or no grass) on the grid of the map `like` (default the global map,
+        `trampling_map()`; or a window or the local map), coarse cells the MAX damage and the
+        MIN age of their cells. Equal to `trampling_map.slow_maps_on(like, damage_map(),
+        track_age_map())`, but read from `like`'s window alone."""
+        like = self.trampling_map() if like is None else like
+        damage, age = self._slow_per_patch()
+        return slow_maps_window(self._sampler, damage, age, like)
 
     def reset(self) -> None:
         """All grass back to rest, the map cleared, time 0, velocity estimates forgotten; the
@@ -547,7 +587,11 @@ class Simulation:
             field_map = self._field_map(patch_flat)
         else:
             patch_flat = PatchGrid(self.model.pool, flat, 0.0)
-            field_map = partial(self._field_map, patch_flat)
+            if self._field_fits():
+                field_map = partial(self._field_map, patch_flat)
+            else:           # a field too big for one map: the global map's window
+                field_map = partial(self._snapshot_global, self._version, patch_flat,
+                                    self._trampled)
         poses = {name: self._poses.get(name) for name in self.vehicle_names}
         self._snapshot = make_snapshot(
             self._version, self._steps, self._state.time, field_map, patch_flat, poses,
@@ -555,6 +599,32 @@ class Simulation:
             None if self.lod is None else self.lod.viewpoint, levels, self._state.nodes,
             self._validity)
         return self._snapshot
+
+    def _field_fits(self) -> bool:
+        """Whether the whole field's map has at most `map_max_cells` cells."""
+        return self._sampler.width * self._sampler.height <= self.map_max_cells
+
+    def _whole_field(self, what: str) -> None:
+        """Refuse a whole-field output of a lazily resident field bigger than `map_max_cells`
+        cells (it would allocate arrays the size of the nominal field)."""
+        if self.residency == 'lazy' and not self._field_fits():
+            raise ParameterError(
+                f'{what} of the whole field ({self._sampler.width:,} x '
+                f'{self._sampler.height:,} cells) exceeds map.max_cells = '
+                f'{self.map_max_cells:,}: pass a window (bounds) of it')
+
+    def _snapshot_global(self, version: int, patch_flat, box: TileBox | None
+                         ) -> TramplingMap:
+        """The snapshot's map of a field too big for one map: the global map
+        (`trampling_map()`) as of that snapshot (rebuilt from its own values when the
+        simulation moved on since)."""
+        if self._snapshot is not None and self._snapshot.version == version:
+            return self.trampling_map()
+        box, window, factor = self._global_window(box)
+        data = self._sampler.sample_coarse(patch_flat, window, factor)
+        data.setflags(write=False)
+        return TramplingMap(data, self._sampler.cell_origin(window[0], window[1]),
+                            self._sampler.resolution * factor, version)
 
     def _field_map(self, patch_flat) -> TramplingMap:
         """The whole field's map (the snapshot's `trampling_map`), a new version only when its
@@ -593,10 +663,32 @@ class Simulation:
 
     # -- outputs -------------------------------------------------------------------------------
 
-    def patch_flattened(self) -> np.ndarray:
-        """Mean flattened fraction per patch, (patches_y, patches_x) float32 in [0, 1]."""
+    def patch_flattened(self, window: Sequence[int] | None = None) -> np.ndarray:
+        """Mean flattened fraction per patch, float32 in [0, 1], row index = y.
+
+        Args:
+            window: (x0, x1, y0, y1): the grid patches [x0, x1) x [y0, y1) (patch (0, 0) at
+                the field's lower-left corner, `FieldLayout`), clipped to the field, giving a
+                (y1 - y0, x1 - x0) array (patches not resident are at rest: 0). None: the
+                whole (patches_y, patches_x) grid, refused for a lazily resident field of more
+                than `map_max_cells` patches.
+        """
         px, py = self.model.layout.patches
-        return self.snapshot().patch_flat.reshape(py, px)
+        flat = self.snapshot().patch_flat
+        if window is None:
+            self._whole_field('patch_flattened')
+            return np.asarray(flat).reshape(py, px)
+        try:
+            x0, x1, y0, y1 = (int(v) for v in window)
+        except (TypeError, ValueError):
+            raise ParameterError(f'window must be (x0, x1, y0, y1) patch indices, got '
+                                 f'{window!r}') from None
+        x0, x1 = min(max(x0, 0), px), min(max(x1, 0), px)
+        y0, y1 = min(max(y0, 0), py), min(max(y1, 0), py)
+        x1, y1 = max(x0, x1), max(y0, y1)
+        if isinstance(flat, PatchGrid):
+            return flat.window(y0, y1, x0, x1)
+        return flat.reshape(py, px)[y0:y1, x0:x1]
 
     def _note_trampled(self, flat: np.ndarray) -> None:
         """Grow the trampled tile window by the tiles of patches flattened now (`flat`: per
@@ -631,16 +723,23 @@ class Simulation:
                   averaged away; -1 only where all are -1). Its version increases whenever
                   its content, origin or resolution changes.
                 * 'field': the whole field at the map resolution, uncapped (small fields,
-                  tests; the snapshot's `trampling_map`).
+                  tests; the snapshot's `trampling_map`); refused for a lazily resident field
+                  of more than `map_max_cells` cells.
                 * (x0, y0, x1, y1): the cells of the map grid (cell (0, 0) at the field's
                   lower-left corner) covering that map-frame rectangle [m], at the map
                   resolution, -1 outside the field; refused beyond `map_max_cells` cells.
         """
         snap = self.snapshot()
         if isinstance(bounds, str) and bounds == 'field':
+            self._whole_field("trampling_map('field')")
             return snap.trampling_map
         if bounds is None:
             return self._maps.get('global', snap.version, self._global_map)
+        return self._window_map(self._cells_of(bounds), 'window')
+
+    def _cells_of(self, bounds: Sequence[float]) -> tuple[int, int, int, int]:
+        """(col0, row0, width, height) of the map grid cells covering map-frame bounds
+        (x0, y0, x1, y1) [m]."""
         try:
             x0, y0, x1, y1 = (float(v) for v in bounds)
         except (TypeError, ValueError):
@@ -649,7 +748,7 @@ class Simulation:
         if not all(np.isfinite((x0, y0, x1, y1))) or x1 <= x0 or y1 <= y0:
             raise ParameterError(f'bounds must be finite with x1 > x0 and y1 > y0 [m], '
                                  f'got {bounds!r}')
-        return self._window_map(self._sampler.window_of(x0, y0, x1, y1), 'window')
+        return self._sampler.window_of(x0, y0, x1, y1)
 
     def local_trampling_map(self, center: Sequence[float], size: float) -> TramplingMap:
         """A size x size [m] window of the map around a map-frame point, at the map resolution
@@ -692,14 +791,19 @@ class Simulation:
         return self._maps.put(key, snap.version, data, self._sampler.cell_origin(col0, row0),
                               self._sampler.resolution)
 
-    def _global_map(self) -> TramplingMap:
-        snap = self.snapshot()
-        box = self._trampled
+    def _global_window(self, box: TileBox | None
+                       ) -> tuple[TileBox, tuple[int, int, int, int], int]:
+        """(tile box, map grid window, coarsening factor) of the global map of the trampled
+        tiles `box` (None: the tile holding the field's centre)."""
         if box is None:
             tx, ty = self.tiles.tile_of(*self.field.center)
             box = (tx, tx + 1, ty, ty + 1)
         window = self._sampler.window_of(*self.tiles.bounds(box))
-        factor = coarsening_factor(window[2], window[3], self.map_max_cells)
+        return box, window, coarsening_factor(window[2], window[3], self.map_max_cells)
+
+    def _global_map(self) -> TramplingMap:
+        snap = self.snapshot()
+        box, window, factor = self._global_window(self._trampled)
         data = self._global_update(snap.patch_flat, box, window, factor)
         return self._maps.put('global', snap.version, data,
                               self._sampler.cell_origin(window[0], window[1]),

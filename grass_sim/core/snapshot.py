@@ -104,7 +104,9 @@ class Snapshot:
         """The trampling map of the whole field at the map resolution (its own version
         increases when its content changes); `Simulation.trampling_map()` gives the published
         global map (the trampled tiles) and `local_trampling_map` the rolling window. For a
-        lazily resident field it is built on first use (the whole field: small fields)."""
+        lazily resident field it is built on first use, and for one whose whole map would
+        hold more than `map.max_cells` cells it is the global map as of this snapshot (the
+        trampled tiles' window: nothing the size of the nominal field)."""
         value = self._field_map
         if callable(value):
             value = value()

@@ -309,3 +309,49 @@ def slow_maps_on(like: TramplingMap, damage: TramplingMap,
     age = regrid(a, track_age.origin, track_age.resolution, like, 'min')
     return (TramplingMap(dmg_data, like.origin, like.resolution, like.version),
             TramplingMap(quantise_track_age(age), like.origin, like.resolution, like.version))
+
+
+def slow_maps_window(sampler: MapSampler, damage: object, track_age: object,
+                     like: TramplingMap, chunk_cells: int = 1 << 22
+                     ) -> tuple[TramplingMap, TramplingMap]:
+    """Damage and quantised track age on the grid of the trampling map `like`, from per-patch
+    values in grid order (arrays of the whole grid or `residency.PatchGrid`s): what
+    `slow_maps_on` gives from whole-field maps, read from `like`'s window alone, in strips of
+    about `chunk_cells` fine cells (nothing the size of the field, nor of the fine window of a
+    coarsened map).
+
+    Args:
+        sampler: The simulation's map sampler (the fine map grid).
+        damage: Mean damage D per patch in [0, 1] (non-finite: no value).
+        track_age: Hours since the last contact per patch, NaN never touched.
+        like: The map whose grid the results take (a window of the fine grid, possibly
+            coarsened by a whole factor f).
+
+    Returns:
+        (damage 0..100 percent, -1 no grass; track age `quantise_track_age`), both carrying
+        `like`'s origin, resolution and version. A coarse cell's damage is the MAX of its
+        cells, its track age the MIN (as `slow_maps_on`).
+    """
+    res = sampler.resolution
+    ratio = like.resolution / res
+    f = int(round(ratio))
+    if f < 1 or abs(ratio - f) > 1e-6:
+        raise ParameterError(f'slow maps: a {like.resolution:g} m grid is no whole multiple '
+                             f'of the {res:g} m map grid')
+    col0 = int(round((like.origin[0] - sampler.origin[0]) / res))
+    row0 = int(round((like.origin[1] - sampler.origin[1]) / res))
+    h, w = like.height, like.width
+    dmg = np.empty((h, w), dtype=np.int8)
+    age = np.empty((h, w), dtype=np.int8)
+    strip = max(1, chunk_cells // max(1, w * f * f))          # coarse rows per strip
+    for r in range(0, h, strip):
+        n = min(strip, h - r)
+        window = (col0, row0 + r * f, w * f, n * f)
+        dmg[r:r + n] = coarsen(sampler.sample_window(damage, *window), f)
+        values, inside = sampler.reduce_window(track_age, *window, 'min')
+        # The whole-field map holds float32 hours (`Simulation.track_age_map`).
+        values = np.where(inside, values.astype(np.float32), np.inf).astype(np.float64)
+        blocks = values.reshape(n, f, w, f).min(axis=(1, 3))
+        age[r:r + n] = quantise_track_age(np.where(np.isfinite(blocks), blocks, np.nan))
+    return (TramplingMap(dmg, like.origin, like.resolution, like.version),
+            TramplingMap(age, like.origin, like.resolution, like.version))

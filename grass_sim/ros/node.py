@@ -72,7 +72,6 @@ from grass_sim.config import precision_name
 from grass_sim.core.inputs import POSE_TIMEOUT_S
 from grass_sim.core.simulation import Simulation
 from grass_sim.core.slow_time import is_idle, scaled_step
-from grass_sim.core.trampling_map import slow_maps_on
 from grass_sim.errors import GrassSimError
 from grass_sim.io import cdr
 from grass_sim.ros import inputs, marker_tiles, markers, params
@@ -417,12 +416,11 @@ class GrassSimNode(Node):
     def _slow_maps_locked(self) -> tuple[Any, Any]:
         """(damage, quantised track age) on the grid of the trampling map now (caller holds
         the simulation lock); see `slow_maps`."""
-        return slow_maps_on(self._sim.trampling_map(), self._sim.damage_map(),
-                            self._sim.track_age_map())
+        return self._sim.slow_maps(self._sim.trampling_map())
 
     def slow_maps(self) -> tuple[Any, Any]:
         """What `~/damage_map` and `~/track_age_map` publish now, each a `TramplingMap` on the
-        grid of `~/trampling_map` (`grass_sim.core.trampling_map.slow_maps_on`): damage
+        grid of `~/trampling_map` (`Simulation.slow_maps`, its window alone): damage
         0..100 percent, track age in whole hours 0..100 (100 = 100 h or more); -1 no grass
         (and never touched for the age). The caller must not hold the simulation lock."""
         with self._sim_lock:
