@@ -375,7 +375,9 @@ def test_replay_applies_the_node_input_rules_and_reports_them_under_inputs(small
             if kind == 'zero_q':
                 msg['pose']['orientation'] = {'x': 0.0, 'y': 0.0, 'z': 0.0, 'w': 0.0}
             writer.write('/tank/pose', encode_pose(msg), stamp)
-    summary = replay_bag(path, params=small, progress=False)
+    pinned = tmp_path / 'pinned.yaml'       # the 1 km jump would move a field centred on
+    pinned.write_text(SMALL + '    field.center: [0.0, 0.0]\n')    # the path's bounding box
+    summary = replay_bag(path, params=pinned, progress=False)
     counts = summary.inputs['tank']
     assert set(counts) == set(COUNTERS) | {'dropped'}
     assert counts['received'] == len(kinds)

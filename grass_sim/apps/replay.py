@@ -28,6 +28,10 @@ PNG of the trampling map out. No rclpy.
   PNG panels (trampling | damage | track age) `<png stem>_<t>.png`.
 * Slow time: a parameter file's `recovery.time_scale` is applied as the node applies it
   (while no vehicle drives, `grass_sim.core.slow_time.scaled_step`).
+* Field: centred on the bag's path (the middle of the bounding box of its poses, rounded to
+  whole tiles: `path_center`) unless the parameters set `field.center`; UTM-sized
+  coordinates work, the simulation keeping its device arrays in a local origin
+  (`Simulation.local_origin`, float64 on the host).
 * Parameters: a node parameter file (`replay_params`); outputs: `replay_outputs`.
 * Stepping: `iter_steps` is a generator of (bag time, step report), one per step;
   `replay_bag` loads the bag, drives it, records, draws the PNG and shows progress.
@@ -194,6 +198,41 @@ class _Driver:
         return pose
 
 
+def path_center(tracks: list[PoseTrack], tile_size: float) -> tuple[float, float]:
+    """The middle of the bounding box of every pose of `tracks` (map frame, float64 [m]),
+    rounded to whole tiles of `tile_size` [m] (`grass_sim.core.tiles`), so a field centred
+    there has its cells and tiles where a field centred on the map origin has them."""
+    xy = np.concatenate([np.asarray(t.position, np.float64)[:, :2] for t in tracks])
+    xy = xy[np.isfinite(xy).all(axis=1)]
+    if len(xy) == 0:
+        return 0.0, 0.0
+    mid = 0.5 * (xy.min(axis=0) + xy.max(axis=0))
+    return tuple(float(round(m / tile_size) * tile_size) for m in mid)
+
+
+def _centred(params: ReplayParams, tracks: list[PoseTrack], warnings: list[str]
+             ) -> ReplayParams:
+    """`params` with the field centred on the path of `tracks` when it does not set
+    `field.center` (`path_center`); a warning when the path does not fit the field."""
+    from grass_sim.core.tiles import TileGrid
+
+    if not params.auto_center:
+        return params
+    center = path_center(tracks, TileGrid(params.field).tile_size)
+    field = params.field.replace(center=center)
+    xy = np.concatenate([np.asarray(t.position, np.float64)[:, :2] for t in tracks])
+    xy = xy[np.isfinite(xy).all(axis=1)]
+    x0, y0 = field.origin
+    cx, cy = field.cells
+    x1, y1 = x0 + cx * field.cell_size, y0 + cy * field.cell_size
+    if len(xy) and (xy[:, 0].min() < x0 or xy[:, 0].max() > x1 or xy[:, 1].min() < y0
+                    or xy[:, 1].max() > y1):
+        warnings.append(f'the bag\'s path ({np.ptp(xy[:, 0]):.1f} m x {np.ptp(xy[:, 1]):.1f} m) '
+                        f'does not fit the field ({field.size[0]:g} m x {field.size[1]:g} m) '
+                        f'centred on it at ({center[0]:.3f}, {center[1]:.3f}); set field.size')
+    return replace(params, field=field)
+
+
 def step_times(tracks: list[PoseTrack], dt_ns: int, duration_s: float | None
                ) -> np.ndarray:
     """Step times [ns]: t0 + k dt from the first pose log time to the last (or t0 + duration)."""
@@ -227,6 +266,9 @@ class ReplaySummary:
     """Area at least 50 % flattened [m^2]."""
     topics: dict[str, str]
     """Pose topic -> vehicle name."""
+    field_center: tuple[float, float] = (0.0, 0.0)
+    """The field's centre, map frame [m]: `field.center`, or the middle of the bag's path
+    (`path_center`) when the parameters do not set it."""
     maps_written: int = 0
     local_maps_written: int = 0
     """`/grass_sim/local_trampling_map` messages (with each global map once the followed
@@ -416,6 +458,7 @@ def replay_bag(bag: str | os.PathLike, *, out: str | os.PathLike | None = None,
             check_writable(path, what)
     warnings: list[str] = []
     params, contents, pairs = _load(bag, params, meshes, warnings)
+    params = _centred(params, [t for _, t in pairs], warnings)
     dt_ns = max(1, int(round(1e9 / params.sim_rate_hz)))
     times = step_times([t for _, t in pairs], dt_ns, duration_s)
     specs = [s for s, _ in pairs]
@@ -471,7 +514,8 @@ def replay_bag(bag: str | os.PathLike, *, out: str | os.PathLike | None = None,
         ms_per_step_p99=_round(np.percentile(step_ms, 99)),
         realtime_factor=_round(stepped_s / max(loop_s, 1e-9)),
         trampled_area_m2=_round(grid.trampled_area()),
-        topics={s.extra['topic']: s.name for s in specs}, maps_written=outputs.maps,
+        topics={s.extra['topic']: s.name for s in specs},
+        field_center=tuple(params.field.center), maps_written=outputs.maps,
         local_maps_written=outputs.local_maps, slow_maps_written=outputs.slow_maps,
         local_png=None if local_png is None else str(local_png),
         panels_png=None if panels_png is None else str(panels_png),

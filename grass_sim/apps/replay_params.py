@@ -78,6 +78,9 @@ class ReplayParams:
     time_scale: float = DEFAULT_TIME_SCALE
     """`recovery.time_scale`: simulated seconds per second of bag time while no vehicle drives
     (`grass_sim.core.slow_time`), as the node ran."""
+    auto_center: bool = True
+    """Centre the field on the bag's path (`replay.path_center`): True unless the parameters
+    set `field.center`."""
 
 
 def absolute_topic(topic: str, node: str = 'grass_sim') -> str:
@@ -132,7 +135,7 @@ def params_from_values(values: Mapping[str, Any], source: str = '',
         marker_rate_hz=(settings.rates.marker_hz if 'marker_rate_hz' in values
                         else DEFAULT_MARKER_RATE_HZ),
         frame_id=settings.frame_id, vehicles=vehicles, source=source, limits=settings.inputs,
-        maps=maps, time_scale=settings.time_scale)
+        maps=maps, time_scale=settings.time_scale, auto_center='field.center' not in values)
 
 
 def local_vehicle_of(params: ReplayParams, names: list[str]) -> str:

@@ -110,6 +110,20 @@ MAX_LAZY_SIZE = 10_000.0
 nominal at the default density); a larger field is resident whole (and refused for memory)."""
 
 
+LOCAL_ORIGIN_FROM = 2048.0
+"""A field whose centre lies farther than this from the map origin along an axis [m] (UTM
+coordinates) has its device frame centred on it along that axis (`local_origin_of`); a field
+nearer keeps the map frame itself there (results as before, bit for bit)."""
+
+
+def local_origin_of(field: FieldConfig) -> tuple[float, float]:
+    """The map-frame (x, y) [m] of the device frame's origin for `field`, float64 on the host:
+    per axis, the field's centre where it is farther than `LOCAL_ORIGIN_FROM` from the map
+    origin, else 0. Device coordinates then stay within 2,048 m plus the field's half size of
+    0 (float32 spacing under 0.5 mm even for a 10 km field), wherever the field is."""
+    return tuple(float(c) if abs(c) > LOCAL_ORIGIN_FROM else 0.0 for c in field.center)
+
+
 def resolve_residency(residency: str, field: FieldConfig, lod: object) -> str:
     """'all' or 'lazy' for a `Simulation`'s `residency` argument (see there)."""
     if residency not in ('auto', 'all', 'lazy'):
@@ -183,6 +197,16 @@ class Simulation:
         if len(set(names)) != len(names):
             raise ParameterError(f'vehicle names must be unique, got {names}')
         self.device = resolve_device(device)
+        self._map_field = field
+        self.local_origin: tuple[float, float] = local_origin_of(field)
+        """Map-frame (x, y) [m] of the device frame's origin (`local_origin_of`): the device
+        arrays (blade roots, vehicle poses in the control arrays, the model's field) hold
+        map-frame positions minus this, subtracted in float64 on the host before anything
+        becomes float32, and outputs in the map frame add it back in float64 (maps, markers).
+        (0, 0) for a field within 2,048 m of the map origin."""
+        ox, oy = self.local_origin
+        local_field = field if (ox, oy) == (0.0, 0.0) else field.replace(
+            center=(field.center[0] - ox, field.center[1] - oy))
         residency = resolve_residency(residency, field, lod)
         self.residency = residency
         """'all' (every tile planted at build) or 'lazy' (tiles planted when first needed)."""
@@ -197,7 +221,8 @@ class Simulation:
         self.tiles = TileGrid(field)
         """The field's tiles (`grass_sim.core.tiles`): the global map grows by them."""
         with wp.ScopedDevice(self.device):
-            self.model: GrassModel = build_model(field, vehicles, self.device, residency)
+            self.model: GrassModel = build_model(local_field, vehicles, self.device,
+                                                 residency)
             self.solver = SolverTrample(self.model, solver or SolverConfig(), threads=threads,
                                         cull=cull)
             self._state: GrassState = new_state(self.model)
@@ -236,8 +261,15 @@ class Simulation:
 
     @property
     def field(self) -> FieldConfig:
-        """The field's configuration."""
-        return self.model.config
+        """The field's configuration, in the map frame (`model.config` is the same field in
+        the device frame, centred `local_origin` less)."""
+        return self._map_field
+
+    def to_local(self, xy: Sequence[float]) -> np.ndarray:
+        """Map-frame (x, y[, z]) [m] in the device frame (`local_origin` subtracted), float64."""
+        out = np.array(xy, dtype=np.float64)
+        out[:2] -= self.local_origin
+        return out
 
     @property
     def solver_config(self) -> SolverConfig:
@@ -259,7 +291,7 @@ class Simulation:
 
     def _control(self, name: str, pose: VehiclePose, dt: float
                  ) -> tuple[VehicleControl, bool]:
-        position = np.asarray(pose.position, dtype=np.float64)
+        position = self.to_local(pose.position)       # float64: the device frame
         estimate, turning, teleported = self._velocity[name].update(
             position, dt, self.limits.max_speed, bool(pose.reseed), pose.orientation,
             self.limits.max_yaw_rate)
@@ -596,9 +628,14 @@ class Simulation:
         self._snapshot = make_snapshot(
             self._version, self._steps, self._state.time, field_map, patch_flat, poses,
             None if self.lod is None else self.lod.config,
-            None if self.lod is None else self.lod.viewpoint, levels, self._state.nodes,
+            None if self.lod is None else self._map_viewpoint(), levels, self._state.nodes,
             self._validity)
         return self._snapshot
+
+    def _map_viewpoint(self) -> tuple[float, float, float]:
+        """The level-of-detail viewpoint in the map frame."""
+        x, y, yaw = self.lod.viewpoint
+        return (x + self.local_origin[0], y + self.local_origin[1], yaw)
 
     def _field_fits(self) -> bool:
         """Whether the whole field's map has at most `map_max_cells` cells."""
@@ -644,7 +681,13 @@ class Simulation:
         An input: takes effect at the next step (and in the next `snapshot()`); ignored when
         the simulation has no `lod`.
         """
-        if self.lod is not None and self.lod.set_viewpoint(x, y, yaw):
+        if self.lod is None:
+            return
+        for name, v in (('x', x), ('y', y)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+                raise ParameterError(f'viewpoint {name} must be a finite number, got {v!r}')
+        lx, ly = self.to_local((x, y))
+        if self.lod.set_viewpoint(float(lx), float(ly), yaw):
             self._advance()
 
     def patch_levels(self) -> PatchLevels | None:
@@ -850,8 +893,9 @@ class Simulation:
         return data
 
     def blade_vertices(self) -> np.ndarray:
-        """All stored blades' vertices, (model.blade_count, segments + 1, 3) float32, map frame
-        [m], in storage order (`grass_sim.core.residency`; roots `model.host_root`)."""
+        """All stored blades' vertices, (model.blade_count, segments + 1, 3) float32 [m] in
+        the device frame (the map frame less `local_origin`), in storage order
+        (`grass_sim.core.residency`; roots `model.host_root`): the resident tiles' blades."""
         return np.ascontiguousarray(self.snapshot().blade_nodes().transpose(1, 0, 2))
 
     def blade_segments(self, center_xy: Sequence[float], radius: float,
@@ -860,11 +904,12 @@ class Simulation:
         tiles are made resident first with lazy residency: `require_patches`).
 
         Returns:
-            (points, flattened): (k, segments + 1, 3) float32 vertices in the map frame and
-            (k,) float32 flattened fractions in [0, 1].
+            (points, flattened): (k, segments + 1, 3) float32 vertices in the device frame
+            (the map frame less `local_origin`, the map frame itself for a field within 2 km
+            of the map origin) and (k,) float32 flattened fractions in [0, 1].
         """
         layout = self.model.layout
-        c = np.asarray(center_xy, dtype=np.float64)[:2]
+        c = self.to_local(np.asarray(center_xy, dtype=np.float64)[:2])
         x0, x1, y0, y1 = layout.patch_range(c - radius, c + radius)
         if x0 >= x1 or y0 >= y1:
             n = self.model.segments + 1
@@ -890,12 +935,16 @@ class Simulation:
         return np.ascontiguousarray(nodes.transpose(1, 0, 2)), flat.astype(np.float32)
 
     def patch_state(self) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
-        """(centres (P, 2) map frame [m], patch edge [m], flattened (P,), rest height (P,))."""
+        """(centres (P, 2) map frame [m], patch edge [m], flattened (P,), rest height (P,));
+        centres float32, float64 when `local_origin` is not (0, 0)."""
         if not hasattr(self, '_patch_heights'):
             bpp = self.model.layout.blades_per_patch
             tips = self.model.rest_tip_z.numpy().reshape(-1, bpp)
             self._patch_heights = self.model.pool.to_grid(tips.mean(axis=1).astype(np.float32))
-            self._patch_centers = self.model.layout.patch_centers()
+            centers = self.model.layout.patch_centers()
+            if self.local_origin != (0.0, 0.0):
+                centers = centers.astype(np.float64) + np.asarray(self.local_origin)
+            self._patch_centers = centers
         return (self._patch_centers, self.model.config.patch_size,
                 self.snapshot().patch_flat.astype(np.float32), self._patch_heights)
 

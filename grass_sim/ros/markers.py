@@ -381,6 +381,10 @@ class GrassMarkers:
         stored = self._stored(sim, selection.ids)
         nodes = snap.blade_nodes(stored)
         rest = self.rest_tip_z[stored]
+        origin = getattr(sim, 'local_origin', (0.0, 0.0))
+        if origin != (0.0, 0.0):          # device frame -> map frame, in float64
+            nodes = nodes.astype(np.float64)
+            nodes[..., :2] += np.asarray(origin)
         flat = np.clip(1.0 - nodes[-1, :, 2] / np.maximum(rest, 1e-6), 0.0, 1.0)
         poses = {name: snap.poses.get(name) for name in self.vehicle_points}
         noted = self._sync_steps(snap, sim.state)
