@@ -17,6 +17,7 @@ from grass_sim.core.lod import (
     billboard_weight,
     blade_count,
     compute_levels,
+    drawn_cells,
     far_billboard_weight,
     LodConfig,
     polygon_weight,
@@ -125,6 +126,36 @@ def test_fov_culls_cells_behind_the_viewpoint():
         assert (lv.blade_count[hidden] == 0).all() and (lv.level[hidden] >= 1).all()
         assert (lv.billboard_alpha[hidden] == 0).all() and (lv.ground_alpha[hidden] == 0).all()
     assert compute_levels(FIELD, LodConfig(), 0.0, 0.0, 1.0).cell_visible.all()
+
+
+def test_levels_of_a_window_are_the_whole_fields_there_and_none_drawn_beyond_it():
+    """`compute_levels(cells=...)` gives the whole field's levels on the window's patches;
+    `drawn_cells` holds every patch drawn as blades or a billboard (so a viewer of a huge
+    field needs only that window: 2 * 40 m + 1 cell a side at the default bands)."""
+    lod = LodConfig(fov=math.pi / 2, **BANDS)
+    view = (2.3, -1.7, 0.6)
+    whole = compute_levels(FIELD, lod, *view)
+    p = FIELD.patches_per_cell
+    for cells in [(3, 9, 1, 5), (-4, 4, 8, 20)]:          # inside; reaching past two edges
+        part = compute_levels(FIELD, lod, *view, cells=cells)
+        x0, x1 = max(cells[0], 0), min(cells[1], 12)
+        y0, y1 = max(cells[2], 0), min(cells[3], 12)
+        assert part.cell_visible.shape == (y1 - y0, x1 - x0)
+        assert np.array_equal(part.cell_visible, whole.cell_visible[y0:y1, x0:x1])
+        for name in ('distance', 'level', 'blade_alpha', 'billboard_alpha', 'ground_alpha',
+                     'blade_count'):
+            got, want = getattr(part, name), getattr(whole, name)[y0 * p:y1 * p, x0 * p:x1 * p]
+            assert got.shape == ((y1 - y0) * p, (x1 - x0) * p) and np.array_equal(got, want), name
+    x0, x1, y0, y1 = drawn_cells(FIELD, lod, *view[:2])
+    drawn = (whole.level < 2) | (whole.blade_alpha > 0) | (whole.billboard_alpha > 0)
+    inside = np.zeros_like(drawn)
+    inside[y0 * p:y1 * p, x0 * p:x1 * p] = True
+    assert drawn.any() and not (drawn & ~inside).any()
+    huge = FieldConfig(size=(10_000.0, 10_000.0))
+    cells = drawn_cells(huge, LodConfig(), 123.4, -56.7)
+    assert cells[1] - cells[0] == cells[3] - cells[2] == 81
+    levels = compute_levels(huge, LodConfig(), 123.4, -56.7, cells=cells)
+    assert levels.level.shape == (324, 324) and (levels.level == 0).any()
 
 
 # -- switching levels -----------------------------------------------------------------------------

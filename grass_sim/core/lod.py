@@ -178,19 +178,48 @@ class PatchLevels:
         return np.repeat(np.repeat(self.cell_visible, k, axis=0), k, axis=1)
 
 
+CellWindow = tuple[int, int, int, int]
+"""Cells [cx0, cx1) x [cy0, cy1) of a field (cell (0, 0) at its lower-left corner)."""
+
+
+def _cell_window(field: FieldConfig, cells: CellWindow | None) -> CellWindow:
+    """`cells` clipped to the field (the whole field when None)."""
+    cx, cy = field.cells
+    if cells is None:
+        return 0, cx, 0, cy
+    x0, x1, y0, y1 = (int(v) for v in cells)
+    x0, x1 = min(max(x0, 0), cx), min(max(x1, 0), cx)
+    y0, y1 = min(max(y0, 0), cy), min(max(y1, 0), cy)
+    return x0, max(x0, x1), y0, max(y0, y1)
+
+
+def drawn_cells(field: FieldConfig, config: LodConfig, x: float, y: float) -> CellWindow:
+    """The cells holding every patch nearer than `ground_far` (d2') to the viewpoint (x, y)
+    (map frame [m]), clipped to the field: beyond it every patch is ground only (level 2,
+    no blade or billboard drawn, K = 0; its ground alpha is 1 where the field of view sees
+    it, `cell_visibility`), so levels of this window (`compute_levels(cells=...)`) are all the
+    blades and billboards a viewer needs, whatever the field's size."""
+    ox, oy = field.origin
+    s = field.cell_size
+    r = config.ground_far
+    return _cell_window(field, (math.floor((x - r - ox) / s), math.floor((x + r - ox) / s) + 1,
+                                math.floor((y - r - oy) / s), math.floor((y + r - oy) / s) + 1))
+
+
 def cell_visibility(field: FieldConfig, x: float, y: float, yaw: float,
-                    fov: float) -> np.ndarray:
-    """(cells_y, cells_x) bool: cells that meet the horizontal wedge of half angle fov / 2.
+                    fov: float, cells: CellWindow | None = None) -> np.ndarray:
+    """(cells_y, cells_x) bool: cells that meet the horizontal wedge of half angle fov / 2
+    (of the window `cells` [cx0, cx1) x [cy0, cy1) when given: (cy1 - cy0, cx1 - cx0)).
 
     A cell is tested by its circumscribed circle (conservative: never culls a visible cell);
     the cell holding the viewpoint is always visible.
     """
-    cx, cy = field.cells
+    x0, x1, y0, y1 = _cell_window(field, cells)
     if fov >= TWO_PI - 1e-9:
-        return np.ones((cy, cx), dtype=bool)
+        return np.ones((y1 - y0, x1 - x0), dtype=bool)
     ox, oy = field.origin
     s = field.cell_size
-    gx, gy = np.meshgrid(ox + (np.arange(cx) + 0.5) * s, oy + (np.arange(cy) + 0.5) * s)
+    gx, gy = np.meshgrid(ox + (np.arange(x0, x1) + 0.5) * s, oy + (np.arange(y0, y1) + 0.5) * s)
     dx, dy = gx - x, gy - y
     dist = np.hypot(dx, dy)
     r = s * math.sqrt(0.5)
@@ -200,7 +229,7 @@ def cell_visibility(field: FieldConfig, x: float, y: float, yaw: float,
 
 
 def compute_levels(field: FieldConfig, config: LodConfig, x: float, y: float,
-                   yaw: float = 0.0) -> PatchLevels:
+                   yaw: float = 0.0, cells: CellWindow | None = None) -> PatchLevels:
     """Levels, weights (eqs. 1-5) and field-of-view culling for a viewpoint.
 
     Args:
@@ -209,14 +238,19 @@ def compute_levels(field: FieldConfig, config: LodConfig, x: float, y: float,
         x: Viewpoint x in the map frame [m].
         y: Viewpoint y in the map frame [m].
         yaw: Viewpoint heading in the map frame [rad] (the centre of the field of view).
+        cells: Only the patches of these cells [cx0, cx1) x [cy0, cy1) (clipped to the
+            field; e.g. `drawn_cells`): patch arrays ((cy1 - cy0) p, (cx1 - cx0) p) for p
+            patches per cell edge, `cell_visible` (cy1 - cy0, cx1 - cx0), the values those
+            patches have in the whole field's levels. None: the whole field.
     """
     p = field.patches_per_cell
-    cx, cy = field.cells
+    x0, x1, y0, y1 = window = _cell_window(field, cells)
     ox, oy = field.origin
     ps = field.patch_size
-    gx, gy = np.meshgrid(ox + (np.arange(cx * p) + 0.5) * ps, oy + (np.arange(cy * p) + 0.5) * ps)
+    gx, gy = np.meshgrid(ox + (np.arange(x0 * p, x1 * p) + 0.5) * ps,
+                         oy + (np.arange(y0 * p, y1 * p) + 0.5) * ps)
     d = np.hypot(gx - x, gy - y)
-    cells = cell_visibility(field, x, y, yaw, config.fov)
+    cells = cell_visibility(field, x, y, yaw, config.fov, window)
     seen = np.repeat(np.repeat(cells, p, axis=0), p, axis=1)
     d1, d2, d1p, d2p = (config.blade_far, config.billboard_far, config.ground_near,
                         config.ground_far)
