@@ -170,26 +170,28 @@ def billboard_quads(centers: np.ndarray, size: float, heights: np.ndarray,
     if count == 0:
         return _EMPTY
     # float32 until the last copy (a few micrometres at 100 m): this runs at 10 Hz on
-    # ~20,000 quads, and every pass over the arrays counts.
-    c = np.asarray(centers, np.float32)
-    offset = c - np.asarray(view_xy, np.float32)[..., :2]
+    # ~20,000 quads, and every pass over the arrays counts; float64 centres (map-frame
+    # positions far from the origin, `Simulation.local_origin`) stay float64.
+    dt = np.float64 if np.asarray(centers).dtype == np.float64 else np.float32
+    c = np.asarray(centers, dt)
+    offset = c - np.asarray(view_xy, dt)[..., :2]
     d2 = np.einsum('ij,ij->i', offset, offset)
     away = d2 > 1e-18
     scale = np.where(away, 0.5 * size / np.sqrt(np.where(away, d2, 1.0)), 0.0)
-    half = np.zeros((count, 3), np.float32)    # half the bottom edge, across the view line
+    half = np.zeros((count, 3), dt)    # half the bottom edge, across the view line
     half[:, 0] = -offset[:, 1] * scale
     half[:, 1] = offset[:, 0] * scale
     half[~away, 0] = -0.5 * size
-    base = np.zeros((count, 3), np.float32)
+    base = np.zeros((count, 3), dt)
     base[:, :2] = c
-    h = np.asarray(heights, np.float32)
+    h = np.asarray(heights, dt)
     f = np.clip(np.asarray(flattened, np.float32), 0.0, 1.0)
     if slope is None:
-        top = np.zeros((count, 3), np.float32)
+        top = np.zeros((count, 3), dt)
         top[:, 2] = h * (1.0 - 0.9 * f)
     else:
-        top = np.asarray(slope, np.float32) * h[:, None]
-    corners = np.empty((count, 4, 3), np.float32)
+        top = np.asarray(slope, dt) * h[:, None]
+    corners = np.empty((count, 4, 3), dt)
     np.subtract(base, half, out=corners[:, 0])
     np.add(base, half, out=corners[:, 1])
     np.add(corners[:, 1], top, out=corners[:, 2])

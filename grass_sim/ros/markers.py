@@ -48,7 +48,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from grass_sim.core.control import VehiclePose
-from grass_sim.core.lod import compute_levels, LodConfig, PatchLevels
+from grass_sim.core.lod import compute_levels, drawn_cells, LodConfig, PatchLevels
 from grass_sim.io import cdr
 from grass_sim.ros.marker_geometry import (  # noqa: F401 - re-exported: replay and tests
     billboard_quads,
@@ -74,6 +74,14 @@ from grass_sim.ros.marker_tiles import (
     TileMarker,
     TileStream,
 )
+
+WINDOW_FROM = 1 << 20
+"""Patches beyond which a lazily resident field is drawn from a window of cells around the
+viewpoint (`GrassMarkers`): nothing of the markers is then the size of the field."""
+
+WINDOW_MARGIN = 16.0
+"""Margin [m] the drawing window keeps around the drawn area (`lod.ground_far` of the
+viewpoint), so it moves (and the markers are rebuilt) only every WINDOW_MARGIN or so."""
 
 NAMESPACES = ('blades', 'billboards', 'ground', 'vehicles')
 """Marker namespaces, in the order they appear after the DELETEALL."""
@@ -315,29 +323,116 @@ class GrassMarkers:
         """
         model = sim.model
         self.line_width = float(line_width)
-        self.field = sim.field
+        self.full_field = sim.field
+        """The simulation's field (map frame)."""
+        self.windowed = getattr(sim, 'residency', 'all') == 'lazy' \
+            and model.layout.patch_count > WINDOW_FROM
+        """Whether a window of cells around the viewpoint is drawn (a field of more than
+        WINDOW_FROM patches, lazily resident): `field` and every per-patch array are then the
+        window's, flat patch indices row-major over the window (`_grid_patches`)."""
         self.blades_per_patch = model.layout.blades_per_patch
         self.rest_tip_z = np.asarray(model.rest_tip_z.numpy(), np.float32).copy()
         self._rest_version: int | None = model.pool.version
-        self._store = model.pool.resident_of_grid()
-        self.centers, self.patch_size, _, self.heights = sim.patch_state()
         self.draw_order = (sim.lod.draw_order if sim.lod is not None else
-                           np.random.default_rng(self.field.seed).permutation(
+                           np.random.default_rng(self.full_field.seed).permutation(
                                self.blades_per_patch).astype(np.int32))
         self.vehicle_points = {
             name: np.ascontiguousarray(sim.vehicle_triangles(name).reshape(-1, 3), np.float64)
             for name in sim.vehicle_names}
-        self._levels_key: tuple | None = None
-        self._levels: PatchLevels | None = None
-        self.tiles = TileGrid.for_field(self.field)
-        """The marker tiles (`grass_sim.ros.marker_tiles`)."""
-        self.patch_tile = self.tiles.tile_of_patch(np.arange(len(self.centers)))
         self._mesh_uris: dict[str, str] | None = None
-        # Patches moved by the steps (`note_step`): the note count when each last moved.
-        self._moved_at = np.zeros(len(self.centers), np.int64)
         self._noted = 0
         self._noted_state: Any = sim.state
         self._synced: tuple[int, int] = (-1, 0)   # (sim steps, notes) at the last capture
+        self.window: tuple[int, int, int, int] | None = None
+        """Cells [cx0, cx1) x [cy0, cy1) of the field drawn (the whole field unless
+        `windowed`)."""
+        self._anchors = 0
+        if self.windowed:
+            cx, cy = self.full_field.cells
+            self._anchor(sim, (cx // 2, cx // 2 + 1, cy // 2, cy // 2 + 1))
+        else:
+            self._anchor(sim, None)
+
+    def _anchor(self, sim: Any, cells: tuple[int, int, int, int] | None) -> None:
+        """Draw the cells `cells` [cx0, cx1) x [cy0, cy1) (None: the whole field): the
+        window's field, patch centres and heights, marker tiles and moved-patch counts (every
+        tile is rebuilt at the next update)."""
+        full = self.full_field
+        self._levels_key, self._levels = None, None
+        self._anchors += 1
+        if cells is None:
+            self.field = full
+            self.window = (0, full.cells[0], 0, full.cells[1])
+            self.centers, self.patch_size, _, self.heights = sim.patch_state()
+            self._store = sim.model.pool.resident_of_grid()
+        else:
+            x0, x1, y0, y1 = self.window = cells
+            s = full.cell_size
+            ox, oy = full.origin
+            self.field = full.replace(size=((x1 - x0) * s, (y1 - y0) * s),
+                                      center=(ox + 0.5 * (x0 + x1) * s,
+                                              oy + 0.5 * (y0 + y1) * s))
+            self.patch_size = full.patch_size
+            gx, gy = self._window_xy()
+            ps = full.patch_size
+            # float64: map-frame positions may be UTM-sized (see `Simulation.local_origin`).
+            self.centers = np.stack([ox + (gx + 0.5) * ps, oy + (gy + 0.5) * ps], axis=1)
+            self._window_store(sim)
+        self.tiles = TileGrid.for_field(self.field)
+        """The marker tiles (`grass_sim.ros.marker_tiles`), of the window when `windowed`."""
+        self.patch_tile = self.tiles.tile_of_patch(np.arange(len(self.centers)))
+        # Patches moved by the steps (`note_step`): the note count when each last moved.
+        self._moved_at = np.full(len(self.centers), self._noted, np.int64)
+
+    def _window_xy(self) -> tuple[np.ndarray, np.ndarray]:
+        """Grid patch (gx, gy) of each patch of the window, row-major over the window."""
+        x0, x1, y0, y1 = self.window
+        p = self.full_field.patches_per_cell
+        gy, gx = np.mgrid[y0 * p:y1 * p, x0 * p:x1 * p]
+        return gx.ravel().astype(np.int64), gy.ravel().astype(np.int64)
+
+    def _window_store(self, sim: Any) -> None:
+        """The window's storage lookup and rest heights, from the tile table now: a patch
+        not resident (-1; its blades at rest, never planted) is drawn at the field's mean rest
+        height (the mean of `height_range`: a blade's rest tip height is its drawn height),
+        since its exact mean would need planting it."""
+        pool = sim.model.pool
+        gx, gy = self._window_xy()
+        self._store = pool.lookup(gx, gy)
+        tips = self.rest_tip_z.reshape(-1, self.blades_per_patch).mean(axis=1)
+        live = self._store >= 0
+        self.heights = np.full(len(self._store), np.mean(self.full_field.height_range),
+                               np.float32)
+        if len(tips):
+            self.heights[live] = tips[self._store[live]]
+
+    def _grid_patches(self, patches: np.ndarray) -> np.ndarray:
+        """The field's flat grid patch indices (py * patches_x + px) of patches of the
+        drawing (row-major over the window when `windowed`)."""
+        patches = np.asarray(patches, np.int64)
+        if not self.windowed:
+            return patches
+        x0, _, y0, _ = self.window
+        p = self.full_field.patches_per_cell
+        wpx = (self.window[1] - x0) * p
+        px = self.full_field.cells[0] * p
+        return (patches // wpx + y0 * p) * px + patches % wpx + x0 * p
+
+    def _follow(self, sim: Any, lod: LodConfig, view: Sequence[float]) -> None:
+        """Move the window (`windowed`) when the drawn area around `view` leaves it."""
+        x0, x1, y0, y1 = drawn_cells(self.full_field, lod, float(view[0]), float(view[1]))
+        wx0, wx1, wy0, wy1 = self.window
+        if wx0 <= x0 and x1 <= wx1 and wy0 <= y0 and y1 <= wy1 and (x0 < x1 and y0 < y1):
+            return
+        m = math.ceil(WINDOW_MARGIN / self.full_field.cell_size)
+        cx, cy = self.full_field.cells
+        if x0 >= x1 or y0 >= y1:          # the viewpoint far off the field: its nearest cell
+            x0 = x1 = min(max(int((view[0] - self.full_field.origin[0])
+                                  // self.full_field.cell_size), 0), cx - 1)
+            y0 = y1 = min(max(int((view[1] - self.full_field.origin[1])
+                                  // self.full_field.cell_size), 0), cy - 1)
+            x1, y1 = x1 + 1, y1 + 1
+        self._anchor(sim, (max(x0 - m, 0), min(x1 + m, cx), max(y0 - m, 0), min(y1 + m, cy)))
 
     def mesh_uris(self) -> dict[str, str]:
         """`file://` URI of each vehicle's mesh file, exported on first use."""
@@ -351,7 +446,7 @@ class GrassMarkers:
         """Return the levels and viewpoint of the simulation's snapshot if it has a lod, else
         compute them for `lod` and `viewpoint` ((x [m], y [m], yaw [rad]), map frame)."""
         snap = sim.snapshot()
-        if snap.levels is not None:
+        if snap.levels is not None and not self.windowed:
             return snap.levels, snap.viewpoint
         view = tuple(float(v) for v in viewpoint)
         if self._levels_key != (lod, view):
@@ -372,11 +467,13 @@ class GrassMarkers:
             max_blades: Most blades drawn.
         """
         snap = sim.snapshot()
+        if self.windowed:
+            self._follow(sim, lod, viewpoint)
         levels, view = self.levels(sim, lod, viewpoint)
         config = snap.lod if snap.lod is not None else lod
         selection = select_blades(levels, self.blades_per_patch, self.draw_order, max_blades,
                                   self.patch_tile)
-        if sim.require_patches(selection.patches):    # the drawn area made resident
+        if sim.require_patches(self._grid_patches(selection.patches)):   # made resident
             snap = sim.snapshot()
         stored = self._stored(sim, selection.ids)
         nodes = snap.blade_nodes(stored)
@@ -388,8 +485,17 @@ class GrassMarkers:
         flat = np.clip(1.0 - nodes[-1, :, 2] / np.maximum(rest, 1e-6), 0.0, 1.0)
         poses = {name: snap.poses.get(name) for name in self.vehicle_points}
         noted = self._sync_steps(snap, sim.state)
-        return MarkerScene(view, config, levels, selection, nodes, flat, snap.patch_flat,
-                           snap.trampling_map, poses, noted)
+        patch_flat, grid = snap.patch_flat, None
+        if self.windowed:            # the window's values and map alone
+            x0, x1, y0, y1 = self.window
+            p = self.full_field.patches_per_cell
+            patch_flat = np.asarray(snap.patch_flat.window(y0 * p, y1 * p, x0 * p, x1 * p)
+                                    ).ravel()
+            f = self.field
+            grid = sim.trampling_map((f.origin[0], f.origin[1],
+                                      f.origin[0] + f.size[0], f.origin[1] + f.size[1]))
+        return MarkerScene(view, config, levels, selection, nodes, flat, patch_flat,
+                           snap.trampling_map if grid is None else grid, poses, noted)
 
     def specs(self, scene: MarkerScene, header: cdr.HeaderSpec) -> list[cdr.MarkerSpec]:
         """Return the markers: DELETEALL, blades, billboards, ground, vehicles.
@@ -437,9 +543,12 @@ class GrassMarkers:
         read again when the resident tiles changed."""
         pool = sim.model.pool
         if self._rest_version != pool.version:
-            self._store = pool.resident_of_grid()
             self.rest_tip_z = np.asarray(sim.model.rest_tip_z.numpy(), np.float32).copy()
             self._rest_version = pool.version
+            if self.windowed:
+                self._window_store(sim)
+            else:
+                self._store = pool.resident_of_grid()
         bpp = self.blades_per_patch
         ids = np.asarray(ids, np.int64)
         return self._store[ids // bpp].astype(np.int64) * bpp + ids % bpp
@@ -464,7 +573,15 @@ class GrassMarkers:
             self._noted_state = sim.state
         else:
             grid = sim.model.pool.grid_index()[cache.touched]
-            self._moved_at[grid[grid >= 0]] = self._noted
+            grid = grid[grid >= 0]
+            if self.windowed:        # the window's patches among them
+                p = self.full_field.patches_per_cell
+                px = self.full_field.cells[0] * p
+                x0, x1, y0, y1 = (v * p for v in self.window)
+                gx, gy = grid % px, grid // px
+                keep = (gx >= x0) & (gx < x1) & (gy >= y0) & (gy < y1)
+                grid = (gy[keep] - y0) * (x1 - x0) + gx[keep] - x0
+            self._moved_at[grid] = self._noted
 
     def forget_steps(self) -> None:
         """Count every patch as moved (after a reset or a state replacement)."""
@@ -534,10 +651,12 @@ class GrassMarkers:
             threshold: Movement threshold [m] (`marker_tiles.compare`); 0 = exact.
         """
         memo = contents.memo
-        fresh = memo.get('builder') is not self or memo.get('upto') is None
+        fresh = memo.get('builder') is not self or memo.get('upto') is None \
+            or memo.get('anchor') != self._anchors     # the window moved: all rebuilt
         if fresh:
             memo.clear()
             memo['builder'] = self
+            memo['anchor'] = self._anchors
         moved = None if fresh else self._moved_at > memo['upto']
         memo['upto'] = scene.noted
         self._update_blades(scene, contents, memo, moved, threshold)
