@@ -37,6 +37,7 @@ from grass_sim.core.trampling_map import (
     coarsening_factor,
     DEFAULT_MAX_CELLS,
     MapSampler,
+    slow_maps_window,
     TrackAgeMap,
     TRAMPLED_FRACTION,
     TramplingMap,
@@ -107,6 +108,20 @@ RELEASE_EVERY = 50
 MAX_LAZY_SIZE = 10_000.0
 """Largest field edge [m] a lazily resident field may have (10 km x 10 km: 10^11 blades
 nominal at the default density); a larger field is resident whole (and refused for memory)."""
+
+
+LOCAL_ORIGIN_FROM = 2048.0
+"""A field whose centre lies farther than this from the map origin along an axis [m] (UTM
+coordinates) has its device frame centred on it along that axis (`local_origin_of`); a field
+nearer keeps the map frame itself there (results as before, bit for bit)."""
+
+
+def local_origin_of(field: FieldConfig) -> tuple[float, float]:
+    """The map-frame (x, y) [m] of the device frame's origin for `field`, float64 on the host:
+    per axis, the field's centre where it is farther than `LOCAL_ORIGIN_FROM` from the map
+    origin, else 0. Device coordinates then stay within 2,048 m plus the field's half size of
+    0 (float32 spacing under 0.5 mm even for a 10 km field), wherever the field is."""
+    return tuple(float(c) if abs(c) > LOCAL_ORIGIN_FROM else 0.0 for c in field.center)
 
 
 def resolve_residency(residency: str, field: FieldConfig, lod: object) -> str:
@@ -182,6 +197,16 @@ class Simulation:
         if len(set(names)) != len(names):
             raise ParameterError(f'vehicle names must be unique, got {names}')
         self.device = resolve_device(device)
+        self._map_field = field
+        self.local_origin: tuple[float, float] = local_origin_of(field)
+        """Map-frame (x, y) [m] of the device frame's origin (`local_origin_of`): the device
+        arrays (blade roots, vehicle poses in the control arrays, the model's field) hold
+        map-frame positions minus this, subtracted in float64 on the host before anything
+        becomes float32, and outputs in the map frame add it back in float64 (maps, markers).
+        (0, 0) for a field within 2,048 m of the map origin."""
+        ox, oy = self.local_origin
+        local_field = field if (ox, oy) == (0.0, 0.0) else field.replace(
+            center=(field.center[0] - ox, field.center[1] - oy))
         residency = resolve_residency(residency, field, lod)
         self.residency = residency
         """'all' (every tile planted at build) or 'lazy' (tiles planted when first needed)."""
@@ -196,7 +221,8 @@ class Simulation:
         self.tiles = TileGrid(field)
         """The field's tiles (`grass_sim.core.tiles`): the global map grows by them."""
         with wp.ScopedDevice(self.device):
-            self.model: GrassModel = build_model(field, vehicles, self.device, residency)
+            self.model: GrassModel = build_model(local_field, vehicles, self.device,
+                                                 residency)
             self.solver = SolverTrample(self.model, solver or SolverConfig(), threads=threads,
                                         cull=cull)
             self._state: GrassState = new_state(self.model)
@@ -235,8 +261,15 @@ class Simulation:
 
     @property
     def field(self) -> FieldConfig:
-        """The field's configuration."""
-        return self.model.config
+        """The field's configuration, in the map frame (`model.config` is the same field in
+        the device frame, centred `local_origin` less)."""
+        return self._map_field
+
+    def to_local(self, xy: Sequence[float]) -> np.ndarray:
+        """Map-frame (x, y[, z]) [m] in the device frame (`local_origin` subtracted), float64."""
+        out = np.array(xy, dtype=np.float64)
+        out[:2] -= self.local_origin
+        return out
 
     @property
     def solver_config(self) -> SolverConfig:
@@ -258,7 +291,7 @@ class Simulation:
 
     def _control(self, name: str, pose: VehiclePose, dt: float
                  ) -> tuple[VehicleControl, bool]:
-        position = np.asarray(pose.position, dtype=np.float64)
+        position = self.to_local(pose.position)       # float64: the device frame
         estimate, turning, teleported = self._velocity[name].update(
             position, dt, self.limits.max_speed, bool(pose.reseed), pose.orientation,
             self.limits.max_yaw_rate)
@@ -483,27 +516,66 @@ class Simulation:
         self.release_settled()
         return report
 
-    def damage_map(self) -> TramplingMap:
-        """Damage on the trampling map's grid: mean D of a cell's blades now, 0..100 (percent
-        broken), -1 no grass (`grass_sim.core.recovery`)."""
+    def _slow_per_patch(self) -> tuple[object, object]:
+        """(mean damage D in [0, 1], hours since the last contact or NaN never) per patch in
+        grid order, read from the resident patches (`SolverTrample.slow_maps`)."""
         with wp.ScopedDevice(self.device):
-            damage, _ = self.solver.slow_maps(self._state)
-        damage = PatchGrid(self.model.pool, damage, 0.0)
-        return TramplingMap(self._sampler.sample(damage), self._sampler.origin,
-                            self._sampler.resolution, self._version)
+            damage, age = self.solver.slow_maps(self._state)
+        age = np.where(age >= 0.0, age, np.nan).astype(np.float32)
+        if self.residency == 'all':
+            pool = self.model.pool
+            return pool.to_grid(damage, 0.0), pool.to_grid(age, np.nan)
+        return PatchGrid(self.model.pool, damage, 0.0), PatchGrid(self.model.pool, age, np.nan)
 
-    def track_age_map(self) -> TrackAgeMap:
+    def _slow_cells(self, bounds: Sequence[float] | None, what: str
+                    ) -> tuple[int, int, int, int]:
+        if bounds is None:
+            self._whole_field(what)
+            return 0, 0, self._sampler.width, self._sampler.height
+        col0, row0, w, h = self._cells_of(bounds)
+        if w * h > self.map_max_cells:
+            raise ParameterError(
+                f'a {w} x {h} cell window exceeds map.max_cells = {self.map_max_cells:,}')
+        return col0, row0, w, h
+
+    def damage_map(self, bounds: Sequence[float] | None = None) -> TramplingMap:
+        """Damage on the trampling map's grid: mean D of a cell's blades now, 0..100 (percent
+        broken), -1 no grass (`grass_sim.core.recovery`).
+
+        Args:
+            bounds: None: the whole field (refused for a lazily resident field of more than
+                `map_max_cells` cells); (x0, y0, x1, y1) [m]: the cells covering that
+                map-frame rectangle, as `trampling_map(bounds)`.
+        """
+        col0, row0, w, h = self._slow_cells(bounds, 'damage_map')
+        damage, _ = self._slow_per_patch()
+        return TramplingMap(self._sampler.sample_window(damage, col0, row0, w, h),
+                            self._sampler.cell_origin(col0, row0), self._sampler.resolution,
+                            self._version)
+
+    def track_age_map(self, bounds: Sequence[float] | None = None) -> TrackAgeMap:
         """Hours since the last direct contact of any blade of each cell (the freshest one in
-        a cell of several patches), -1 never touched or no grass; trampling map grid."""
-        with wp.ScopedDevice(self.device):
-            _, age = self.solver.slow_maps(self._state)
-        age = self.model.pool.to_grid(age, -1.0) if self.residency == 'all' \
-            else PatchGrid(self.model.pool, age, -1.0)
-        values = np.where(np.asarray(age) >= 0.0, age, np.nan)
-        grid, inside = self._sampler.reduce(values, 'min')
+        a cell of several patches), -1 never touched or no grass; trampling map grid.
+        `bounds` as for `damage_map`."""
+        col0, row0, w, h = self._slow_cells(bounds, 'track_age_map')
+        _, age = self._slow_per_patch()
+        grid, inside = self._sampler.reduce_window(age, col0, row0, w, h, 'min')
         data = np.full(grid.shape, -1.0, dtype=np.float32)
         data[inside] = grid[inside]
-        return TrackAgeMap(data, self._sampler.origin, self._sampler.resolution)
+        return TrackAgeMap(data, self._sampler.cell_origin(col0, row0),
+                           self._sampler.resolution)
+
+    def slow_maps(self, like: TramplingMap | None = None
+                  ) -> tuple[TramplingMap, TramplingMap]:
+        """What `/grass_sim/damage_map` and `/grass_sim/track_age_map` carry: the damage
+        (0..100 percent, -1 no grass) and the track age (whole hours 0..100, -1 never touched
+        or no grass) on the grid of the map `like` (default the global map,
+        `trampling_map()`; or a window or the local map), coarse cells the MAX damage and the
+        MIN age of their cells. Equal to `trampling_map.slow_maps_on(like, damage_map(),
+        track_age_map())`, but read from `like`'s window alone."""
+        like = self.trampling_map() if like is None else like
+        damage, age = self._slow_per_patch()
+        return slow_maps_window(self._sampler, damage, age, like)
 
     def reset(self) -> None:
         """All grass back to rest, the map cleared, time 0, velocity estimates forgotten; the
@@ -547,14 +619,49 @@ class Simulation:
             field_map = self._field_map(patch_flat)
         else:
             patch_flat = PatchGrid(self.model.pool, flat, 0.0)
-            field_map = partial(self._field_map, patch_flat)
+            if self._field_fits():
+                field_map = partial(self._field_map, patch_flat)
+            else:           # a field too big for one map: the global map's window
+                field_map = partial(self._snapshot_global, self._version, patch_flat,
+                                    self._trampled)
         poses = {name: self._poses.get(name) for name in self.vehicle_names}
         self._snapshot = make_snapshot(
             self._version, self._steps, self._state.time, field_map, patch_flat, poses,
             None if self.lod is None else self.lod.config,
-            None if self.lod is None else self.lod.viewpoint, levels, self._state.nodes,
+            None if self.lod is None else self._map_viewpoint(), levels, self._state.nodes,
             self._validity)
         return self._snapshot
+
+    def _map_viewpoint(self) -> tuple[float, float, float]:
+        """The level-of-detail viewpoint in the map frame."""
+        x, y, yaw = self.lod.viewpoint
+        return (x + self.local_origin[0], y + self.local_origin[1], yaw)
+
+    def _field_fits(self) -> bool:
+        """Whether the whole field's map has at most `map_max_cells` cells."""
+        return self._sampler.width * self._sampler.height <= self.map_max_cells
+
+    def _whole_field(self, what: str) -> None:
+        """Refuse a whole-field output of a lazily resident field bigger than `map_max_cells`
+        cells (it would allocate arrays the size of the nominal field)."""
+        if self.residency == 'lazy' and not self._field_fits():
+            raise ParameterError(
+                f'{what} of the whole field ({self._sampler.width:,} x '
+                f'{self._sampler.height:,} cells) exceeds map.max_cells = '
+                f'{self.map_max_cells:,}: pass a window (bounds) of it')
+
+    def _snapshot_global(self, version: int, patch_flat, box: TileBox | None
+                         ) -> TramplingMap:
+        """The snapshot's map of a field too big for one map: the global map
+        (`trampling_map()`) as of that snapshot (rebuilt from its own values when the
+        simulation moved on since)."""
+        if self._snapshot is not None and self._snapshot.version == version:
+            return self.trampling_map()
+        box, window, factor = self._global_window(box)
+        data = self._sampler.sample_coarse(patch_flat, window, factor)
+        data.setflags(write=False)
+        return TramplingMap(data, self._sampler.cell_origin(window[0], window[1]),
+                            self._sampler.resolution * factor, version)
 
     def _field_map(self, patch_flat) -> TramplingMap:
         """The whole field's map (the snapshot's `trampling_map`), a new version only when its
@@ -574,7 +681,13 @@ class Simulation:
         An input: takes effect at the next step (and in the next `snapshot()`); ignored when
         the simulation has no `lod`.
         """
-        if self.lod is not None and self.lod.set_viewpoint(x, y, yaw):
+        if self.lod is None:
+            return
+        for name, v in (('x', x), ('y', y)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+                raise ParameterError(f'viewpoint {name} must be a finite number, got {v!r}')
+        lx, ly = self.to_local((x, y))
+        if self.lod.set_viewpoint(float(lx), float(ly), yaw):
             self._advance()
 
     def patch_levels(self) -> PatchLevels | None:
@@ -593,10 +706,32 @@ class Simulation:
 
     # -- outputs -------------------------------------------------------------------------------
 
-    def patch_flattened(self) -> np.ndarray:
-        """Mean flattened fraction per patch, (patches_y, patches_x) float32 in [0, 1]."""
+    def patch_flattened(self, window: Sequence[int] | None = None) -> np.ndarray:
+        """Mean flattened fraction per patch, float32 in [0, 1], row index = y.
+
+        Args:
+            window: (x0, x1, y0, y1): the grid patches [x0, x1) x [y0, y1) (patch (0, 0) at
+                the field's lower-left corner, `FieldLayout`), clipped to the field, giving a
+                (y1 - y0, x1 - x0) array (patches not resident are at rest: 0). None: the
+                whole (patches_y, patches_x) grid, refused for a lazily resident field of more
+                than `map_max_cells` patches.
+        """
         px, py = self.model.layout.patches
-        return self.snapshot().patch_flat.reshape(py, px)
+        flat = self.snapshot().patch_flat
+        if window is None:
+            self._whole_field('patch_flattened')
+            return np.asarray(flat).reshape(py, px)
+        try:
+            x0, x1, y0, y1 = (int(v) for v in window)
+        except (TypeError, ValueError):
+            raise ParameterError(f'window must be (x0, x1, y0, y1) patch indices, got '
+                                 f'{window!r}') from None
+        x0, x1 = min(max(x0, 0), px), min(max(x1, 0), px)
+        y0, y1 = min(max(y0, 0), py), min(max(y1, 0), py)
+        x1, y1 = max(x0, x1), max(y0, y1)
+        if isinstance(flat, PatchGrid):
+            return flat.window(y0, y1, x0, x1)
+        return flat.reshape(py, px)[y0:y1, x0:x1]
 
     def _note_trampled(self, flat: np.ndarray) -> None:
         """Grow the trampled tile window by the tiles of patches flattened now (`flat`: per
@@ -631,16 +766,23 @@ class Simulation:
                   averaged away; -1 only where all are -1). Its version increases whenever
                   its content, origin or resolution changes.
                 * 'field': the whole field at the map resolution, uncapped (small fields,
-                  tests; the snapshot's `trampling_map`).
+                  tests; the snapshot's `trampling_map`); refused for a lazily resident field
+                  of more than `map_max_cells` cells.
                 * (x0, y0, x1, y1): the cells of the map grid (cell (0, 0) at the field's
                   lower-left corner) covering that map-frame rectangle [m], at the map
                   resolution, -1 outside the field; refused beyond `map_max_cells` cells.
         """
         snap = self.snapshot()
         if isinstance(bounds, str) and bounds == 'field':
+            self._whole_field("trampling_map('field')")
             return snap.trampling_map
         if bounds is None:
             return self._maps.get('global', snap.version, self._global_map)
+        return self._window_map(self._cells_of(bounds), 'window')
+
+    def _cells_of(self, bounds: Sequence[float]) -> tuple[int, int, int, int]:
+        """(col0, row0, width, height) of the map grid cells covering map-frame bounds
+        (x0, y0, x1, y1) [m]."""
         try:
             x0, y0, x1, y1 = (float(v) for v in bounds)
         except (TypeError, ValueError):
@@ -649,7 +791,7 @@ class Simulation:
         if not all(np.isfinite((x0, y0, x1, y1))) or x1 <= x0 or y1 <= y0:
             raise ParameterError(f'bounds must be finite with x1 > x0 and y1 > y0 [m], '
                                  f'got {bounds!r}')
-        return self._window_map(self._sampler.window_of(x0, y0, x1, y1), 'window')
+        return self._sampler.window_of(x0, y0, x1, y1)
 
     def local_trampling_map(self, center: Sequence[float], size: float) -> TramplingMap:
         """A size x size [m] window of the map around a map-frame point, at the map resolution
@@ -692,14 +834,19 @@ class Simulation:
         return self._maps.put(key, snap.version, data, self._sampler.cell_origin(col0, row0),
                               self._sampler.resolution)
 
-    def _global_map(self) -> TramplingMap:
-        snap = self.snapshot()
-        box = self._trampled
+    def _global_window(self, box: TileBox | None
+                       ) -> tuple[TileBox, tuple[int, int, int, int], int]:
+        """(tile box, map grid window, coarsening factor) of the global map of the trampled
+        tiles `box` (None: the tile holding the field's centre)."""
         if box is None:
             tx, ty = self.tiles.tile_of(*self.field.center)
             box = (tx, tx + 1, ty, ty + 1)
         window = self._sampler.window_of(*self.tiles.bounds(box))
-        factor = coarsening_factor(window[2], window[3], self.map_max_cells)
+        return box, window, coarsening_factor(window[2], window[3], self.map_max_cells)
+
+    def _global_map(self) -> TramplingMap:
+        snap = self.snapshot()
+        box, window, factor = self._global_window(self._trampled)
         data = self._global_update(snap.patch_flat, box, window, factor)
         return self._maps.put('global', snap.version, data,
                               self._sampler.cell_origin(window[0], window[1]),
@@ -746,8 +893,9 @@ class Simulation:
         return data
 
     def blade_vertices(self) -> np.ndarray:
-        """All stored blades' vertices, (model.blade_count, segments + 1, 3) float32, map frame
-        [m], in storage order (`grass_sim.core.residency`; roots `model.host_root`)."""
+        """All stored blades' vertices, (model.blade_count, segments + 1, 3) float32 [m] in
+        the device frame (the map frame less `local_origin`), in storage order
+        (`grass_sim.core.residency`; roots `model.host_root`): the resident tiles' blades."""
         return np.ascontiguousarray(self.snapshot().blade_nodes().transpose(1, 0, 2))
 
     def blade_segments(self, center_xy: Sequence[float], radius: float,
@@ -756,11 +904,12 @@ class Simulation:
         tiles are made resident first with lazy residency: `require_patches`).
 
         Returns:
-            (points, flattened): (k, segments + 1, 3) float32 vertices in the map frame and
-            (k,) float32 flattened fractions in [0, 1].
+            (points, flattened): (k, segments + 1, 3) float32 vertices in the device frame
+            (the map frame less `local_origin`, the map frame itself for a field within 2 km
+            of the map origin) and (k,) float32 flattened fractions in [0, 1].
         """
         layout = self.model.layout
-        c = np.asarray(center_xy, dtype=np.float64)[:2]
+        c = self.to_local(np.asarray(center_xy, dtype=np.float64)[:2])
         x0, x1, y0, y1 = layout.patch_range(c - radius, c + radius)
         if x0 >= x1 or y0 >= y1:
             n = self.model.segments + 1
@@ -786,12 +935,16 @@ class Simulation:
         return np.ascontiguousarray(nodes.transpose(1, 0, 2)), flat.astype(np.float32)
 
     def patch_state(self) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
-        """(centres (P, 2) map frame [m], patch edge [m], flattened (P,), rest height (P,))."""
+        """(centres (P, 2) map frame [m], patch edge [m], flattened (P,), rest height (P,));
+        centres float32, float64 when `local_origin` is not (0, 0)."""
         if not hasattr(self, '_patch_heights'):
             bpp = self.model.layout.blades_per_patch
             tips = self.model.rest_tip_z.numpy().reshape(-1, bpp)
             self._patch_heights = self.model.pool.to_grid(tips.mean(axis=1).astype(np.float32))
-            self._patch_centers = self.model.layout.patch_centers()
+            centers = self.model.layout.patch_centers()
+            if self.local_origin != (0.0, 0.0):
+                centers = centers.astype(np.float64) + np.asarray(self.local_origin)
+            self._patch_centers = centers
         return (self._patch_centers, self.model.config.patch_size,
                 self.snapshot().patch_flat.astype(np.float32), self._patch_heights)
 
