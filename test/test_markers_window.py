@@ -10,39 +10,25 @@ from __future__ import annotations
 
 import tracemalloc
 
+from lazy_support import driven_pair
 import numpy as np
 import pytest
 
-from grass_sim import FieldConfig, Simulation, SolverConfig, VehiclePose, VehicleSpec
+from grass_sim import Simulation
 from grass_sim.core.lod import LodConfig
 from grass_sim.io import cdr
 from grass_sim.ros import markers
 from grass_sim.ros.marker_tiles import TileContents, TileStream
 
-TANK = [VehicleSpec('tank', scale=(0.5, 0.5, 0.5))]
-SMALL = FieldConfig(size=(48.0, 32.0), blades_per_cell=256)          # origin (-24, -16)
-BIG = SMALL.replace(size=(2000.0, 2000.0), center=(976.0, 984.0))    # the same origin
 LOD = LodConfig(blade_far=2.0, billboard_far=3.0, ground_near=5.0, ground_far=7.0)
 VIEW = (-4.0, 0.3, 0.0)
 MAX_BLADES = 200_000
 HEADER = cdr.HeaderSpec.from_nanoseconds(1, 'map')
 
 
-def drive(sim: Simulation) -> Simulation:
-    for k in range(40):
-        sim.step({'tank': VehiclePose.from_xy_yaw(-8.0 + 0.1 * k, 0.3, 0.05, speed=5.0)},
-                 0.02)
-    return sim
-
-
 @pytest.fixture(scope='module')
 def pair() -> tuple[Simulation, Simulation]:
-    small = Simulation(SMALL, TANK, SolverConfig(precision=3), device='cpu', threads=1,
-                       residency='all')
-    big = Simulation(BIG, TANK, SolverConfig(precision=3), device='cpu', threads=1,
-                     residency='lazy')
-    big.release_every = 0
-    return drive(small), drive(big)
+    return driven_pair()
 
 
 def segments(points: np.ndarray, colors: np.ndarray) -> np.ndarray:

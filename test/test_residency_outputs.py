@@ -14,38 +14,21 @@ from __future__ import annotations
 
 import tracemalloc
 
+from lazy_support import BIG, driven_pair
 import numpy as np
 import pytest
 
-from grass_sim import FieldConfig, Simulation, SolverConfig, VehiclePose, VehicleSpec
+from grass_sim import Simulation
 from grass_sim.core.trampling_map import slow_maps_on
 from grass_sim.errors import ParameterError
 
-TANK = [VehicleSpec('tank', scale=(0.5, 0.5, 0.5))]
-SMALL = FieldConfig(size=(48.0, 32.0), blades_per_cell=256)          # origin (-24, -16)
-BIG = SMALL.replace(size=(2000.0, 2000.0), center=(976.0, 984.0))    # the same origin
 WINDOW_MB = 24        # far below one float32 per nominal patch (256 MB)
 
-
-def drive(sim: Simulation) -> Simulation:
-    """The half-scale tank along +x over the small field's middle, then a few idle steps."""
-    for k in range(40):
-        sim.step({'tank': VehiclePose.from_xy_yaw(-8.0 + 0.1 * k, 0.3, 0.05, speed=5.0)},
-                 0.02)
-    for _ in range(5):
-        sim.step({}, 0.02)
-    return sim
 
 
 @pytest.fixture(scope='module')
 def pair() -> tuple[Simulation, Simulation]:
-    small = Simulation(SMALL, TANK, SolverConfig(precision=3), device='cpu', threads=1,
-                       residency='all')
-    big = Simulation(BIG, TANK, SolverConfig(precision=3), device='cpu', threads=1,
-                     residency='lazy')
-    big.release_every = 0
-    assert big.field.origin == small.field.origin
-    return drive(small), drive(big)
+    return driven_pair(5)
 
 
 def peak_mb(call) -> tuple[object, float]:
