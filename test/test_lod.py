@@ -182,14 +182,20 @@ def test_a_pass_at_billboard_level_carries_over_to_the_blades():
     # their lodge, measured 56 of 36864 on the field of the old planting stream, 36 on the
     # per-tile one) are checked once the grass has settled. On the per-tile field 3 more blades
     # lying along their lodge (tips 3-4 cm high) rise by 0.03-1.3 mm in that one step the same
-    # way; they too settle back (checked below).
+    # way; they too settle back (checked below). Only blades at blade level count: a patch
+    # still at billboard level keeps its blades' poses as they were when it left blade level,
+    # while a tuft's pass lodges its blades (their slow state), so their lodges may lean
+    # elsewhere until eq. 19 lays them.
+    drawn = np.repeat(sim.model.pool.from_grid(sim.patch_levels().simulated),
+                      sim.model.layout.blades_per_patch)
+    assert drawn.mean() > 0.05
     lean = sim.blade_vertices()[:, -1, :2] - sim.blade_vertices()[:, 0, :2]
     lodge = sim.state.lodge.numpy()
-    across = (lean * lodge[:, :2]).sum(axis=1) < 0.0
-    assert across.mean() < 0.01
+    across = drawn & ((lean * lodge[:, :2]).sum(axis=1) < 0.0)
+    assert across.sum() < 0.01 * drawn.sum()
     rise = tips(sim) - tips0
-    risers = ~across & (rise > 1e-5)
-    assert risers.mean() < 1e-3 and (rise[risers].max(initial=0.0) < 2e-3)
+    risers = drawn & ~across & (rise > 1e-5)
+    assert risers.sum() < 1e-3 * drawn.sum() and (rise[risers].max(initial=0.0) < 2e-3)
     np.testing.assert_allclose(sim.patch_flattened()[near], flat_bb[near], atol=0.05)
     settle(sim)
     assert not sim.state.unsettled.any()

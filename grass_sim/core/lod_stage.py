@@ -7,10 +7,12 @@ simulation plans the levels (`grass_sim.core.lod.plan_levels`, a pure function),
 `LodStage.begin` with the plan before the solver and `LodStage.finish` after it. A billboard
 patch is simulated through its tufts (`grass_sim.kernels.billboard` documents the model and the
 readings of eqs. 14-19): `billboard_step` tests them against the vehicles at the solver's
-precision, spreads the force (§3.3.1), lodges and springs them back with the solver's
-plasticity and spring_tau; `to_billboard` and `to_blades` move the state between blades and
-tufts. They launch kernels on the arrays they are handed: the field's model (read only), the
-grass state and the billboards; nothing is kept on the solver. Patch ids are flat (row-major,
+precision, spreads the force (§3.3.1), records a pressed tuft's pass in its blades' slow state
+(damage, contact time, passes, lodging: the maps see it), re-erects the tufts with their blades
+(`sync_recovery`) and springs them back with the solver's plasticity and spring_tau;
+`to_billboard` and `to_blades` move the state between blades and tufts. They launch kernels on
+the arrays they are handed: the field's model (read only), the grass state and the billboards;
+nothing is kept on the solver. Patch ids are flat (row-major,
 row = y). Positions are in the map frame [m]; slopes in units of a patch's mean rest height.
 """
 
@@ -36,12 +38,14 @@ from grass_sim.kernels.billboard import (
     press_tufts,
     push_tufts,
     settle_tufts,
+    sync_tuft_lodges,
     tuft_slopes,
     tufts_to_blades,
 )
 from grass_sim.kernels.collide import place_boxes
-from grass_sim.kernels.recovery import CONTACT_FLOOR, RecoveryParams
+from grass_sim.kernels.recovery import CONTACT_FLOOR, RecoveryParams, SlowBlades
 from grass_sim.kernels.types import CONTROL_WIDTH, ObbTreeArrays
+from grass_sim.solver.solver import vehicle_floors
 from grass_sim.tolerances import SETTLE_EPS
 
 
@@ -71,6 +75,9 @@ class BillboardState:
     """Tuft (0 .. T^2 - 1) of each local blade index of a patch, int32 (blades_per_patch,)."""
     tuft_dir: wp.array
     """Unit direction of each tuft, vec3 map frame (upright (0, 0, 1))."""
+    tuft_shear: wp.array
+    """Mean rest lean of each tuft's blades, vec3 (rest_dir's horizontal part over its height,
+    z = 0): where the tuft meets a vehicle (`billboard.tuft_tip`)."""
     tuft_lodge: wp.array
     """Unit direction of each tuft's lodged rest pose (its spring-back target), vec3."""
     dir_switch: wp.array
@@ -85,14 +92,19 @@ class BillboardState:
     tuft_vehicle: wp.array
     """Vehicle that pressed each tuft this step, int32 scratch (read where hit == 1)."""
     tuft_load: wp.array
-    """Each pressed tuft's severity per unit ground pressure [1/Pa], float32 scratch
-    (`billboard.press_tufts`)."""
+    """Each pressed tuft's (severity per unit ground pressure [1/Pa], |sin slip angle|), vec2
+    scratch (`billboard.press_tufts`)."""
     moving: wp.array
     """Patches whose tufts changed this step, int32 (P,) scratch."""
     unsettled: np.ndarray
     """Host: billboard patches whose tufts still spring back, bool (P,)."""
     store: np.ndarray
     """The resident patch of every grid patch, int32 (P,) (`_store`)."""
+    synced_at: float = -math.inf
+    """Simulation time [s] the tufts last took their blades' re-erected lodges
+    (`sync_recovery`)."""
+    recovering: np.ndarray | None = None
+    """Host: grid patches whose blades were recovering at that time, bool (P,)."""
 
 
 def _tufts(model: GrassModel, per_edge: int) -> tuple[int, np.ndarray]:
@@ -121,6 +133,10 @@ def new_billboards(model: GrassModel, per_edge: int = 4) -> BillboardState:
     weight = np.tile(n / bpp, count)
     lengths = (rest @ members.T) / np.maximum(n, 1.0)
     lengths = np.where(n[None, :] > 0, lengths, heights[:, None]).ravel()
+    r0 = model.rest_dir.numpy().astype(np.float64).reshape(-1, bpp, 3)[store]
+    lean = r0[..., :2] / np.maximum(r0[..., 2:], 1e-6)
+    shear = np.zeros((count, tufts, 3), np.float32)
+    shear[..., :2] = np.einsum('jb,pbk->pjk', members, lean) / np.maximum(n, 1.0)[None, :, None]
     centers = layout.patch_centers().astype(np.float64)
     roots = model.root.numpy()[:, :2].astype(np.float64).reshape(-1, bpp, 2)[store]
     feet = np.einsum('jb,pbk->pjk', members, roots) / np.maximum(n, 1.0)[None, :, None]
@@ -147,13 +163,15 @@ def new_billboards(model: GrassModel, per_edge: int = 4) -> BillboardState:
         weight=wp.array(weight.astype(np.float32), dtype=wp.float32, device=d),
         blade_tuft=wp.array(blade_tuft, dtype=wp.int32, device=d),
         tuft_dir=up(count * tufts), tuft_lodge=up(count * tufts),
+        tuft_shear=wp.array(shear.reshape(-1, 3), dtype=wp.vec3, device=d),
         dir_switch=up(count * tufts), lodge_switch=up(count * tufts),
         hit=wp.zeros(count * tufts, dtype=wp.int32, device=d),
         tuft_force=wp.zeros(count * tufts, dtype=wp.vec3, device=d),
         tuft_vehicle=wp.zeros(count * tufts, dtype=wp.int32, device=d),
-        tuft_load=wp.zeros(count * tufts, dtype=wp.float32, device=d),
+        tuft_load=wp.zeros(count * tufts, dtype=wp.vec2, device=d),
         moving=wp.zeros(count, dtype=wp.int32, device=d),
-        unsettled=np.zeros(count, dtype=bool), store=store)
+        unsettled=np.zeros(count, dtype=bool), store=store,
+        recovering=np.zeros(count, dtype=bool))
 
 
 def reset_billboards(billboards: BillboardState) -> None:
@@ -164,6 +182,8 @@ def reset_billboards(billboards: BillboardState) -> None:
     billboards.hit.zero_()
     billboards.tuft_force.zero_()
     billboards.unsettled[:] = False
+    billboards.synced_at = -math.inf
+    billboards.recovering[:] = False
 
 
 def _tuft_area(model: GrassModel, billboards: BillboardState) -> float:
@@ -282,6 +302,12 @@ class TuftContact:
               CONTACT_FLOOR * float((m.hi[0] - m.lo[0]) * (m.hi[1] - m.lo[1])))
              for m in model.vehicles] or [(1.0, 0.0, 1.0)], dtype=wp.vec3, device=d)
         self.hit_count = wp.zeros(len(model.vehicles) + 1, dtype=wp.int32, device=d)
+        # The meshes' inside test of `penetration.press_out`, as the solver takes it.
+        v = model.vehicles
+        self.mesh_ids = wp.array([m.mesh.id for m in v] or [0], dtype=wp.uint64, device=d)
+        self.mesh_lo = wp.array([m.lo for m in v] or [[0, 0, 0]], dtype=wp.vec3, device=d)
+        self.mesh_hi = wp.array([m.hi for m in v] or [[0, 0, 0]], dtype=wp.vec3, device=d)
+        self.floors = vehicle_floors([m.triangles for m in v], d)
         self._profiles: dict = {}
 
     def recovery_params(self, config: SolverConfig) -> RecoveryParams:
@@ -333,6 +359,11 @@ def generations(config: SolverConfig, speeds: Sequence[float]) -> int:
     return int(min(config.max_generations, max(1, g)))
 
 
+def tip_weight(config: SolverConfig) -> float:
+    """P(1) of eq. 12: the share of eq. 10's base offset a blade's tip moves by."""
+    return config.weight_m / 6.0 + config.weight_a + config.weight_b + config.weight_c
+
+
 def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
     """mask grown by r patches along each axis (a square window), bool."""
     out = mask.copy()
@@ -364,7 +395,7 @@ def _propagate(model: GrassModel, billboards: BillboardState, jobs: list,
     ids = np.flatnonzero(grown.ravel() & billboard)
     listed[ids] = True
     cfg = config
-    tip = cfg.weight_m / 6.0 + cfg.weight_a + cfg.weight_b + cfg.weight_c
+    tip = tip_weight(cfg)
     wp.launch(push_tufts, dim=ids.size * bb.tufts, inputs=[
         _ids(ids, model.device), t, layout.patches[0], layout.patches[1],
         int(math.floor(g / ratio)), float(ratio), float(g), cfg.attenuation,
@@ -372,21 +403,61 @@ def _propagate(model: GrassModel, billboards: BillboardState, jobs: list,
         bb.tuft_dir, bb.tuft_nodes, bb.hit, bb.tuft_force], device=model.device)
 
 
+def slow_blades(state: GrassState) -> SlowBlades:
+    """A struct of `state`'s slow per-blade arrays (the arrays themselves)."""
+    slow = SlowBlades()
+    slow.lodged = state.lodged
+    slow.damage = state.damage
+    slow.contact_time = state.contact_time
+    slow.passes = state.passes
+    slow.pass_peak = state.pass_peak
+    slow.recovering = state.recovering
+    return slow
+
+
+def sync_recovery(model: GrassModel, state: GrassState, billboards: BillboardState,
+                  billboard: np.ndarray, config: SolverConfig) -> None:
+    """Re-erection at billboard level: the tufts of billboard patches (`billboard`, bool per
+    grid patch) whose blades recover (or did at the last sync) take their blades' lodges again
+    (`billboard.sync_tuft_lodges`; the solver's `recover` raises those by the closed-form
+    curve at any level) and spring back to them. At most once per the profile's
+    `update_interval_s` of simulation time, as the solver's recovery runs (a time warp,
+    `Simulation.advance`, always)."""
+    bb, now = billboards, float(state.time)
+    if bb.synced_at <= now < bb.synced_at + config.recovery.update_interval_s:
+        return
+    bb.synced_at = now
+    recovering = state.recovering.numpy()[bb.store] != 0
+    ids = np.flatnonzero((recovering | bb.recovering) & billboard)
+    bb.recovering = recovering
+    if ids.size == 0:
+        return
+    d, layout = model.device, model.layout
+    wp.launch(sync_tuft_lodges, dim=ids.size * bb.tufts, inputs=[
+        _ids(ids, d), _ids(bb.store[ids], d), layout.blades_per_patch, layout.side,
+        math.isqrt(bb.tufts), model.rest_dir, state.lodge, bb.tuft_lodge, bb.lodge_switch],
+        device=d)
+    bb.unsettled[ids] = True
+
+
 def billboard_step(model: GrassModel, state: GrassState, billboards: BillboardState,
                    contact: TuftContact, blade_level: np.ndarray,
                    controls: Sequence[VehicleControl], config: SolverConfig,
                    dt: float) -> None:
-    """Eq. 14 as a blade's contact, then lodging and spring-back, for every billboard patch
-    (not at `blade_level`) a vehicle may reach or whose tufts still spring back (writes the
-    tufts, `billboards.slope` and `state.patch_flat` of those patches).
+    """Re-erection (`sync_recovery`), eq. 14 as a blade's contact, then lodging and
+    spring-back, for every billboard patch (not at `blade_level`) a vehicle may reach or
+    whose tufts still spring back (writes the tufts, `billboards.slope`, `state.patch_flat`
+    of those patches and the slow state and lodges of the pressed tufts' blades).
 
     Args:
         blade_level: (patches_y, patches_x) bool, the patches simulated as blades this step.
         config: The solver's precision, eqn_min, spring_tau, plasticity and ground clearance.
-        dt: Step [s].
+        dt: Step [s] (`state.time` is the time at its end).
     """
-    bb, d = billboards, model.device
+    bb, d, layout = billboards, model.device, model.layout
     billboard = ~blade_level.ravel()
+    sync_recovery(model, state, bb, billboard, config)
+    slow, now = slow_blades(state), float(state.time)
     jobs = []
     for c in controls:
         ids = np.flatnonzero(reach_mask(model, c).ravel() & billboard)
@@ -401,22 +472,27 @@ def billboard_step(model: GrassModel, state: GrassState, billboards: BillboardSt
         for c, ids in jobs:
             listed[ids] = True
             wp.launch(press_tufts, dim=ids.size * bb.tufts, inputs=[
-                _ids(ids, d), bb.tufts, bb.tuft_len, bb.tuft_dir, bb.tuft_nodes,
+                _ids(ids, d), _ids(bb.store[ids], d), bb.tufts, layout.blades_per_patch,
+                layout.side, bb.tuft_len, bb.tuft_dir, bb.tuft_shear, bb.tuft_nodes,
                 contact.control, c.index, contact.trees[c.index], exact, config.eqn_min,
                 config.ground_clearance, bb.hit, bb.tuft_force, contact.recovery_params(config),
-                contact.vehicle_load, bb.tuft_vehicle, bb.tuft_load, contact.hit_count],
-                device=d)
+                contact.vehicle_load, bb.tuft_vehicle, bb.tuft_load, contact.hit_count,
+                config.bend_gain, tip_weight(config), model.stiffness, slow, now,
+                len(model.vehicles), contact.mesh_ids, contact.mesh_lo, contact.mesh_hi,
+                1.5 * model.max_length, contact.floors], device=d)
         _propagate(model, billboards, jobs, billboard, listed, config)
     ids = np.flatnonzero(listed)
     if ids.size == 0:
         return
     alpha = 1.0 - math.exp(-dt / config.spring_tau)
     wp.launch(settle_tufts, dim=ids.size, inputs=[
-        _ids(ids, d), _ids(bb.store[ids], d), bb.tufts, bb.tuft_len, bb.weight, bb.tuft_dir,
-        bb.tuft_lodge, bb.hit,
+        _ids(ids, d), _ids(bb.store[ids], d), bb.tufts, layout.blades_per_patch, layout.side,
+        bb.tuft_len, bb.weight, bb.tuft_dir, bb.tuft_lodge, bb.lodge_switch, bb.hit,
         bb.tuft_force, alpha, config.plasticity, SETTLE_EPS, bb.slope, state.patch_flat,
         bb.moving, contact.recovery_params(config), contact.vehicle_load, bb.tuft_vehicle,
-        bb.tuft_load, contact.hit_count, _tuft_area(model, bb)], device=d)
+        bb.tuft_load, contact.hit_count, _tuft_area(model, bb), model.rest_dir, state.lodge,
+        slow, now, state.nodes, model.segments, model.length,
+        model.rest_tip_z, bb.dir_switch, config.ground_clearance], device=d)
     bb.unsettled[ids] = bb.moving.numpy()[ids] != 0
 
 

@@ -13,26 +13,42 @@ A tuft is a straight one-segment stand-in for its blades, and it follows the bla
        between a tank's tracks too). Here each tuft's line is tested exactly as a blade's
        segment is (`collide.descend_tree` down the vehicle's OBB tree to the solver's
        precision, or the mesh itself at `exact`), so a billboard is flattened only where the
-       blades would be touched. A tuft that meets the vehicle is pressed along its lean (the
-       direction of travel for an upright one) to the highest tip height at which it clears the
-       vehicle (bisection, never up, never below the ground clearance): the quasi-static end of
-       eqs. 10-13, where a blade bends under the contact force until the contact ends.
-  Not modelled at billboard level: the force propagation of §3.3.1 (blades beside a track,
-       deformed indirectly, end up flattened a little more at blade level).
+       blades would be touched; the line meets the vehicle sheared by its blades' mean rest
+       lean in proportion to its height (`tuft_tip`: an upright tuft of one blade lies along
+       that blade at rest). A tuft that meets the vehicle is treated as a hit blade of one
+       segment is (`deform.deform_blades`, `penetration.press_out`): bent by eq. 7's contact
+       force (the speed of the contact point, `collide.contact_motion`) by eqs. 10-12 (tip
+       weight P(1), offset scale bend_gain over its blades' mean stiffness, damage's loss
+       included), never lifted; laid down to the ground clearance along its lean if it is then
+       inside a vehicle's mesh (as a blade pressed out from its root); else, if it still meets
+       the vehicle, pressed along its lean to the highest tip height at which it clears it
+       (bisection, never below the ground clearance).
+  Force propagation (§3.3.1) over the tuft grid (`push_tufts`): a reached tuft bends
+       elastically as a propagated blade does.
   Spring-back and lodging, as `deform.deform_blades` does for blades with the same
        SolverConfig `spring_tau`, `plasticity` and recovery profile: only a tuft the vehicle
-       pressed itself lodges (one the spread force reached is elastic, as a blade reached by
-       propagation is), and only past the yield: its severity is a directly hit blade's
+       pressed itself loads its blades (one the spread force reached is elastic, as a blade
+       reached by propagation is). Its severity is a directly hit blade's
        (`recovery.contact_severity`: ground pressure m g / max(hit tufts x tuft area, floor
-       area), the contact point's speed and slip), its lodged angle a blade's first pass,
-       theta = min(lodge_max (1 - exp(-e / lodge_scale)), lodge_max, plasticity x its tilt)
-       (`recovery.pass_lodge_angle`, `plastic_cap`), lodge' = the direction theta from up
-       toward its lean when lower (lodging never stands back up). Tufts keep no slow state
-       (pass count, damage, re-erection: those are the blades'); a tuft not in contact
-       springs back toward its lodge by
-       alpha = 1 - exp(-dt / spring_tau): its height dir.z and its horizontal lean each go
-       alpha of the way (its length kept, as eq. 13 keeps a blade's), and it snaps onto the
-       lodge within settle_eps [m].
+       area), the contact point's speed and slip), and each of its blades takes that step of
+       the pass as a direct hit (`recovery.lodge_pass`, the blades' own slow state: contact
+       time, pass count and peak, damage, lodged angle; their tip direction the one eq. 19
+       would lay them along, `follow_dir`): past the yield a blade lodges to theta =
+       min(lodge_max, plasticity x its tilt, theta_1 n^beta) toward its tip and is damaged
+       (multipass included), below it only its contact is recorded. So `damage_map`,
+       `track_age_map` and the pass counts see a billboard-level track as a blade-level one.
+       The tuft's lodge is then its blades' (eqs. 15-17 below), and so is its re-erection:
+       `recovery.recover_patches` raises the blades' lodges by the closed-form curve (onset
+       delay, rise rate, broken blades stay down) whatever their patch's level, and
+       `sync_tuft_lodges` hands the tufts their blades' lodges again (`lod_stage.
+       sync_recovery`, at the solver's recovery interval and after every time warp). The
+       blades already carry every lodge change, so lodge_switch follows tuft_lodge (eq. 19
+       has no lodge change left to hand them). A tuft not in contact springs back toward its
+       lodge by alpha = 1 - exp(-dt / spring_tau): its height dir.z and its horizontal lean
+       each go alpha of the way (its length kept, as eq. 13 keeps a blade's), and it snaps
+       onto the lodge within settle_eps [m]. A patch at billboard level keeps its blades'
+       poses (nodes) as they were when it left blade level; only their lodges and slow state
+       change.
   (15-18) blades -> billboard, per tuft: the tuft's tip height ratio is the mean of its blades'
        tip height / rest tip height (so the weighted mean over the tufts, weight = the tuft's
        share of the patch's blades, is the patch's flattened fraction exactly as the trampling
@@ -44,7 +60,8 @@ A tuft is a straight one-segment stand-in for its blades, and it follows the bla
        applies each tuft's change since the patch left blade level (the tuft's direction and
        lodge at the switch are kept): off = dir - dir_switch pushes each of its blades' tips,
        the blades' tip heights scale by dir.z / dir_switch.z (their mean then matches the tuft's)
-       and their lodges by lodge.z / lodge_switch.z (never up), and each blade is laid straight
+       and their lodges by lodge.z / lodge_switch.z (never up; 1 since the blades carry their
+       own lodging, see above), and each blade is laid straight
        along its new direction with its length kept and every vertex at or above the ground
        clearance (eq. 13's walk, `deform.place_vertex`); where the tuft has settled on its lodge,
        its blades are laid exactly on their lodged rest pose instead (settled, as
@@ -58,12 +75,13 @@ import warp as wp
 
 from grass_sim.kernels.collide import contact_motion, control_to_vehicle, descend_tree, exact_hits
 from grass_sim.kernels.deform import bend_base, horizontal_dir, place_vertex
+from grass_sim.kernels.penetration import first_inside, VehicleFloors
 from grass_sim.kernels.recovery import (
+    damaged_stiffness,
     GRAVITY,
-    lodge_dir,
-    pass_lodge_angle,
-    plastic_cap,
+    lodge_pass,
     RecoveryParams,
+    SlowBlades,
 )
 from grass_sim.kernels.trampling import blade_flattened
 from grass_sim.kernels.types import COL_ACTIVE, COL_ROTATION, ObbTreeArrays
@@ -78,6 +96,39 @@ PRESS_STEPS = wp.constant(10)
 def laid(z: float, lean: wp.vec3) -> wp.vec3:
     """Unit direction with vertical component z leaning along horizontal unit `lean`."""
     return wp.sqrt(wp.max(1.0 - z * z, 0.0)) * lean + wp.vec3(0.0, 0.0, z)
+
+
+@wp.func
+def slot_lo(k: int, side: int, per_edge: int) -> int:
+    """First planting slot (along one axis of a patch) of tuft column or row k: the slots l
+    with l * per_edge // side == k are [slot_lo(k), slot_lo(k + 1))."""
+    return (k * side + per_edge - 1) // per_edge
+
+
+@wp.func
+def follow_dir(v: wp.vec3, size: float, rest_z: float, lodge_z: float, tuft: wp.vec3,
+               switch: wp.vec3, clearance: float) -> wp.vec3:
+    """Eq. 19: the unit direction of a blade of length size [m], tip offset v [m] from its root
+    and rest tip height rest_z [m] (lodged rest direction's height lodge_z) once it follows its
+    tuft's change from direction `switch` to `tuft`: its tip height ratio scaled by the tuft's
+    (no higher than its lodged rest pose when rising), its lean pushed by the tuft's change,
+    its tip at or above the ground clearance [m]."""
+    r = 1.0 - blade_flattened(v[2], rest_z)
+    k = tuft[2] / wp.max(switch[2], 1.0e-9)
+    r_new = wp.clamp(r * k, 0.0, 1.0)
+    if k > 1.0:
+        r_new = wp.min(r_new, wp.max(r, lodge_z * size / rest_z))
+    z = wp.clamp(r_new * rest_z / size, clearance / size, 1.0)
+    return laid(z, horizontal_dir(v / wp.max(wp.length(v), 1.0e-9) + (tuft - switch), v))
+
+
+@wp.func
+def tuft_tip(a: wp.vec3, size: float, d: wp.vec3, shear: wp.vec3) -> wp.vec3:
+    """Where tuft (base a [m], length size [m], direction d) meets a vehicle: its tip with its
+    blades' mean rest lean as a shear (`shear` = the mean of rest_dir's horizontal part over
+    its height, z = 0) in proportion to its height, so that an upright tuft of one blade lies
+    exactly along that blade at rest and a pressed tuft along the ground."""
+    return a + size * (d + d[2] * shear)
 
 
 @wp.func
@@ -99,30 +150,64 @@ def tuft_contact(nodes: wp.array2d(dtype=wp.vec3), t: int,
     return descend_tree(nodes, t, 1, lo, hi, tree, eqn_min)
 
 
+@wp.func
+def tuft_stiffness(r: int, j: int, blades_per_patch: int, side: int, per_edge: int,
+                   stiffness: wp.array(dtype=wp.float32), slow: SlowBlades,
+                   prof: RecoveryParams, now: float) -> float:
+    """Mean stiffness of tuft j's blades in resident patch r at time now [s], damage's loss
+    included (`recovery.damaged_stiffness`); 1 for a tuft without blades."""
+    tx = j % per_edge
+    ty = j // per_edge
+    total = float(0.0)
+    count = int(0)
+    for ly in range(slot_lo(ty, side, per_edge), slot_lo(ty + 1, side, per_edge)):
+        for lx in range(slot_lo(tx, side, per_edge), slot_lo(tx + 1, side, per_edge)):
+            b = r * blades_per_patch + ly * side + lx
+            total += stiffness[b] * damaged_stiffness(b, slow, prof, now)
+            count += 1
+    if count == 0:
+        return 1.0
+    return total / float(count)
+
+
 @wp.kernel
-def press_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
+def press_tufts(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(dtype=wp.int32),
+                tufts: int, blades_per_patch: int, side: int,
                 tuft_len: wp.array(dtype=wp.float32), tuft_dir: wp.array(dtype=wp.vec3),
+                tuft_shear: wp.array(dtype=wp.vec3),
                 nodes: wp.array2d(dtype=wp.vec3), control: wp.array2d(dtype=wp.float32),
                 vehicle: int, tree: ObbTreeArrays, exact: int, eqn_min: float,
                 clearance: float, hit: wp.array(dtype=wp.int32),
                 tuft_force: wp.array(dtype=wp.vec3), prof: RecoveryParams,
                 vehicle_load: wp.array(dtype=wp.vec3), tuft_vehicle: wp.array(dtype=wp.int32),
-                tuft_load: wp.array(dtype=wp.float32), hit_count: wp.array(dtype=wp.int32)):
+                tuft_load: wp.array(dtype=wp.vec2), hit_count: wp.array(dtype=wp.int32),
+                bend_gain: float, tip_weight: float, stiffness: wp.array(dtype=wp.float32),
+                slow: SlowBlades, now: float, vehicle_count: int,
+                mesh_ids: wp.array(dtype=wp.uint64), mesh_lo: wp.array(dtype=wp.vec3),
+                mesh_hi: wp.array(dtype=wp.vec3), near_margin: float, floors: VehicleFloors):
     """Eq. 14 as a blade's contact (module docstring): the listed patches' tufts against one
-    vehicle (placed tree, map frame); a tuft that meets it is pressed down until it clears it
-    and marked `hit`. nodes[0, t] holds tuft t's base [m]; nodes[1, t] is scratch (its tip).
+    vehicle (placed tree, map frame); a tuft that meets it is bent by the contact force as a
+    blade's tip is (eq. 10-12: offset scale bend_gain [s] over its blades' mean stiffness,
+    damage's loss included, tip weight P(1)), then pressed down until it clears the vehicle,
+    and marked `hit`. nodes[0, t] holds tuft t's base [m]; nodes[1, t] is scratch (its tip
+    where it meets the vehicle, `tuft_tip` with the tuft's `tuft_shear`).
+    patch_list holds grid patches (the tufts' index), store_list their resident patches (the
+    blades'); now [s] is the time at the end of the step.
 
-    For the lodging (`settle_tufts`) a pressed tuft records the vehicle (`tuft_vehicle`) and
-    its severity per unit ground pressure [1/Pa] (`tuft_load`: the speed and slip terms of
-    `recovery.contact_severity` at its contact point), and counts into hit_count[vehicle]."""
+    For the lodging (`settle_tufts`) a pressed tuft records the vehicle (`tuft_vehicle`),
+    (its severity per unit ground pressure [1/Pa], |sin slip angle|) (`tuft_load`: the speed
+    and slip terms of `recovery.contact_severity` at its contact point), and counts into
+    hit_count[vehicle]."""
     q = wp.tid()
-    t = patch_list[q // tufts] * tufts + q % tufts
+    j = q % tufts
+    t = patch_list[q // tufts] * tufts + j
     if control[vehicle, COL_ACTIVE] == 0.0:
         return
     size = tuft_len[t]
     a = nodes[0, t]
     d = tuft_dir[t]
-    nodes[1, t] = a + size * d
+    shear = tuft_shear[t]
+    nodes[1, t] = tuft_tip(a, size, d, shear)
     r = tuft_contact(nodes, t, control, vehicle, tree, exact, eqn_min)
     if r[3] == 0.0:
         return
@@ -132,7 +217,8 @@ def press_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
     # with the speed and direction of the contact point (v + w x r, `collide.contact_motion`),
     # taken at the tuft's middle
     motion = contact_motion(control, vehicle, a + (0.5 * size) * d)
-    tuft_force[t] = tuft_force[t] + motion[3] * n
+    f = motion[3] * n
+    tuft_force[t] = tuft_force[t] + f
     travel = wp.vec3(motion[0], motion[1], 0.0)
     # the blade's n_hat (eq. 10): the contact normal's part across the tuft, else its lean,
     # else the direction of travel
@@ -140,16 +226,36 @@ def press_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
     lean = horizontal_dir(d, travel)
     if wp.length(perp) > 1.0e-6:
         lean = horizontal_dir(perp, lean)
+    # A hit blade's bend this step (`deform.deform_blades`: its tip moves by P(1) times eq.
+    # 10's base offset, its length kept, never under the clearance), never lifting; a blade
+    # still inside the vehicle after it is pressed out (the bisection below).
+    tip = a + size * d
+    k_stiff = tuft_stiffness(store_list[q // tufts], j,
+                             blades_per_patch, side, int(wp.round(wp.sqrt(float(tufts)))),
+                             stiffness, slow, prof, now)
+    base = bend_base(a, tip, f, int(r[3]), travel, bend_gain / k_stiff)
+    bent = place_vertex(a, tip + tip_weight * base, size, clearance, travel) - a
+    if wp.length(bent) > 1.0e-9:
+        lean = horizontal_dir(bent, lean)
+        d = laid(wp.min(bent[2] / wp.length(bent), d[2]), lean)
     z_lo = wp.min(clearance / wp.max(size, 1.0e-6), d[2])
     z_hi = d[2]
-    for _ in range(PRESS_STEPS):
-        z = 0.5 * (z_lo + z_hi)
-        nodes[1, t] = a + size * laid(z, lean)
-        if tuft_contact(nodes, t, control, vehicle, tree, exact, eqn_min)[3] > 0.0:
-            z_hi = z
-        else:
-            z_lo = z
-    tuft_dir[t] = laid(z_lo, lean)
+    nodes[1, t] = tuft_tip(a, size, d, shear)
+    if first_inside(nodes, t, 1, clearance, vehicle_count, mesh_ids, control, mesh_lo, mesh_hi,
+                    near_margin, floors) != 0:
+        # inside a vehicle's mesh: laid down along its lean to the ground clearance, as
+        # `penetration.press_out` lays a blade down from the root
+        d = laid(wp.min(clearance / wp.max(size, 1.0e-6), d[2]), lean)
+    elif tuft_contact(nodes, t, control, vehicle, tree, exact, eqn_min)[3] > 0.0:
+        for _ in range(PRESS_STEPS):
+            z = 0.5 * (z_lo + z_hi)
+            nodes[1, t] = tuft_tip(a, size, laid(z, lean), shear)
+            if tuft_contact(nodes, t, control, vehicle, tree, exact, eqn_min)[3] > 0.0:
+                z_hi = z
+            else:
+                z_lo = z
+        d = laid(z_lo, lean)
+    tuft_dir[t] = d
     hit[t] = 1
     # the severity's speed and slip terms, as `recovery.contact_severity` takes them for a blade
     load = vehicle_load[vehicle]
@@ -162,32 +268,63 @@ def press_tufts(patch_list: wp.array(dtype=wp.int32), tufts: int,
     if wp.length(heading) > 1.0e-6 and wp.length(travel) > 1.0e-6:
         slip = wp.abs(wp.cross(wp.normalize(heading), wp.normalize(travel))[2])
     tuft_vehicle[t] = vehicle
-    tuft_load[t] = (1.0 + gain * u * u) * (1.0 + prof.slip_gain * slip) / prof.pressure_ref
+    tuft_load[t] = wp.vec2((1.0 + gain * u * u) * (1.0 + prof.slip_gain * slip)
+                           / prof.pressure_ref, slip)
     wp.atomic_add(hit_count, vehicle, 1)
+
+
+@wp.func
+def tuft_lodge_of(r: int, j: int, blades_per_patch: int, side: int, per_edge: int,
+                  rest_dir: wp.array(dtype=wp.vec3), lodge: wp.array(dtype=wp.vec3),
+                  fallback: wp.vec3) -> wp.vec3:
+    """Eq. 15-17's lodge of tuft j of resident patch r from its blades' lodging directions:
+    height ratio the mean of lodge.z / rest_dir.z, lean the mean of lodge - rest_dir (else
+    `fallback`'s lean); up for a tuft without blades."""
+    tx = j % per_edge
+    ty = j // per_edge
+    zl = float(0.0)
+    off_l = wp.vec3(0.0, 0.0, 0.0)
+    count = int(0)
+    for ly in range(slot_lo(ty, side, per_edge), slot_lo(ty + 1, side, per_edge)):
+        for lx in range(slot_lo(tx, side, per_edge), slot_lo(tx + 1, side, per_edge)):
+            b = r * blades_per_patch + ly * side + lx
+            zl += wp.clamp(lodge[b][2] / wp.max(rest_dir[b][2], 1.0e-6), 0.0, 1.0)
+            off_l += lodge[b] - rest_dir[b]
+            count += 1
+    if count == 0:
+        return wp.vec3(0.0, 0.0, 1.0)
+    return laid(zl / float(count), horizontal_dir(off_l, fallback))
 
 
 @wp.kernel
 def settle_tufts(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(dtype=wp.int32),
-                 tufts: int,
+                 tufts: int, blades_per_patch: int, side: int,
                  tuft_len: wp.array(dtype=wp.float32), weight: wp.array(dtype=wp.float32),
                  tuft_dir: wp.array(dtype=wp.vec3), tuft_lodge: wp.array(dtype=wp.vec3),
+                 lodge_switch: wp.array(dtype=wp.vec3),
                  hit: wp.array(dtype=wp.int32), tuft_force: wp.array(dtype=wp.vec3),
                  alpha: float, plasticity: float,
                  settle_eps: float, slope: wp.array(dtype=wp.vec3),
                  patch_flat: wp.array(dtype=wp.float32), moving: wp.array(dtype=wp.int32),
                  prof: RecoveryParams, vehicle_load: wp.array(dtype=wp.vec3),
-                 tuft_vehicle: wp.array(dtype=wp.int32), tuft_load: wp.array(dtype=wp.float32),
-                 hit_count: wp.array(dtype=wp.int32), tuft_area: float):
+                 tuft_vehicle: wp.array(dtype=wp.int32), tuft_load: wp.array(dtype=wp.vec2),
+                 hit_count: wp.array(dtype=wp.int32), tuft_area: float,
+                 rest_dir: wp.array(dtype=wp.vec3), lodge: wp.array(dtype=wp.vec3),
+                 slow: SlowBlades, now: float, nodes: wp.array2d(dtype=wp.vec3), segments: int,
+                 length: wp.array(dtype=wp.float32), rest_tip_z: wp.array(dtype=wp.float32),
+                 dir_switch: wp.array(dtype=wp.vec3), clearance: float):
     """Lodging of pressed tufts, spring-back of the others (module docstring), then the patch's
     drawn slope (eq. 18) and flattened fraction (weighted mean of 1 - dir.z); one thread per
     listed patch p (grid patch index; store_list holds its resident patch, where its
-    flattened fraction is written). moving[p] = 1 where a tuft of p changed, else 0.
+    flattened fraction is written and whose blades' slow state a pressed tuft's blades take).
+    moving[p] = 1 where a tuft of p changed, else 0.
 
     tuft_area [m^2]: ground area of one tuft (its share of the patch); the pressure of vehicle
     v is m g / max(hit_count[v] tuft_area, floor area), as a blade's
-    (`recovery.contact_severity`)."""
+    (`recovery.contact_severity`). now [s]: the simulation time at the end of the step."""
     p = patch_list[wp.tid()]
-    up = wp.vec3(0.0, 0.0, 1.0)
+    r = store_list[wp.tid()]
+    per_edge = int(wp.round(wp.sqrt(float(tufts))))
     changed = int(0)
     s = wp.vec3(0.0, 0.0, 0.0)
     flat = float(0.0)
@@ -196,21 +333,42 @@ def settle_tufts(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(dtyp
         d = tuft_dir[t]
         rest = tuft_lodge[t]
         if hit[t] != 0:
-            # Only a tuft the vehicle itself pressed (hit 1) lodges; one the spread force
-            # reached (hit 2) is bent elastically and springs back, as a blade reached by
+            # Only a tuft the vehicle itself pressed (hit 1) loads its blades; one the spread
+            # force reached (hit 2) is bent elastically and springs back, as a blade reached by
             # propagation does (`recovery.lodge_after_contact` loads directly hit blades only).
             if hit[t] == 1:
                 v = tuft_vehicle[t]
                 load = vehicle_load[v]
                 area = wp.max(float(hit_count[v]) * tuft_area, load[2])
-                e = tuft_load[t] * load[0] * GRAVITY / area - prof.yield_severity
-                if e > 0.0:
-                    # a blade's first pass (`recovery.lodge_after_contact`, mult 1): tufts keep
-                    # no pass count, damage or re-erection
-                    theta = plastic_cap(pass_lodge_angle(e, 1.0, prof), d, up, plasticity)
-                    cand = lodge_dir(up, d, theta)
-                    if cand[2] < rest[2]:
-                        tuft_lodge[t] = cand
+                sev = tuft_load[t]
+                sv = sev[0] * load[0] * GRAVITY / area
+                # the pass on each of the tuft's blades, as a direct hit of that severity
+                # with the tip direction eq. 19 would give it: their slow state (pass count,
+                # damage, contact time, lodged angle) and lodging directions
+                tx = j % per_edge
+                ty = j // per_edge
+                lowered = int(0)
+                for ly in range(slot_lo(ty, side, per_edge), slot_lo(ty + 1, side, per_edge)):
+                    for lx in range(slot_lo(tx, side, per_edge),
+                                    slot_lo(tx + 1, side, per_edge)):
+                        b = r * blades_per_patch + ly * side + lx
+                        old = lodge[b]
+                        # the blade's tip direction: where eq. 19 would lay it now
+                        tip = follow_dir(nodes[segments, b] - nodes[0, b], length[b],
+                                         wp.max(rest_tip_z[b], 1.0e-6), old[2], d,
+                                         dir_switch[t], clearance)
+                        new = lodge_pass(b, sv, sev[1], load, tip, rest_dir[b], old,
+                                         plasticity, slow, prof, now, r)
+                        if not (new == old):
+                            lodge[b] = new
+                            lowered = 1
+                if lowered != 0:
+                    # the tuft's lodge is its blades' (eqs. 15-17); they already carry it, so
+                    # eq. 19 has no lodge change of the tuft left to hand them
+                    rest = tuft_lodge_of(r, j, blades_per_patch, side, per_edge, rest_dir,
+                                         lodge, d)
+                    tuft_lodge[t] = rest
+                    lodge_switch[t] = rest
             hit[t] = 0
             tuft_force[t] = wp.vec3(0.0, 0.0, 0.0)
             changed = 1
@@ -231,7 +389,28 @@ def settle_tufts(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(dtyp
         flat += w * wp.clamp(1.0 - d[2], 0.0, 1.0)
     moving[p] = changed
     slope[p] = s
-    patch_flat[store_list[wp.tid()]] = flat
+    patch_flat[r] = flat
+
+
+@wp.kernel
+def sync_tuft_lodges(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(dtype=wp.int32),
+                     blades_per_patch: int, side: int, per_edge: int,
+                     rest_dir: wp.array(dtype=wp.vec3), lodge: wp.array(dtype=wp.vec3),
+                     tuft_lodge: wp.array(dtype=wp.vec3), lodge_switch: wp.array(dtype=wp.vec3)):
+    """Gravitropic re-erection at billboard level: each tuft of the listed patches takes its
+    blades' lodge again (`tuft_lodge_of`), which `recovery.recover_patches` raises by the
+    closed-form curve whatever the patch's level; the tuft then springs back to it
+    (`settle_tufts`). One thread per tuft; patch_list holds grid patches, store_list their
+    resident patches."""
+    tufts = per_edge * per_edge
+    q = wp.tid()
+    t = patch_list[q // tufts] * tufts + q % tufts
+    old = tuft_lodge[t]
+    new = tuft_lodge_of(store_list[q // tufts], q % tufts, blades_per_patch, side, per_edge,
+                        rest_dir, lodge, old)
+    if not (new == old):
+        tuft_lodge[t] = new
+        lodge_switch[t] = new
 
 
 @wp.kernel
@@ -300,7 +479,6 @@ def tufts_to_blades(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(d
     i = q % blades_per_patch
     b = store_list[q // blades_per_patch] * blades_per_patch + i
     t = p * tufts + blade_tuft[i]
-    off = tuft_dir[t] - dir_switch[t]
     off_l = tuft_lodge[t] - lodge_switch[t]
     if tuft_dir[t] == dir_switch[t] and tuft_lodge[t] == lodge_switch[t]:
         return
@@ -323,14 +501,8 @@ def tufts_to_blades(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(d
                 nodes[s, b] = root + (float(s) * seg) * rest
             return
     # the tip: its height ratio scaled by the tuft's (no higher than its lodged rest pose)
-    v = nodes[segments, b] - root
-    r = 1.0 - blade_flattened(v[2], rest_z)
-    k = tuft_dir[t][2] / wp.max(dir_switch[t][2], 1.0e-9)
-    r_new = wp.clamp(r * k, 0.0, 1.0)
-    if k > 1.0:
-        r_new = wp.min(r_new, wp.max(r, lodge[b][2] * size / rest_z))
-    z = wp.clamp(r_new * rest_z / size, clearance / size, 1.0)
-    d = laid(z, horizontal_dir(v / wp.max(wp.length(v), 1.0e-9) + off, v))
+    d = follow_dir(nodes[segments, b] - root, size, rest_z, lodge[b][2], tuft_dir[t],
+                   dir_switch[t], clearance)
     prev = root
     for s in range(1, segments + 1):
         prev = place_vertex(prev, prev + seg * d, seg, clearance, d)

@@ -175,24 +175,21 @@ def plastic_cap(theta: float, tip_dir: wp.vec3, r0: wp.vec3, plasticity: float) 
 
 
 @wp.func
-def lodge_after_contact(b: int, gen: int, tip_dir: wp.vec3, r0: wp.vec3, lodge_now: wp.vec3,
-                        plasticity: float, contacts: BladeContacts, slow: SlowBlades,
-                        prof: RecoveryParams, now: float,
-                        control: wp.array2d(dtype=wp.float32),
-                        vehicle_load: wp.array(dtype=wp.vec3),
-                        hit_count: wp.array(dtype=wp.int32), blade_area: float,
-                        patch: int) -> wp.vec3:
-    """The lodged rest direction of blade b after this step's contact (the spring-back target).
+def lodge_pass(b: int, s: float, slip: float, load: wp.vec3, tip_dir: wp.vec3, r0: wp.vec3,
+               lodge_now: wp.vec3, plasticity: float, slow: SlowBlades, prof: RecoveryParams,
+               now: float, patch: int) -> wp.vec3:
+    """Blade b's lodged rest direction after one step of direct contact of severity s
+    (|sin slip angle| slip) by a vehicle of `load` (mass [kg], 1 tracked / 0 wheeled, floor
+    area [m^2]) at time now [s], tip direction tip_dir; writes its slow state (storage patch
+    `patch` flagged recovering where lodged or damaged). A blade's direct hit
+    (`lodge_after_contact`) and a billboard tuft's press (`billboard.settle_tufts`, for each
+    of the tuft's blades) both take it.
 
-    Only a direct hit (gen 0) loads the blade; a blade pushed by its neighbours (propagation)
-    or laid flat inside a mesh without a hit is elastic only. A direct hit brings the slow
-    state up to now, starts a pass if the last contact is more than pass_gap ago, and past the
-    yield lodges the blade to min(lodge_max, plasticity * its tilt, theta_1 n^beta) and
-    damages it to min(1, D_1 n^beta), never less than it was (`core.recovery`).
+    Brings the slow state up to now, starts a pass if the last contact is more than pass_gap
+    ago, and past the yield lodges the blade to min(lodge_max, plasticity * its tilt,
+    theta_1 n^beta) and damages it to min(1, D_1 n^beta), never less than it was
+    (`core.recovery`).
     """
-    v = contacts.hit_vehicle[b]
-    if gen != 0 or v < 0:
-        return lodge_now
     tc = slow.contact_time[b]
     theta_c = slow.lodged[b]
     theta = float(0.0)
@@ -205,8 +202,6 @@ def lodge_after_contact(b: int, gen: int, tip_dir: wp.vec3, r0: wp.vec3, lodge_n
     peak = slow.pass_peak[b]
     if new_pass:
         peak = 0.0
-    sev = contact_severity(b, v, contacts, control, vehicle_load, hit_count, blade_area, prof)
-    s = sev[0]
     n = slow.passes[b]
     if s > prof.yield_severity and peak <= prof.yield_severity:
         n += 1                           # this pass has just passed the yield
@@ -219,8 +214,7 @@ def lodge_after_contact(b: int, gen: int, tip_dir: wp.vec3, r0: wp.vec3, lodge_n
         e = peak - prof.yield_severity
         mult = float(1.0)
         if n > 1:
-            load = vehicle_load[v]
-            mult = wp.pow(float(n), multipass_exponent(load[0], load[1], sev[1], prof))
+            mult = wp.pow(float(n), multipass_exponent(load[0], load[1], slip, prof))
         target = pass_lodge_angle(e, mult, prof)
         if target > theta:
             # At most plasticity of the blade's tilt; lodging only ever lowers the rest pose
@@ -242,6 +236,28 @@ def lodge_after_contact(b: int, gen: int, tip_dir: wp.vec3, r0: wp.vec3, lodge_n
     if not changed:
         return lodge_now
     return lodge_dir(r0, toward, theta)
+
+
+@wp.func
+def lodge_after_contact(b: int, gen: int, tip_dir: wp.vec3, r0: wp.vec3, lodge_now: wp.vec3,
+                        plasticity: float, contacts: BladeContacts, slow: SlowBlades,
+                        prof: RecoveryParams, now: float,
+                        control: wp.array2d(dtype=wp.float32),
+                        vehicle_load: wp.array(dtype=wp.vec3),
+                        hit_count: wp.array(dtype=wp.int32), blade_area: float,
+                        patch: int) -> wp.vec3:
+    """The lodged rest direction of blade b after this step's contact (the spring-back target).
+
+    Only a direct hit (gen 0) loads the blade; a blade pushed by its neighbours (propagation)
+    or laid flat inside a mesh without a hit is elastic only. A direct hit is one step of a
+    pass of its severity (`contact_severity`, `lodge_pass`).
+    """
+    v = contacts.hit_vehicle[b]
+    if gen != 0 or v < 0:
+        return lodge_now
+    sev = contact_severity(b, v, contacts, control, vehicle_load, hit_count, blade_area, prof)
+    return lodge_pass(b, sev[0], sev[1], vehicle_load[v], tip_dir, r0, lodge_now, plasticity,
+                      slow, prof, now, patch)
 
 
 @wp.kernel
