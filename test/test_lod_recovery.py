@@ -28,7 +28,7 @@ def passed(viewpoint: tuple[float, float], **solver):
     return sim
 
 
-@pytest.fixture(scope='module')
+@pytest.fixture
 def both():
     """The same pass at blade level and at billboard level (default precision)."""
     return passed(NEAR), passed(FAR)
@@ -134,3 +134,19 @@ def test_a_tuft_pressed_below_the_yield_leaves_no_damage():
     assert not sim.state.recovering.numpy().any()
 
 
+
+
+def test_billboard_re_erection_does_not_depend_on_the_steps():
+    """One advance(12 h) and 11 x advance(1 h) then 1 h of 60 s vehicle-free steps give the
+    same billboard track within 1 point (issue 14's warp equality, at billboard level)."""
+    once, steps = passed(FAR), passed(FAR)
+    np.testing.assert_allclose(once.patch_flattened(), steps.patch_flattened(), atol=1e-6)
+    once.advance(12 * HOUR)
+    for _ in range(11):
+        steps.advance(HOUR)
+    for _ in range(60):
+        steps.step({}, 60.0)
+    assert abs(steps.time - once.time) < 1.0
+    flat = once.patch_flattened()
+    assert 0.05 < flat.max() < 0.8                      # half way up
+    np.testing.assert_allclose(steps.patch_flattened(), flat, atol=0.01)

@@ -101,8 +101,8 @@ class BillboardState:
     store: np.ndarray
     """The resident patch of every grid patch, int32 (P,) (`_store`)."""
     synced_at: float = -math.inf
-    """Simulation time [s] the tufts last took their blades' re-erected lodges
-    (`sync_recovery`)."""
+    """Simulation time [s] of the solver's recovery run the tufts last took their blades'
+    re-erected lodges after (`sync_recovery`)."""
     recovering: np.ndarray | None = None
     """Host: grid patches whose blades were recovering at that time, bool (P,)."""
 
@@ -416,17 +416,18 @@ def slow_blades(state: GrassState) -> SlowBlades:
 
 
 def sync_recovery(model: GrassModel, state: GrassState, billboards: BillboardState,
-                  billboard: np.ndarray, config: SolverConfig) -> None:
+                  billboard: np.ndarray) -> None:
     """Re-erection at billboard level: the tufts of billboard patches (`billboard`, bool per
     grid patch) whose blades recover (or did at the last sync) take their blades' lodges again
     (`billboard.sync_tuft_lodges`; the solver's `recover` raises those by the closed-form
-    curve at any level) and spring back to them. At most once per the profile's
-    `update_interval_s` of simulation time, as the solver's recovery runs (a time warp,
-    `Simulation.advance`, always)."""
-    bb, now = billboards, float(state.time)
-    if bb.synced_at <= now < bb.synced_at + config.recovery.update_interval_s:
+    curve at any level) and spring back to them: once after each time the solver's recovery
+    ran (every `update_interval_s` of simulation time, and every time warp,
+    `Simulation.advance`; its time is kept on the state's solver cache)."""
+    bb = billboards
+    ran = getattr(state.solver_cache, 'recovered_at', -math.inf)
+    if ran == bb.synced_at:
         return
-    bb.synced_at = now
+    bb.synced_at = ran
     recovering = state.recovering.numpy()[bb.store] != 0
     ids = np.flatnonzero((recovering | bb.recovering) & billboard)
     bb.recovering = recovering
@@ -456,7 +457,7 @@ def billboard_step(model: GrassModel, state: GrassState, billboards: BillboardSt
     """
     bb, d, layout = billboards, model.device, model.layout
     billboard = ~blade_level.ravel()
-    sync_recovery(model, state, bb, billboard, config)
+    sync_recovery(model, state, bb, billboard)
     slow, now = slow_blades(state), float(state.time)
     jobs = []
     for c in controls:
