@@ -38,21 +38,22 @@ def test_a_billboard_pass_records_damage_and_contact_as_blades_do(both):
     blades, boards = both
     d0, d1 = blades.damage_map().data, boards.damage_map().data
     assert d0.max() > 5.0 and d1.max() > 5.0           # a tank pass damages (`core.recovery`)
-    # per cell within 3 points of damage (a tuft's blades share its severity; measured 2)
+    # per cell within 3 points of damage (a tuft's blades share its severity; measured 1)
     np.testing.assert_allclose(d1, d0, atol=3.0)
     a0, a1 = blades.track_age_map().data, boards.track_age_map().data
     touched = a0 >= 0.0
     assert touched.sum() > 50
-    # The same cells touched, but for a few at the tracks' outer edges where blades beside
-    # the track, bent into it by the spread force, meet the rear of the track at blade level
-    # (measured 11 of 190, all in the outermost touched row); never one at billboard level only.
+    # The same cells touched, but for a few at the tracks' outer edges, where the force spread
+    # over the blade grid (§3.3.1) and over the tuft grid differ in detail and a blade beside
+    # the track meets its rear at blade level that its tuft, pushed aside, does not (measured
+    # 8 of 227 cells, all in the outermost touched row); none touched at billboard level only.
     assert not (a1[~touched] >= 0.0).any()
-    assert (a1[touched] < 0.0).sum() <= 0.08 * touched.sum()
+    assert (a1[touched] < 0.0).sum() <= 0.05 * touched.sum()
     both_ = touched & (a1 >= 0.0)
     # the hours since the last contact: both levels saw the track at the same steps, but for
     # cells where the tracks' rear touched a blade again later at blade level (a blade springs
-    # back under the hull between the track's wheels, a pressed tuft lies flat; measured: 84 %
-    # of the cells to the step, the others up to 1.2 s later; the 16 m drive lasts 3.2 s)
+    # back and is met again, a tuft differs; measured: 84 % of the cells to the step, the
+    # others up to 1.2 s later; the 16 m drive lasts 3.2 s)
     t0 = blades.time - a0[both_] * HOUR                 # the latest contact's time [s]
     t1 = boards.time - a1[both_] * HOUR                 # (the settling took other times)
     later = np.abs(t1 - t0)

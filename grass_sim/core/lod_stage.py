@@ -378,8 +378,9 @@ def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
     return out
 
 
-def _propagate(model: GrassModel, billboards: BillboardState, jobs: list,
-               billboard: np.ndarray, listed: np.ndarray, config: SolverConfig) -> None:
+def _propagate(model: GrassModel, state: GrassState, billboards: BillboardState, jobs: list,
+               billboard: np.ndarray, listed: np.ndarray, config: SolverConfig,
+               recovery: RecoveryParams) -> None:
     """The pressed tufts' force spread over the tuft grid (`billboard.push_tufts`) to the
     billboard patches within reach of the pressed ones; adds those to `listed`."""
     g = generations(config, [math.hypot(*c.velocity[:2].tolist()) for c, _ in jobs])
@@ -400,7 +401,9 @@ def _propagate(model: GrassModel, billboards: BillboardState, jobs: list,
         _ids(ids, model.device), t, layout.patches[0], layout.patches[1],
         int(math.floor(g / ratio)), float(ratio), float(g), cfg.attenuation,
         cfg.life_threshold, cfg.bend_gain, tip, cfg.ground_clearance, bb.tuft_len,
-        bb.tuft_dir, bb.tuft_nodes, bb.hit, bb.tuft_force], device=model.device)
+        bb.tuft_dir, bb.tuft_nodes, bb.hit, bb.tuft_force, _ids(bb.store[ids], model.device),
+        layout.blades_per_patch, layout.side, model.stiffness, slow_blades(state),
+        recovery, float(state.time)], device=model.device)
 
 
 def slow_blades(state: GrassState) -> SlowBlades:
@@ -481,7 +484,8 @@ def billboard_step(model: GrassModel, state: GrassState, billboards: BillboardSt
                 config.bend_gain, tip_weight(config), model.stiffness, slow, now,
                 len(model.vehicles), contact.mesh_ids, contact.mesh_lo, contact.mesh_hi,
                 1.5 * model.max_length, contact.floors], device=d)
-        _propagate(model, billboards, jobs, billboard, listed, config)
+        _propagate(model, state, billboards, jobs, billboard, listed, config,
+                   contact.recovery_params(config))
     ids = np.flatnonzero(listed)
     if ids.size == 0:
         return

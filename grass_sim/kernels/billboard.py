@@ -552,13 +552,16 @@ def push_tufts(patch_list: wp.array(dtype=wp.int32), side: int, patches_x: int, 
                scale: float, tip_weight: float, clearance: float,
                tuft_len: wp.array(dtype=wp.float32), tuft_dir: wp.array(dtype=wp.vec3),
                nodes: wp.array2d(dtype=wp.vec3), hit: wp.array(dtype=wp.int32),
-               tuft_force: wp.array(dtype=wp.vec3)):
+               tuft_force: wp.array(dtype=wp.vec3), store_list: wp.array(dtype=wp.int32),
+               blades_per_patch: int, blade_side: int, stiffness: wp.array(dtype=wp.float32),
+               slow: SlowBlades, prof: RecoveryParams, now: float):
     """Force propagation (paper §3.3.1) over the tufts of the listed patches, as
     `propagate` spreads it over the blade grid: along each grid axis a pressed tuft's force
     component reaches the tufts it points at, attenuated by att per blade step (`ratio` blade
     steps per tuft step), while alive (> life) and within `generations` blade steps; the nearest
     line(s) win, as the first generation to reach a blade does. A reached tuft bends as a
-    propagated blade does (eqs. 10-12 with num = 1: offset scale bend_gain [s], tip weight P(1))
+    propagated blade does (eqs. 10-12 with num = 1: offset scale bend_gain [s] over its blades'
+    mean stiffness, tip weight P(1))
     and is marked hit = 2 (elastic: it springs back, it does not lodge); its height never
     rises. Reads hit == 1 only, writes
     hit = 2: the result does not depend on thread order."""
@@ -596,7 +599,10 @@ def push_tufts(patch_list: wp.array(dtype=wp.int32), side: int, patches_x: int, 
     size = tuft_len[t]
     a0 = nodes[0, t]
     tip = a0 + size * tuft_dir[t]
-    base = bend_base(a0, tip, f, 1, f, scale)
+    # over its blades' mean stiffness (damage's loss included), as a propagated blade's bend
+    k_stiff = tuft_stiffness(store_list[q // tufts], j, blades_per_patch, blade_side, side,
+                             stiffness, slow, prof, now)
+    base = bend_base(a0, tip, f, 1, f, scale / k_stiff)
     new = wp.normalize(place_vertex(a0, tip + tip_weight * base, size, clearance, f) - a0)
     # a push bends the tuft over, never lifts it (a vehicle presses grass down)
     tuft_dir[t] = laid(wp.min(new[2], tuft_dir[t][2]), horizontal_dir(new, tuft_dir[t]))
