@@ -284,15 +284,31 @@ class TilePool:
         `culling.dilate` on the grid) over resident patches; non-resident patches stay out."""
         if r <= 0 or not mask.any():
             return mask
+        square = self._square()
+        out = mask.copy()
         ids = np.flatnonzero(mask)
-        nb = self.neighbours
-        for _ in range(r):
-            for cols in ((2, 3), (0, 1)):
-                more = nb[ids][:, cols].ravel()
-                ids = np.union1d(ids, more[more >= 0])
-        out = np.zeros_like(mask)
-        out[ids] = True
+        for k in range(r):
+            more = square[ids].ravel()
+            out[more[more >= 0]] = True
+            if k + 1 < r:
+                ids = np.flatnonzero(out)
         return out
+
+    def _square(self) -> np.ndarray:
+        """(capacity, 8) int32: each resident patch's neighbours one step below or above
+        (`neighbours` 2, 3), then one step left or right of itself and of those (0, 1), -1
+        where none: a step of `dilate` (y then x, so a diagonal is reached through the patch
+        below or above, as two steps on `neighbours` would), kept until `neighbours`
+        changes."""
+        nb = self.neighbours
+        cached = getattr(self, '_square_of', None)
+        if cached is not None and cached[0] is nb:
+            return cached[1]
+        ys = nb[:, 2:4]
+        xs = np.where(ys[:, :, None] >= 0, nb[np.maximum(ys, 0)][:, :, 0:2], -1)
+        square = np.concatenate([ys, nb[:, 0:2], xs.reshape(-1, 4)], axis=1)
+        self._square_of = (nb, square)
+        return square
 
 
 def lookup(tile_base: np.ndarray, per_tile: int, tiles_x: int, patches_x: int,
