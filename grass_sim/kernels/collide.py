@@ -554,14 +554,20 @@ def clear_contacts(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_
 
 @wp.kernel
 def rearm_contacts(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_patch: int,
-                   vehicle: int, contacts: BladeContacts, patch_hit: wp.array(dtype=wp.int32),
-                   gate: wp.array(dtype=wp.int32), use_gate: int):
+                   vehicle: int, contacts: BladeContacts, patch_hit: wp.array(dtype=wp.int32)):
     """What `collide_segments` (overwrite mode) writes again when nothing changed since it
     last ran for this vehicle: its contact buffers still hold that run's hits (only `gen` was
-    reset by the bending), so the hit blades get gen = 0 and their patches patch_hit = 1."""
-    b = gated_blade(wp.tid() + start, patch_list, blades_per_patch, gate, use_gate)
-    if b < 0:
-        return
-    if contacts.hit_vehicle[b] == vehicle and contacts.num[b] > 0:
-        contacts.gen[b] = 0
-        patch_hit[b // blades_per_patch] = 1
+    reset by the bending), so the hit blades get gen = 0 and their patches patch_hit = 1.
+
+    A thread per listed patch (launch index + start), looping over its blades: on CPU a
+    thread per blade costs more in launch overhead than this test does.
+    """
+    patch = patch_list[wp.tid() + start]
+    first = patch * blades_per_patch
+    hit = int(0)
+    for b in range(first, first + blades_per_patch):
+        if contacts.hit_vehicle[b] == vehicle and contacts.num[b] > 0:
+            contacts.gen[b] = 0
+            hit = 1
+    if hit != 0:
+        patch_hit[patch] = 1

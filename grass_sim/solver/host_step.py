@@ -205,8 +205,7 @@ class HostStep:
             ids = contact_ids if len(moving) == 1 else np.flatnonzero(mask.ravel())
             if self._holds_still(state, c, ids):
                 jobs += sched.jobs(rearm_contacts, ids, f'vehicle{k}', [
-                    c.index, cache.contacts, self._patch_hit, self._no_gate, GATE_NONE],
-                    sched.threads)
+                    c.index, cache.contacts, self._patch_hit], sched.threads, per_patch=True)
             elif self._cpu and self.cull:
                 # The dense baseline (cull off) takes the per-blade kernel below: every blade's
                 # segments against the tree, without the patch box test or kept boxes.
