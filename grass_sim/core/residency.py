@@ -200,10 +200,23 @@ class TilePool:
 
     def window(self, x0: int, x1: int, y0: int, y1: int) -> np.ndarray:
         """(y1 - y0, x1 - x0) int32: the resident patch of each grid patch of the window."""
+        px, py = self.layout.patches
+        if 0 <= x0 <= x1 <= px and 0 <= y0 <= y1 <= py and px * py <= GRID_TABLE_MAX:
+            return self._grid_table()[y0:y1, x0:x1].copy()
         gx = np.arange(x0, x1)[None, :]
         gy = np.arange(y0, y1)[:, None]
         return self.lookup(np.broadcast_to(gx, (y1 - y0, x1 - x0)),
                            np.broadcast_to(gy, (y1 - y0, x1 - x0)))
+
+    def _grid_table(self) -> np.ndarray:
+        """(patches_y, patches_x) int32: `lookup` of the whole grid, kept while the resident
+        tiles stay the same (`version`): a step's windows are slices of it."""
+        cached = getattr(self, '_grid_of', None)
+        if cached is None or cached[0] != self.version:
+            px, py = self.layout.patches
+            gy, gx = np.mgrid[0:py, 0:px]
+            cached = self._grid_of = (self.version, self.lookup(gx, gy))
+        return cached[1]
 
     def window_mask(self, x0: int, x1: int, y0: int, y1: int,
                     flags: np.ndarray | None = None) -> np.ndarray:
@@ -309,6 +322,10 @@ class TilePool:
         square = np.concatenate([ys, nb[:, 0:2], xs.reshape(-1, 4)], axis=1)
         self._square_of = (nb, square)
         return square
+
+
+GRID_TABLE_MAX = 1 << 22
+"""Largest patch grid (patches) whose whole `TilePool.lookup` table is kept (16 MiB)."""
 
 
 def lookup(tile_base: np.ndarray, per_tile: int, tiles_x: int, patches_x: int,
