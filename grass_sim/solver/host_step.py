@@ -242,12 +242,15 @@ class HostStep:
         arrays are read in place). One float32 sum per patch of the tips and the lodging
         directions finds candidates (any NaN or infinity makes it non-finite; the bending
         places each vertex from the one below, so a non-finite vertex the step wrote reaches
-        the tip), an exact test of every vertex confirms them."""
+        the tip; a sum that merely overflows makes a candidate too), an exact test of every
+        vertex confirms them. The sums are products with a vector of ones (a matrix-vector
+        product: a few times faster than `sum(axis=1)` over rows this short)."""
         count, bpp = self.model.patch_count, self.model.layout.blades_per_patch
         nodes = state.nodes.numpy().reshape(self.model.segments + 1, count, bpp * 3)
         lodge = state.lodge.numpy().reshape(count, bpp * 3)
+        ones = np.ones(bpp * 3, dtype=np.float32)
         with np.errstate(over='ignore', invalid='ignore'):
-            total = nodes[-1, ids].sum(axis=1) + lodge[ids].sum(axis=1)
+            total = np.take(nodes[-1], ids, axis=0) @ ones + np.take(lodge, ids, axis=0) @ ones
         suspect = ids[~np.isfinite(total)]
         if suspect.size == 0:
             return suspect
