@@ -14,6 +14,7 @@ blades_per_patch + ly * side + lx.
 from __future__ import annotations
 
 from dataclasses import dataclass
+import math
 
 import numpy as np
 
@@ -69,11 +70,10 @@ class FieldLayout:
         ox, oy = self.config.origin
         ps = self.config.patch_size
         px, py = self.patches
-        x0 = int(np.clip(np.floor((lo_xy[0] - ox) / ps), 0, px))
-        x1 = int(np.clip(np.floor((hi_xy[0] - ox) / ps) + 1, 0, px))
-        y0 = int(np.clip(np.floor((lo_xy[1] - oy) / ps), 0, py))
-        y1 = int(np.clip(np.floor((hi_xy[1] - oy) / ps) + 1, 0, py))
-        return x0, x1, y0, y1
+        return (_floor_clip(float((lo_xy[0] - ox) / ps), 0, px),
+                _floor_clip(float((hi_xy[0] - ox) / ps), 1, px),
+                _floor_clip(float((lo_xy[1] - oy) / ps), 0, py),
+                _floor_clip(float((hi_xy[1] - oy) / ps), 1, py))
 
     def patch_centers(self) -> np.ndarray:
         """Centres of all patches in grid order (py * patches_x + px), (P, 2) float32, map
@@ -197,3 +197,15 @@ def bytes_per_blade(segments: int) -> int:
     model = 3 * vec3 + 3 * 4            # root, rest_dir, (spare) + length, stiffness, width
     state = (segments + 1) * vec3 + 4 * vec3 + 3 * 4   # nodes; lodge, force, normal, travel; ints
     return model + state
+
+
+def _floor_clip(v: float, add: int, n: int) -> int:
+    """floor(v) + add clipped to [0, n] (an infinite v clips; NaN raises ValueError), in plain
+    Python floats: NumPy's scalar clip costs microseconds a call."""
+    if v != v:
+        raise ValueError('cannot convert float NaN to integer')
+    if v == math.inf:
+        return n
+    if v == -math.inf:
+        return 0
+    return min(max(math.floor(v) + add, 0), n)
