@@ -62,7 +62,10 @@ def step_overhead(sim, *, steps: int, y: float, speed: float = 5.0, dt: float = 
     Returns:
         The row `recovery_step_overhead`: `ms_per_step_*` of the "on" steps and
         `step_ms_recovery_on`, `step_ms_recovery_off` (medians [ms]) and
-        `step_overhead_ratio` (on / off; the target is <= 1.10).
+        `step_overhead_ratio` (on / off: an update in every step) and
+        `step_overhead_ratio_default_interval` (the mean step at the profile's
+        `update_interval_s`, one update's measured cost spread over the steps between two
+        updates, over off; the target is <= 1.10).
     """
     import numpy as np
 
@@ -81,7 +84,14 @@ def step_overhead(sim, *, steps: int, y: float, speed: float = 5.0, dt: float = 
         if k >= warmup:
             times[which].append(report.step_ms)
     on, off = float(np.median(times['on'])), float(np.median(times['off']))
+    # At the default interval an update comes once every interval / dt steps, so its cost
+    # (on - off, measured above) spreads over that many steps.
+    interval = SolverConfig().recovery.update_interval_s      # the default profile's
+    every = max(1.0, interval / dt)
+    default = off + max(on - off, 0.0) / every
     return summarize('recovery_step_overhead', sim.model.blade_count, sim.device, times['on'],
                      precision=3, step_ms_recovery_on=round(on, 3),
                      step_ms_recovery_off=round(off, 3),
-                     step_overhead_ratio=round(on / max(off, 1e-9), 3))
+                     step_overhead_ratio=round(on / max(off, 1e-9), 3),
+                     update_interval_s=interval,
+                     step_overhead_ratio_default_interval=round(default / max(off, 1e-9), 4))
