@@ -43,9 +43,10 @@ from grass_sim.kernels.billboard import (
     tufts_to_blades,
 )
 from grass_sim.kernels.collide import place_boxes
-from grass_sim.kernels.recovery import CONTACT_FLOOR, RecoveryParams, SlowBlades
+from grass_sim.kernels.recovery import CONTACT_FLOOR, RecoveryParams
 from grass_sim.kernels.types import CONTROL_WIDTH, ObbTreeArrays
 from grass_sim.solver.solver import vehicle_floors
+from grass_sim.solver.state_cache import slow_of
 from grass_sim.tolerances import SETTLE_EPS
 
 
@@ -402,20 +403,8 @@ def _propagate(model: GrassModel, state: GrassState, billboards: BillboardState,
         int(math.floor(g / ratio)), float(ratio), float(g), cfg.attenuation,
         cfg.life_threshold, cfg.bend_gain, tip, cfg.ground_clearance, bb.tuft_len,
         bb.tuft_dir, bb.tuft_nodes, bb.hit, bb.tuft_force, _ids(bb.store[ids], model.device),
-        layout.blades_per_patch, layout.side, model.stiffness, slow_blades(state),
+        layout.blades_per_patch, layout.side, model.stiffness, slow_of(state),
         recovery, float(state.time)], device=model.device)
-
-
-def slow_blades(state: GrassState) -> SlowBlades:
-    """A struct of `state`'s slow per-blade arrays (the arrays themselves)."""
-    slow = SlowBlades()
-    slow.lodged = state.lodged
-    slow.damage = state.damage
-    slow.contact_time = state.contact_time
-    slow.passes = state.passes
-    slow.pass_peak = state.pass_peak
-    slow.recovering = state.recovering
-    return slow
 
 
 def sync_recovery(model: GrassModel, state: GrassState, billboards: BillboardState,
@@ -461,7 +450,7 @@ def billboard_step(model: GrassModel, state: GrassState, billboards: BillboardSt
     bb, d, layout = billboards, model.device, model.layout
     billboard = ~blade_level.ravel()
     sync_recovery(model, state, bb, billboard)
-    slow, now = slow_blades(state), float(state.time)
+    slow, now = slow_of(state), float(state.time)
     jobs = []
     for c in controls:
         ids = np.flatnonzero(reach_mask(model, c).ravel() & billboard)
