@@ -74,7 +74,8 @@ def bench_dense(device: str, quick: bool) -> list[dict]:
     rows = []
     for label, cfg in (('auto', SolverConfig()), ('precision3', SolverConfig(precision=3))):
         sim = Simulation(field, [VehicleSpec()], cfg, device=device, cull=False)
-        times = drive_straight(sim, steps=5 if quick else 20, warmup=2)
+        # 60 steps: at 20 the median swung by 30-50 % between runs of a quiet machine.
+        times = drive_straight(sim, steps=5 if quick else 60, warmup=3)
         rows.append(summarize(f'dense_baseline_{label}', field.blade_count, sim.device, times,
                               precision='auto' if label == 'auto' else 3,
                               tested_blades=sim.solver.last_stats.contact_blades))
