@@ -131,6 +131,19 @@ def test_path_center_rounds_the_bounding_box_middle_to_tiles():
     assert path_center(tracks, 8.0) == (500_008.0, 5_400_000.0)
 
 
+def test_one_glitch_pose_does_not_move_the_field_off_the_path():
+    class Track:
+        def __init__(self, xy):
+            self.position = np.c_[np.asarray(xy, np.float64), np.zeros(len(xy))]
+
+    # A straight drive of 1,000 poses from x = 500,000 to 500,040 at y = 5,400,000, and a GPS
+    # dropout that reported (0, 0) once (and a NaN, never counted).
+    drive = np.c_[np.linspace(500_000.0, 500_040.0, 1000), np.full(1000, 5_400_000.0)]
+    glitched = np.vstack([drive[:500], [(0.0, 0.0), (np.nan, 1.0)], drive[500:]])
+    assert path_center([Track(glitched)], 8.0) == path_center([Track(drive)], 8.0) \
+        == (500_016.0, 5_400_000.0)             # middle 500,020: 62,502.5 tiles, half to even
+
+
 def test_the_device_arrays_hold_local_coordinates():
     """A field centred at UTM: blade roots and the vehicle's control position are within the
     field's extent of 0 on the device, and the maps and poses come back in the map frame."""

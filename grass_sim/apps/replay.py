@@ -28,10 +28,10 @@ PNG of the trampling map out. No rclpy.
   PNG panels (trampling | damage | track age) `<png stem>_<t>.png`.
 * Slow time: a parameter file's `recovery.time_scale` is applied as the node applies it
   (while no vehicle drives, `grass_sim.core.slow_time.scaled_step`).
-* Field: centred on the bag's path (the middle of the bounding box of its poses, rounded to
-  whole tiles: `path_center`) unless the parameters set `field.center`; UTM-sized
-  coordinates work, the simulation keeping its device arrays in a local origin
-  (`Simulation.local_origin`, float64 on the host).
+* Field: centred on the bag's path (the middle of the bounding box of its poses, a glitch
+  left out, rounded to whole tiles: `path_center`) unless the parameters set
+  `field.center`; UTM-sized coordinates work, the simulation keeping its device arrays in
+  a local origin (`Simulation.local_origin`, float64 on the host).
 * Parameters: a node parameter file (`replay_params`); outputs: `replay_outputs`.
 * Stepping: `iter_steps` is a generator of (bag time, step report), one per step;
   `replay_bag` loads the bag, drives it, records, draws the PNG and shows progress.
@@ -198,15 +198,30 @@ class _Driver:
         return pose
 
 
-def path_center(tracks: list[PoseTrack], tile_size: float) -> tuple[float, float]:
-    """The middle of the bounding box of every pose of `tracks` (map frame, float64 [m]),
-    rounded to whole tiles of `tile_size` [m] (`grass_sim.core.tiles`), so a field centred
-    there has its cells and tiles where a field centred on the map origin has them."""
+PATH_TRIM_PERCENT = 0.5
+"""Share of the poses [%] at each end of x and of y that `path_center` leaves out of the box:
+a GPS bag's single glitch (a pose at 0, 0 among UTM ones) must not move the field off the
+path. Below 200 poses nothing is left out."""
+
+
+def path_points(tracks: list[PoseTrack]) -> np.ndarray:
+    """The finite (x, y) of every pose of `tracks`, (N, 2) float64, map frame [m]."""
     xy = np.concatenate([np.asarray(t.position, np.float64)[:, :2] for t in tracks])
-    xy = xy[np.isfinite(xy).all(axis=1)]
+    return xy[np.isfinite(xy).all(axis=1)]
+
+
+def path_center(tracks: list[PoseTrack], tile_size: float) -> tuple[float, float]:
+    """The middle of the bounding box of the poses of `tracks` (map frame, float64 [m]), with
+    `PATH_TRIM_PERCENT` of them at each end of each axis left out (poses themselves, not
+    interpolated), rounded to whole tiles of `tile_size` [m] (`grass_sim.core.tiles`), so a
+    field centred there has its cells and tiles where a field centred on the map origin has
+    them."""
+    xy = path_points(tracks)
     if len(xy) == 0:
         return 0.0, 0.0
-    mid = 0.5 * (xy.min(axis=0) + xy.max(axis=0))
+    lo = np.percentile(xy, PATH_TRIM_PERCENT, axis=0, method='lower')
+    hi = np.percentile(xy, 100.0 - PATH_TRIM_PERCENT, axis=0, method='higher')
+    mid = 0.5 * (lo + hi)
     return tuple(float(round(m / tile_size) * tile_size) for m in mid)
 
 
@@ -220,8 +235,7 @@ def _centred(params: ReplayParams, tracks: list[PoseTrack], warnings: list[str]
         return params
     center = path_center(tracks, TileGrid(params.field).tile_size)
     field = params.field.replace(center=center)
-    xy = np.concatenate([np.asarray(t.position, np.float64)[:, :2] for t in tracks])
-    xy = xy[np.isfinite(xy).all(axis=1)]
+    xy = path_points(tracks)
     x0, y0 = field.origin
     cx, cy = field.cells
     x1, y1 = x0 + cx * field.cell_size, y0 + cy * field.cell_size
