@@ -27,6 +27,10 @@ from grass_sim.solver.scheduling import drain
 from grass_sim.solver.stats import StepStats
 from grass_sim.tolerances import CULL_SLACK
 
+DEFORM_SHARES = 2
+"""Shares per CPU thread of a deformation launch: taken from a queue by whichever thread is
+free, so neither waits long for the other at the end."""
+
 
 class HostStep:
     """The host-culled path of `SolverTrample` (a mixin: it uses the solver's stages and
@@ -133,15 +137,18 @@ class HostStep:
         self._moving.zero_()
         sched, pool = self._sched, self._sched.pool
         inputs = self._deform_inputs(state, per_patch=True)
+        shares = DEFORM_SHARES * sched.threads
         far = deque(sched.jobs(deform_blades, np.flatnonzero(active & ~near), 'far', inputs,
-                               2 * sched.threads, per_patch=True) if near is not None else [])
-        here, futures = sched.share(self._collide_jobs(state, moving, masks, contact_ids,
-                                                       overlap))
+                               shares, per_patch=True) if near is not None else [])
+        # Collision shares in a queue too, taken by whichever thread is free: handed out
+        # half and half, the pool thread's half (started late: it wakes up) kept this one
+        # waiting for it.
+        collide = deque(self._collide_jobs(state, moving, masks, contact_ids, overlap))
+        collide_done = pool.submit(drain, collide) if collide and pool is not None else None
         far_done = pool.submit(drain, far) if far and pool is not None else None
-        for job in here:
-            job()
-        for f in futures:
-            f.result()
+        drain(collide)
+        if collide_done is not None:
+            collide_done.result()
         if near is not None:
             hit = self._patch_hit.numpy() != 0
             self._patch_hit.zero_()
@@ -162,7 +169,7 @@ class HostStep:
         # waits long for the other at the end.
         rest = deque(sched.jobs(deform_blades,
                                 np.flatnonzero(active if near is None else active & near),
-                                'near', inputs, 2 * sched.threads, per_patch=True))
+                                'near', inputs, shares, per_patch=True))
         rest_done = pool.submit(drain, rest) if pool is not None else None
         drain(far)                     # what the pool thread has not taken yet
         drain(rest)
@@ -205,13 +212,15 @@ class HostStep:
             ids = contact_ids if len(moving) == 1 else np.flatnonzero(mask.ravel())
             if self._holds_still(state, c, ids):
                 jobs += sched.jobs(rearm_contacts, ids, f'vehicle{k}', [
-                    c.index, cache.contacts, self._patch_hit], sched.threads, per_patch=True)
+                    c.index, cache.contacts, self._patch_hit], sched.threads,
+                    per_patch=True)
             elif self._cpu and self.cull:
                 # The dense baseline (cull off) takes the per-blade kernel below: every blade's
                 # segments against the tree, without the patch box test or kept boxes.
                 jobs += sched.jobs(collide_patches, ids, f'vehicle{k}', [
                     *self._collide_inputs(state, c.index, False), cache.bounds_lo,
-                    cache.bounds_hi, cache.bounds_valid], sched.threads, per_patch=True)
+                    cache.bounds_hi, cache.bounds_valid], sched.threads,
+                    per_patch=True)
             else:
                 jobs += sched.jobs(collide_segments, ids, f'vehicle{k}', [
                     *self._collide_inputs(state, c.index, False), self._no_gate, GATE_NONE],

@@ -114,17 +114,6 @@ class Scheduler:
                 jobs.append(job)
         return jobs
 
-    def share(self, jobs: list[Callable[[], None]]) -> tuple[list, list]:
-        """Keep every n-th job (n threads) to run here, hand the rest to the pool.
-
-        Returns:
-            (jobs to run on this thread, futures of the pool's).
-        """
-        if self.pool is None:
-            return jobs, []
-        n = self.threads
-        return jobs[::n], [self.pool.submit(j) for k, j in enumerate(jobs) if k % n]
-
     def upload(self, patch_ids: np.ndarray, slot: str) -> wp.array:
         """A device list of patch ids (at least patch_ids.size long: pass the count along).
 
