@@ -46,11 +46,13 @@ def scripted() -> str:
 
 def demo() -> str:
     # A parameter file without `vehicles` keeps the bag's vehicles and the node's defaults
-    # for all but the precision.
+    # for all but the precision and the field's size (32 m x 32 m, named so that a change of
+    # the default field changes no hash; the field is centred on the bag's path either way).
     with tempfile.TemporaryDirectory() as tmp:
         params = os.path.join(tmp, 'precision3.yaml')
         with open(params, 'w') as f:
-            f.write('/**:\n  ros__parameters:\n    precision: 3\n')
+            f.write('/**:\n  ros__parameters:\n    precision: 3\n'
+                    '    field.size: [32.0, 32.0]\n')
         summary = grass_sim.replay_bag('bags/demo.mcap', params=params, progress=False)
     return hashlib.sha256(summary.map.data.tobytes()).hexdigest()[:16] + \
         f' area {summary.trampled_area_m2}'

@@ -37,6 +37,10 @@ from grass_sim.core.field import FieldLayout
 from grass_sim.errors import ParameterError
 
 TWO_PI = 2.0 * math.pi
+LEVELS_WINDOW_FROM = 1 << 20
+"""Patches beyond which a lazily resident field's levels (`lod_stage.LodStage.levels`) cover
+the cells drawn around the viewpoint (`drawn_cells`) only, not the whole grid
+(`grass_sim.ros.markers` draws such a field from a window too)."""
 ROUNDING = 1.0e-9
 """Added to n_max * Kp before the floor of eq. 3, so that 0.3 * 10 counts as 3 blades."""
 
@@ -170,6 +174,10 @@ class PatchLevels:
     simulated: np.ndarray | None = None
     """bool: patches simulated as blades in the last step (level 0, or kept near a vehicle);
     None when not simulated."""
+    cells: tuple[int, int, int, int] | None = None
+    """The cells [cx0, cx1) x [cy0, cy1) the arrays cover (`compute_levels(cells=...)`, e.g.
+    `drawn_cells` of a lazily resident field's viewpoint: beyond them every patch is ground
+    only); None: the whole field."""
 
     @property
     def visible(self) -> np.ndarray:
@@ -275,6 +283,8 @@ class LodPlan:
     """Which patches one step simulates as blades, and the switches it makes (eqs. 15-19).
 
     Masks are (patches_y, patches_x) bool, row = y; ids are flat patch indices (row-major).
+    (`LodStage.plan` makes them over its patch index instead, `lod_stage.PatchIndex`: grid
+    patches flat, or resident patches.)
     """
 
     levels: PatchLevels

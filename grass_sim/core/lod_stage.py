@@ -12,8 +12,18 @@ precision, spreads the force (§3.3.1), records a pressed tuft's pass in its bla
 (`sync_recovery`) and springs them back with the solver's plasticity and spring_tau;
 `to_billboard` and `to_blades` move the state between blades and tufts. They launch kernels on
 the arrays they are handed: the field's model (read only), the grass state and the billboards;
-nothing is kept on the solver. Patch ids are flat (row-major,
-row = y). Positions are in the map frame [m]; slopes in units of a patch's mean rest height.
+nothing is kept on the solver. Positions are in the map frame [m]; slopes in units of a patch's
+mean rest height.
+
+The billboards are indexed by a `PatchIndex`: on a wholly resident field by grid patch (flat,
+row-major, row = y), on a lazily resident one (`grass_sim.core.residency`) by resident patch,
+so that nothing of the levels is the size of the field there: a patch of a tile not resident
+is untouched grass at rest (a billboard of upright tufts, or ground) and needs no storage; the
+transfers between the levels touch resident patches only, and the tiles the blade level needs
+(near the viewpoint and the vehicles, `LodStage.blade_windows`) are made resident before a step
+plans its levels (`Simulation.step`). A tile planted after the first step starts as a billboard
+of its blades at rest, as it would be on the wholly resident field (where it left blade level
+at the first step and stayed untouched since), so both give the same results patch by patch.
 """
 
 from __future__ import annotations
@@ -29,8 +39,17 @@ import warp as wp
 from grass_sim.config import EXACT_DEPTH, SolverConfig
 from grass_sim.core.control import control_row, VehicleControl
 from grass_sim.core.culling import descent_terminal
-from grass_sim.core.lod import compute_levels, LodConfig, LodPlan, PatchLevels, plan_levels
+from grass_sim.core.lod import (
+    compute_levels,
+    drawn_cells,
+    LEVELS_WINDOW_FROM,
+    LodConfig,
+    LodPlan,
+    near_vehicles,
+    PatchLevels,
+)
 from grass_sim.core.model import GrassModel
+from grass_sim.core.residency import Slot
 from grass_sim.core.state import GrassState
 from grass_sim.errors import ParameterError
 from grass_sim.kernels.billboard import (
@@ -53,8 +72,8 @@ from grass_sim.tolerances import SETTLE_EPS
 @dataclass
 class BillboardState:
     """Per-patch billboard arrays and their tufts on the model's device (module docstring of
-    `grass_sim.kernels.billboard`): patches (P,) in flat patch order, tufts (P * T^2,) with tuft
-    t of patch p at p * T^2 + ty * T + tx."""
+    `grass_sim.kernels.billboard`): patches (P,) in the order of the stage's `PatchIndex`,
+    tufts (P * T^2,) with tuft t of patch p at p * T^2 + ty * T + tx."""
 
     slope: wp.array
     """Drawn billboard slope (eq. 18), vec3 in units of the patch's mean rest height (rest
@@ -100,12 +119,12 @@ class BillboardState:
     unsettled: np.ndarray
     """Host: billboard patches whose tufts still spring back, bool (P,)."""
     store: np.ndarray
-    """The resident patch of every grid patch, int32 (P,) (`_store`)."""
+    """The resident patch of every billboard patch, int32 (P,) (`PatchIndex.store`)."""
     synced_at: float = -math.inf
     """Simulation time [s] of the solver's recovery run the tufts last took their blades'
     re-erected lodges after (`sync_recovery`)."""
     recovering: np.ndarray | None = None
-    """Host: grid patches whose blades were recovering at that time, bool (P,)."""
+    """Host: billboard patches whose blades were recovering at that time, bool (P,)."""
 
 
 def _tufts(model: GrassModel, per_edge: int) -> tuple[int, np.ndarray]:
@@ -118,12 +137,95 @@ def _tufts(model: GrassModel, per_edge: int) -> tuple[int, np.ndarray]:
     return t, (ty * t + tx).astype(np.int32)
 
 
-def new_billboards(model: GrassModel, per_edge: int = 4) -> BillboardState:
-    """Upright billboards (and tufts of `per_edge`^2 per patch) for every patch of `model`;
-    loads the billboard kernels."""
+class PatchIndex:
+    """The patch index of the billboards and the stage's masks: grid patches (py * patches_x
+    + px, `FieldLayout`) on a wholly resident field, resident patches (`TilePool`, its
+    capacity) on a lazily resident one. Masks and ids of the stage are over this index."""
+
+    def __init__(self, model: GrassModel, lazy: bool):
+        self.pool = model.pool
+        self.layout = model.layout
+        self.lazy = bool(lazy)
+        """Whether the index is the resident patch (else the grid patch)."""
+        self._grid_store = None if self.lazy else _store(model)
+        self._centers: tuple | None = None
+
+    @property
+    def size(self) -> int:
+        """Patches of the index: the pool's capacity (lazy), else the grid's."""
+        return self.pool.capacity if self.lazy else self.layout.patch_count
+
+    def store(self) -> np.ndarray:
+        """(size,) int32: the resident patch of each index."""
+        if self.lazy:
+            return np.arange(self.pool.capacity, dtype=np.int32)
+        return self._grid_store
+
+    def live(self) -> np.ndarray:
+        """(size,) bool: the indices of resident patches."""
+        return self.pool.live() if self.lazy else np.ones(self.size, dtype=bool)
+
+    def from_resident(self, values: np.ndarray) -> np.ndarray:
+        """Per resident patch values (capacity,) over the index."""
+        values = np.asarray(values)
+        return values[:self.pool.capacity] if self.lazy else values[self._grid_store]
+
+    def to_resident(self, mask: np.ndarray) -> np.ndarray:
+        """A bool mask over the index as a (capacity,) mask of resident patches."""
+        return np.asarray(mask, dtype=bool) if self.lazy else self.pool.from_grid(mask)
+
+    def window_ids(self, x0: int, x1: int, y0: int, y1: int) -> np.ndarray:
+        """(y1 - y0, x1 - x0) int: the index of each grid patch of the window (inside the
+        field), -1 not resident."""
+        if self.lazy:
+            return self.pool.window(x0, x1, y0, y1).astype(np.int64)
+        px = self.layout.patches[0]
+        gy, gx = np.mgrid[y0:y1, x0:x1]
+        return (gy * px + gx).astype(np.int64)
+
+    def window_mask(self, window: tuple[int, int, int, int],
+                    flags: np.ndarray | None = None) -> np.ndarray:
+        """(size,) bool: the patches of a grid patch window (x0, x1, y0, y1) (those flagged
+        True in a (y1 - y0, x1 - x0) `flags`, when given)."""
+        x0, x1, y0, y1 = window
+        if self.lazy:
+            return self.pool.window_mask(x0, x1, y0, y1, flags)
+        px, py = self.layout.patches
+        mask = np.zeros((py, px), dtype=bool)
+        mask[y0:y1, x0:x1] = True if flags is None else flags
+        return mask.ravel()
+
+    def centers(self) -> np.ndarray:
+        """(size, 2) float64: each patch's centre, map frame [m] (the float32 centres of
+        `FieldLayout.patch_centers`); garbage where not resident."""
+        key = (self.pool.version, self.pool.capacity)
+        if self._centers is None or self._centers[0] != key:
+            if self.lazy:
+                f = self.pool.config
+                xy = self.pool.patch_xy.astype(np.float64)
+                ox, oy = f.origin
+                ps = f.patch_size
+                c = np.stack([ox + (xy[:, 0] + 0.5) * ps, oy + (xy[:, 1] + 0.5) * ps], axis=1)
+                c = c.astype(np.float32).astype(np.float64)
+            else:
+                c = self.layout.patch_centers().astype(np.float64)
+            self._centers = (key, c)
+        return self._centers[1]
+
+    def dilate(self, mask: np.ndarray, r: int) -> np.ndarray:
+        """mask grown by r patches along each axis (a square window)."""
+        if self.lazy:
+            return self.pool.dilate(mask, r)
+        return _dilate(mask.reshape(self.layout.patches[::-1]), r).ravel()
+
+
+def _statics(model: GrassModel, store: np.ndarray, centers: np.ndarray, per_edge: int
+             ) -> dict[str, np.ndarray]:
+    """What the billboards of the resident patches `store` (patch centres `centers` (k, 2)
+    [m]) keep and never change: mean rest heights, tufts' feet, lengths, shares and rest lean
+    (`BillboardState`)."""
     layout = model.layout
-    count, bpp = layout.patch_count, layout.blades_per_patch
-    store = _store(model)
+    count, bpp = len(store), layout.blades_per_patch
     rest = model.rest_tip_z.numpy().reshape(-1, bpp)[store].astype(np.float64)
     heights = rest.mean(axis=1)
     t, blade_tuft = _tufts(model, per_edge)
@@ -138,17 +240,48 @@ def new_billboards(model: GrassModel, per_edge: int = 4) -> BillboardState:
     lean = r0[..., :2] / np.maximum(r0[..., 2:], 1e-6)
     shear = np.zeros((count, tufts, 3), np.float32)
     shear[..., :2] = np.einsum('jb,pbk->pjk', members, lean) / np.maximum(n, 1.0)[None, :, None]
-    centers = layout.patch_centers().astype(np.float64)
+    centers = np.asarray(centers, dtype=np.float64)
     roots = model.root.numpy()[:, :2].astype(np.float64).reshape(-1, bpp, 2)[store]
     feet = np.einsum('jb,pbk->pjk', members, roots) / np.maximum(n, 1.0)[None, :, None]
     j = np.arange(tufts)
     ps = model.config.patch_size
     offs = np.stack([((j % t) + 0.5) / t - 0.5, ((j // t) + 0.5) / t - 0.5], axis=1) * ps
     feet = np.where(n[None, :, None] > 0, feet, centers[:, None, :] + offs[None, :, :])
-    nodes = np.zeros((2, count * tufts, 3), np.float32)
-    nodes[0, :, :2] = feet.reshape(-1, 2)
+    nodes = np.zeros((count * tufts, 3), np.float32)
+    nodes[:, :2] = feet.reshape(-1, 2)
     base = np.zeros((count, 3), np.float32)
     base[:, :2] = centers
+    return {'height': heights.astype(np.float32), 'base': base, 'feet': nodes,
+            'tuft_len': lengths.astype(np.float32), 'weight': weight.astype(np.float32),
+            'tuft_shear': shear.reshape(-1, 3)}
+
+
+def new_billboards(model: GrassModel, per_edge: int = 4,
+                   index: PatchIndex | None = None) -> BillboardState:
+    """Upright billboards (and tufts of `per_edge`^2 per patch) for every patch of `index`
+    (default: every grid patch of a wholly resident field) that is resident; loads the
+    billboard kernels."""
+    index = index or PatchIndex(model, lazy=False)
+    count = index.size
+    store = index.store()
+    live = np.flatnonzero(index.live())
+    t, blade_tuft = _tufts(model, per_edge)
+    tufts = t * t
+    values = {'height': np.zeros(count, np.float32), 'base': np.zeros((count, 3), np.float32),
+              'feet': np.zeros((count * tufts, 3), np.float32),
+              'tuft_len': np.zeros(count * tufts, np.float32),
+              'weight': np.zeros(count * tufts, np.float32),
+              'tuft_shear': np.zeros((count * tufts, 3), np.float32)}
+    if index.lazy:
+        if live.size:
+            got = _statics(model, store[live], index.centers()[live], per_edge)
+            tl = (live[:, None] * tufts + np.arange(tufts)[None, :]).ravel()
+            for key, v in got.items():
+                values[key][tl if len(v) == live.size * tufts else live] = v
+    else:
+        values = _statics(model, store, index.centers(), per_edge)
+    nodes = np.zeros((2, count * tufts, 3), np.float32)
+    nodes[0] = values['feet']
     d = model.device
     wp.load_module('grass_sim.kernels.billboard', device=d)
 
@@ -157,14 +290,14 @@ def new_billboards(model: GrassModel, per_edge: int = 4) -> BillboardState:
 
     return BillboardState(
         slope=up(count),
-        height=wp.array(heights.astype(np.float32), dtype=wp.float32, device=d),
-        base=wp.array(base, dtype=wp.vec3, device=d), tufts=tufts,
+        height=wp.array(values['height'], dtype=wp.float32, device=d),
+        base=wp.array(values['base'], dtype=wp.vec3, device=d), tufts=tufts,
         tuft_nodes=wp.array(nodes, dtype=wp.vec3, device=d),
-        tuft_len=wp.array(lengths.astype(np.float32), dtype=wp.float32, device=d),
-        weight=wp.array(weight.astype(np.float32), dtype=wp.float32, device=d),
+        tuft_len=wp.array(values['tuft_len'], dtype=wp.float32, device=d),
+        weight=wp.array(values['weight'], dtype=wp.float32, device=d),
         blade_tuft=wp.array(blade_tuft, dtype=wp.int32, device=d),
         tuft_dir=up(count * tufts), tuft_lodge=up(count * tufts),
-        tuft_shear=wp.array(shear.reshape(-1, 3), dtype=wp.vec3, device=d),
+        tuft_shear=wp.array(values['tuft_shear'], dtype=wp.vec3, device=d),
         dir_switch=up(count * tufts), lodge_switch=up(count * tufts),
         hit=wp.zeros(count * tufts, dtype=wp.int32, device=d),
         tuft_force=wp.zeros(count * tufts, dtype=wp.vec3, device=d),
@@ -173,6 +306,77 @@ def new_billboards(model: GrassModel, per_edge: int = 4) -> BillboardState:
         moving=wp.zeros(count, dtype=wp.int32, device=d),
         unsettled=np.zeros(count, dtype=bool), store=store,
         recovering=np.zeros(count, dtype=bool))
+
+
+_PER_PATCH = ('slope', 'height', 'base', 'moving')
+_PER_TUFT = ('tuft_len', 'weight', 'tuft_dir', 'tuft_shear', 'tuft_lodge', 'dir_switch',
+             'lodge_switch', 'hit', 'tuft_force', 'tuft_vehicle', 'tuft_load')
+_UPRIGHT = ('slope', 'tuft_dir', 'tuft_lodge', 'dir_switch', 'lodge_switch')
+
+
+def grow_billboards(billboards: BillboardState, capacity: int, device: str) -> None:
+    """Lengthen a lazily resident field's billboards to `capacity` patches (the pool grew),
+    keeping the first ones; the new patches are upright with no blades."""
+    bb = billboards
+    old = bb.height.shape[0]
+    if capacity <= old:
+        return
+    t = bb.tufts
+    for names, k in ((_PER_PATCH, 1), (_PER_TUFT, t)):
+        for name in names:
+            a = getattr(bb, name)
+            new = wp.zeros(capacity * k, dtype=a.dtype, device=device)
+            if name in _UPRIGHT:
+                new.fill_(wp.vec3(0.0, 0.0, 1.0))
+            if old:
+                wp.copy(new, a, count=old * k)
+            setattr(bb, name, new)
+    nodes = np.zeros((2, capacity * t, 3), np.float32)
+    nodes[:, :old * t] = bb.tuft_nodes.numpy()
+    bb.tuft_nodes = wp.array(nodes, dtype=wp.vec3, device=device)
+    for name in ('unsettled', 'recovering'):
+        a = np.zeros(capacity, dtype=bool)
+        a[:old] = getattr(bb, name)
+        setattr(bb, name, a)
+    bb.store = np.arange(capacity, dtype=np.int32)
+
+
+def _put(a: wp.array, offset: int, values: np.ndarray) -> None:
+    """values written into a at element `offset` (a 1-D array, or row 0 of a 2-D one)."""
+    if len(values) == 0:
+        return
+    src = wp.array(values, dtype=a.dtype, device=a.device)
+    wp.copy(a, src, dest_offset=offset, count=len(values))
+
+
+def plant_billboards(model: GrassModel, billboards: BillboardState, slot: Slot,
+                     per_edge: int) -> None:
+    """A lazily resident field's billboards of the tile just planted into `slot` (its
+    resident patches [base, base + count)): their statics, upright tufts, not springing
+    back."""
+    bb, t = billboards, billboards.tufts
+    ids = np.arange(slot.base, slot.base + slot.count)
+    xy = model.pool.patch_xy[ids].astype(np.float64)
+    f = model.config
+    ox, oy = f.origin
+    centers = np.stack([ox + (xy[:, 0] + 0.5) * f.patch_size,
+                        oy + (xy[:, 1] + 0.5) * f.patch_size], axis=1)
+    centers = centers.astype(np.float32).astype(np.float64)
+    got = _statics(model, ids.astype(np.int32), centers, per_edge)
+    b0, n = slot.base, slot.count
+    for name in ('height', 'base'):
+        _put(getattr(bb, name), b0, got[name])
+    for name in ('tuft_len', 'weight', 'tuft_shear'):
+        _put(getattr(bb, name), b0 * t, got[name])
+    _put(bb.tuft_nodes, b0 * t, got['feet'])         # row 0 of (2, P T^2): its first P T^2
+    up = np.tile(np.float32([0.0, 0.0, 1.0]), (n * t, 1))
+    _put(bb.slope, b0, up[:n])
+    for name in _UPRIGHT[1:]:
+        _put(getattr(bb, name), b0 * t, up)
+    bb.hit[b0 * t:(b0 + n) * t].zero_()
+    bb.tuft_force[b0 * t:(b0 + n) * t].zero_()
+    bb.unsettled[b0:b0 + n] = False
+    bb.recovering[b0:b0 + n] = False
 
 
 def reset_billboards(billboards: BillboardState) -> None:
@@ -200,12 +404,12 @@ def _ids(ids: np.ndarray, device: str) -> wp.array:
 
 
 def _store(model: GrassModel) -> np.ndarray:
-    """(patches_y * patches_x,) int32: the resident patch of every grid patch. The levels
-    work on the whole grid, so a field with levels of detail is resident whole
-    (`Simulation`); the billboards are indexed by grid patch, the blades by resident patch."""
+    """(patches_y * patches_x,) int32: the resident patch of every grid patch of a wholly
+    resident field (its billboards are indexed by grid patch, the blades by resident patch;
+    a lazily resident field's billboards are indexed by resident patch, `PatchIndex`)."""
     store = model.pool.resident_of_grid()
     if (store < 0).any():
-        raise RuntimeError('levels of detail need the whole field resident')
+        raise RuntimeError('billboards by grid patch need the whole field resident')
     return store
 
 
@@ -254,18 +458,22 @@ def vehicle_boxes(model: GrassModel, control: VehicleControl, depth: int
     return center, axes, tree.half[nodes].astype(np.float64)
 
 
-def reach_mask(model: GrassModel, control: VehicleControl) -> np.ndarray:
-    """(patches_y, patches_x) bool: patches whose tufts may meet the vehicle (its root box's
-    map-frame AABB, widened by the longest blade [m]), or none if the box is above the grass."""
+def reach_mask(model: GrassModel, control: VehicleControl,
+               index: PatchIndex | None = None) -> np.ndarray:
+    """(index.size,) bool over the patch index (default the grid's, `PatchIndex`): patches
+    whose tufts may meet the vehicle (its root box's map-frame AABB, widened by the longest
+    blade [m]), or none if the box is above the grass."""
+    index = index or PatchIndex(model, lazy=False)
     reach = model.max_length
-    mask = np.zeros(model.layout.patches[::-1], dtype=bool)
+    mask = np.zeros(index.size, dtype=bool)
     center, axes, half = vehicle_boxes(model, control, 0)
     ext = (np.abs(axes) * half[:, :, None]).sum(axis=1)
     lo, hi = center - ext, center + ext
     for a, b in zip(lo, hi):
         if a[2] <= reach and b[2] >= 0.0:
-            x0, x1, y0, y1 = model.layout.patch_range(a[:2] - reach, b[:2] + reach)
-            mask[y0:y1, x0:x1] = True
+            window = model.layout.patch_range(a[:2] - reach, b[:2] + reach)
+            if window[0] < window[1] and window[2] < window[3]:
+                mask |= index.window_mask(window)
     return mask
 
 
@@ -381,7 +589,7 @@ def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
 
 def _propagate(model: GrassModel, state: GrassState, billboards: BillboardState, jobs: list,
                billboard: np.ndarray, listed: np.ndarray, config: SolverConfig,
-               recovery: RecoveryParams) -> None:
+               recovery: RecoveryParams, index: PatchIndex) -> None:
     """The pressed tufts' force spread over the tuft grid (`billboard.push_tufts`) to the
     billboard patches within reach of the pressed ones; adds those to `listed`."""
     g = generations(config, [math.hypot(*c.velocity[:2].tolist()) for c, _ in jobs])
@@ -390,11 +598,13 @@ def _propagate(model: GrassModel, state: GrassState, billboards: BillboardState,
     bb, layout = billboards, model.layout
     t = math.isqrt(bb.tufts)
     ratio = layout.side / t                       # blade steps per tuft step
-    pressed = np.zeros(layout.patch_count, dtype=bool)
+    pressed = np.zeros(index.size, dtype=bool)
     for _, ids in jobs:
         pressed[ids] = True
-    grown = _dilate(pressed.reshape(layout.patches[::-1]), math.ceil(g / layout.side))
-    ids = np.flatnonzero(grown.ravel() & billboard)
+    grown = index.dilate(pressed, math.ceil(g / layout.side))
+    ids = np.flatnonzero(grown & billboard)
+    if ids.size == 0:
+        return
     listed[ids] = True
     cfg = config
     tip = tip_weight(cfg)
@@ -404,7 +614,8 @@ def _propagate(model: GrassModel, state: GrassState, billboards: BillboardState,
         cfg.life_threshold, cfg.bend_gain, tip, cfg.ground_clearance, bb.tuft_len,
         bb.tuft_dir, bb.tuft_nodes, bb.hit, bb.tuft_force, _ids(bb.store[ids], model.device),
         layout.blades_per_patch, layout.side, model.stiffness, slow_of(state),
-        recovery, float(state.time)], device=model.device)
+        recovery, float(state.time), int(not index.lazy), model.tables.patch_xy,
+        model.pool.ppt, model.pool.tiles_x, model.tables.tile_base], device=model.device)
 
 
 def sync_recovery(model: GrassModel, state: GrassState, billboards: BillboardState,
@@ -436,24 +647,30 @@ def sync_recovery(model: GrassModel, state: GrassState, billboards: BillboardSta
 def billboard_step(model: GrassModel, state: GrassState, billboards: BillboardState,
                    contact: TuftContact, blade_level: np.ndarray,
                    controls: Sequence[VehicleControl], config: SolverConfig,
-                   dt: float) -> None:
+                   dt: float, index: PatchIndex | None = None) -> None:
     """Re-erection (`sync_recovery`), eq. 14 as a blade's contact, then lodging and
     spring-back, for every billboard patch (not at `blade_level`) a vehicle may reach or
     whose tufts still spring back (writes the tufts, `billboards.slope`, `state.patch_flat`
     of those patches and the slow state and lodges of the pressed tufts' blades).
 
     Args:
-        blade_level: (patches_y, patches_x) bool, the patches simulated as blades this step.
+        blade_level: bool over `index` (any shape), the patches simulated as blades this
+            step.
         config: The solver's precision, eqn_min, spring_tau, plasticity and ground clearance.
         dt: Step [s] (`state.time` is the time at its end).
+        index: The billboards' patch index (default the grid's, `PatchIndex`); patches not
+            resident are no billboards to simulate (grass at rest).
     """
     bb, d, layout = billboards, model.device, model.layout
-    billboard = ~blade_level.ravel()
+    index = index or PatchIndex(model, lazy=False)
+    billboard = ~np.asarray(blade_level).ravel()
+    if index.lazy:
+        billboard &= index.live()
     sync_recovery(model, state, bb, billboard)
     slow, now = slow_of(state), float(state.time)
     jobs = []
     for c in controls:
-        ids = np.flatnonzero(reach_mask(model, c).ravel() & billboard)
+        ids = np.flatnonzero(reach_mask(model, c, index) & billboard)
         if ids.size:
             jobs.append((c, ids))
     listed = bb.unsettled & billboard
@@ -474,7 +691,7 @@ def billboard_step(model: GrassModel, state: GrassState, billboards: BillboardSt
                 len(model.vehicles), contact.mesh_ids, contact.mesh_lo, contact.mesh_hi,
                 1.5 * model.max_length, contact.floors], device=d)
         _propagate(model, state, billboards, jobs, billboard, listed, config,
-                   contact.recovery_params(config))
+                   contact.recovery_params(config), index)
     ids = np.flatnonzero(listed)
     if ids.size == 0:
         return
@@ -496,23 +713,31 @@ class LodStage:
     """The level-of-detail stage of a step: its viewpoint, blade-level mask and billboards.
 
     Per step the simulation calls `plan`, `begin` (before the solver) and `finish` (after it);
-    these write only the state they are handed and the stage's own arrays.
+    these write only the state they are handed and the stage's own arrays. Masks and patch
+    ids are over `index` (grid patches, or resident patches on a lazily resident field).
     """
 
-    def __init__(self, model: GrassModel, config: LodConfig):
-        """Allocate the billboards of `model`'s field; viewpoint at the field centre."""
+    def __init__(self, model: GrassModel, config: LodConfig, lazy: bool = False):
+        """Allocate the billboards of `model`'s field (of its resident patches when `lazy`:
+        the field is lazily resident); viewpoint at the field centre."""
         if not isinstance(config, LodConfig):
             raise ParameterError('lod must be a LodConfig')
         self.config = config
         self.field = model.config
+        self.index = PatchIndex(model, lazy)
+        """The patch index of the billboards and masks (`PatchIndex`)."""
+        self.windowed = self.index.lazy and model.layout.patch_count > LEVELS_WINDOW_FROM
+        """Whether the levels cover the cells drawn around the viewpoint only
+        (`PatchLevels.cells`), not the whole field."""
         self._shape = model.layout.patches[::-1]
-        self._centers = model.layout.patch_centers().astype(np.float64)
-        self.billboards = new_billboards(model, config.billboard_tufts)
+        self.billboards = new_billboards(model, config.billboard_tufts, self.index)
         """Per-patch billboard arrays and their tufts (`BillboardState`)."""
         self._contact = TuftContact(model)
-        self._blade = np.ones(self._shape, dtype=bool)
-        self._before = np.zeros(model.layout.patch_count, dtype=bool)
+        self._blade = self.index.live().copy()
+        self._before = np.zeros(self.index.size, dtype=bool)
+        self._planned = False
         self._levels: PatchLevels | None = None
+        self._window: tuple[int, int, int, int] = (0, 0, 0, 0)
         self.viewpoint = tuple(float(c) for c in model.config.center) + (0.0,)
         """(x [m], y [m], yaw [rad]) in the map frame."""
         self.draw_order = np.random.default_rng(model.config.seed).permutation(
@@ -539,29 +764,132 @@ class LodStage:
         return True
 
     def levels(self) -> PatchLevels:
-        """Drawn levels for the current viewpoint (cached until it moves)."""
+        """Drawn levels for the current viewpoint (cached until it moves): of the whole field,
+        or of the cells drawn around the viewpoint when `windowed` (`PatchLevels.cells`)."""
         if self._levels is None:
-            self._levels = compute_levels(self.field, self.config, *self.viewpoint)
+            p = self.field.patches_per_cell
+            if self.windowed:
+                cells = drawn_cells(self.field, self.config, *self.viewpoint[:2])
+                levels = dataclasses.replace(
+                    compute_levels(self.field, self.config, *self.viewpoint, cells=cells),
+                    cells=cells)
+            else:
+                cx, cy = self.field.cells
+                cells = (0, cx, 0, cy)
+                levels = compute_levels(self.field, self.config, *self.viewpoint)
+            self._window = (cells[0] * p, cells[1] * p, cells[2] * p, cells[3] * p)
+            self._levels = levels
         return self._levels
 
     def patch_levels(self) -> PatchLevels:
-        """`levels()` plus the billboard slopes and the blade-level mask of the last step."""
-        slope = self.billboards.slope.numpy().reshape(self._shape + (3,)).astype(np.float32)
-        return dataclasses.replace(self.levels(), slope=slope, simulated=self._blade.copy())
+        """`levels()` plus the billboard slopes and the blade-level mask of the last step (a
+        patch not resident: upright, not simulated)."""
+        levels = self.levels()
+        slope_all = self.billboards.slope.numpy()
+        if not self.index.lazy:
+            slope = slope_all.reshape(self._shape + (3,)).astype(np.float32)
+            return dataclasses.replace(levels, slope=slope,
+                                       simulated=self._blade.reshape(self._shape).copy())
+        ids = self.index.window_ids(*self._window)
+        live = ids >= 0
+        safe = np.maximum(ids, 0)
+        slope = np.zeros(ids.shape + (3,), np.float32)
+        slope[..., 2] = 1.0
+        simulated = np.zeros(ids.shape, dtype=bool)
+        if slope_all.shape[0]:
+            slope[live] = slope_all[safe[live]]
+            simulated[live] = self._blade[safe[live]]
+        return dataclasses.replace(levels, slope=slope, simulated=simulated)
 
     def reset(self) -> None:
-        """Billboards upright, every patch back at blade level (after the state's reset)."""
+        """Billboards upright, every resident patch back at blade level (after the state's
+        reset)."""
         reset_billboards(self.billboards)
-        self._blade[:] = True
+        self._blade = self.index.live().copy()
+        self._planned = False
+
+    # -- residency (a lazily resident field) ---------------------------------------------------
+
+    def blade_windows(self, controls: Sequence[VehicleControl]) -> list[tuple[int, int, int, int]]:
+        """Grid patch windows (x0, x1, y0, y1) whose tiles the blade level may need this step:
+        around the viewpoint out to `billboard_far` (the drawn level 0) and, with
+        `blades_near_vehicles`, around each vehicle out to `vehicle_radius` (map frame)."""
+        layout, cfg = self.index.layout, self.config
+        out = []
+        x, y = self.viewpoint[:2]
+        r = cfg.billboard_far
+        out.append(layout.patch_range(np.array([x - r, y - r]), np.array([x + r, y + r])))
+        if cfg.blades_near_vehicles:
+            r = cfg.vehicle_radius
+            for c in controls:
+                p = c.position[:2]
+                out.append(layout.patch_range(p - r, p + r))
+        return [w for w in out if w[0] < w[1] and w[2] < w[3]]
+
+    def planted(self, model: GrassModel, state: GrassState, slots: Sequence[Slot]) -> None:
+        """Tiles were just planted into `slots` (at rest) of a lazily resident field: the
+        billboards follow the pool's capacity, the new patches get their billboards and start
+        at blade level before the first plan (as a wholly resident field starts), else as
+        billboards of their blades at rest (eqs. 15-18: where they have been on the wholly
+        resident field since its first step, untouched)."""
+        if not self.index.lazy or not slots:
+            return
+        cap = self.index.size
+        grow_billboards(self.billboards, cap, model.device)
+        for name in ('_blade', '_before'):
+            a = np.zeros(cap, dtype=bool)
+            old = getattr(self, name)
+            a[:old.size] = old[:cap]
+            setattr(self, name, a)
+        ids = []
+        for slot in slots:
+            plant_billboards(model, self.billboards, slot, self.config.billboard_tufts)
+            ids.append(np.arange(slot.base, slot.base + slot.count))
+        new = np.concatenate(ids)
+        self._blade[new] = not self._planned
+        if self._planned:
+            to_billboard(model, state, self.billboards, new)
+
+    def released(self, slots: Sequence[Slot]) -> None:
+        """Tiles of a lazily resident field left storage (`slots`): their patches are no
+        billboards any more (not at blade level, nothing springing back)."""
+        for slot in slots:
+            r = slice(slot.base, slot.base + slot.count)
+            self._blade[r] = False
+            self.billboards.unsettled[r] = False
+            self.billboards.recovering[r] = False
+
+    def unsettled_resident(self) -> np.ndarray:
+        """(capacity,) bool: resident patches whose billboard still springs back (their tile
+        must stay resident)."""
+        return self.index.to_resident(self.billboards.unsettled)
 
     # -- the step ------------------------------------------------------------------------------
 
     def plan(self, controls: Sequence[VehicleControl], unsettled: np.ndarray) -> LodPlan:
-        """`plan_levels` for the current viewpoint and the last step's blade level
-        (`unsettled`: the state's, per resident patch)."""
-        return plan_levels(self.field, self.config, self.viewpoint, controls,
-                           unsettled[self.billboards.store],
-                           self._blade, levels=self.levels(), centers=self._centers)
+        """One step's plan for the current viewpoint and the last step's blade level (as
+        `lod.plan_levels`, over `index`: `blade_level` (index.size,) bool, `leave` and `enter`
+        indices; `unsettled`: the state's, per resident patch). Blade level is the drawn level
+        0 and, with `blades_near_vehicles`, every patch within `vehicle_radius` of a vehicle
+        and every unsettled patch; a patch not resident is none of these (grass at rest, not
+        near a vehicle: `blade_windows` made those resident)."""
+        levels = self.levels()
+        index, cfg = self.index, self.config
+        blade = index.window_mask(self._window, levels.level == 0)
+        if cfg.blades_near_vehicles:
+            near = near_vehicles(index.centers(), controls, cfg.vehicle_radius)
+            if index.lazy:
+                near &= index.live()
+            blade |= near | index.from_resident(unsettled)
+        previous = self._blade
+        self._planned = True
+        return LodPlan(levels, blade, np.flatnonzero(previous & ~blade),
+                       np.flatnonzero(~previous & blade))
+
+    def to_resident(self, mask: np.ndarray) -> np.ndarray:
+        """A mask over `index` as a (capacity,) mask of resident patches (what the solver
+        takes as its blade level)."""
+        return self.index.to_resident(mask)
 
     def begin(self, plan: LodPlan, model: GrassModel, state: GrassState,
               clearance: float) -> None:
@@ -572,7 +900,7 @@ class LodStage:
             clearance: Lowest height of a blade vertex over the ground [m].
         """
         bb = self.billboards
-        store = bb.store                          # grid patch -> resident patch
+        store = bb.store                          # index -> resident patch
         if plan.leave.size:
             to_billboard(model, state, bb, plan.leave)
             # a patch left springing back goes on springing back as a billboard
@@ -581,8 +909,8 @@ class LodStage:
             to_blades(model, state, bb, plan.enter, clearance)
             bb.unsettled[plan.enter] = False
             state.unsettled[store[plan.enter]] = True   # the solver sums their patch_flat again
-        self._blade = plan.blade_level
-        state.unsettled[store[~plan.blade_level.ravel()]] = False
+        self._blade = np.asarray(plan.blade_level, dtype=bool).ravel()
+        state.unsettled[store[~self._blade]] = False
         self._before = state.unsettled[store]
 
     def finish(self, plan: LodPlan, model: GrassModel, state: GrassState,
@@ -595,10 +923,11 @@ class LodStage:
             config: The solver's configuration (precision, spring_tau, plasticity, clearance).
             dt: Step [s].
         """
-        billboard_step(model, state, self.billboards, self._contact, plan.blade_level,
-                       controls, config, dt)
+        blade = np.asarray(plan.blade_level, dtype=bool).ravel()
+        billboard_step(model, state, self.billboards, self._contact, blade,
+                       controls, config, dt, self.index)
         unsettled = state.unsettled[self.billboards.store]
-        moved = (self._before | unsettled).reshape(self._shape) & plan.blade_level
-        moved &= plan.levels.billboard_alpha > 0.0
+        moved = (self._before | unsettled) & blade
+        moved &= self.index.window_mask(self._window, plan.levels.billboard_alpha > 0.0)
         if moved.any():
-            to_billboard(model, state, self.billboards, np.flatnonzero(moved.ravel()))
+            to_billboard(model, state, self.billboards, np.flatnonzero(moved))

@@ -128,10 +128,6 @@ def resolve_residency(residency: str, field: FieldConfig, lod: object) -> str:
     """'all' or 'lazy' for a `Simulation`'s `residency` argument (see there)."""
     if residency not in ('auto', 'all', 'lazy'):
         raise ParameterError(f"residency must be 'auto', 'all' or 'lazy', got {residency!r}")
-    if lod is not None:
-        if residency == 'lazy':
-            raise ParameterError("levels of detail need residency 'all' (or 'auto')")
-        return 'all'
     fits = max(c * field.cell_size for c in field.cells) <= MAX_LAZY_SIZE + 1e-6
     if residency == 'lazy' and not fits:
         raise ParameterError(f'a lazily resident field is at most {MAX_LAZY_SIZE:,.0f} m a '
@@ -169,7 +165,8 @@ class Simulation:
         """Build the model, allocate the state and load the kernels (not deferred to step 1).
 
         Args:
-            field: Field layout; default `FieldConfig()` (32 m x 32 m, 1,048,576 blades).
+            field: Field layout; default `FieldConfig()` (2 km x 2 km, lazily resident with
+                residency 'auto').
             vehicles: Vehicles to load; default one `builtin:tank` called 'tank'.
             solver: Solver tuning; default `SolverConfig()`.
             device: 'auto', 'cpu' or 'cuda'.
@@ -186,10 +183,11 @@ class Simulation:
             residency: Which tiles' blades are in storage (`grass_sim.core.residency`):
                 'all' plants the whole field now; 'lazy' plants a tile when a vehicle's reach
                 first needs it (memory and cost follow the vehicles: any field size); 'auto'
-                (the default) is 'all' for fields of at most `ALL_RESIDENT_BLADES` blades,
-                with levels of detail (which need the whole field) and beyond
-                `MAX_LAZY_SIZE` (10 km) a side, else 'lazy'. Results are the same either
-                way, blade by blade.
+                (the default) is 'all' for fields of at most `ALL_RESIDENT_BLADES` blades
+                and beyond `MAX_LAZY_SIZE` (10 km) a side, else 'lazy'. Levels of detail
+                work either way (`grass_sim.core.lod_stage`: on a lazily resident field the
+                tiles their blade level needs become resident too). Results are the same
+                either way, patch by patch.
         """
         field = field or FieldConfig()
         vehicles = [VehicleSpec()] if vehicles is None else list(vehicles)
@@ -226,7 +224,8 @@ class Simulation:
             self.solver = SolverTrample(self.model, solver or SolverConfig(), threads=threads,
                                         cull=cull)
             self._state: GrassState = new_state(self.model)
-            self.lod: LodStage | None = None if lod is None else LodStage(self.model, lod)
+            self.lod: LodStage | None = None if lod is None else LodStage(
+                self.model, lod, lazy=residency == 'lazy')
         if limits is not None and not isinstance(limits, InputLimits):
             raise ParameterError('limits must be a grass_sim.core.inputs.InputLimits')
         self.limits = limits or InputLimits()
@@ -354,7 +353,7 @@ class Simulation:
                 self.lod.begin(plan, self.model, self._state, clearance)
             # What the solver takes from the plan: the patches it simulates as blades.
             self.solver.blade_level = None if plan is None \
-                else self.model.pool.from_grid(plan.blade_level)
+                else self.lod.to_resident(plan.blade_level)
             stats: StepStats = self.solver.step(self._state, controls, float(dt))
             repaired = self.solver.repair(self._state).size
             if plan is not None:
@@ -377,11 +376,22 @@ class Simulation:
         return StepReport((time.perf_counter() - t0) * 1e3, stats.active_blades,
                           stats.contact_blades, skipped, teleported, repaired)
 
+    def _needed_windows(self, controls: Sequence[VehicleControl]
+                        ) -> list[tuple[int, int, int, int]]:
+        """Grid patch windows whose tiles must be resident this step: every vehicle's reach
+        and, with levels of detail, what their blade level may need (`LodStage.blade_windows`:
+        around the viewpoint and the vehicles)."""
+        windows = self.solver.reach_windows(list(controls))
+        if self.lod is not None:
+            windows += self.lod.blade_windows(controls)
+        return windows
+
     def _plant_reach(self, controls: list[VehicleControl]) -> None:
-        """Make the tiles every vehicle can reach this step resident (`make_resident`)."""
+        """Make the tiles every vehicle can reach this step (and the blade level needs)
+        resident (`make_resident`)."""
         pool = self.model.pool
         tiles: list[tuple[int, int]] = []
-        for window in self.solver.reach_windows(controls):
+        for window in self._needed_windows(controls):
             tiles += [t for t in pool.tiles_in(*window) if t not in tiles]
         if tiles:
             self.make_resident(tiles)
@@ -403,6 +413,8 @@ class Simulation:
                 self.solver.grow(self._state, old)
             for slot in slots:
                 reset_patches(self.model, self._state, slot.base, slot.base + slot.count)
+            if self.lod is not None:
+                self.lod.planted(self.model, self._state, slots)
         return len(slots)
 
     def require_patches(self, patches: np.ndarray) -> bool:
@@ -427,8 +439,9 @@ class Simulation:
     def release_settled(self, controls: Sequence[VehicleControl] = ()) -> int:
         """Give the tiles whose blades are all as planted again back to the procedural pool
         (lazy residency; `SolverTrample.settled_patches`: at rest upright, with the recovery
-        model re-erected and regrown), but for those a vehicle of `controls` can reach now
-        and those the last drawing needed (`require_patches`).
+        model re-erected and regrown, no billboard springing back), but for those a vehicle of
+        `controls` can reach now, those the blade level needs (`LodStage.blade_windows`) and
+        those the last drawing needed (`require_patches`).
         Their storage is reused by the next tiles planted; planted again, they are at rest as
         they were. A recovered blade's pass count (its multipass memory) goes with it, as for
         a tile never touched. A step calls this every `release_every` steps. Returns the
@@ -438,8 +451,10 @@ class Simulation:
         pool = self.model.pool
         with wp.ScopedDevice(self.device):
             settled = self.solver.settled_patches(self._state)
+        if self.lod is not None:
+            settled = settled & ~self.lod.unsettled_resident()[:settled.size]
         keep = set(self._drawn)
-        for window in self.solver.reach_windows(list(controls)):
+        for window in self._needed_windows(controls):
             x0, x1, y0, y1 = window
             k = pool.ppt
             keep.update(ty * pool.tiles_x + tx for ty in range((y0 // k), (y1 - 1) // k + 1)
@@ -449,8 +464,11 @@ class Simulation:
         if not free:
             return 0
         self._released.update(pool.tile_xy(t) for t in free)
+        gone = [s for s in pool.slots if s.tile in set(free)]
         with wp.ScopedDevice(self.device):
             self.model.release(free)
+            if self.lod is not None:
+                self.lod.released(gone)
             self.solver.forget_patches(self._state)
         self._advance()
         return len(free)

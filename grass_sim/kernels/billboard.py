@@ -83,6 +83,7 @@ from grass_sim.kernels.recovery import (
     RecoveryParams,
     SlowBlades,
 )
+from grass_sim.kernels.resident import resident_patch
 from grass_sim.kernels.trampling import blade_flattened
 from grass_sim.kernels.types import COL_ACTIVE, COL_ROTATION, ObbTreeArrays
 
@@ -522,27 +523,43 @@ def tuft_slopes(patch_list: wp.array(dtype=wp.int32), tufts: int,
 
 
 @wp.func
+def tuft_patch(x: int, y: int, side: int, patches_x: int, by_grid: int, per_tile: int,
+               tiles_x: int, patches_y: int, tile_base: wp.array(dtype=wp.int32)) -> int:
+    """The billboard index of the patch holding tuft-grid tuft (x, y) (inside the field): its
+    grid patch when the billboards are indexed by grid patch (by_grid = 1), else its resident
+    patch (`resident.resident_patch`), -1 not resident (grass at rest: no tuft pressed)."""
+    if by_grid != 0:
+        return (y // side) * patches_x + x // side
+    return resident_patch(x // side, y // side, patches_x, patches_y, per_tile, tiles_x,
+                          tile_base)
+
+
+@wp.func
 def line_push(gx: int, gy: int, sx: int, sy: int, side: int, patches_x: int, patches_y: int,
               max_k: int, ratio: float, att: float, life: float, hit: wp.array(dtype=wp.int32),
-              tuft_force: wp.array(dtype=wp.vec3)) -> wp.vec4:
+              tuft_force: wp.array(dtype=wp.vec3), by_grid: int, per_tile: int, tiles_x: int,
+              tile_base: wp.array(dtype=wp.int32)) -> wp.vec4:
     """The nearest tuft pressed this step on the tuft-grid line from tuft (gx, gy) toward
     (sx, sy), within max_k tufts: if its force's component along the line points back here and
     stays alive (> life) all the way, (att^d times that component as a vector, d) with d the
-    distance in blade steps (ratio per tuft step), else zeros."""
+    distance in blade steps (ratio per tuft step), else zeros. Tufts of patches not resident
+    are at rest (never pressed); `tuft_patch` finds the others."""
     for k in range(1, max_k + 1):
         x = gx + k * sx
         y = gy + k * sy
         if x < 0 or y < 0 or x >= patches_x * side or y >= patches_y * side:
             return wp.vec4(0.0, 0.0, 0.0, 0.0)
-        n = ((y // side) * patches_x + x // side) * side * side + (y % side) * side + x % side
-        if hit[n] == 1:
-            f = tuft_force[n]
-            c = -(f[0] * float(sx) + f[1] * float(sy))     # the component pointing back here
-            d = float(k) * ratio
-            if c <= 0.0 or wp.pow(att, d - 1.0) * c <= life:
-                return wp.vec4(0.0, 0.0, 0.0, 0.0)
-            w = c * wp.pow(att, d)
-            return wp.vec4(-float(sx) * w, -float(sy) * w, 0.0, d)
+        q = tuft_patch(x, y, side, patches_x, by_grid, per_tile, tiles_x, patches_y, tile_base)
+        if q >= 0:
+            n = q * side * side + (y % side) * side + x % side
+            if hit[n] == 1:
+                f = tuft_force[n]
+                c = -(f[0] * float(sx) + f[1] * float(sy))     # the component pointing back
+                d = float(k) * ratio
+                if c <= 0.0 or wp.pow(att, d - 1.0) * c <= life:
+                    return wp.vec4(0.0, 0.0, 0.0, 0.0)
+                w = c * wp.pow(att, d)
+                return wp.vec4(-float(sx) * w, -float(sy) * w, 0.0, d)
     return wp.vec4(0.0, 0.0, 0.0, 0.0)
 
 
@@ -554,7 +571,9 @@ def push_tufts(patch_list: wp.array(dtype=wp.int32), side: int, patches_x: int, 
                nodes: wp.array2d(dtype=wp.vec3), hit: wp.array(dtype=wp.int32),
                tuft_force: wp.array(dtype=wp.vec3), store_list: wp.array(dtype=wp.int32),
                blades_per_patch: int, blade_side: int, stiffness: wp.array(dtype=wp.float32),
-               slow: SlowBlades, prof: RecoveryParams, now: float):
+               slow: SlowBlades, prof: RecoveryParams, now: float, by_grid: int,
+               patch_xy: wp.array2d(dtype=wp.int32), per_tile: int, tiles_x: int,
+               tile_base: wp.array(dtype=wp.int32)):
     """Force propagation (paper §3.3.1) over the tufts of the listed patches, as
     `propagate` spreads it over the blade grid: along each grid axis a pressed tuft's force
     component reaches the tufts it points at, attenuated by att per blade step (`ratio` blade
@@ -564,7 +583,9 @@ def push_tufts(patch_list: wp.array(dtype=wp.int32), side: int, patches_x: int, 
     mean stiffness, tip weight P(1))
     and is marked hit = 2 (elastic: it springs back, it does not lodge); its height never
     rises. Reads hit == 1 only, writes
-    hit = 2: the result does not depend on thread order."""
+    hit = 2: the result does not depend on thread order. The listed patches are billboard
+    indices: grid patches (by_grid = 1) or resident patches (by_grid = 0, grid position from
+    `patch_xy`, neighbours through the tile table `tile_base`, `resident.resident_patch`)."""
     q = wp.tid()
     tufts = side * side
     p = patch_list[q // tufts]
@@ -572,8 +593,13 @@ def push_tufts(patch_list: wp.array(dtype=wp.int32), side: int, patches_x: int, 
     t = p * tufts + j
     if hit[t] != 0:
         return
-    gx = (p % patches_x) * side + j % side
-    gy = (p // patches_x) * side + j // side
+    px = p % patches_x
+    py = p // patches_x
+    if by_grid == 0:
+        px = patch_xy[p, 0]
+        py = patch_xy[p, 1]
+    gx = px * side + j % side
+    gy = py * side + j // side
     best = generations + 0.5
     f = wp.vec3(0.0, 0.0, 0.0)
     for a in range(4):
@@ -588,7 +614,7 @@ def push_tufts(patch_list: wp.array(dtype=wp.int32), side: int, patches_x: int, 
         else:
             sy = 1
         r = line_push(gx, gy, sx, sy, side, patches_x, patches_y, max_k, ratio, att, life, hit,
-                      tuft_force)
+                      tuft_force, by_grid, per_tile, tiles_x, tile_base)
         if r[3] > 0.0 and r[3] <= best:
             if r[3] < best:
                 f = wp.vec3(0.0, 0.0, 0.0)

@@ -48,7 +48,13 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from grass_sim.core.control import VehiclePose
-from grass_sim.core.lod import compute_levels, drawn_cells, LodConfig, PatchLevels
+from grass_sim.core.lod import (
+    compute_levels,
+    drawn_cells,
+    LEVELS_WINDOW_FROM,
+    LodConfig,
+    PatchLevels,
+)
 from grass_sim.io import cdr
 from grass_sim.ros.marker_geometry import (  # noqa: F401 - re-exported: replay and tests
     billboard_quads,
@@ -75,7 +81,7 @@ from grass_sim.ros.marker_tiles import (
     TileStream,
 )
 
-WINDOW_FROM = 1 << 20
+WINDOW_FROM = LEVELS_WINDOW_FROM
 """Patches beyond which a lazily resident field is drawn from a window of cells around the
 viewpoint (`GrassMarkers`): nothing of the markers is then the size of the field."""
 
@@ -446,7 +452,7 @@ class GrassMarkers:
         """Return the levels and viewpoint of the simulation's snapshot if it has a lod, else
         compute them for `lod` and `viewpoint` ((x [m], y [m], yaw [rad]), map frame)."""
         snap = sim.snapshot()
-        if snap.levels is not None and not self.windowed:
+        if snap.levels is not None and not self.windowed and snap.levels.cells is None:
             return snap.levels, snap.viewpoint
         view = tuple(float(v) for v in viewpoint)
         if self._levels_key != (lod, view):
