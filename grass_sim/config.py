@@ -93,8 +93,10 @@ def precision_name(depth: int) -> str:
 class FieldConfig:
     """Static layout of the grass field in the `map` frame (metres, z up, ground at z = 0)."""
 
-    size: tuple[float, float] = (32.0, 32.0)
-    """Field extent along x and y [m]."""
+    size: tuple[float, float] = (2000.0, 2000.0)
+    """Field extent along x and y [m]; the default 2 km x 2 km (4 x 10^9 blades nominal) is
+    large enough that a vehicle does not drive off it: `Simulation`'s residency 'auto' makes
+    it lazily resident (only the tiles a vehicle or the drawing needs are planted)."""
     center: tuple[float, float] = (0.0, 0.0)
     """Field centre in the map frame [m]."""
     cell_size: float = 1.0

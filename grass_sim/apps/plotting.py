@@ -9,6 +9,26 @@ import numpy as np
 
 from grass_sim.core.trampling_map import TramplingMap
 
+OUTLINE_RATIO = 4.0
+"""A map picture fits the field's outline when the field is at most this many times the map's
+extent along each axis, else it is cropped to the map (`picture_crop`)."""
+
+
+def picture_crop(extent: tuple[float, float, float, float],
+                 field_rect: tuple[float, float, float, float] | None
+                 ) -> tuple[float, float, float, float] | None:
+    """Axis limits (x0, y0, x1, y1) [m] of a map picture of map extent (x0, x1, y0, y1)
+    [m]: the map's own when the field outline `field_rect` (x0, y0, x1, y1) is more than
+    `OUTLINE_RATIO` times it along an axis (a small trampled part of a big field would be a
+    dot in its outline), else None (everything drawn fits)."""
+    if field_rect is None:
+        return None
+    mx, my = extent[1] - extent[0], extent[3] - extent[2]
+    fx, fy = field_rect[2] - field_rect[0], field_rect[3] - field_rect[1]
+    if fx > OUTLINE_RATIO * mx or fy > OUTLINE_RATIO * my:
+        return extent[0], extent[2], extent[1], extent[3]
+    return None
+
 
 def save_map_png(grid: TramplingMap, path: str | Path, *,
                  tracks: Mapping[str, np.ndarray] | None = None,
@@ -25,7 +45,10 @@ def save_map_png(grid: TramplingMap, path: str | Path, *,
         field_rect: (x0, y0, x1, y1) field outline in the map frame [m].
         title: Figure title.
         points: Optional point sets, label -> (K, 2) map-frame xy [m], drawn as small dots.
-        crop: (x0, y0, x1, y1) map-frame axis limits [m]; None fits everything drawn.
+        crop: (x0, y0, x1, y1) map-frame axis limits [m]; None fits everything drawn, but
+            for a field more than `OUTLINE_RATIO` times the map's extent along an axis (the
+            default 2 km field, of which the global map covers the trampled tiles), which
+            is cropped to the map (`picture_crop`).
     """
     import matplotlib
     matplotlib.use('Agg')
@@ -41,6 +64,8 @@ def save_map_png(grid: TramplingMap, path: str | Path, *,
     im = ax.imshow(data, origin='lower', extent=extent, cmap=cmap, vmin=0, vmax=100,
                    interpolation='nearest')
     fig.colorbar(im, ax=ax, label='flattened [%]', shrink=0.85)
+    if crop is None and picture_crop(extent, field_rect) is not None:
+        crop, field_rect = picture_crop(extent, field_rect), None     # the outline off view
     if field_rect is not None:
         fx0, fy0, fx1, fy1 = field_rect
         ax.plot([fx0, fx1, fx1, fx0, fx0], [fy0, fy0, fy1, fy1, fy0], color='black', lw=1.0,

@@ -18,6 +18,10 @@ from grass_sim.config import (
 from grass_sim.core.control import VehiclePose
 from grass_sim.errors import ParameterError
 
+CROSS_MAX = 32.0
+"""Widest field [m] `drive_across` crosses from edge to edge; on a wider one (the default
+2 km field) the tank drives this far through the centre."""
+
 
 def progress(total: int, desc: str, enabled: bool = True):
     """A tqdm progress bar on a terminal (stderr), a silent stand-in elsewhere."""
@@ -31,10 +35,13 @@ def drive_across(*, out_dir: Path, device: str = 'cpu', speed: float = 5.0,
                  precision: str = 'auto', precision_size: float = PRECISION_SIZE,
                  field: FieldConfig | None = None, dt: float = 0.02,
                  progress_bar: bool = True) -> dict:
-    """The built-in tank crosses the field along +x through its centre at `speed` [m/s].
+    """The built-in tank crosses the field along +x through its centre at `speed` [m/s]:
+    from 5 m before its edge to 5 m past the other one, or, on a field wider than
+    `CROSS_MAX` (the default 2 km one), `CROSS_MAX` through its centre.
 
-    Writes `out_dir/drive_map.png` and returns a summary dict (blades, steps, ms/step,
-    trampled area [m^2], the PNG's path).
+    Writes `out_dir/drive_map.png` (the global map: the trampled tiles) and returns a summary
+    dict (blades of the field, steps, ms/step, trampled area [m^2], resident tiles, the PNG's
+    path).
     """
     from grass_sim.apps.plotting import save_map_png
     from grass_sim.core.simulation import Simulation
@@ -47,7 +54,11 @@ def drive_across(*, out_dir: Path, device: str = 'cpu', speed: float = 5.0,
     x0, y0 = field.origin
     cx, cy = field.cells
     x1 = x0 + cx * field.cell_size
-    start, end = x0 - 5.0, x1 + 5.0
+    if x1 - x0 <= CROSS_MAX + 1e-9:
+        start, end = x0 - 5.0, x1 + 5.0
+    else:
+        start = field.center[0] - 0.5 * CROSS_MAX
+        end = start + CROSS_MAX
     steps = int(math.ceil((end - start) / (speed * dt)))
     y = field.center[1]
     times, path = [], []
@@ -65,4 +76,5 @@ def drive_across(*, out_dir: Path, device: str = 'cpu', speed: float = 5.0,
                        title=f'Tank at {speed:g} m/s, precision {precision}')
     return {'blades': field.blade_count, 'steps': steps, 'device': sim.device,
             'ms_per_step_median': round(float(np.median(times)), 3),
-            'trampled_area_m2': round(grid.trampled_area(), 3), 'png': str(png)}
+            'trampled_area_m2': round(grid.trampled_area(), 3),
+            'resident_tiles': sim.resident_tiles, 'png': str(png)}

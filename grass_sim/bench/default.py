@@ -9,6 +9,11 @@ from grass_sim.bench.registry import scenario, summarize
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.core.control import VehiclePose
 
+SCENE_FIELD = FieldConfig(size=(32.0, 32.0))
+"""The scene the `default` and `dense` rows measure: a 32 m x 32 m field of 1,048,576 blades
+(the default field's size until it became 2 km x 2 km; named here so that the rows keep
+measuring the same scene)."""
+
 
 def drive_straight(sim, *, speed: float = 5.0, dt: float = 0.02, steps: int,
                    start_x: float | None = None, y: float = 0.0, warmup: int = 5) -> list[float]:
@@ -25,12 +30,12 @@ def drive_straight(sim, *, speed: float = 5.0, dt: float = 0.02, steps: int,
 
 @scenario('default')
 def bench_default(device: str, quick: bool) -> list[dict]:
-    """The default scene: 1,048,576 blades, built-in tank at 5 m/s, 50 Hz, at the default
-    precision (`auto`) and at precision 3, their steps interleaved (A, B, A, B, ...) so that
-    both see the same machine load."""
+    """The default scene (`SCENE_FIELD`): 1,048,576 blades, built-in tank at 5 m/s, 50 Hz,
+    at the default precision (`auto`) and at precision 3, their steps interleaved (A, B, A,
+    B, ...) so that both see the same machine load."""
     from grass_sim.core.simulation import Simulation
 
-    field = FieldConfig(size=(12.0, 12.0)) if quick else FieldConfig()
+    field = FieldConfig(size=(12.0, 12.0)) if quick else SCENE_FIELD
     configs = {'auto': SolverConfig(), '3': SolverConfig(precision=3)}
     sims = {name: Simulation(field, [VehicleSpec()], cfg, device=device)
             for name, cfg in configs.items()}
@@ -70,7 +75,7 @@ def bench_dense(device: str, quick: bool) -> list[dict]:
     `default` scenario's row of the same precision."""
     from grass_sim.core.simulation import Simulation
 
-    field = FieldConfig(size=(12.0, 12.0)) if quick else FieldConfig()
+    field = FieldConfig(size=(12.0, 12.0)) if quick else SCENE_FIELD
     rows = []
     for label, cfg in (('auto', SolverConfig()), ('precision3', SolverConfig(precision=3))):
         sim = Simulation(field, [VehicleSpec()], cfg, device=device, cull=False)

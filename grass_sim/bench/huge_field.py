@@ -1,6 +1,6 @@
-"""Scenario `huge_field`: the default drive on the default 32 m field and on a 1 km x 1 km one
-(10^9 blades nominal, lazily resident: `grass_sim.core.residency`), their steps interleaved so
-that both see the same machine load.
+"""Scenario `huge_field`: the default drive on the 32 m scene (`default.SCENE_FIELD`) and on a
+1 km x 1 km field (10^9 blades nominal, lazily resident: `grass_sim.core.residency`), their
+steps interleaved so that both see the same machine load.
 
 The 1 km field shares the 32 m field's lower-left corner (origin), so its first tiles hold the
 very same blades (a tile is planted from the seed and its index, `field.plant_tile`) and the
@@ -15,13 +15,14 @@ import time
 
 import numpy as np
 
+from grass_sim.bench.default import SCENE_FIELD
 from grass_sim.bench.registry import scenario, summarize
 from grass_sim.config import FieldConfig, VehicleSpec
 from grass_sim.core.control import VehiclePose
 
 
 def _fields(quick: bool) -> dict[str, FieldConfig]:
-    small = FieldConfig(size=(16.0, 16.0)) if quick else FieldConfig()
+    small = FieldConfig(size=(16.0, 16.0)) if quick else SCENE_FIELD
     edge = 1000.0
     ox, oy = small.origin
     big = small.replace(size=(edge, edge), center=(ox + 0.5 * edge, oy + 0.5 * edge))

@@ -1,4 +1,4 @@
-"""The slow model's costs: a 72 h time warp of the default field after a tank pass, one
+"""The slow model's costs: a 72 h time warp of the 32 m scene after a tank pass, one
 re-erection update over the track, vehicle steps beside a recovering track, and the step
 overhead of recovery (on against off, interleaved: `step_ms_recovery_on`,
 `step_ms_recovery_off`, `step_overhead_ratio`)."""
@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import time
 
-from grass_sim.bench.default import drive_straight
+from grass_sim.bench.default import drive_straight, SCENE_FIELD
 from grass_sim.bench.registry import scenario, summarize
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 
@@ -19,7 +19,7 @@ def bench_recovery(device: str, quick: bool) -> list[dict]:
     the tank driving along y = 8 m beside that recovering track (update every step)."""
     from grass_sim.core.simulation import Simulation
 
-    field = FieldConfig(size=(12.0, 12.0)) if quick else FieldConfig()
+    field = FieldConfig(size=(12.0, 12.0)) if quick else SCENE_FIELD
     sim = Simulation(field, [VehicleSpec()], SolverConfig(precision=3), device=device)
     drive_straight(sim, steps=60 if quick else 250)
     sim.advance(10.0)

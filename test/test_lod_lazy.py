@@ -1,0 +1,123 @@
+"""Levels of detail on a lazily resident field (`grass_sim.core.lod_stage.PatchIndex`): the
+billboards and the blade-level masks live on the resident patches only, and the tiles the blade
+level needs become resident before a step plans its levels.
+
+The independent expectation is the same field resident whole ('all', whose billboards are
+indexed by grid patch): patch by patch the lazy run must give what it gives (flattened
+fractions, blade level, billboard slopes and tufts), while only the tiles the vehicle and the
+viewpoint reached are resident. The default field (2 km x 2 km) then builds with nothing
+resident and stays small after a drive.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from grass_sim import FieldConfig, LodConfig, Simulation, SolverConfig, VehiclePose, VehicleSpec
+from grass_sim.core.simulation import resolve_residency
+from grass_sim.core.tiles import TileGrid
+from grass_sim.solver.solver import SolverTrample
+
+FIELD = FieldConfig(size=(64.0, 16.0), blades_per_cell=64, patches_per_cell=2)
+LOD = LodConfig(blade_far=2.0, billboard_far=3.0, ground_near=6.0, ground_far=8.0,
+                vehicle_radius=5.0)
+
+
+def run(residency: str, resident: bool) -> Simulation:
+    """The tank drives +x over billboards and blades while the viewpoint waits ahead of it,
+    then the viewpoint jumps to untouched grass further on and the grass settles: patches
+    leave and enter blade level on both sides of the switch, tiles are planted on the way."""
+    sim = Simulation(FIELD, [VehicleSpec()], SolverConfig(precision=3), device='cpu',
+                     threads=1, lod=LOD, residency=residency)
+    if resident:
+        sim.solver = SolverTrample(sim.model, sim.solver_config, threads=1, resident=True)
+    sim.set_viewpoint(-24.0, 0.0, 0.0)
+    for k in range(60):
+        sim.step({'tank': VehiclePose.from_xy_yaw(-30.0 + 0.2 * k, 0.3, 0.0, speed=10.0)},
+                 0.02)
+    sim.set_viewpoint(6.0, 2.0, 0.0)
+    for _ in range(30):
+        sim.step({}, 0.02)
+    return sim
+
+
+@pytest.mark.parametrize('resident', [False, True], ids=['host_step', 'resident_step'])
+def test_lod_on_a_lazy_field_gives_the_wholly_resident_results_patch_by_patch(resident):
+    full, lazy = run('all', resident), run('lazy', resident)
+    assert (full.residency, lazy.residency) == ('all', 'lazy')
+    assert 0 < lazy.resident_tiles < full.resident_tiles == TileGrid(FIELD).tile_count
+    flat = full.patch_flattened()
+    assert flat.max() > 0.5                               # the tank trampled something
+    np.testing.assert_array_equal(lazy.patch_flattened(), flat)
+    a, b = full.patch_levels(), lazy.patch_levels()
+    assert b.cells is None                                # a small field: whole-field levels
+    np.testing.assert_array_equal(b.level, a.level)
+    np.testing.assert_array_equal(b.simulated, a.simulated)
+    store = lazy.model.pool.resident_of_grid().reshape(a.level.shape)
+    live = store >= 0
+    assert 0 < live.mean() < 1
+    np.testing.assert_array_equal(b.slope[live], a.slope[live])
+    np.testing.assert_array_equal(b.slope[~live], np.tile([0.0, 0.0, 1.0], ((~live).sum(), 1)))
+    # the tufts of every resident patch: the lazy run's by resident patch, the whole one's
+    # by grid patch
+    t = full.lod.billboards.tufts
+    grid = np.flatnonzero(live.ravel())
+    r = store.ravel()[grid]
+    for name in ('tuft_dir', 'tuft_lodge', 'dir_switch', 'tuft_len', 'weight', 'tuft_shear'):
+        got, want = (getattr(sim.lod.billboards, name).numpy() for sim in (lazy, full))
+        got = got.reshape(-1, t, *got.shape[1:])
+        want = want.reshape(-1, t, *want.shape[1:])
+        np.testing.assert_array_equal(got[r], want[grid], err_msg=name)
+    # untouched non-resident patches are grass at rest (nothing flattened there)
+    assert (flat[~live] == 0.0).all()
+
+
+def test_resolve_residency_takes_lazy_for_a_big_field_with_levels_of_detail():
+    assert resolve_residency('auto', FieldConfig(), LodConfig()) == 'lazy'
+    assert resolve_residency('auto', FieldConfig(size=(32.0, 32.0)), LodConfig()) == 'all'
+    assert resolve_residency('lazy', FIELD, LodConfig()) == 'lazy'
+
+
+def tiles_meeting(grid: TileGrid, boxes: list[tuple[float, float, float, float]]) -> set:
+    """Tiles (tx, ty) overlapping any of the map-frame boxes (x0, y0, x1, y1) [m]."""
+    out = set()
+    ox, oy = grid.field.origin
+    s = grid.tile_size
+    for x0, y0, x1, y1 in boxes:
+        for tx in range(math.floor((x0 - ox) / s), math.floor((x1 - ox) / s) + 1):
+            for ty in range(math.floor((y0 - oy) / s), math.floor((y1 - oy) / s) + 1):
+                out.add((tx, ty))
+    return out
+
+
+def test_a_short_drive_on_the_default_field_keeps_few_tiles_resident():
+    """On the default 2 km field (levels of detail on, the viewpoint following the tank) a
+    2 m drive leaves resident at most the tiles within reach of the tank's path (its half
+    diagonal 3.9 m, the longest blade, the propagation margin and vehicle_radius, all within
+    8 m) and within billboard_far of the viewpoints; the levels cover the drawn window."""
+    lod = LodConfig()
+    sim = Simulation(device='cpu', threads=1, lod=lod)
+    path = [(-1.0 + 0.1 * k, 0.5) for k in range(21)]
+    for x, y in path:
+        sim.set_viewpoint(x, y, 0.0)
+        sim.step({'tank': VehiclePose.from_xy_yaw(x, y, 0.0, speed=5.0)}, 0.02)
+    reach, view = 8.0, lod.billboard_far
+    xs = [p[0] for p in path]
+    bound = tiles_meeting(sim.tiles, [(min(xs) - reach, 0.5 - reach, max(xs) + reach,
+                                       0.5 + reach),
+                                      (min(xs) - view, 0.5 - view, max(xs) + view,
+                                       0.5 + view)])
+    assert 0 < sim.resident_tiles <= len(bound)
+    assert sim.resident_tiles < 1e-3 * sim.tiles.tile_count
+    levels = sim.patch_levels()
+    assert levels.cells is not None
+    p = sim.field.patches_per_cell
+    cx0, cx1, cy0, cy1 = levels.cells
+    assert levels.level.shape == ((cy1 - cy0) * p, (cx1 - cx0) * p)
+    edge = 2 * lod.ground_far / sim.field.cell_size + 2
+    assert cx1 - cx0 <= edge and cy1 - cy0 <= edge
+    assert levels.simulated.sum() > 0 and levels.slope.shape == levels.level.shape + (3,)
+    assert sim.trampling_map().trampled_area() > 1.0
