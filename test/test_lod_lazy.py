@@ -19,6 +19,8 @@ import pytest
 from grass_sim import FieldConfig, LodConfig, Simulation, SolverConfig, VehiclePose, VehicleSpec
 from grass_sim.core.simulation import resolve_residency
 from grass_sim.core.tiles import TileGrid
+from grass_sim.io import cdr
+from grass_sim.ros import markers
 from grass_sim.solver.solver import SolverTrample
 
 FIELD = FieldConfig(size=(64.0, 16.0), blades_per_cell=64, patches_per_cell=2)
@@ -121,3 +123,23 @@ def test_a_short_drive_on_the_default_field_keeps_few_tiles_resident():
     assert cx1 - cx0 <= edge and cy1 - cy0 <= edge
     assert levels.simulated.sum() > 0 and levels.slope.shape == levels.level.shape + (3,)
     assert sim.trampling_map().trampled_area() > 1.0
+
+
+def test_markers_of_the_default_field_with_levels_of_detail_draw_blades_near_the_viewpoint():
+    """The node's drawing on the default field (levels of detail on, lazily resident): the
+    markers come from a window, and every blade line lies within billboard_far (where eq. 3
+    still draws blades) of the viewpoint, widened by a patch's half diagonal and the longest
+    blade."""
+    lod = LodConfig()
+    sim = Simulation(device='cpu', threads=1, lod=lod)
+    for k in range(5):
+        sim.set_viewpoint(0.1 * k, 0.0, 0.0)
+        sim.step({'tank': VehiclePose.from_xy_yaw(0.1 * k, 0.0, 0.0, speed=5.0)}, 0.02)
+    drawing = markers.GrassMarkers(sim, 0.005)
+    assert drawing.windowed
+    scene = drawing.capture(sim, lod, (0.4, 0.0, 0.0), 20_000)
+    specs = {s.ns: s for s in drawing.specs(scene, cdr.HeaderSpec.from_nanoseconds(1, 'map'))}
+    points = np.asarray(specs['blades'].points, np.float64).reshape(-1, 3)
+    assert len(points) > 1000 and len(specs['billboards'].points) > 0
+    reach = lod.billboard_far + sim.field.patch_size * math.sqrt(0.5) + sim.model.max_length
+    assert np.hypot(points[:, 0] - 0.4, points[:, 1]).max() <= reach

@@ -3,8 +3,9 @@
 
 `LodStage` keeps what the levels carry from step to step: the viewpoint (an input), the
 blade-level mask of the last step and the billboard arrays (`BillboardState`). Per step the
-simulation plans the levels (`grass_sim.core.lod.plan_levels`, a pure function), calls
-`LodStage.begin` with the plan before the solver and `LodStage.finish` after it. A billboard
+simulation plans the levels (`LodStage.plan`, what `grass_sim.core.lod.plan_levels` gives on
+the grid), calls `LodStage.begin` with the plan before the solver and `LodStage.finish` after
+it. A billboard
 patch is simulated through its tufts (`grass_sim.kernels.billboard` documents the model and the
 readings of eqs. 14-19): `billboard_step` tests them against the vehicles at the solver's
 precision, spreads the force (§3.3.1), records a pressed tuft's pass in its blades' slow state
@@ -36,7 +37,7 @@ from typing import Sequence
 import numpy as np
 import warp as wp
 
-from grass_sim.config import EXACT_DEPTH, SolverConfig
+from grass_sim.config import EXACT_DEPTH, FieldConfig, SolverConfig
 from grass_sim.core.control import control_row, VehicleControl
 from grass_sim.core.culling import descent_terminal
 from grass_sim.core.lod import (
@@ -201,12 +202,7 @@ class PatchIndex:
         key = (self.pool.version, self.pool.capacity)
         if self._centers is None or self._centers[0] != key:
             if self.lazy:
-                f = self.pool.config
-                xy = self.pool.patch_xy.astype(np.float64)
-                ox, oy = f.origin
-                ps = f.patch_size
-                c = np.stack([ox + (xy[:, 0] + 0.5) * ps, oy + (xy[:, 1] + 0.5) * ps], axis=1)
-                c = c.astype(np.float32).astype(np.float64)
+                c = _centers_of(self.pool.config, self.pool.patch_xy)
             else:
                 c = self.layout.patch_centers().astype(np.float64)
             self._centers = (key, c)
@@ -217,6 +213,16 @@ class PatchIndex:
         if self.lazy:
             return self.pool.dilate(mask, r)
         return _dilate(mask.reshape(self.layout.patches[::-1]), r).ravel()
+
+
+def _centers_of(field: FieldConfig, xy: np.ndarray) -> np.ndarray:
+    """(k, 2) float64 centres [m] of the grid patches (px, py) `xy` (k, 2): the float32 values
+    of `FieldLayout.patch_centers`, so that both indices see the same centres."""
+    xy = np.asarray(xy, dtype=np.float64)
+    ox, oy = field.origin
+    ps = field.patch_size
+    c = np.stack([ox + (xy[:, 0] + 0.5) * ps, oy + (xy[:, 1] + 0.5) * ps], axis=1)
+    return c.astype(np.float32).astype(np.float64)
 
 
 def _statics(model: GrassModel, store: np.ndarray, centers: np.ndarray, per_edge: int
@@ -356,12 +362,7 @@ def plant_billboards(model: GrassModel, billboards: BillboardState, slot: Slot,
     back."""
     bb, t = billboards, billboards.tufts
     ids = np.arange(slot.base, slot.base + slot.count)
-    xy = model.pool.patch_xy[ids].astype(np.float64)
-    f = model.config
-    ox, oy = f.origin
-    centers = np.stack([ox + (xy[:, 0] + 0.5) * f.patch_size,
-                        oy + (xy[:, 1] + 0.5) * f.patch_size], axis=1)
-    centers = centers.astype(np.float32).astype(np.float64)
+    centers = _centers_of(model.config, model.pool.patch_xy[ids])
     got = _statics(model, ids.astype(np.int32), centers, per_edge)
     b0, n = slot.base, slot.count
     for name in ('height', 'base'):
