@@ -200,7 +200,9 @@ class GrassSimNode(Node):
     def _log_ready(self) -> None:
         s, out = self._settings, self._outputs
         self.get_logger().info(
-            f'ready: {s.field.blade_count} blades on {self._sim.device}, '
+            f'ready: {s.field.blade_count:,} blades ('
+            f'{"lazily resident" if self._sim.residency == "lazy" else "resident whole"}) on '
+            f'{self._sim.device}, '
             f'{s.field.size[0]:g} m x {s.field.size[1]:g} m in frame "{s.frame_id}"; '
             f'inputs: {self._inputs.describe()}; outputs: {out.map_pub.topic_name}, '
             f'{out.marker_pub.topic_name}, {out.stats_pub.topic_name}; levels of detail '
