@@ -125,21 +125,32 @@ def test_a_short_drive_on_the_default_field_keeps_few_tiles_resident():
     assert sim.trampling_map().trampled_area() > 1.0
 
 
-def test_markers_of_the_default_field_with_levels_of_detail_draw_blades_near_the_viewpoint():
+def test_markers_of_the_default_field_draw_the_simulated_levels_near_the_viewpoint():
     """The node's drawing on the default field (levels of detail on, lazily resident): the
-    markers come from a window, and every blade line lies within billboard_far (where eq. 3
-    still draws blades) of the viewpoint, widened by a patch's half diagonal and the longest
-    blade."""
+    markers come from a window around the simulation's viewpoint, every blade line lies within
+    billboard_far (where eq. 3 still draws blades) of it, widened by a patch's half diagonal
+    and the longest blade, and the window's billboards take the simulation's slopes (the
+    tank's tracks 12 m off, where the blades fade into billboards) where its levels cover
+    the window."""
     lod = LodConfig()
     sim = Simulation(device='cpu', threads=1, lod=lod)
+    view = (-12.0, 0.0)
+    sim.set_viewpoint(*view, 0.0)
     for k in range(5):
-        sim.set_viewpoint(0.1 * k, 0.0, 0.0)
         sim.step({'tank': VehiclePose.from_xy_yaw(0.1 * k, 0.0, 0.0, speed=5.0)}, 0.02)
     drawing = markers.GrassMarkers(sim, 0.005)
     assert drawing.windowed
-    scene = drawing.capture(sim, lod, (0.4, 0.0, 0.0), 20_000)
+    scene = drawing.capture(sim, lod, (500.0, 500.0, 0.0), 20_000)   # its own viewpoint wins
+    assert scene.viewpoint[:2] == view
     specs = {s.ns: s for s in drawing.specs(scene, cdr.HeaderSpec.from_nanoseconds(1, 'map'))}
     points = np.asarray(specs['blades'].points, np.float64).reshape(-1, 3)
     assert len(points) > 1000 and len(specs['billboards'].points) > 0
     reach = lod.billboard_far + sim.field.patch_size * math.sqrt(0.5) + sim.model.max_length
-    assert np.hypot(points[:, 0] - 0.4, points[:, 1]).max() <= reach
+    assert np.hypot(points[:, 0] - view[0], points[:, 1] - view[1]).max() <= reach
+    own = sim.patch_levels()
+    assert (own.slope[..., 2] < 0.9).any()              # the tracks, as billboards
+    p = sim.field.patches_per_cell
+    wx0, _, wy0, _ = drawing.window
+    sx0, sx1, sy0, sy1 = own.cells
+    sub = scene.levels.slope[(sy0 - wy0) * p:(sy1 - wy0) * p, (sx0 - wx0) * p:(sx1 - wx0) * p]
+    np.testing.assert_array_equal(sub, own.slope)

@@ -36,6 +36,7 @@ layers are `grass_sim.ros.marker_geometry`'s (re-exported here). The offline rep
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 import functools
 import hashlib
@@ -450,15 +451,45 @@ class GrassMarkers:
     def levels(self, sim: Any, lod: LodConfig, viewpoint: Sequence[float]
                ) -> tuple[PatchLevels, tuple[float, float, float]]:
         """Return the levels and viewpoint of the simulation's snapshot if it has a lod, else
-        compute them for `lod` and `viewpoint` ((x [m], y [m], yaw [rad]), map frame)."""
+        compute them for `lod` and `viewpoint` ((x [m], y [m], yaw [rad]), map frame). When
+        `windowed` and the simulation has a lod, the window's levels for its viewpoint, with
+        its billboard slopes and blade level pasted in where its levels (the cells it draws,
+        `PatchLevels.cells`) cover the window."""
         snap = sim.snapshot()
-        if snap.levels is not None and not self.windowed and snap.levels.cells is None:
-            return snap.levels, snap.viewpoint
+        own = snap.levels
+        if own is not None and not self.windowed and own.cells is None:
+            return own, snap.viewpoint
+        if own is not None and self.windowed and own.cells is not None:
+            view = tuple(float(v) for v in snap.viewpoint)
+            key = (snap.lod, view, snap.version)
+            if self._levels_key != key:
+                self._levels = self._with_simulated(
+                    compute_levels(self.field, snap.lod, *view), own)
+                self._levels_key = key
+            return self._levels, view
         view = tuple(float(v) for v in viewpoint)
         if self._levels_key != (lod, view):
             self._levels = compute_levels(self.field, lod, *view)
             self._levels_key = (lod, view)
         return self._levels, view
+
+    def _with_simulated(self, levels: PatchLevels, own: PatchLevels) -> PatchLevels:
+        """The window's `levels` with the slopes and blade level of the simulation's levels
+        `own` (of its cells `own.cells`) where these cover the window; elsewhere upright, not
+        simulated (ground only there: beyond the drawn cells)."""
+        p = self.full_field.patches_per_cell
+        wx0, wx1, wy0, wy1 = self.window
+        sx0, sx1, sy0, sy1 = own.cells
+        slope = np.zeros(levels.level.shape + (3,), np.float32)
+        slope[..., 2] = 1.0
+        simulated = np.zeros(levels.level.shape, dtype=bool)
+        x0, x1, y0, y1 = max(wx0, sx0), min(wx1, sx1), max(wy0, sy0), min(wy1, sy1)
+        if x0 < x1 and y0 < y1:
+            dst = (slice((y0 - wy0) * p, (y1 - wy0) * p), slice((x0 - wx0) * p, (x1 - wx0) * p))
+            src = (slice((y0 - sy0) * p, (y1 - sy0) * p), slice((x0 - sx0) * p, (x1 - sx0) * p))
+            slope[dst] = own.slope[src]
+            simulated[dst] = own.simulated[src]
+        return dataclasses.replace(levels, slope=slope, simulated=simulated)
 
     def capture(self, sim: Any, lod: LodConfig, viewpoint: Sequence[float],
                 max_blades: int) -> MarkerScene:
@@ -473,8 +504,10 @@ class GrassMarkers:
             max_blades: Most blades drawn.
         """
         snap = sim.snapshot()
+        if snap.levels is not None:      # the simulation's own viewpoint, as its levels have
+            viewpoint = snap.viewpoint
         if self.windowed:
-            self._follow(sim, lod, viewpoint)
+            self._follow(sim, snap.lod or lod, viewpoint)
         levels, view = self.levels(sim, lod, viewpoint)
         config = snap.lod if snap.lod is not None else lod
         selection = select_blades(levels, self.blades_per_patch, self.draw_order, max_blades,
