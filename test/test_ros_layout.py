@@ -118,5 +118,5 @@ def test_installed_node_starts_and_exits_cleanly_on_sigint(install: Path, tmp_pa
                 proc.wait()
     text = log.read_text()
     assert 'using the default parameter file' in text
-    assert '4096 blades' in text                   # 8 x 8 cells of 64: -p beat the file
+    assert '4,096 blades (resident whole)' in text    # 8 x 8 cells of 64: -p beat the file
     assert 'Traceback' not in text and 'never retrieved' not in text

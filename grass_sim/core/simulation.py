@@ -125,7 +125,8 @@ def local_origin_of(field: FieldConfig) -> tuple[float, float]:
 
 
 def resolve_residency(residency: str, field: FieldConfig, lod: object) -> str:
-    """'all' or 'lazy' for a `Simulation`'s `residency` argument (see there)."""
+    """'all' or 'lazy' for a `Simulation`'s `residency` argument (see there); levels of
+    detail (`lod`) work with either, so they no longer decide it."""
     if residency not in ('auto', 'all', 'lazy'):
         raise ParameterError(f"residency must be 'auto', 'all' or 'lazy', got {residency!r}")
     fits = max(c * field.cell_size for c in field.cells) <= MAX_LAZY_SIZE + 1e-6
