@@ -450,18 +450,26 @@ class Simulation:
         if self.residency != 'lazy':
             return 0
         pool = self.model.pool
-        with wp.ScopedDevice(self.device):
-            settled = self.solver.settled_patches(self._state)
-        if self.lod is not None:
-            settled = settled & ~self.lod.unsettled_resident()[:settled.size]
         keep = set(self._drawn)
         for window in self._needed_windows(controls):
             x0, x1, y0, y1 = window
             k = pool.ppt
             keep.update(ty * pool.tiles_x + tx for ty in range((y0 // k), (y1 - 1) // k + 1)
                         for tx in range(x0 // k, (x1 - 1) // k + 1))
-        free = [s.tile for s in pool.slots if s.tile >= 0 and s.tile not in keep
-                and settled[s.base:s.base + s.count].all()]
+        # Only blocks that may go are tested: a trampled tile recovers for hours, and testing
+        # every resident blade (about 35 ms for the demo's tiles on a CPU) every
+        # `release_every` steps cost more than the step itself.
+        busy = self._state.unsettled | (self._state.recovering.numpy() != 0)
+        blocks = [s for s in pool.slots if s.tile >= 0 and s.tile not in keep
+                  and not busy[s.base:s.base + s.count].any()]
+        if not blocks:
+            return 0
+        with wp.ScopedDevice(self.device):
+            settled = self.solver.settled_patches(self._state,
+                                                  [(s.base, s.count) for s in blocks])
+        if self.lod is not None:
+            settled = settled & ~self.lod.unsettled_resident()[:settled.size]
+        free = [s.tile for s in blocks if settled[s.base:s.base + s.count].all()]
         if not free:
             return 0
         self._released.update(pool.tile_xy(t) for t in free)

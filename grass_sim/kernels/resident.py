@@ -116,13 +116,14 @@ def patch_at_rest(blades_per_patch: int, segments: int, nodes: wp.array2d(dtype=
                   root: wp.array(dtype=wp.vec3), length: wp.array(dtype=wp.float32),
                   rest_dir: wp.array(dtype=wp.vec3), lodge: wp.array(dtype=wp.vec3),
                   slow: SlowBlades, prof: RecoveryParams, now: float, tolerance: float,
-                  at_rest: wp.array(dtype=wp.int32)):
-    """at_rest[p] = 1 when every blade of resident patch p is as planted (`reset_blades`):
-    its vertices within `tolerance` [m] of the upright rest pose, its lodged rest direction
-    its rest direction, and, with the recovery model at time now [s], re-erected (theta(now)
-    = 0) and regrown (D(now) <= DAMAGE_EPS; the patch not `recovering`); else 0. Such a
-    tile can go back to the procedural pool (`Simulation.release_settled`)."""
-    p = wp.tid()
+                  first: int, at_rest: wp.array(dtype=wp.int32)):
+    """at_rest[p] = 1 when every blade of resident patch p (first + the launch index) is as
+    planted (`reset_blades`): its vertices within `tolerance` [m] of the upright rest pose,
+    its lodged rest direction its rest direction, and, with the recovery model at time now
+    [s], re-erected (theta(now) = 0) and regrown (D(now) <= DAMAGE_EPS; the patch not
+    `recovering`); else 0. Such a tile can go back to the procedural pool
+    (`Simulation.release_settled`)."""
+    p = wp.tid() + first
     ok = int(1)
     if slow.recovering[p] != 0:
         ok = 0

@@ -14,6 +14,7 @@ state lives on that state (`state_cache`).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 import math
 
 import numpy as np
@@ -558,20 +559,23 @@ class SolverTrample(HostStep, ResidentStep):
         cache.stale_any = True
         cache.collided.clear()          # blades may have moved: no collision is reused
 
-    def settled_patches(self, state: GrassState) -> np.ndarray:
+    def settled_patches(self, state: GrassState,
+                        blocks: Sequence[tuple[int, int]] | None = None) -> np.ndarray:
         """(patch_count,) bool: the resident patches whose blades are all as planted at the
         state's time (`kernels.resident.patch_at_rest`: at rest upright, re-erected and
-        regrown) and not marked moving on either path; one thread a patch."""
+        regrown) and not marked moving on either path; one thread a patch. With `blocks`
+        ((first patch, patches) each) only those patches are tested, the others are False."""
         model = self.model
         count = model.patch_count
         if count == 0:
             return np.zeros(0, dtype=bool)
-        flags = wp.empty(count, dtype=wp.int32, device=model.device)
-        wp.launch(patch_at_rest, dim=count, inputs=[
-            model.layout.blades_per_patch, model.segments, state.nodes, model.root,
-            model.length, model.rest_dir, state.lodge, self.cache(state).slow,
-            self.recovery_params(), float(state.time), REST_TOLERANCE, flags],
-            device=model.device)
+        flags = wp.zeros(count, dtype=wp.int32, device=model.device)
+        for first, n in ((0, count),) if blocks is None else blocks:
+            wp.launch(patch_at_rest, dim=n, inputs=[
+                model.layout.blades_per_patch, model.segments, state.nodes, model.root,
+                model.length, model.rest_dir, state.lodge, self.cache(state).slow,
+                self.recovery_params(), float(state.time), REST_TOLERANCE, first, flags],
+                device=model.device)
         moving = state.unsettled | (state.unsettled_dev.numpy() != 0)
         return (flags.numpy() != 0) & ~moving
 
