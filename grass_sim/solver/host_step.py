@@ -145,7 +145,7 @@ class HostStep:
         # waiting for it.
         collide = deque(self._collide_jobs(state, moving, masks, contact_ids, overlap))
         collide_done = pool.submit(drain, collide) if collide and pool is not None else None
-        far_done = pool.submit(drain, far) if far and pool is not None else None
+        far_done = [pool.submit(drain, far)] if far and pool is not None else []
         drain(collide)
         if collide_done is not None:
             collide_done.result()
@@ -160,11 +160,20 @@ class HostStep:
             if self.blade_level is not None:
                 domain &= self.blade_level
             domain_ids = np.flatnonzero(domain.ravel())
+            # The patches in reach that nothing hit nor can push this step (outside the
+            # propagation's domain) only spring back: the pool thread deforms them while
+            # this one propagates (it writes only blades of its domain).
+            early = active & near & ~domain.ravel() & ~hit.ravel()
+            far.extend(sched.jobs(deform_blades, np.flatnonzero(early), 'early', inputs,
+                                  shares, per_patch=True))
+            if far and pool is not None:
+                far_done.append(pool.submit(drain, far))
             self.propagate(state, sched.upload(domain_ids, 'domain'), domain_ids.size,
                            stats.generations, domain=domain)
             state.unsettled[domain_ids] = True
             state.unsettled[hit.ravel() if level is None else hit.ravel() & level] = True
             active = state.unsettled if level is None else state.unsettled & level
+            near = near & ~early
         # The rest in a queue too: each thread takes the next chunk when free, so neither
         # waits long for the other at the end.
         rest = deque(sched.jobs(deform_blades,
@@ -173,7 +182,7 @@ class HostStep:
         rest_done = pool.submit(drain, rest) if pool is not None else None
         drain(far)                     # what the pool thread has not taken yet
         drain(rest)
-        for f in (far_done, rest_done):
+        for f in (*far_done, rest_done):
             if f is not None:
                 f.result()
         active_ids = np.flatnonzero(active)
