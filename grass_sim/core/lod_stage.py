@@ -49,6 +49,7 @@ from grass_sim.core.lod import (
     near_vehicles,
     PatchLevels,
 )
+from grass_sim.core.lod_device import DeviceLevels, HOST_BAND, HOST_BLADE
 from grass_sim.core.model import GrassModel
 from grass_sim.core.residency import Slot
 from grass_sim.core.state import GrassState
@@ -63,6 +64,16 @@ from grass_sim.kernels.billboard import (
     tufts_to_blades,
 )
 from grass_sim.kernels.collide import place_boxes
+from grass_sim.kernels.lod_lists import (
+    ENTER,
+    LEAVE,
+    list_moved,
+    list_springing,
+    MOVED,
+    plan_blade_level,
+    SPRING,
+    take_moving,
+)
 from grass_sim.kernels.recovery import CONTACT_FLOOR, RecoveryParams
 from grass_sim.kernels.types import CONTROL_WIDTH, ObbTreeArrays
 from grass_sim.solver.solver import vehicle_floors
@@ -745,6 +756,28 @@ class LodStage:
             model.layout.blades_per_patch).astype(np.int32)
         """A fixed order of a patch's local blade indices: draw its first K (eq. 3), spread
         over the patch."""
+        self._device: DeviceLevels | None = None
+        """The flags on the device, for the device-resident step (`begin_resident`); None
+        until its first step."""
+        self._bits_of: tuple | None = None      # (levels, level 0 and band bits over index)
+
+    # -- the flags on the host or on the device -------------------------------------------------
+
+    def _pull(self) -> None:
+        """Bring the flags the device-resident steps left on the device (`begin_resident`) to
+        the host arrays (blade level, unsettled before the solver, billboards springing back),
+        before anything reads or writes those; the device takes them again at its next step."""
+        dev = self._device
+        if dev is None or not dev.host_stale:
+            return
+        self._blade, self._before, self.billboards.unsettled = dev.pull()
+
+    def _host_writes(self) -> None:
+        """The host arrays are about to change (`_pull` first): the device takes them at its
+        next step."""
+        self._pull()
+        if self._device is not None:
+            self._device.device_stale = True
 
     # -- viewpoint and levels ------------------------------------------------------------------
 
@@ -785,6 +818,7 @@ class LodStage:
     def patch_levels(self) -> PatchLevels:
         """`levels()` plus the billboard slopes and the blade-level mask of the last step (a
         patch not resident: upright, not simulated)."""
+        self._pull()
         levels = self.levels()
         slope_all = self.billboards.slope.numpy()
         if not self.index.lazy:
@@ -808,6 +842,8 @@ class LodStage:
         reset_billboards(self.billboards)
         self._blade = self.index.live().copy()
         self._planned = False
+        if self._device is not None:
+            self._device.host_stale, self._device.device_stale = False, True
 
     # -- residency (a lazily resident field) ---------------------------------------------------
 
@@ -835,6 +871,7 @@ class LodStage:
         resident field since its first step, untouched)."""
         if not self.index.lazy or not slots:
             return
+        self._host_writes()
         cap = self.index.size
         grow_billboards(self.billboards, cap, model.device)
         for name in ('_blade', '_before'):
@@ -854,6 +891,7 @@ class LodStage:
     def released(self, slots: Sequence[Slot]) -> None:
         """Tiles of a lazily resident field left storage (`slots`): their patches are no
         billboards any more (not at blade level, nothing springing back)."""
+        self._host_writes()
         for slot in slots:
             r = slice(slot.base, slot.base + slot.count)
             self._blade[r] = False
@@ -863,6 +901,7 @@ class LodStage:
     def unsettled_resident(self) -> np.ndarray:
         """(capacity,) bool: resident patches whose billboard still springs back (their tile
         must stay resident)."""
+        self._pull()
         return self.index.to_resident(self.billboards.unsettled)
 
     # -- the step ------------------------------------------------------------------------------
@@ -874,6 +913,7 @@ class LodStage:
         0 and, with `blades_near_vehicles`, every patch within `vehicle_radius` of a vehicle
         and every unsettled patch; a patch not resident is none of these (grass at rest, not
         near a vehicle: `blade_windows` made those resident)."""
+        self._pull()
         levels = self.levels()
         index, cfg = self.index, self.config
         blade = index.window_mask(self._window, levels.level == 0)
@@ -900,6 +940,7 @@ class LodStage:
         Args:
             clearance: Lowest height of a blade vertex over the ground [m].
         """
+        self._host_writes()
         bb = self.billboards
         store = bb.store                          # index -> resident patch
         if plan.leave.size:
@@ -924,6 +965,7 @@ class LodStage:
             config: The solver's configuration (precision, spring_tau, plasticity, clearance).
             dt: Step [s].
         """
+        self._host_writes()
         blade = np.asarray(plan.blade_level, dtype=bool).ravel()
         billboard_step(model, state, self.billboards, self._contact, blade,
                        controls, config, dt, self.index)
@@ -932,3 +974,142 @@ class LodStage:
         moved &= self.index.window_mask(self._window, plan.levels.billboard_alpha > 0.0)
         if moved.any():
             to_billboard(model, state, self.billboards, np.flatnonzero(moved))
+
+    # -- the step on the device (`grass_sim.core.lod_device`) ------------------------------------
+
+    def _host_bits(self, controls: Sequence[VehicleControl]) -> np.ndarray:
+        """(index.size,) int32: `HOST_BLADE` where the plan puts a patch at blade level from
+        the viewpoint and the poses alone (the drawn level 0, and with `blades_near_vehicles`
+        the patches near a vehicle: `plan` without the unsettled ones), `HOST_BAND` where its
+        billboard is drawn (`finish`'s band)."""
+        levels = self.levels()
+        index, cfg = self.index, self.config
+        key = (index.pool.version, index.size)
+        if self._bits_of is None or self._bits_of[0][0] is not levels \
+                or self._bits_of[0][1:] != key:
+            key = (levels, *key)
+            level0 = index.window_mask(self._window, levels.level == 0)
+            band = index.window_mask(self._window, levels.billboard_alpha > 0.0)
+            self._bits_of = (key, np.where(level0, HOST_BLADE, 0).astype(np.int32)
+                             | np.where(band, HOST_BAND, 0).astype(np.int32))
+        bits = self._bits_of[1]
+        if cfg.blades_near_vehicles and len(controls):
+            near = near_vehicles(index.centers(), controls, cfg.vehicle_radius)
+            if index.lazy:
+                near &= index.live()
+            bits = bits | np.where(near, HOST_BLADE, 0).astype(np.int32)
+        return bits
+
+    def begin_resident(self, controls: Sequence[VehicleControl], model: GrassModel,
+                       state: GrassState, clearance: float) -> wp.array:
+        """`plan` and `begin` for the device-resident step, with no host round trip
+        (`grass_sim.core.lod_device`): the host-known part of the blade level goes up when it
+        changed, the device plans the blade level (adding the patches still moving,
+        `GrassState.unsettled_dev`), lists the switches and runs them (eqs. 15-19) over the
+        lists' capacity.
+
+        Args:
+            controls: The step's vehicles (map frame).
+            clearance: Lowest height of a blade vertex over the ground [m].
+
+        Returns:
+            The solver's blade-level mask: (patch_count,) int32 on the device, written by the
+            device (the same array from step to step while the storage does not grow).
+        """
+        dev = self._device
+        if dev is None:
+            wp.load_module('grass_sim.kernels.lod_lists', device=model.device)
+            dev = self._device = DeviceLevels(model.device)
+        if dev.size != self.billboards.store.size or dev.capacity != model.patch_count:
+            self._pull()                # the storage grew: the flags go up again, resized
+        if dev.ensure(self.billboards.store, model.patch_count) or dev.device_stale:
+            dev.push(self._blade, self._before, self.billboards.unsettled,
+                     self.billboards.store)
+        dev.upload_bits(self._host_bits(controls))
+        bb, layout, n, d = self.billboards, model.layout, dev.size, model.device
+        dev.lists.fill_(-1)
+        dev.counts.zero_()
+        if n:
+            wp.launch(plan_blade_level, dim=n, inputs=[
+                dev.store, dev.bits, int(self.config.blades_near_vehicles),
+                state.unsettled_dev, dev.blade, dev.level, dev.before, dev.bb_unsettled,
+                dev.counts, dev.lists], device=d)
+            self._to_billboard_listed(model, state, LEAVE)
+            wp.launch(tufts_to_blades, dim=n * layout.blades_per_patch, inputs=[
+                dev.row(ENTER), dev.row(ENTER, True), layout.blades_per_patch, bb.tufts,
+                bb.blade_tuft, state.nodes, model.segments, model.length, model.rest_tip_z,
+                state.lodge, bb.tuft_dir, bb.tuft_lodge, bb.dir_switch, bb.lodge_switch,
+                clearance], device=d)
+        self._planned = True
+        dev.host_stale = True
+        return dev.level
+
+    def _to_billboard_listed(self, model: GrassModel, state: GrassState, slot: int) -> None:
+        """`to_billboard` over device list `slot` (its capacity, idle past its length)."""
+        dev, bb, layout = self._device, self.billboards, model.layout
+        wp.launch(blades_to_tufts, dim=dev.size * bb.tufts, inputs=[
+            dev.row(slot), dev.row(slot, True), layout.blades_per_patch, layout.side,
+            math.isqrt(bb.tufts), state.nodes, model.segments, model.rest_tip_z,
+            model.rest_dir, state.lodge, bb.tuft_dir, bb.tuft_lodge, bb.dir_switch,
+            bb.lodge_switch], device=model.device)
+        wp.launch(tuft_slopes, dim=dev.size, inputs=[dev.row(slot), bb.tufts, bb.weight,
+                                                     bb.tuft_dir, bb.slope],
+                  device=model.device)
+
+    def _needs_host_finish(self, model: GrassModel, state: GrassState,
+                           controls: Sequence[VehicleControl]) -> bool:
+        """Whether this step's `finish` needs the host (`grass_sim.core.lod_device`): the
+        solver's recovery ran since the billboards took it (`sync_recovery`), or a vehicle can
+        reach a patch the host does not know to be at blade level (its tufts may be pressed)."""
+        ran = getattr(state.solver_cache, 'recovered_at', -math.inf)
+        if ran != self.billboards.synced_at:
+            return True
+        bits = self._device._bits
+        host_blade = (bits & HOST_BLADE) != 0
+        return any((reach_mask(model, c, self.index) & ~host_blade).any() for c in controls)
+
+    def finish_resident(self, model: GrassModel, state: GrassState,
+                        controls: Sequence[VehicleControl], config: SolverConfig,
+                        dt: float) -> None:
+        """`finish` after the device-resident step (and `state.patch_flat` brought up to date):
+        in the common step on the device (the billboards springing back, the drawn blade
+        patches that moved handing their billboards their blades), else on the host with the
+        flags brought down (`_needs_host_finish`).
+
+        Args:
+            config: The solver's configuration (spring_tau, plasticity, ...).
+            dt: Step [s].
+        """
+        dev, bb, d = self._device, self.billboards, model.device
+        if self._needs_host_finish(model, state, controls):
+            self._pull()
+            kept = state.unsettled.copy()
+            state.unsettled[:] = state.unsettled_dev.numpy() != 0
+            plan = LodPlan(self.levels(), self._blade.copy(), np.zeros(0, np.int64),
+                           np.zeros(0, np.int64))
+            self.finish(plan, model, state, controls, config, dt)
+            state.unsettled[:] = kept   # the device's flags are the resident step's
+            return
+        n = dev.size
+        if n == 0:
+            return
+        layout, contact = model.layout, self._contact
+        wp.launch(list_springing, dim=n, inputs=[dev.store, dev.blade, dev.bb_unsettled,
+                                                 dev.counts, dev.lists], device=d)
+        alpha = 1.0 - math.exp(-dt / config.spring_tau)
+        wp.launch(settle_tufts, dim=n, inputs=[
+            dev.row(SPRING), dev.row(SPRING, True), bb.tufts, layout.blades_per_patch,
+            layout.side, bb.tuft_len, bb.weight, bb.tuft_dir, bb.tuft_lodge, bb.lodge_switch,
+            bb.hit, bb.tuft_force, alpha, config.plasticity, SETTLE_EPS, bb.slope,
+            state.patch_flat, bb.moving, contact.recovery_params(config), contact.vehicle_load,
+            bb.tuft_vehicle, bb.tuft_load, contact.hit_count, _tuft_area(model, bb),
+            model.rest_dir, state.lodge, slow_of(state), float(state.time), state.nodes,
+            model.segments, model.length, model.rest_tip_z, bb.dir_switch,
+            config.ground_clearance], device=d)
+        wp.launch(take_moving, dim=n, inputs=[dev.row(SPRING), bb.moving, dev.bb_unsettled],
+                  device=d)
+        wp.launch(list_moved, dim=n, inputs=[dev.store, dev.blade, dev.bits, dev.before,
+                                             state.unsettled_dev, dev.counts, dev.lists],
+                  device=d)
+        self._to_billboard_listed(model, state, MOVED)
+        dev.host_stale = True

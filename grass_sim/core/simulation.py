@@ -349,14 +349,23 @@ class Simulation:
         with wp.ScopedDevice(self.device):
             if self.residency == 'lazy':
                 self._plant_reach(controls)
-            plan = None if self.lod is None else self.lod.plan(controls, self._state.unsettled)
+            # Levels of detail on the device for the device-resident step (no host round
+            # trip in the common step, `grass_sim.core.lod_device`), else on the host.
+            on_device = self.lod is not None and self.solver.takes_resident
+            plan = None if self.lod is None or on_device \
+                else self.lod.plan(controls, self._state.unsettled)
             if plan is not None:
                 self.lod.begin(plan, self.model, self._state, clearance)
             # What the solver takes from the plan: the patches it simulates as blades.
-            self.solver.blade_level = None if plan is None \
-                else self.lod.to_resident(plan.blade_level)
+            self.solver.blade_level = self.lod.begin_resident(
+                controls, self.model, self._state, clearance) if on_device else \
+                None if plan is None else self.lod.to_resident(plan.blade_level)
             stats: StepStats = self.solver.step(self._state, controls, float(dt))
             repaired = self.solver.repair(self._state).size
+            if on_device:
+                self.solver.refresh(self._state)
+                self.lod.finish_resident(self.model, self._state, controls,
+                                         self.solver.config, float(dt))
             if plan is not None:
                 # The transfers read the flattened fractions; without levels they are summed
                 # when an output reads them (`snapshot`), once however many steps went by.

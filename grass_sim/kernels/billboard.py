@@ -324,6 +324,8 @@ def settle_tufts(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(dtyp
     v is m g / max(hit_count[v] tuft_area, floor area), as a blade's
     (`recovery.contact_severity`). now [s]: the simulation time at the end of the step."""
     p = patch_list[wp.tid()]
+    if p < 0:                   # past the length of a device-built list (`lod_device`)
+        return
     r = store_list[wp.tid()]
     per_edge = int(wp.round(wp.sqrt(float(tufts))))
     changed = int(0)
@@ -429,6 +431,8 @@ def blades_to_tufts(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(d
     tufts = per_edge * per_edge
     q = wp.tid()
     p = patch_list[q // tufts]
+    if p < 0:                   # past the length of a device-built list (`lod_device`)
+        return
     r = store_list[q // tufts]
     j = q % tufts
     tx = j % per_edge
@@ -477,6 +481,8 @@ def tufts_to_blades(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(d
     grid patches (the tufts' index), store_list their resident patches (the blades')."""
     q = wp.tid()
     p = patch_list[q // blades_per_patch]
+    if p < 0:                   # past the length of a device-built list (`lod_device`)
+        return
     i = q % blades_per_patch
     b = store_list[q // blades_per_patch] * blades_per_patch + i
     t = p * tufts + blade_tuft[i]
@@ -516,6 +522,8 @@ def tuft_slopes(patch_list: wp.array(dtype=wp.int32), tufts: int,
                 slope: wp.array(dtype=wp.vec3)):
     """Eq. 18: each listed patch's drawn slope, the weighted mean of its tufts' directions."""
     p = patch_list[wp.tid()]
+    if p < 0:                   # past the length of a device-built list (`lod_device`)
+        return
     s = wp.vec3(0.0, 0.0, 0.0)
     for j in range(tufts):
         s += weight[p * tufts + j] * tuft_dir[p * tufts + j]

@@ -27,16 +27,21 @@ def gate_vehicle(box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3
                  origin_x: float, origin_y: float, patch_size: float,
                  patch_xy: wp.array2d(dtype=wp.int32), reach: float,
                  control: wp.array2d(dtype=wp.float32), vehicle: int,
+                 level: wp.array(dtype=wp.int32), use_level: int,
                  counts: wp.array(dtype=wp.int32), patch_list: wp.array(dtype=wp.int32)):
     """List the resident patches with a blade that can reach the vehicle's root box (map
     frame): appended to patch_list, counted in counts[vehicle]. patch_xy[p] is resident patch
-    p's grid patch (-1 for storage not in use, `residency.TilePool`)."""
+    p's grid patch (-1 for storage not in use, `residency.TilePool`). With use_level, only
+    patches at blade level (level[p] != 0, levels of detail: the host step's
+    `mask & blade_level`)."""
     p = wp.tid()
     if control[vehicle, COL_ACTIVE] == 0.0:
         return
     px = patch_xy[p, 0]
     py = patch_xy[p, 1]
     if px < 0:
+        return
+    if use_level != 0 and level[p] == 0:
         return
     lo = box_lo[0]
     hi = box_hi[0]
@@ -70,14 +75,20 @@ def mark_domain(patch_hit: wp.array(dtype=wp.int32), radius: int,
                 patch_xy: wp.array2d(dtype=wp.int32), patches_x: int, patches_y: int,
                 per_tile: int, tiles_x: int, tile_base: wp.array(dtype=wp.int32),
                 unsettled: wp.array(dtype=wp.int32),
+                level: wp.array(dtype=wp.int32), use_level: int,
                 active: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32),
                 domain_slot: int, domain_list: wp.array(dtype=wp.int32),
                 active_list: wp.array(dtype=wp.int32)):
     """List the domain (patches within `radius` patches of a hit) in domain_list and the active
     patches (domain or still moving) in active_list, counted in counts[domain_slot] and
     counts[domain_slot + 1]; active[p] = 1 marks the active ones. Neighbours are found on the
-    grid through the tile table (`resident_patch`): those not resident are at rest."""
+    grid through the tile table (`resident_patch`): those not resident are at rest. With
+    use_level, both sets keep only patches at blade level (level[p] != 0: the host step's
+    `domain &= blade_level` and `active = unsettled & level`)."""
     p = wp.tid()
+    if use_level != 0 and level[p] == 0:
+        active[p] = 0
+        return
     px = patch_xy[p, 0]
     py = patch_xy[p, 1]
     near = int(0)
@@ -102,12 +113,14 @@ def mark_domain(patch_hit: wp.array(dtype=wp.int32), radius: int,
 def finish_patches(moving: wp.array(dtype=wp.int32), active: wp.array(dtype=wp.int32),
                    unsettled: wp.array(dtype=wp.int32), patch_hit: wp.array(dtype=wp.int32),
                    stale: wp.array(dtype=wp.int32)):
-    """End of step: a patch stays unsettled only if its blades still moved; flags cleared;
-    an active patch's flattened fraction is stale (`SolverTrample.refresh` sums it)."""
+    """End of step: an active patch stays unsettled only if its blades still moved (one not
+    active keeps its flag, as in the host step: without levels of detail no such patch is
+    unsettled); flags cleared; an active patch's flattened fraction is stale
+    (`SolverTrample.refresh` sums it)."""
     p = wp.tid()
-    unsettled[p] = wp.where(active[p] != 0 and moving[p] != 0, 1, 0)
     patch_hit[p] = 0
     if active[p] != 0:
+        unsettled[p] = wp.where(moving[p] != 0, 1, 0)
         stale[p] = 1
 
 

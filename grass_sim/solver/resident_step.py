@@ -3,6 +3,9 @@ device, every launch over a list's capacity, replayed as one CUDA graph.
 
 The device-built lists hold the host step's patch sets (root box reach, hit patches dilated by
 the propagation reach, unsettled patches), so the results are bit for bit the host step's.
+With levels of detail the solver's `blade_level` is a device mask (int32 per resident patch,
+written on the device by `grass_sim.core.lod_device`): every list keeps only patches at blade
+level, as the host step masks its sets with its host `blade_level`.
 """
 
 from __future__ import annotations
@@ -24,13 +27,18 @@ class ResidentStep:
     scratch buffers)."""
 
     def step_resident(self, state: GrassState, controls: list[VehicleControl],
-                      dt: float) -> StepStats:
+                      dt: float, level: wp.array | None = None) -> StepStats:
         """The step with culling on the device (`_resident_launches`).
 
         The device-built lists hold the host step's patch sets (root box reach, hit patches
         dilated by the propagation reach, unsettled patches), so results are the same; no patch
         list goes up and no flag comes down, which is what a GPU needs. Blade counts are not
         reported (-1).
+
+        Args:
+            level: Levels of detail: (patch_count,) int32 device mask of the patches simulated
+                as blades (nonzero), read on the device by the launches (so a captured graph
+                stays valid while its values change; a new array is a new graph); None: all.
         """
         model, cfg = self.model, self.config
         stats = StepStats(contact_blades=-1, active_blades=-1)
@@ -42,27 +50,29 @@ class ResidentStep:
         stats.generations = self.generations(self.contact_speeds(moving))
         self.write_controls(moving, dt, state.time)
         if not model.device.startswith('cuda'):
-            self._resident_launches(state, stats.generations)
+            self._resident_launches(state, stats.generations, level)
         else:
             # One graph per configuration and generation count: inputs come from the control
             # array, so a replay costs one small copy and one launch.
-            key = (cfg, stats.generations)
+            key = (cfg, stats.generations, None if level is None else level.ptr)
             graph = cache.graphs.get(key)
             if graph is None:
                 with wp.ScopedCapture(device=model.device) as capture:
-                    self._resident_launches(state, stats.generations)
+                    self._resident_launches(state, stats.generations, level)
                 graph = cache.graphs[key] = capture.graph
             wp.capture_launch(graph)
         self.last_stats = stats
         return stats
 
-    def _resident_launches(self, state: GrassState, generations: int) -> None:
+    def _resident_launches(self, state: GrassState, generations: int,
+                           level: wp.array | None = None) -> None:
         """The resident step's launches: patch lists built and used on the device.
 
         Each vehicle lists the patches its root box can reach (`gate_vehicle`), collides over
         them; the hit patches give the propagation domain and, with the unsettled ones, the
-        active patches (`mark_domain`). The per-blade launches cover a list's capacity and
-        idle past its length, so one captured graph serves every step.
+        active patches (`mark_domain`); with a `level` mask only patches at blade level are
+        listed. The per-blade launches cover a list's capacity and idle past its length, so
+        one captured graph serves every step.
         """
         model, layout = self.model, self.model.layout
         count = model.patch_count
@@ -72,13 +82,15 @@ class ResidentStep:
         nveh = len(model.vehicles)
         lists, counts = self._lists_dev, self._counts
         counts.zero_()
+        gate_level = [self._no_gate, 0] if level is None else [level, 1]
         vehicles = [VehicleControl(i, np.eye(3), np.zeros(3), np.zeros(3)) for i in range(nveh)]
         for c in vehicles:          # inactive vehicles return at once (control flag 0)
             self.place(c)
             a = model.vehicles[c.index].arrays
             wp.launch(gate_vehicle, dim=count, inputs=[
                 a.lo, a.hi, ox, oy, model.config.patch_size, tables.patch_xy,
-                model.max_length, self._control, c.index, counts, lists[c.index]],
+                model.max_length, self._control, c.index, *gate_level, counts,
+                lists[c.index]],
                 device=model.device)
         accumulate = nveh > 1
         if accumulate:              # clearing a patch listed twice is harmless
@@ -91,7 +103,7 @@ class ResidentStep:
         domain, active = lists[nveh], lists[nveh + 1]
         wp.launch(mark_domain, dim=count, inputs=[
             self._patch_hit, radius, tables.patch_xy, px, py, pool.ppt, pool.tiles_x,
-            tables.tile_base, state.unsettled_dev, self._active, counts, nveh,
+            tables.tile_base, state.unsettled_dev, *gate_level, self._active, counts, nveh,
             domain, active], device=model.device)
         self.count_hits(state, domain, count, counts, nveh)
         self.propagate(state, domain, count, generations, gate=self._listed(nveh))

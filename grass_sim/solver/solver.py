@@ -120,10 +120,12 @@ class SolverTrample(HostStep, ResidentStep):
         (`tree_arrays`)."""
         self._placed: set[int] = set()
         """Vehicles whose boxes this host step has placed already."""
-        self.blade_level: np.ndarray | None = None
-        """Optional (patch_count,) bool mask of the resident patches simulated as blades; None =
-        all.
-        Patches outside it are left to the level-of-detail layer (billboards)."""
+        self.blade_level: np.ndarray | wp.array | None = None
+        """Optional (patch_count,) mask of the resident patches simulated as blades; None =
+        all. Patches outside it are left to the level-of-detail layer (billboards). A host bool
+        array for the host step; for the resident step (`takes_resident`) an int32 device
+        array written on the device (`grass_sim.core.lod_device`, no host round trip; the
+        host step, if it runs instead, reads it back)."""
         self.last_stats = StepStats()
         self.press_out = True
         """Press blades out of the vehicle meshes after the bending (`kernels.penetration`);
@@ -253,12 +255,25 @@ class SolverTrample(HostStep, ResidentStep):
         The flattened fractions (`state.patch_flat`) of the patches it moved are brought up to
         date by `refresh`, not here (`Simulation.state` calls it).
         """
-        resident = self.resident and self.blade_level is None and self.cull
+        level = self.blade_level
+        device_level = isinstance(level, wp.array)
+        resident = self.takes_resident and (level is None or device_level)
+        if device_level and not resident:       # the host step masks with a host copy
+            self.blade_level = level.numpy() != 0
         self.cache(state).last_resident = resident
         self.recover(state, state.time + dt)
-        if resident:
-            return self.step_resident(state, controls, dt)
-        return self._host_step(state, controls, dt)
+        try:
+            if resident:
+                return self.step_resident(state, controls, dt, level if device_level else None)
+            return self._host_step(state, controls, dt)
+        finally:
+            self.blade_level = level
+
+    @property
+    def takes_resident(self) -> bool:
+        """Whether `step` takes the device-resident path (`resident` and culling on): with
+        levels of detail it then wants `blade_level` as a device mask (`lod_device`)."""
+        return bool(self.resident and self.cull)
 
 
     def repair(self, state: GrassState) -> np.ndarray:

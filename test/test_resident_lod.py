@@ -1,0 +1,156 @@
+"""Levels of detail on the device-resident step (`grass_sim.core.lod_device`): the blade level,
+the switches and the billboards' spring-back planned and run on the device.
+
+The independent expectation is the host-culled step with levels of detail (the host plans the
+levels with NumPy, `LodStage.plan`): over drives whose viewpoint moves, so that patches leave and
+enter blade level both ways, the resident step must give its state bit for bit. On the CPU the
+resident step runs the same kernels a GPU runs; a step with no level change reads nothing back
+to the host for the levels (counted on `wp.array.numpy`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import warp as wp
+
+from grass_sim import FieldConfig, LodConfig, Simulation, SolverConfig, VehiclePose, VehicleSpec
+from grass_sim.solver.solver import SolverTrample
+
+FIELD = FieldConfig(size=(16.0, 8.0), blades_per_cell=64, patches_per_cell=2)
+LOD = LodConfig(blade_far=2.0, billboard_far=3.0, ground_near=6.0, ground_far=8.0,
+                vehicle_radius=5.0)
+SMALL_RADIUS = LOD.replace(vehicle_radius=1.0)
+"""Patches near the tank stay blades only within 1 m: its reach meets billboards (pressed
+tufts, the propagation between them)."""
+VIEWER = LOD.replace(blades_near_vehicles=False, fov=0.5 * math.pi)
+"""The paper's pure viewpoint levels with a field of view: moving patches leave blade level."""
+
+
+def make(lod: LodConfig, resident: bool, residency: str = 'all') -> Simulation:
+    sim = Simulation(FIELD, [VehicleSpec(scale=(0.5, 0.5, 0.5))], SolverConfig(precision=3),
+                     device='cpu', threads=1, lod=lod, residency=residency)
+    if resident:
+        sim.solver = SolverTrample(sim.model, sim.solver_config, threads=1, resident=True)
+    assert sim.solver.takes_resident == resident
+    return sim
+
+
+def drive(sim: Simulation) -> None:
+    """The tank drives +x through the field turning a little while the viewpoint moves ahead
+    of it, jumps back behind it, and the grass settles with the viewpoint elsewhere: patches
+    leave and enter blade level on both sides; then half an hour of re-erection."""
+    sim.set_viewpoint(-6.0, 0.0, 0.0)
+    for k in range(40):
+        if k == 20:
+            sim.set_viewpoint(1.0, 1.0, math.pi)
+        sim.step({'tank': VehiclePose.from_xy_yaw(-7.0 + 0.2 * k, 0.3, 0.01 * k, speed=10.0)},
+                 0.02)
+    sim.set_viewpoint(-5.0, -2.0, 0.5)
+    for _ in range(15):
+        sim.step({}, 0.02)
+    sim.advance(1800.0)         # re-erection, taken by the tufts of billboard patches too
+    for _ in range(3):
+        sim.step({}, 0.02)
+
+
+def observed(sim: Simulation) -> dict[str, np.ndarray]:
+    """The state and the levels' arrays the two paths must agree on."""
+    sim.snapshot()
+    st, bb = sim.state, sim.lod.billboards
+    out = {name: getattr(st, name).numpy().copy()
+           for name in ('nodes', 'lodge', 'num', 'patch_flat', 'recovering')}
+    out['damage'] = st.solver_cache.slow.damage.numpy().copy()
+    for name in ('slope', 'tuft_dir', 'tuft_lodge', 'dir_switch', 'lodge_switch'):
+        out[name] = getattr(bb, name).numpy().copy()
+    levels = sim.patch_levels()
+    out['simulated'] = levels.simulated.copy()
+    out['springing'] = sim.lod.billboards.unsettled.copy()
+    unsettled = st.unsettled_dev.numpy() != 0 if sim.solver.takes_resident else st.unsettled
+    out['unsettled'] = np.asarray(unsettled).copy()
+    out['map'] = sim.trampling_map().data.copy()
+    return out
+
+
+@pytest.mark.parametrize('lod', [LOD, SMALL_RADIUS, VIEWER],
+                         ids=['near_vehicles', 'tufts_pressed', 'viewpoint_only'])
+def test_resident_lod_gives_the_host_steps_state_bit_for_bit(lod):
+    host, resident = make(lod, False), make(lod, True)
+    for sim in (host, resident):
+        drive(sim)
+    a, b = observed(host), observed(resident)
+    assert a['num'].max() > 0 and a['patch_flat'].max() > 0.3        # the tank trampled
+    assert (~a['simulated']).any() and a['simulated'].any()           # both levels in use
+    for name in a:
+        np.testing.assert_array_equal(b[name], a[name], err_msg=name)
+
+
+def test_resident_lod_switches_levels_both_ways():
+    """The drive of the comparison makes patches leave and enter blade level (else it tests
+    no transfer): counted from the device's plans."""
+    sim = make(LOD, True)
+    left = entered = 0
+    sim.set_viewpoint(-6.0, 0.0, 0.0)
+    for k in range(40):
+        if k == 20:
+            sim.set_viewpoint(1.0, 1.0, math.pi)
+        sim.step({'tank': VehiclePose.from_xy_yaw(-7.0 + 0.2 * k, 0.3, 0.0, speed=10.0)}, 0.02)
+        counts = sim.lod._device.counts.numpy()
+        left += int(counts[0])
+        entered += int(counts[1])
+    assert left > 0 and entered > 0
+
+
+def test_resident_lod_on_a_lazy_field_matches_the_host_step():
+    host, resident = make(LOD, False, 'lazy'), make(LOD, True, 'lazy')
+    for sim in (host, resident):
+        drive(sim)
+    assert resident.residency == 'lazy'
+    a, b = observed(host), observed(resident)
+    for name in ('nodes', 'lodge', 'patch_flat', 'slope', 'simulated', 'map'):
+        np.testing.assert_array_equal(b[name], a[name], err_msg=name)
+
+
+@pytest.mark.parametrize('speed', [0.0, 2.0], ids=['standing', 'driving'])
+def test_the_common_step_reads_nothing_back_for_the_levels(monkeypatch, speed):
+    """Host reads (`wp.array.numpy`, a device sync on a GPU) of resident steps with levels of
+    detail, the viewpoint fixed, the tank standing or driving (patches entering and leaving
+    blade level around it, planned on the device): those of the same steps without levels of
+    detail (the state guard's count of bad patches, `SolverTrample.repair`), no more."""
+    def reads(sim: Simulation, steps: int) -> list[int]:
+        calls = []
+        real = wp.array.numpy
+
+        def counted(self):
+            calls.append(1)
+            return real(self)
+
+        def pose(k: int) -> VehiclePose:
+            return VehiclePose.from_xy_yaw(-2.0 + speed * 0.02 * k, 0.3, 0.0, speed=speed)
+        sim.step({'tank': pose(0)}, 0.02)       # the first step: recovery, first transfers
+        if sim.lod is not None:
+            firsts.append(sim.patch_levels().simulated)
+        out = []
+        monkeypatch.setattr(wp.array, 'numpy', counted)
+        for k in range(1, steps + 1):
+            calls.clear()
+            sim.step({'tank': pose(k)}, 0.02)
+            out.append(len(calls))
+        monkeypatch.setattr(wp.array, 'numpy', real)
+        return out
+
+    firsts = []
+    lod = make(LOD, True)
+    with_lod = reads(lod, 12)
+    first = firsts[0]
+    plain = Simulation(FIELD, [VehicleSpec(scale=(0.5, 0.5, 0.5))], SolverConfig(precision=3),
+                       device='cpu', threads=1)
+    plain.solver = SolverTrample(plain.model, plain.solver_config, threads=1, resident=True)
+    without = reads(plain, 12)
+    assert max(without) <= 1                     # the state guard's count of bad patches
+    assert with_lod == without
+    assert lod.lod._device._bits is not None     # the levels ran on the device
+    if speed:                                    # and changed there: the tank moved 0.48 m
+        assert not np.array_equal(lod.patch_levels().simulated, first)
