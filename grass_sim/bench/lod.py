@@ -15,6 +15,13 @@ that this precision touches too, and `max_penetration_m`, the worst depth [m] of
 (`grass_sim.bench.penetration`, independent of the kernels) every `PENETRATION_EVERY` steps
 while the tank is over the field (not timed). Quick mode: a 6 m x 6 m field at 256 blades per
 cell (9,216 blades, 128 steps per precision).
+
+Two more rows time the same drive at precision 3 on each path of the solver, whatever the
+device's default: `paper_lod_resident` (the device-resident step with the levels of detail on the
+device, `grass_sim.core.lod_device`: the CUDA default, so the precision rows on a GPU take it
+too) and `paper_lod_host` (the host-culled step with the levels planned on the host, the CPU
+default); `path` names the path, and the resident row's `matches_host` says whether both drives
+left the same blades, bit for bit (they must).
 """
 
 from __future__ import annotations
@@ -106,4 +113,31 @@ def bench_paper_table1(device: str, quick: bool) -> list[dict]:
             extra['paper_fps'] = PAPER_FPS[depth]
         rows.append(summarize(f'paper_table1_precision_{name}', field.blade_count, sim.device,
                               times, **extra))
+    return rows + path_rows(sim)
+
+
+PATH_PRECISION = 3
+"""Precision of the `paper_lod_resident` and `paper_lod_host` rows (the issue's figure)."""
+
+
+def path_rows(sim) -> list[dict]:
+    """The drive at `PATH_PRECISION` with the solver's resident step and with its host step
+    (a solver of each kind on the same simulation; its own is put back)."""
+    from grass_sim.solver.solver import SolverTrample
+
+    own = sim.solver
+    config = sim.solver_config.replace(precision=PATH_PRECISION)
+    rows, states = [], []
+    for name, resident in (('paper_lod_resident', True), ('paper_lod_host', False)):
+        sim.solver = SolverTrample(sim.model, config, resident=resident)
+        sim.reset()
+        times, touched, worst = drive_through(sim)
+        states.append(sim.state.nodes.numpy().copy())
+        rows.append(summarize(name, sim.model.blade_count, sim.device, times,
+                              precision=PATH_PRECISION, path='resident' if resident else 'host',
+                              touched_blades=int(touched.sum()),
+                              max_penetration_m=round(worst, 5), lod=True))
+    rows[0]['matches_host'] = bool(np.array_equal(states[0], states[1]))
+    sim.solver = own
+    sim.reset()
     return rows

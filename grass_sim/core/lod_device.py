@@ -31,7 +31,41 @@ import warp as wp
 
 from grass_sim.kernels.lod_lists import HOST_BAND, HOST_BLADE
 
-__all__ = ['DeviceLevels', 'HOST_BAND', 'HOST_BLADE']
+__all__ = ['DeviceLevels', 'HOST_BAND', 'HOST_BLADE', 'Relaunch']
+
+
+class Relaunch:
+    """Warp launches recorded once per kernel and slot and replayed with only the arguments
+    that changed updated (arrays and structs by identity, scalars by value): packing every
+    argument of a launch is most of its host cost (the billboard kernels take 15 to 35)."""
+
+    def __init__(self, device: str):
+        self.device = device
+        self._recorded: dict[tuple, tuple] = {}
+
+    def __call__(self, kernel, slot: str, dim: int, inputs: list) -> None:
+        """`wp.launch(kernel, dim, inputs)` on the device."""
+        key = (kernel.key, slot)
+        entry = self._recorded.get(key)
+        if entry is None:
+            cmd = wp.launch(kernel, dim=dim, inputs=inputs, device=self.device,
+                            record_cmd=True)
+            # The inputs stay referenced: no array compared by identity is freed and reused.
+            self._recorded[key] = (cmd, list(inputs), [dim])
+            cmd.launch()
+            return
+        cmd, last, last_dim = entry
+        for i, value in enumerate(inputs):
+            old = last[i]
+            if value is old or (type(value) in (int, float) and type(old) is type(value)
+                                and value == old):
+                continue
+            cmd.set_param_at_index(i, value)
+            last[i] = value
+        if dim != last_dim[0]:
+            cmd.set_dim(dim)
+            last_dim[0] = dim
+        cmd.launch()
 
 
 class DeviceLevels:
@@ -50,6 +84,8 @@ class DeviceLevels:
         self.device_stale = True
         """The stage's host arrays hold newer flags than the device (after a host operation)."""
         self._bits: np.ndarray | None = None
+        self.launch = Relaunch(device)
+        """The stage's launches on the device (`Relaunch`)."""
 
     def ensure(self, store: np.ndarray, capacity: int) -> bool:
         """Arrays for an index of `store.size` patches and a solver of `capacity` resident
@@ -76,6 +112,7 @@ class DeviceLevels:
         its length."""
         self.counts = wp.zeros(4, dtype=wp.int32, device=d)
         """Lengths of the lists."""
+        self._rows = [self.lists[k] for k in range(8)]
         self._bits = None
         return True
 
@@ -111,4 +148,4 @@ class DeviceLevels:
 
     def row(self, slot: int, store: bool = False) -> wp.array:
         """List `slot` (`lod_lists.LEAVE` ...): its index row, or its resident patch row."""
-        return self.lists[2 * slot + int(store)]
+        return self._rows[2 * slot + int(store)]

@@ -1026,20 +1026,20 @@ class LodStage:
             dev.push(self._blade, self._before, self.billboards.unsettled,
                      self.billboards.store)
         dev.upload_bits(self._host_bits(controls))
-        bb, layout, n, d = self.billboards, model.layout, dev.size, model.device
+        bb, layout, n = self.billboards, model.layout, dev.size
         dev.lists.fill_(-1)
         dev.counts.zero_()
         if n:
-            wp.launch(plan_blade_level, dim=n, inputs=[
+            dev.launch(plan_blade_level, 'plan', n, [
                 dev.store, dev.bits, int(self.config.blades_near_vehicles),
                 state.unsettled_dev, dev.blade, dev.level, dev.before, dev.bb_unsettled,
-                dev.counts, dev.lists], device=d)
+                dev.counts, dev.lists])
             self._to_billboard_listed(model, state, LEAVE)
-            wp.launch(tufts_to_blades, dim=n * layout.blades_per_patch, inputs=[
+            dev.launch(tufts_to_blades, 'enter', n * layout.blades_per_patch, [
                 dev.row(ENTER), dev.row(ENTER, True), layout.blades_per_patch, bb.tufts,
                 bb.blade_tuft, state.nodes, model.segments, model.length, model.rest_tip_z,
                 state.lodge, bb.tuft_dir, bb.tuft_lodge, bb.dir_switch, bb.lodge_switch,
-                clearance], device=d)
+                clearance])
         self._planned = True
         dev.host_stale = True
         return dev.level
@@ -1047,14 +1047,13 @@ class LodStage:
     def _to_billboard_listed(self, model: GrassModel, state: GrassState, slot: int) -> None:
         """`to_billboard` over device list `slot` (its capacity, idle past its length)."""
         dev, bb, layout = self._device, self.billboards, model.layout
-        wp.launch(blades_to_tufts, dim=dev.size * bb.tufts, inputs=[
+        dev.launch(blades_to_tufts, f'tufts{slot}', dev.size * bb.tufts, [
             dev.row(slot), dev.row(slot, True), layout.blades_per_patch, layout.side,
             math.isqrt(bb.tufts), state.nodes, model.segments, model.rest_tip_z,
             model.rest_dir, state.lodge, bb.tuft_dir, bb.tuft_lodge, bb.dir_switch,
-            bb.lodge_switch], device=model.device)
-        wp.launch(tuft_slopes, dim=dev.size, inputs=[dev.row(slot), bb.tufts, bb.weight,
-                                                     bb.tuft_dir, bb.slope],
-                  device=model.device)
+            bb.lodge_switch])
+        dev.launch(tuft_slopes, f'slopes{slot}', dev.size,
+                   [dev.row(slot), bb.tufts, bb.weight, bb.tuft_dir, bb.slope])
 
     def _needs_host_finish(self, model: GrassModel, state: GrassState,
                            controls: Sequence[VehicleControl]) -> bool:
@@ -1080,7 +1079,7 @@ class LodStage:
             config: The solver's configuration (spring_tau, plasticity, ...).
             dt: Step [s].
         """
-        dev, bb, d = self._device, self.billboards, model.device
+        dev, bb = self._device, self.billboards
         if self._needs_host_finish(model, state, controls):
             self._pull()
             kept = state.unsettled.copy()
@@ -1094,22 +1093,30 @@ class LodStage:
         if n == 0:
             return
         layout, contact = model.layout, self._contact
-        wp.launch(list_springing, dim=n, inputs=[dev.store, dev.blade, dev.bb_unsettled,
-                                                 dev.counts, dev.lists], device=d)
+        dev.launch(list_springing, 'spring', n,
+                   [dev.store, dev.blade, dev.bb_unsettled, dev.counts, dev.lists])
         alpha = 1.0 - math.exp(-dt / config.spring_tau)
-        wp.launch(settle_tufts, dim=n, inputs=[
+        # (the inputs of pressed tufts, hit == 1, are not read: a press takes the host finish)
+        dev.launch(settle_tufts, 'settle', n, [
             dev.row(SPRING), dev.row(SPRING, True), bb.tufts, layout.blades_per_patch,
             layout.side, bb.tuft_len, bb.weight, bb.tuft_dir, bb.tuft_lodge, bb.lodge_switch,
             bb.hit, bb.tuft_force, alpha, config.plasticity, SETTLE_EPS, bb.slope,
             state.patch_flat, bb.moving, contact.recovery_params(config), contact.vehicle_load,
             bb.tuft_vehicle, bb.tuft_load, contact.hit_count, _tuft_area(model, bb),
-            model.rest_dir, state.lodge, slow_of(state), float(state.time), state.nodes,
+            model.rest_dir, state.lodge, _slow(state), float(state.time), state.nodes,
             model.segments, model.length, model.rest_tip_z, bb.dir_switch,
-            config.ground_clearance], device=d)
-        wp.launch(take_moving, dim=n, inputs=[dev.row(SPRING), bb.moving, dev.bb_unsettled],
-                  device=d)
-        wp.launch(list_moved, dim=n, inputs=[dev.store, dev.blade, dev.bits, dev.before,
-                                             state.unsettled_dev, dev.counts, dev.lists],
-                  device=d)
+            config.ground_clearance])
+        dev.launch(take_moving, 'take', n, [dev.row(SPRING), bb.moving, dev.bb_unsettled])
+        dev.launch(list_moved, 'moved', n, [dev.store, dev.blade, dev.bits, dev.before,
+                                            state.unsettled_dev, dev.counts, dev.lists])
         self._to_billboard_listed(model, state, MOVED)
         dev.host_stale = True
+
+
+def _slow(state: GrassState):
+    """The state's slow arrays as one struct: the solver cache's (one instance from step to
+    step, so a recorded launch keeps it), else a new one (`slow_of`)."""
+    cache = state.solver_cache
+    if cache is not None and cache.owner() is state:
+        return cache.slow
+    return slow_of(state)
