@@ -19,7 +19,10 @@ return).
 
 This module is pure NumPy: the equations, `compute_levels` and `plan_levels` (one step's plan
 from the viewpoint, the vehicles and the last step's levels). What the levels carry from step to
-step and the state moves live in `grass_sim.core.lod_stage`.
+step and the state moves live in `grass_sim.core.lod_stage`; for the device-resident step (the
+CUDA default) the plan and the moves run on the device (`grass_sim.core.lod_device`: the host
+part of the plan is this module's from the viewpoint and the poses, the unsettled patches are
+added on the device).
 """
 
 from __future__ import annotations

@@ -5,7 +5,11 @@
 blade-level mask of the last step and the billboard arrays (`BillboardState`). Per step the
 simulation plans the levels (`LodStage.plan`, what `grass_sim.core.lod.plan_levels` gives on
 the grid), calls `LodStage.begin` with the plan before the solver and `LodStage.finish` after
-it. A billboard
+it: with the host-culled step (the CPU default). With the device-resident step (the CUDA
+default) it calls `LodStage.begin_resident` and `LodStage.finish_resident` instead, which do the
+same on the device with no host round trip in the common step (`grass_sim.core.lod_device`
+says what runs where); the stage's host flags are brought down from the device only when read
+(`_pull`). A billboard
 patch is simulated through its tufts (`grass_sim.kernels.billboard` documents the model and the
 readings of eqs. 14-19): `billboard_step` tests them against the vehicles at the solver's
 precision, spreads the force (§3.3.1), records a pressed tuft's pass in its blades' slow state

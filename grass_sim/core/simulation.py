@@ -175,7 +175,8 @@ class Simulation:
             threads: CPU threads per launch (default: cores, at most 4).
             cull: False tests every blade every step (benchmark baseline only).
             lod: Levels of detail from a viewpoint (see `grass_sim.core.lod`); None (the default)
-                simulates every patch as blades.
+                simulates every patch as blades. With the device-resident step (CUDA) the
+                levels run on the device too (`grass_sim.core.lod_device`).
             limits: Input bounds (`grass_sim.core.inputs.InputLimits`; default 50 m/s): a given
                 velocity faster than `max_speed` skips the vehicle for the step, a derived one
                 (a pose jump) re-seeds it there.

@@ -297,6 +297,11 @@ def tuft_lodge_of(r: int, j: int, blades_per_patch: int, side: int, per_edge: in
     return laid(zl / float(count), horizontal_dir(off_l, fallback))
 
 
+# A listed patch of -1 is a slot past the length of a list built on the device (the level of
+# detail stage of the resident step, `grass_sim.core.lod_device`, launches over the lists'
+# capacity): `settle_tufts`, `blades_to_tufts`, `tufts_to_blades` and `tuft_slopes` idle there.
+
+
 @wp.kernel
 def settle_tufts(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(dtype=wp.int32),
                  tufts: int, blades_per_patch: int, side: int,

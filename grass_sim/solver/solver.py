@@ -6,7 +6,10 @@ launching kernels only over the patches that can be touched:
   2. the patches hit, dilated by the propagation reach, for propagation;
   3. those plus the patches still springing back from an earlier contact, for deformation.
 The host-culled path (`host_step`, CPU default) builds these sets with NumPy on the host; the
-device-resident one (`resident_step`, CUDA default) builds them on the device. The stages
+device-resident one (`resident_step`, CUDA default) builds them on the device. With levels of
+detail (`blade_level`) both keep only the patches at blade level: a host mask on the host path,
+a device mask the level-of-detail stage writes on the device on the resident one
+(`grass_sim.core.lod_device`), so levels of detail need no host round trip there. The stages
 (`clear`, `collide`, `place`, `propagate`, `deform`) are shared; CPU threading is in
 `scheduling`. The solver holds the model, its tuning and scratch buffers; what it keeps of a
 state lives on that state (`state_cache`).
