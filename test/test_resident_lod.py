@@ -29,8 +29,12 @@ VIEWER = LOD.replace(blades_near_vehicles=False, fov=0.5 * math.pi)
 """The paper's pure viewpoint levels with a field of view: moving patches leave blade level."""
 
 
-def make(lod: LodConfig, resident: bool, residency: str = 'all') -> Simulation:
-    sim = Simulation(FIELD, [VehicleSpec(scale=(0.5, 0.5, 0.5))], SolverConfig(precision=3),
+def make(lod: LodConfig, resident: bool, residency: str = 'all',
+         rover: bool = False) -> Simulation:
+    vehicles = [VehicleSpec(scale=(0.5, 0.5, 0.5))]
+    if rover:
+        vehicles.append(VehicleSpec('rover', scale=(0.3, 0.3, 0.3)))
+    sim = Simulation(FIELD, vehicles, SolverConfig(precision=3),
                      device='cpu', threads=1, lod=lod, residency=residency)
     if resident:
         sim.solver = SolverTrample(sim.model, sim.solver_config, threads=1, resident=True)
@@ -38,7 +42,7 @@ def make(lod: LodConfig, resident: bool, residency: str = 'all') -> Simulation:
     return sim
 
 
-def drive(sim: Simulation) -> None:
+def drive(sim: Simulation, rover: bool = False) -> None:
     """The tank drives +x through the field turning a little while the viewpoint moves ahead
     of it, jumps back behind it, and the grass settles with the viewpoint elsewhere: patches
     leave and enter blade level on both sides; then half an hour of re-erection."""
@@ -46,8 +50,11 @@ def drive(sim: Simulation) -> None:
     for k in range(40):
         if k == 20:
             sim.set_viewpoint(1.0, 1.0, math.pi)
-        sim.step({'tank': VehiclePose.from_xy_yaw(-7.0 + 0.2 * k, 0.3, 0.01 * k, speed=10.0)},
-                 0.02)
+        poses = {'tank': VehiclePose.from_xy_yaw(-7.0 + 0.2 * k, 0.3, 0.01 * k, speed=10.0)}
+        if rover:           # crossing the tank's track: their forces add up where both reach
+            poses['rover'] = VehiclePose.from_xy_yaw(-1.0, -3.0 + 0.15 * k, 0.5 * math.pi,
+                                                     speed=7.5)
+        sim.step(poses, 0.02)
     sim.set_viewpoint(-5.0, -2.0, 0.5)
     for _ in range(15):
         sim.step({}, 0.02)
@@ -74,12 +81,13 @@ def observed(sim: Simulation) -> dict[str, np.ndarray]:
     return out
 
 
-@pytest.mark.parametrize('lod', [LOD, SMALL_RADIUS, VIEWER],
-                         ids=['near_vehicles', 'tufts_pressed', 'viewpoint_only'])
-def test_resident_lod_gives_the_host_steps_state_bit_for_bit(lod):
-    host, resident = make(lod, False), make(lod, True)
+@pytest.mark.parametrize('lod,rover', [(LOD, False), (SMALL_RADIUS, False), (VIEWER, False),
+                                       (LOD, True)],
+                         ids=['near_vehicles', 'tufts_pressed', 'viewpoint_only', 'two_vehicles'])
+def test_resident_lod_gives_the_host_steps_state_bit_for_bit(lod, rover):
+    host, resident = make(lod, False, rover=rover), make(lod, True, rover=rover)
     for sim in (host, resident):
-        drive(sim)
+        drive(sim, rover)
     a, b = observed(host), observed(resident)
     assert a['num'].max() > 0 and a['patch_flat'].max() > 0.3        # the tank trampled
     assert (~a['simulated']).any() and a['simulated'].any()           # both levels in use
