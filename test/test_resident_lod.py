@@ -162,3 +162,31 @@ def test_the_common_step_reads_nothing_back_for_the_levels(monkeypatch, speed):
     assert lod.lod._device._bits is not None     # the levels ran on the device
     if speed:                                    # and changed there: the tank moved 0.48 m
         assert not np.array_equal(lod.patch_levels().simulated, first)
+
+
+def test_relaunch_replays_with_the_changed_arguments_only():
+    """`Relaunch` (the stage's recorded launches) against the sums computed here: a second
+    call with a new list, a new scalar, a new output array and a new dimension uses them all;
+    a -1 list slot is idle (`billboard.tuft_slopes`: slope[p] = sum of weight * direction over
+    the patch's tufts)."""
+    from grass_sim.core.lod_device import Relaunch
+    from grass_sim.kernels.billboard import tuft_slopes
+
+    rng = np.random.default_rng(3)
+    dirs = rng.normal(size=(4, 3)).astype(np.float32)
+    weight = np.float32([0.5, 0.25, 0.125, 2.0])
+    w = wp.array(weight, dtype=wp.float32, device='cpu')
+    d = wp.array(dirs, dtype=wp.vec3, device='cpu')
+    first = wp.zeros(4, dtype=wp.vec3, device='cpu')
+    launch = Relaunch('cpu')
+    launch(tuft_slopes, 'slopes', 2,
+           [wp.array([0, 1], dtype=wp.int32, device='cpu'), 2, w, d, first])
+    want = (weight[:, None] * dirs).reshape(2, 2, 3).sum(axis=1)
+    np.testing.assert_allclose(first.numpy()[:2], want, rtol=1e-6)
+    second = wp.zeros(4, dtype=wp.vec3, device='cpu')
+    launch(tuft_slopes, 'slopes', 3,
+           [wp.array([3, -1, 1], dtype=wp.int32, device='cpu'), 1, w, d, second])
+    got = second.numpy()
+    np.testing.assert_allclose(got[[1, 3]], weight[[1, 3], None] * dirs[[1, 3]], rtol=1e-6)
+    assert not got[[0, 2]].any()
+    np.testing.assert_allclose(first.numpy()[:2], want, rtol=1e-6)    # left alone
