@@ -190,3 +190,24 @@ def test_relaunch_replays_with_the_changed_arguments_only():
     np.testing.assert_allclose(got[[1, 3]], weight[[1, 3], None] * dirs[[1, 3]], rtol=1e-6)
     assert not got[[0, 2]].any()
     np.testing.assert_allclose(first.numpy()[:2], want, rtol=1e-6)    # left alone
+
+
+def test_reset_on_the_resident_path_starts_the_levels_over():
+    """After `reset` the device's levels start from the flags the host sets, every patch at
+    blade level as in a fresh simulation: the first step then makes every patch it does not
+    plan at blade level leave it, and none enter; the same drive gives the same state
+    again."""
+    sim = make(VIEWER, True)
+    drive(sim)
+    first = observed(sim)
+    sim.reset()
+    sim.set_viewpoint(-6.0, 0.0, 0.0)
+    sim.step({}, 0.02)
+    left, entered = sim.lod._device.counts.numpy()[:2]
+    assert (left, entered) == ((~sim.patch_levels().simulated).sum(), 0)
+    assert 0 < left < sim.model.patch_count
+    sim.reset()
+    drive(sim)
+    again = observed(sim)
+    for name in first:
+        np.testing.assert_array_equal(again[name], first[name], err_msg=name)
