@@ -15,9 +15,13 @@ What runs where, per step (`LodStage.begin_resident` / `finish_resident`):
   read by the resident step's launches: its CUDA graph stays valid), the transfers (eqs. 15-19,
   `billboard.blades_to_tufts`, `tuft_slopes`, `tufts_to_blades`) and the spring-back of the
   billboards (`settle_tufts`), each launched over its list's capacity and idle past its length.
-- host round trip, only in the uncommon step: a vehicle can reach a billboard patch (its tufts
-  are pressed, `billboard_step`), or the solver's recovery ran (every `update_interval_s`): the
-  stage's flags come down, `LodStage.finish` runs as on the host path, and they go up again.
+- host round trip, only in the uncommon step: a vehicle can reach a patch the host does not
+  know to be at blade level (a billboard's tufts may be pressed, `billboard_step`; with
+  `blades_near_vehicles` and a `vehicle_radius` beyond the vehicle's reach, never), or the
+  solver's recovery ran (every `update_interval_s` of simulation time, and after `advance`):
+  the stage's flags come down, `LodStage.finish` runs as on the host path, and they go up
+  again at the next step. The state guard's count of bad patches (`SolverTrample.repair`) is
+  read every step, as without levels of detail.
   Reading the stage's host arrays (`patch_levels`, a lazily resident field's tiles planted or
   released) brings them down too (`LodStage._pull`).
 
