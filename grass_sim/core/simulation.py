@@ -175,7 +175,8 @@ class Simulation:
             threads: CPU threads per launch (default: cores, at most 4).
             cull: False tests every blade every step (benchmark baseline only).
             lod: Levels of detail from a viewpoint (see `grass_sim.core.lod`); None (the default)
-                simulates every patch as blades.
+                simulates every patch as blades. With the device-resident step (CUDA) the
+                levels run on the device too (`grass_sim.core.lod_device`).
             limits: Input bounds (`grass_sim.core.inputs.InputLimits`; default 50 m/s): a given
                 velocity faster than `max_speed` skips the vehicle for the step, a derived one
                 (a pose jump) re-seeds it there.
@@ -349,14 +350,23 @@ class Simulation:
         with wp.ScopedDevice(self.device):
             if self.residency == 'lazy':
                 self._plant_reach(controls)
-            plan = None if self.lod is None else self.lod.plan(controls, self._state.unsettled)
+            # Levels of detail on the device for the device-resident step (no host round
+            # trip in the common step, `grass_sim.core.lod_device`), else on the host.
+            on_device = self.lod is not None and self.solver.takes_resident
+            plan = None if self.lod is None or on_device \
+                else self.lod.plan(controls, self._state.unsettled)
             if plan is not None:
                 self.lod.begin(plan, self.model, self._state, clearance)
             # What the solver takes from the plan: the patches it simulates as blades.
-            self.solver.blade_level = None if plan is None \
-                else self.lod.to_resident(plan.blade_level)
+            self.solver.blade_level = self.lod.begin_resident(
+                controls, self.model, self._state, clearance) if on_device else \
+                None if plan is None else self.lod.to_resident(plan.blade_level)
             stats: StepStats = self.solver.step(self._state, controls, float(dt))
             repaired = self.solver.repair(self._state).size
+            if on_device:
+                self.solver.refresh(self._state)
+                self.lod.finish_resident(self.model, self._state, controls,
+                                         self.solver.config, float(dt))
             if plan is not None:
                 # The transfers read the flattened fractions; without levels they are summed
                 # when an output reads them (`snapshot`), once however many steps went by.

@@ -297,6 +297,11 @@ def tuft_lodge_of(r: int, j: int, blades_per_patch: int, side: int, per_edge: in
     return laid(zl / float(count), horizontal_dir(off_l, fallback))
 
 
+# A listed patch of -1 is a slot past the length of a list built on the device (the level of
+# detail stage of the resident step, `grass_sim.core.lod_device`, launches over the lists'
+# capacity): `settle_tufts`, `blades_to_tufts`, `tufts_to_blades` and `tuft_slopes` idle there.
+
+
 @wp.kernel
 def settle_tufts(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(dtype=wp.int32),
                  tufts: int, blades_per_patch: int, side: int,
@@ -324,6 +329,8 @@ def settle_tufts(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(dtyp
     v is m g / max(hit_count[v] tuft_area, floor area), as a blade's
     (`recovery.contact_severity`). now [s]: the simulation time at the end of the step."""
     p = patch_list[wp.tid()]
+    if p < 0:                   # past the length of a device-built list (`lod_device`)
+        return
     r = store_list[wp.tid()]
     per_edge = int(wp.round(wp.sqrt(float(tufts))))
     changed = int(0)
@@ -429,6 +436,8 @@ def blades_to_tufts(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(d
     tufts = per_edge * per_edge
     q = wp.tid()
     p = patch_list[q // tufts]
+    if p < 0:                   # past the length of a device-built list (`lod_device`)
+        return
     r = store_list[q // tufts]
     j = q % tufts
     tx = j % per_edge
@@ -477,6 +486,8 @@ def tufts_to_blades(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(d
     grid patches (the tufts' index), store_list their resident patches (the blades')."""
     q = wp.tid()
     p = patch_list[q // blades_per_patch]
+    if p < 0:                   # past the length of a device-built list (`lod_device`)
+        return
     i = q % blades_per_patch
     b = store_list[q // blades_per_patch] * blades_per_patch + i
     t = p * tufts + blade_tuft[i]
@@ -516,6 +527,8 @@ def tuft_slopes(patch_list: wp.array(dtype=wp.int32), tufts: int,
                 slope: wp.array(dtype=wp.vec3)):
     """Eq. 18: each listed patch's drawn slope, the weighted mean of its tufts' directions."""
     p = patch_list[wp.tid()]
+    if p < 0:                   # past the length of a device-built list (`lod_device`)
+        return
     s = wp.vec3(0.0, 0.0, 0.0)
     for j in range(tufts):
         s += weight[p * tufts + j] * tuft_dir[p * tufts + j]
