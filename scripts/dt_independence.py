@@ -9,11 +9,12 @@ cell against the first dt's (the reference):
 
     max |diff|           largest per-cell difference [flattened percent points, 0..100]
     within 1             share of the cells flattened >= 5 in any run whose diff is <= 1
-    trampled             cells flattened >= 5 [count] and `trampled_area_m2`-like area [m^2]
+    trampled             cells flattened >= 5 [count] and their area [m^2] (map cells of the
+                         default 0.25 m, the patch edge)
 
 Usage:
     PYTHONPATH=$PWD python scripts/dt_independence.py [--path straight|curve|both]
-        [--dts 0.01,0.02,0.04] [--size 8] [--diag]
+        [--dts 0.01,0.02,0.04] [--size 8] [--no-substeps]
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import numpy as np
 
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.core.control import VehiclePose
-from grass_sim.core.simulation import Simulation
+from grass_sim.core.simulation import MAX_STEP, Simulation
 
 SPEED = 4.0
 """Tank speed along the trajectory [m/s]."""
@@ -71,13 +72,16 @@ def run(dt: float, kind: str = 'straight', size: float = 8.0, sim: Simulation | 
     return np.asarray(sim.trampling_map().data, dtype=np.int32)
 
 
-def make_sim(size: float = 8.0) -> Simulation:
-    """A square field of `size` m at the default density, one built-in tank, on the CPU."""
-    return Simulation(FieldConfig(size=(size, size)), [VehicleSpec(name='tank')],
-                      SolverConfig(), device='cpu')
+def make_sim(size: float = 8.0, max_step: float | None = None) -> Simulation:
+    """A square field of `size` m at the default density, one built-in tank, on the CPU,
+    splitting steps above max_step [s] (default `MAX_STEP`; math.inf: no substeps)."""
+    sim = Simulation(FieldConfig(size=(size, size)), [VehicleSpec(name='tank')],
+                     SolverConfig(), device='cpu')
+    sim.max_step = MAX_STEP if max_step is None else max_step
+    return sim
 
 
-def compare(ref: np.ndarray, other: np.ndarray, res: float = 0.5) -> dict:
+def compare(ref: np.ndarray, other: np.ndarray, res: float = 0.25) -> dict:
     """Per-cell statistics of `other` against `ref` (see the module docstring)."""
     grass = (ref >= 0) & (other >= 0)
     trampled = grass & ((ref >= 5) | (other >= 5))
@@ -98,9 +102,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--path', default='both', choices=['straight', 'curve', 'both'])
     parser.add_argument('--dts', default='0.01,0.02,0.04')
     parser.add_argument('--size', type=float, default=8.0)
+    parser.add_argument('--no-substeps', action='store_true',
+                        help='Simulation.max_step = inf (the default of Simulation)')
     args = parser.parse_args(argv)
     dts = [float(s) for s in args.dts.split(',')]
-    sim = make_sim(args.size)
+    sim = make_sim(args.size, math.inf if args.no_substeps else None)
     kinds = ['straight', 'curve'] if args.path == 'both' else [args.path]
     for kind in kinds:
         maps = {}

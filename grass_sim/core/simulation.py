@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from functools import partial
 import logging
+import math
 import time
 from typing import Mapping, Sequence
 
@@ -25,7 +26,7 @@ import warp as wp
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.core.control import VehicleControl, VehiclePose
 from grass_sim.core.field import bytes_per_blade
-from grass_sim.core.inputs import InputLimits, VelocityEstimate
+from grass_sim.core.inputs import InputLimits, relative_rotation_rate, VelocityEstimate
 from grass_sim.core.lod import LodConfig, PatchLevels
 from grass_sim.core.lod_stage import LodStage
 from grass_sim.core.model import build_model, check_field_fits, GrassModel
@@ -43,6 +44,7 @@ from grass_sim.core.trampling_map import (
     TramplingMap,
 )
 from grass_sim.errors import ParameterError
+from grass_sim.kernels.types import MAX_STEP
 from grass_sim.solver.solver import SolverTrample, StepStats
 
 log = logging.getLogger('grass_sim')
@@ -96,6 +98,71 @@ class StepReport:
     repaired_patches: int = 0
     """Patches in which the state guard found non-finite blades after the step and restored
     them (`SolverTrample.repair`); 0 normally."""
+
+
+MAX_SUBSTEPS = 100
+"""Most substeps one `Simulation.step` is split into (2 s of motion at `MAX_STEP`): a vehicle
+that moves in a much longer step is stepped coarser rather than without end."""
+
+
+def substeps(dt: float, max_step: float = MAX_STEP) -> int:
+    """Equal substeps of at most max_step [s] a step of dt [s] is split into (1 up to it; a
+    dt a rounding error above a multiple of it takes no extra substep; none for an infinite
+    max_step)."""
+    if not math.isfinite(max_step):
+        return 1
+    return min(MAX_SUBSTEPS, max(1, math.ceil(dt / max_step - 1.0e-9)))
+
+
+def continues(last: VehiclePose, pose: VehiclePose, dt: float, limits: InputLimits) -> bool:
+    """Does `pose` continue the motion from `last` over dt [s] (no `reseed`, no jump faster
+    than `limits.max_speed` or turn faster than `limits.max_yaw_rate`, as a teleport is told
+    apart in `core.inputs.VelocityEstimate`)? Only then are substeps interpolated."""
+    if pose.reseed:
+        return False
+    d = math.dist(tuple(map(float, last.position)), tuple(map(float, pose.position)))
+    w = relative_rotation_rate(_unit_quat(last.orientation), _unit_quat(pose.orientation), dt)
+    return d / dt <= limits.max_speed and math.hypot(*w) <= limits.max_yaw_rate
+
+
+def _unit_quat(q: Sequence[float]) -> tuple[float, float, float, float]:
+    x, y, z, w = (float(c) for c in q)
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    return x / n, y / n, z / n, w / n
+
+
+def _lerp(a: Sequence[float] | None, b: Sequence[float] | None, s: float
+          ) -> tuple[float, ...] | None:
+    """a + s (b - a), or b where a is not given (None stays None: derived from the poses)."""
+    if b is None or a is None:
+        return None if b is None else tuple(float(c) for c in b)
+    return tuple(float(p) + s * (float(q) - float(p)) for p, q in zip(a, b))
+
+
+def slerp(q0: Sequence[float], q1: Sequence[float], s: float
+          ) -> tuple[float, float, float, float]:
+    """Unit quaternion (x y z w) the share s in [0, 1] of the shorter rotation from q0 to q1."""
+    a, b = _unit_quat(q0), _unit_quat(q1)
+    dot = sum(p * q for p, q in zip(a, b))
+    if dot < 0.0:                   # q and -q are the same rotation: take the shorter way
+        b, dot = tuple(-c for c in b), -dot
+    if dot > 0.9995:                # nearly equal: linear, normalised
+        return _unit_quat(tuple(p + s * (q - p) for p, q in zip(a, b)))
+    theta = math.acos(dot)
+    ka = math.sin((1.0 - s) * theta) / math.sin(theta)
+    kb = math.sin(s * theta) / math.sin(theta)
+    return _unit_quat(tuple(ka * p + kb * q for p, q in zip(a, b)))
+
+
+def interpolate_pose(last: VehiclePose, pose: VehiclePose, s: float) -> VehiclePose:
+    """The pose the share s in [0, 1] of the way from `last` to `pose` (map frame): position
+    linearly, orientation by `slerp`, the velocities `pose` gives linearly from `last`'s
+    (or `pose`'s own where `last` gives none; one `pose` leaves to be derived stays so)."""
+    position = tuple(float(p) + s * (float(q) - float(p))
+                     for p, q in zip(last.position, pose.position))
+    return VehiclePose(position, slerp(last.orientation, pose.orientation, s),
+                       _lerp(last.velocity, pose.velocity, s),
+                       angular_velocity=_lerp(last.angular_velocity, pose.angular_velocity, s))
 
 
 ALL_RESIDENT_BLADES = 4 * 1024 * 1024
@@ -234,10 +301,17 @@ class Simulation:
         self.repaired_patches = 0
         """Patches the state guard restored since construction (see `StepReport`)."""
         self.release_every = RELEASE_EVERY
+        self.max_step = math.inf
+        """Longest physical step [s]: `step` splits a longer dt into substeps (`substeps`);
+        math.inf (the default) never splits. Set it to `MAX_STEP` (0.02 s) for results
+        independent of dt above it. Not the default: a real-time caller (the node) that falls
+        behind gets longer dt, hence more substeps, hence falls further behind, and tests
+        calibrated at dt 0.05 see different transients."""
         """Steps between two checks for settled tiles to release (`release_settled`; lazy
         residency only); 0 never."""
         self._velocity = {n: VelocityEstimate() for n in names}
         self._poses: dict[str, VehiclePose] = {}
+        self._last_controls: list[VehicleControl] = []     # of the last substep
         self._map: TramplingMap | None = None
         self._map_version = 0
         self._trampled: TileBox | None = None
@@ -321,11 +395,50 @@ class Simulation:
         (`report.repaired_patches`, logged). With
         wait=False the step returns once its work is queued on a GPU (reading any output
         waits for it); `step_ms` is then the host's share only. On CPU the work is done either way.
+
+        A dt longer than `max_step` (off by default; `MAX_STEP`, 0.02 s, for results
+        independent of dt) is split into the fewest equal substeps of at most that (at most
+        `MAX_SUBSTEPS`), each vehicle's pose interpolated between its last pose and the new
+        one (position linearly, orientation by slerp, given velocities linearly; a vehicle new
+        to the step, standing still, re-seeded or jumping as above holds its new pose; a step
+        in which no vehicle moves is not split), so that the contact and the bending
+        (`kernels.types.CATCH_UP`) see the motion as at MAX_STEP (`test_dt_independence`).
+        A dt of at most `max_step` is one substep, as before. The report sums the substeps
+        (most blades of any substep); the state's contact buffers (`GrassState.num`, ...)
+        are the last substep's.
         """
         if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
             raise ParameterError(f'dt must be a finite number > 0 s, got {dt!r}')
         t0 = time.perf_counter()
-        controls, skipped, teleported = [], [], []
+        valid, skipped = self._valid_poses(poses)
+        if not (isinstance(self.max_step, (int, float)) and self.max_step > 0):
+            raise ParameterError(f'max_step must be a number > 0 s, got {self.max_step!r}')
+        plan = self._substep_poses(valid, float(dt), substeps(float(dt), float(self.max_step)))
+        n = len(plan)
+        sub = float(dt) / n
+        teleported: list[str] = []
+        active = contact = repaired = 0
+        for k in range(n):
+            a, c, jumped, r = self._substep(plan[k], sub, wait)
+            active, contact, repaired = max(active, a), max(contact, c), repaired + r
+            teleported += [name for name in jumped if name not in teleported]
+        self._steps += 1
+        if self.residency == 'lazy' and self.release_every \
+                and self._steps % self.release_every == 0:
+            self.release_settled(self._last_controls)
+        self._advance()
+        if repaired:
+            self.repaired_patches += repaired
+            log.warning('state guard: %d patch(es) with non-finite blades restored after the '
+                        'step at t = %.3f s', repaired, self._state.time)
+        return StepReport((time.perf_counter() - t0) * 1e3, active, contact, skipped,
+                          teleported, repaired)
+
+    def _valid_poses(self, poses: Mapping[str, VehiclePose]
+                     ) -> tuple[dict[str, VehiclePose], list[tuple[str, str]]]:
+        """The poses a step can use, and (name, reason) for each vehicle skipped (warned)."""
+        valid: dict[str, VehiclePose] = {}
+        skipped: list[tuple[str, str]] = []
         for name, pose in poses.items():
             if name not in self._velocity:
                 skipped.append((name, 'unknown vehicle'))
@@ -336,6 +449,49 @@ class Simulation:
                 skipped.append((name, reason))
                 log.warning('vehicle %s skipped for this step: %s', name, reason)
                 continue
+            valid[name] = pose
+        return valid, skipped
+
+    def _substep_poses(self, poses: dict[str, VehiclePose], dt: float, n: int
+                       ) -> list[dict[str, VehiclePose]]:
+        """Each substep's poses (the last one the given poses themselves), n of them where a
+        vehicle moves on from its last pose (`continues`; interpolated, `interpolate_pose`;
+        the others hold their new pose), else one: with no vehicle moving there is no
+        contact motion to resolve (the spring-back and the slow model are exact for any dt),
+        so a long step without vehicles (hours of recovery) stays one step.
+
+        A vehicle's interpolation spans the time since its last pose (steps it sat out
+        included, as its derived velocity does, `VelocityEstimate`): substep k of n ends the
+        share (elapsed + k dt / n) / (elapsed + dt) of the way."""
+        moving: dict[str, tuple[VehiclePose, float]] = {}
+        for name, pose in poses.items():
+            last = self._poses.get(name)
+            before = self._velocity[name].elapsed
+            if n > 1 and last is not None and continues(last, pose, before + dt, self.limits) \
+                    and (tuple(last.position) != tuple(pose.position)
+                         or tuple(last.orientation) != tuple(pose.orientation)):
+                moving[name] = (last, before)
+        if not moving:
+            return [poses]
+        plan: list[dict[str, VehiclePose]] = []
+        for k in range(1, n + 1):
+            step: dict[str, VehiclePose] = {}
+            for name, pose in poses.items():
+                if k == n or name not in moving:
+                    step[name] = pose
+                else:
+                    last, before = moving[name]
+                    step[name] = interpolate_pose(last, pose,
+                                                  (before + k * dt / n) / (before + dt))
+            plan.append(step)
+        return plan
+
+    def _substep(self, poses: dict[str, VehiclePose], dt: float, wait: bool
+                 ) -> tuple[int, int, list[str], int]:
+        """One physical step of dt <= max_step [s] with validated poses: (active blades,
+        contact blades, vehicles re-seeded, patches repaired)."""
+        controls, teleported = [], []
+        for name, pose in poses.items():
             self._poses[name] = pose
             control, jumped = self._control(name, pose, dt)
             controls.append(control)
@@ -365,17 +521,8 @@ class Simulation:
                                 float(dt))
             if wait:
                 self.wait()
-        self._steps += 1
-        if self.residency == 'lazy' and self.release_every \
-                and self._steps % self.release_every == 0:
-            self.release_settled(controls)
-        self._advance()
-        if repaired:
-            self.repaired_patches += repaired
-            log.warning('state guard: %d patch(es) with non-finite blades restored after the '
-                        'step at t = %.3f s', repaired, self._state.time)
-        return StepReport((time.perf_counter() - t0) * 1e3, stats.active_blades,
-                          stats.contact_blades, skipped, teleported, repaired)
+        self._last_controls = controls
+        return stats.active_blades, stats.contact_blades, teleported, repaired
 
     def _plant_reach(self, controls: list[VehicleControl]) -> None:
         """Make the tiles every vehicle can reach this step resident (`make_resident`)."""
@@ -587,6 +734,7 @@ class Simulation:
         for name in self._velocity:
             self._velocity[name] = VelocityEstimate()
         self._poses.clear()
+        self._last_controls = []
         self._steps = 0
         self._trampled = None
         self._advance()

@@ -5,7 +5,10 @@ Blades reached this step (gen >= 0) bend under their force:
        axis AB in the plane of AB and F. Our reading for an axial force (a vehicle face pressing
        down the blade's length, where F . n_hat vanishes): a compressive axial part buckles the
        blade, so its magnitude is added along n_hat, and n_hat falls back to the direction of
-       travel of the vehicle that hit it. The offset is scaled by bend_gain / stiffness [s].
+       travel of the vehicle that hit it. The offset is scaled by
+       (bend_gain + catch-up) / stiffness [s]: a fixed bend per contact step, less the part of
+       it that catches up with the vehicle's advance over a step shorter than `types.MAX_STEP`
+       (`types.CATCH_UP`), so the bend follows the vehicle's geometry, not the step count.
   (11-12) vertex k (top of segment k) moves by P(s) * base with s = k / n and the cubic weight
        P(s) = m s^3 / 6 + a s^2 + b s + c (constants are parameters).
   (13) length preservation from the root up:
@@ -41,6 +44,7 @@ from grass_sim.kernels.types import (
     BladeContacts,
     COL_ACTIVE,
     PRESS_SLACK,
+    SCALAR_BEND,
     SCALAR_SPRING,
     SCALAR_TIME,
 )
@@ -241,8 +245,11 @@ def deform_blades(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_p
                 continue
         base = wp.vec3(0.0, 0.0, 0.0)
         if reached:
+            # A fixed bend per contact step, its catch-up part scaled to this step's advance
+            # (`types.CATCH_UP`): the vehicle's geometry, not the step count, sets the bend.
+            gain = wp.max(bend_gain + step_scalars[SCALAR_BEND], 0.0)
             base = bend_base(root, nodes[segments, b], contacts.force[b], contacts.num[b], travel,
-                             bend_gain / (stiffness[b] * damaged_stiffness(
+                             gain / (stiffness[b] * damaged_stiffness(
                                  b, slow, prof, step_scalars[SCALAR_TIME])))
         prev = root
         for k in range(1, segments + 1):

@@ -39,7 +39,15 @@ from grass_sim.kernels.recovery import (
 )
 from grass_sim.kernels.resident import patch_at_rest
 from grass_sim.kernels.trampling import mark_listed, patch_flattened
-from grass_sim.kernels.types import CONTROL_WIDTH, ObbTreeArrays, SCALAR_SPRING, SCALAR_TIME
+from grass_sim.kernels.types import (
+    CATCH_UP,
+    CONTROL_WIDTH,
+    MAX_STEP,
+    ObbTreeArrays,
+    SCALAR_BEND,
+    SCALAR_SPRING,
+    SCALAR_TIME,
+)
 from grass_sim.solver.host_step import HostStep
 from grass_sim.solver.resident_step import ResidentStep
 from grass_sim.solver.scheduling import Scheduler
@@ -360,13 +368,16 @@ class SolverTrample(HostStep, ResidentStep):
 
     def write_controls(self, active: list[VehicleControl], dt: float, now: float = 0.0) -> None:
         """Put this step's vehicle inputs, dt and the time at its end (now [s], the slow
-        model's clock) into the device control array."""
+        model's clock) into the device control array: the step scalars are the spring-back
+        factor 1 - exp(-dt / spring_tau) (exact for any dt), the time, and the bend's catch-up
+        CATCH_UP * (min(dt, MAX_STEP) - MAX_STEP) [s] (`SCALAR_BEND`: 0 from MAX_STEP up)."""
         rows = self._control_rows
         rows[:] = 0.0
         for c in active:
             rows[c.index] = control_row(c)
         rows[-1, SCALAR_SPRING] = 1.0 - math.exp(-dt / self.config.spring_tau)
         rows[-1, SCALAR_TIME] = now
+        rows[-1, SCALAR_BEND] = CATCH_UP * (min(dt, MAX_STEP) - MAX_STEP)
         self._copy_controls()
 
     def _set_row(self, control: VehicleControl) -> None:
