@@ -19,7 +19,7 @@ from grass_sim.core.parameters import all_params
 from grass_sim.core.recovery import PROFILES
 from grass_sim.core.settings import recovery_from_values, settings_from_values
 from grass_sim.core.simulation import Simulation
-from grass_sim.core.state import new_state
+from grass_sim.core.state import contact_times, new_state
 from grass_sim.errors import ParameterError
 
 FIELD = FieldConfig(size=(2.0, 2.0), center=(0.0, 1.45), blades_per_cell=256)
@@ -76,7 +76,7 @@ def test_reerection_follows_the_closed_form_curve():
     sim = fresh()
     drive(sim)
     theta0 = lodged_deg(sim)
-    contact = sim.state.contact_time.numpy().astype(np.float64)
+    contact = contact_times(sim.state)
     lodged = theta0 > 5.0
     assert lodged.sum() > 200, 'the tank lodges the blades under its track'
     assert np.all(contact[lodged] > 0.0) and np.all(contact[lodged] <= sim.time)
@@ -155,7 +155,7 @@ def _damage_after_passes(name: str, passes: int) -> list[float]:
     for _ in range(passes):
         drive(sim, name)
         sim.advance(60.0)                    # > pass gap, well before the re-erection onset
-        hit = sim.state.contact_time.numpy() > sim.time - 120.0
+        hit = contact_times(sim.state) > sim.time - 120.0
         hit_every = hit if hit_every is None else hit_every & hit
         means.append(sim.state.damage.numpy().astype(np.float64))
     return [float(m[hit_every].mean()) for m in means]
@@ -210,7 +210,7 @@ def test_broken_blades_stay_down_until_regrown():
     sim.advance(float(delay_h.min()) * HOUR - 60.0)
     assert np.allclose(lodged_deg(sim)[broken], theta0[broken], atol=1e-3), 'broken: down'
     sim.advance(float(delay_h.max()) * HOUR + 10 * HOUR - sim.time)
-    contact = sim.state.contact_time.numpy()[broken]
+    contact = contact_times(sim.state)[broken]          # (the clock origin moved on)
     elapsed_h = (sim.time - contact) / HOUR
     want = np.maximum(0.0, theta0[broken] - RATE_DEG_PER_H * (elapsed_h - delay_h))
     got = lodged_deg(sim)[broken]
@@ -242,7 +242,7 @@ def test_reset_resets_the_slow_state():
     st = sim.state
     assert not st.lodged.numpy().any() and not st.damage.numpy().any()
     assert not st.passes.numpy().any() and not st.pass_peak.numpy().any()
-    assert np.all(st.contact_time.numpy() == -1.0)
+    assert np.all(np.isnan(contact_times(st))) and st.clock_origin == 0.0
     assert not st.recovering.numpy().any()
     assert sim.time == 0.0
     damage, age = sim.damage_map(), sim.track_age_map()
@@ -291,7 +291,7 @@ def test_sports_turf_resists_more_than_meadow():
     for name in ('temperate_meadow', 'sports_turf'):
         sim = fresh(SolverConfig(recovery=PROFILES[name]))
         drive(sim, 'truck')
-        hit = sim.state.contact_time.numpy() >= 0.0
+        hit = np.isfinite(contact_times(sim.state))
         out[name] = float(sim.state.damage.numpy()[hit].mean())
     assert 0.0 < out['sports_turf'] < out['temperate_meadow']
     assert math.isfinite(out['temperate_meadow'])

@@ -56,7 +56,7 @@ from grass_sim.core.lod import (
 from grass_sim.core.lod_device import DeviceLevels, HOST_BAND, HOST_BLADE
 from grass_sim.core.model import GrassModel
 from grass_sim.core.residency import Slot
-from grass_sim.core.state import GrassState
+from grass_sim.core.state import GrassState, kernel_time
 from grass_sim.errors import ParameterError
 from grass_sim.kernels.billboard import (
     blades_to_tufts,
@@ -630,7 +630,7 @@ def _propagate(model: GrassModel, state: GrassState, billboards: BillboardState,
         cfg.life_threshold, cfg.bend_gain, tip, cfg.ground_clearance, bb.tuft_len,
         bb.tuft_dir, bb.tuft_nodes, bb.hit, bb.tuft_force, _ids(bb.store[ids], model.device),
         layout.blades_per_patch, layout.side, model.stiffness, slow_of(state),
-        recovery, float(state.time), int(not index.lazy), model.tables.patch_xy,
+        recovery, kernel_time(state), int(not index.lazy), model.tables.patch_xy,
         model.pool.ppt, model.pool.tiles_x, model.tables.tile_base], device=model.device)
 
 
@@ -683,7 +683,7 @@ def billboard_step(model: GrassModel, state: GrassState, billboards: BillboardSt
     if index.lazy:
         billboard &= index.live()
     sync_recovery(model, state, bb, billboard)
-    slow, now = slow_of(state), float(state.time)
+    slow, now = slow_of(state), kernel_time(state)
     jobs = []
     for c in controls:
         ids = np.flatnonzero(reach_mask(model, c, index) & billboard)
@@ -1107,7 +1107,7 @@ class LodStage:
             bb.hit, bb.tuft_force, alpha, config.plasticity, SETTLE_EPS, bb.slope,
             state.patch_flat, bb.moving, contact.recovery_params(config), contact.vehicle_load,
             bb.tuft_vehicle, bb.tuft_load, contact.hit_count, _tuft_area(model, bb),
-            model.rest_dir, state.lodge, _slow(state), float(state.time), state.nodes,
+            model.rest_dir, state.lodge, _slow(state), kernel_time(state), state.nodes,
             model.segments, model.length, model.rest_tip_z, bb.dir_switch,
             config.ground_clearance])
         dev.launch(take_moving, 'take', n, [dev.row(SPRING), bb.moving, dev.bb_unsettled])

@@ -32,7 +32,13 @@ from grass_sim.core.lod_stage import LodStage
 from grass_sim.core.model import build_model, check_field_fits, GrassModel
 from grass_sim.core.residency import PatchGrid
 from grass_sim.core.snapshot import make_snapshot, Snapshot, SnapshotValidity
-from grass_sim.core.state import GrassState, new_state, reset_patches, reset_state
+from grass_sim.core.state import (
+    GrassState,
+    MAX_SIM_TIME_S,
+    new_state,
+    reset_patches,
+    reset_state,
+)
 from grass_sim.core.tiles import TileBox, TileGrid, union
 from grass_sim.core.trampling_map import (
     coarsening_factor,
@@ -407,9 +413,14 @@ class Simulation:
         A dt of at most `max_step` is one substep, as before. The report sums the substeps
         (most blades of any substep); the state's contact buffers (`GrassState.num`, ...)
         are the last substep's.
+
+        Raises:
+            ParameterError: dt is not a finite number > 0, or the step would take the
+                simulated time past `MAX_SIM_TIME_S` (1e12 s).
         """
         if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
             raise ParameterError(f'dt must be a finite number > 0 s, got {dt!r}')
+        self._check_time_left(float(dt), 'step dt')
         t0 = time.perf_counter()
         valid, skipped = self._valid_poses(poses)
         if not (isinstance(self.max_step, (int, float)) and self.max_step > 0):
@@ -686,12 +697,14 @@ class Simulation:
         recovering are visited; upright untouched grass costs nothing.
 
         Raises:
-            ParameterError: seconds is not a finite number >= 0.
+            ParameterError: seconds is not a finite number >= 0, or it would take the
+                simulated time past `MAX_SIM_TIME_S` (1e12 s).
         """
         if isinstance(seconds, bool) or not (isinstance(seconds, (int, float))
                                              and np.isfinite(seconds) and seconds >= 0):
             raise ParameterError(f'advance needs a finite number of seconds >= 0, got '
                                  f'{seconds!r}')
+        self._check_time_left(float(seconds), 'advance')
         if seconds == 0:
             return StepReport(0.0, 0, 0)
         with wp.ScopedDevice(self.device):
@@ -699,6 +712,19 @@ class Simulation:
         report = self.step({}, float(seconds))
         self.release_settled()
         return report
+
+    def time_left(self) -> float:
+        """Simulated time [s] still allowed before `MAX_SIM_TIME_S` (`step` and `advance`
+        refuse to pass it: the slow model's clock is kept fine only that far,
+        `core.state.MAX_SIM_TIME_S`)."""
+        return max(0.0, MAX_SIM_TIME_S - self._state.time)
+
+    def _check_time_left(self, seconds: float, what: str) -> None:
+        """ParameterError (one line) where `seconds` [s] more would pass MAX_SIM_TIME_S."""
+        if not self._state.time + seconds <= MAX_SIM_TIME_S:
+            raise ParameterError(
+                f'{what} of {seconds:g} s would take the simulated time from '
+                f'{self._state.time:g} s past the maximum of {MAX_SIM_TIME_S:g} s')
 
     def _slow_per_patch(self) -> tuple[object, object]:
         """(mean damage D in [0, 1], hours since the last contact or NaN never) per patch in

@@ -6,7 +6,9 @@
   accepted within `POSE_TIMEOUT_S` of clock, or no vehicle at all), a step covers
   dt x `recovery.time_scale` of simulated time: the step itself takes min(1, scale) x dt with
   the vehicles where they stand, and a scale above 1 adds `Simulation.advance((scale - 1) dt)`
-  (re-erection and regrowth in closed form). At a scale of 1 nothing changes.
+  (re-erection and regrowth in closed form). At a scale of 1 nothing changes. At the
+  simulation's longest simulated time (`Simulation.time_left`, `core.state.MAX_SIM_TIME_S`)
+  it logs a warning once and stops fast-forwarding (and stepping): the node runs on.
 * `parse_duration` / `format_duration`: '30min', '1h', '48h', '2d', '90s' or plain seconds.
 * `snapshot_times`: the times after the end of a replay at which `grass-sim replay` writes
   the maps (`--recover-for`, `--snapshots`).
@@ -16,11 +18,15 @@ No rclpy; times in seconds unless a name says otherwise.
 
 from __future__ import annotations
 
+import logging
 import math
 import re
 from typing import Any, Mapping, Sequence
+import weakref
 
 from grass_sim.errors import ParameterError
+
+log = logging.getLogger(__name__)
 
 __all__ = ['format_duration', 'is_idle', 'parse_duration', 'scaled_step', 'snapshot_times']
 
@@ -138,12 +144,40 @@ def scaled_step(sim: Any, poses: Mapping[str, Any] | Sequence, dt: float, time_s
         wait: Passed to `Simulation.step` (an advance always waits).
 
     Returns:
-        The `StepReport` of the vehicle step (its `step_ms` including the advance).
+        The `StepReport` of the vehicle step (its `step_ms` including the advance); an empty
+        one where the simulated time is at its maximum (warned once per simulation).
     """
     if not idle or time_scale == 1.0:
-        return sim.step(poses, dt, wait=wait)
-    report = sim.step(poses, dt * min(1.0, time_scale), wait=wait)
-    if time_scale > 1.0:
-        extra = sim.advance(dt * (time_scale - 1.0))
-        report.step_ms += extra.step_ms
+        step_s, extra_s = dt, 0.0
+    else:
+        step_s, extra_s = dt * min(1.0, time_scale), dt * max(0.0, time_scale - 1.0)
+    if step_s > sim.time_left():
+        _warn_at_bound(sim)
+        from grass_sim.core.simulation import StepReport  # lazily: no kernels here
+        return StepReport(0.0, 0, 0)
+    report = sim.step(poses, step_s, wait=wait)
+    if extra_s > 0.0:
+        left = sim.time_left()
+        if extra_s >= left:
+            _warn_at_bound(sim)
+            extra_s = left
+        if extra_s > 0.0:
+            try:
+                report.step_ms += sim.advance(extra_s).step_ms
+            except ParameterError:          # the bound, to the last bit of rounding
+                pass
     return report
+
+
+_WARNED: 'weakref.WeakSet[Any]' = weakref.WeakSet()
+"""The simulations `scaled_step` warned of reaching the longest simulated time."""
+
+
+def _warn_at_bound(sim: Any) -> None:
+    """Warn (once per simulation) that the simulated time reached its maximum."""
+    if sim in _WARNED:
+        return
+    _WARNED.add(sim)
+    log.warning('simulated time %.6g s is at its maximum (%.6g s left): '
+                'recovery.time_scale stops fast-forwarding and the grass stops at this time',
+                sim.time, sim.time_left())

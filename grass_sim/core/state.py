@@ -4,12 +4,26 @@ slow per-blade variables of the recovery model (`grass_sim.core.recovery`)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+import math
 
 import numpy as np
 import warp as wp
 
 from grass_sim.core.model import GrassModel
 from grass_sim.kernels.deform import reset_blades
+from grass_sim.kernels.recovery import LONG_AGO, NEVER_TOUCHED, rebase_contacts
+
+CLOCK_REBASE_S = 16384.0
+"""Largest lead of the simulation time over the state's clock origin [s] (2^14 s, ~4.6 h)
+before the origin moves on (`rebase_clock`): below 2^14 s float32 resolves 2^-10 s (~1 ms),
+a twentieth of a 0.02 s step and far below the pass gap (5 s), so the kernels' float32 times
+keep successive steps, passes and onsets apart however long the simulation ran; the rebase
+costs one thread per resident blade every 4.6 h of simulated time (2^16 s would leave 8 ms,
+40 % of a step)."""
+MAX_SIM_TIME_S = 1.0e12
+"""Longest total simulated time [s] (~31,700 years; `Simulation.step` / `advance` refuse
+more): float64 still resolves it to 0.1 ms, and every kept contact time stays within float32's
+exact shifting range (`kernels.recovery.LONG_AGO`)."""
 
 
 @dataclass
@@ -53,7 +67,9 @@ class GrassState:
     """Slow state: damage (broken fraction) left by the last contact, D_c in [0, 1], float32
     (regrowing since: `kernels.recovery.damage_at`)."""
     contact_time: wp.array | None = None
-    """Slow state: simulation time of the last direct contact [s], -1 never, float32."""
+    """Slow state: time of the last direct contact since `clock_origin` [s], float32
+    (negative: before the origin); `kernels.recovery.NEVER_TOUCHED` never (absolute times:
+    `contact_times`)."""
     passes: wp.array | None = None
     """Slow state: passes past the yield severity so far, int32."""
     pass_peak: wp.array | None = None
@@ -63,6 +79,9 @@ class GrassState:
     (P,); the recovery kernels visit only these patches."""
     time: float = 0.0
     """Simulation time [s]."""
+    clock_origin: float = 0.0
+    """Epoch of the kernels' float32 clock [s] (float64, a multiple of CLOCK_REBASE_S):
+    they take `time - clock_origin` and keep `contact_time` since it (`rebase_clock`)."""
     solver_cache: object | None = None
     """What a solver keeps of this state between steps (`grass_sim.solver.state_cache`),
     made by the solver on first use; None on a new or reset state."""
@@ -104,7 +123,39 @@ def reset_state(model: GrassModel, state: GrassState) -> None:
     state.unsettled_dev.zero_()
     state.recovering.zero_()
     state.time = 0.0
+    state.clock_origin = 0.0
     state.solver_cache = None
+
+
+def kernel_time(state: GrassState, t: float | None = None) -> float:
+    """Simulation time t [s] (default the state's) on the kernels' clock: since
+    `state.clock_origin` (float32 in the kernels)."""
+    return float((state.time if t is None else t) - state.clock_origin)
+
+
+def rebase_clock(model: GrassModel, state: GrassState, t: float) -> bool:
+    """Move the state's clock origin on once the time t [s] the kernels are about to take
+    (the end of a step, a recovery's target) leads it by CLOCK_REBASE_S or more: by the whole
+    multiples of CLOCK_REBASE_S in the lead, every resident blade's contact time shifted
+    alike (`kernels.recovery.rebase_contacts`; never-touched blades stay so, contacts older
+    than `LONG_AGO` clamped to it). Nothing changes for t within CLOCK_REBASE_S of the origin
+    (or before it). Returns whether the origin moved."""
+    lead = float(t) - state.clock_origin
+    if not lead >= CLOCK_REBASE_S:
+        return False
+    delta = math.floor(lead / CLOCK_REBASE_S) * CLOCK_REBASE_S
+    if model.blade_count:
+        wp.launch(rebase_contacts, dim=model.blade_count, inputs=[state.contact_time, delta],
+                  device=model.device)
+    state.clock_origin += delta
+    return True
+
+
+def contact_times(state: GrassState) -> np.ndarray:
+    """Host copy of the blades' last direct contact times as simulation times [s] (float64,
+    storage order), NaN for a blade never touched (`contact_time` + `clock_origin`)."""
+    tc = state.contact_time.numpy().astype(np.float64)
+    return np.where(tc >= float(LONG_AGO), tc + state.clock_origin, np.nan)
 
 
 def reset_blade_range(model: GrassModel, state: GrassState, b0: int, b1: int) -> None:
@@ -123,7 +174,7 @@ def reset_blade_range(model: GrassModel, state: GrassState, b0: int, b1: int) ->
     state.travel_dir[b0:b1].zero_()
     state.lodged[b0:b1].zero_()
     state.damage[b0:b1].zero_()
-    state.contact_time[b0:b1].fill_(-1.0)
+    state.contact_time[b0:b1].fill_(float(NEVER_TOUCHED))
     state.passes[b0:b1].zero_()
     state.pass_peak[b0:b1].zero_()
 

@@ -327,7 +327,8 @@ def settle_tufts(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(dtyp
 
     tuft_area [m^2]: ground area of one tuft (its share of the patch); the pressure of vehicle
     v is m g / max(hit_count[v] tuft_area, floor area), as a blade's
-    (`recovery.contact_severity`). now [s]: the simulation time at the end of the step."""
+    (`recovery.contact_severity`). now [s]: the time at the end of the step on the slow
+    model's clock (since the state's clock origin)."""
     p = patch_list[wp.tid()]
     if p < 0:                   # past the length of a device-built list (`lod_device`)
         return

@@ -5,6 +5,8 @@ Formulas and the sources of their constants: `grass_sim.core.recovery` (the prof
 quantity is closed form in the time since the blade's last contact, so evaluating it once after
 72 h, or every minute for 72 h, gives the same value; only blades of patches listed as
 recovering (`SlowBlades.recovering`) are visited, upright untouched ones cost nothing.
+Every time `now` a kernel takes, and every contact time, is float32 seconds since the state's
+clock origin (`GrassState.clock_origin`; see NEVER_TOUCHED below).
 """
 
 import warp as wp
@@ -24,6 +26,25 @@ CONTACT_FLOOR = 0.2
 (the built-in tank's tracks cover ~25 % of its box; measured hit area ~6-7 m^2 of 24.5)."""
 LN8 = wp.constant(2.0794415416798357)
 """ln 8: Kane et al.'s multipass coefficients are over 8 passes."""
+
+# -- the slow model's float32 clock ----------------------------------------------------------
+# Kernel times (the step scalar SCALAR_TIME, `SlowBlades.contact_time`) are float32 seconds
+# since the state's clock origin (`GrassState.clock_origin`, float64 on the host), which the
+# solver moves forward by whole multiples of `core.state.CLOCK_REBASE_S` (`rebase_contacts`)
+# so that the kernels' "now" stays small and finely resolved however long the simulation ran.
+# A contact before the origin is a legitimate negative time, so "never touched" is a sentinel
+# far below any real one.
+NEVER_TOUCHED = wp.constant(-1.2676506002282294e30)
+"""contact_time of a blade never touched: -2^100 s (exact in float32), far below LONG_AGO."""
+LONG_AGO = wp.constant(-274877906944.0)
+"""Oldest contact time kept [s]: -2^38 s (~8,700 years) before the clock origin; older ones
+are clamped to it by the rebase. At that age every closed form of `core.recovery` has long
+converged for any meaningful profile (re-erection is over after onset + broken delay + the
+joints' duration, hours to a few regrowth constants; damage D_c exp(-2^38 / regrowth) is
+below DAMAGE_EPS for regrowth < ~4e10 s, 460,000 days), so the clamp changes no state, only
+the track age of such a blade (it reads 2^38 s). It also keeps every kept contact time below
+2^39 s in magnitude, where float32 spacing (<= 2^15 s) divides the rebase step, so the shifts
+are exact."""
 
 
 @wp.struct
@@ -69,13 +90,21 @@ class SlowBlades:
     damage: wp.array(dtype=wp.float32)
     """Damage at the last contact, D_c in [0, 1]."""
     contact_time: wp.array(dtype=wp.float32)
-    """Simulation time of the last direct contact [s]; -1 never."""
+    """Time of the last direct contact [s] since the state's clock origin (negative: before
+    it; at least LONG_AGO); NEVER_TOUCHED never."""
     passes: wp.array(dtype=wp.int32)
     """Passes past the yield so far."""
     pass_peak: wp.array(dtype=wp.float32)
     """Peak severity of the current (last) pass."""
     recovering: wp.array(dtype=wp.int32)
     """Per patch: 1 while a blade of it is lodged or damaged (re-erection / regrowth to do)."""
+
+
+@wp.func
+def touched(tc: float) -> bool:
+    """Whether a contact time tc [s] (`SlowBlades.contact_time`) is a contact's, not
+    NEVER_TOUCHED."""
+    return tc >= LONG_AGO
 
 
 @wp.func
@@ -194,7 +223,7 @@ def lodge_pass(b: int, s: float, slip: float, load: wp.vec3, tip_dir: wp.vec3, r
     theta_c = slow.lodged[b]
     theta = float(0.0)
     dmg = float(0.0)
-    new_pass = tc < 0.0
+    new_pass = not touched(tc)
     if not new_pass:
         theta = lodged_at(theta_c, slow.damage[b], now - tc, prof)
         dmg = damage_at(slow.damage[b], now - tc, prof)
@@ -323,7 +352,7 @@ def recover_patches(patch_list: wp.array(dtype=wp.int32), use_list: int,
     for i in range(blades_per_patch):
         b = p * blades_per_patch + i
         tc = slow.contact_time[b]
-        if tc < 0.0:
+        if not touched(tc):
             continue
         theta_c = slow.lodged[b]
         d_c = slow.damage[b]
@@ -372,18 +401,30 @@ def settle_patches(patch_list: wp.array(dtype=wp.int32), start: int, blades_per_
 def patch_slow_maps(blades_per_patch: int, slow: SlowBlades, prof: RecoveryParams, now: float,
                     damage: wp.array(dtype=wp.float32), age: wp.array(dtype=wp.float32)):
     """Per patch p: the mean damage D(now) of its blades, and the hours since its latest
-    direct contact (-1 never)."""
+    direct contact (-1 never); now and the contact times since the clock origin [s]."""
     p = wp.tid()
     total = float(0.0)
-    latest = float(-1.0)
+    latest = float(NEVER_TOUCHED)
     for i in range(blades_per_patch):
         b = p * blades_per_patch + i
         tc = slow.contact_time[b]
-        if tc >= 0.0:
+        if touched(tc):
             total += damage_at(slow.damage[b], now - tc, prof)
             latest = wp.max(latest, tc)
     damage[p] = total / float(blades_per_patch)
-    if latest < 0.0:
+    if not touched(latest):
         age[p] = -1.0
     else:
         age[p] = wp.max(now - latest, 0.0) / 3600.0
+
+
+@wp.kernel
+def rebase_contacts(contact_time: wp.array(dtype=wp.float32), delta: wp.float64):
+    """Move blade tid's contact time to a clock origin delta [s] later (tc - delta, rounded
+    once from float64; at least LONG_AGO); NEVER_TOUCHED stays as it is. delta is a multiple
+    of `core.state.CLOCK_REBASE_S`, so a recent contact keeps its float32 value's resolution
+    and successive contacts of one pass keep their spacing."""
+    b = wp.tid()
+    tc = contact_time[b]
+    if touched(tc):
+        contact_time[b] = wp.max(wp.float32(wp.float64(tc) - delta), LONG_AGO)

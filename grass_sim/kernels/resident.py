@@ -16,6 +16,7 @@ from grass_sim.kernels.recovery import (
     lodged_at,
     RecoveryParams,
     SlowBlades,
+    touched,
 )
 from grass_sim.kernels.types import COL_ACTIVE
 
@@ -133,9 +134,9 @@ def patch_at_rest(blades_per_patch: int, segments: int, nodes: wp.array2d(dtype=
     """at_rest[p] = 1 when every blade of resident patch p (first + the launch index) is as
     planted (`reset_blades`): its vertices within `tolerance` [m] of the upright rest pose,
     its lodged rest direction its rest direction, and, with the recovery model at time now
-    [s], re-erected (theta(now) = 0) and regrown (D(now) <= DAMAGE_EPS; the patch not
-    `recovering`); else 0. Such a tile can go back to the procedural pool
-    (`Simulation.release_settled`)."""
+    [s] (since the state's clock origin, as the contact times), re-erected (theta(now) = 0)
+    and regrown (D(now) <= DAMAGE_EPS; the patch not `recovering`); else 0. Such a tile can
+    go back to the procedural pool (`Simulation.release_settled`)."""
     p = wp.tid() + first
     ok = int(1)
     if slow.recovering[p] != 0:
@@ -148,7 +149,7 @@ def patch_at_rest(blades_per_patch: int, segments: int, nodes: wp.array2d(dtype=
         if wp.length(lodge[b] - r0) > 1.0e-6:
             ok = 0
         tc = slow.contact_time[b]
-        if tc >= 0.0:
+        if touched(tc):
             d_c = slow.damage[b]
             if lodged_at(slow.lodged[b], d_c, now - tc, prof) > 0.0 or \
                     damage_at(d_c, now - tc, prof) > DAMAGE_EPS:

@@ -41,8 +41,9 @@ SCALAR_SPRING = wp.constant(0)
 """Column of the step-scalars row (the control array's last row): the spring-back factor
 1 - exp(-dt / spring_tau), dimensionless."""
 SCALAR_TIME = wp.constant(1)
-"""Column of the step-scalars row: the simulation time at the end of the step [s] (float32:
-the slow model's clock, `kernels.recovery`)."""
+"""Column of the step-scalars row: the simulation time at the end of the step since the
+state's clock origin [s] (`GrassState.clock_origin`; float32: the slow model's clock, kept
+small by the solver's rebase, `kernels.recovery.rebase_contacts`)."""
 
 SCALAR_BEND = wp.constant(2)
 """Column of the step-scalars row: the bend's catch-up CATCH_UP * (min(dt, MAX_STEP) - MAX_STEP)

@@ -27,7 +27,7 @@ from grass_sim.config import AUTO_DEPTH, EXACT_DEPTH, SolverConfig
 from grass_sim.core.control import control_row, VehicleControl
 from grass_sim.core.culling import ContactCuller, CULL_DEPTH, descent_terminal
 from grass_sim.core.model import GrassModel, with_terminal
-from grass_sim.core.state import GrassState, grow_state
+from grass_sim.core.state import GrassState, grow_state, kernel_time, rebase_clock
 from grass_sim.kernels.collide import clear_contacts, collide_segments, place_boxes
 from grass_sim.kernels.deform import deform_blades
 from grass_sim.kernels.geometry import GATE_MASK, GATE_NONE
@@ -123,6 +123,9 @@ class SolverTrample(HostStep, ResidentStep):
         self._control_host = wp.zeros((rows + 1, CONTROL_WIDTH), dtype=wp.float32,
                                       device='cpu', pinned=True) if cuda else self._control
         self._control_rows = self._control_host.numpy()
+        self._clock_origin = 0.0
+        """The stepped state's `clock_origin`, set by `step` for its `write_controls` (read
+        from the state every step: the clock is the state's)."""
         self._scalars = self._control[rows]
         self._mask_flags = wp.zeros(1, dtype=wp.int32, device=d)
         """The host step's window flags (`cull_window`), grown to the largest window."""
@@ -273,7 +276,8 @@ class SolverTrample(HostStep, ResidentStep):
         if device_level and not resident:       # the host step masks with a host copy
             self.blade_level = level.numpy() != 0
         self.cache(state).last_resident = resident
-        self.recover(state, state.time + dt)
+        self.recover(state, state.time + dt)     # moves the clock origin on where due
+        self._clock_origin = state.clock_origin
         try:
             if resident:
                 return self.step_resident(state, controls, dt, level if device_level else None)
@@ -386,16 +390,17 @@ class SolverTrample(HostStep, ResidentStep):
         return [gate, GATE_MASK]
 
     def write_controls(self, active: list[VehicleControl], dt: float, now: float = 0.0) -> None:
-        """Put this step's vehicle inputs, dt and the time at its end (now [s], the slow
-        model's clock) into the device control array: the step scalars are the spring-back
-        factor 1 - exp(-dt / spring_tau) (exact for any dt), the time, and the bend's catch-up
+        """Put this step's vehicle inputs, dt and the time at its end (now [s], simulation
+        time) into the device control array: the step scalars are the spring-back factor
+        1 - exp(-dt / spring_tau) (exact for any dt), the time on the slow model's clock (now
+        less the stepped state's `clock_origin`, `SCALAR_TIME`), and the bend's catch-up
         CATCH_UP * (min(dt, MAX_STEP) - MAX_STEP) [s] (`SCALAR_BEND`: 0 from MAX_STEP up)."""
         rows = self._control_rows
         rows[:] = 0.0
         for c in active:
             rows[c.index] = control_row(c)
         rows[-1, SCALAR_SPRING] = 1.0 - math.exp(-dt / self.config.spring_tau)
-        rows[-1, SCALAR_TIME] = now
+        rows[-1, SCALAR_TIME] = now - self._clock_origin
         rows[-1, SCALAR_BEND] = CATCH_UP * (min(dt, MAX_STEP) - MAX_STEP)
         self._copy_controls()
 
@@ -568,7 +573,10 @@ class SolverTrample(HostStep, ResidentStep):
     def recover(self, state: GrassState, now: float, *, force: bool = False) -> None:
         """Bring re-erection up to simulation time now [s] on the recovering patches
         (`kernels.recovery.recover_patches`); without `force` only once `update_interval_s`
-        has passed since the last time. Upright untouched patches are not visited."""
+        has passed since the last time. Upright untouched patches are not visited. First the
+        state's clock origin moves on if now leads it by `CLOCK_REBASE_S` or more
+        (`core.state.rebase_clock`), so the kernels' float32 clock stays fine."""
+        rebase_clock(self.model, state, now)
         cache = self.cache(state)
         if not force and now - cache.recovered_at < self.config.recovery.update_interval_s:
             return
@@ -584,7 +592,7 @@ class SolverTrample(HostStep, ResidentStep):
         wp.launch(recover_patches, dim=dim, inputs=[
             patches, use_list, model.layout.blades_per_patch, model.segments, state.nodes,
             model.length, model.rest_dir, state.lodge, cache.slow, self.recovery_params(),
-            float(now), cache.stale, cache.bounds_valid], device=model.device)
+            kernel_time(state, now), cache.stale, cache.bounds_valid], device=model.device)
         cache.stale_any = True
         cache.collided.clear()          # blades may have moved: no collision is reused
 
@@ -603,7 +611,7 @@ class SolverTrample(HostStep, ResidentStep):
             wp.launch(patch_at_rest, dim=n, inputs=[
                 model.layout.blades_per_patch, model.segments, state.nodes, model.root,
                 model.length, model.rest_dir, state.lodge, self.cache(state).slow,
-                self.recovery_params(), float(state.time), REST_TOLERANCE, first, flags],
+                self.recovery_params(), kernel_time(state), REST_TOLERANCE, first, flags],
                 device=model.device)
         moving = state.unsettled | (state.unsettled_dev.numpy() != 0)
         return (flags.numpy() != 0) & ~moving
@@ -617,7 +625,7 @@ class SolverTrample(HostStep, ResidentStep):
         age = wp.empty(count, dtype=wp.float32, device=model.device)
         wp.launch(patch_slow_maps, dim=count, inputs=[
             model.layout.blades_per_patch, self.cache(state).slow, self.recovery_params(),
-            float(state.time), damage, age], device=model.device)
+            kernel_time(state), damage, age], device=model.device)
         return damage.numpy(), age.numpy()
 
 
