@@ -16,7 +16,7 @@ import pytest
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.core.control import VehiclePose
 from grass_sim.core.simulation import Simulation
-from grass_sim.core.slow_time import scaled_step
+from grass_sim.core.slow_time import scaled_step, snapshot_times
 from grass_sim.core.state import CLOCK_REBASE_S, contact_times, MAX_SIM_TIME_S
 from grass_sim.errors import ParameterError
 
@@ -37,9 +37,19 @@ def _shared() -> Simulation:
     return Simulation(FIELD, [VehicleSpec()], SolverConfig(), device='cpu')
 
 
-def fresh(start: float = 0.0) -> Simulation:
-    """The shared simulation reset, then `start` [s] of time passed on the untouched field."""
-    sim = _shared()
+@functools.lru_cache(maxsize=None)
+def _shared_resident() -> Simulation:
+    from grass_sim.solver.solver import SolverTrample
+
+    sim = Simulation(FIELD, [VehicleSpec()], SolverConfig(), device='cpu', threads=1)
+    sim.solver = SolverTrample(sim.model, sim.solver_config, threads=1, resident=True)
+    return sim
+
+
+def fresh(start: float = 0.0, resident: bool = False) -> Simulation:
+    """The shared simulation (host-culled or device-resident step, here on the CPU) reset,
+    then `start` [s] of time passed on the untouched field."""
+    sim = _shared_resident() if resident else _shared()
     sim.reset()
     if start:
         sim.advance(start)
@@ -69,10 +79,11 @@ def maps(sim: Simulation) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             sim.track_age_map().data.astype(np.float64))
 
 
-def passes_after_two_creeps(start: float, gap: float) -> tuple[np.ndarray, np.ndarray]:
+def passes_after_two_creeps(start: float, gap: float, resident: bool = False
+                            ) -> tuple[np.ndarray, np.ndarray]:
     """(blades hit by both creeps, pass count of every blade) after the tank creeps 0.25 s,
     leaves for `gap` [s] and creeps again, from simulation time `start`."""
-    sim = fresh(start)
+    sim = fresh(start, resident)
     creep(sim)
     first = np.isfinite(contact_times(sim.state))
     sim.step({}, gap)
@@ -117,6 +128,21 @@ def test_passes_2_s_apart_are_one_and_10_s_apart_two_at_any_time(gap, want):
     assert hit0.sum() > 100 and np.array_equal(hit0, hit1)
     assert np.all(passes0[hit0] == want) and np.all(passes1[hit1] == want)
     assert np.array_equal(passes0, passes1)
+
+
+def test_the_resident_step_takes_the_same_clock():
+    """The device-resident step (its launches on the CPU here) at t = 1e8 + 3 s, and across
+    a rebase: the pass counts of the host-culled step at t = 0."""
+    for gap, want in ((2.0, 1), (10.0, 2)):
+        hit0, passes0 = passes_after_two_creeps(0.0, gap)
+        hit1, passes1 = passes_after_two_creeps(LATE, gap, resident=True)
+        assert hit0.sum() > 100 and np.array_equal(hit0, hit1)
+        assert np.all(passes1[hit1] == want) and np.array_equal(passes0, passes1)
+    hit2, passes2 = passes_after_two_creeps(CLOCK_REBASE_S - 0.3, 0.2, resident=True)
+    assert _shared_resident().state.clock_origin == CLOCK_REBASE_S
+    hit0, passes0 = passes_after_two_creeps(0.0, 0.2)
+    assert np.array_equal(hit0, hit2) and np.array_equal(passes0, passes2)
+    assert passes0[hit0].max() == 1
 
 
 def test_a_rebase_in_the_middle_of_a_pass_does_not_split_it():
@@ -191,3 +217,11 @@ def test_scaled_step_at_the_maximum_warns_and_goes_on(caplog):
             assert report.active_blades == 0 and sim.time == at
     warned = [r for r in caplog.records if 'maximum' in r.getMessage()]
     assert len(warned) == 1
+
+
+def test_recover_for_beyond_the_maximum_is_refused_before_the_replay():
+    with pytest.raises(ParameterError, match=r'--recover-for must be at most 1e\+12 s'):
+        snapshot_times('1e300')
+    with pytest.raises(ParameterError, match=r'--snapshots must be at most 1e\+12 s'):
+        snapshot_times(None, '1h,2e12')
+    assert snapshot_times('1e12')[-1][0] == 1e12

@@ -94,7 +94,8 @@ def snapshot_times(recover_for: Any = None, snapshots: Any = None) -> list[tuple
         [] when both are None; otherwise the snapshots, always ending at recover_for.
 
     Raises:
-        ParameterError: a bad duration, a snapshot at 0 or beyond `recover_for` (one line).
+        ParameterError: a bad duration, a snapshot at 0 or beyond `recover_for`, or a
+            `recover_for` beyond `core.state.MAX_SIM_TIME_S` (one line).
     """
     if recover_for is None and snapshots is None:
         return []
@@ -117,6 +118,12 @@ def snapshot_times(recover_for: Any = None, snapshots: Any = None) -> list[tuple
         total = max(named)
     elif total <= 0.0:
         raise ParameterError(f'--recover-for must be > 0, got {recover_for!r}')
+    from grass_sim.core.state import MAX_SIM_TIME_S  # lazily: no kernels here
+    if total > MAX_SIM_TIME_S:
+        what, got = ('--recover-for', recover_for) if recover_for is not None \
+            else ('--snapshots', format_duration(total))
+        raise ParameterError(f'{what} must be at most {MAX_SIM_TIME_S:g} s (the longest '
+                             f'simulated time), got {got!r}')
     beyond = [named[t] for t in sorted(named) if t > total]
     if beyond:
         raise ParameterError(f'--snapshots {beyond[0]} is beyond --recover-for '
