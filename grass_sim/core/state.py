@@ -18,8 +18,8 @@ CLOCK_REBASE_S = 16384.0
 before the origin moves on (`rebase_clock`): below 2^14 s float32 resolves 2^-10 s (~1 ms),
 a twentieth of a 0.02 s step and far below the pass gap (5 s), so the kernels' float32 times
 keep successive steps, passes and onsets apart however long the simulation ran; the rebase
-costs one thread per resident blade every 4.6 h of simulated time (2^16 s would leave 8 ms,
-40 % of a step)."""
+costs one thread per resident blade every 4.6 h of simulated time (a lead of 2^16 s would
+leave 4 ms, a fifth of a step)."""
 MAX_SIM_TIME_S = 1.0e12
 """Longest total simulated time [s] (~31,700 years; `Simulation.step` / `advance` refuse
 more): float64 still resolves it to 0.1 ms, and every kept contact time stays within float32's
