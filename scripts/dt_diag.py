@@ -10,6 +10,8 @@ import numpy as np
 sys.path.insert(0, __file__.rsplit('/', 1)[0])
 from dt_independence import drive_time, make_sim, SETTLE, trajectory  # noqa: E402
 
+from grass_sim.core.state import contact_times  # noqa: E402
+
 
 def run(sim, dt, kind, size=8.0):
     sim.reset()
@@ -22,7 +24,7 @@ def run(sim, dt, kind, size=8.0):
     for k in range(1, n + 1):
         sim.step({'tank': trajectory(kind, k * dt, size)}, dt)
         st = sim.state
-        ct = st.contact_time.numpy()
+        ct = contact_times(st)
         hit_steps += np.isclose(ct, st.time, atol=1e-4)
         nodes = st.nodes.numpy()
         max_flat = np.maximum(max_flat, 1 - nodes[seg, :, 2] / rest_tip)

@@ -13,6 +13,7 @@ from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.core.control import VehiclePose
 from grass_sim.core.recovery import RecoveryProfile
 from grass_sim.core.simulation import Simulation
+from grass_sim.core.state import contact_times
 
 FIELD = FieldConfig(size=(2.0, 2.0), center=(0.0, 1.45), blades_per_cell=256)
 """Under the tank's left track when it drives along y = 0 (as in test/test_recovery.py)."""
@@ -53,7 +54,7 @@ def curve(sim: Simulation, passes: int, rest_h: np.ndarray) -> tuple[np.ndarray,
     sim.reset()
     for _ in range(passes):
         one_pass(sim)
-    touched = sim.state.contact_time.numpy() >= 0.0
+    touched = ~np.isnan(contact_times(sim.state))
     flat0, damage = under_track(sim, touched, rest_h)
     values, last = [], 0.0
     for h in HOURS:

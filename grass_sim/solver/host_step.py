@@ -18,7 +18,7 @@ import warp as wp
 
 from grass_sim.config import EXACT_DEPTH
 from grass_sim.core.control import VehicleControl
-from grass_sim.core.state import GrassState
+from grass_sim.core.state import GrassState, kernel_time
 from grass_sim.kernels.collide import collide_patches, collide_segments, rearm_contacts
 from grass_sim.kernels.culling import cull_window
 from grass_sim.kernels.deform import deform_blades
@@ -45,7 +45,7 @@ class HostStep:
         # empty touches no blade either), so the masks can come from the placed boxes.
         reaching = [c for c in controls
                     if not self.cull or self._culler.root_reaches_field(c)]
-        self.write_controls(reaching, dt, state.time + dt)
+        self.write_controls(reaching, dt, kernel_time(state, state.time + dt))
         self._placed.clear()
         self._keep_bounds(state)
         contact = np.zeros(self._patch_shape, dtype=bool)

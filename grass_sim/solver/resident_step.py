@@ -16,7 +16,7 @@ import numpy as np
 import warp as wp
 
 from grass_sim.core.control import VehicleControl
-from grass_sim.core.state import GrassState
+from grass_sim.core.state import GrassState, kernel_time
 from grass_sim.kernels.geometry import GATE_COUNT
 from grass_sim.kernels.resident import finish_patches, gate_vehicle, mark_domain
 from grass_sim.solver.stats import StepStats
@@ -48,7 +48,7 @@ class ResidentStep:
         state.time += dt
         moving = [c for c in controls if self._culler.root_reaches_field(c)]
         stats.generations = self.generations(self.contact_speeds(moving))
-        self.write_controls(moving, dt, state.time)
+        self.write_controls(moving, dt, kernel_time(state))
         if not model.device.startswith('cuda'):
             self._resident_launches(state, stats.generations, level)
         else:

@@ -123,9 +123,6 @@ class SolverTrample(HostStep, ResidentStep):
         self._control_host = wp.zeros((rows + 1, CONTROL_WIDTH), dtype=wp.float32,
                                       device='cpu', pinned=True) if cuda else self._control
         self._control_rows = self._control_host.numpy()
-        self._clock_origin = 0.0
-        """The stepped state's `clock_origin`, set by `step` for its `write_controls` (read
-        from the state every step: the clock is the state's)."""
         self._scalars = self._control[rows]
         self._mask_flags = wp.zeros(1, dtype=wp.int32, device=d)
         """The host step's window flags (`cull_window`), grown to the largest window."""
@@ -277,7 +274,6 @@ class SolverTrample(HostStep, ResidentStep):
             self.blade_level = level.numpy() != 0
         self.cache(state).last_resident = resident
         self.recover(state, state.time + dt)     # moves the clock origin on where due
-        self._clock_origin = state.clock_origin
         try:
             if resident:
                 return self.step_resident(state, controls, dt, level if device_level else None)
@@ -390,17 +386,17 @@ class SolverTrample(HostStep, ResidentStep):
         return [gate, GATE_MASK]
 
     def write_controls(self, active: list[VehicleControl], dt: float, now: float = 0.0) -> None:
-        """Put this step's vehicle inputs, dt and the time at its end (now [s], simulation
-        time) into the device control array: the step scalars are the spring-back factor
-        1 - exp(-dt / spring_tau) (exact for any dt), the time on the slow model's clock (now
-        less the stepped state's `clock_origin`, `SCALAR_TIME`), and the bend's catch-up
+        """Put this step's vehicle inputs, dt and the time at its end (now [s] on the slow
+        model's clock: `state.kernel_time` of the stepped state) into the device control
+        array: the step scalars are the spring-back factor 1 - exp(-dt / spring_tau) (exact
+        for any dt), now (`SCALAR_TIME`), and the bend's catch-up
         CATCH_UP * (min(dt, MAX_STEP) - MAX_STEP) [s] (`SCALAR_BEND`: 0 from MAX_STEP up)."""
         rows = self._control_rows
         rows[:] = 0.0
         for c in active:
             rows[c.index] = control_row(c)
         rows[-1, SCALAR_SPRING] = 1.0 - math.exp(-dt / self.config.spring_tau)
-        rows[-1, SCALAR_TIME] = now - self._clock_origin
+        rows[-1, SCALAR_TIME] = now
         rows[-1, SCALAR_BEND] = CATCH_UP * (min(dt, MAX_STEP) - MAX_STEP)
         self._copy_controls()
 
