@@ -308,14 +308,14 @@ class Simulation:
         self.repaired_patches = 0
         """Patches the state guard restored since construction (see `StepReport`)."""
         self.release_every = RELEASE_EVERY
+        """Steps between two checks for settled tiles to release (`release_settled`; lazy
+        residency only); 0 never."""
         self.max_step = math.inf
         """Longest physical step [s]: `step` splits a longer dt into substeps (`substeps`);
         math.inf (the default) never splits. Set it to `MAX_STEP` (0.02 s) for results
         independent of dt above it. Not the default: a real-time caller (the node) that falls
         behind gets longer dt, hence more substeps, hence falls further behind, and tests
         calibrated at dt 0.05 see different transients."""
-        """Steps between two checks for settled tiles to release (`release_settled`; lazy
-        residency only); 0 never."""
         self._velocity = {n: VelocityEstimate() for n in names}
         self._poses: dict[str, VehiclePose] = {}
         self._last_controls: list[VehicleControl] = []     # of the last substep
