@@ -112,16 +112,18 @@ def mark_domain(patch_hit: wp.array(dtype=wp.int32), radius: int,
 @wp.kernel
 def finish_patches(moving: wp.array(dtype=wp.int32), active: wp.array(dtype=wp.int32),
                    unsettled: wp.array(dtype=wp.int32), patch_hit: wp.array(dtype=wp.int32),
-                   stale: wp.array(dtype=wp.int32)):
+                   stale: wp.array(dtype=wp.int32), moved: wp.array(dtype=wp.int32)):
     """End of step: an active patch stays unsettled only if its blades still moved (one not
     active keeps its flag, as in the host step: without levels of detail no such patch is
     unsettled); flags cleared; an active patch's flattened fraction is stale
-    (`SolverTrample.refresh` sums it)."""
+    (`SolverTrample.refresh` sums it) and it is marked moved for the markers (OR-ed in,
+    cleared by them: `SolverCache.take_moved`; the host step's `touched`)."""
     p = wp.tid()
     patch_hit[p] = 0
     if active[p] != 0:
         unsettled[p] = wp.where(moving[p] != 0, 1, 0)
         stale[p] = 1
+        moved[p] = 1
 
 
 @wp.kernel

@@ -21,7 +21,8 @@ computed for drawing alone from the same bands and the viewpoint given:
 
 `GrassMarkers.stream_specs` sends the same layers in marker tiles (`grass_sim.ros.marker_tiles`),
 rebuilding only the tiles that can have changed since the last update (`note_step` after every
-step collects the patches the solver touched): blades as one uniformly coloured LINE_LIST per
+step collects the patches the solver touched; after resident steps `capture` reads them from
+the device once): blades as one uniformly coloured LINE_LIST per
 (tile, colour band, alpha step) with TILE_BLADE_SEGMENTS segments per blade, billboards facing
 their tile's rounded direction (FACING_STEP), alphas in steps (ALPHA_STEPS, BLADE_ALPHA_STEPS),
 and a marker resent only past MOVE_THRESHOLD or when what it draws changed.
@@ -350,6 +351,10 @@ class GrassMarkers:
         self._noted = 0
         self._noted_state: Any = sim.state
         self._synced: tuple[int, int] = (-1, 0)   # (sim steps, notes) at the last capture
+        # Resident steps since the last capture (their moved flags wait on the device), and
+        # the tile table (storage slot -> flat grid patch) as of the last capture.
+        self._device_moved = False
+        self._storage: tuple[int, np.ndarray] = (model.pool.version, model.pool.grid_index())
         self.window: tuple[int, int, int, int] | None = None
         """Cells [cx0, cx1) x [cy0, cy1) of the field drawn (the whole field unless
         `windowed`)."""
@@ -524,6 +529,7 @@ class GrassMarkers:
         flat = np.clip(1.0 - nodes[-1, :, 2] / np.maximum(rest, 1e-6), 0.0, 1.0)
         poses = {name: snap.poses.get(name) for name in self.vehicle_points}
         noted = self._sync_steps(snap, sim.state)
+        self._take_device_moved(sim)
         patch_flat, grid = snap.patch_flat, None
         if self.windowed:            # the window's values and map alone
             x0, x1, y0, y1 = self.window
@@ -601,26 +607,57 @@ class GrassMarkers:
         The host-culled step lists the patches it deformed (`solver.cache(state).touched`:
         the unsettled ones, those hit and the propagation domain, blade level only); the
         state guard repairs only those, and a level-of-detail transfer marks the patches it
-        writes unsettled before the solver runs, so they are listed too. After a resident
-        (CUDA) step, which lists nothing on the host, every patch counts as moved. numpy over
-        the listed patches only; no loop over blades.
+        writes unsettled before the solver runs, so they are listed too. A resident (CUDA)
+        step lists nothing on the host: it ORs the same patches (its device-built active
+        list) into the cache's per-patch `moved` flags, which `capture` downloads and clears
+        once per marker update (`_take_device_moved`), not here. numpy over the listed
+        patches only; no loop over blades.
         """
         self._noted += 1
         cache = sim.solver.cache(sim.state)
-        if cache.last_resident or sim.state is not self._noted_state:
+        if cache.last_resident:
+            self._device_moved = True
+        if sim.state is not self._noted_state:
             self._moved_at[:] = self._noted
             self._noted_state = sim.state
-        else:
-            grid = sim.model.pool.grid_index()[cache.touched]
-            grid = grid[grid >= 0]
-            if self.windowed:        # the window's patches among them
-                p = self.full_field.patches_per_cell
-                px = self.full_field.cells[0] * p
-                x0, x1, y0, y1 = (v * p for v in self.window)
-                gx, gy = grid % px, grid // px
-                keep = (gx >= x0) & (gx < x1) & (gy >= y0) & (gy < y1)
-                grid = (gy[keep] - y0) * (x1 - x0) + gx[keep] - x0
-            self._moved_at[grid] = self._noted
+        elif not cache.last_resident:
+            self._mark_moved(sim.model.pool.grid_index()[cache.touched])
+
+    def _mark_moved(self, grid: np.ndarray) -> None:
+        """Count the patches of flat grid indices `grid` (-1: none, ignored) as moved at the
+        current note count."""
+        grid = np.asarray(grid, np.int64)
+        grid = grid[grid >= 0]
+        if self.windowed:        # the window's patches among them
+            p = self.full_field.patches_per_cell
+            px = self.full_field.cells[0] * p
+            x0, x1, y0, y1 = (v * p for v in self.window)
+            gx, gy = grid % px, grid // px
+            keep = (gx >= x0) & (gx < x1) & (gy >= y0) & (gy < y1)
+            grid = (gy[keep] - y0) * (x1 - x0) + gx[keep] - x0
+        self._moved_at[grid] = self._noted
+
+    def _take_device_moved(self, sim: Any) -> None:
+        """After resident steps (`note_step`), count the patches they moved as moved: one
+        download and clear of the state cache's flags (`SolverCache.take_moved`), at marker
+        rate. The flags are per storage slot; they are named by grid patch through the
+        tile table of now and, when tiles were planted or released since the last capture
+        (`TilePool.version`), of then as well, and every patch whose storage changed counts
+        as moved (its blades are drawn from another slot, or from the procedural pool)."""
+        pool = sim.model.pool
+        version, before = self._storage
+        now = before if version == pool.version else pool.grid_index()
+        if self._device_moved:
+            self._device_moved = False
+            ids = sim.solver.cache(sim.state).take_moved()
+            parts = [now[ids[ids < len(now)]]]
+            if version != pool.version:
+                n = min(len(before), len(now))
+                changed = np.flatnonzero(before[:n] != now[:n])
+                parts += [before[ids[ids < len(before)]], before[changed], now[changed],
+                          now[n:]]
+            self._mark_moved(np.concatenate(parts))
+        self._storage = (pool.version, now)
 
     def forget_steps(self) -> None:
         """Count every patch as moved (after a reset or a state replacement)."""
@@ -634,6 +671,7 @@ class GrassMarkers:
         if snap.step != expected or state is not self._noted_state:
             self.forget_steps()
             self._noted_state = state
+            self._device_moved = True     # un-noted resident steps' flags: cleared
         self._synced = (snap.step, self._noted)
         return self._noted
 

@@ -43,7 +43,7 @@ class ResidentStep:
         model, cfg = self.model, self.config
         stats = StepStats(contact_blades=-1, active_blades=-1)
         cache = self.cache(state)
-        cache.stale_any = True          # `finish_patches` marks them
+        cache.stale_any = True          # `finish_patches` marks them (and `cache.moved`)
         cache.bounds_kept = False       # it moves blades without keeping the host step's boxes
         state.time += dt
         moving = [c for c in controls if self._culler.root_reaches_field(c)]
@@ -108,10 +108,11 @@ class ResidentStep:
         self.count_hits(state, domain, count, counts, nveh)
         self.propagate(state, domain, count, generations, gate=self._listed(nveh))
         self.deform(state, active, count, 0.0, gate=self._listed(nveh + 1))
+        cache = self.cache(state)
         wp.launch(finish_patches, dim=count, inputs=[self._moving, self._active,
                                                      state.unsettled_dev, self._patch_hit,
-                                                     self.cache(state).stale],
-                   device=model.device)
+                                                     cache.stale, cache.moved],
+                  device=model.device)
 
     def _listed(self, slot: int) -> tuple[wp.array, int]:
         """Gate for a launch over device list `slot`: its length on the device."""

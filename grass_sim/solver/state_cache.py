@@ -38,6 +38,10 @@ class SolverCache:
     """Per patch: 1 while the box holds the patch's blades as they are (`collide_patches`)."""
     stale: wp.array
     """Per patch: 1 while its flattened fraction waits for `SolverTrample.refresh`, int32."""
+    moved: wp.array
+    """Per patch: 1 once a resident step deformed it (its active list, `finish_patches`),
+    until the markers take the flags (`take_moved`), int32; the host step lists its patches
+    in `touched` instead. One array for the cache's lifetime: captured graphs write it."""
     contacts: BladeContacts
     """The state's contact buffers as the kernels take them, one instance for the state's
     lifetime (recorded launches replay it; a new one would be recorded anew)."""
@@ -61,6 +65,16 @@ class SolverCache:
     last_resident: bool = False
     """Whether the last step of this state was the resident one."""
 
+    def take_moved(self) -> np.ndarray:
+        """The patches (flat resident ids, int64) resident steps deformed since the last call,
+        and clear their flags: one download of the per-patch flags (call at marker rate, not
+        per step)."""
+        flags = self.moved.numpy()
+        ids = np.flatnonzero(flags)
+        if ids.size:
+            self.moved.zero_()
+        return ids
+
     def forget_blades(self) -> None:
         """Drop what depends on the blades' positions (kept boxes, reusable collisions)."""
         self.bounds_valid.zero_()
@@ -82,6 +96,7 @@ def cache_of(state: GrassState, model: GrassModel, solver: object) -> SolverCach
         bounds_hi=wp.zeros(count, dtype=wp.vec3, device=d),
         bounds_valid=wp.zeros(count, dtype=wp.int32, device=d),
         stale=cache.stale if inherit else wp.zeros(count, dtype=wp.int32, device=d),
+        moved=cache.moved if inherit else wp.zeros(count, dtype=wp.int32, device=d),
         contacts=contacts_of(state), slow=slow_of(state),
         stale_any=inherit and cache.stale_any)
     state.solver_cache = new
@@ -91,12 +106,12 @@ def cache_of(state: GrassState, model: GrassModel, solver: object) -> SolverCach
 def grow_cache(state: GrassState, model: GrassModel, old: SolverCache,
                old_patches: int) -> SolverCache:
     """A cache of `state` (whose arrays grew, `state.grow_state`) that keeps what `old` knew
-    of its first `old_patches` patches: kept boxes, stale flags, the last collisions and the
-    recovery clock; the new patches start with no box and nothing stale. Captured graphs are
-    not kept (they hold the old arrays)."""
+    of its first `old_patches` patches: kept boxes, stale and moved flags, the last collisions
+    and the recovery clock; the new patches start with no box and nothing stale or moved.
+    Captured graphs are not kept (they hold the old arrays)."""
     solver = old.solver()
     new = cache_of(state, model, solver)
-    for name in ('bounds_lo', 'bounds_hi', 'bounds_valid', 'stale'):
+    for name in ('bounds_lo', 'bounds_hi', 'bounds_valid', 'stale', 'moved'):
         if old_patches:
             wp.copy(getattr(new, name), getattr(old, name), count=old_patches)
     new.recovered_at = old.recovered_at
