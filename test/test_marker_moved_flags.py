@@ -133,3 +133,32 @@ def test_markers_rebuild_only_the_tiles_resident_steps_moved() -> None:
         [full] = builder.stream_specs(scene, HEADER, TileContents(), [TileStream(0.0)], k)
         assert as_dict(specs) == as_dict(full)
     assert partial >= 3          # updates that rebuilt some drawn blade tiles, not all
+
+
+def test_markers_after_resident_lod_steps_on_a_lazy_field_equal_a_full_rebuild() -> None:
+    """Levels change and tiles are planted on the way (the storage slots the flags name
+    change with them): the streamed tiles still equal a full rebuild at every update."""
+    dev = make(True, LOD, 'lazy')
+    dev.set_viewpoint(-6.0, 0.0, 0.0)
+    builder = markers.GrassMarkers(dev, 0.005)
+    assert not builder.windowed
+    contents, stream = TileContents(), TileStream(refresh_s=0.0)
+    rebuilt = spy_blade_tiles(contents)
+    versions, partial = set(), 0
+    for k in range(40):
+        if k == 25:
+            dev.set_viewpoint(1.0, 1.0, math.pi)
+        dev.step(pose(k) if k < 32 else {}, 0.02)
+        builder.note_step(dev)
+        if k % 4 != 3:
+            continue
+        versions.add(dev.model.pool.version)
+        scene = builder.capture(dev, LOD, (0.0, 0.0, 0.0), 100000)
+        rebuilt.clear()
+        [specs] = builder.stream_specs(scene, HEADER, contents, [stream], k)
+        [full] = builder.stream_specs(scene, HEADER, TileContents(), [TileStream(0.0)], k)
+        assert as_dict(specs) == as_dict(full)
+        drawn = scene.selection.patches[scene.selection.counts > 0]
+        partial += k > 3 and len(set(rebuilt)) < len(set(builder.patch_tile[drawn].tolist()))
+    assert len(versions) > 1          # tiles were planted between updates
+    assert partial >= 3
