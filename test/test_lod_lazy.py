@@ -5,8 +5,8 @@ level needs become resident before a step plans its levels.
 The independent expectation is the same field resident whole ('all', whose billboards are
 indexed by grid patch): patch by patch the lazy run must give what it gives (flattened
 fractions, blade level, billboard slopes and tufts), while only the tiles the vehicle and the
-viewpoint reached are resident. The default field (2 km x 2 km) then builds with nothing
-resident and stays small after a drive.
+viewpoint reached are resident. A 2 km x 2 km field then builds with nothing resident and
+stays small after a drive.
 """
 
 from __future__ import annotations
@@ -78,7 +78,7 @@ def test_lod_on_a_lazy_field_gives_the_wholly_resident_results_patch_by_patch(re
 
 
 def test_resolve_residency_takes_lazy_for_a_big_field_with_levels_of_detail():
-    assert resolve_residency('auto', FieldConfig(), LodConfig()) == 'lazy'
+    assert resolve_residency('auto', FieldConfig(size=(2000.0, 2000.0)), LodConfig()) == 'lazy'
     assert resolve_residency('auto', FieldConfig(size=(32.0, 32.0)), LodConfig()) == 'all'
     assert resolve_residency('lazy', FIELD, LodConfig()) == 'lazy'
 
@@ -95,13 +95,13 @@ def tiles_meeting(grid: TileGrid, boxes: list[tuple[float, float, float, float]]
     return out
 
 
-def test_a_short_drive_on_the_default_field_keeps_few_tiles_resident():
-    """On the default 2 km field (levels of detail on, the viewpoint following the tank) a
+def test_a_short_drive_on_a_2_km_field_keeps_few_tiles_resident():
+    """On a 2 km field (levels of detail on, the viewpoint following the tank) a
     2 m drive leaves resident at most the tiles within reach of the tank's path (its half
     diagonal 3.9 m, the longest blade, the propagation margin and vehicle_radius, all within
     8 m) and within billboard_far of the viewpoints; the levels cover the drawn window."""
     lod = LodConfig()
-    sim = Simulation(device='cpu', threads=1, lod=lod)
+    sim = Simulation(FieldConfig(size=(2000.0, 2000.0)), device='cpu', threads=1, lod=lod)
     path = [(-1.0 + 0.1 * k, 0.5) for k in range(21)]
     for x, y in path:
         sim.set_viewpoint(x, y, 0.0)
@@ -125,15 +125,15 @@ def test_a_short_drive_on_the_default_field_keeps_few_tiles_resident():
     assert sim.trampling_map().trampled_area() > 1.0
 
 
-def test_markers_of_the_default_field_draw_the_simulated_levels_near_the_viewpoint():
-    """The node's drawing on the default field (levels of detail on, lazily resident): the
+def test_markers_of_a_2_km_field_draw_the_simulated_levels_near_the_viewpoint():
+    """The node's drawing on a 2 km field (levels of detail on, lazily resident): the
     markers come from a window around the simulation's viewpoint, every blade line lies within
     billboard_far (where eq. 3 still draws blades) of it, widened by a patch's half diagonal
     and the longest blade, and the window's billboards take the simulation's slopes (the
     tank's tracks 12 m off, where the blades fade into billboards) where its levels cover
     the window."""
     lod = LodConfig()
-    sim = Simulation(device='cpu', threads=1, lod=lod)
+    sim = Simulation(FieldConfig(size=(2000.0, 2000.0)), device='cpu', threads=1, lod=lod)
     view = (-12.0, 0.0)
     sim.set_viewpoint(*view, 0.0)
     for k in range(5):

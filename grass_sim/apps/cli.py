@@ -142,7 +142,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     bag = find_demo_bag()
     out_dir = Path(args.out_dir)
     print(f'grass-sim demo: replaying {bag} (60 s: a tank drives a figure-eight, then a rover '
-          'crosses) on the default 2 km x 2 km field, centred on the path ...', flush=True)
+          'crosses) on the default field, centred on the path ...', flush=True)
     summary = replay_bag(bag, out=out_dir / 'demo_session.mcap',
                          png=out_dir / 'demo_map.png', device=args.device,
                          progress=not args.json)

@@ -46,8 +46,8 @@ def save_map_png(grid: TramplingMap, path: str | Path, *,
         title: Figure title.
         points: Optional point sets, label -> (K, 2) map-frame xy [m], drawn as small dots.
         crop: (x0, y0, x1, y1) map-frame axis limits [m]; None fits everything drawn, but
-            for a field more than `OUTLINE_RATIO` times the map's extent along an axis (the
-            default 2 km field, of which the global map covers the trampled tiles), which
+            for a field more than `OUTLINE_RATIO` times the map's extent along an axis (a
+            2 km field, of which the global map covers the trampled tiles), which
             is cropped to the map (`picture_crop`).
     """
     import matplotlib

@@ -19,8 +19,8 @@ from grass_sim.core.control import VehiclePose
 from grass_sim.errors import ParameterError
 
 CROSS_MAX = 32.0
-"""Widest field [m] `drive_across` crosses from edge to edge; on a wider one (the default
-2 km field) the tank drives this far through the centre."""
+"""Widest field [m] `drive_across` crosses from edge to edge; on a wider one (a site-sized
+field) the tank drives this far through the centre."""
 
 
 def progress(total: int, desc: str, enabled: bool = True):
@@ -37,7 +37,7 @@ def drive_across(*, out_dir: Path, device: str = 'cpu', speed: float = 5.0,
                  progress_bar: bool = True) -> dict:
     """The built-in tank crosses the field along +x through its centre at `speed` [m/s]:
     from 5 m before its edge to 5 m past the other one, or, on a field wider than
-    `CROSS_MAX` (the default 2 km one), `CROSS_MAX` through its centre.
+    `CROSS_MAX` (a 2 km one), `CROSS_MAX` through its centre.
 
     Writes `out_dir/drive_map.png` (the global map: the trampled tiles) and returns a summary
     dict (blades of the field, steps, ms/step, trampled area [m^2], resident tiles, the PNG's

@@ -11,8 +11,8 @@ from grass_sim.core.control import VehiclePose
 
 SCENE_FIELD = FieldConfig(size=(32.0, 32.0))
 """The scene the `default` and `dense` rows measure: a 32 m x 32 m field of 1,048,576 blades
-(the default field's size until it became 2 km x 2 km; named here so that the rows keep
-measuring the same scene)."""
+(the default field; named here so that the rows keep measuring the same scene whatever
+the default)."""
 
 
 def drive_straight(sim, *, speed: float = 5.0, dt: float = 0.02, steps: int,

@@ -203,10 +203,42 @@ class TilePool:
         px, py = self.layout.patches
         if 0 <= x0 <= x1 <= px and 0 <= y0 <= y1 <= py and px * py <= GRID_TABLE_MAX:
             return self._grid_table()[y0:y1, x0:x1].copy()
+        box = self._resident_box()
+        if box is not None:
+            # A slice of the table of the resident tiles' bounding box: a level-of-detail
+            # window over a big field is tens of thousands of patches, and `lookup` over it
+            # took about 1 ms, several times a step.
+            bx0, by0, table = box
+            out = np.full((max(0, y1 - y0), max(0, x1 - x0)), -1, dtype=np.int32)
+            cx0, cx1 = max(x0, bx0), min(x1, bx0 + table.shape[1])
+            cy0, cy1 = max(y0, by0), min(y1, by0 + table.shape[0])
+            if cx0 < cx1 and cy0 < cy1:
+                out[cy0 - y0:cy1 - y0, cx0 - x0:cx1 - x0] = \
+                    table[cy0 - by0:cy1 - by0, cx0 - bx0:cx1 - bx0]
+            return out
         gx = np.arange(x0, x1)[None, :]
         gy = np.arange(y0, y1)[:, None]
         return self.lookup(np.broadcast_to(gx, (y1 - y0, x1 - x0)),
                            np.broadcast_to(gy, (y1 - y0, x1 - x0)))
+
+    def _resident_box(self) -> tuple[int, int, np.ndarray] | None:
+        """(x0, y0, table): `lookup` of the grid patches of the resident tiles' bounding box
+        from grid patch (x0, y0), kept while the resident tiles stay the same (`version`);
+        None when no tile is resident or the box holds more than GRID_TABLE_MAX patches."""
+        cached = getattr(self, '_box_of', None)
+        if cached is None or cached[0] != self.version:
+            tiles = np.flatnonzero(self.tile_base >= 0)
+            box = None
+            if tiles.size:
+                k, (px, py) = self.ppt, self.layout.patches
+                tx, ty = tiles % self.tiles_x, tiles // self.tiles_x
+                x0, y0 = int(tx.min()) * k, int(ty.min()) * k
+                x1, y1 = min(px, (int(tx.max()) + 1) * k), min(py, (int(ty.max()) + 1) * k)
+                if (x1 - x0) * (y1 - y0) <= GRID_TABLE_MAX:
+                    gy, gx = np.mgrid[y0:y1, x0:x1]
+                    box = (x0, y0, self.lookup(gx, gy))
+            cached = self._box_of = (self.version, box)
+        return cached[1]
 
     def _grid_table(self) -> np.ndarray:
         """(patches_y, patches_x) int32: `lookup` of the whole grid, kept while the resident
