@@ -258,9 +258,10 @@ def compute_levels(field: FieldConfig, config: LodConfig, x: float, y: float,
     x0, x1, y0, y1 = window = _cell_window(field, cells)
     ox, oy = field.origin
     ps = field.patch_size
-    gx, gy = np.meshgrid(ox + (np.arange(x0 * p, x1 * p) + 0.5) * ps,
-                         oy + (np.arange(y0 * p, y1 * p) + 0.5) * ps)
-    d = np.hypot(gx - x, gy - y)
+    # Patch centres' offsets from the viewpoint by broadcasting a row and a column (the same
+    # values as a meshgrid's, without its two full arrays).
+    d = np.hypot(ox + (np.arange(x0 * p, x1 * p) + 0.5) * ps - x,
+                 (oy + (np.arange(y0 * p, y1 * p) + 0.5) * ps - y)[:, None])
     cells = cell_visibility(field, x, y, yaw, config.fov, window)
     seen = np.repeat(np.repeat(cells, p, axis=0), p, axis=1)
     d1, d2, d1p, d2p = (config.blade_far, config.billboard_far, config.ground_near,
