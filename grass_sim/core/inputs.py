@@ -230,7 +230,7 @@ POSE_TIMEOUT_S = 0.5
 it is: the node and the replay both."""
 
 
-def _unit(q: Sequence[float]) -> tuple[float, float, float, float]:
+def unit_quaternion(q: Sequence[float]) -> tuple[float, float, float, float]:
     """q / |q| (|q| summed x, y, z, w in that order, as NumPy's norm of 4 values does)."""
     x, y, z, w = (float(c) for c in q)
     n = math.sqrt(x * x + y * y + z * z + w * w)
@@ -264,7 +264,7 @@ def pose_from_fields(position: Sequence[float], orientation: Sequence[float],
     pose = VehiclePose(tuple(position), tuple(orientation), None)
     usable = pose.problem() is None
     if usable:                       # normalised once, here: the core takes it as it is
-        pose = replace(pose, orientation=_unit(pose.orientation))
+        pose = replace(pose, orientation=unit_quaternion(pose.orientation))
 
     def to_header(body: Sequence[float] | None) -> tuple[float, float, float] | None:
         if body is None:
@@ -333,7 +333,7 @@ class VelocityEstimate:
         """Take this step's position [m] and orientation (quaternion x y z w, vehicle -> map)
         after dt [s]; return (velocity [m/s], angular velocity [rad/s], teleported)."""
         self.elapsed += dt
-        orientation = _unit(orientation)
+        orientation = unit_quaternion(orientation)
         if self.position is None:
             self.position = position
             self.orientation = orientation

@@ -26,7 +26,12 @@ import warp as wp
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.core.control import VehicleControl, VehiclePose
 from grass_sim.core.field import bytes_per_blade
-from grass_sim.core.inputs import InputLimits, relative_rotation_rate, VelocityEstimate
+from grass_sim.core.inputs import (
+    InputLimits,
+    relative_rotation_rate,
+    unit_quaternion,
+    VelocityEstimate,
+)
 from grass_sim.core.lod import LodConfig, PatchLevels
 from grass_sim.core.lod_stage import LodStage
 from grass_sim.core.model import build_model, check_field_fits, GrassModel
@@ -127,14 +132,9 @@ def continues(last: VehiclePose, pose: VehiclePose, dt: float, limits: InputLimi
     if pose.reseed:
         return False
     d = math.dist(tuple(map(float, last.position)), tuple(map(float, pose.position)))
-    w = relative_rotation_rate(_unit_quat(last.orientation), _unit_quat(pose.orientation), dt)
+    w = relative_rotation_rate(unit_quaternion(last.orientation),
+                               unit_quaternion(pose.orientation), dt)
     return d / dt <= limits.max_speed and math.hypot(*w) <= limits.max_yaw_rate
-
-
-def _unit_quat(q: Sequence[float]) -> tuple[float, float, float, float]:
-    x, y, z, w = (float(c) for c in q)
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    return x / n, y / n, z / n, w / n
 
 
 def _lerp(a: Sequence[float] | None, b: Sequence[float] | None, s: float
@@ -148,25 +148,24 @@ def _lerp(a: Sequence[float] | None, b: Sequence[float] | None, s: float
 def slerp(q0: Sequence[float], q1: Sequence[float], s: float
           ) -> tuple[float, float, float, float]:
     """Unit quaternion (x y z w) the share s in [0, 1] of the shorter rotation from q0 to q1."""
-    a, b = _unit_quat(q0), _unit_quat(q1)
+    a, b = unit_quaternion(q0), unit_quaternion(q1)
     dot = sum(p * q for p, q in zip(a, b))
     if dot < 0.0:                   # q and -q are the same rotation: take the shorter way
         b, dot = tuple(-c for c in b), -dot
     if dot > 0.9995:                # nearly equal: linear, normalised
-        return _unit_quat(tuple(p + s * (q - p) for p, q in zip(a, b)))
+        return unit_quaternion(tuple(p + s * (q - p) for p, q in zip(a, b)))
     theta = math.acos(dot)
     ka = math.sin((1.0 - s) * theta) / math.sin(theta)
     kb = math.sin(s * theta) / math.sin(theta)
-    return _unit_quat(tuple(ka * p + kb * q for p, q in zip(a, b)))
+    return unit_quaternion(tuple(ka * p + kb * q for p, q in zip(a, b)))
 
 
 def interpolate_pose(last: VehiclePose, pose: VehiclePose, s: float) -> VehiclePose:
     """The pose the share s in [0, 1] of the way from `last` to `pose` (map frame): position
     linearly, orientation by `slerp`, the velocities `pose` gives linearly from `last`'s
     (or `pose`'s own where `last` gives none; one `pose` leaves to be derived stays so)."""
-    position = tuple(float(p) + s * (float(q) - float(p))
-                     for p, q in zip(last.position, pose.position))
-    return VehiclePose(position, slerp(last.orientation, pose.orientation, s),
+    return VehiclePose(_lerp(last.position, pose.position, s),
+                       slerp(last.orientation, pose.orientation, s),
                        _lerp(last.velocity, pose.velocity, s),
                        angular_velocity=_lerp(last.angular_velocity, pose.angular_velocity, s))
 
