@@ -49,6 +49,7 @@ class ResidentStep:
         moving = [c for c in controls if self._culler.root_reaches_field(c)]
         stats.generations = self.generations(self.contact_speeds(moving))
         self.write_controls(moving, dt, kernel_time(state))
+        self._before_launches(state)
         if not model.device.startswith('cuda'):
             self._resident_launches(state, stats.generations, level)
         else:
@@ -113,6 +114,22 @@ class ResidentStep:
                                                      state.unsettled_dev, self._patch_hit,
                                                      cache.stale, cache.moved],
                   device=model.device)
+
+    def _before_launches(self, state: GrassState) -> None:
+        """Make now what the launches would otherwise make on first use: each vehicle's tree
+        arrays at this precision (`_tree_entry`), the state's cache, the recovery parameters.
+
+        Inside a CUDA graph capture nothing may be allocated or copied up from host memory: a
+        capture records a host-to-device copy as a node that reads the host buffer again at
+        every replay, and that buffer (a temporary NumPy array) is gone by then. The first
+        resident step on CUDA made the terminal flags of the tree descent that way, so every
+        later replay descended with garbage flags and over-flattened the grass (measured on an
+        H100: 2-3x the CPU's flattened fraction, 2026-12-21).
+        """
+        for index in range(len(self.model.vehicles)):
+            self._tree_entry(index)
+        self.cache(state)
+        self.recovery_params()
 
     def _listed(self, slot: int) -> tuple[wp.array, int]:
         """Gate for a launch over device list `slot`: its length on the device."""
