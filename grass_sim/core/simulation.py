@@ -400,7 +400,10 @@ class Simulation:
         the step the state guard restores any non-finite blade of the patches it touched
         (`report.repaired_patches`, logged). With
         wait=False the step returns once its work is queued on a GPU (reading any output
-        waits for it); `step_ms` is then the host's share only. On CPU the work is done either way.
+        waits for it); `step_ms` is then the host's share only, and the guard's check of the
+        step is read by the next step or before anything reads the state or an output
+        (`snapshot`, `state`, `wait`), which report and log what it restored. On CPU the work
+        is done either way.
 
         A dt longer than `max_step` (off by default; `MAX_STEP`, 0.02 s, for results
         independent of dt) is split into the fewest equal substeps of at most that (at most
@@ -438,10 +441,7 @@ class Simulation:
                 and self._steps % self.release_every == 0:
             self.release_settled(self._last_controls)
         self._advance()
-        if repaired:
-            self.repaired_patches += repaired
-            log.warning('state guard: %d patch(es) with non-finite blades restored after the '
-                        'step at t = %.3f s', repaired, self._state.time)
+        self._note_repaired(repaired)
         return StepReport((time.perf_counter() - t0) * 1e3, active, contact, skipped,
                           teleported, repaired)
 
@@ -528,7 +528,7 @@ class Simulation:
                 controls, self.model, self._state, clearance) if on_device else \
                 None if plan is None else self.lod.to_resident(plan.blade_level)
             stats: StepStats = self.solver.step(self._state, controls, float(dt))
-            repaired = self.solver.repair(self._state).size
+            repaired = self.solver.repair(self._state, defer=not wait).size
             if on_device:
                 self.solver.refresh(self._state)
                 self.lod.finish_resident(self.model, self._state, controls,
@@ -661,14 +661,29 @@ class Simulation:
         return self.model.blade_count * bytes_per_blade(self.model.segments)
 
     def wait(self) -> None:
-        """Block until every queued step has finished (see `step(..., wait=False)`)."""
+        """Block until every queued step has finished (see `step(..., wait=False)`), and
+        restore what the state guard of the last such step found (it was not waited for)."""
         wp.synchronize_device(self.device)
+        self._flush_guard()
+
+    def _flush_guard(self) -> None:
+        """Finish the state guard a step with wait=False left to run on (`flush_guard`):
+        outputs and readers of the state never see a non-finite blade it would restore."""
+        with wp.ScopedDevice(self.device):
+            self._note_repaired(self.solver.flush_guard(self._state).size)
+
+    def _note_repaired(self, repaired: int) -> None:
+        if repaired:
+            self.repaired_patches += repaired
+            log.warning('state guard: %d patch(es) with non-finite blades restored after the '
+                        'step at t = %.3f s', repaired, self._state.time)
 
     @property
     def state(self) -> GrassState:
         """The grass state (time-varying arrays), as it is: reading it launches nothing, so its
         per-patch flattened fractions (`patch_flat`) are those of the last `snapshot()`; outputs
         read the snapshot."""
+        self._flush_guard()
         return self._state
 
     @state.setter
@@ -818,6 +833,7 @@ class Simulation:
         """
         if self._snapshot is not None:
             return self._snapshot
+        self._flush_guard()
         with wp.ScopedDevice(self.device):
             self.solver.refresh(self._state)      # the fractions of the patches that moved
             flat = self._state.patch_flat.numpy().copy()

@@ -34,17 +34,19 @@ def find_nonfinite(patches: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.i
                    slot: int, blades_per_patch: int, segments: int,
                    nodes: wp.array2d(dtype=wp.vec3), lodge: wp.array(dtype=wp.vec3),
                    bad: wp.array(dtype=wp.int32), bad_count: wp.array(dtype=wp.int32)):
-    """One thread per listed patch (the first count[slot] of `patches`): bad[p] = 1 and
-    bad_count[0] += 1 when a blade of patch p has a non-finite vertex or lodging direction."""
+    """One thread per blade of the listed patches (the first count[slot] of `patches`): a
+    blade with a non-finite vertex or lodging direction sets bad[p] = 1 for its patch p and
+    adds 1 to bad_count[0] (so bad_count counts bad blades; only its being 0 matters).
+    A thread per blade, not per patch: a patch's thread walking its 64 blades is a chain of
+    global loads, and on an H100 it took about 0.3 ms a step (2026-12-21)."""
     i = wp.tid()
-    if i >= count[slot]:
+    listed = i // blades_per_patch
+    if listed >= count[slot]:
         return
-    p = patches[i]
-    for j in range(blades_per_patch):
-        if not blade_finite(nodes, lodge, segments, p * blades_per_patch + j):
-            bad[p] = 1
-            wp.atomic_add(bad_count, 0, 1)
-            return
+    p = patches[listed]
+    if not blade_finite(nodes, lodge, segments, p * blades_per_patch + i % blades_per_patch):
+        bad[p] = 1
+        wp.atomic_add(bad_count, 0, 1)
 
 
 @wp.kernel

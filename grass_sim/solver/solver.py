@@ -142,10 +142,12 @@ class SolverTrample(HostStep, ResidentStep):
         self.press_out = True
         """Press blades out of the vehicle meshes after the bending (`kernels.penetration`);
         False only to compare against a step without it (tests)."""
-        # The state guard (`repair`): per-patch flags and a count of the patches found with
-        # non-finite blades.
+        # The state guard (`repair`): per-patch flags and a count of the non-finite blades
+        # found.
         self._touched_count = wp.zeros(1, dtype=wp.int32, device=d)
         self._bad_count = wp.zeros(1, dtype=wp.int32, device=d)
+        # The deferred state guard's count on the host (`repair(defer=True)`).
+        self._bad_host = wp.zeros(1, dtype=wp.int32, device='cpu', pinned=not self._cpu)
         # The slow model (`kernels.recovery`): per vehicle (mass, tracked, floor area) and this
         # step's count of directly hit blades (the contact area), the ground area per blade.
         self._vehicle_load = wp.array(
@@ -288,47 +290,92 @@ class SolverTrample(HostStep, ResidentStep):
         return bool(self.resident and self.cull)
 
 
-    def repair(self, state: GrassState) -> np.ndarray:
+    def repair(self, state: GrassState, defer: bool = False) -> np.ndarray:
         """The state guard: restore non-finite blades in the patches the last step deformed.
 
         Checks only those patches (the host step's active patches, or the resident step's
-        device-built active list): on CPU by NumPy in place (`_nonfinite_host`), on a GPU one
-        Warp thread per patch (`kernels.guard.find_nonfinite`). A blade with a non-finite
+        device-built active list): on CPU by NumPy in place (`_nonfinite_host`), else one
+        Warp thread per blade (`kernels.guard.find_nonfinite`). A blade with a non-finite
         vertex or lodging direction goes back onto its lodged rest pose (a straight blade along
         `lodge`) when that is a finite direction, else upright at rest, with its contacts
         cleared (`kernels.guard`); its patch is marked unsettled and its flattened fraction
         stale. Call right after `step`, on the same state.
 
+        Args:
+            defer: Do not wait for the check (steps not waited for, `Simulation.step(...,
+                wait=False)`): its count goes to the host in the background and is read by the
+                next call or by `flush_guard`, which restore what it found then. Reading the
+                count at once waits for the whole step to finish: on an H100 that tripled the
+                time of a step the host does not wait for (0.55 against 0.17 ms). Used where
+                the check runs as a kernel (CUDA, or the resident step on CPU).
+
         Returns:
-            The flat indices of the patches repaired (usually none).
+            The flat indices of the patches repaired (usually none); with `defer`, those an
+            earlier deferred check found.
         """
         model, bpp = self.model, self.model.layout.blades_per_patch
         cache = self.cache(state)
+        earlier = self._pending_bad(cache)      # an earlier deferred check found some
+        capacity = 0
         if cache.last_resident:
             slot = len(model.vehicles) + 1
             patches, capacity = self._lists_dev[slot], model.patch_count
             count, slot_index = self._counts, slot
         else:
             ids = cache.touched
-            if ids.size == 0:
-                return ids
-            if self._cpu:
-                bad = self._nonfinite_host(state, ids)
-                if bad.size == 0:
-                    return bad
-            else:
+            if self._cpu:               # nothing to defer: the check is NumPy on the host
+                bad = self._nonfinite_host(state, ids) if ids.size else ids
+                return self._restore(state, bad) if bad.size else bad
+            if ids.size:
                 patches, capacity = self._sched.upload(ids, 'guard'), ids.size
                 self._touched_count.fill_(int(ids.size))
                 count, slot_index = self._touched_count, 0
-        if not (self._cpu and not cache.last_resident):
+        if capacity:
             self._bad_count.zero_()
-            wp.launch(find_nonfinite, dim=capacity, inputs=[
+            wp.launch(find_nonfinite, dim=capacity * bpp, inputs=[
                 patches, count, slot_index, bpp, model.segments, state.nodes, state.lodge,
                 self._bad, self._bad_count], device=model.device)
-            if int(self._bad_count.numpy()[0]) == 0:
+            if defer and not earlier:
+                wp.copy(self._bad_host, self._bad_count)
+                cache.guard_pending = wp.record_event() if not self._cpu else True
                 return np.zeros(0, dtype=np.int64)
-            bad = np.flatnonzero(self._bad.numpy())
+        if not earlier and (not capacity or int(self._bad_count.numpy()[0]) == 0):
+            return np.zeros(0, dtype=np.int64)
+        return self._restore(state, self._take_bad())
+
+    def flush_guard(self, state: GrassState) -> np.ndarray:
+        """Read the count a deferred state guard check left (`repair` with `defer`), waiting for
+        its step, and restore what it found: the flat indices of the patches repaired."""
+        cache = state.solver_cache
+        if cache is None or cache.owner() is not state or cache.guard_pending is None \
+                or not self._pending_bad(cache):
+            return np.zeros(0, dtype=np.int64)
+        return self._restore(state, self._take_bad())
+
+    def _pending_bad(self, cache: SolverCache) -> bool:
+        """Whether the deferred check waiting on `cache` (if any) found a bad blade; it is
+        read (waiting for its copy) and no longer waits."""
+        event = cache.guard_pending
+        if event is None:
+            return False
+        cache.guard_pending = None
+        if event is not True:
+            wp.synchronize_event(event)
+        return int(self._bad_host.numpy()[0]) > 0
+
+    def _take_bad(self) -> np.ndarray:
+        """The patches the kernel checks flagged since the last call (flags cleared)."""
+        bad = np.flatnonzero(self._bad.numpy())
+        if bad.size:
             self._bad.zero_()
+        return bad
+
+    def _restore(self, state: GrassState, bad: np.ndarray) -> np.ndarray:
+        """Restore the non-finite blades of patches `bad` (flat ids; see `repair`)."""
+        if bad.size == 0:
+            return bad.astype(np.int64)
+        model, bpp = self.model, self.model.layout.blades_per_patch
+        cache = self.cache(state)
         listed = self._sched.upload(bad, 'repair')
         wp.launch(restore_blades, dim=bad.size * bpp, inputs=[
             listed, bpp, model.segments, model.root, model.length, model.rest_dir,
@@ -340,7 +387,6 @@ class SolverTrample(HostStep, ResidentStep):
         cache.forget_blades()
         self._mark_stale(state, bad)
         return bad
-
 
     def refresh(self, state: GrassState | None) -> None:
         """Bring `state.patch_flat` up to date: the steps leave the flattened fractions of the

@@ -64,6 +64,10 @@ class SolverCache:
     """The patches the last host step deformed (flat ids), for the state guard."""
     last_resident: bool = False
     """Whether the last step of this state was the resident one."""
+    guard_pending: object | None = None
+    """CUDA, steps not waited for: the event after the state guard's count of the last step
+    was queued for copying to the host (`SolverTrample.repair` with `defer`), None when no
+    count waits to be read."""
 
     def take_moved(self) -> np.ndarray:
         """The patches (flat resident ids, int64) resident steps deformed since the last call,
