@@ -53,7 +53,7 @@ def finite_now(sim: Simulation) -> bool:
 
 def test_the_next_step_restores_what_a_deferred_check_found(caplog):
     sim = make()
-    drive(sim, 0, 20, wait=False)
+    drive(sim, 0, 20, wait=True)            # no check left pending
     inject_nan(sim)
     first = sim.step(pose(20), 0.02, wait=False)
     assert first.repaired_patches == 0 and not finite_now(sim)     # found, not yet read
@@ -65,10 +65,23 @@ def test_the_next_step_restores_what_a_deferred_check_found(caplog):
     assert sim.step(pose(22), 0.02, wait=False).repaired_patches == 0
 
 
+def test_steps_not_waited_for_restore_within_two_steps():
+    """Steps queued back to back: the find is read by the step after the one that made it,
+    or already by that step's own call when its check ran first (the count is kept until
+    restored, so a read never misses it)."""
+    sim = make()
+    drive(sim, 0, 20, wait=False)
+    inject_nan(sim)
+    reports = [sim.step(pose(20 + k), 0.02, wait=False) for k in range(2)]
+    assert sum(r.repaired_patches for r in reports) >= 1
+    assert finite_now(sim)
+    assert sim.step(pose(22), 0.02, wait=False).repaired_patches == 0
+
+
 @pytest.mark.parametrize('reader', ['snapshot', 'state', 'wait'])
 def test_reading_the_state_or_an_output_restores_first(reader):
     sim = make()
-    drive(sim, 0, 20, wait=False)
+    drive(sim, 0, 20, wait=True)
     inject_nan(sim)
     sim.step(pose(20), 0.02, wait=False)
     assert not finite_now(sim)

@@ -2,7 +2,8 @@
 replayed after (`ResidentStep.step_resident`). A capture records a host-to-device copy as a node
 that reads its host buffer again at every replay, and an allocation as a node of the graph: so
 the launches (`_resident_launches`) must make no array and copy nothing up from the host, from
-the very first step, whatever the configuration. The first GPU run broke this (the descent's
+the very first step, whatever the configuration (the one copy they make is the state guard's
+count down to pinned host memory). The first GPU run broke this (the descent's
 terminal flags were made on first use, inside the capture: every replay read a freed NumPy
 buffer and the grass over-flattened 2-3x); the CPU runs the same launches without a capture, so
 this is checked here by counting Warp's array constructors and copies while they run.
@@ -52,10 +53,12 @@ def made_during_launches(monkeypatch, sim: Simulation, steps: int) -> list[str]:
             made.append('new array')
         return real_new(self, *args, **kwargs)
 
-    def copy(*args, **kwargs):
-        if inside[0]:
+    def copy(dest, src, *args, **kwargs):
+        # The one copy allowed: the state guard's count down to its pinned host buffer (a
+        # graph may copy into pinned memory; it reads no host buffer).
+        if inside[0] and dest is not sim.solver._bad_host:
             made.append('copy')
-        return real_copy(*args, **kwargs)
+        return real_copy(dest, src, *args, **kwargs)
 
     monkeypatch.setattr(resident_step.ResidentStep, '_resident_launches', launches)
     monkeypatch.setattr(wp.array, '_init_from_data', from_data)

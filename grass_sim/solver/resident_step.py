@@ -114,6 +114,9 @@ class ResidentStep:
                                                      state.unsettled_dev, self._patch_hit,
                                                      cache.stale, cache.moved],
                   device=model.device)
+        # The state guard's check of the active patches, its count sent to the host buffer:
+        # inside the graph, so a step costs no launch or read for it (`repair`).
+        self.check_blades(state, active, count, counts, nveh + 1)
 
     def _before_launches(self, state: GrassState) -> None:
         """Make now what the launches would otherwise make on first use: each vehicle's tree

@@ -295,7 +295,8 @@ class SolverTrample(HostStep, ResidentStep):
 
         Checks only those patches (the host step's active patches, or the resident step's
         device-built active list): on CPU by NumPy in place (`_nonfinite_host`), else one
-        Warp thread per blade (`kernels.guard.find_nonfinite`). A blade with a non-finite
+        Warp thread per blade (`check_blades`; the resident step runs it as its last launch,
+        inside its graph on CUDA, and this reads its count). A blade with a non-finite
         vertex or lodging direction goes back onto its lodged rest pose (a straight blade along
         `lodge`) when that is a finite direction, else upright at rest, with its contacts
         cleared (`kernels.guard`); its patch is marked unsettled and its flattened fraction
@@ -313,35 +314,41 @@ class SolverTrample(HostStep, ResidentStep):
             The flat indices of the patches repaired (usually none); with `defer`, those an
             earlier deferred check found.
         """
-        model, bpp = self.model, self.model.layout.blades_per_patch
         cache = self.cache(state)
-        earlier = self._pending_bad(cache)      # an earlier deferred check found some
-        capacity = 0
-        if cache.last_resident:
-            slot = len(model.vehicles) + 1
-            patches, capacity = self._lists_dev[slot], model.patch_count
-            count, slot_index = self._counts, slot
-        else:
+        if not cache.last_resident:     # the resident step ran the check itself (`check_blades`)
             ids = cache.touched
             if self._cpu:               # nothing to defer: the check is NumPy on the host
                 bad = self._nonfinite_host(state, ids) if ids.size else ids
                 return self._restore(state, bad) if bad.size else bad
             if ids.size:
-                patches, capacity = self._sched.upload(ids, 'guard'), ids.size
                 self._touched_count.fill_(int(ids.size))
-                count, slot_index = self._touched_count, 0
-        if capacity:
-            self._bad_count.zero_()
-            wp.launch(find_nonfinite, dim=capacity * bpp, inputs=[
-                patches, count, slot_index, bpp, model.segments, state.nodes, state.lodge,
-                self._bad, self._bad_count], device=model.device)
-            if defer and not earlier:
-                wp.copy(self._bad_host, self._bad_count)
-                cache.guard_pending = wp.record_event() if not self._cpu else True
+                self.check_blades(state, self._sched.upload(ids, 'guard'), ids.size,
+                                  self._touched_count, 0)
+        if defer:
+            found = self._pending_bad(cache)
+            cache.guard_pending = True if self._cpu else wp.record_event()
+            if not found:
                 return np.zeros(0, dtype=np.int64)
-        if not earlier and (not capacity or int(self._bad_count.numpy()[0]) == 0):
-            return np.zeros(0, dtype=np.int64)
+        else:
+            cache.guard_pending = None
+            if not self._cpu:
+                wp.synchronize_stream()
+            if int(self._bad_host.numpy()[0]) == 0:
+                return np.zeros(0, dtype=np.int64)
         return self._restore(state, self._take_bad())
+
+    def check_blades(self, state: GrassState, patches: wp.array, capacity: int,
+                     count: wp.array, slot: int) -> None:
+        """The state guard's check (`kernels.guard.find_nonfinite`) of the first count[slot]
+        listed patches, its count copied to the host buffer `_bad_host`: launches only, no
+        host read (the resident step runs it inside its graph). The count is not cleared
+        between checks, only once their finds are restored (`_take_bad`), so a read of the host
+        buffer that a later check has already overwritten still sees an earlier find."""
+        bpp = self.model.layout.blades_per_patch
+        wp.launch(find_nonfinite, dim=capacity * bpp, inputs=[
+            patches, count, slot, bpp, self.model.segments, state.nodes, state.lodge,
+            self._bad, self._bad_count], device=self.model.device)
+        wp.copy(self._bad_host, self._bad_count)
 
     def flush_guard(self, state: GrassState) -> np.ndarray:
         """Read the count a deferred state guard check left (`repair` with `defer`), waiting for
@@ -364,10 +371,12 @@ class SolverTrample(HostStep, ResidentStep):
         return int(self._bad_host.numpy()[0]) > 0
 
     def _take_bad(self) -> np.ndarray:
-        """The patches the kernel checks flagged since the last call (flags cleared)."""
+        """The patches the kernel checks flagged since the last call (flags and counts
+        cleared; reading the flags waits for the device)."""
         bad = np.flatnonzero(self._bad.numpy())
-        if bad.size:
-            self._bad.zero_()
+        self._bad.zero_()
+        self._bad_count.zero_()
+        self._bad_host.numpy()[0] = 0
         return bad
 
     def _restore(self, state: GrassState, bad: np.ndarray) -> np.ndarray:
