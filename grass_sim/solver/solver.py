@@ -226,10 +226,6 @@ class SolverTrample(HostStep, ResidentStep):
         """`Scheduler.launch` (strided over a device list's capacity, with a `_listed` gate)."""
         self._sched.launch(kernel, patches, count, inputs, strided=isinstance(gate, tuple))
 
-
-
-
-
     # -- culling -----------------------------------------------------------------------------
 
     def contact_mask(self, control: VehicleControl) -> tuple[np.ndarray, int]:
@@ -241,8 +237,6 @@ class SolverTrample(HostStep, ResidentStep):
     def cache(self, state: GrassState) -> SolverCache:
         """What this solver keeps of `state` between steps (made on first use)."""
         return cache_of(state, self.model, self)
-
-
 
     def contact_speeds(self, controls: list[VehicleControl]) -> list[float]:
         """The largest contact-point speed of each vehicle [m/s]: |v + w x r| <= |v| + |w| |r|
@@ -420,11 +414,6 @@ class SolverTrample(HostStep, ResidentStep):
         else:
             wp.launch(mark_listed, dim=patch_ids.size, device=self.model.device,
                       inputs=[self._sched.upload(patch_ids, 'stale'), cache.stale])
-
-
-
-
-
 
     def clear(self, state: GrassState, patches: wp.array, count: int,
               gate: Gate = None) -> None:
