@@ -300,9 +300,9 @@ class SolverTrample(HostStep, ResidentStep):
             defer: Do not wait for the check (steps not waited for, `Simulation.step(...,
                 wait=False)`): its count goes to the host in the background and is read by the
                 next call or by `flush_guard`, which restore what it found then. Reading the
-                count at once waits for the whole step to finish: on an H100 that tripled the
-                time of a step the host does not wait for (0.55 against 0.17 ms). Used where
-                the check runs as a kernel (CUDA, or the resident step on CPU).
+                count at once would make the host wait for the whole step to finish, every
+                step, so that it could not queue the next one meanwhile. Used where the check
+                runs as a kernel (CUDA, or the resident step on CPU).
 
         Returns:
             The flat indices of the patches repaired (usually none); with `defer`, those an
