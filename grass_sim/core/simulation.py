@@ -668,9 +668,9 @@ class Simulation:
 
     def _flush_guard(self) -> None:
         """Finish the state guard a step with wait=False left to run on (`flush_guard`):
-        outputs and readers of the state never see a non-finite blade it would restore."""
-        with wp.ScopedDevice(self.device):
-            self._note_repaired(self.solver.flush_guard(self._state).size)
+        outputs and readers of the state never see a non-finite blade it would restore
+        (nothing to do, and no device call, when no check is pending)."""
+        self._note_repaired(self.solver.flush_guard(self._state).size)
 
     def _note_repaired(self, repaired: int) -> None:
         if repaired:
