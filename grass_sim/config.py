@@ -93,13 +93,11 @@ def precision_name(depth: int) -> str:
 class FieldConfig:
     """Static layout of the grass field in the `map` frame (metres, z up, ground at z = 0)."""
 
-    size: tuple[float, float] = (32.0, 32.0)
-    """Field extent along x and y [m]. Fields up to 10 km x 10 km work (`Simulation`'s
-    residency 'auto' makes a big one lazily resident: only the tiles a vehicle or the drawing
-    needs are planted), but the default stays 32 m: on a 2 km field the node draws out to
-    `lod.ground_far` + 16 m around the viewpoint (twice the 32 m field's marker points:
-    78 MB/s) and computes the levels of an 80 m window every step (BENCHMARKS.md,
-    2026-12-21 session 8)."""
+    size: tuple[float, float] = (2000.0, 2000.0)
+    """Field extent along x and y [m]; the default 2 km x 2 km (4 x 10^9 blades nominal) is
+    large enough that a vehicle does not drive off it: `Simulation`'s residency 'auto' makes
+    it lazily resident (only the tiles a vehicle or the drawing needs are planted). Fields
+    up to 10 km x 10 km work."""
     center: tuple[float, float] = (0.0, 0.0)
     """Field centre in the map frame [m]."""
     cell_size: float = 1.0

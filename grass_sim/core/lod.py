@@ -260,23 +260,40 @@ def compute_levels(field: FieldConfig, config: LodConfig, x: float, y: float,
     ps = field.patch_size
     # Patch centres' offsets from the viewpoint by broadcasting a row and a column (the same
     # values as a meshgrid's, without its two full arrays).
-    d = np.hypot(ox + (np.arange(x0 * p, x1 * p) + 0.5) * ps - x,
-                 (oy + (np.arange(y0 * p, y1 * p) + 0.5) * ps - y)[:, None])
+    dx = ox + (np.arange(x0 * p, x1 * p) + 0.5) * ps - x
+    dy = (oy + (np.arange(y0 * p, y1 * p) + 0.5) * ps - y)[:, None]
+    d = np.hypot(dx, dy)
     cells = cell_visibility(field, x, y, yaw, config.fov, window)
-    seen = np.repeat(np.repeat(cells, p, axis=0), p, axis=1)
+    everywhere = bool(cells.all())
+    seen = None if everywhere else np.repeat(np.repeat(cells, p, axis=0), p, axis=1)
     d1, d2, d1p, d2p = (config.blade_far, config.billboard_far, config.ground_near,
                         config.ground_far)
-    level = np.where(d < d2, 0, np.where(d < d2p, 1, 2)).astype(np.int8)
-    level[~seen] = np.maximum(level[~seen], 1)
-    kb = billboard_weight(d, d1, d2)
-    kt = texture_weight(d, d1p, d2p)
+    level = (d >= d2).astype(np.int8) + (d >= d2p).astype(np.int8)   # 0 / 1 / 2 (d2 < d2')
     n_max = field.blades_per_patch_side ** 2
+    # Kb (eq. 1) and K (eq. 3) only where a patch can be nearer than d2: beyond, Kb is 1 and
+    # K is 0 (the same values as the formulas give there); over a level-of-detail window of
+    # 80 m around the viewpoint that box is a few percent of the patches.
+    kb = np.ones(d.shape)
+    count = np.zeros(d.shape, np.int64)
+    cols = np.flatnonzero(np.abs(dx) < d2)
+    rows = np.flatnonzero(np.abs(dy[:, 0]) < d2)
+    if len(cols) and len(rows):
+        box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+        kb[box] = billboard_weight(d[box], d1, d2)
+        count[box] = blade_count(n_max, d[box], d1, d2)
+    kt = texture_weight(d, d1p, d2p)
+    blade_alpha = 1.0 - kb
+    billboard_alpha = np.minimum(kb, 1.0 - kt)
+    if not everywhere:
+        level[~seen] = np.maximum(level[~seen], 1)
+        for a in (blade_alpha, billboard_alpha, kt, count):
+            a[~seen] = 0
     return PatchLevels(
         distance=d.astype(np.float32), level=level,
-        blade_alpha=np.where(seen, 1.0 - kb, 0.0).astype(np.float32),
-        billboard_alpha=np.where(seen, np.minimum(kb, 1.0 - kt), 0.0).astype(np.float32),
-        ground_alpha=np.where(seen, kt, 0.0).astype(np.float32),
-        blade_count=np.where(seen, blade_count(n_max, d, d1, d2), 0).astype(np.int32),
+        blade_alpha=blade_alpha.astype(np.float32),
+        billboard_alpha=billboard_alpha.astype(np.float32),
+        ground_alpha=kt.astype(np.float32),
+        blade_count=count.astype(np.int32),
         cell_visible=cells)
 
 

@@ -240,6 +240,18 @@ def _centers_of(field: FieldConfig, xy: np.ndarray) -> np.ndarray:
     return c.astype(np.float32).astype(np.float64)
 
 
+def _tuft_sums(blade_tuft: np.ndarray, tufts: int, values: np.ndarray) -> np.ndarray:
+    """(p, tufts, k) float64: per patch the sum of `values` (p, blades per patch, k) over
+    the blades of each tuft, added in blade order from 0 (what `einsum('jb,pbk->pjk')` of
+    the 0/1 membership gave, bit for bit, at a tenth of its time: a lazily resident field
+    computes this for every tile it plants). A loop over a patch's local blade slots (64),
+    each one add over all patches."""
+    out = np.zeros((values.shape[0], tufts, values.shape[2]))
+    for b, j in enumerate(np.asarray(blade_tuft).tolist()):
+        out[:, j] += values[:, b]
+    return out
+
+
 def _statics(model: GrassModel, store: np.ndarray, centers: np.ndarray, per_edge: int
              ) -> dict[str, np.ndarray]:
     """What the billboards of the resident patches `store` (patch centres `centers` (k, 2)
@@ -247,6 +259,8 @@ def _statics(model: GrassModel, store: np.ndarray, centers: np.ndarray, per_edge
     (`BillboardState`)."""
     layout = model.layout
     count, bpp = len(store), layout.blades_per_patch
+    # Index the pool's arrays before converting them: a lazily resident field plants a tile
+    # at a time, and converting every resident blade for it took ~0.1 s a tile on a 2 km field.
     rest = model.rest_tip_z.numpy().reshape(-1, bpp)[store].astype(np.float64)
     heights = rest.mean(axis=1)
     t, blade_tuft = _tufts(model, per_edge)
@@ -257,13 +271,13 @@ def _statics(model: GrassModel, store: np.ndarray, centers: np.ndarray, per_edge
     weight = np.tile(n / bpp, count)
     lengths = (rest @ members.T) / np.maximum(n, 1.0)
     lengths = np.where(n[None, :] > 0, lengths, heights[:, None]).ravel()
-    r0 = model.rest_dir.numpy().astype(np.float64).reshape(-1, bpp, 3)[store]
+    r0 = model.rest_dir.numpy().reshape(-1, bpp, 3)[store].astype(np.float64)
     lean = r0[..., :2] / np.maximum(r0[..., 2:], 1e-6)
     shear = np.zeros((count, tufts, 3), np.float32)
-    shear[..., :2] = np.einsum('jb,pbk->pjk', members, lean) / np.maximum(n, 1.0)[None, :, None]
+    shear[..., :2] = _tuft_sums(blade_tuft, tufts, lean) / np.maximum(n, 1.0)[None, :, None]
     centers = np.asarray(centers, dtype=np.float64)
-    roots = model.root.numpy()[:, :2].astype(np.float64).reshape(-1, bpp, 2)[store]
-    feet = np.einsum('jb,pbk->pjk', members, roots) / np.maximum(n, 1.0)[None, :, None]
+    roots = model.root.numpy()[:, :2].reshape(-1, bpp, 2)[store].astype(np.float64)
+    feet = _tuft_sums(blade_tuft, tufts, roots) / np.maximum(n, 1.0)[None, :, None]
     j = np.arange(tufts)
     ps = model.config.patch_size
     offs = np.stack([((j % t) + 0.5) / t - 0.5, ((j // t) + 0.5) / t - 0.5], axis=1) * ps
@@ -764,6 +778,7 @@ class LodStage:
         """The flags on the device, for the device-resident step (`begin_resident`); None
         until its first step."""
         self._bits_of: tuple | None = None      # (levels, level 0 and band bits over index)
+        self._window_ids: tuple | None = None   # ((pool version, window), its index ids)
 
     # -- the flags on the host or on the device -------------------------------------------------
 
@@ -829,15 +844,15 @@ class LodStage:
             slope = slope_all.reshape(self._shape + (3,)).astype(np.float32)
             return dataclasses.replace(levels, slope=slope,
                                        simulated=self._blade.reshape(self._shape).copy())
-        ids = self.index.window_ids(*self._window)
-        live = ids >= 0
-        safe = np.maximum(ids, 0)
-        slope = np.zeros(ids.shape + (3,), np.float32)
-        slope[..., 2] = 1.0
-        simulated = np.zeros(ids.shape, dtype=bool)
-        if slope_all.shape[0]:
-            slope[live] = slope_all[safe[live]]
-            simulated[live] = self._blade[safe[live]]
+        key = (self.index.pool.version, self._window)
+        if self._window_ids is None or self._window_ids[0] != key:
+            self._window_ids = (key, self.index.window_ids(*self._window))
+        ids = self._window_ids[1]
+        # One gather each, a patch not resident (-1) taking the appended last row: upright,
+        # not simulated (a step's snapshot does this over the whole window).
+        upright = np.float32([[0.0, 0.0, 1.0]])
+        slope = np.concatenate([np.asarray(slope_all, np.float32).reshape(-1, 3), upright])[ids]
+        simulated = np.append(self._blade[:slope_all.shape[0]], False)[ids]
         return dataclasses.replace(levels, slope=slope, simulated=simulated)
 
     def reset(self) -> None:

@@ -25,7 +25,9 @@ step collects the patches the solver touched; after resident steps `capture` rea
 the device once): blades as one uniformly coloured LINE_LIST per
 (tile, colour band, alpha step) with TILE_BLADE_SEGMENTS segments per blade, billboards facing
 their tile's rounded direction (FACING_STEP), alphas in steps (ALPHA_STEPS, BLADE_ALPHA_STEPS),
-and a marker resent only past MOVE_THRESHOLD or when what it draws changed.
+tiles of untouched grass beyond the blade level drawn coarse (COARSE_QUADS, one colour and
+alpha per tile: `GrassMarkers._coarse_tiles`), tile ids of the whole field (also when drawn
+from a window), and a marker resent only past MOVE_THRESHOLD or when what it draws changed.
 
 All coordinates are in the map frame [m]. `MarkerScene` is what `GrassMarkers.capture` copies
 from the simulation's snapshot (call it under the simulation's lock; it never sets the
@@ -172,9 +174,27 @@ def vehicle_mesh_markers(header: cdr.HeaderSpec, poses: Mapping[str, VehiclePose
 ALPHA_STEPS = 16
 """Tiled markers round vertex alphas up to multiples of 1 / ALPHA_STEPS, so that a tile in a
 fading band is resent only when its alpha moves by a step, not at every viewpoint move."""
-FACING_STEP = math.radians(30.0)
+FACING_STEP = math.radians(45.0)
 """Tiled billboards of one tile all face the direction from the tile's centre to the
 viewpoint, rounded to this step [rad]: a tile is resent when that direction turns by a step."""
+
+
+COARSE_QUADS = 2
+"""Quads along a tile edge of a tile of untouched grass beyond the blade level (see
+`GrassMarkers._coarse_tiles`): 4 quads instead of 16 (one per patch) for a tile of 1 m x 1 m,
+each 0.5 m wide: at 15-40 m from the viewpoint (between lod.billboard_far and lod.ground_far)
+these make most of the billboards, and of the bytes of a full refresh of a big field."""
+COARSE_ALPHA_STEPS = 4
+"""A coarse tile's alpha (its patches' mean billboard alpha) is rounded up to whole
+1 / COARSE_ALPHA_STEPS: in the far band [d1', d2'] (eq. 5) a tile is resent once every
+(d2' - d1') / COARSE_ALPHA_STEPS of viewpoint travel towards or away from it."""
+COARSE_SIG = 100.0
+"""Offset of a coarse tile's alpha step in the billboards' change signature (apart from a
+patch's alpha steps, 0..ALPHA_STEPS)."""
+REST_SLOPE = 0.015
+"""Largest deviation of a billboard's slope (eq. 18, units of its height) from upright for
+its tile to be drawn coarse: its top edge is then within 0.015 x 0.3 m = 4.5 mm of upright,
+under the movement threshold (`marker_tiles.MOVE_THRESHOLD`)."""
 
 
 BLADE_BANDS = 4
@@ -208,9 +228,17 @@ def alpha_steps(alpha: np.ndarray, steps: int = ALPHA_STEPS) -> np.ndarray:
     return out.clip(0, steps).astype(np.int8)
 
 
-def quantized_alpha(alpha: np.ndarray) -> np.ndarray:
-    """`alpha` rounded up to a multiple of 1 / ALPHA_STEPS (0 stays 0), float32."""
-    return (alpha_steps(alpha) / np.float32(ALPHA_STEPS)).astype(np.float32)
+def quantized_alpha(alpha: np.ndarray, steps: int = ALPHA_STEPS) -> np.ndarray:
+    """`alpha` rounded up to a multiple of 1 / `steps` (0 stays 0), float32."""
+    return (alpha_steps(alpha, steps) / np.float32(steps)).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=COARSE_ALPHA_STEPS + 1)
+def coarse_color(alpha: float) -> tuple[float, float, float, float]:
+    """Uniform colour of a coarse billboard tile (no per-vertex colours: 24 bytes a vertex
+    instead of 40): halfway from the root colour to the upright tip colour, alpha `alpha`."""
+    rgb = 0.5 * (ROOT_COLOR[:3] + UPRIGHT_COLOR[:3])
+    return (float(rgb[0]), float(rgb[1]), float(rgb[2]), float(alpha))
 
 
 @functools.lru_cache(maxsize=BLADE_MARKERS_PER_TILE)
@@ -390,9 +418,16 @@ class GrassMarkers:
             # float64: map-frame positions may be UTM-sized (see `Simulation.local_origin`).
             self.centers = np.stack([ox + (gx + 0.5) * ps, oy + (gy + 0.5) * ps], axis=1)
             self._window_store(sim)
-        self.tiles = TileGrid.for_field(self.field)
-        """The marker tiles (`grass_sim.ros.marker_tiles`), of the window when `windowed`."""
-        self.patch_tile = self.tiles.tile_of_patch(np.arange(len(self.centers)))
+        self.tiles = TileGrid.for_field(full)
+        """The marker tiles (`grass_sim.ros.marker_tiles`) of the whole field, also when
+        `windowed`: a tile keeps its ids when the window moves, so a tile drawn before and
+        after a move is not sent again (ids up to 10^8 tiles * BLADE_MARKERS_PER_TILE on a
+        10 km field of 1 m cells: within a marker id's int32)."""
+        self.patch_tile = self.tiles.tile_of_patch(
+            self._grid_patches(np.arange(len(self.centers))))
+        self._tile_ids, self._tile_local = np.unique(self.patch_tile, return_inverse=True)
+        """The drawn tiles (sorted) and each patch's index into them."""
+        self._tile_patches = np.bincount(self._tile_local, minlength=len(self._tile_ids))
         # Patches moved by the steps (`note_step`): the note count when each last moved.
         self._moved_at = np.full(len(self.centers), self._noted, np.int64)
 
@@ -796,7 +831,10 @@ class GrassMarkers:
         pairs[:, :, 0] = nodes[:-1].transpose(1, 0, 2)
         pairs[:, :, 1] = nodes[1:].transpose(1, 0, 2)
         pairs = pairs[order].reshape(-1, 3)
-        ids, blades = ids[order], sel.ids[pick][order]
+        # Blades named by grid patch and local index: a window move keeps them.
+        bpp = self.blades_per_patch
+        named = self._grid_patches(sel.ids[pick] // bpp) * bpp + sel.ids[pick] % bpp
+        ids, blades = ids[order], named[order]
         per = 2 * (nodes.shape[0] - 1)
         line = (self.line_width, 0.0, 0.0)
         built: dict[int, dict[tuple[str, int], TileMarker]] = {}
@@ -811,12 +849,13 @@ class GrassMarkers:
     def _update_billboards(self, scene: MarkerScene, contents: TileContents, memo: dict,
                            threshold: float) -> None:
         """Billboards per tile (id = tile), every quad of a tile facing the tile's rounded
-        direction to the viewpoint (FACING_STEP)."""
+        direction to the viewpoint (FACING_STEP): one quad per patch, or, in a tile of
+        untouched grass beyond the blade level (`_coarse_tiles`), COARSE_QUADS x COARSE_QUADS
+        quads at one alpha for the tile (COARSE_ALPHA_STEPS)."""
         levels = scene.levels
         alpha = levels.billboard_alpha.ravel().copy()
         alpha[scene.selection.cut] = 1.0
         ids = np.flatnonzero(alpha > 0.0)
-        tiles = self.patch_tile[ids]
         known = billboard_slopes(levels, scene, ids, alpha.shape)
         if known is None:
             slope = np.zeros((len(ids), 3), np.float32)
@@ -824,26 +863,75 @@ class GrassMarkers:
         else:
             slope = known.astype(np.float32)
         # One facing direction per tile: from its centre towards the viewpoint, rounded.
-        offset = self.tiles.tile_center(tiles) - np.asarray(scene.viewpoint[:2])
-        facing = np.round(np.arctan2(offset[:, 1], offset[:, 0]) / FACING_STEP)
+        offset = self.tiles.tile_center(self._tile_ids) - np.asarray(scene.viewpoint[:2])
+        tile_facing = np.round(np.arctan2(offset[:, 1], offset[:, 0]) / FACING_STEP)
+        coarse, tile_step = self._coarse_tiles(scene, alpha, ids, slope)
+        # A coarse tile is drawn from all its patches (whichever of them have an alpha > 0),
+        # so that it changes only with its alpha step and facing.
+        in_coarse = (coarse & (tile_step > 0))[self._tile_local]
+        keep = ~in_coarse[ids]
+        ids, slope = ids[keep], slope[keep]
+        rough = np.flatnonzero(in_coarse)
+        local = self._tile_local[ids]
         sig = np.zeros((len(self.centers), 6), np.float32)
         sig[ids, 0] = alpha_steps(alpha[ids])
-        sig[ids, 1] = facing
+        sig[ids, 1] = tile_facing[local]
         sig[ids, 2] = scene.patch_flat[ids]
         sig[ids, 3:] = np.nan_to_num(slope, nan=-7.0, posinf=-8.0, neginf=-9.0)
+        sig[rough, 0] = COARSE_SIG + tile_step[self._tile_local[rough]]
+        sig[rough, 1] = tile_facing[self._tile_local[rough]]
+        tiles = self.patch_tile[ids]
+        drawn = np.concatenate([tiles, self.patch_tile[rough]])
         old = memo.get('billboards')
         memo['billboards'] = sig
         if old is None:
-            dirty = self._dirty(contents, 'billboards', tiles, True, tiles, True)
+            dirty = self._dirty(contents, 'billboards', drawn, True, drawn, True)
         else:
             changed = np.flatnonzero((sig != old).any(axis=1))
-            dirty = self._dirty(contents, 'billboards', self.patch_tile[changed], False, tiles,
+            dirty = self._dirty(contents, 'billboards', self.patch_tile[changed], False, drawn,
                                 threshold <= 0.0)
         if not len(dirty):
             return
         pick = np.flatnonzero(np.isin(tiles, dirty))
         pick = pick[np.argsort(tiles[pick], kind='stable')]      # tile by tile
-        ids, tiles, facing, slope = ids[pick], tiles[pick], facing[pick], slope[pick]
+        built: dict[int, dict[tuple[str, int], TileMarker]] = {}
+        self._fine_billboards(scene, built, ids[pick], tiles[pick],
+                              tile_facing[local[pick]], slope[pick], alpha)
+        rough = rough[np.isin(self.patch_tile[rough], dirty)]
+        self._coarse_billboards(built, rough, tile_facing[self._tile_local[rough]], tile_step)
+        self._put(contents, 'billboards', dirty, built, threshold)
+
+    def _coarse_tiles(self, scene: MarkerScene, alpha: np.ndarray, ids: np.ndarray,
+                      slope: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(coarse, step) per drawn tile (`_tile_ids`): whether the tile is drawn coarse, and
+        its alpha in COARSE_ALPHA_STEPS (the mean billboard alpha of its patches, rounded up).
+
+        A tile is coarse when it holds no patch of the blade level (level 0: blades or the
+        opaque billboards `max_blades` cut) and each of its billboards is untouched grass: the
+        colour step of upright grass and a slope within REST_SLOPE of upright (or none known).
+        Its one-quad-per-patch form would then differ from upright grass at rest by less than
+        the movement threshold, and such grass is a pure function of the seed: the coarse
+        form is resent only when its alpha step or facing changes, not at every alpha step of
+        each patch as the viewpoint moves through the far band (eqs. 4-5)."""
+        local = self._tile_local
+        count = len(self._tile_ids)
+        at_rest = color_level(scene.patch_flat[ids]) == 0
+        with np.errstate(invalid='ignore'):
+            upright = (np.abs(slope[:, 0]) <= REST_SLOPE) & (np.abs(slope[:, 1]) <= REST_SLOPE) \
+                & (np.abs(slope[:, 2] - 1.0) <= REST_SLOPE)
+        upright |= np.isnan(slope).all(axis=1)
+        bad = np.bincount(local[ids], ~(at_rest & upright), minlength=count) > 0
+        bad |= np.bincount(local, scene.levels.level.ravel() == 0, minlength=count) > 0
+        mean = np.bincount(local, alpha, minlength=count) / np.maximum(self._tile_patches, 1)
+        return ~bad, alpha_steps(mean, COARSE_ALPHA_STEPS).astype(np.float32)
+
+    def _fine_billboards(self, scene: MarkerScene, built: dict, ids: np.ndarray,
+                         tiles: np.ndarray, facing: np.ndarray, slope: np.ndarray,
+                         alpha: np.ndarray) -> None:
+        """One quad per patch `ids` (tile by tile) into `built`."""
+        if not len(ids):
+            return
+        levels = scene.levels
         angle = facing * FACING_STEP
         centers = self.centers[ids]
         view = centers - np.stack([np.cos(angle), np.sin(angle)], axis=1)
@@ -855,12 +943,54 @@ class GrassMarkers:
             finite = np.isfinite(slope).all(axis=1) if given is not None else \
                 np.ones(len(ids), bool)
             ids, tiles = ids[finite], tiles[finite]
-        built: dict[int, dict[tuple[str, int], TileMarker]] = {}
+        grid = self._grid_patches(ids)      # named by grid patch: a window move keeps them
         for tile, part in split_by_tile(tiles, 6):
             built[tile] = {('billboards', tile): TileMarker(
                 cdr.TRIANGLE_LIST, (1.0, 1.0, 1.0), points[part], colors[part],
-                items=ids[part.start // 6:part.stop // 6])}
-        self._put(contents, 'billboards', dirty, built, threshold)
+                items=grid[part.start // 6:part.stop // 6])}
+
+    def _coarse_billboards(self, built: dict, ids: np.ndarray, facing: np.ndarray,
+                           tile_step: np.ndarray) -> None:
+        """The coarse tiles' quads into `built`: the patches `ids` of each tile grouped in
+        COARSE_QUADS x COARSE_QUADS squares of their tile (one square, the whole tile, while
+        it fades into the ground: its alpha step below COARSE_ALPHA_STEPS, so the change of
+        form comes with a change of alpha, which resends the tile anyway), one upright quad per
+        square at the mean centre and rest height of its patches, as wide as the square,
+        facing the tile's direction (`facing`, in FACING_STEP), alpha the tile's step."""
+        full = self.full_field
+        per = self.tiles.tile_cells * full.patches_per_cell     # patches along a tile edge
+        step = tile_step[self._tile_local[ids]]
+        for fading in (False, True):
+            part = (step < COARSE_ALPHA_STEPS) == fading
+            if part.any():
+                self._coarse_quads(built, ids[part], facing[part], tile_step,
+                                   1 if fading else min(COARSE_QUADS, per))
+
+    def _coarse_quads(self, built: dict, ids: np.ndarray, facing: np.ndarray,
+                      tile_step: np.ndarray, quads_per: int) -> None:
+        """`_coarse_billboards` of tiles drawn as `quads_per` x `quads_per` squares."""
+        full = self.full_field
+        per = self.tiles.tile_cells * full.patches_per_cell
+        grid = self._grid_patches(ids)
+        px = full.cells[0] * full.patches_per_cell
+        gx, gy = (grid % px) % per * quads_per // per, (grid // px) % per * quads_per // per
+        local = self._tile_local[ids]
+        key = (local * quads_per + gy) * quads_per + gx
+        groups, inverse, size = np.unique(key, return_inverse=True, return_counts=True)
+        centers = np.stack([np.bincount(inverse, self.centers[ids, 0]),
+                            np.bincount(inverse, self.centers[ids, 1])], axis=1) / size[:, None]
+        heights = (np.bincount(inverse, self.heights[ids]) / size).astype(np.float32)
+        angle = np.empty(len(groups))
+        angle[inverse] = facing * FACING_STEP        # one facing per tile, so per square
+        view = centers - np.stack([np.cos(angle), np.sin(angle)], axis=1)
+        tile_local = groups // (quads_per * quads_per)
+        alpha = tile_step[tile_local] / np.float32(COARSE_ALPHA_STEPS)
+        points, _ = billboard_quads(centers, self.tiles.tile_size / quads_per, heights,
+                                    np.zeros(len(groups), np.float32), alpha, view, None)
+        for tile, part in split_by_tile(self._tile_ids[tile_local], 6):
+            built[tile] = {('billboards', tile): TileMarker(
+                cdr.TRIANGLE_LIST, (1.0, 1.0, 1.0), points[part], None,
+                coarse_color(float(alpha[part.start // 6])))}
 
     def _update_ground(self, scene: MarkerScene, contents: TileContents, memo: dict) -> None:
         """Ground blocks per tile (id = tile), alphas in ALPHA_STEPS: exact (blocks do not
@@ -871,7 +1001,9 @@ class GrassMarkers:
                           self.field.cell_size)
         points, colors = ground(grid.data, grid.origin, grid.resolution, fade=fade)
         colors = colors.copy()
-        colors[:, 3] = quantized_alpha(colors[:, 3])
+        # The ground fades in over the far band, where the coarse billboards fade out in
+        # COARSE_ALPHA_STEPS: as coarse, so that its tiles are resent as seldom.
+        colors[:, 3] = quantized_alpha(colors[:, 3], COARSE_ALPHA_STEPS)
         quads6 = points.reshape(-1, 6, 3)
         middle = 0.5 * (quads6[:, 0] + quads6[:, 2])          # bottom left + top right
         tiles = self.tiles.tile_of_point(middle[:, 0], middle[:, 1])
