@@ -5,7 +5,6 @@ nothing planted; the headless drive and the map picture on it."""
 from __future__ import annotations
 
 import math
-
 from pathlib import Path
 
 import yaml

@@ -282,3 +282,21 @@ def test_reset_stands_the_billboards_up(device):
     sim.reset()
     assert (sim.patch_levels().slope[..., 2] == 1.0).all()
     assert not sim.patch_flattened().any()
+
+
+@pytest.mark.parametrize('side, per_edge', [(4, 4), (8, 4), (8, 2), (16, 4)])
+def test_tuft_sums_equal_the_membership_product_bit_for_bit(side, per_edge):
+    """`lod_stage._tuft_sums` (the billboards' tuft feet and lean, summed as a tile is
+    planted) gives the 0/1 membership product `einsum('jb,pbk->pjk')` bit for bit."""
+    from grass_sim.core.lod_stage import _tuft_sums
+
+    bpp = side * side
+    local = np.arange(bpp)
+    t = min(per_edge, side)
+    blade_tuft = ((local // side) * t // side) * t + (local % side) * t // side
+    members = np.zeros((t * t, bpp))
+    members[blade_tuft, local] = 1.0
+    values = np.random.default_rng(side * 10 + per_edge).normal(size=(300, bpp, 2)) * 7.3
+    want = np.einsum('jb,pbk->pjk', members, values)
+    got = _tuft_sums(blade_tuft, t * t, values)
+    assert got.shape == want.shape and np.array_equal(got, want)

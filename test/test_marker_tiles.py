@@ -1,7 +1,8 @@
 # SPDX-License-Identifier: Apache-2.0
 """Marker tiles: the scene a viewer rebuilds from the delta stream (ADD / DELETE / DELETEALL
 per (ns, id), as RViz applies them) equals a full redraw (within the movement threshold
-between full refreshes, exactly at them; blades with 2 segments and one colour per marker);
+between full refreshes, exactly at them; blades with 2 segments and one colour per marker;
+billboards per patch where a tile is not drawn coarse);
 unchanged tiles are not resent, tiles leaving the drawn area are deleted, full refreshes come
 every markers.refresh_s, a marker is resent only past the movement threshold, the vehicles'
 mesh file loads in trimesh, and bad markers.refresh_s values are refused."""
@@ -122,12 +123,22 @@ def test_stream_rebuilds_the_full_redraw(sim: Simulation, note: bool) -> None:
             x0, y0 = sim.field.origin[0] + tx * edge, sim.field.origin[1] + ty * edge
             assert np.all((roots[:, 0] >= x0 - 0.5) & (roots[:, 0] <= x0 + edge + 0.5))
             assert np.all((roots[:, 1] >= y0 - 0.5) & (roots[:, 1] <= y0 + edge + 0.5))
-        # Billboards: the same quads' bottom edges' midpoints (patch centres) as the redraw.
-        quads = np.concatenate([s.points for (ns, _), s in viewer.items()
-                                if ns == 'billboards'])
-        assert len(quads) == len(full['billboards'].points)
-        mid = lambda p: np.sort(np.round(0.5 * (p[0::6] + p[1::6]), 6), axis=0)   # noqa: E731
-        np.testing.assert_allclose(mid(quads), mid(full['billboards'].points), atol=1e-5)
+        # Billboards: the redraw's quads (one per patch) tile by tile; a tile drawn per patch
+        # holds the same quads' bottom edges' midpoints (patch centres), the others are
+        # coarse tiles (one colour, test_marker_coarse) of tiles the redraw draws.
+        mid = lambda p: np.round(0.5 * (p[0::6] + p[1::6]), 6)                   # noqa: E731
+        redraw_mid = mid(full['billboards'].points)
+        edge = builder.tiles.tile_size
+        redraw_tile = (np.floor((redraw_mid[:, 1] - sim.field.origin[1]) / edge)
+                       * builder.tiles.tiles_x
+                       + np.floor((redraw_mid[:, 0] - sim.field.origin[0]) / edge)).astype(int)
+        billboards = {i: s for (ns, i), s in viewer.items() if ns == 'billboards'}
+        fine = {i for i, s in billboards.items() if s.colors is not None and len(s.colors)}
+        assert set(billboards) == set(redraw_tile.tolist()) and fine
+        quads = np.concatenate([billboards[i].points for i in fine])
+        in_fine = np.isin(redraw_tile, list(fine))
+        np.testing.assert_allclose(np.sort(mid(quads), axis=0),
+                                   np.sort(redraw_mid[in_fine], axis=0), atol=1e-5)
         # Vehicles: one mesh marker at the tank's pose.
         tank = viewer[('vehicles', 0)]
         assert tank.type == cdr.MESH_RESOURCE
@@ -174,8 +185,9 @@ def test_unchanged_tiles_are_not_resent(sim: Simulation) -> None:
             if s.action == cdr.ADD and s.ns != 'vehicles':
                 sent += 1
                 old = before.get((s.ns, s.id))
-                assert old is None or not (
-                    np.array_equal(old.points, s.points) and np.array_equal(old.colors, s.colors))
+                assert old is None or not (          # a coarse tile's alpha is its `color`
+                    np.array_equal(old.points, s.points) and np.array_equal(old.colors, s.colors)
+                    and old.color == s.color)
     assert sent > 0
     # No step, same viewpoint: nothing of the grass is sent again.
     scene = builder.capture(sim, LOD, (-0.1, 0.0, 0.0), MAX_BLADES)

@@ -904,7 +904,8 @@ class GrassMarkers:
     def _coarse_tiles(self, scene: MarkerScene, alpha: np.ndarray, ids: np.ndarray,
                       slope: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(coarse, step) per drawn tile (`_tile_ids`): whether the tile is drawn coarse, and
-        its alpha in COARSE_ALPHA_STEPS (the mean billboard alpha of its patches, rounded up).
+        its alpha in COARSE_ALPHA_STEPS (the mean billboard alpha of its patches, rounded up;
+        at least one step where a patch has an alpha > 0, 0 where none has).
 
         A tile is coarse when it holds no patch of the blade level (level 0: blades or the
         opaque billboards `max_blades` cut) and each of its billboards is untouched grass: the
@@ -919,11 +920,13 @@ class GrassMarkers:
         with np.errstate(invalid='ignore'):
             upright = (np.abs(slope[:, 0]) <= REST_SLOPE) & (np.abs(slope[:, 1]) <= REST_SLOPE) \
                 & (np.abs(slope[:, 2] - 1.0) <= REST_SLOPE)
-        upright |= np.isnan(slope).all(axis=1)
+        upright |= np.isnan(slope[:, 2])                  # none known (`_update_billboards`)
         bad = np.bincount(local[ids], ~(at_rest & upright), minlength=count) > 0
         bad |= np.bincount(local, scene.levels.level.ravel() == 0, minlength=count) > 0
         mean = np.bincount(local, alpha, minlength=count) / np.maximum(self._tile_patches, 1)
-        return ~bad, alpha_steps(mean, COARSE_ALPHA_STEPS).astype(np.float32)
+        step = alpha_steps(mean, COARSE_ALPHA_STEPS).astype(np.float32)
+        drawn = np.bincount(local[ids], minlength=count) > 0      # a billboard with alpha > 0
+        return ~bad, np.where(drawn, np.maximum(step, 1.0), 0.0).astype(np.float32)
 
     def _fine_billboards(self, scene: MarkerScene, built: dict, ids: np.ndarray,
                          tiles: np.ndarray, facing: np.ndarray, slope: np.ndarray,
