@@ -779,6 +779,7 @@ class LodStage:
         until its first step."""
         self._bits_of: tuple | None = None      # (levels, level 0 and band bits over index)
         self._window_ids: tuple | None = None   # ((pool version, window), its index ids)
+        self._boxes: tuple | None = None        # ((pool version, capacity), `_slot_boxes`)
 
     # -- the flags on the host or on the device -------------------------------------------------
 
@@ -937,14 +938,49 @@ class LodStage:
         index, cfg = self.index, self.config
         blade = index.window_mask(self._window, levels.level == 0)
         if cfg.blades_near_vehicles:
-            near = near_vehicles(index.centers(), controls, cfg.vehicle_radius)
-            if index.lazy:
-                near &= index.live()
-            blade |= near | index.from_resident(unsettled)
+            blade |= self._near_vehicles(controls) | index.from_resident(unsettled)
         previous = self._blade
         self._planned = True
         return LodPlan(levels, blade, np.flatnonzero(previous & ~blade),
                        np.flatnonzero(~previous & blade))
+
+    def _near_vehicles(self, controls: Sequence[VehicleControl]) -> np.ndarray:
+        """(index.size,) bool: the patches within `vehicle_radius` of a vehicle
+        (`lod.near_vehicles`; on a lazily resident field only resident patches). On a lazily
+        resident field the test runs on the storage blocks whose patch centres' bounding box
+        comes within the radius (plus a micrometre) of a vehicle: the same test on the patches
+        that can pass it, not on every resident patch for every vehicle (ten vehicles over a
+        2 km field's resident tiles took about 30 ms a step)."""
+        index, r = self.index, self.config.vehicle_radius
+        centers = index.centers()
+        if not index.lazy:
+            return near_vehicles(centers, controls, r)
+        near = np.zeros(len(centers), dtype=bool)
+        boxes = self._slot_boxes(centers)
+        reach = r + 1e-6
+        for c in controls:
+            x, y = float(c.position[0]), float(c.position[1])
+            hit = np.flatnonzero((boxes[:, 2] <= x + reach) & (boxes[:, 3] >= x - reach)
+                                 & (boxes[:, 4] <= y + reach) & (boxes[:, 5] >= y - reach))
+            for base, count in boxes[hit, :2].astype(np.int64).tolist():
+                part = slice(base, base + count)
+                near[part] |= near_vehicles(centers[part], [c], r)
+        return near & index.live()
+
+    def _slot_boxes(self, centers: np.ndarray) -> np.ndarray:
+        """(k, 6) float64 per resident storage block: base, count and the bounding box
+        (x0, x1, y0, y1) of its patch centres [m], kept per pool version and capacity."""
+        pool = self.index.pool
+        key = (pool.version, pool.capacity)
+        if self._boxes is None or self._boxes[0] != key:
+            rows = []
+            for slot in pool.slots:
+                if slot.tile >= 0 and slot.count:
+                    c = centers[slot.base:slot.base + slot.count]
+                    rows.append((slot.base, slot.count, c[:, 0].min(), c[:, 0].max(),
+                                 c[:, 1].min(), c[:, 1].max()))
+            self._boxes = (key, np.array(rows, dtype=np.float64).reshape(-1, 6))
+        return self._boxes[1]
 
     def to_resident(self, mask: np.ndarray) -> np.ndarray:
         """A mask over `index` as a (capacity,) mask of resident patches (what the solver
@@ -1013,9 +1049,7 @@ class LodStage:
                              | np.where(band, HOST_BAND, 0).astype(np.int32))
         bits = self._bits_of[1]
         if cfg.blades_near_vehicles and len(controls):
-            near = near_vehicles(index.centers(), controls, cfg.vehicle_radius)
-            if index.lazy:
-                near &= index.live()
+            near = self._near_vehicles(controls)
             bits = bits | np.where(near, HOST_BLADE, 0).astype(np.int32)
         return bits
 
