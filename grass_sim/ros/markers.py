@@ -996,8 +996,8 @@ class GrassMarkers:
                 coarse_color(float(alpha[part.start // 6])))}
 
     def _update_ground(self, scene: MarkerScene, contents: TileContents, memo: dict) -> None:
-        """Ground blocks per tile (id = tile), alphas in ALPHA_STEPS: exact (blocks do not
-        move; their colours and alphas are already in steps)."""
+        """Ground blocks per tile (id = tile), alphas in COARSE_ALPHA_STEPS: exact (blocks do
+        not move; their colours and alphas are already in steps)."""
         lod, grid = scene.lod, scene.grid
         fade = GroundFade(scene.viewpoint[:2], lod.ground_near, lod.ground_far,
                           scene.levels.cell_visible, tuple(self.field.origin),
@@ -1015,20 +1015,24 @@ class GrassMarkers:
         r = np.clip(np.floor((middle[:, 1] - grid.origin[1]) / grid.resolution), 0, rows - 1)
         c = np.clip(np.floor((middle[:, 0] - grid.origin[0]) / grid.resolution), 0, cols - 1)
         block = (r * cols + c).astype(np.int64)
-        sig = np.zeros((rows * cols, 24), np.float32)
-        sig[block] = colors.reshape(-1, 24)
-        sig[block, 3] += 2.0      # present (alpha 0 quads exist where a corner is > 0)
-        block_tile = np.full(rows * cols, -1, np.int64)
-        block_tile[block] = tiles
+        # Each block's colours and alphas (its signature), sorted by key: compared with the
+        # last update's by key (a block per key; the map has up to GROUND_CELLS^2 blocks,
+        # far fewer than cells).
+        order = np.argsort(block, kind='stable')
+        keys, sig, key_tile = block[order], colors.reshape(-1, 24)[order], tiles[order]
         old = memo.get('ground')
-        memo['ground'] = (sig, block_tile)
-        if old is None or old[0].shape != sig.shape:
+        memo['ground'] = ((rows, cols), keys, sig, key_tile)
+        if old is None or old[0] != (rows, cols):
             dirty = self._dirty(contents, 'ground', tiles, True, tiles, True)
         else:
-            changed = np.flatnonzero((sig != old[0]).any(axis=1))
-            now, before = block_tile[changed], old[1][changed]
-            dirty = self._dirty(contents, 'ground', np.where(now >= 0, now, before), False,
-                                tiles, True)
+            _, old_keys, old_sig, old_tile = old
+            at = np.minimum(np.searchsorted(old_keys, keys), max(len(old_keys) - 1, 0))
+            found = (old_keys[at] == keys) if len(old_keys) else np.zeros(len(keys), bool)
+            changed = ~found
+            changed[found] = (old_sig[at[found]] != sig[found]).any(axis=1)
+            gone = ~np.isin(old_keys, keys)
+            dirty = self._dirty(contents, 'ground', np.concatenate(
+                [key_tile[changed], old_tile[gone]]), False, tiles, True)
         if not len(dirty):
             return
         pick = np.flatnonzero(np.isin(tiles, dirty))
