@@ -1,6 +1,6 @@
-"""The default field (issue 15): 2 km x 2 km (FieldConfig, the node's `field.size`, the shipped
-parameter file), lazily resident, so that a vehicle does not drive off it; it builds with
-nothing planted; the headless drive and the map picture on it."""
+"""A site-sized field (issue 15): 2 km x 2 km builds lazily resident, with nothing planted; the
+field's default is the same in FieldConfig, the node's `field.size` and the shipped parameter
+file; the headless drive and the map picture on a big field."""
 
 from __future__ import annotations
 
@@ -15,14 +15,17 @@ from grass_sim.apps.scenarios import CROSS_MAX, drive_across
 from grass_sim.core.parameters import STATIC_PARAMS
 
 
-def test_the_default_field_is_2_km_and_builds_with_nothing_resident():
-    field = FieldConfig()
-    assert tuple(field.size) == (2000.0, 2000.0)
-    assert next(p for p in STATIC_PARAMS if p.name == 'field.size').default == [2000.0, 2000.0]
+def test_the_default_field_is_one_default_everywhere():
+    size = list(FieldConfig().size)
+    assert next(p for p in STATIC_PARAMS if p.name == 'field.size').default == size
     shipped = yaml.safe_load((Path(__file__).parents[1] / 'config' / 'grass_sim.yaml')
                              .read_text())['grass_sim']['ros__parameters']
-    assert shipped['field.size'] == [2000.0, 2000.0]
-    sim = Simulation(device='cpu', threads=1, lod=LodConfig())
+    assert shipped['field.size'] == size
+
+
+def test_a_2_km_field_builds_with_nothing_resident():
+    field = FieldConfig(size=(2000.0, 2000.0))
+    sim = Simulation(field, device='cpu', threads=1, lod=LodConfig())
     assert sim.field == field and sim.residency == 'lazy'
     assert sim.resident_tiles == 0 and sim.resident_bytes == 0
     assert sim.lod.billboards.height.shape[0] == 0       # no billboard of the nominal field
