@@ -112,3 +112,27 @@ def test_waiting_or_not_gives_the_same_state():
         np.testing.assert_array_equal(getattr(queued.state, name).numpy(),
                                       getattr(waited.state, name).numpy(), err_msg=name)
     assert waited.repaired_patches == queued.repaired_patches == 0
+
+
+@pytest.mark.parametrize('then', ['reset', 'replace'])
+def test_a_pending_find_stays_with_its_own_state(then):
+    """A find left pending, then a reset or a replaced state: it is restored on the grass it was
+    found in (reported then), and the steps after report nothing for the new grass."""
+    sim = make()
+    drive(sim, 0, 20, wait=True)
+    other = make()                      # a state of the same field, from another simulation
+    drive(other, 0, 5, wait=True)
+    inject_nan(sim)
+    sim.step(pose(20), 0.02, wait=False)
+    assert not finite_now(sim) and sim.repaired_patches == 0
+    if then == 'reset':
+        sim.reset()
+    else:
+        sim.state = other.state
+    assert sim.repaired_patches >= 1                 # restored before it went
+    assert finite_now(sim)
+    found = sim.repaired_patches
+    for k in range(3):
+        assert sim.step(pose(k), 0.02, wait=False).repaired_patches == 0
+    sim.wait()
+    assert sim.repaired_patches == found

@@ -700,6 +700,7 @@ class Simulation:
             raise ParameterError(
                 f'state must be a GrassState of this field ({self.model.blade_count:,} blades '
                 f'on {self.device}), got {type(state).__name__}')
+        self._flush_guard()     # a pending find belongs to the state being replaced
         self._state = state
         self._advance()
 
@@ -804,6 +805,7 @@ class Simulation:
     def reset(self) -> None:
         """All grass back to rest, the map cleared, time 0, velocity estimates forgotten; the
         slow state too (no lodging, no damage, never touched)."""
+        self._flush_guard()     # a pending find belongs to the grass before the reset
         with wp.ScopedDevice(self.device):
             reset_state(self.model, self._state)
             if self.lod is not None:
