@@ -65,6 +65,12 @@ def test_bench_command_without_rclpy_reports_the_skips_in_its_json():
     assert [r['name'] for r in result['scenarios']] == ['obb_tree_build_tank']
     assert 'grass-sim bench: skipping markers: needs rclpy' in done.stderr
     assert 'Traceback' not in done.stderr
+    # Progress on stderr (the JSON on stdout stays one object): the scenario that ran, as it
+    # started and as it ended, numbered among the two asked for; none for the skipped one.
+    progress = [line for line in done.stderr.splitlines() if line.startswith('grass-sim bench: [')]
+    assert progress[0] == 'grass-sim bench: [1/2] obb_tree ...'
+    assert progress[1].startswith('grass-sim bench: [1/2] obb_tree done in ')
+    assert progress[1].endswith(' s') and len(progress) == 2
 
 
 def test_unknown_scenario_is_a_clear_error():

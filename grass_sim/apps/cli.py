@@ -38,7 +38,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     """Time the benchmark scenarios."""
     from grass_sim.bench import registry as bench
 
-    result = bench.run(args.scenario or None, args.device, quick=args.quick)
+    result = bench.run(args.scenario or None, args.device, quick=args.quick,
+                       progress=lambda line: print(line, file=sys.stderr, flush=True))
     print(bench.dumps(result) if args.json else bench.format_table(result), file=_out(args))
     return 0
 

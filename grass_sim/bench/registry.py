@@ -64,11 +64,14 @@ def summarize(name: str, blades: int, device: str, step_ms: list[float], **extra
 
 
 def run(names: list[str] | None, device: str, *, quick: bool = False,
-        note: Callable[[str], None] | None = None) -> dict:
+        note: Callable[[str], None] | None = None,
+        progress: Callable[[str], None] | None = None) -> dict:
     """Run the named scenarios (all by default).
 
     A scenario whose modules do not import (`scenario(needs=...)`: rclpy on a machine without
     ROS) is skipped: `note` (default: print to stderr) gets one line, and the result lists it.
+    `progress`, if given, gets a line as each scenario starts and one as it ends, with its wall
+    time (a whole bench takes about 15 min on a 2-core CPU, `paper_table1` alone about 10).
 
     Returns:
         {'scenarios': [rows], 'skipped': [{'name', 'reason'}], 'machine': {...}, 'date': ...}
@@ -83,13 +86,20 @@ def run(names: list[str] | None, device: str, *, quick: bool = False,
         raise ParameterError(f'unknown scenario {unknown[0]!r}; known: {", ".join(SCENARIOS)}')
     note = note or (lambda line: print(line, file=sys.stderr))
     rows, skipped = [], []
-    for name in names or list(SCENARIOS):
+    todo = names or list(SCENARIOS)
+    for i, name in enumerate(todo, 1):
         reason = missing_module(name)
         if reason is not None:
             note(f'grass-sim bench: skipping {name}: {reason}')
             skipped.append({'name': name, 'reason': reason})
             continue
+        if progress is not None:
+            progress(f'grass-sim bench: [{i}/{len(todo)}] {name} ...')
+        start = time.perf_counter()
         rows.extend(SCENARIOS[name](device, quick))
+        if progress is not None:
+            progress(f'grass-sim bench: [{i}/{len(todo)}] {name} done in '
+                     f'{time.perf_counter() - start:.1f} s')
     return {'scenarios': rows, 'skipped': skipped, 'machine': machine_info(),
             'date': time.strftime('%Y-%m-%d', time.gmtime())}
 
