@@ -261,7 +261,7 @@ class SolverTrample(HostStep, ResidentStep):
         """Advance `state` in place by dt [s] with the vehicles in `controls` (map frame).
 
         The flattened fractions (`state.patch_flat`) of the patches it moved are brought up to
-        date by `refresh`, not here (`Simulation.state` calls it).
+        date by `refresh`, not here (`Simulation.snapshot` calls it).
         """
         level = self.blade_level
         device_level = isinstance(level, wp.array)
