@@ -427,8 +427,12 @@ def test_stats_topic_reports_steps_and_counters(driven: Harness) -> None:
     for name in ('tank', 'rover'):
         counts = stats['vehicles'][name]
         assert counts['received'] > 50
-        assert counts['applied'] > 0.5 * counts['received']
         assert counts['rejected'] == counts['dropped'] == 0
+        # Every pose received was applied or superseded by a newer one before a step took it,
+        # but for at most one still waiting (`core.inputs`' invariant); how many steps took
+        # one depends on the machine's load, so only that some did.
+        waiting = counts['received'] - counts['applied'] - counts['superseded']
+        assert waiting in (0, 1) and counts['applied'] > 0
 
 
 # ---- the maps against the Nav2 StaticLayer rules (after the tests of the map content: the
