@@ -76,14 +76,15 @@ def replayed_like_a_graph(monkeypatch) -> list[int]:
     real = resident_step.ResidentStep._resident_launches
     replays = [0]
 
-    def launches(self, state, generations, level=None):
+    def launches(self, state, generations, level=None, apart=False):
         cache = self.cache(state)
-        key = ('replayed', self.config, generations, None if level is None else level.ptr)
+        key = ('replayed', self.config, generations, None if level is None else level.ptr,
+               apart)
         ops = cache.graphs.get(key)
         if ops is None:
             ops = []
             with recording(ops):
-                real(self, state, generations, level)
+                real(self, state, generations, level, apart)
             cache.graphs[key] = ops
             return
         replays[0] += 1

@@ -90,6 +90,9 @@ class ContactCuller:
         # Every box's corners (vehicle frame), computed once: the poses only move them.
         self._corners = [m.tree.node_corners() for m in model.vehicles]
         self._reach_corners = [_box_corners(*m.tree.all_boxes_aabb()) for m in model.vehicles]
+        self._radius = np.array([max(np.linalg.norm(c[0], axis=-1).max(),
+                                     np.linalg.norm(r, axis=-1).max())
+                                 for c, r in zip(self._corners, self._reach_corners)])
         self._masks: dict[int, tuple] = {}
         self._cuts: dict[tuple, np.ndarray] = {}
 
@@ -259,6 +262,24 @@ class ContactCuller:
                   & (np.abs(dy * ux - dx * uy) <= ext[:, 1, None, None] + margin))
         flags = (shadow & near_x[:, None, :] & near_y[:, :, None]).any(axis=0)
         return pool.window_mask(x0, x1, y0, y1, flags), cells
+
+    def apart(self, controls: list[VehicleControl], margin: float) -> bool:
+        """Are the vehicles so far apart that no patch can list two of them: no blade within
+        reach of two vehicles' boxes (map frame, whatever their rotations)?
+
+        Each vehicle reaches at most its `_radius` (the furthest corner of its root box and
+        tree boxes from its origin, vehicle frame [m]) plus the longest blade plus `margin` [m]
+        from its origin in the horizontal plane, so two vehicles whose origins are further
+        apart than the sum of theirs cannot share a patch. A few host flops for the whole
+        fleet (no per-vehicle windows)."""
+        if len(controls) < 2:
+            return True
+        xy = np.array([c.position[:2] for c in controls], dtype=np.float64)
+        reach = self._radius[[c.index for c in controls]] + self.model.max_length + margin
+        gap = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=-1)
+        limit = reach[:, None] + reach[None, :]
+        np.fill_diagonal(gap, np.inf)
+        return bool((gap > limit).all())
 
     def root_reaches_field(self, control: VehicleControl) -> bool:
         """Can the vehicle's root box meet any blade (a few host flops, no device work)?"""

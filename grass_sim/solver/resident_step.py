@@ -21,6 +21,10 @@ from grass_sim.kernels.geometry import GATE_COUNT
 from grass_sim.kernels.resident import finish_patches, gate_vehicle, mark_domain
 from grass_sim.solver.stats import StepStats
 
+APART_SLACK = 0.01
+"""Slack [m] of `ContactCuller.apart` for the resident step: the device places the boxes in
+float32, the host tests in float64."""
+
 
 class ResidentStep:
     """The device-resident path of `SolverTrample` (a mixin: it uses the solver's stages and
@@ -49,24 +53,27 @@ class ResidentStep:
         moving = [c for c in controls if self._culler.root_reaches_field(c)]
         stats.generations = self.generations(self.contact_speeds(moving))
         self.write_controls(moving, dt, kernel_time(state))
+        apart = len(model.vehicles) > 1 and self._culler.apart(
+            moving, APART_SLACK + math.sqrt(2.0) * model.config.patch_size)
         self._before_launches(state)
         if not model.device.startswith('cuda'):
-            self._resident_launches(state, stats.generations, level)
+            self._resident_launches(state, stats.generations, level, apart)
         else:
-            # One graph per configuration and generation count: inputs come from the control
-            # array, so a replay costs one small copy and one launch.
-            key = (cfg, stats.generations, None if level is None else level.ptr)
+            # One graph per configuration, generation count, level mask and whether the
+            # vehicles are apart: inputs come from the control array, so a replay costs one
+            # small copy and one launch.
+            key = (cfg, stats.generations, None if level is None else level.ptr, apart)
             graph = cache.graphs.get(key)
             if graph is None:
                 with wp.ScopedCapture(device=model.device) as capture:
-                    self._resident_launches(state, stats.generations, level)
+                    self._resident_launches(state, stats.generations, level, apart)
                 graph = cache.graphs[key] = capture.graph
             wp.capture_launch(graph)
         self.last_stats = stats
         return stats
 
     def _resident_launches(self, state: GrassState, generations: int,
-                           level: wp.array | None = None) -> None:
+                           level: wp.array | None = None, apart: bool = False) -> None:
         """The resident step's launches: patch lists built and used on the device.
 
         Each vehicle lists the patches its root box can reach (`gate_vehicle`), collides over
@@ -74,6 +81,13 @@ class ResidentStep:
         active patches (`mark_domain`); with a `level` mask only patches at blade level are
         listed. The per-blade launches cover a list's capacity and idle past its length, so
         one captured graph serves every step.
+
+        Several vehicles clear their listed blades' contacts, then add their forces in vehicle
+        order (a float sum's bits depend on it). With `apart` (`ContactCuller.apart`: no patch
+        can be listed by two vehicles) each vehicle's place, list, clear and collide touch only
+        its own blades, so they run as one chain per vehicle: on CUDA each chain on its own
+        stream, the chains side by side in the graph (a fleet's collisions are each bound by
+        the latency of their tree descents, not by the GPU's width), with the same bits.
         """
         model, layout = self.model, self.model.layout
         count = model.patch_count
@@ -85,7 +99,9 @@ class ResidentStep:
         counts.zero_()
         gate_level = [self._no_gate, 0] if level is None else [level, 1]
         vehicles = [VehicleControl(i, np.eye(3), np.zeros(3), np.zeros(3)) for i in range(nveh)]
-        for c in vehicles:          # inactive vehicles return at once (control flag 0)
+        accumulate = nveh > 1
+
+        def gate(c: VehicleControl) -> None:    # inactive vehicles return at once (flag 0)
             self.place(c)
             a = model.vehicles[c.index].arrays
             wp.launch(gate_vehicle, dim=count, inputs=[
@@ -93,13 +109,21 @@ class ResidentStep:
                 model.max_length, self._control, c.index, *gate_level, counts,
                 lists[c.index]],
                 device=model.device)
-        accumulate = nveh > 1
-        if accumulate:              # clearing a patch listed twice is harmless
-            for c in vehicles:
+
+        def clear(c: VehicleControl) -> None:   # clearing a patch listed twice is harmless
+            if accumulate:
                 self.clear(state, lists[c.index], count, gate=self._listed(c.index))
-        for c in vehicles:
+
+        def collide(c: VehicleControl) -> None:
             self.collide(state, c, lists[c.index], count, accumulate=accumulate,
                          gate=self._listed(c.index), placed=True)
+
+        if apart:
+            self._side_by_side([lambda c=c: (gate(c), clear(c), collide(c)) for c in vehicles])
+        else:
+            for stage in (gate, clear, collide):
+                for c in vehicles:
+                    stage(c)
         radius = math.ceil(generations / layout.side)
         domain, active = lists[nveh], lists[nveh + 1]
         wp.launch(mark_domain, dim=count, inputs=[
@@ -129,10 +153,41 @@ class ResidentStep:
         later replay descended with garbage flags and over-flattened the grass (measured on an
         H100: 2-3x the CPU's flattened fraction, 2026-12-21).
         """
-        for index in range(len(self.model.vehicles)):
+        nveh = len(self.model.vehicles)
+        for index in range(nveh):
             self._tree_entry(index)
         self.cache(state)
         self.recovery_params()
+        device = self.model.device
+        if nveh > 1 and device.startswith('cuda'):    # `_side_by_side`'s streams and events
+            for stream in [wp.get_stream(device), *self._branch_streams(nveh)]:
+                stream.cached_event  # noqa: B018 (made on first use)
+
+    def _side_by_side(self, chains: list) -> None:
+        """Run each chain of launches on its own stream (CUDA: forked from the current stream
+        and joined back, so a graph capture holds them as parallel branches); on the CPU one
+        after the other."""
+        device = self.model.device
+        if not device.startswith('cuda'):
+            for chain in chains:
+                chain()
+            return
+        main = wp.get_stream(device)
+        streams = self._branch_streams(len(chains))
+        for chain, stream in zip(chains, streams):
+            stream.wait_stream(main)
+            with wp.ScopedStream(stream, sync_enter=False):
+                chain()
+        for stream in streams:
+            main.wait_stream(stream)
+
+    def _branch_streams(self, count: int) -> list:
+        """`count` CUDA streams for `_side_by_side`, made once (a stream is a device resource
+        like the scratch buffers, not state)."""
+        streams = self._streams
+        while len(streams) < count:
+            streams.append(wp.Stream(self.model.device))
+        return streams[:count]
 
     def _listed(self, slot: int) -> tuple[wp.array, int]:
         """Gate for a launch over device list `slot`: its length on the device."""

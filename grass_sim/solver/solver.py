@@ -128,6 +128,8 @@ class SolverTrample(HostStep, ResidentStep):
         """The host step's window flags (`cull_window`), grown to the largest window."""
         self._cuts: dict[tuple, wp.array] = {}
         self._trees: dict[tuple, tuple[ObbTreeArrays, int]] = {}
+        self._streams: list = []
+        """CUDA streams of the resident step's vehicle chains (`_side_by_side`)."""
         """Per vehicle and precision: its `ObbTreeArrays` with that precision's terminal flags
         (`tree_arrays`)."""
         self._placed: set[int] = set()
