@@ -1,9 +1,10 @@
 """CPU against CUDA on the GPU machine, same code, same process: the demo replay's map, the
 recovery scene's maps after a pass and after 72 h (damage, track age too), the billboard level,
-and the state guard with a NaN injected under the tank, waited for and not.
+the state guard with a NaN injected under the tank, waited for and not, and a small fleet.
 
 Run by `scripts/gpu/gpu.sh` (COMPARE=1); prints one JSON object and writes $OUT/compare.json.
-Environment: DEVS (default 'cpu,cuda'), DUR (demo seconds, default 10).
+Environment: DEVS (default 'cpu,cuda'), DUR (demo seconds, default 10), PARTS (comma-separated
+part names, default all: demo, recovery, billboards, guard, fleet).
 """
 import json
 import os
@@ -106,9 +107,36 @@ def guard(out: dict) -> None:
                 finite=bool(np.isfinite(sim.state.nodes.numpy()).all()))
 
 
+def fleet(out: dict) -> None:
+    """The quick fleet (4 vehicles of >= 5,000 triangles on a 64 m field, apart: on CUDA their
+    collisions run side by side): the trampling map and the blades' nodes."""
+    from grass_sim.bench.fleet import fleet_specs, lanes
+
+    field = FieldConfig(size=(64.0, 64.0))
+    specs = fleet_specs(4, 5_000)
+    got = {}
+    for dev in DEVS:
+        sim = Simulation(field, specs, SolverConfig(), device=dev)
+        starts = lanes(field, 4)
+        for k in range(60):
+            sim.step({s.name: VehiclePose.from_xy_yaw(x + 0.1 * k, y, 0.0, speed=5.0)
+                      for s, (x, y) in zip(specs, starts)}, 0.02)
+        got[dev] = (np.asarray(sim.trampling_map('field').data, int),
+                    sim.state.nodes.numpy().copy(), sim.model.pool.grid_index().copy())
+    (ma, na, ga), (mb, nb, gb) = got[DEVS[0]], got[DEVS[1]]
+    out['fleet_map_diff'] = map_difference(ma, mb)
+    out['fleet_same_tiles'] = bool(np.array_equal(ga, gb))
+    if np.array_equal(ga, gb):
+        out['fleet_nodes_maxdiff_m'] = float(np.abs(na - nb).max())
+
+
+PARTS = {f.__name__: f for f in (demo, recovery, billboards, guard, fleet)}
+
+
 def main() -> None:
     out: dict = {}
-    for part in (demo, recovery, billboards, guard):
+    names = os.environ.get('PARTS', ','.join(PARTS)).split(',')
+    for part in (PARTS[n] for n in names):
         try:
             part(out)
         except Exception as exc:        # report, do not lose the other parts
