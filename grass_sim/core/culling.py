@@ -90,9 +90,9 @@ class ContactCuller:
         # Every box's corners (vehicle frame), computed once: the poses only move them.
         self._corners = [m.tree.node_corners() for m in model.vehicles]
         self._reach_corners = [_box_corners(*m.tree.all_boxes_aabb()) for m in model.vehicles]
-        self._radius = np.array([max(np.linalg.norm(c[0], axis=-1).max(),
-                                     np.linalg.norm(r, axis=-1).max())
-                                 for c, r in zip(self._corners, self._reach_corners)])
+        self._radius = [float(max(np.linalg.norm(c[0], axis=-1).max(),
+                                  np.linalg.norm(r, axis=-1).max()))
+                        for c, r in zip(self._corners, self._reach_corners)]
         self._masks: dict[int, tuple] = {}
         self._cuts: dict[tuple, np.ndarray] = {}
 
@@ -272,14 +272,16 @@ class ContactCuller:
         from its origin in the horizontal plane, so two vehicles whose origins are further
         apart than the sum of theirs cannot share a patch. A few host flops for the whole
         fleet (no per-vehicle windows)."""
-        if len(controls) < 2:
-            return True
-        xy = np.array([c.position[:2] for c in controls], dtype=np.float64)
-        reach = self._radius[[c.index for c in controls]] + self.model.max_length + margin
-        gap = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=-1)
-        limit = reach[:, None] + reach[None, :]
-        np.fill_diagonal(gap, np.inf)
-        return bool((gap > limit).all())
+        # Plain floats: this runs every step on the host's critical path, mostly for 2 to 16
+        # vehicles, where NumPy's per-call cost is most of the work.
+        grow = self.model.max_length + margin
+        disks = [(float(c.position[0]), float(c.position[1]), self._radius[c.index] + grow)
+                 for c in controls]
+        for i, (xi, yi, ri) in enumerate(disks):
+            for xj, yj, rj in disks[i + 1:]:
+                if math.hypot(xi - xj, yi - yj) <= ri + rj:
+                    return False
+        return True
 
     def root_reaches_field(self, control: VehicleControl) -> bool:
         """Can the vehicle's root box meet any blade (a few host flops, no device work)?"""

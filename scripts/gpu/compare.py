@@ -111,23 +111,32 @@ def fleet(out: dict) -> None:
     """The quick fleet (4 vehicles of >= 5,000 triangles on a 64 m field, apart: on CUDA their
     collisions run side by side): the trampling map and the blades' nodes."""
     from grass_sim.bench.fleet import fleet_specs, lanes
+    from grass_sim.core.culling import ContactCuller
 
     field = FieldConfig(size=(64.0, 64.0))
     specs = fleet_specs(4, 5_000)
     got = {}
-    for dev in DEVS:
-        sim = Simulation(field, specs, SolverConfig(), device=dev)
+    real_apart = ContactCuller.apart
+    for dev in [*DEVS, 'cuda-sequential']:
+        # cuda-sequential: the same device with the vehicles' chains one after the other
+        ContactCuller.apart = real_apart if dev in DEVS else (lambda *a, **k: False)
+        sim = Simulation(field, specs, SolverConfig(), device=dev.split('-')[0])
         starts = lanes(field, 4)
         for k in range(60):
             sim.step({s.name: VehiclePose.from_xy_yaw(x + 0.1 * k, y, 0.0, speed=5.0)
                       for s, (x, y) in zip(specs, starts)}, 0.02)
         got[dev] = (np.asarray(sim.trampling_map('field').data, int),
                     sim.state.nodes.numpy().copy(), sim.model.pool.grid_index().copy())
+    ContactCuller.apart = real_apart
+    (_, nc, _) = got['cuda-sequential']
+    out['fleet_cuda_side_by_side_equals_sequential'] = bool(np.array_equal(got[DEVS[1]][1], nc))
     (ma, na, ga), (mb, nb, gb) = got[DEVS[0]], got[DEVS[1]]
     out['fleet_map_diff'] = map_difference(ma, mb)
     out['fleet_same_tiles'] = bool(np.array_equal(ga, gb))
     if np.array_equal(ga, gb):
-        out['fleet_nodes_maxdiff_m'] = float(np.abs(na - nb).max())
+        d = np.abs(na - nb).max(axis=0)
+        out['fleet_nodes_maxdiff_m'] = float(d.max())
+        out['fleet_blades_off_1mm'] = int((d > 1e-3).sum())
 
 
 PARTS = {f.__name__: f for f in (demo, recovery, billboards, guard, fleet)}
