@@ -54,12 +54,14 @@ def calibrate() -> None:
         wp.synchronize_device(d)
         return (time.perf_counter() - t) / n * 1e6
     stream = wp.get_stream(d)
-    print(f'calib: wp.launch {per_call(lambda: wp.launch(bump, dim=1 << 20, inputs=[a, 10], device=d)):.1f} us, '
-          f'recorded launch {per_call(cmd.launch):.1f} us, '
-          f'pinned copy {per_call(lambda: wp.copy(small, host)):.1f} us, '
-          f'graph of 15 {per_call(lambda: wp.capture_launch(cap.graph), 500):.1f} us, '
-          f'record+sync event {per_call(lambda: wp.synchronize_event(stream.record_event())):.1f} us, '
-          f'array slice {per_call(lambda: small[0:1]):.1f} us')
+    calls = {
+        'wp.launch': lambda: wp.launch(bump, dim=1 << 20, inputs=[a, 10], device=d),
+        'recorded launch': cmd.launch,
+        'pinned copy': lambda: wp.copy(small, host),
+        'graph of 15': lambda: wp.capture_launch(cap.graph),
+        'record+sync event': lambda: wp.synchronize_event(stream.record_event()),
+        'array slice': lambda: small[0:1]}
+    print('calib: ' + ', '.join(f'{k} {per_call(fn, 500):.1f} us' for k, fn in calls.items()))
 
 
 if __name__ == '__main__':
