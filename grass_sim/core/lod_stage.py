@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+import functools
 import math
 from typing import Sequence
 
@@ -44,6 +45,7 @@ import warp as wp
 from grass_sim.config import EXACT_DEPTH, FieldConfig, SolverConfig
 from grass_sim.core.control import control_row, VehicleControl
 from grass_sim.core.culling import descent_terminal
+from grass_sim.core.field import FieldLayout
 from grass_sim.core.lod import (
     compute_levels,
     drawn_cells,
@@ -211,6 +213,15 @@ class PatchIndex:
         mask[y0:y1, x0:x1] = True if flags is None else flags
         return mask.ravel()
 
+    def window_all(self, window: tuple[int, int, int, int], flags: np.ndarray) -> bool:
+        """Is `flags` ((size,) bool) True on every patch of the grid patch window (x0, x1, y0,
+        y1) (`window_mask`'s patches)?"""
+        if self.lazy:
+            return not (self.window_mask(window) & ~flags).any()
+        x0, x1, y0, y1 = window
+        px, py = self.layout.patches
+        return bool(flags.reshape(py, px)[y0:y1, x0:x1].all())
+
     def centers(self) -> np.ndarray:
         """(size, 2) float64: each patch's centre, map frame [m] (the float32 centres of
         `FieldLayout.patch_centers`); garbage where not resident."""
@@ -228,6 +239,25 @@ class PatchIndex:
         if self.lazy:
             return self.pool.dilate(mask, r)
         return _dilate(mask.reshape(self.layout.patches[::-1]), r).ravel()
+
+
+def _near_in_windows(layout: FieldLayout, centers: np.ndarray,
+                     controls: Sequence[VehicleControl], radius: float) -> np.ndarray:
+    """`lod.near_vehicles` over the grid's patches ((P, 2) centres [m], grid order), each
+    vehicle tested only on the patch window around [position - radius, position + radius]
+    grown by a patch (a patch centre within the radius lies in it): the same sums and
+    comparisons on the patches that can pass, not on every patch for every vehicle."""
+    px, py = layout.patches
+    near = np.zeros((py, px), dtype=bool)
+    grid = centers.reshape(py, px, 2)
+    r2 = radius ** 2
+    grow = radius + layout.config.patch_size
+    for c in controls:
+        xy = c.position[:2]
+        x0, x1, y0, y1 = layout.patch_range(xy - grow, xy + grow)
+        if x0 < x1 and y0 < y1:
+            near[y0:y1, x0:x1] |= ((grid[y0:y1, x0:x1] - xy) ** 2).sum(axis=-1) <= r2
+    return near.ravel()
 
 
 def _centers_of(field: FieldConfig, xy: np.ndarray) -> np.ndarray:
@@ -480,30 +510,45 @@ def to_blades(model: GrassModel, state: GrassState, billboards: BillboardState,
 def vehicle_boxes(model: GrassModel, control: VehicleControl, depth: int
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The vehicle's OBB-tree cut at `depth`, map frame: centres [m], axes (rows), halves [m]."""
-    tree = model.vehicles[control.index].tree
-    nodes = tree.cut(depth)
+    center, axes, half = _cut_boxes(model.vehicles[control.index].tree, depth)
     rot = control.rotation
-    center = tree.center[nodes].astype(np.float64) @ rot.T + control.position
-    axes = tree.axes[nodes].astype(np.float64) @ rot.T
-    return center, axes, tree.half[nodes].astype(np.float64)
+    return center @ rot.T + control.position, axes @ rot.T, half
 
 
-def reach_mask(model: GrassModel, control: VehicleControl,
-               index: PatchIndex | None = None) -> np.ndarray:
-    """(index.size,) bool over the patch index (default the grid's, `PatchIndex`): patches
-    whose tufts may meet the vehicle (its root box's map-frame AABB, widened by the longest
-    blade [m]), or none if the box is above the grass."""
-    index = index or PatchIndex(model, lazy=False)
+@functools.lru_cache(maxsize=64)
+def _cut_boxes(tree, depth: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The tree's cut at `depth` (vehicle frame, float64): centres [m], axes, halves [m];
+    kept per tree (static: a step poses it, `vehicle_boxes`)."""
+    nodes = tree.cut(depth)
+    return (tree.center[nodes].astype(np.float64), tree.axes[nodes].astype(np.float64),
+            tree.half[nodes].astype(np.float64))
+
+
+def reach_windows(model: GrassModel, control: VehicleControl) -> list[tuple[int, int, int, int]]:
+    """The grid patch windows (x0, x1, y0, y1), none empty, of the patches whose tufts may meet
+    the vehicle: its root box's map-frame AABB widened by the longest blade [m]; none if the
+    box is above the grass."""
     reach = model.max_length
-    mask = np.zeros(index.size, dtype=bool)
     center, axes, half = vehicle_boxes(model, control, 0)
     ext = (np.abs(axes) * half[:, :, None]).sum(axis=1)
     lo, hi = center - ext, center + ext
+    out = []
     for a, b in zip(lo, hi):
         if a[2] <= reach and b[2] >= 0.0:
             window = model.layout.patch_range(a[:2] - reach, b[:2] + reach)
             if window[0] < window[1] and window[2] < window[3]:
-                mask |= index.window_mask(window)
+                out.append(window)
+    return out
+
+
+def reach_mask(model: GrassModel, control: VehicleControl,
+               index: PatchIndex | None = None) -> np.ndarray:
+    """(index.size,) bool over the patch index (default the grid's, `PatchIndex`): the
+    patches of `reach_windows`."""
+    index = index or PatchIndex(model, lazy=False)
+    mask = np.zeros(index.size, dtype=bool)
+    for window in reach_windows(model, control):
+        mask |= index.window_mask(window)
     return mask
 
 
@@ -954,7 +999,7 @@ class LodStage:
         index, r = self.index, self.config.vehicle_radius
         centers = index.centers()
         if not index.lazy:
-            return near_vehicles(centers, controls, r)
+            return _near_in_windows(index.layout, centers, controls, r)
         near = np.zeros(len(centers), dtype=bool)
         boxes = self._slot_boxes(centers)
         reach = r + 1e-6
@@ -1116,9 +1161,9 @@ class LodStage:
         ran = getattr(state.solver_cache, 'recovered_at', -math.inf)
         if ran != self.billboards.synced_at:
             return True
-        bits = self._device._bits
-        host_blade = (bits & HOST_BLADE) != 0
-        return any((reach_mask(model, c, self.index) & ~host_blade).any() for c in controls)
+        host_blade = (self._device._bits & HOST_BLADE) != 0
+        return any(not self.index.window_all(w, host_blade)
+                   for c in controls for w in reach_windows(model, c))
 
     def finish_resident(self, model: GrassModel, state: GrassState,
                         controls: Sequence[VehicleControl], config: SolverConfig,
