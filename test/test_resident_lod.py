@@ -17,6 +17,7 @@ import pytest
 import warp as wp
 
 from grass_sim import FieldConfig, LodConfig, Simulation, SolverConfig, VehiclePose, VehicleSpec
+from grass_sim.core import lod_device
 from grass_sim.solver.solver import SolverTrample
 
 FIELD = FieldConfig(size=(16.0, 8.0), blades_per_cell=64, patches_per_cell=2)
@@ -42,10 +43,11 @@ def make(lod: LodConfig, resident: bool, residency: str = 'all',
     return sim
 
 
-def drive(sim: Simulation, rover: bool = False) -> None:
+def drive(sim: Simulation, rover: bool = False, dt_of=lambda k: 0.02) -> None:
     """The tank drives +x through the field turning a little while the viewpoint moves ahead
     of it, jumps back behind it, and the grass settles with the viewpoint elsewhere: patches
-    leave and enter blade level on both sides; then half an hour of re-erection."""
+    leave and enter blade level on both sides; then half an hour of re-erection. Step k
+    lasts dt_of(k) [s]."""
     sim.set_viewpoint(-6.0, 0.0, 0.0)
     for k in range(40):
         if k == 20:
@@ -54,10 +56,10 @@ def drive(sim: Simulation, rover: bool = False) -> None:
         if rover:           # crossing the tank's track: their forces add up where both reach
             poses['rover'] = VehiclePose.from_xy_yaw(-1.0, -3.0 + 0.15 * k, 0.5 * math.pi,
                                                      speed=7.5)
-        sim.step(poses, 0.02)
+        sim.step(poses, dt_of(k))
     sim.set_viewpoint(-5.0, -2.0, 0.5)
-    for _ in range(15):
-        sim.step({}, 0.02)
+    for k in range(15):
+        sim.step({}, dt_of(40 + k))
     sim.advance(1800.0)         # re-erection, taken by the tufts of billboard patches too
     for _ in range(3):
         sim.step({}, 0.02)
@@ -211,3 +213,50 @@ def test_reset_on_the_resident_path_starts_the_levels_over():
     again = observed(sim)
     for name in first:
         np.testing.assert_array_equal(again[name], first[name], err_msg=name)
+
+
+@pytest.mark.parametrize('lod', [LOD, VIEWER], ids=['near_vehicles', 'viewpoint_only'])
+def test_the_stages_launch_graphs_replay_the_direct_launches(monkeypatch, lod):
+    """`LaunchBatch` captures the stage's launches into a graph per list of launches and
+    replays it (CUDA's path, run here with Warp's CPU capture): the state and levels must be
+    the direct launches' bit for bit, over a drive whose switches, viewpoint, clock and
+    recovery and step length change from step to step (so a graph that froze a changing input
+    fails)."""
+    def dt_of(k: int) -> float:          # the billboards' spring factor changes with dt
+        return 0.02 if k % 3 else 0.035
+
+    direct = make(lod, True)
+    drive(direct, dt_of=dt_of)
+    captures = []
+    real_init = lod_device.DeviceLevels.__init__
+
+    def with_graphs(self, device):
+        real_init(self, device)
+        self._graphs = {}
+        captures.append(self._graphs)
+
+    monkeypatch.setattr(lod_device.DeviceLevels, '__init__', with_graphs)
+    replayed = make(lod, True)
+    replays = [0]
+    real_launch = wp.capture_launch
+
+    def counted(graph, *args, **kwargs):
+        replays[0] += 1
+        return real_launch(graph, *args, **kwargs)
+
+    made = [0]
+    real_capture = wp.ScopedCapture
+
+    class CountedCapture(real_capture):
+        def __enter__(self):
+            made[0] += 1
+            return super().__enter__()
+
+    monkeypatch.setattr(wp, 'capture_launch', counted)
+    monkeypatch.setattr(wp, 'ScopedCapture', CountedCapture)
+    drive(replayed, dt_of=dt_of)
+    # a few graphs (a list per plan's shape), replayed step after step: not one per step
+    assert len(captures) == 1 and 0 < made[0] <= 8 < replays[0], (made[0], replays[0])
+    a, b = observed(direct), observed(replayed)
+    for name in a:
+        np.testing.assert_array_equal(b[name], a[name], err_msg=name)

@@ -35,7 +35,11 @@ import warp as wp
 
 from grass_sim.kernels.lod_lists import HOST_BAND, HOST_BLADE
 
-__all__ = ['DeviceLevels', 'HOST_BAND', 'HOST_BLADE', 'Relaunch']
+__all__ = ['DeviceLevels', 'HOST_BAND', 'HOST_BLADE', 'LaunchBatch', 'Relaunch']
+
+GRAPHS_KEPT = 16
+"""Captured graphs a `DeviceLevels` keeps (one per distinct list of launches); more clear them
+(a new list comes when the storage grows or the state is replaced, not from step to step)."""
 
 
 class Relaunch:
@@ -72,6 +76,59 @@ class Relaunch:
         cmd.launch()
 
 
+class LaunchBatch:
+    """One part of the stage's step (`LodStage.begin_resident`, `finish_resident`): its launches
+    and fills, run at `run()` on CUDA as one CUDA graph, captured on the first step with this
+    list of launches and replayed after; on the CPU (no graphs) each runs at once through
+    `Relaunch`.
+
+    A list of launches is known by each launch's kernel, dimension and inputs by identity (the
+    graph holds what they were at capture: arrays, structs, scalars). The list is kept with its
+    graph, so no object of a key is freed while the key stands and its identity cannot come
+    back with another value. A launch whose inputs change from step to step therefore takes
+    them from device memory (`billboard.settle_tufts`' step scalars).
+    """
+
+    def __init__(self, relaunch: Relaunch, graphs: dict | None):
+        self._relaunch = relaunch
+        self._graphs = graphs
+        self._ops: list[tuple] = []
+
+    def __call__(self, kernel, slot: str, dim: int, inputs: list) -> None:
+        """Launch `kernel` over `dim` threads (recorded per `slot` on the CPU)."""
+        if self._graphs is None:
+            self._relaunch(kernel, slot, dim, inputs)
+        else:
+            self._ops.append((kernel, dim, inputs))
+
+    def fill(self, array: wp.array, value: int) -> None:
+        """Set every element of `array` to `value`."""
+        if self._graphs is None:
+            array.fill_(value)
+        else:
+            self._ops.append((None, array, value))
+
+    def run(self) -> None:
+        """Run what was listed (CUDA: the graph of this list, captured on first use)."""
+        if self._graphs is None or not self._ops:
+            return
+        key = tuple(('fill', id(a), v) if k is None else (k.key, a, tuple(map(id, v)))
+                    for k, a, v in self._ops)
+        entry = self._graphs.get(key)
+        if entry is None:
+            if len(self._graphs) >= GRAPHS_KEPT:
+                self._graphs.clear()
+            device = self._relaunch.device
+            with wp.ScopedCapture(device=device) as capture:
+                for kernel, a, v in self._ops:
+                    if kernel is None:
+                        a.fill_(v)
+                    else:
+                        wp.launch(kernel, dim=a, inputs=v, device=device)
+            entry = self._graphs[key] = (capture.graph, self._ops)
+        wp.capture_launch(entry[0])
+
+
 class DeviceLevels:
     """The device copy of a `LodStage`'s per-patch flags (over its patch index, size N) and its
     device-built patch lists; which side holds the newest flags is tracked (`host_stale`,
@@ -90,6 +147,11 @@ class DeviceLevels:
         self._bits: np.ndarray | None = None
         self.launch = Relaunch(device)
         """The stage's launches on the device (`Relaunch`)."""
+        self._graphs: dict | None = {} if str(device).startswith('cuda') else None
+
+    def batch(self) -> LaunchBatch:
+        """A new `LaunchBatch` of this device (graphs on CUDA, kept here)."""
+        return LaunchBatch(self.launch, self._graphs)
 
     def ensure(self, store: np.ndarray, capacity: int) -> bool:
         """Arrays for an index of `store.size` patches and a solver of `capacity` resident

@@ -55,7 +55,7 @@ from grass_sim.core.lod import (
     near_vehicles,
     PatchLevels,
 )
-from grass_sim.core.lod_device import DeviceLevels, HOST_BAND, HOST_BLADE
+from grass_sim.core.lod_device import DeviceLevels, HOST_BAND, HOST_BLADE, LaunchBatch
 from grass_sim.core.model import GrassModel
 from grass_sim.core.residency import Slot
 from grass_sim.core.state import GrassState, kernel_time
@@ -778,7 +778,8 @@ def billboard_step(model: GrassModel, state: GrassState, billboards: BillboardSt
         bb.moving, contact.recovery_params(config), contact.vehicle_load, bb.tuft_vehicle,
         bb.tuft_load, contact.hit_count, _tuft_area(model, bb), model.rest_dir, state.lodge,
         slow, now, state.nodes, model.segments, model.length,
-        model.rest_tip_z, bb.dir_switch, config.ground_clearance], device=d)
+        model.rest_tip_z, bb.dir_switch, config.ground_clearance, contact.control[0], 0],
+        device=d)
     bb.unsettled[ids] = bb.moving.numpy()[ids] != 0
 
 
@@ -819,6 +820,8 @@ class LodStage:
             model.layout.blades_per_patch).astype(np.int32)
         """A fixed order of a patch's local blade indices: draw its first K (eq. 3), spread
         over the patch."""
+        self._area: tuple | None = None
+        """(billboards, their `_tuft_area`), see `_tuft_area`."""
         self._device: DeviceLevels | None = None
         """The flags on the device, for the device-resident step (`begin_resident`); None
         until its first step."""
@@ -1125,33 +1128,36 @@ class LodStage:
                      self.billboards.store)
         dev.upload_bits(self._host_bits(controls))
         bb, layout, n = self.billboards, model.layout, dev.size
-        dev.lists.fill_(-1)
-        dev.counts.zero_()
+        launch = dev.batch()
+        launch.fill(dev.lists, -1)
+        launch.fill(dev.counts, 0)
         if n:
-            dev.launch(plan_blade_level, 'plan', n, [
+            launch(plan_blade_level, 'plan', n, [
                 dev.store, dev.bits, int(self.config.blades_near_vehicles),
                 state.unsettled_dev, dev.blade, dev.level, dev.before, dev.bb_unsettled,
                 dev.counts, dev.lists])
-            self._to_billboard_listed(model, state, LEAVE)
-            dev.launch(tufts_to_blades, 'enter', n * layout.blades_per_patch, [
+            self._to_billboard_listed(model, state, LEAVE, launch)
+            launch(tufts_to_blades, 'enter', n * layout.blades_per_patch, [
                 dev.row(ENTER), dev.row(ENTER, True), layout.blades_per_patch, bb.tufts,
                 bb.blade_tuft, state.nodes, model.segments, model.length, model.rest_tip_z,
                 state.lodge, bb.tuft_dir, bb.tuft_lodge, bb.dir_switch, bb.lodge_switch,
                 clearance])
+        launch.run()
         self._planned = True
         dev.host_stale = True
         return dev.level
 
-    def _to_billboard_listed(self, model: GrassModel, state: GrassState, slot: int) -> None:
+    def _to_billboard_listed(self, model: GrassModel, state: GrassState, slot: int,
+                             launch: LaunchBatch) -> None:
         """`to_billboard` over device list `slot` (its capacity, idle past its length)."""
         dev, bb, layout = self._device, self.billboards, model.layout
-        dev.launch(blades_to_tufts, f'tufts{slot}', dev.size * bb.tufts, [
+        launch(blades_to_tufts, _TUFTS_SLOTS[slot], dev.size * bb.tufts, [
             dev.row(slot), dev.row(slot, True), layout.blades_per_patch, layout.side,
             math.isqrt(bb.tufts), state.nodes, model.segments, model.rest_tip_z,
             model.rest_dir, state.lodge, bb.tuft_dir, bb.tuft_lodge, bb.dir_switch,
             bb.lodge_switch])
-        dev.launch(tuft_slopes, f'slopes{slot}', dev.size,
-                   [dev.row(slot), bb.tufts, bb.weight, bb.tuft_dir, bb.slope])
+        launch(tuft_slopes, _SLOPES_SLOTS[slot], dev.size,
+               [dev.row(slot), bb.tufts, bb.weight, bb.tuft_dir, bb.slope])
 
     def _needs_host_finish(self, model: GrassModel, state: GrassState,
                            controls: Sequence[VehicleControl]) -> bool:
@@ -1167,7 +1173,7 @@ class LodStage:
 
     def finish_resident(self, model: GrassModel, state: GrassState,
                         controls: Sequence[VehicleControl], config: SolverConfig,
-                        dt: float) -> None:
+                        dt: float, step_scalars: wp.array | None = None) -> None:
         """`finish` after the device-resident step (and `state.patch_flat` brought up to date):
         in the common step on the device (the billboards springing back, the drawn blade
         patches that moved handing their billboards their blades), else on the host with the
@@ -1176,6 +1182,10 @@ class LodStage:
         Args:
             config: The solver's configuration (spring_tau, plasticity, ...).
             dt: Step [s].
+            step_scalars: The solver's step scalars on the device (`SolverTrample.step_scalars`,
+                this step's spring factor and clock), read by the billboards' spring-back in
+                place of dt and the state's clock, so that its CUDA graph takes each step's;
+                None: from dt and the state.
         """
         dev, bb = self._device, self.billboards
         if self._needs_host_finish(model, state, controls):
@@ -1191,24 +1201,43 @@ class LodStage:
         if n == 0:
             return
         layout, contact = model.layout, self._contact
-        dev.launch(list_springing, 'spring', n,
-                   [dev.store, dev.blade, dev.bb_unsettled, dev.counts, dev.lists])
-        alpha = 1.0 - math.exp(-dt / config.spring_tau)
+        launch = dev.batch()
+        launch(list_springing, 'spring', n,
+               [dev.store, dev.blade, dev.bb_unsettled, dev.counts, dev.lists])
+        if step_scalars is None:
+            alpha, now, scalars = 1.0 - math.exp(-dt / config.spring_tau), kernel_time(state), 0
+            step_scalars = contact.control[0]
+        else:
+            alpha, now, scalars = 0.0, 0.0, 1
         # (the inputs of pressed tufts, hit == 1, are not read: a press takes the host finish)
-        dev.launch(settle_tufts, 'settle', n, [
+        launch(settle_tufts, 'settle', n, [
             dev.row(SPRING), dev.row(SPRING, True), bb.tufts, layout.blades_per_patch,
             layout.side, bb.tuft_len, bb.weight, bb.tuft_dir, bb.tuft_lodge, bb.lodge_switch,
             bb.hit, bb.tuft_force, alpha, config.plasticity, SETTLE_EPS, bb.slope,
             state.patch_flat, bb.moving, contact.recovery_params(config), contact.vehicle_load,
-            bb.tuft_vehicle, bb.tuft_load, contact.hit_count, _tuft_area(model, bb),
-            model.rest_dir, state.lodge, _slow(state), kernel_time(state), state.nodes,
+            bb.tuft_vehicle, bb.tuft_load, contact.hit_count, self._tuft_area(model),
+            model.rest_dir, state.lodge, _slow(state), now, state.nodes,
             model.segments, model.length, model.rest_tip_z, bb.dir_switch,
-            config.ground_clearance])
-        dev.launch(take_moving, 'take', n, [dev.row(SPRING), bb.moving, dev.bb_unsettled])
-        dev.launch(list_moved, 'moved', n, [dev.store, dev.blade, dev.bits, dev.before,
-                                            state.unsettled_dev, dev.counts, dev.lists])
-        self._to_billboard_listed(model, state, MOVED)
+            config.ground_clearance, step_scalars, scalars])
+        launch(take_moving, 'take', n, [dev.row(SPRING), bb.moving, dev.bb_unsettled])
+        launch(list_moved, 'moved', n, [dev.store, dev.blade, dev.bits, dev.before,
+                                        state.unsettled_dev, dev.counts, dev.lists])
+        self._to_billboard_listed(model, state, MOVED, launch)
+        launch.run()
         dev.host_stale = True
+
+    def _tuft_area(self, model: GrassModel) -> float:
+        """`_tuft_area` of the billboards, the same float object while they are the same (a
+        `LaunchBatch` knows its inputs by identity)."""
+        bb = self.billboards
+        if self._area is None or self._area[0] is not bb:
+            self._area = (bb, _tuft_area(model, bb))
+        return self._area[1]
+
+
+_TUFTS_SLOTS = [f'tufts{k}' for k in range(4)]
+_SLOPES_SLOTS = [f'slopes{k}' for k in range(4)]
+"""The recorded-launch slots of `_to_billboard_listed` per device list (`lod_lists.LEAVE`...)."""
 
 
 def _slow(state: GrassState):

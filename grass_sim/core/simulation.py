@@ -532,7 +532,8 @@ class Simulation:
             if on_device:
                 self.solver.refresh(self._state)
                 self.lod.finish_resident(self.model, self._state, controls,
-                                         self.solver.config, float(dt))
+                                         self.solver.config, float(dt),
+                                         self.solver.step_scalars)
             if plan is not None:
                 # The transfers read the flattened fractions; without levels they are summed
                 # when an output reads them (`snapshot`), once however many steps went by.

@@ -85,7 +85,13 @@ from grass_sim.kernels.recovery import (
 )
 from grass_sim.kernels.resident import resident_patch
 from grass_sim.kernels.trampling import blade_flattened
-from grass_sim.kernels.types import COL_ACTIVE, COL_ROTATION, ObbTreeArrays
+from grass_sim.kernels.types import (
+    COL_ACTIVE,
+    COL_ROTATION,
+    ObbTreeArrays,
+    SCALAR_SPRING,
+    SCALAR_TIME,
+)
 
 wp.set_module_options({'enable_backward': False})
 
@@ -318,7 +324,8 @@ def settle_tufts(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(dtyp
                  rest_dir: wp.array(dtype=wp.vec3), lodge: wp.array(dtype=wp.vec3),
                  slow: SlowBlades, now: float, nodes: wp.array2d(dtype=wp.vec3), segments: int,
                  length: wp.array(dtype=wp.float32), rest_tip_z: wp.array(dtype=wp.float32),
-                 dir_switch: wp.array(dtype=wp.vec3), clearance: float):
+                 dir_switch: wp.array(dtype=wp.vec3), clearance: float,
+                 step_scalars: wp.array(dtype=wp.float32), use_scalars: int):
     """Lodging of pressed tufts, spring-back of the others (module docstring), then the patch's
     drawn slope (eq. 18) and flattened fraction (weighted mean of 1 - dir.z); one thread per
     listed patch p (grid patch index; store_list holds its resident patch, where its
@@ -328,10 +335,15 @@ def settle_tufts(patch_list: wp.array(dtype=wp.int32), store_list: wp.array(dtyp
     tuft_area [m^2]: ground area of one tuft (its share of the patch); the pressure of vehicle
     v is m g / max(hit_count[v] tuft_area, floor area), as a blade's
     (`recovery.contact_severity`). now [s]: the time at the end of the step on the slow
-    model's clock (since the state's clock origin)."""
+    model's clock (since the state's clock origin). use_scalars != 0: alpha and now are read
+    from the solver's step scalars instead (`types.SCALAR_SPRING`, `SCALAR_TIME`: the same
+    float32 values), so that a captured CUDA graph takes each step's (`lod_device`)."""
     p = patch_list[wp.tid()]
     if p < 0:                   # past the length of a device-built list (`lod_device`)
         return
+    if use_scalars != 0:
+        alpha = step_scalars[SCALAR_SPRING]
+        now = step_scalars[SCALAR_TIME]
     r = store_list[wp.tid()]
     per_edge = int(wp.round(wp.sqrt(float(tufts))))
     changed = int(0)

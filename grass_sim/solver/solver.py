@@ -446,6 +446,13 @@ class SolverTrample(HostStep, ResidentStep):
         rows[-1, SCALAR_BEND] = CATCH_UP * (min(dt, MAX_STEP) - MAX_STEP)
         self._copy_controls()
 
+    @property
+    def step_scalars(self) -> wp.array:
+        """The last `write_controls`' step scalars on the device, float32 (`types.SCALAR_SPRING`:
+        the spring-back factor 1 - exp(-dt / spring_tau); `SCALAR_TIME`: the slow model's clock
+        at the end of the step [s]; `SCALAR_BEND`): read by kernels captured into CUDA graphs."""
+        return self._scalars
+
     def _set_row(self, control: VehicleControl) -> None:
         """Write one vehicle's control row, the others as they were."""
         self._control_rows[control.index] = control_row(control)
