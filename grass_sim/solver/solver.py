@@ -403,9 +403,11 @@ class SolverTrample(HostStep, ResidentStep):
             return
         cache.stale_any = False
         model = self.model
-        wp.launch(patch_flattened, dim=model.patch_count, inputs=[
+        # A recorded launch: with levels of detail on the device this runs every step, and
+        # packing the arguments anew cost about 3x the launch (measured on the H200's host).
+        self._sched.launches.launch(patch_flattened, 'flat', model.patch_count, [], [
             model.layout.blades_per_patch, state.nodes, model.segments, model.rest_tip_z,
-            cache.stale, state.patch_flat], device=model.device)
+            cache.stale, state.patch_flat])
 
     def _mark_stale(self, state: GrassState, patch_ids: np.ndarray) -> None:
         """Mark the listed patches' flattened fractions stale (host step)."""
