@@ -213,8 +213,16 @@ class HostStep:
             self.clear(state, sched.upload(contact_ids, 'contact'), contact_ids.size)
             for k, (c, mask) in enumerate(zip(moving, masks)):
                 ids = np.flatnonzero(mask.ravel())
-                self.collide(state, c, sched.upload(ids, f'vehicle{k}'), ids.size,
-                             accumulate=True, placed=True)
+                if self._cpu and self.cull:
+                    # The per-patch kernel with its box test and kept boxes, as without overlap
+                    # (the per-blade one took about 4 ms a launch in the demo's crossing), each
+                    # vehicle's shares on both threads before the next vehicle adds its forces.
+                    _run_all(sched, sched.jobs(collide_patches, ids, f'vehicle{k}', [
+                        *self._collide_inputs(state, c.index, True), cache.bounds_lo,
+                        cache.bounds_hi, cache.bounds_valid], sched.threads, per_patch=True))
+                else:
+                    self.collide(state, c, sched.upload(ids, f'vehicle{k}'), ids.size,
+                                 accumulate=True, placed=True)
             return []
         jobs = []
         for k, (c, mask) in enumerate(zip(moving, masks)):
@@ -288,3 +296,13 @@ def _pushing(hit: np.ndarray, moving: list[VehicleControl], masks: list[np.ndarr
         if c.stands_still():
             out = out & ~m
     return out
+
+
+def _run_all(sched, jobs: list[Callable[[], None]]) -> None:
+    """Run the jobs on this thread and the scheduler's pool thread; return when all are done."""
+    queue = deque(jobs)
+    helper = sched.pool.submit(drain, queue) if sched.pool is not None and len(queue) > 1 \
+        else None
+    drain(queue)
+    if helper is not None:
+        helper.result()
