@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+import functools
 import math
 from typing import Any
 
@@ -150,34 +151,34 @@ class FieldConfig:
         if not isinstance(self.seed, int) or self.seed < 0:
             raise ParameterError(f'field.seed must be an integer >= 0, got {self.seed!r}')
 
-    @property
+    @functools.cached_property
     def cells(self) -> tuple[int, int]:
         """Number of cells along x and y (the size is rounded up to whole cells)."""
         return (max(1, math.ceil(self.size[0] / self.cell_size - CELL_ROUNDING)),
                 max(1, math.ceil(self.size[1] / self.cell_size - CELL_ROUNDING)))
 
-    @property
+    @functools.cached_property
     def blades_per_cell_side(self) -> int:
         """Blades along a cell edge (32 for 1024 blades per cell)."""
         return math.isqrt(self.blades_per_cell)
 
-    @property
+    @functools.cached_property
     def blades_per_patch_side(self) -> int:
         """Blades along a patch edge (8 by default)."""
         return self.blades_per_cell_side // self.patches_per_cell
 
-    @property
+    @functools.cached_property
     def patch_size(self) -> float:
         """Edge of a square patch [m]."""
         return self.cell_size / self.patches_per_cell
 
-    @property
+    @functools.cached_property
     def blade_count(self) -> int:
         """Blades in the whole field."""
         cx, cy = self.cells
         return cx * cy * self.blades_per_cell
 
-    @property
+    @functools.cached_property
     def origin(self) -> tuple[float, float]:
         """Map-frame position of the field's lower-left corner [m]."""
         cx, cy = self.cells

@@ -14,6 +14,7 @@ blades_per_patch + ly * side + lx.
 from __future__ import annotations
 
 from dataclasses import dataclass
+import functools
 import math
 
 import numpy as np
@@ -28,36 +29,36 @@ class FieldLayout:
 
     config: FieldConfig
 
-    @property
+    @functools.cached_property
     def side(self) -> int:
         """Blades along a patch edge."""
         return self.config.blades_per_patch_side
 
-    @property
+    @functools.cached_property
     def blades_per_patch(self) -> int:
         """Blades in one patch."""
         return self.side * self.side
 
-    @property
+    @functools.cached_property
     def patches(self) -> tuple[int, int]:
         """Patches along x and y."""
         cx, cy = self.config.cells
         p = self.config.patches_per_cell
         return cx * p, cy * p
 
-    @property
+    @functools.cached_property
     def patch_count(self) -> int:
         """Patches in the field."""
         px, py = self.patches
         return px * py
 
-    @property
+    @functools.cached_property
     def blade_grid(self) -> tuple[int, int]:
         """Blades along x and y of the global grid."""
         px, py = self.patches
         return px * self.side, py * self.side
 
-    @property
+    @functools.cached_property
     def blade_spacing(self) -> float:
         """Distance between neighbouring grid slots [m]."""
         return self.config.patch_size / self.side
