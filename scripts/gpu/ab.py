@@ -11,8 +11,9 @@ import sys
 
 ROOT = os.getcwd()
 CODE = {'old': os.path.join(ROOT, '.device', 'old'), 'new': ROOT}
-BENCH = ['python3', '-m', 'grass_sim.apps.cli', 'bench', '--device', 'cuda', '--json',
-         '--scenario']
+DEVICE = os.environ.get('ABDEV', 'cuda')       # cpu: a smoke test of this script
+BENCH = ['python3', '-m', 'grass_sim.apps.cli', 'bench', '--device', DEVICE, '--json',
+         *(['--quick'] if os.environ.get('ABQUICK') else []), '--scenario']
 CASES = {'replay_demo': BENCH + ['replay_demo'], 'fleet': BENCH + ['fleet'],
          'default': BENCH + ['default'], 'paper': ['python3', 'scripts/gpu/paper_gpu.py']}
 KEYS = ('name', 'ms_per_step_median', 'ms_per_step_p99', 'realtime_factor', 'matches_host')
