@@ -25,6 +25,11 @@ bottom reaches the ground cannot be pressed lower, so it is not "inside". (The b
 lowest point is its track ground run at z = 0.01 m, above the default 2 mm clearance: a blade
 lying at the clearance is 8 mm clear of it.) Penetration is measured the same way
 (`grass_sim.bench.penetration`): depth inside the mesh, at most the height above the clearance.
+
+Most blades walked so find nothing (the default scene: about 700 of 800 a step, each 4 rays
+near the tracks' triangles, about 1 us a blade): `blade_clear` first tries to show that no
+segment of the blade can meet a triangle, from the planes of the few triangles near it, and
+the walk runs only where it cannot.
 """
 
 import warp as wp
@@ -141,6 +146,54 @@ def segment_inside(mesh: wp.uint64, a: wp.vec3, c: wp.vec3, w_a: int, za: float,
     return wp.vec2i(inside, w)
 
 
+CLEAR_PAD = 1.0e-3
+"""Padding [m] of a blade's box in the query for the triangles near it (`blade_clear`): far
+more than the rounding of a ray's hit point (about 1e-6 m in a vehicle a few metres long)."""
+CLEAR_MARGIN = 1.0e-4
+"""Least distance [m] from a triangle's plane at which a vertex counts as clear of it
+(`blade_clear`): far more than the rounding of the distance or of a ray's hit point."""
+SLIVER = 0.01
+"""A triangle with |e1 x e2| <= SLIVER |e1| |e2| (two edges within about 0.6 degrees of each
+other) has a plane too ill-defined to clear a blade by: `blade_clear` then counts it as met."""
+
+
+@wp.func
+def blade_clear(mesh: wp.uint64, xf: wp.transform, nodes: wp.array2d(dtype=wp.vec3), b: int,
+                segments: int, a: wp.vec3, blo: wp.vec3, bhi: wp.vec3) -> bool:
+    """Can no segment of blade b meet a triangle of `mesh`? True only if so (False: maybe).
+
+    xf: map -> vehicle transform; a: the blade's root and [blo, bhi] the box of its vertices,
+    both in the vehicle frame [m], as `first_inside` computes them (the same transform of the
+    same vertices, so the same bits as its walk's segment ends). A triangle whose box (the
+    mesh's cached, exact vertex bounds) misses the box padded by `CLEAR_PAD` cannot be met; one
+    whose box meets it is cleared when every segment has both ends on the same side of the
+    triangle's plane, further than `CLEAR_MARGIN` from it (a segment then lies wholly on that
+    side: a ray along it cannot hit the triangle). Else, or for a sliver (`SLIVER`), False.
+    A ray query hits a triangle only where the segment (within rounding) meets it, so where
+    this returns True the walk's rays (`segment_inside`) all miss.
+    """
+    pad = wp.vec3(CLEAR_PAD, CLEAR_PAD, CLEAR_PAD)
+    query = wp.mesh_query_aabb(mesh, blo - pad, bhi + pad)
+    tri = int(0)
+    while wp.mesh_query_aabb_next(query, tri):
+        p0 = wp.mesh_get_point(mesh, tri * 3)
+        e1 = wp.mesh_get_point(mesh, tri * 3 + 1) - p0
+        e2 = wp.mesh_get_point(mesh, tri * 3 + 2) - p0
+        n = wp.cross(e1, e2)
+        area = wp.length(n)
+        if area <= SLIVER * wp.length(e1) * wp.length(e2):
+            return False
+        n = n / area
+        below = wp.dot(n, a - p0)
+        for k in range(1, segments + 1):
+            above = wp.dot(n, wp.transform_point(xf, nodes[k, b]) - p0)
+            if not ((below > CLEAR_MARGIN and above > CLEAR_MARGIN)
+                    or (below < -CLEAR_MARGIN and above < -CLEAR_MARGIN)):
+                return False
+            below = above
+    return True
+
+
 @wp.func
 def first_inside(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, clearance: float,
                  vehicle_count: int, mesh_ids: wp.array(dtype=wp.uint64),
@@ -151,7 +204,8 @@ def first_inside(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, cleara
 
     A vehicle whose mesh box, grown by `margin` [m] (at least the blade's reach), does not hold
     the blade's root is skipped after one transform; one whose floor grid lies above the
-    blade's top wherever the blade is (`floor_under`) before any ray query.
+    blade's top wherever the blade is (`floor_under`) before any ray query; one whose mesh
+    the blade's root is outside of and no segment can meet (`blade_clear`) before the walk.
     """
     plane = clearance + PRESS_SLACK
     first = int(0)
@@ -184,6 +238,11 @@ def first_inside(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, cleara
             continue            # the grass between the tracks, beside a wheel: no ray needed
         mesh = mesh_ids[i]
         w = winding_below(mesh, a, bl[2])
+        if w == 0:
+            # A root outside the mesh, and no segment that can meet a triangle: every segment
+            # of the walk below would cross nothing and stay outside (0, 0), so skip it.
+            if blade_clear(mesh, xf, nodes, b, segments, a, blo, bhi):
+                continue
         za = root[2]
         last = segments
         if first > 0:
