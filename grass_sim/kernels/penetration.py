@@ -29,8 +29,7 @@ lying at the clearance is 8 mm clear of it.) Penetration is measured the same wa
 Most blades walked so find nothing (the default scene: about 700 of 800 a step, each 4 rays
 near the tracks' triangles, about 1 us a blade): `blade_clear` first tries to show that no
 segment of the blade can meet a triangle, from the few triangles near it (their planes and
-edges), and
-the walk runs only where it cannot.
+edges), and the walk runs only where it cannot (about 30 blades a step there walk for nothing).
 """
 
 import warp as wp
