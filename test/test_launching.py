@@ -41,6 +41,45 @@ def test_a_recorded_launch_replays_with_new_leading_arguments_and_dimension():
     assert np.array_equal(out.numpy(), expect)
 
 
+
+def test_a_cpu_record_calls_its_kernel_with_the_kept_argument_struct(monkeypatch):
+    """The record keeps the argument struct (`launching._direct`) and updates it with the
+    leading arguments; dimensions changing back and forth and a list swapped in replay as fresh
+    launches (`wp.launch`) do, and as records without the kept struct do."""
+    import grass_sim.solver.launching as launching
+
+    src = wp.array(np.arange(10, dtype=np.float32) * 0.5 + 1.0, device='cpu')
+    runs = [([1, 2, 3, 4, 5], 3, 2.0), ([6, 7, 8], 2, 2.0), ([9, 0, 1, 2], 4, 4.0),
+            ([9, 0, 1, 2], 2, 4.0), ([3, 4], 2, 0.5)]
+
+    def replay(kept: bool) -> list[np.ndarray]:
+        if not kept:
+            monkeypatch.setattr(launching, '_build_cpu_args_structs', None)
+        out = wp.zeros(10, dtype=wp.float32, device='cpu')
+        launches = RecordedLaunches('cpu')
+        lists = [wp.array(np.array(ids, dtype=np.int32), device='cpu') for ids, _, _ in runs]
+        seen = []
+        for ids, (_, dim, scale) in zip(lists, runs):
+            launches.launch(_scaled_pick, 'slot', dim, [ids, scale], [src, out])
+            seen.append(out.numpy().copy())
+        (entry,) = launches._recorded.values()
+        assert (entry[4] is not None) == kept
+        return seen
+
+    fresh_out = wp.zeros(10, dtype=wp.float32, device='cpu')
+    fresh = []
+    for ids, dim, scale in runs:
+        wp.launch(_scaled_pick, dim=dim, inputs=[wp.array(np.array(ids, dtype=np.int32),
+                                                          device='cpu'), scale, src, fresh_out],
+                  device='cpu')
+        fresh.append(fresh_out.numpy().copy())
+    kept = replay(True)
+    plain = replay(False)
+    for a, b, c in zip(fresh, kept, plain):
+        assert np.array_equal(a, b) and np.array_equal(a, c)
+    assert not np.array_equal(fresh[-1], fresh[-2])       # each run changed something
+
+
 def _control(x: float, yaw: float) -> VehicleControl:
     pose = VehiclePose.from_xy_yaw(x, 0.5, yaw, speed=2.0)
     return VehicleControl(0, pose.rotation(), np.asarray(pose.position, float),
