@@ -23,7 +23,7 @@ import pytest
 import warp as wp
 
 from grass_sim import FieldConfig, LodConfig, Simulation, SolverConfig, VehiclePose, VehicleSpec
-from grass_sim.solver import resident_step
+from grass_sim.solver import launching, resident_step
 from grass_sim.solver.solver import SolverTrample
 
 FIELD = FieldConfig(size=(8.0, 6.0), blades_per_cell=64, patches_per_cell=2)
@@ -91,6 +91,10 @@ def replayed_like_a_graph(monkeypatch) -> list[int]:
             op()
 
     monkeypatch.setattr(resident_step.ResidentStep, '_resident_launches', launches)
+    # A CPU record of `RecordedLaunches` calls its kernel past `wp.Launch.launch` (its kept
+    # argument struct), out of the recording's sight; a CUDA step never does, so here every
+    # record launches through `wp.Launch.launch` as on CUDA.
+    monkeypatch.setattr(launching, '_build_cpu_args_structs', None)
     return replays
 
 
