@@ -28,8 +28,10 @@ lying at the clearance is 8 mm clear of it.) Penetration is measured the same wa
 
 Most blades walked so find nothing (the default scene: about 700 of 800 a step, each 4 rays
 near the tracks' triangles, about 1 us a blade): `blade_clear` first tries to show that no
-segment of the blade can meet a triangle, from the few triangles near it (their planes and
-edges), and the walk runs only where it cannot (about 30 blades a step there walk for nothing).
+segment of the blade can meet a triangle, from the planes of the few triangles near it, and
+the walk runs only where it cannot (about 230 blades a step there still walk for nothing: a
+test of the triangles' edges too cleared most of them but cost more than their walks,
+measured).
 """
 
 import warp as wp
@@ -158,26 +160,6 @@ other) has a plane too ill-defined to clear a blade by: `blade_clear` then count
 
 
 @wp.func
-def beside_triangle(x: wp.vec3, p0: wp.vec3, p1: wp.vec3, p2: wp.vec3, n: wp.vec3,
-                    slack: float) -> bool:
-    """Is point x (in the plane of the triangle p0 p1 p2, unit normal n = e1 x e2 normalized)
-    further than `slack` [m] outside one of its edges?"""
-    for i in range(3):
-        a = p0
-        c = p1
-        if i == 1:
-            a = p1
-            c = p2
-        elif i == 2:
-            a = p2
-            c = p0
-        e = c - a
-        if wp.dot(wp.cross(e, x - a), n) < -slack * wp.length(e):
-            return True
-    return False
-
-
-@wp.func
 def blade_clear(mesh: wp.uint64, xf: wp.transform, nodes: wp.array2d(dtype=wp.vec3), b: int,
                 segments: int, a: wp.vec3, blo: wp.vec3, bhi: wp.vec3) -> bool:
     """Can no segment of blade b meet a triangle of `mesh`? True only if so (False: maybe).
@@ -185,46 +167,31 @@ def blade_clear(mesh: wp.uint64, xf: wp.transform, nodes: wp.array2d(dtype=wp.ve
     xf: map -> vehicle transform; a: the blade's root and [blo, bhi] the box of its vertices,
     both in the vehicle frame [m], as `first_inside` computes them (the same transform of the
     same vertices, so the same bits as its walk's segment ends). A triangle whose box (the
-    mesh's cached, exact vertex bounds) misses the box padded by `CLEAR_PAD` cannot be met. For
-    one whose box meets it, each segment must have both ends on the same side of the
-    triangle's plane, further than `CLEAR_MARGIN` from it (it then lies wholly on that side),
-    or cross the plane (ends further than `CLEAR_MARGIN` on either side) at a point further
-    than `CLEAR_PAD` outside an edge, plus what the crossing's rounding may move it by (its
-    parameter's error, at most about 1e-6 m of the distances over their difference, taken as
-    2e-5 m). Else, or for a sliver (`SLIVER`), False. A ray query hits a triangle only where
-    the segment (within rounding) meets it, so where this returns True every ray of the walk
-    (`segment_inside`) misses.
+    mesh's cached, exact vertex bounds) misses the box padded by `CLEAR_PAD` cannot be met; one
+    whose box meets it is cleared when every segment has both ends on the same side of the
+    triangle's plane, further than `CLEAR_MARGIN` from it (a segment then lies wholly on that
+    side: a ray along it cannot hit the triangle). Else, or for a sliver (`SLIVER`), False.
+    A ray query hits a triangle only where the segment (within rounding) meets it, so where
+    this returns True the walk's rays (`segment_inside`) all miss.
     """
     pad = wp.vec3(CLEAR_PAD, CLEAR_PAD, CLEAR_PAD)
     query = wp.mesh_query_aabb(mesh, blo - pad, bhi + pad)
     tri = int(0)
     while wp.mesh_query_aabb_next(query, tri):
         p0 = wp.mesh_get_point(mesh, tri * 3)
-        p1 = wp.mesh_get_point(mesh, tri * 3 + 1)
-        p2 = wp.mesh_get_point(mesh, tri * 3 + 2)
-        e1 = p1 - p0
-        e2 = p2 - p0
+        e1 = wp.mesh_get_point(mesh, tri * 3 + 1) - p0
+        e2 = wp.mesh_get_point(mesh, tri * 3 + 2) - p0
         n = wp.cross(e1, e2)
         area = wp.length(n)
         if area <= SLIVER * wp.length(e1) * wp.length(e2):
             return False
         n = n / area
-        p = a
-        below = wp.dot(n, p - p0)
+        below = wp.dot(n, a - p0)
         for k in range(1, segments + 1):
-            q = wp.transform_point(xf, nodes[k, b])
-            above = wp.dot(n, q - p0)
+            above = wp.dot(n, wp.transform_point(xf, nodes[k, b]) - p0)
             if not ((below > CLEAR_MARGIN and above > CLEAR_MARGIN)
                     or (below < -CLEAR_MARGIN and above < -CLEAR_MARGIN)):
-                if not ((below > CLEAR_MARGIN and above < -CLEAR_MARGIN)
-                        or (below < -CLEAR_MARGIN and above > CLEAR_MARGIN)):
-                    return False
-                gap = below - above
-                x = p + (below / gap) * (q - p)
-                slack = CLEAR_PAD + wp.length(q - p) * 2.0e-5 / wp.abs(gap)
-                if not beside_triangle(x, p0, p1, p2, n, slack):
-                    return False
-            p = q
+                return False
             below = above
     return True
 
