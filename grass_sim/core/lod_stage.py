@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+import functools
 import math
 from typing import Sequence
 
@@ -44,6 +45,7 @@ import warp as wp
 from grass_sim.config import EXACT_DEPTH, FieldConfig, SolverConfig
 from grass_sim.core.control import control_row, VehicleControl
 from grass_sim.core.culling import descent_terminal
+from grass_sim.core.field import FieldLayout
 from grass_sim.core.lod import (
     compute_levels,
     drawn_cells,
@@ -53,7 +55,7 @@ from grass_sim.core.lod import (
     near_vehicles,
     PatchLevels,
 )
-from grass_sim.core.lod_device import DeviceLevels, HOST_BAND, HOST_BLADE
+from grass_sim.core.lod_device import DeviceLevels, HOST_BAND, HOST_BLADE, LaunchBatch
 from grass_sim.core.model import GrassModel
 from grass_sim.core.residency import Slot
 from grass_sim.core.state import GrassState, kernel_time
@@ -211,6 +213,15 @@ class PatchIndex:
         mask[y0:y1, x0:x1] = True if flags is None else flags
         return mask.ravel()
 
+    def window_all(self, window: tuple[int, int, int, int], flags: np.ndarray) -> bool:
+        """Is `flags` ((size,) bool) True on every patch of the grid patch window (x0, x1, y0,
+        y1) (`window_mask`'s patches)?"""
+        if self.lazy:
+            return not (self.window_mask(window) & ~flags).any()
+        x0, x1, y0, y1 = window
+        px, py = self.layout.patches
+        return bool(flags.reshape(py, px)[y0:y1, x0:x1].all())
+
     def centers(self) -> np.ndarray:
         """(size, 2) float64: each patch's centre, map frame [m] (the float32 centres of
         `FieldLayout.patch_centers`); garbage where not resident."""
@@ -228,6 +239,25 @@ class PatchIndex:
         if self.lazy:
             return self.pool.dilate(mask, r)
         return _dilate(mask.reshape(self.layout.patches[::-1]), r).ravel()
+
+
+def _near_in_windows(layout: FieldLayout, centers: np.ndarray,
+                     controls: Sequence[VehicleControl], radius: float) -> np.ndarray:
+    """`lod.near_vehicles` over the grid's patches ((P, 2) centres [m], grid order), each
+    vehicle tested only on the patch window around [position - radius, position + radius]
+    grown by a patch (a patch centre within the radius lies in it): the same sums and
+    comparisons on the patches that can pass, not on every patch for every vehicle."""
+    px, py = layout.patches
+    near = np.zeros((py, px), dtype=bool)
+    grid = centers.reshape(py, px, 2)
+    r2 = radius ** 2
+    grow = radius + layout.config.patch_size
+    for c in controls:
+        xy = c.position[:2]
+        x0, x1, y0, y1 = layout.patch_range(xy - grow, xy + grow)
+        if x0 < x1 and y0 < y1:
+            near[y0:y1, x0:x1] |= ((grid[y0:y1, x0:x1] - xy) ** 2).sum(axis=-1) <= r2
+    return near.ravel()
 
 
 def _centers_of(field: FieldConfig, xy: np.ndarray) -> np.ndarray:
@@ -480,30 +510,45 @@ def to_blades(model: GrassModel, state: GrassState, billboards: BillboardState,
 def vehicle_boxes(model: GrassModel, control: VehicleControl, depth: int
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The vehicle's OBB-tree cut at `depth`, map frame: centres [m], axes (rows), halves [m]."""
-    tree = model.vehicles[control.index].tree
-    nodes = tree.cut(depth)
+    center, axes, half = _cut_boxes(model.vehicles[control.index].tree, depth)
     rot = control.rotation
-    center = tree.center[nodes].astype(np.float64) @ rot.T + control.position
-    axes = tree.axes[nodes].astype(np.float64) @ rot.T
-    return center, axes, tree.half[nodes].astype(np.float64)
+    return center @ rot.T + control.position, axes @ rot.T, half
 
 
-def reach_mask(model: GrassModel, control: VehicleControl,
-               index: PatchIndex | None = None) -> np.ndarray:
-    """(index.size,) bool over the patch index (default the grid's, `PatchIndex`): patches
-    whose tufts may meet the vehicle (its root box's map-frame AABB, widened by the longest
-    blade [m]), or none if the box is above the grass."""
-    index = index or PatchIndex(model, lazy=False)
+@functools.lru_cache(maxsize=64)
+def _cut_boxes(tree, depth: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The tree's cut at `depth` (vehicle frame, float64): centres [m], axes, halves [m];
+    kept per tree (static: a step poses it, `vehicle_boxes`)."""
+    nodes = tree.cut(depth)
+    return (tree.center[nodes].astype(np.float64), tree.axes[nodes].astype(np.float64),
+            tree.half[nodes].astype(np.float64))
+
+
+def reach_windows(model: GrassModel, control: VehicleControl) -> list[tuple[int, int, int, int]]:
+    """The grid patch windows (x0, x1, y0, y1), none empty, of the patches whose tufts may meet
+    the vehicle: its root box's map-frame AABB widened by the longest blade [m]; none if the
+    box is above the grass."""
     reach = model.max_length
-    mask = np.zeros(index.size, dtype=bool)
     center, axes, half = vehicle_boxes(model, control, 0)
     ext = (np.abs(axes) * half[:, :, None]).sum(axis=1)
     lo, hi = center - ext, center + ext
+    out = []
     for a, b in zip(lo, hi):
         if a[2] <= reach and b[2] >= 0.0:
             window = model.layout.patch_range(a[:2] - reach, b[:2] + reach)
             if window[0] < window[1] and window[2] < window[3]:
-                mask |= index.window_mask(window)
+                out.append(window)
+    return out
+
+
+def reach_mask(model: GrassModel, control: VehicleControl,
+               index: PatchIndex | None = None) -> np.ndarray:
+    """(index.size,) bool over the patch index (default the grid's, `PatchIndex`): the
+    patches of `reach_windows`."""
+    index = index or PatchIndex(model, lazy=False)
+    mask = np.zeros(index.size, dtype=bool)
+    for window in reach_windows(model, control):
+        mask |= index.window_mask(window)
     return mask
 
 
@@ -733,7 +778,8 @@ def billboard_step(model: GrassModel, state: GrassState, billboards: BillboardSt
         bb.moving, contact.recovery_params(config), contact.vehicle_load, bb.tuft_vehicle,
         bb.tuft_load, contact.hit_count, _tuft_area(model, bb), model.rest_dir, state.lodge,
         slow, now, state.nodes, model.segments, model.length,
-        model.rest_tip_z, bb.dir_switch, config.ground_clearance], device=d)
+        model.rest_tip_z, bb.dir_switch, config.ground_clearance, contact.control[0], 0],
+        device=d)
     bb.unsettled[ids] = bb.moving.numpy()[ids] != 0
 
 
@@ -774,6 +820,8 @@ class LodStage:
             model.layout.blades_per_patch).astype(np.int32)
         """A fixed order of a patch's local blade indices: draw its first K (eq. 3), spread
         over the patch."""
+        self._area: tuple | None = None
+        """(billboards, their `_tuft_area`), see `_tuft_area`."""
         self._device: DeviceLevels | None = None
         """The flags on the device, for the device-resident step (`begin_resident`); None
         until its first step."""
@@ -954,7 +1002,7 @@ class LodStage:
         index, r = self.index, self.config.vehicle_radius
         centers = index.centers()
         if not index.lazy:
-            return near_vehicles(centers, controls, r)
+            return _near_in_windows(index.layout, centers, controls, r)
         near = np.zeros(len(centers), dtype=bool)
         boxes = self._slot_boxes(centers)
         reach = r + 1e-6
@@ -1080,33 +1128,36 @@ class LodStage:
                      self.billboards.store)
         dev.upload_bits(self._host_bits(controls))
         bb, layout, n = self.billboards, model.layout, dev.size
-        dev.lists.fill_(-1)
-        dev.counts.zero_()
+        launch = dev.batch()
+        launch.fill(dev.lists, -1)
+        launch.fill(dev.counts, 0)
         if n:
-            dev.launch(plan_blade_level, 'plan', n, [
+            launch(plan_blade_level, 'plan', n, [
                 dev.store, dev.bits, int(self.config.blades_near_vehicles),
                 state.unsettled_dev, dev.blade, dev.level, dev.before, dev.bb_unsettled,
                 dev.counts, dev.lists])
-            self._to_billboard_listed(model, state, LEAVE)
-            dev.launch(tufts_to_blades, 'enter', n * layout.blades_per_patch, [
+            self._to_billboard_listed(model, state, LEAVE, launch)
+            launch(tufts_to_blades, 'enter', n * layout.blades_per_patch, [
                 dev.row(ENTER), dev.row(ENTER, True), layout.blades_per_patch, bb.tufts,
                 bb.blade_tuft, state.nodes, model.segments, model.length, model.rest_tip_z,
                 state.lodge, bb.tuft_dir, bb.tuft_lodge, bb.dir_switch, bb.lodge_switch,
                 clearance])
+        launch.run()
         self._planned = True
         dev.host_stale = True
         return dev.level
 
-    def _to_billboard_listed(self, model: GrassModel, state: GrassState, slot: int) -> None:
+    def _to_billboard_listed(self, model: GrassModel, state: GrassState, slot: int,
+                             launch: LaunchBatch) -> None:
         """`to_billboard` over device list `slot` (its capacity, idle past its length)."""
         dev, bb, layout = self._device, self.billboards, model.layout
-        dev.launch(blades_to_tufts, f'tufts{slot}', dev.size * bb.tufts, [
+        launch(blades_to_tufts, _TUFTS_SLOTS[slot], dev.size * bb.tufts, [
             dev.row(slot), dev.row(slot, True), layout.blades_per_patch, layout.side,
             math.isqrt(bb.tufts), state.nodes, model.segments, model.rest_tip_z,
             model.rest_dir, state.lodge, bb.tuft_dir, bb.tuft_lodge, bb.dir_switch,
             bb.lodge_switch])
-        dev.launch(tuft_slopes, f'slopes{slot}', dev.size,
-                   [dev.row(slot), bb.tufts, bb.weight, bb.tuft_dir, bb.slope])
+        launch(tuft_slopes, _SLOPES_SLOTS[slot], dev.size,
+               [dev.row(slot), bb.tufts, bb.weight, bb.tuft_dir, bb.slope])
 
     def _needs_host_finish(self, model: GrassModel, state: GrassState,
                            controls: Sequence[VehicleControl]) -> bool:
@@ -1116,13 +1167,13 @@ class LodStage:
         ran = getattr(state.solver_cache, 'recovered_at', -math.inf)
         if ran != self.billboards.synced_at:
             return True
-        bits = self._device._bits
-        host_blade = (bits & HOST_BLADE) != 0
-        return any((reach_mask(model, c, self.index) & ~host_blade).any() for c in controls)
+        host_blade = (self._device._bits & HOST_BLADE) != 0
+        return any(not self.index.window_all(w, host_blade)
+                   for c in controls for w in reach_windows(model, c))
 
     def finish_resident(self, model: GrassModel, state: GrassState,
                         controls: Sequence[VehicleControl], config: SolverConfig,
-                        dt: float) -> None:
+                        dt: float, step_scalars: wp.array | None = None) -> None:
         """`finish` after the device-resident step (and `state.patch_flat` brought up to date):
         in the common step on the device (the billboards springing back, the drawn blade
         patches that moved handing their billboards their blades), else on the host with the
@@ -1131,6 +1182,10 @@ class LodStage:
         Args:
             config: The solver's configuration (spring_tau, plasticity, ...).
             dt: Step [s].
+            step_scalars: The solver's step scalars on the device (`SolverTrample.step_scalars`,
+                this step's spring factor and clock), read by the billboards' spring-back in
+                place of dt and the state's clock, so that its CUDA graph takes each step's;
+                None: from dt and the state.
         """
         dev, bb = self._device, self.billboards
         if self._needs_host_finish(model, state, controls):
@@ -1146,24 +1201,43 @@ class LodStage:
         if n == 0:
             return
         layout, contact = model.layout, self._contact
-        dev.launch(list_springing, 'spring', n,
-                   [dev.store, dev.blade, dev.bb_unsettled, dev.counts, dev.lists])
-        alpha = 1.0 - math.exp(-dt / config.spring_tau)
+        launch = dev.batch()
+        launch(list_springing, 'spring', n,
+               [dev.store, dev.blade, dev.bb_unsettled, dev.counts, dev.lists])
+        if step_scalars is None:
+            alpha, now, scalars = 1.0 - math.exp(-dt / config.spring_tau), kernel_time(state), 0
+            step_scalars = contact.control[0]
+        else:
+            alpha, now, scalars = 0.0, 0.0, 1
         # (the inputs of pressed tufts, hit == 1, are not read: a press takes the host finish)
-        dev.launch(settle_tufts, 'settle', n, [
+        launch(settle_tufts, 'settle', n, [
             dev.row(SPRING), dev.row(SPRING, True), bb.tufts, layout.blades_per_patch,
             layout.side, bb.tuft_len, bb.weight, bb.tuft_dir, bb.tuft_lodge, bb.lodge_switch,
             bb.hit, bb.tuft_force, alpha, config.plasticity, SETTLE_EPS, bb.slope,
             state.patch_flat, bb.moving, contact.recovery_params(config), contact.vehicle_load,
-            bb.tuft_vehicle, bb.tuft_load, contact.hit_count, _tuft_area(model, bb),
-            model.rest_dir, state.lodge, _slow(state), kernel_time(state), state.nodes,
+            bb.tuft_vehicle, bb.tuft_load, contact.hit_count, self._tuft_area(model),
+            model.rest_dir, state.lodge, _slow(state), now, state.nodes,
             model.segments, model.length, model.rest_tip_z, bb.dir_switch,
-            config.ground_clearance])
-        dev.launch(take_moving, 'take', n, [dev.row(SPRING), bb.moving, dev.bb_unsettled])
-        dev.launch(list_moved, 'moved', n, [dev.store, dev.blade, dev.bits, dev.before,
-                                            state.unsettled_dev, dev.counts, dev.lists])
-        self._to_billboard_listed(model, state, MOVED)
+            config.ground_clearance, step_scalars, scalars])
+        launch(take_moving, 'take', n, [dev.row(SPRING), bb.moving, dev.bb_unsettled])
+        launch(list_moved, 'moved', n, [dev.store, dev.blade, dev.bits, dev.before,
+                                        state.unsettled_dev, dev.counts, dev.lists])
+        self._to_billboard_listed(model, state, MOVED, launch)
+        launch.run()
         dev.host_stale = True
+
+    def _tuft_area(self, model: GrassModel) -> float:
+        """`_tuft_area` of the billboards, the same float object while they are the same (a
+        `LaunchBatch` knows its inputs by identity)."""
+        bb = self.billboards
+        if self._area is None or self._area[0] is not bb:
+            self._area = (bb, _tuft_area(model, bb))
+        return self._area[1]
+
+
+_TUFTS_SLOTS = [f'tufts{k}' for k in range(4)]
+_SLOPES_SLOTS = [f'slopes{k}' for k in range(4)]
+"""The recorded-launch slots of `_to_billboard_listed` per device list (`lod_lists.LEAVE`...)."""
 
 
 def _slow(state: GrassState):

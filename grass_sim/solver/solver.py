@@ -128,6 +128,8 @@ class SolverTrample(HostStep, ResidentStep):
         """The host step's window flags (`cull_window`), grown to the largest window."""
         self._cuts: dict[tuple, wp.array] = {}
         self._trees: dict[tuple, tuple[ObbTreeArrays, int]] = {}
+        self._streams: list = []
+        """CUDA streams of the resident step's vehicle chains (`_side_by_side`)."""
         """Per vehicle and precision: its `ObbTreeArrays` with that precision's terminal flags
         (`tree_arrays`)."""
         self._placed: set[int] = set()
@@ -401,9 +403,11 @@ class SolverTrample(HostStep, ResidentStep):
             return
         cache.stale_any = False
         model = self.model
-        wp.launch(patch_flattened, dim=model.patch_count, inputs=[
+        # A recorded launch: with levels of detail on the device this runs every step, and
+        # packing the arguments anew cost about 3x the launch (measured on the H200's host).
+        self._sched.launches.launch(patch_flattened, 'flat', model.patch_count, [], [
             model.layout.blades_per_patch, state.nodes, model.segments, model.rest_tip_z,
-            cache.stale, state.patch_flat], device=model.device)
+            cache.stale, state.patch_flat])
 
     def _mark_stale(self, state: GrassState, patch_ids: np.ndarray) -> None:
         """Mark the listed patches' flattened fractions stale (host step)."""
@@ -443,6 +447,13 @@ class SolverTrample(HostStep, ResidentStep):
         rows[-1, SCALAR_TIME] = now
         rows[-1, SCALAR_BEND] = CATCH_UP * (min(dt, MAX_STEP) - MAX_STEP)
         self._copy_controls()
+
+    @property
+    def step_scalars(self) -> wp.array:
+        """The last `write_controls`' step scalars on the device, float32 (`types.SCALAR_SPRING`:
+        the spring-back factor 1 - exp(-dt / spring_tau); `SCALAR_TIME`: the slow model's clock
+        at the end of the step [s]; `SCALAR_BEND`): read by kernels captured into CUDA graphs."""
+        return self._scalars
 
     def _set_row(self, control: VehicleControl) -> None:
         """Write one vehicle's control row, the others as they were."""
