@@ -196,6 +196,7 @@ def test_settled_tiles_go_back_to_the_pool_and_come_back_as_they_were(resident):
     whole, which never released anything."""
     full, lazy = make('all', resident), make('lazy', resident)
     lazy.release_every = 0                        # released by hand below
+    lazy.keep_s = 0.0                             # at once (no keep-alive)
     for sim in (full, lazy):
         straight(sim, -0.5)
     assert resident_tiles(lazy) == {(0, 0), (1, 0), (0, 1), (1, 1)}
@@ -221,7 +222,7 @@ def test_recovered_tiles_are_released_by_advance_and_the_map_keeps_its_extent():
     regrown; advancing 400 days (closed form) brings them back, and they leave storage; the
     global map keeps the trampled box, now upright (0)."""
     sim = make('lazy', False)
-    sim.release_every = 0
+    sim.release_every, sim.keep_s = 0, 0.0
     straight(sim, -0.5)
     box = sim.trampled_tiles
     assert box is not None and sim.trampling_map().data.max() > 50
@@ -236,13 +237,40 @@ def test_recovered_tiles_are_released_by_advance_and_the_map_keeps_its_extent():
 
 def test_a_step_checks_for_settled_tiles_every_release_every_steps():
     sim = make('lazy', False)
-    sim.release_every = 40
+    sim.release_every, sim.keep_s = 40, 0.0
     for k in range(39):
         sim.step({'tank': VehiclePose.from_xy_yaw(-15.0 + 0.1 * k, -0.5, 0.0, speed=5.0)},
                  0.02)
     assert sim.resident_tiles == 4
     sim.step({}, 0.02)                          # step 40: the untouched row leaves
     assert sim.resident_tiles < 4
+
+
+def test_a_tile_left_behind_stays_resident_for_keep_s_and_comes_back_as_it_was():
+    """Keep-alive: a settled tile the tank's reach planted stays resident until it has not
+    been needed for `keep_s` of simulated time (checked every `release_every` steps), then
+    leaves; without keep-alive the untouched row leaves as soon as the tank is past.
+    Driving over it afterwards gives, blade by blade, what the field resident whole gives."""
+    full, kept, eager = make('all', False), make('lazy', False), make('lazy', False)
+    kept.release_every, kept.keep_s = 10, 2.0
+    eager.release_every, eager.keep_s = 10, 0.0
+    row = {(0, 1), (1, 1)}                       # the tank's row; (0, 0), (1, 0) only reached
+    for sim in (full, kept, eager):
+        for k in range(60):                      # 1.2 s of driving
+            sim.step({'tank': VehiclePose.from_xy_yaw(-15.0 + 0.1 * k, -0.5, 0.0, speed=5.0)},
+                     0.02)
+        for _ in range(40):                      # to 2.0 s: each tile needed < 2 s ago
+            sim.step({}, 0.02)
+    assert resident_tiles(kept) == row | {(0, 0), (1, 0)}
+    assert resident_tiles(eager) == row
+    for sim in (full, kept, eager):
+        for _ in range(100):                     # to 4.0 s: none needed since 1.2 s
+            sim.step({}, 0.02)
+    assert resident_tiles(kept) == row
+    for sim in (full, kept, eager):
+        straight(sim, -2.5)                      # over the released row
+    assert assert_same_blades(full, kept) > 1000
+    assert assert_same_blades(full, eager) > 1000
 
 
 # -- propagation across a tile edge ---------------------------------------------------------
@@ -306,6 +334,7 @@ def test_drawn_tiles_are_planted_and_kept_while_drawn():
     """The drawing names grid patches (`require_patches`, as the markers do): their tiles are
     planted, kept by `release_settled` while they are the last drawn, released after."""
     sim = make('lazy', False)
+    sim.keep_s = 0.0
     k = sim.model.pool.ppt
     first, second = 0, 3 * k                      # a patch of tile (0, 0), one of tile (3, 0)
     assert sim.require_patches(np.array([first, first + 1])) and sim.resident_tiles == 1
@@ -314,3 +343,33 @@ def test_drawn_tiles_are_planted_and_kept_while_drawn():
     assert sim.require_patches(np.array([second]))
     assert resident_tiles(sim) == {(0, 0), (3, 0)}
     assert sim.release_settled() == 1 and resident_tiles(sim) == {(3, 0)}
+
+
+def test_a_patch_grid_window_reads_the_resident_values_and_fill_elsewhere():
+    """`PatchGrid.window` (a slice of the resident tiles' box table) against a brute force:
+    each grid patch's resident value by its tile's storage block (local patch lpy * w + lpx),
+    `fill` for a patch not resident or outside the field, windows reaching past the field."""
+    from grass_sim.core.residency import PatchGrid
+
+    sim = make('lazy', False)
+    pool = sim.model.pool
+    sim.make_resident([(1, 0), (3, 1), (4, 2)])
+    values = np.random.default_rng(3).random(pool.capacity).astype(np.float32)
+    grid = PatchGrid(pool, values, fill=-2.0)
+    px, py = pool.layout.patches
+    k = pool.ppt
+
+    def expected(gx: int, gy: int) -> float:
+        if not (0 <= gx < px and 0 <= gy < py):
+            return -2.0
+        tx, ty = gx // k, gy // k
+        base = int(pool.tile_base[ty * pool.tiles_x + tx])
+        if base < 0:
+            return -2.0
+        w = min(k, px - tx * k)
+        return float(values[base + (gy - ty * k) * w + (gx - tx * k)])
+
+    for r0, r1, c0, c1 in ((0, py, 0, px), (-3, 5, 10, 70), (30, 90, 100, 170), (5, 6, 0, 1)):
+        want = np.array([[expected(c, r) for c in range(c0, c1)] for r in range(r0, r1)],
+                        np.float32)
+        np.testing.assert_array_equal(grid.window(r0, r1, c0, c1), want)

@@ -221,6 +221,10 @@ class TilePool:
         return self.lookup(np.broadcast_to(gx, (y1 - y0, x1 - x0)),
                            np.broadcast_to(gy, (y1 - y0, x1 - x0)))
 
+    def resident_box(self) -> tuple[int, int, np.ndarray] | None:
+        """`_resident_box` (its table read-only: snapshots share it)."""
+        return self._resident_box()
+
     def _resident_box(self) -> tuple[int, int, np.ndarray] | None:
         """(x0, y0, table): `lookup` of the grid patches of the resident tiles' bounding box
         from grid patch (x0, y0), kept while the resident tiles stay the same (`version`);
@@ -237,6 +241,7 @@ class TilePool:
                 if (x1 - x0) * (y1 - y0) <= GRID_TABLE_MAX:
                     gy, gx = np.mgrid[y0:y1, x0:x1]
                     box = (x0, y0, self.lookup(gx, gy))
+                    box[2].setflags(write=False)
             cached = self._box_of = (self.version, box)
         return cached[1]
 
@@ -390,6 +395,10 @@ class PatchGrid:
         self._px, self._py = pool.layout.patches
         self.shape = (self._px * self._py,)
         self.dtype = self._values.dtype
+        # The resident tiles' bounding-box table as of now (one per pool version, never
+        # written): a window is a slice of it, not a `lookup` over an mgrid (a level-of-detail
+        # or marker window over a big field is about 100k patches, ~3 ms each time).
+        self._box = pool.resident_box()
 
     def _at(self, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
         r = lookup(self._tile_base, self._k, self._tiles_x, self._px, self._py, gx, gy)
@@ -398,8 +407,19 @@ class PatchGrid:
 
     def window(self, r0: int, r1: int, c0: int, c1: int) -> np.ndarray:
         """(r1 - r0, c1 - c0) values of grid rows [r0, r1) and columns [c0, c1)."""
-        gy, gx = np.mgrid[r0:r1, c0:c1]
-        return self._at(gx, gy)
+        if self._box is None:
+            gy, gx = np.mgrid[r0:r1, c0:c1]
+            return self._at(gx, gy)
+        bx0, by0, table = self._box
+        out = np.full((max(0, r1 - r0), max(0, c1 - c0)), self._fill, dtype=self.dtype)
+        x0, x1 = max(c0, bx0), min(c1, bx0 + table.shape[1])
+        y0, y1 = max(r0, by0), min(r1, by0 + table.shape[0])
+        if x0 < x1 and y0 < y1 and self._values.size:
+            ids = table[y0 - by0:y1 - by0, x0 - bx0:x1 - bx0]
+            sub = out[y0 - r0:y1 - r0, x0 - c0:x1 - c0]
+            live = ids >= 0
+            sub[live] = self._values[ids[live]]
+        return out
 
     def __getitem__(self, ids: np.ndarray) -> np.ndarray:
         ids = np.asarray(ids, dtype=np.int64)

@@ -177,6 +177,13 @@ RELEASE_EVERY = 50
 """Default `Simulation.release_every`: a check for settled tiles every 50 steps (1 s at
 50 Hz), not every step."""
 
+KEEP_S = 15.0
+"""Default `Simulation.keep_s` [s of simulated time]: a settled tile stays resident this long
+after it was last needed, so that a vehicle or viewpoint that comes back (a circle, a
+turn, a window edge it moves along) finds it planted: releasing it at once and planting it
+again took about 40-120 ms a tile on a 2-core CPU, in the step. At 5 m/s it keeps at most
+the tiles of the last 75 m of path (about 11 MB a tile at the default density)."""
+
 MAX_LAZY_SIZE = 10_000.0
 """Largest field edge [m] a lazily resident field may have (10 km x 10 km: 10^11 blades
 nominal at the default density); a larger field is resident whole (and refused for memory)."""
@@ -309,6 +316,11 @@ class Simulation:
         self.release_every = RELEASE_EVERY
         """Steps between two checks for settled tiles to release (`release_settled`; lazy
         residency only); 0 never."""
+        self.keep_s = KEEP_S
+        """Simulated time [s] a settled tile stays resident after it was last needed (planted,
+        in a vehicle's reach or the blade level's windows, or drawn) before `release_settled`
+        may release it (`KEEP_S`); 0 releases it at the first check. Which tiles are resident
+        changes no result: a released tile is at rest and is planted again as it was."""
         self.max_step = math.inf
         """Longest physical step [s]: `step` splits a longer dt into substeps (`substeps`);
         math.inf (the default) never splits. Set it to `MAX_STEP` (0.02 s) for results
@@ -326,6 +338,11 @@ class Simulation:
         self._resident_flat = np.zeros(0, np.float32)   # of the last snapshot, per patch
         self._released: set[tuple[int, int]] = set()    # tiles released since the global map
         self._drawn: set[int] = set()       # tiles the last drawing needed (`require_patches`)
+        # The keep-alive of `release_settled`: simulated seconds stepped since construction
+        # (never reset, so a reset keeps what it kept) and, per resident tile, that clock
+        # when it was last needed.
+        self._clock_s = 0.0
+        self._needed_at: dict[int, float] = {}
         self._global_data: np.ndarray | None = None    # of the last global map built
         self._steps = 0
         self._version = 0
@@ -437,6 +454,7 @@ class Simulation:
             active, contact, repaired = max(active, a), max(contact, c), repaired + r
             teleported += [name for name in jumped if name not in teleported]
         self._steps += 1
+        self._clock_s += float(dt)
         if self.residency == 'lazy' and self.release_every \
                 and self._steps % self.release_every == 0:
             self.release_settled(self._last_controls)
@@ -581,6 +599,7 @@ class Simulation:
                 self.solver.grow(self._state, old)
             for slot in slots:
                 reset_patches(self.model, self._state, slot.base, slot.base + slot.count)
+                self._needed_at[slot.tile] = self._clock_s
             if self.lod is not None:
                 self.lod.planted(self.model, self._state, slots)
         return len(slots)
@@ -597,6 +616,7 @@ class Simulation:
         tiles = np.unique(np.stack([(p % px) // k, (p // px) // k], axis=1), axis=0)
         # Kept out of `release_settled` while drawn (else released and planted again in turn).
         self._drawn = {int(y) * self.model.pool.tiles_x + int(x) for x, y in tiles}
+        self._needed_at.update((t, self._clock_s) for t in self._drawn)
         todo = [(int(x), int(y)) for x, y in tiles if not self.model.pool.is_resident(x, y)]
         if not todo:
             return False
@@ -609,11 +629,12 @@ class Simulation:
         (lazy residency; `SolverTrample.settled_patches`: at rest upright, with the recovery
         model re-erected and regrown, no billboard springing back), but for those a vehicle of
         `controls` can reach now, those the blade level needs (`LodStage.blade_windows`) and
-        those the last drawing needed (`require_patches`).
-        Their storage is reused by the next tiles planted; planted again, they are at rest as
-        they were. A recovered blade's pass count (its multipass memory) goes with it, as for
-        a tile never touched. A step calls this every `release_every` steps. Returns the
-        tiles released."""
+        those the last drawing needed (`require_patches`), and those needed (so) less than
+        `keep_s` of simulated time ago (keep-alive: a tile left behind near the viewpoint is
+        not released and planted again as the viewpoint comes back). Their storage is reused
+        by the next tiles planted; planted again, they are at rest as they were. A recovered
+        blade's pass count (its multipass memory) goes with it, as for a tile never touched.
+        A step calls this every `release_every` steps. Returns the tiles released."""
         if self.residency != 'lazy':
             return 0
         pool = self.model.pool
@@ -623,12 +644,15 @@ class Simulation:
             k = pool.ppt
             keep.update(ty * pool.tiles_x + tx for ty in range((y0 // k), (y1 - 1) // k + 1)
                         for tx in range(x0 // k, (x1 - 1) // k + 1))
+        now = self._clock_s
+        self._needed_at.update((t, now) for t in keep if pool.tile_base[t] >= 0)
+        recent = {t for t, at in self._needed_at.items() if now - at < self.keep_s}
         # Only blocks that may go are tested: a trampled tile recovers for hours, and testing
         # every resident blade (about 35 ms for the demo's tiles on a CPU) every
         # `release_every` steps cost more than the step itself.
         busy = self._state.unsettled | (self._state.recovering.numpy() != 0)
         blocks = [s for s in pool.slots if s.tile >= 0 and s.tile not in keep
-                  and not busy[s.base:s.base + s.count].any()]
+                  and s.tile not in recent and not busy[s.base:s.base + s.count].any()]
         if not blocks:
             return 0
         with wp.ScopedDevice(self.device):
@@ -640,6 +664,8 @@ class Simulation:
         if not free:
             return 0
         self._released.update(pool.tile_xy(t) for t in free)
+        for t in free:
+            self._needed_at.pop(t, None)
         gone = [s for s in pool.slots if s.tile in set(free)]
         with wp.ScopedDevice(self.device):
             self.model.release(free)
