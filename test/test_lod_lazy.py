@@ -154,3 +154,53 @@ def test_markers_of_a_2_km_field_draw_the_simulated_levels_near_the_viewpoint():
     sx0, sx1, sy0, sy1 = own.cells
     sub = scene.levels.slope[(sy0 - wy0) * p:(sy1 - wy0) * p, (sx0 - wx0) * p:(sx1 - wx0) * p]
     np.testing.assert_array_equal(sub, own.slope)
+
+
+class SteppingLock:
+    """A lock whose `step_at`-th acquisition first steps the simulation (as the node's step
+    worker would, between the two parts of a capture); counts its acquisitions."""
+
+    def __init__(self, sim: Simulation, step_at: int | None) -> None:
+        self.sim, self.step_at, self.taken = sim, step_at, 0
+
+    def __enter__(self) -> None:
+        self.taken += 1
+        if self.taken == self.step_at:
+            self.sim.step({'tank': VehiclePose.from_xy_yaw(0.6, 0.0, 0.0, speed=5.0)}, 0.02)
+
+    def __exit__(self, *exc) -> None:
+        return None
+
+
+def test_a_capture_taking_the_lock_itself_draws_what_one_under_the_lock_draws():
+    """`GrassMarkers.capture(..., lock=)` (the node's: the window's levels and the blade
+    selection computed without the lock) gives the scene of a capture made under the lock
+    throughout; when a step comes between its two holds of the lock, the blades it draws are
+    the new snapshot's (no StaleSnapshot), selected by the older levels."""
+    lod = LodConfig()
+
+    def driven() -> tuple[Simulation, markers.GrassMarkers]:
+        sim = Simulation(FieldConfig(size=(2000.0, 2000.0)), device='cpu', threads=1, lod=lod)
+        sim.set_viewpoint(-3.0, 0.0, 0.0)
+        for k in range(5):
+            sim.step({'tank': VehiclePose.from_xy_yaw(0.1 * k, 0.0, 0.0, speed=5.0)}, 0.02)
+        return sim, markers.GrassMarkers(sim, 0.005)
+
+    (a, draw_a), (b, draw_b) = driven(), driven()
+    whole = draw_a.capture(a, lod, (0.0, 0.0, 0.0), 20_000)
+    lock = SteppingLock(b, None)
+    split = draw_b.capture(b, lod, lambda: (0.0, 0.0, 0.0), 20_000, lock=lock)
+    assert lock.taken == 2
+    assert split.viewpoint == whole.viewpoint and split.noted == whole.noted
+    np.testing.assert_array_equal(split.selection.ids, whole.selection.ids)
+    np.testing.assert_array_equal(split.blade_nodes, whole.blade_nodes)
+    np.testing.assert_array_equal(split.patch_flat, whole.patch_flat)
+    np.testing.assert_array_equal(split.grid.data, whole.grid.data)
+    for name in ('level', 'blade_alpha', 'billboard_alpha', 'slope', 'simulated'):
+        np.testing.assert_array_equal(getattr(split.levels, name), getattr(whole.levels, name))
+    # A step between the two holds: the vertices are those of the snapshot after it.
+    lock = SteppingLock(b, 2)
+    late = draw_b.capture(b, lod, (0.0, 0.0, 0.0), 20_000, lock=lock)
+    stored = draw_b._stored(b, late.selection.ids)
+    np.testing.assert_array_equal(late.blade_nodes, b.snapshot().blade_nodes(stored))
+    assert late.viewpoint == whole.viewpoint

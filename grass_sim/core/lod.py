@@ -268,33 +268,41 @@ def compute_levels(field: FieldConfig, config: LodConfig, x: float, y: float,
     seen = None if everywhere else np.repeat(np.repeat(cells, p, axis=0), p, axis=1)
     d1, d2, d1p, d2p = (config.blade_far, config.billboard_far, config.ground_near,
                         config.ground_far)
-    level = (d >= d2).astype(np.int8) + (d >= d2p).astype(np.int8)   # 0 / 1 / 2 (d2 < d2')
+    level = np.add(d >= d2, d >= d2p, dtype=np.int8)       # 0 / 1 / 2 (d2 < d2')
     n_max = field.blades_per_patch_side ** 2
     # Kb (eq. 1) and K (eq. 3) only where a patch can be nearer than d2: beyond, Kb is 1 and
-    # K is 0 (the same values as the formulas give there); over a level-of-detail window of
-    # 80 m around the viewpoint that box is a few percent of the patches.
-    kb = np.ones(d.shape)
-    count = np.zeros(d.shape, np.int64)
+    # K is 0, so the blades' alpha 1 - Kb is 0 and the billboards' min(Kb, 1 - Kt) is
+    # 1 - Kt (the same values as the formulas give there); over a level-of-detail window of
+    # 80 m around the viewpoint that box is a few percent of the patches. Float64 as the
+    # formulas, float32 only for what is returned, and few whole-window temporaries (this
+    # runs every step: about 2 ms over that window on a CPU with one temporary per term).
+    kt = d - d1p                                  # eq. 4, as `texture_weight`
+    if d2p <= d1p:
+        kt = (d >= d2p).astype(np.float64)
+    else:
+        kt /= d2p - d1p
+        np.clip(kt, 0.0, 1.0, out=kt)
+    one_minus_kt = np.subtract(1.0, kt)
+    billboard_alpha = one_minus_kt.astype(np.float32)
+    blade_alpha = np.zeros(d.shape, np.float32)
+    count = np.zeros(d.shape, np.int32)
     cols = np.flatnonzero(np.abs(dx) < d2)
     rows = np.flatnonzero(np.abs(dy[:, 0]) < d2)
     if len(cols) and len(rows):
         box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
-        kb[box] = billboard_weight(d[box], d1, d2)
+        kb = billboard_weight(d[box], d1, d2)
+        blade_alpha[box] = 1.0 - kb
+        billboard_alpha[box] = np.minimum(kb, one_minus_kt[box])
         count[box] = blade_count(n_max, d[box], d1, d2)
-    kt = texture_weight(d, d1p, d2p)
-    blade_alpha = 1.0 - kb
-    billboard_alpha = np.minimum(kb, 1.0 - kt)
+    ground_alpha = kt.astype(np.float32)
     if not everywhere:
         level[~seen] = np.maximum(level[~seen], 1)
-        for a in (blade_alpha, billboard_alpha, kt, count):
+        for a in (blade_alpha, billboard_alpha, ground_alpha, count):
             a[~seen] = 0
     return PatchLevels(
         distance=d.astype(np.float32), level=level,
-        blade_alpha=blade_alpha.astype(np.float32),
-        billboard_alpha=billboard_alpha.astype(np.float32),
-        ground_alpha=kt.astype(np.float32),
-        blade_count=count.astype(np.int32),
-        cell_visible=cells)
+        blade_alpha=blade_alpha, billboard_alpha=billboard_alpha, ground_alpha=ground_alpha,
+        blade_count=count, cell_visible=cells)
 
 
 # -- the plan -------------------------------------------------------------------------------------

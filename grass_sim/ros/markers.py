@@ -488,30 +488,39 @@ class GrassMarkers:
                                for name, points in self.vehicle_points.items()}
         return self._mesh_uris
 
-    def levels(self, sim: Any, lod: LodConfig, viewpoint: Sequence[float]
-               ) -> tuple[PatchLevels, tuple[float, float, float]]:
+    def levels(self, sim: Any, lod: LodConfig, viewpoint: Sequence[float],
+               defer: bool = False) -> tuple[Any, tuple[float, float, float]]:
         """Return the levels and viewpoint of the simulation's snapshot if it has a lod, else
         compute them for `lod` and `viewpoint` ((x [m], y [m], yaw [rad]), map frame). When
         `windowed` and the simulation has a lod, the window's levels for its viewpoint, with
         its billboard slopes and blade level pasted in where its levels (the cells it draws,
-        `PatchLevels.cells`) cover the window."""
+        `PatchLevels.cells`) cover the window. `defer`: the levels as a callable that
+        computes them (it reads only the snapshot's immutable levels, not the simulation)."""
         snap = sim.snapshot()
         own = snap.levels
         if own is not None and not self.windowed and own.cells is None:
-            return own, snap.viewpoint
+            return (lambda: own) if defer else own, snap.viewpoint
         if own is not None and self.windowed and own.cells is not None:
             view = tuple(float(v) for v in snap.viewpoint)
             key = (snap.lod, view, snap.version)
-            if self._levels_key != key:
-                self._levels = self._with_simulated(
-                    compute_levels(self.field, snap.lod, *view), own)
-                self._levels_key = key
-            return self._levels, view
-        view = tuple(float(v) for v in viewpoint)
-        if self._levels_key != (lod, view):
-            self._levels = compute_levels(self.field, lod, *view)
-            self._levels_key = (lod, view)
-        return self._levels, view
+            lod = snap.lod
+
+            def build() -> PatchLevels:
+                if self._levels_key != key:
+                    self._levels = self._with_simulated(
+                        compute_levels(self.field, lod, *view), own)
+                    self._levels_key = key
+                return self._levels
+        else:
+            view = tuple(float(v) for v in viewpoint)
+            key = (lod, view)
+
+            def build() -> PatchLevels:
+                if self._levels_key != key:
+                    self._levels = compute_levels(self.field, lod, *view)
+                    self._levels_key = key
+                return self._levels
+        return (build if defer else build()), view
 
     def _with_simulated(self, levels: PatchLevels, own: PatchLevels) -> PatchLevels:
         """The window's `levels` with the slopes and blade level of the simulation's levels
@@ -532,26 +541,57 @@ class GrassMarkers:
         return dataclasses.replace(levels, slope=slope, simulated=simulated)
 
     def capture(self, sim: Any, lod: LodConfig, viewpoint: Sequence[float],
-                max_blades: int) -> MarkerScene:
-        """Copy what the markers need from `sim.snapshot()` (hold the simulation's lock
-        meanwhile).
+                max_blades: int, lock: Any = None) -> MarkerScene:
+        """Copy what the markers need from `sim.snapshot()`.
 
         Args:
             sim: The simulation (the one given to the constructor).
             lod: Bands and field of view to draw by when the simulation has no lod.
             viewpoint: (x, y, yaw) of the viewpoint, map frame [m, m, rad], when the
-                simulation has no lod (else its own viewpoint is used).
+                simulation has no lod (else its own viewpoint is used), or a callable giving
+                it (called with the lock held).
             max_blades: Most blades drawn.
+            lock: None: the caller holds the simulation's lock throughout. Else the
+                simulation's lock (a context manager), taken here only to read the
+                simulation: the window's levels and the blade selection (numpy over the
+                drawn window, several ms on a big field) are computed between, so that a step
+                does not wait for them. If a step came between, the selection (and the
+                levels and viewpoint drawn with it) is the one step older snapshot's, the
+                vertices and values the new one's.
         """
+        if lock is None:
+            snap, levels, view, config = self._capture_levels(sim, lod, viewpoint)
+            selection = select_blades(levels, self.blades_per_patch, self.draw_order,
+                                      max_blades, self.patch_tile)
+            return self._capture_blades(sim, snap, levels, view, config, selection)
+        with lock:
+            snap, levels, view, config = self._capture_levels(sim, lod, viewpoint,
+                                                              defer=True)
+        levels = levels()
+        selection = select_blades(levels, self.blades_per_patch, self.draw_order, max_blades,
+                                  self.patch_tile)
+        with lock:       # the window moves only in `_capture_levels`, on this thread
+            return self._capture_blades(sim, sim.snapshot(), levels, view, config, selection)
+
+    def _capture_levels(self, sim: Any, lod: LodConfig, viewpoint: Sequence[float],
+                        defer: bool = False) -> tuple[Any, Any, tuple, LodConfig]:
+        """(snapshot, levels, viewpoint, bands) of a capture (the simulation's lock held);
+        `defer`: the levels as a callable to compute without the lock."""
         snap = sim.snapshot()
         if snap.levels is not None:      # the simulation's own viewpoint, as its levels have
             viewpoint = snap.viewpoint
+        elif callable(viewpoint):
+            viewpoint = viewpoint()
         if self.windowed:
             self._follow(sim, snap.lod or lod, viewpoint)
-        levels, view = self.levels(sim, lod, viewpoint)
+        levels, view = self.levels(sim, lod, viewpoint, defer=defer)
         config = snap.lod if snap.lod is not None else lod
-        selection = select_blades(levels, self.blades_per_patch, self.draw_order, max_blades,
-                                  self.patch_tile)
+        return snap, levels, view, config
+
+    def _capture_blades(self, sim: Any, snap: Any, levels: PatchLevels, view: tuple,
+                        config: LodConfig, selection: BladeSelection) -> MarkerScene:
+        """The rest of a capture (the simulation's lock held): the selected blades resident,
+        their vertices, poses, moved patches, flattened fractions and map."""
         if sim.require_patches(self._grid_patches(selection.patches)):   # made resident
             snap = sim.snapshot()
         stored = self._stored(sim, selection.ids)

@@ -448,12 +448,13 @@ class GrassSimNode(Node):
         return None if grid is None else self._outputs.publish_local_map(grid)
 
     def marker_scene(self) -> markers.MarkerScene:
-        """Copy what one MarkerArray draws from the simulation (under its lock); the
-        viewpoint is read, not set: the inputs and the step set it."""
+        """Copy what one MarkerArray draws from the simulation (under its lock, taken only
+        while the simulation is read: `GrassMarkers.capture` computes the drawn window's
+        levels and the blade selection without it, so that a step does not wait for them);
+        the viewpoint is read, not set: the inputs and the step set it."""
         s = self._settings
-        with self._sim_lock:
-            return self._markers.capture(self._sim, s.lod, self._viewpoint(),
-                                         s.markers.max_blades)
+        return self._markers.capture(self._sim, s.lod, self._viewpoint, s.markers.max_blades,
+                                     lock=self._sim_lock)
 
     def marker_specs(self) -> list[cdr.MarkerSpec]:
         """Build the markers of one MarkerArray: DELETEALL, blades, billboards, ground, vehicles.
