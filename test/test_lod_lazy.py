@@ -28,15 +28,18 @@ LOD = LodConfig(blade_far=2.0, billboard_far=3.0, ground_near=6.0, ground_far=8.
                 vehicle_radius=5.0)
 
 
-def run(residency: str, resident: bool) -> Simulation:
+def run(residency: str, resident: bool, plant_first: bool = False) -> Simulation:
     """The tank drives +x over billboards and blades while the viewpoint waits ahead of it,
     then the viewpoint jumps to untouched grass further on and the grass settles: patches
-    leave and enter blade level on both sides of the switch, tiles are planted on the way."""
+    leave and enter blade level on both sides of the switch, tiles are planted on the way
+    (`plant_first`: those around the first viewpoint before the first step)."""
     sim = Simulation(FIELD, [VehicleSpec()], SolverConfig(precision=3), device='cpu',
                      threads=1, lod=LOD, residency=residency)
     if resident:
         sim.solver = SolverTrample(sim.model, sim.solver_config, threads=1, resident=True)
     sim.set_viewpoint(-24.0, 0.0, 0.0)
+    if plant_first:
+        assert sim.plant_viewpoint() > 0
     for k in range(60):
         sim.step({'tank': VehiclePose.from_xy_yaw(-30.0 + 0.2 * k, 0.3, 0.0, speed=10.0)},
                  0.02)
@@ -204,3 +207,25 @@ def test_a_capture_taking_the_lock_itself_draws_what_one_under_the_lock_draws():
     stored = draw_b._stored(b, late.selection.ids)
     np.testing.assert_array_equal(late.blade_nodes, b.snapshot().blade_nodes(stored))
     assert late.viewpoint == whole.viewpoint
+
+
+@pytest.mark.parametrize('resident', [False, True], ids=['host_step', 'resident_step'])
+def test_tiles_planted_around_the_viewpoint_before_the_first_step_change_no_result(resident):
+    """`Simulation.plant_viewpoint` (the node's, before it is ready) plants exactly the tiles
+    meeting the square of billboard_far around the viewpoint; the run then gives, patch by
+    patch, what the field resident whole gives (`run`'s drive)."""
+    lod_sim = Simulation(FIELD, [VehicleSpec()], SolverConfig(precision=3), device='cpu',
+                         threads=1, lod=LOD, residency='lazy')
+    lod_sim.set_viewpoint(-24.0, 0.0, 0.0)
+    r = LOD.billboard_far
+    want = tiles_meeting(lod_sim.tiles, [(-24.0 - r, -r, -24.0 + r, r)])
+    assert lod_sim.plant_viewpoint() == len(want) and lod_sim.plant_viewpoint() == 0
+    pool = lod_sim.model.pool
+    assert {pool.tile_xy(s.tile) for s in pool.slots if s.tile >= 0} == want
+    full, lazy = run('all', resident), run('lazy', resident, plant_first=True)
+    np.testing.assert_array_equal(lazy.patch_flattened(), full.patch_flattened())
+    a, b = full.patch_levels(), lazy.patch_levels()
+    np.testing.assert_array_equal(b.level, a.level)
+    np.testing.assert_array_equal(b.simulated, a.simulated)
+    live = lazy.model.pool.resident_of_grid().reshape(a.level.shape) >= 0
+    np.testing.assert_array_equal(b.slope[live], a.slope[live])

@@ -572,15 +572,27 @@ class Simulation:
             windows += self.lod.blade_windows(controls)
         return windows
 
+    def _window_tiles(self, window: tuple[int, int, int, int]) -> list[int]:
+        """Flat tile indices of the tiles holding a patch of a grid patch window."""
+        x0, x1, y0, y1 = window
+        k, tiles_x = self.model.pool.ppt, self.model.pool.tiles_x
+        return [ty * tiles_x + tx for ty in range(y0 // k, (y1 - 1) // k + 1)
+                for tx in range(x0 // k, (x1 - 1) // k + 1)]
+
     def _plant_reach(self, controls: list[VehicleControl]) -> None:
         """Make the tiles every vehicle can reach this step (and the blade level needs)
-        resident (`make_resident`)."""
+        resident (`make_resident`); they count as needed now (the keep-alive of
+        `release_settled`)."""
         pool = self.model.pool
         tiles: list[tuple[int, int]] = []
-        for window in self._needed_windows(controls):
+        windows = self._needed_windows(controls)
+        for window in windows:
             tiles += [t for t in pool.tiles_in(*window) if t not in tiles]
         if tiles:
             self.make_resident(tiles)
+        now = self._clock_s
+        for window in windows:
+            self._needed_at.update(dict.fromkeys(self._window_tiles(window), now))
 
     def make_resident(self, tiles: Sequence[tuple[int, int]]) -> int:
         """Plant the listed tiles (tx, ty) (`grass_sim.core.tiles`) that are not resident, at
@@ -603,6 +615,24 @@ class Simulation:
             if self.lod is not None:
                 self.lod.planted(self.model, self._state, slots)
         return len(slots)
+
+    def plant_viewpoint(self) -> int:
+        """Plant now the tiles the blade level needs around the viewpoint
+        (`LodStage.blade_windows` with no vehicle: what the next step would plant), lazy
+        residency with levels of detail only; the node does this before it is ready, so that
+        its first steps do not (as a field resident whole is planted at build). Changes no
+        result. Returns the tiles planted."""
+        if self.residency != 'lazy' or self.lod is None:
+            return 0
+        pool = self.model.pool
+        tiles: list[tuple[int, int]] = []
+        for window in self.lod.blade_windows([]):
+            tiles += [t for t in pool.tiles_in(*window) if t not in tiles]
+        with wp.ScopedDevice(self.device):
+            planted = self.make_resident(tiles) if tiles else 0
+        if planted:
+            self._advance()
+        return planted
 
     def require_patches(self, patches: np.ndarray) -> bool:
         """Make the tiles of the listed flat grid patches (py * patches_x + px) resident, as
@@ -640,10 +670,7 @@ class Simulation:
         pool = self.model.pool
         keep = set(self._drawn)
         for window in self._needed_windows(controls):
-            x0, x1, y0, y1 = window
-            k = pool.ppt
-            keep.update(ty * pool.tiles_x + tx for ty in range((y0 // k), (y1 - 1) // k + 1)
-                        for tx in range(x0 // k, (x1 - 1) // k + 1))
+            keep.update(self._window_tiles(window))
         now = self._clock_s
         self._needed_at.update((t, now) for t in keep if pool.tile_base[t] >= 0)
         recent = {t for t, at in self._needed_at.items() if now - at < self.keep_s}

@@ -137,6 +137,9 @@ class GrassSimNode(Node):
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._init_state()
         self._apply_viewpoint()
+        # A lazily resident field: the tiles around the viewpoint planted before the node is
+        # ready (as a field resident whole is), not in its first steps.
+        self._sim.plant_viewpoint()
         self._recording = (NodeRecording(self, s.record, self.parameters_yaml())
                            if s.record.path else None)
         self._outputs = NodeOutputs(self, lambda: self._settings.frame_id, self._counts,
