@@ -272,11 +272,18 @@ class TilePool:
         return self.patch_xy[:, 0] >= 0
 
     def grid_index(self) -> np.ndarray:
-        """(capacity,) int64: the flat grid index py * patches_x + px of each resident patch,
-        -1 for storage not in use."""
-        px = self.layout.patches[0]
-        xy = self.patch_xy.astype(np.int64)
-        return np.where(xy[:, 0] >= 0, xy[:, 1] * px + xy[:, 0], -1)
+        """(capacity,) int64, read-only: the flat grid index py * patches_x + px of each
+        resident patch, -1 for storage not in use (kept while the resident tiles and the
+        capacity stay the same: the markers read it after every step)."""
+        key = (self.version, self.capacity)
+        cached = getattr(self, '_grid_index_of', None)
+        if cached is None or cached[0] != key:
+            px = self.layout.patches[0]
+            xy = self.patch_xy.astype(np.int64)
+            index = np.where(xy[:, 0] >= 0, xy[:, 1] * px + xy[:, 0], -1)
+            index.setflags(write=False)
+            cached = self._grid_index_of = (key, index)
+        return cached[1]
 
     def to_grid(self, values: np.ndarray, fill: float = 0.0) -> np.ndarray:
         """Per resident patch values (capacity,) as a flat grid array (patches_y * patches_x,)
