@@ -137,6 +137,9 @@ class GrassSimNode(Node):
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._init_state()
         self._apply_viewpoint()
+        # A lazily resident field: the tiles around the viewpoint planted before the node is
+        # ready (as a field resident whole is), not in its first steps.
+        self._sim.plant_viewpoint()
         self._recording = (NodeRecording(self, s.record, self.parameters_yaml())
                            if s.record.path else None)
         self._outputs = NodeOutputs(self, lambda: self._settings.frame_id, self._counts,
@@ -448,12 +451,13 @@ class GrassSimNode(Node):
         return None if grid is None else self._outputs.publish_local_map(grid)
 
     def marker_scene(self) -> markers.MarkerScene:
-        """Copy what one MarkerArray draws from the simulation (under its lock); the
-        viewpoint is read, not set: the inputs and the step set it."""
+        """Copy what one MarkerArray draws from the simulation (under its lock, taken only
+        while the simulation is read: `GrassMarkers.capture` computes the drawn window's
+        levels and the blade selection without it, so that a step does not wait for them);
+        the viewpoint is read, not set: the inputs and the step set it."""
         s = self._settings
-        with self._sim_lock:
-            return self._markers.capture(self._sim, s.lod, self._viewpoint(),
-                                         s.markers.max_blades)
+        return self._markers.capture(self._sim, s.lod, self._viewpoint, s.markers.max_blades,
+                                     lock=self._sim_lock)
 
     def marker_specs(self) -> list[cdr.MarkerSpec]:
         """Build the markers of one MarkerArray: DELETEALL, blades, billboards, ground, vehicles.
