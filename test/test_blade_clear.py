@@ -169,6 +169,7 @@ def test_first_inside_with_the_skip_equals_the_walk(tank_triangles):
     sim = Simulation(FieldConfig(size=(3.0, 2.0)), [VehicleSpec()], SolverConfig(), device='cpu')
     sim.step({'tank': VehiclePose.from_xy_yaw(0.3, -0.2, 0.4, speed=1.0)}, 0.02)
     solver = sim.solver
+    assert solver._floors.clear == 1, 'the CPU takes blade_clear (CUDA walks at once)'
     rng = np.random.default_rng(11)
     local = _blades(tank_triangles, rng)
     # Vehicle frame -> map frame at the pose (yaw about z, then the position).

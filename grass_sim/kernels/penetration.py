@@ -52,6 +52,10 @@ class VehicleFloors:
     """Per vehicle: x0, y0 of cell (0, 0)'s lower-left corner [m] and 1 / cell edge [1/m]."""
     dims: wp.array(dtype=wp.vec3i)
     """Per vehicle: nx, ny and the grid's first index in `z`."""
+    clear: int
+    """1: try `blade_clear` before a blade's walk (the CPU, where it saves most walks' rays);
+    0: walk at once (CUDA, where its mesh query lengthened every pressed blade's thread: the
+    default step took 0.495 against 0.371 ms on an H200 with it). The same result either way."""
 
 
 @wp.func
@@ -240,7 +244,7 @@ def first_inside(nodes: wp.array2d(dtype=wp.vec3), b: int, segments: int, cleara
             continue            # the grass between the tracks, beside a wheel: no ray needed
         mesh = mesh_ids[i]
         w = winding_below(mesh, a, bl[2])
-        if w == 0:
+        if w == 0 and floors.clear != 0:
             # A root outside the mesh, and no segment that can meet a triangle: every segment
             # of the walk below would cross nothing and stay outside (0, 0), so skip it.
             if blade_clear(mesh, xf, nodes, b, segments, a, blo, bhi):

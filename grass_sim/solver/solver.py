@@ -695,4 +695,5 @@ def vehicle_floors(triangles: list[np.ndarray], device: str) -> VehicleFloors:
                      dtype=wp.float32, device=device)
     out.grid = wp.array(meta or [(0.0, 0.0, 1.0)], dtype=wp.vec3, device=device)
     out.dims = wp.array(dims or [(1, 1, 0)], dtype=wp.vec3i, device=device)
+    out.clear = 0 if str(device).startswith('cuda') else 1
     return out
