@@ -13,17 +13,11 @@ import pytest
 import warp as wp
 
 from grass_sim import FieldConfig, Simulation, SolverConfig, VehiclePose, VehicleSpec
-from grass_sim.kernels.collide import control_to_vehicle
 from grass_sim.kernels.penetration import (
     blade_clear,
     first_inside,
-    floor_under,
-    near_box,
-    segment_inside,
     VehicleFloors,
-    winding_below,
 )
-from grass_sim.kernels.types import PRESS_SLACK
 from grass_sim.vehicle import load_vehicle_mesh
 
 SEGMENTS = 4
@@ -90,45 +84,16 @@ def _first_kernel(nodes: wp.array2d(dtype=wp.vec3), segments: int, clearance: fl
                   vehicle_count: int, mesh_ids: wp.array(dtype=wp.uint64),
                   control: wp.array2d(dtype=wp.float32), lo: wp.array(dtype=wp.vec3),
                   hi: wp.array(dtype=wp.vec3), margin: float, floors: VehicleFloors,
-                  skip: wp.array(dtype=wp.int32), walk: wp.array(dtype=wp.int32)):
-    """skip[b]: `first_inside`; walk[b]: the same for vehicle 0 without `blade_clear` (every
-    blade it does not reject before the walk is walked)."""
+                  walking: VehicleFloors, skip: wp.array(dtype=wp.int32),
+                  walk: wp.array(dtype=wp.int32)):
+    """skip[b]: `first_inside` with `blade_clear` (floors.clear = 1); walk[b]: the same with
+    the same floors but clear = 0 (every blade it does not reject before the walk is walked,
+    as on CUDA)."""
     b = wp.tid()
     skip[b] = first_inside(nodes, b, segments, clearance, vehicle_count, mesh_ids, control, lo,
                            hi, margin, floors)
-    plane = clearance + PRESS_SLACK
-    root = nodes[0, b]
-    top = root[2]
-    for k in range(1, segments + 1):
-        top = wp.max(top, nodes[k, b][2])
-    first = int(0)
-    xf = control_to_vehicle(control, 0)
-    a = wp.transform_point(xf, root)
-    blo = a
-    bhi = a
-    for k in range(1, segments + 1):
-        c = wp.transform_point(xf, nodes[k, b])
-        blo = wp.min(blo, c)
-        bhi = wp.max(bhi, c)
-    bl = lo[0]
-    bh = hi[0]
-    if top > plane and near_box(a, bl, bh, margin) and not (
-            blo[0] > bh[0] or blo[1] > bh[1] or blo[2] > bh[2] or bhi[0] < bl[0]
-            or bhi[1] < bl[1] or bhi[2] < bl[2]) and floor_under(floors, 0, blo, bhi) < bhi[2]:
-        mesh = mesh_ids[0]
-        w = winding_below(mesh, a, bl[2])
-        za = root[2]
-        for k in range(1, segments + 1):
-            p = nodes[k, b]
-            c = wp.transform_point(xf, p)
-            r = segment_inside(mesh, a, c, w, za, p[2], plane)
-            if r[0] != 0:
-                first = k
-                break
-            w = r[1]
-            a = c
-            za = p[2]
-    walk[b] = first
+    walk[b] = first_inside(nodes, b, segments, clearance, vehicle_count, mesh_ids, control, lo,
+                           hi, margin, walking)
 
 
 @pytest.fixture(scope='module')
@@ -179,6 +144,11 @@ def test_first_inside_with_the_skip_equals_the_walk(tank_triangles):
     args = [wp.array(nodes, dtype=wp.vec3, device='cpu'), SEGMENTS,
             solver.config.ground_clearance, len(solver.model.vehicles), solver._mesh_ids,
             solver._control, solver._mesh_lo, solver._mesh_hi, 1.5 * 0.3, solver._floors]
+    walking = VehicleFloors()
+    walking.z, walking.grid, walking.dims = (solver._floors.z, solver._floors.grid,
+                                             solver._floors.dims)
+    walking.clear = 0
+    args.append(walking)
     skip = wp.zeros(BLADES, dtype=wp.int32, device='cpu')
     walk = wp.zeros(BLADES, dtype=wp.int32, device='cpu')
     wp.launch(_first_kernel, dim=BLADES, inputs=args + [skip, walk], device='cpu')
