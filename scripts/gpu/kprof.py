@@ -3,23 +3,12 @@ off (its launches run directly, so each is timed): the default scene, the 16-veh
 the paper scene with levels of detail on the device. Arguments: any of default, fleet, paper.
 """
 import collections
-import math
 import sys
 import types
 
+import scenes  # scripts/gpu on sys.path: run from there or with PYTHONPATH
 import warp as wp
 
-from grass_sim.bench.fleet import (
-    FLEET_FIELD_M,
-    fleet_specs,
-    FLEET_VEHICLES,
-    lanes,
-    MIN_TRIANGLES,
-)
-import grass_sim.bench.lod as paper
-from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
-from grass_sim.core.control import VehiclePose
-from grass_sim.core.lod import LodConfig
 from grass_sim.core.simulation import Simulation
 import grass_sim.solver.resident_step as resident_step
 
@@ -64,24 +53,10 @@ def profile(label: str, sim: Simulation, poses_at, k0: int, steps: int) -> None:
 
 def main(which: list[str]) -> None:
     graphs_off()
-    if 'default' in which:
-        sim = Simulation(device='cuda')
-        profile('default', sim, lambda k: {'tank': VehiclePose.from_xy_yaw(
-            -12.0 + 0.1 * k, 0.0, 0.0, speed=5.0)}, 0, 100)
-    if 'fleet' in which:
-        field = FieldConfig(size=(FLEET_FIELD_M, FLEET_FIELD_M))
-        specs = fleet_specs(FLEET_VEHICLES, MIN_TRIANGLES)
-        sim = Simulation(field, specs, SolverConfig(), device='cuda')
-        starts = lanes(field, FLEET_VEHICLES)
-        profile('fleet', sim, lambda k: {s.name: VehiclePose.from_xy_yaw(
-            x + 0.1 * k, y, 0.0, speed=5.0) for s, (x, y) in zip(specs, starts)}, 0, 40)
-    if 'paper' in which:
-        field = paper.table1_field(False)
-        sim = Simulation(field, [VehicleSpec()], SolverConfig(precision=3), device='cuda',
-                         lod=LodConfig(fov=0.5 * math.pi))
-        sim.set_viewpoint(field.center[0], field.origin[1] - 2.0, 0.5 * math.pi)
-        profile('paper_lod_resident', sim, lambda k: {'tank': VehiclePose.from_xy_yaw(
-            -11.6 + 0.1 * k, 0.0, 0.0, speed=5.0)}, 40, 60)
+    for name, k0, steps in (('default', 0, 100), ('fleet', 0, 40), ('paper', 40, 60)):
+        if name in which:
+            sim, poses_at = getattr(scenes, name)('cuda')
+            profile(name, sim, poses_at, k0, steps)
 
 
 if __name__ == '__main__':
