@@ -16,7 +16,7 @@ import pytest
 from grass_sim import FieldConfig, Simulation, SolverConfig, VehiclePose, VehicleSpec
 from grass_sim.core.field import plant_tile, tile_patches
 from grass_sim.core.tiles import TileGrid
-from grass_sim.errors import FieldTooLargeError
+from grass_sim.errors import FieldTooLargeError, ParameterError
 from grass_sim.solver.solver import SolverTrample
 
 FIELD = FieldConfig(size=(40.0, 20.0), blades_per_cell=256)
@@ -373,3 +373,26 @@ def test_a_patch_grid_window_reads_the_resident_values_and_fill_elsewhere():
         want = np.array([[expected(c, r) for c in range(c0, c1)] for r in range(r0, r1)],
                         np.float32)
         np.testing.assert_array_equal(grid.window(r0, r1, c0, c1), want)
+
+
+@pytest.mark.parametrize('name,bad', [('keep_s', -1.0), ('keep_s', float('nan')),
+                                      ('keep_s', '15'), ('release_every', -1),
+                                      ('release_every', 2.5), ('release_every', True),
+                                      ('max_step', 0.0), ('max_step', -0.02), ('max_step', None)])
+def test_bad_stepping_settings_are_one_line_errors(name, bad):
+    sim = Simulation(FieldConfig(size=(4.0, 4.0), blades_per_cell=16), [VehicleSpec()],
+                     SolverConfig(), device='cpu')
+    before = getattr(sim, name)
+    with pytest.raises(ParameterError, match=name) as err:
+        setattr(sim, name, bad)
+    assert '\n' not in str(err.value)
+    assert getattr(sim, name) == before          # nothing changed
+
+
+def test_good_stepping_settings_are_taken():
+    sim = Simulation(FieldConfig(size=(4.0, 4.0), blades_per_cell=16), [VehicleSpec()],
+                     SolverConfig(), device='cpu')
+    sim.keep_s, sim.release_every, sim.max_step = math.inf, 0, 0.01
+    assert (sim.keep_s, sim.release_every, sim.max_step) == (math.inf, 0, 0.01)
+    sim.keep_s = 3
+    assert sim.keep_s == 3.0 and isinstance(sim.keep_s, float)

@@ -116,6 +116,14 @@ MAX_SUBSTEPS = 100
 that moves in a much longer step is stepped coarser rather than without end."""
 
 
+def _non_negative(name: str, value) -> float:
+    """`value` as a float if it is a number >= 0 (math.inf allowed), else a ParameterError."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value) \
+            or value < 0:
+        raise ParameterError(f'{name} must be a number >= 0 (seconds), got {value!r}')
+    return float(value)
+
+
 def substeps(dt: float, max_step: float = MAX_STEP) -> int:
     """Equal substeps of at most max_step [s] a step of dt [s] is split into (1 up to it; a
     dt a rounding error above a multiple of it takes no extra substep; none for an infinite
@@ -314,19 +322,8 @@ class Simulation:
         self.repaired_patches = 0
         """Patches the state guard restored since construction (see `StepReport`)."""
         self.release_every = RELEASE_EVERY
-        """Steps between two checks for settled tiles to release (`release_settled`; lazy
-        residency only); 0 never."""
         self.keep_s = KEEP_S
-        """Simulated time [s] a settled tile stays resident after it was last needed (planted,
-        in a vehicle's reach or the blade level's windows, or drawn) before `release_settled`
-        may release it (`KEEP_S`); 0 releases it at the first check. Which tiles are resident
-        changes no result: a released tile is at rest and is planted again as it was."""
         self.max_step = math.inf
-        """Longest physical step [s]: `step` splits a longer dt into substeps (`substeps`);
-        math.inf (the default) never splits. Set it to `MAX_STEP` (0.02 s) for results
-        independent of dt above it. Not the default: a real-time caller (the node) that falls
-        behind gets longer dt, hence more substeps, hence falls further behind, and tests
-        calibrated at dt 0.05 see different transients."""
         self._velocity = {n: VelocityEstimate() for n in names}
         self._poses: dict[str, VehiclePose] = {}
         self._last_controls: list[VehicleControl] = []     # of the last substep
@@ -383,6 +380,49 @@ class Simulation:
         if not isinstance(config, SolverConfig):
             raise ParameterError('set_solver_config needs a SolverConfig')
         self.solver.config = config
+
+    # -- stepping settings (checked: a bad value is a one-line ParameterError) ------------------
+
+    @property
+    def release_every(self) -> int:
+        """Steps between two checks for settled tiles to release (`release_settled`; lazy
+        residency only); 0 never."""
+        return self._release_every
+
+    @release_every.setter
+    def release_every(self, steps: int) -> None:
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+            raise ParameterError(f'release_every must be an integer >= 0 (steps), got {steps!r}')
+        self._release_every = steps
+
+    @property
+    def keep_s(self) -> float:
+        """Simulated time [s] a settled tile stays resident after it was last needed (planted,
+        in a vehicle's reach or the blade level's windows, or drawn) before `release_settled`
+        may release it (`KEEP_S`); 0 releases it at the first check, math.inf never. Which
+        tiles are resident changes no result: a released tile is at rest and is planted again
+        as it was."""
+        return self._keep_s
+
+    @keep_s.setter
+    def keep_s(self, seconds: float) -> None:
+        self._keep_s = _non_negative('keep_s', seconds)
+
+    @property
+    def max_step(self) -> float:
+        """Longest physical step [s]: `step` splits a longer dt into substeps (`substeps`);
+        math.inf (the default) never splits. Set it to `MAX_STEP` (0.02 s) for results
+        independent of dt above it. Not the default: a real-time caller (the node) that falls
+        behind gets longer dt, hence more substeps, hence falls further behind, and tests
+        calibrated at dt 0.05 see different transients."""
+        return self._max_step
+
+    @max_step.setter
+    def max_step(self, seconds: float) -> None:
+        value = _non_negative('max_step', seconds)
+        if value == 0.0:
+            raise ParameterError('max_step must be > 0 s (math.inf: never split), got 0')
+        self._max_step = value
 
     # -- stepping ------------------------------------------------------------------------------
 
