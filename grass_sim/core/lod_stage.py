@@ -35,9 +35,9 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-import functools
 import math
 from typing import Sequence
+import weakref
 
 import numpy as np
 import warp as wp
@@ -515,13 +515,21 @@ def vehicle_boxes(model: GrassModel, control: VehicleControl, depth: int
     return center @ rot.T + control.position, axes @ rot.T, half
 
 
-@functools.lru_cache(maxsize=64)
+_CUTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+"""Per OBB tree, its cuts by depth (`_cut_boxes`); a tree's entry goes with the tree."""
+
+
 def _cut_boxes(tree, depth: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The tree's cut at `depth` (vehicle frame, float64): centres [m], axes, halves [m];
     kept per tree (static: a step poses it, `vehicle_boxes`)."""
-    nodes = tree.cut(depth)
-    return (tree.center[nodes].astype(np.float64), tree.axes[nodes].astype(np.float64),
-            tree.half[nodes].astype(np.float64))
+    cuts = _CUTS.setdefault(tree, {})
+    boxes = cuts.get(depth)
+    if boxes is None:
+        nodes = tree.cut(depth)
+        boxes = cuts[depth] = (tree.center[nodes].astype(np.float64),
+                               tree.axes[nodes].astype(np.float64),
+                               tree.half[nodes].astype(np.float64))
+    return boxes
 
 
 def reach_windows(model: GrassModel, control: VehicleControl) -> list[tuple[int, int, int, int]]:
