@@ -14,7 +14,10 @@ cell against the first dt's (the reference):
 
 Usage:
     PYTHONPATH=$PWD python scripts/dt_independence.py [--path straight|curve|both]
-        [--dts 0.01,0.02,0.04] [--size 8] [--no-substeps]
+        [--dts 0.01,0.02,0.04] [--size 8] [--per-call]
+
+`--per-call`: one solver step per call of dt (`Simulation.time_step = None`), as before the
+fixed steps: the map then depends on dt.
 """
 
 from __future__ import annotations
@@ -28,7 +31,8 @@ import numpy as np
 
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.core.control import VehiclePose
-from grass_sim.core.simulation import MAX_STEP, Simulation
+from grass_sim.core.simulation import Simulation
+from grass_sim.core.time_steps import TIME_STEP
 
 SPEED = 4.0
 """Tank speed along the trajectory [m/s]."""
@@ -72,12 +76,12 @@ def run(dt: float, kind: str = 'straight', size: float = 8.0, sim: Simulation | 
     return np.asarray(sim.trampling_map().data, dtype=np.int32)
 
 
-def make_sim(size: float = 8.0, max_step: float | None = None) -> Simulation:
+def make_sim(size: float = 8.0, time_step: float | None = TIME_STEP) -> Simulation:
     """A square field of `size` m at the default density, one built-in tank, on the CPU,
-    splitting steps above max_step [s] (default `MAX_STEP`; math.inf: no substeps)."""
+    stepping on the fixed grid of `time_step` [s] (None: one step per call)."""
     sim = Simulation(FieldConfig(size=(size, size)), [VehicleSpec(name='tank')],
                      SolverConfig(), device='cpu')
-    sim.max_step = MAX_STEP if max_step is None else max_step
+    sim.time_step = time_step
     return sim
 
 
@@ -102,11 +106,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--path', default='both', choices=['straight', 'curve', 'both'])
     parser.add_argument('--dts', default='0.01,0.02,0.04')
     parser.add_argument('--size', type=float, default=8.0)
-    parser.add_argument('--no-substeps', action='store_true',
-                        help='Simulation.max_step = inf (the default of Simulation)')
+    parser.add_argument('--per-call', action='store_true',
+                        help='Simulation.time_step = None: one solver step per call of dt')
     args = parser.parse_args(argv)
     dts = [float(s) for s in args.dts.split(',')]
-    sim = make_sim(args.size, math.inf if args.no_substeps else None)
+    sim = make_sim(args.size, None if args.per_call else TIME_STEP)
     kinds = ['straight', 'curve'] if args.path == 'both' else [args.path]
     for kind in kinds:
         maps = {}

@@ -219,6 +219,9 @@ def box_sim(tmp_path_factory):
     # pushing step lays them under the box, out of its reach (test_penetration.py tests that);
     # here they must stay under its bottom face, step after step.
     sim.solver.press_out = False
+    # One solver step per call, as the tests' 50 ms steps are written (derived velocities
+    # per call); the fixed steps of `Simulation.time_step` are tested in test_dt_independence.
+    sim.time_step = 0.05
     return sim
 
 

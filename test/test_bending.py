@@ -25,7 +25,11 @@ SPEED, DT = 5.0, 0.05
 
 @functools.lru_cache(maxsize=None)
 def _shared() -> Simulation:
-    return Simulation(FIELD, [VehicleSpec()], SolverConfig(), device='cpu', threads=1)
+    sim = Simulation(FIELD, [VehicleSpec()], SolverConfig(), device='cpu', threads=1)
+    # One solver step per call of DT: the contact buffers read after each call (`drive_across`)
+    # are then every step's, and the bending is checked step by step.
+    sim.time_step = DT
+    return sim
 
 
 def fresh(solver: SolverConfig) -> Simulation:

@@ -34,7 +34,9 @@ POSE = VehiclePose.from_xy_yaw(0.0, 0.0, 0.0)
 
 @functools.lru_cache(maxsize=None)
 def _shared() -> Simulation:
-    return Simulation(FIELD, [VehicleSpec()], SolverConfig(), device='cpu')
+    sim = Simulation(FIELD, [VehicleSpec()], SolverConfig(), device='cpu')
+    sim.time_step = DT          # one solver step per call of DT, as the drives are written
+    return sim
 
 
 @functools.lru_cache(maxsize=None)
@@ -43,6 +45,7 @@ def _shared_resident() -> Simulation:
 
     sim = Simulation(FIELD, [VehicleSpec()], SolverConfig(), device='cpu', threads=1)
     sim.solver = SolverTrample(sim.model, sim.solver_config, threads=1, resident=True)
+    sim.time_step = DT
     return sim
 
 

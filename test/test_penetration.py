@@ -154,6 +154,7 @@ def test_bench_measure_agrees_with_the_reference():
     this file's reference, on a state left with blades inside (the pass off)."""
     sim = Simulation(FIELD, [VehicleSpec()], SolverConfig(precision=3), device='cpu', threads=1)
     sim.solver.press_out = False
+    sim.time_step = 0.04        # coarse steps: blades are left deep inside (>= 5 cm)
     for i in range(20):
         pose = straight(i)
         sim.step({'tank': pose}, 0.04)

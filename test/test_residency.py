@@ -378,7 +378,8 @@ def test_a_patch_grid_window_reads_the_resident_values_and_fill_elsewhere():
 @pytest.mark.parametrize('name,bad', [('keep_s', -1.0), ('keep_s', float('nan')),
                                       ('keep_s', '15'), ('release_every', -1),
                                       ('release_every', 2.5), ('release_every', True),
-                                      ('max_step', 0.0), ('max_step', -0.02), ('max_step', None)])
+                                      ('time_step', 0.0), ('time_step', -0.02),
+                                      ('time_step', math.inf), ('time_step', '0.02')])
 def test_bad_stepping_settings_are_one_line_errors(name, bad):
     sim = Simulation(FieldConfig(size=(4.0, 4.0), blades_per_cell=16), [VehicleSpec()],
                      SolverConfig(), device='cpu')
@@ -392,7 +393,9 @@ def test_bad_stepping_settings_are_one_line_errors(name, bad):
 def test_good_stepping_settings_are_taken():
     sim = Simulation(FieldConfig(size=(4.0, 4.0), blades_per_cell=16), [VehicleSpec()],
                      SolverConfig(), device='cpu')
-    sim.keep_s, sim.release_every, sim.max_step = math.inf, 0, 0.01
-    assert (sim.keep_s, sim.release_every, sim.max_step) == (math.inf, 0, 0.01)
+    sim.keep_s, sim.release_every, sim.time_step = math.inf, 0, 0.01
+    assert (sim.keep_s, sim.release_every, sim.time_step) == (math.inf, 0, 0.01)
+    sim.time_step = None                         # one step of each call's dt
+    assert sim.time_step is None
     sim.keep_s = 3
     assert sim.keep_s == 3.0 and isinstance(sim.keep_s, float)

@@ -26,12 +26,7 @@ import warp as wp
 from grass_sim.config import FieldConfig, SolverConfig, VehicleSpec
 from grass_sim.core.control import VehicleControl, VehiclePose
 from grass_sim.core.field import bytes_per_blade
-from grass_sim.core.inputs import (
-    InputLimits,
-    relative_rotation_rate,
-    unit_quaternion,
-    VelocityEstimate,
-)
+from grass_sim.core.inputs import InputLimits, VelocityEstimate
 from grass_sim.core.lod import LodConfig, PatchLevels
 from grass_sim.core.lod_stage import LodStage
 from grass_sim.core.model import build_model, check_field_fits, GrassModel
@@ -45,6 +40,7 @@ from grass_sim.core.state import (
     reset_state,
 )
 from grass_sim.core.tiles import TileBox, TileGrid, union
+from grass_sim.core.time_steps import MAX_SUBSTEPS, StepClock, TIME_STEP
 from grass_sim.core.trampling_map import (
     coarsening_factor,
     DEFAULT_MAX_CELLS,
@@ -55,7 +51,6 @@ from grass_sim.core.trampling_map import (
     TramplingMap,
 )
 from grass_sim.errors import ParameterError
-from grass_sim.kernels.types import MAX_STEP
 from grass_sim.solver.solver import SolverTrample, StepStats
 
 log = logging.getLogger('grass_sim')
@@ -111,71 +106,12 @@ class StepReport:
     them (`SolverTrample.repair`); 0 normally."""
 
 
-MAX_SUBSTEPS = 100
-"""Most substeps one `Simulation.step` is split into (2 s of motion at `MAX_STEP`): a vehicle
-that moves in a much longer step is stepped coarser rather than without end."""
-
-
 def _non_negative(name: str, value) -> float:
     """`value` as a float if it is a number >= 0 (math.inf allowed), else a ParameterError."""
     if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value) \
             or value < 0:
         raise ParameterError(f'{name} must be a number >= 0 (seconds), got {value!r}')
     return float(value)
-
-
-def substeps(dt: float, max_step: float = MAX_STEP) -> int:
-    """Equal substeps of at most max_step [s] a step of dt [s] is split into (1 up to it; a
-    dt a rounding error above a multiple of it takes no extra substep; none for an infinite
-    max_step)."""
-    if not math.isfinite(max_step):
-        return 1
-    return min(MAX_SUBSTEPS, max(1, math.ceil(dt / max_step - 1.0e-9)))
-
-
-def continues(last: VehiclePose, pose: VehiclePose, dt: float, limits: InputLimits) -> bool:
-    """Does `pose` continue the motion from `last` over dt [s] (no `reseed`, no jump faster
-    than `limits.max_speed` or turn faster than `limits.max_yaw_rate`, as a teleport is told
-    apart in `core.inputs.VelocityEstimate`)? Only then are substeps interpolated."""
-    if pose.reseed:
-        return False
-    d = math.dist(tuple(map(float, last.position)), tuple(map(float, pose.position)))
-    w = relative_rotation_rate(unit_quaternion(last.orientation),
-                               unit_quaternion(pose.orientation), dt)
-    return d / dt <= limits.max_speed and math.hypot(*w) <= limits.max_yaw_rate
-
-
-def _lerp(a: Sequence[float] | None, b: Sequence[float] | None, s: float
-          ) -> tuple[float, ...] | None:
-    """a + s (b - a), or b where a is not given (None stays None: derived from the poses)."""
-    if b is None or a is None:
-        return None if b is None else tuple(float(c) for c in b)
-    return tuple(float(p) + s * (float(q) - float(p)) for p, q in zip(a, b))
-
-
-def slerp(q0: Sequence[float], q1: Sequence[float], s: float
-          ) -> tuple[float, float, float, float]:
-    """Unit quaternion (x y z w) the share s in [0, 1] of the shorter rotation from q0 to q1."""
-    a, b = unit_quaternion(q0), unit_quaternion(q1)
-    dot = sum(p * q for p, q in zip(a, b))
-    if dot < 0.0:                   # q and -q are the same rotation: take the shorter way
-        b, dot = tuple(-c for c in b), -dot
-    if dot > 0.9995:                # nearly equal: linear, normalised
-        return unit_quaternion(tuple(p + s * (q - p) for p, q in zip(a, b)))
-    theta = math.acos(dot)
-    ka = math.sin((1.0 - s) * theta) / math.sin(theta)
-    kb = math.sin(s * theta) / math.sin(theta)
-    return unit_quaternion(tuple(ka * p + kb * q for p, q in zip(a, b)))
-
-
-def interpolate_pose(last: VehiclePose, pose: VehiclePose, s: float) -> VehiclePose:
-    """The pose the share s in [0, 1] of the way from `last` to `pose` (map frame): position
-    linearly, orientation by `slerp`, the velocities `pose` gives linearly from `last`'s
-    (or `pose`'s own where `last` gives none; one `pose` leaves to be derived stays so)."""
-    return VehiclePose(_lerp(last.position, pose.position, s),
-                       slerp(last.orientation, pose.orientation, s),
-                       _lerp(last.velocity, pose.velocity, s),
-                       angular_velocity=_lerp(last.angular_velocity, pose.angular_velocity, s))
 
 
 ALL_RESIDENT_BLADES = 4 * 1024 * 1024
@@ -323,7 +259,16 @@ class Simulation:
         """Patches the state guard restored since construction (see `StepReport`)."""
         self.release_every = RELEASE_EVERY
         self.keep_s = KEEP_S
-        self.max_step = math.inf
+        self.time_step = TIME_STEP
+        self.real_time = False
+        """A real-time caller (the node, whose dt jitters about its rate): each call runs the
+        number of steps of about `time_step` nearest to its time due, equal ones ending at the
+        call's end (a dt of 0.0199 s is one step, not none, and the next call's 0.0201 s one,
+        not two), and at most as many as dt of wall time holds at the last call's cost a step
+        (one that falls behind gets longer steps, not ever more of them). False (offline: the
+        replay, tests): the exact grid, every step due."""
+        self._clock = StepClock()
+        self._fixed_ms = 0.0        # wall time of one fixed step, the latest call's [ms]
         self._velocity = {n: VelocityEstimate() for n in names}
         self._poses: dict[str, VehiclePose] = {}
         self._last_controls: list[VehicleControl] = []     # of the last substep
@@ -409,20 +354,22 @@ class Simulation:
         self._keep_s = _non_negative('keep_s', seconds)
 
     @property
-    def max_step(self) -> float:
-        """Longest physical step [s]: `step` splits a longer dt into substeps (`substeps`);
-        math.inf (the default) never splits. Set it to `MAX_STEP` (0.02 s) for results
-        independent of dt above it. Not the default: a real-time caller (the node) that falls
-        behind gets longer dt, hence more substeps, hence falls further behind, and tests
-        calibrated at dt 0.05 see different transients."""
-        return self._max_step
+    def time_step(self) -> float | None:
+        """The solver's fixed step [s] (`grass_sim.core.time_steps`; `TIME_STEP`, 0.02 s, by
+        default): every `step` runs the fixed steps its dt completes, so results do not
+        depend on the rate the poses come at. None: one step of each call's dt (the map then
+        depends on dt: the contact is met once a step)."""
+        return self._time_step
 
-    @max_step.setter
-    def max_step(self, seconds: float) -> None:
-        value = _non_negative('max_step', seconds)
-        if value == 0.0:
-            raise ParameterError('max_step must be > 0 s (math.inf: never split), got 0')
-        self._max_step = value
+    @time_step.setter
+    def time_step(self, seconds: float | None) -> None:
+        if seconds is not None:
+            value = _non_negative('time_step', seconds)
+            if not 0.0 < value < math.inf:
+                raise ParameterError(f'time_step must be a finite number > 0 s (or None: the '
+                                     f'caller\'s dt), got {seconds!r}')
+            seconds = value
+        self._time_step = seconds
 
     # -- stepping ------------------------------------------------------------------------------
 
@@ -462,16 +409,16 @@ class Simulation:
         (`snapshot`, `state`, `wait`), which report and log what it restored. On CPU the work
         is done either way.
 
-        A dt longer than `max_step` (off by default; `MAX_STEP`, 0.02 s, for results
-        independent of dt) is split into the fewest equal substeps of at most that (at most
-        `MAX_SUBSTEPS`), each vehicle's pose interpolated between its last pose and the new
-        one (position linearly, orientation by slerp, given velocities linearly; a vehicle new
-        to the step, standing still, re-seeded or jumping as above holds its new pose; a step
-        in which no vehicle moves is not split), so that the contact and the bending
-        (`kernels.types.CATCH_UP`) see the motion as at MAX_STEP (`test_dt_independence`).
-        A dt of at most `max_step` is one substep, as before. The report sums the substeps
-        (most blades of any substep); the state's contact buffers (`GrassState.num`, ...)
-        are the last substep's.
+        The solver steps on a grid of `time_step` (0.02 s; `grass_sim.core.time_steps`):
+        a call runs the fixed steps its dt completes (none while less than one is due: the
+        state then lags the newest pose by less than a step; a longer dt runs several, at most
+        `MAX_SUBSTEPS`, fewer with `real_time`), each moving vehicle's pose interpolated at
+        each step's end between the poses given around it, so the map does not depend on the
+        rate the poses come at (`test_dt_independence`). Where no vehicle moves the time due
+        is one step (hours of recovery stay one step). At dt = time_step each call is one
+        step of the given poses, as it has always been. The report sums the steps (most
+        blades of any step); the state's contact buffers (`GrassState.num`, ...) are the last
+        step's.
 
         Raises:
             ParameterError: dt is not a finite number > 0, or the step would take the
@@ -482,23 +429,23 @@ class Simulation:
         self._check_time_left(float(dt), 'step dt')
         t0 = time.perf_counter()
         valid, skipped = self._valid_poses(poses)
-        if not (isinstance(self.max_step, (int, float)) and self.max_step > 0):
-            raise ParameterError(f'max_step must be a number > 0 s, got {self.max_step!r}')
-        plan = self._substep_poses(valid, float(dt), substeps(float(dt), float(self.max_step)))
-        n = len(plan)
-        sub = float(dt) / n
+        plan = self._clock.plan(valid, float(dt), self.time_step, self.limits,
+                                most=self._most_steps(float(dt)), nearest=self.real_time)
         teleported: list[str] = []
         active = contact = repaired = 0
-        for k in range(n):
-            a, c, jumped, r = self._substep(plan[k], sub, wait)
+        for at, length in plan:
+            a, c, jumped, r = self._substep(at, length, wait)
             active, contact, repaired = max(active, a), max(contact, c), repaired + r
             teleported += [name for name in jumped if name not in teleported]
+        if plan:
+            self._fixed_ms = (time.perf_counter() - t0) * 1e3 / len(plan)
         self._steps += 1
         self._clock_s += float(dt)
         if self.residency == 'lazy' and self.release_every \
                 and self._steps % self.release_every == 0:
             self.release_settled(self._last_controls)
-        self._advance()
+        if plan:
+            self._advance()
         self._note_repaired(repaired)
         return StepReport((time.perf_counter() - t0) * 1e3, active, contact, skipped,
                           teleported, repaired)
@@ -521,43 +468,16 @@ class Simulation:
             valid[name] = pose
         return valid, skipped
 
-    def _substep_poses(self, poses: dict[str, VehiclePose], dt: float, n: int
-                       ) -> list[dict[str, VehiclePose]]:
-        """Each substep's poses (the last one the given poses themselves), n of them where a
-        vehicle moves on from its last pose (`continues`; interpolated, `interpolate_pose`;
-        the others hold their new pose), else one: with no vehicle moving there is no
-        contact motion to resolve (the spring-back and the slow model are exact for any dt),
-        so a long step without vehicles (hours of recovery) stays one step.
-
-        A vehicle's interpolation spans the time since its last pose (steps it sat out
-        included, as its derived velocity does, `VelocityEstimate`): substep k of n ends the
-        share (elapsed + k dt / n) / (elapsed + dt) of the way."""
-        moving: dict[str, tuple[VehiclePose, float]] = {}
-        for name, pose in poses.items():
-            last = self._poses.get(name)
-            before = self._velocity[name].elapsed
-            if n > 1 and last is not None and continues(last, pose, before + dt, self.limits) \
-                    and (tuple(last.position) != tuple(pose.position)
-                         or tuple(last.orientation) != tuple(pose.orientation)):
-                moving[name] = (last, before)
-        if not moving:
-            return [poses]
-        plan: list[dict[str, VehiclePose]] = []
-        for k in range(1, n + 1):
-            step: dict[str, VehiclePose] = {}
-            for name, pose in poses.items():
-                if k == n or name not in moving:
-                    step[name] = pose
-                else:
-                    last, before = moving[name]
-                    step[name] = interpolate_pose(last, pose,
-                                                  (before + k * dt / n) / (before + dt))
-            plan.append(step)
-        return plan
+    def _most_steps(self, dt: float) -> int:
+        """Most fixed steps a call of dt [s] may run: `MAX_SUBSTEPS`; with `real_time` as many
+        as dt of wall time holds at the last call's cost a step (at least 1)."""
+        if not self.real_time or self._fixed_ms <= 0.0:
+            return MAX_SUBSTEPS
+        return max(1, min(MAX_SUBSTEPS, int(dt * 1e3 / self._fixed_ms)))
 
     def _substep(self, poses: dict[str, VehiclePose], dt: float, wait: bool
                  ) -> tuple[int, int, list[str], int]:
-        """One physical step of dt <= max_step [s] with validated poses: (active blades,
+        """One fixed step of dt [s] (`time_step`, see `step`) with validated poses: (active blades,
         contact blades, vehicles re-seeded, patches repaired)."""
         controls, teleported = [], []
         for name, pose in poses.items():
@@ -796,6 +716,7 @@ class Simulation:
                 f'on {self.device}), got {type(state).__name__}')
         self._flush_guard()     # a pending find belongs to the state being replaced
         self._state = state
+        self._clock.reset()     # its steps start on the new state's clock
         self._advance()
 
     def advance(self, seconds: float) -> StepReport:
@@ -907,6 +828,7 @@ class Simulation:
         for name in self._velocity:
             self._velocity[name] = VelocityEstimate()
         self._poses.clear()
+        self._clock.reset()
         self._last_controls = []
         self._steps = 0
         self._trampled = None

@@ -69,10 +69,9 @@ Not done here, though it converges better: the catch-up on top of bend_gain at e
 (bend_gain + CATCH_UP dt; 94 %, at most 3 points) changes the default step's results, and
 existing tests calibrated at dt 0.02-0.05 then fail (see the helper's report of issue 13)."""
 MAX_STEP = 0.02
-"""Longest physical step [s]: the bend's catch-up (`CATCH_UP`) is 0 from it up, and
-`Simulation.step` splits a longer dt into the fewest equal substeps of at most
-`Simulation.max_step` (set it to MAX_STEP; off by default), the vehicles' poses interpolated
-between their last and new poses."""
+"""Step [s] the bending is calibrated at: the bend's catch-up (`CATCH_UP`) is 0 from it up.
+The default of the solver's fixed step (`grass_sim.core.time_steps.TIME_STEP`): shorter steps
+come only with `Simulation.time_step` set shorter (or None: one step per caller's dt)."""
 
 BOX_PAD = wp.constant(1.0e-5)
 """Padding of each placed tree box's map-frame AABB [m] (`place_boxes`): float32 rounding of

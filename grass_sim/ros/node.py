@@ -124,6 +124,7 @@ class GrassSimNode(Node):
                                map_resolution=s.map_resolution,
                                lod=s.lod if s.lod_enabled else None, limits=s.inputs,
                                map_max_cells=s.maps.max_cells)
+        self._sim.real_time = True      # steps of about time_step, never more than keep up
         self._markers = markers.GrassMarkers(self._sim, float(np.mean(s.field.width_range)))
         self._marker_tiles = marker_tiles.TileContents()
         self._marker_streams = {key: marker_tiles.TileStream(s.markers.refresh_s)
