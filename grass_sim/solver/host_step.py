@@ -10,6 +10,7 @@ on the state (`SolverCache`). Nothing per step loops over blades in Python.
 from __future__ import annotations
 
 from collections import deque
+from functools import partial
 import math
 from typing import Callable
 
@@ -210,6 +211,7 @@ class HostStep:
                 self.place(c, recorded=True)
         if overlap:
             cache.collided.clear()
+            cache.held.clear()
             self.clear(state, sched.upload(contact_ids, 'contact'), contact_ids.size)
             for k, (c, mask) in enumerate(zip(moving, masks)):
                 ids = np.flatnonzero(mask.ravel())
@@ -228,9 +230,12 @@ class HostStep:
         for k, (c, mask) in enumerate(zip(moving, masks)):
             ids = contact_ids if len(moving) == 1 else np.flatnonzero(mask.ravel())
             if self._holds_still(state, c, ids):
-                jobs += sched.jobs(rearm_contacts, ids, f'vehicle{k}', [
-                    c.index, cache.contacts, self._patch_hit], sched.threads,
-                    per_patch=True)
+                if self._cpu:
+                    jobs.append(partial(self._rearm_on_host, state, c.index, ids))
+                else:
+                    jobs += sched.jobs(rearm_contacts, ids, f'vehicle{k}', [
+                        c.index, cache.contacts, self._patch_hit], sched.threads,
+                        per_patch=True)
             elif self._cpu and self.cull:
                 # The dense baseline (cull off) takes the per-blade kernel below: every blade's
                 # segments against the tree, without the patch box test or kept boxes.
@@ -259,9 +264,28 @@ class HostStep:
         row = self._control_rows[control.index].tobytes()
         last = cache.collided.get(control.index)
         cache.collided[control.index] = (row, cache.host_steps, self.config)
-        return bool(last == (row, cache.host_steps - 1, self.config)
-                    and self.config.precision < EXACT_DEPTH and self.blade_level is None
-                    and control.stands_still() and not state.unsettled[ids].any())
+        still = bool(last == (row, cache.host_steps - 1, self.config)
+                     and self.config.precision < EXACT_DEPTH and self.blade_level is None
+                     and control.stands_still() and not state.unsettled[ids].any())
+        if not still:
+            cache.held.pop(control.index, None)     # it collides now: new hits
+        return still
+
+    def _rearm_on_host(self, state: GrassState, vehicle: int, ids: np.ndarray) -> None:
+        """`rearm_contacts` on the CPU by NumPy on the arrays in place: the blades the
+        vehicle's last collision hit (found once while it holds still, kept in
+        `SolverCache.held`) get gen = 0, their patches patch_hit = 1. The kernel tests every
+        blade of the patches every step (about 0.4 ms a launch for the demo's parked rover
+        on one thread); the hits cannot change while the vehicle holds still."""
+        cache, bpp = self.cache(state), self.model.layout.blades_per_patch
+        held = cache.held.get(vehicle)
+        if held is None:
+            blades = (ids[:, None] * bpp + np.arange(bpp)).ravel()
+            hit = blades[(state.hit_vehicle.numpy()[blades] == vehicle)
+                         & (state.num.numpy()[blades] > 0)]
+            held = cache.held[vehicle] = (hit, np.unique(hit // bpp))
+        state.gen.numpy()[held[0]] = 0
+        self._patch_hit.numpy()[held[1]] = 1
 
     def _nonfinite_host(self, state: GrassState, ids: np.ndarray) -> np.ndarray:
         """The listed patches with a non-finite blade vertex or lodging direction (CPU: the

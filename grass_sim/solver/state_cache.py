@@ -58,6 +58,9 @@ class SolverCache:
     """Host steps taken on this state."""
     collided: dict[int, tuple] = field(default_factory=dict)
     """Per vehicle: (control row bytes, host step, solver config) of its last collision."""
+    held: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    """CPU host step, per vehicle holding still: the blades its last collision hit and their
+    patches (`HostStep._rearm_on_host`), while it holds still."""
     graphs: dict[tuple, object] = field(default_factory=dict)
     """Resident step on CUDA: one captured graph per (config, generation count)."""
     touched: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
@@ -83,6 +86,7 @@ class SolverCache:
         """Drop what depends on the blades' positions (kept boxes, reusable collisions)."""
         self.bounds_valid.zero_()
         self.collided.clear()
+        self.held.clear()
 
 
 def cache_of(state: GrassState, model: GrassModel, solver: object) -> SolverCache:
