@@ -33,7 +33,7 @@ def split(label: str, sim: Simulation, poses_at, steps: int = 150, warmup: int =
     for k in range(warmup):
         sim.step(poses_at(k), 0.02, wait=False)
     sim.wait()
-    blocks, size = [], 25 if steps < 100 else 50
+    blocks, size = [], min(steps, 25 if steps < 100 else 50)
     for b in range(steps // size):
         t0 = time.perf_counter()
         for j in range(size):
