@@ -148,6 +148,7 @@ class StepClock:
         step with no vehicle moving takes all the time due, off the grid)."""
         self._given: dict[str, _Given] = {}
         self._unapplied: dict[str, VehiclePose] = {}   # given after the last step's end
+        self._limits = InputLimits()                      # of the call being planned
 
     def reset(self) -> None:
         self.pending_s = self.offset_s = 0.0
@@ -169,9 +170,13 @@ class StepClock:
         since the last step's end but not in this call takes part in the next step at that
         pose; one that does not move holds its new pose.
         """
-        if step is None:
+        if step is None or (self.pending_s == 0.0 and self.offset_s == 0.0
+                            and not self._unapplied and abs(dt - step) < _ROUNDING * step):
+            # One step of dt, moving or not (the common call, at the step's own rate: no
+            # vehicle needs its motion tested).
             self._remember(poses, dt, unapplied={})
             return [(dict(poses), dt)]
+        self._limits = limits
         total = self.pending_s + dt
         held = {n: p for n, p in self._unapplied.items() if n not in poses}
         moving = {n for n, p in poses.items() if n in self._given
@@ -192,7 +197,7 @@ class StepClock:
         elif ends:
             self.offset_s = 0.0
         if not ends:
-            self._remember(poses, dt, unapplied={**self._unapplied, **poses}, moving=moving)
+            self._remember(poses, dt, unapplied={**self._unapplied, **poses})
             self.pending_s = total
             return []
         exact_end = total - ends[-1] < _ROUNDING * step
@@ -207,7 +212,7 @@ class StepClock:
             plan.append(({**held, **at} if j == 0 else at, end - start))
             start = end
         self._remember(poses, dt, unapplied={} if exact_end else
-                       {n: p for n, p in poses.items() if n in moving}, moving=moving)
+                       {n: p for n, p in poses.items() if n in moving})
         self.pending_s = 0.0 if exact_end else total - ends[-1]
         return plan
 
@@ -223,18 +228,21 @@ class StepClock:
         given = self._given[name]
         span = dt + given.age_s
         s = (end + given.age_s) / span
-        if given.earlier is not None and (given.pose.velocity is None or pose.velocity is None):
+        if given.earlier is not None and (given.pose.velocity is None or pose.velocity is None) \
+                and continues(given.earlier[0], given.pose, given.earlier[1], self._limits):
             return _through_three(given.earlier, given.pose, pose, s, span)
         return interpolate_pose(given.pose, pose, s, span)
 
     def _remember(self, poses: Mapping[str, VehiclePose], dt: float, *,
-                  unapplied: dict[str, VehiclePose], moving: set[str] = frozenset()) -> None:
-        """Note the call's poses as the newest given (with the one before where `moving`: it
-        continued from it), and which given poses no step has reached yet."""
+                  unapplied: dict[str, VehiclePose]) -> None:
+        """Note the call's poses as the newest given (with the one before, where it moved:
+        `_between` checks that the motion continued before using it), and which given poses
+        no step has reached yet."""
         for g in self._given.values():
             g.age_s += dt
         for name, pose in poses.items():
             last = self._given.get(name)
-            earlier = (last.pose, last.age_s) if name in moving and last is not None else None
+            earlier = None if last is None or last.age_s <= 0.0 or not _moved(last.pose, pose) \
+                else (last.pose, last.age_s)
             self._given[name] = _Given(pose, 0.0, earlier)
         self._unapplied = unapplied
