@@ -105,6 +105,7 @@ def test_a_short_drive_on_a_2_km_field_keeps_few_tiles_resident():
     8 m) and within billboard_far of the viewpoints; the levels cover the drawn window."""
     lod = LodConfig()
     sim = Simulation(FieldConfig(size=(2000.0, 2000.0)), device='cpu', threads=1, lod=lod)
+    sim.plant_ahead_s = ()          # what the steps need alone (`test_residency`: ahead)
     path = [(-1.0 + 0.1 * k, 0.5) for k in range(21)]
     for x, y in path:
         sim.set_viewpoint(x, y, 0.0)

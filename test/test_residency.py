@@ -38,6 +38,7 @@ def curve(sim: Simulation, steps: int = 60, x0: float = -15.0) -> None:
 def make(residency: str, resident: bool, field: FieldConfig = FIELD) -> Simulation:
     sim = Simulation(field, TANK, SolverConfig(precision=3), device='cpu', threads=1,
                      residency=residency)
+    sim.plant_ahead_s = ()      # the tiles a step needs alone (planting ahead: its own test)
     if resident:
         sim.solver = SolverTrample(sim.model, sim.solver_config, threads=1, resident=True)
     return sim
@@ -77,6 +78,36 @@ def test_lazy_residency_gives_the_all_resident_results_blade_by_blade(resident):
         ma, mb = full.trampling_map(bounds), lazy.trampling_map(bounds)
         assert np.array_equal(ma.data, mb.data) and ma.origin == mb.origin
     assert full.trampling_map().trampled_area() > 1.0
+
+
+def test_tiles_are_planted_ahead_one_a_step_and_change_no_result():
+    """With `plant_ahead_s` a step whose vehicles need no new tile plants at most one tile
+    they would reach if they kept their velocity (the half-scale tank at 5 m/s along
+    y = -0.5 m: the tiles 8 m wide ahead along x), so that the step reaching a tile finds it
+    planted; every blade ends as in the field resident whole."""
+    full, lazy = make('all', False), make('lazy', False)
+    lazy.plant_ahead_s = (1.0, 2.0)
+    before = resident_tiles(lazy)
+    planted_at_reach = 0
+    for k in range(60):
+        pose = VehiclePose.from_xy_yaw(-15.0 + 0.1 * k, -0.5, 0.0, speed=5.0)
+        needed = lazy.solver.reach_windows([lazy._control('tank', pose, 0.02)[0]])
+        missing = {t for w in needed for t in lazy.model.pool.tiles_in(*w)}
+        for sim in (full, lazy):
+            sim.step({'tank': pose}, 0.02)
+        now = resident_tiles(lazy)
+        if not missing:
+            assert len(now - before) <= 1              # ahead: one tile a step at most
+        planted_at_reach += len(missing)
+        before = now
+        x = -15.0 + 0.1 * k
+        if x + 5.0 * 2.0 < 5.0:                        # 2 s ahead still on the field
+            tx = int((x + 5.0 * 2.0 + 20.0) // 8.0)    # the tile 10 m ahead (origin -20 m)
+            assert (tx, 1) in now or k < 2, (k, tx)
+    # the tank's first tiles (its reach at the start) alone were planted by a reach
+    assert planted_at_reach <= 4
+    assert assert_same_blades(full, lazy) > 1000
+    assert np.array_equal(full.trampling_map('field').data, lazy.trampling_map('field').data)
 
 
 def test_a_tile_is_planted_from_the_seed_and_its_place_alone():
@@ -153,7 +184,9 @@ def test_huge_field_bench_tramples_the_same_cells_on_both_fields():
     assert big['blades'] == 1_024_000_000 and big['residency'] == 'lazy'
     assert small['residency'] == 'all' and small['resident_tiles'] == 4
     assert big['same_trampled_cells'] and big['trampled_cells'] == small['trampled_cells'] > 0
-    assert 0 < big['resident_tiles'] <= small['resident_tiles']
+    # the tiles the tank reaches, and at most a 2 x 2 of tiles planted ahead of it along
+    # its path beyond the drive's end (`Simulation.plant_ahead_s`, 2 s at most: 10 m)
+    assert 0 < big['resident_tiles'] <= small['resident_tiles'] + 4
     for row in (small, big):
         assert row['resident_bytes'] > 0 and row['build_s'] >= 0.0
 

@@ -112,6 +112,32 @@ def test_snapshot_is_taken_once_per_step(lod, monkeypatch, device):
     assert sim.snapshot().step == 0 and sim.snapshot() is not second
 
 
+def test_the_levels_are_gathered_when_first_read_while_current(monkeypatch):
+    sim = make(LOD)
+    drive(sim, 3)
+    gathered = []
+    patch_levels = sim.lod.patch_levels
+    monkeypatch.setattr(sim.lod, 'patch_levels', lambda: (gathered.append(1),
+                                                          patch_levels())[1])
+    first = sim.snapshot()
+    _ = first.trampling_map
+    assert not gathered, 'the snapshot gathered levels nobody read'
+    levels = first.levels
+    assert first.levels is levels and len(gathered) == 1
+    # the same arrays as gathered directly at that moment
+    np.testing.assert_array_equal(levels.slope, patch_levels().slope)
+    np.testing.assert_array_equal(levels.simulated, patch_levels().simulated)
+    with pytest.raises(ValueError):
+        levels.slope[0, 0, 0] = 0.0                        # read-only
+    drive(sim, 1)
+    assert first.levels is levels                          # read while current: kept
+    second = sim.snapshot()
+    assert second is not first
+    drive(sim, 1)
+    with pytest.raises(StaleSnapshot):
+        _ = second.levels                                  # never read while current
+
+
 def test_outputs_equal_what_the_state_gives_directly(device):
     sim = make(device=device)
     drive(sim, 30)

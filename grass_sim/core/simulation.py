@@ -13,6 +13,7 @@ once per step.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from functools import partial
 import logging
@@ -192,6 +193,14 @@ turn, a window edge it moves along) finds it planted: releasing it at once and p
 again took about 40-120 ms a tile on a 2-core CPU, in the step. At 5 m/s it keeps at most
 the tiles of the last 75 m of path (about 11 MB a tile at the default density)."""
 
+PLANT_AHEAD_S = (0.5, 1.0, 1.5, 2.0)
+"""Default `Simulation.plant_ahead_s` [s]: a step of a lazily resident field that plants
+nothing for its vehicles plants at most one tile they (and a viewpoint near them) will need
+if they keep their velocity for these times, the soonest first, so that new ground comes one
+tile a step ahead of them instead of several in the step that reaches it (about 25-40 ms a
+tile on a 2-core CPU). It changes no result: a tile planted early is at rest as it would be
+when planted later."""
+
 MAX_LAZY_SIZE = 10_000.0
 """Largest field edge [m] a lazily resident field may have (10 km x 10 km: 10^11 blades
 nominal at the default density); a larger field is resident whole (and refused for memory)."""
@@ -324,6 +333,9 @@ class Simulation:
         self.release_every = RELEASE_EVERY
         self.keep_s = KEEP_S
         self.max_step = math.inf
+        self.plant_ahead_s: tuple[float, ...] = PLANT_AHEAD_S
+        """Look-ahead times [s] of the planting ahead of the vehicles (`PLANT_AHEAD_S`); ()
+        plants only what a step needs."""
         self._velocity = {n: VelocityEstimate() for n in names}
         self._poses: dict[str, VehiclePose] = {}
         self._last_controls: list[VehicleControl] = []     # of the last substep
@@ -631,9 +643,49 @@ class Simulation:
             tiles += [t for t in pool.tiles_in(*window) if t not in tiles]
         if tiles:
             self.make_resident(tiles)
+        else:
+            self._plant_ahead(controls)
         now = self._clock_s
         for window in windows:
             self._needed_at.update(dict.fromkeys(self._window_tiles(window), now))
+
+    def _plant_ahead(self, controls: Sequence[VehicleControl]) -> None:
+        """Plant the first tile not resident of what the moving vehicles of `controls` would
+        need (`_needed_windows`) after each of `plant_ahead_s` at their velocity, the viewpoint
+        moving with a vehicle within `lod.billboard_far` of it (it follows one), if any."""
+        moving = [c for c in controls if not c.stands_still()]
+        pool = self.model.pool
+        for ahead in self.plant_ahead_s if moving else ():
+            shifted = [dataclasses.replace(c, position=c.position + c.velocity * ahead)
+                       for c in moving]
+            windows = self.solver.reach_windows(shifted)
+            if self.lod is not None:
+                windows += self._viewpoint_ahead(moving, ahead)
+                if self.lod.config.blades_near_vehicles:
+                    r = self.lod.config.vehicle_radius
+                    windows += [self.model.layout.patch_range(c.position[:2] - r,
+                                                              c.position[:2] + r)
+                                for c in shifted]
+            for window in windows:
+                todo = pool.tiles_in(*window)
+                if todo:
+                    self.make_resident(todo[:1])
+                    return
+
+    def _viewpoint_ahead(self, moving: Sequence[VehicleControl], ahead: float
+                         ) -> list[tuple[int, int, int, int]]:
+        """The blade level's window around the viewpoint (`LodStage.blade_windows`) moved on
+        by `ahead` [s] of the velocity of the first vehicle of `moving` within
+        `lod.billboard_far` of it (none: no window)."""
+        x, y = self.lod.viewpoint[:2]
+        r = self.lod.config.billboard_far
+        for c in moving:
+            if math.hypot(c.position[0] - x, c.position[1] - y) <= r:
+                cx, cy = x + c.velocity[0] * ahead, y + c.velocity[1] * ahead
+                w = self.model.layout.patch_range(np.array([cx - r, cy - r]),
+                                                  np.array([cx + r, cy + r]))
+                return [w] if w[0] < w[1] and w[2] < w[3] else []
+        return []
 
     def make_resident(self, tiles: Sequence[tuple[int, int]]) -> int:
         """Plant the listed tiles (tx, ty) (`grass_sim.core.tiles`) that are not resident, at
@@ -655,6 +707,7 @@ class Simulation:
                 self._needed_at[slot.tile] = self._clock_s
             if self.lod is not None:
                 self.lod.planted(self.model, self._state, slots)
+        self._advance()         # a snapshot's levels not yet read would see the new tiles
         return len(slots)
 
     def plant_viewpoint(self) -> int:
@@ -933,7 +986,7 @@ class Simulation:
         with wp.ScopedDevice(self.device):
             self.solver.refresh(self._state)      # the fractions of the patches that moved
             flat = self._state.patch_flat.numpy().copy()
-            levels = None if self.lod is None else self.lod.patch_levels()
+        levels = None if self.lod is None else self._snapshot_levels
         self._resident_flat = flat
         self._note_trampled(flat)
         if self.residency == 'all':
@@ -953,6 +1006,14 @@ class Simulation:
             None if self.lod is None else self._map_viewpoint(), levels, self._state.nodes,
             self._validity)
         return self._snapshot
+
+    def _snapshot_levels(self) -> PatchLevels:
+        """The current snapshot's levels (`LodStage.patch_levels`), gathered when first read
+        (`Snapshot.levels`): the step itself needs only the levels, not the window's slopes
+        and blade-level mask, and on a big field that gather cost about as much as computing
+        the levels every step."""
+        with wp.ScopedDevice(self.device):
+            return self.lod.patch_levels()
 
     def _map_viewpoint(self) -> tuple[float, float, float]:
         """The level-of-detail viewpoint in the map frame."""

@@ -94,10 +94,28 @@ class Snapshot:
     """The levels' bands and field of view; None without level of detail."""
     viewpoint: tuple[float, float, float] | None
     """(x [m], y [m], yaw [rad]) the levels are for; None without level of detail."""
-    levels: PatchLevels | None
-    """Levels, weights, billboard slopes and blade-level mask (`LodStage.patch_levels`)."""
+    _levels: object = field(repr=False, compare=False)
     _nodes: wp.array2d = field(repr=False, compare=False)
     _validity: SnapshotValidity = field(repr=False, compare=False)
+
+    @property
+    def levels(self) -> PatchLevels | None:
+        """Levels, weights, billboard slopes and blade-level mask (`LodStage.patch_levels`);
+        None without level of detail. Gathered on first read (only the markers read them,
+        at their own rate, not every step), so that first read must come while this
+        snapshot is the current one.
+
+        Raises:
+            StaleSnapshot: First read after the simulation moved on.
+        """
+        value = self._levels
+        if callable(value):
+            if not self._validity.current:
+                raise StaleSnapshot('the levels of a snapshot are read first after the '
+                                    'simulation moved on')
+            value = frozen_levels(value())
+            object.__setattr__(self, '_levels', value)
+        return value
 
     @property
     def trampling_map(self) -> TramplingMap:
@@ -130,12 +148,15 @@ class Snapshot:
 def make_snapshot(version: int, step: int, time: float, grid: object,
                   patch_flat: np.ndarray, poses: Mapping[str, VehiclePose | None],
                   lod: LodConfig | None, viewpoint: tuple[float, float, float] | None,
-                  levels: PatchLevels | None, nodes: wp.array2d,
+                  levels: object, nodes: wp.array2d,
                   validity: SnapshotValidity) -> Snapshot:
     """A `Snapshot` of copies made by the caller; arrays and mapping made read-only. `grid` is
-    the field's `TramplingMap` or a callable that builds it."""
+    the field's `TramplingMap` or a callable that builds it; `levels` the `PatchLevels`, None,
+    or a callable that gathers them from the simulation as it is (called at most once, while
+    the snapshot is current)."""
     if isinstance(patch_flat, np.ndarray):
         frozen(patch_flat)
     return Snapshot(version, step, float(time), grid, patch_flat,
-                    MappingProxyType(dict(poses)), lod, viewpoint, frozen_levels(levels),
+                    MappingProxyType(dict(poses)), lod, viewpoint,
+                    levels if callable(levels) else frozen_levels(levels),
                     nodes, validity)
