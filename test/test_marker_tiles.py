@@ -173,6 +173,45 @@ def test_a_marker_is_resent_past_the_movement_threshold() -> None:
     assert stream.plan(contents, 4 * 10**8)[2] == [('blades', 5)]
 
 
+@pytest.mark.parametrize('journal_factor', [4, 0], ids=['journal', 'journal_cleared'])
+def test_streams_send_what_differs_from_what_they_hold(journal_factor, monkeypatch) -> None:
+    """Two viewers planning at different times (one every update, one every third) get, in
+    each message, exactly the markers whose version differs from the one they hold and a
+    DELETE for each they hold that is gone (brute force over every marker), whether the
+    contents' journal is read or was cleared meanwhile; applied, they hold the contents."""
+    from grass_sim.ros import marker_tiles
+
+    monkeypatch.setattr(marker_tiles, 'JOURNAL_FACTOR', journal_factor)
+    if journal_factor == 0:
+        monkeypatch.setattr(marker_tiles, 'JOURNAL_SLACK', 5)     # cleared every few puts
+    rng = np.random.default_rng(3)
+    contents = TileContents()
+    streams = [TileStream(refresh_s=100.0), TileStream(refresh_s=100.0)]
+    held: list[dict] = [{}, {}]
+    for update in range(60):
+        for tile in rng.choice(40, size=8, replace=False):
+            count = int(rng.integers(0, 3))       # 0: the tile leaves
+            contents.put_tile(('ground', int(tile)), {('ground', int(tile) * 10 + k): TileMarker(
+                cdr.TRIANGLE_LIST, (1.0, 1.0, 1.0), rng.integers(0, 3, (3, 3)).astype(float),
+                None) for k in range(count)}, 0.0)
+        for which, (stream, viewer) in enumerate(zip(streams, held)):
+            if which == 1 and update % 3:
+                continue
+            now = {key: m.version for key, m in contents.markers.items()}
+            full, send, gone = stream.plan(contents, update * 10**8)
+            if full:
+                viewer.clear()
+            else:
+                assert set(send) == {k for k, v in now.items() if viewer.get(k) != v}
+                assert set(gone) == set(viewer) - set(now)
+                assert len(send) == len(set(send)) and len(gone) == len(set(gone))
+            for key in gone:
+                del viewer[key]
+            viewer.update((key, now[key]) for key in send)
+            assert viewer == now
+    assert (contents.epoch > 0) == (journal_factor == 0)
+
+
 def test_unchanged_tiles_are_not_resent(sim: Simulation) -> None:
     sim.reset()
     builder = markers.GrassMarkers(sim, 0.005)

@@ -138,6 +138,12 @@ def split_by_tile(tiles: np.ndarray, per_item: int) -> Iterable[tuple[int, slice
             for s, e in zip(starts, ends)]
 
 
+JOURNAL_FACTOR = 4
+"""`TileContents.journal` is cleared when it holds more than this many keys per marker
+(plus JOURNAL_SLACK): a stream that last planned before then compares every marker once."""
+JOURNAL_SLACK = 1024
+"""See JOURNAL_FACTOR."""
+
 MOVE_THRESHOLD = 0.005
 """[m] Between full refreshes a rebuilt marker is resent only when one of its vertices moved
 further than this from where the viewer holds it (or what it draws or its colours changed):
@@ -203,7 +209,22 @@ class TileContents:
     """(ns, tile) whose markers were kept within the movement threshold: what the viewers
     hold lags the exact geometry, so the builder looks at them again at every update."""
     memo: dict[str, Any] = field(default_factory=dict)
+    journal: list[tuple[str, int]] = field(default_factory=list)
+    """Every marker key given a new version or removed, in that order (a key may repeat):
+    a stream looks at the keys past where it last looked (`TileStream.plan`) instead of at
+    every marker. Cleared (`epoch` + 1) when longer than JOURNAL_FACTOR x the markers."""
+    epoch: int = 0
+    """Increases when `journal` is cleared."""
+    token: object = field(default_factory=object, repr=False, compare=False)
+    """Names these contents for a stream (`TileStream.read_to`)."""
     _counter: int = 0
+
+    def _note(self, key: tuple[str, int]) -> None:
+        """`key` got a new version or was removed."""
+        if len(self.journal) > JOURNAL_FACTOR * len(self.markers) + JOURNAL_SLACK:
+            self.journal = []
+            self.epoch += 1
+        self.journal.append(key)
 
     def update(self, new: dict[tuple[str, int], TileMarker]) -> None:
         """Replace all contents by `new` (one marker per tile, id = tile); a marker keeps its
@@ -225,6 +246,7 @@ class TileContents:
         for key in self.by_tile.pop(ns_tile, []):
             if key not in new:
                 del self.markers[key]
+                self._note(key)
         lags = False
         for key, marker in new.items():
             verdict = compare(self.markers.get(key), marker, threshold)
@@ -232,6 +254,7 @@ class TileContents:
                 self._counter += 1
                 marker.version = self._counter
                 self.markers[key] = marker
+                self._note(key)
             lags |= verdict == CLOSE
         if new:
             self.by_tile[ns_tile] = list(new)
@@ -261,6 +284,9 @@ class TileStream:
     """Node-clock time of the last full refresh [ns]."""
     full_refreshes: int = 0
     """Full refreshes sent."""
+    read_to: tuple[object, int, int] | None = None
+    """(the contents' `token`, their `epoch`, length of their `journal`) when this stream last
+    planned: the keys past it are all that can have changed for it since."""
 
     def full_due(self, now_ns: int) -> bool:
         """Whether the message at `now_ns` [ns] is a full refresh (also after a clock jump
@@ -274,13 +300,20 @@ class TileStream:
         """(full, keys to send, keys to delete) for a message at `now_ns` [ns]; updates
         what the viewer holds."""
         current = contents.markers
+        read_to, self.read_to = self.read_to, (contents.token, contents.epoch,
+                                               len(contents.journal))
         if self.full_due(now_ns):
             self.last_full_ns = now_ns
             self.full_refreshes += 1
             self.shown = {key: m.version for key, m in current.items()}
             return True, list(current), []
-        gone = [key for key in self.shown if key not in current]
-        send = [key for key, m in current.items() if self.shown.get(key) != m.version]
+        if read_to is not None and read_to[:2] == self.read_to[:2]:
+            keys = dict.fromkeys(contents.journal[read_to[2]:])   # once each, in order
+        else:                           # other contents, or its journal was cleared since
+            keys = dict.fromkeys([*self.shown, *current])
+        gone = [key for key in keys if key not in current and key in self.shown]
+        send = [key for key in keys
+                if key in current and self.shown.get(key) != current[key].version]
         for key in gone:
             del self.shown[key]
         for key in send:
