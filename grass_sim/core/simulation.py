@@ -193,13 +193,14 @@ turn, a window edge it moves along) finds it planted: releasing it at once and p
 again took about 40-120 ms a tile on a 2-core CPU, in the step. At 5 m/s it keeps at most
 the tiles of the last 75 m of path (about 11 MB a tile at the default density)."""
 
-PLANT_AHEAD_S = (0.5, 1.0, 1.5, 2.0)
+PLANT_AHEAD_S = (0.25, 0.5, 1.0)
 """Default `Simulation.plant_ahead_s` [s]: a step of a lazily resident field that plants
 nothing for its vehicles plants at most one tile they (and a viewpoint near them) will need
 if they keep their velocity for these times, the soonest first, so that new ground comes one
-tile a step ahead of them instead of several in the step that reaches it (about 25-40 ms a
-tile on a 2-core CPU). It changes no result: a tile planted early is at rest as it would be
-when planted later."""
+tile a step ahead of them instead of several in the step that reaches it (about 30-45 ms a
+tile on a 2-core CPU). At 5 m/s a new row of 8 m tiles is needed every 80 steps at 50 Hz,
+and 1 s ahead overshoots a turn by at most 5 m (less than a tile). It changes no result: a
+tile planted early is at rest as it would be when planted later."""
 
 MAX_LAZY_SIZE = 10_000.0
 """Largest field edge [m] a lazily resident field may have (10 km x 10 km: 10^11 blades
