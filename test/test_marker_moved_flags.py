@@ -139,6 +139,7 @@ def test_markers_after_resident_lod_steps_on_a_lazy_field_equal_a_full_rebuild()
     """Levels change and tiles are planted on the way (the storage slots the flags name
     change with them): the streamed tiles still equal a full rebuild at every update."""
     dev = make(True, LOD, 'lazy')
+    dev.plant_ahead_s = ()            # the tiles planted as reached, between the updates
     dev.set_viewpoint(-6.0, 0.0, 0.0)
     builder = markers.GrassMarkers(dev, 0.005)
     assert not builder.windowed
