@@ -10,7 +10,7 @@ grass_sim:
     use_sim_time: false
 
     # Field layout in the map frame [m].
-    field.size: [32.0, 32.0]              # up to 10 km (lazily resident beyond 4 Mi blades)
+    field.size: [2000.0, 2000.0]          # lazily resident: only the tiles in use are planted
     field.center: [0.0, 0.0]
     field.cell_size: 1.0
     field.patches_per_cell: 4

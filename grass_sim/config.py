@@ -94,12 +94,12 @@ def precision_name(depth: int) -> str:
 class FieldConfig:
     """Static layout of the grass field in the `map` frame (metres, z up, ground at z = 0)."""
 
-    size: tuple[float, float] = (32.0, 32.0)
-    """Field extent along x and y [m]. Fields up to 10 km x 10 km work (`Simulation`'s
-    residency 'auto' makes a big one lazily resident: only the tiles a vehicle or the drawing
-    needs are planted), but the default stays 32 m: on a 2 km field the node's pose-to-map
-    latency was 2-4x the 32 m field's on the same machine (67-153 against 33-39 ms median,
-    markers on; BENCHMARKS.md, 2026-12-21 session 9), though its markers now fit 20 MB/s."""
+    size: tuple[float, float] = (2000.0, 2000.0)
+    """Field extent along x and y [m]; the default 2 km x 2 km (4.1 x 10^9 blades nominal)
+    is large enough that a robot does not drive off it: `Simulation`'s residency 'auto'
+    makes it lazily resident (only the tiles a vehicle or the drawing needs are planted, so
+    memory and cost follow the vehicles). Fields up to 10 km x 10 km work; a field of at
+    most 4 Mi blades (e.g. 32 m x 32 m, the benchmarks' default scene) is resident whole."""
     center: tuple[float, float] = (0.0, 0.0)
     """Field centre in the map frame [m]."""
     cell_size: float = 1.0

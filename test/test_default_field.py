@@ -1,6 +1,6 @@
-"""A site-sized field (issue 15): 2 km x 2 km builds lazily resident, with nothing planted; the
-field's default is the same in FieldConfig, the node's `field.size` and the shipped parameter
-file; the headless drive and the map picture on a big field."""
+"""The default field (issue 15): 2 km x 2 km, the same in FieldConfig, the node's `field.size`
+and the shipped parameter file; it builds lazily resident, with nothing planted; the headless
+drive and the map picture on a big field."""
 
 from __future__ import annotations
 
@@ -23,9 +23,11 @@ def test_the_default_field_is_one_default_everywhere():
     assert shipped['field.size'] == size
 
 
-def test_a_2_km_field_builds_with_nothing_resident():
+def test_the_default_field_is_2_km_and_builds_with_nothing_resident():
+    """Large enough that a robot does not drive off it (issue 15), lazily resident."""
     field = FieldConfig(size=(2000.0, 2000.0))
-    sim = Simulation(field, device='cpu', threads=1, lod=LodConfig())
+    assert FieldConfig() == field
+    sim = Simulation(device='cpu', threads=1, lod=LodConfig())
     assert sim.field == field and sim.residency == 'lazy'
     assert sim.resident_tiles == 0 and sim.resident_bytes == 0
     assert sim.lod.billboards.height.shape[0] == 0       # no billboard of the nominal field

@@ -111,7 +111,8 @@ def _floats(values: Iterable[float]) -> list[float]:
 STATIC_PARAMS: tuple[ParamDef, ...] = (
     # Field layout: structural, read-only.
     ParamDef('field.size', _floats(_FIELD.size),
-             'Field extent along x and y [m], rounded up to whole cells.', True),
+             'Field extent along x and y [m], rounded up to whole cells (default 2 km: lazily '
+             'resident, only the tiles in use are planted).', True),
     ParamDef('field.center', _floats(_FIELD.center), 'Field centre (x, y) in frame_id [m].', True),
     ParamDef('field.cell_size', _FIELD.cell_size, 'Edge of a square culling cell [m].', True,
              float_range=(0.05, 100.0)),

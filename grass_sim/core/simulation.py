@@ -263,8 +263,8 @@ class Simulation:
         """Build the model, allocate the state and load the kernels (not deferred to step 1).
 
         Args:
-            field: Field layout; default `FieldConfig()` (32 m x 32 m; a field beyond 4 Mi
-                blades is lazily resident with residency 'auto').
+            field: Field layout; default `FieldConfig()` (2 km x 2 km, lazily resident with
+                residency 'auto', as is any field beyond 4 Mi blades).
             vehicles: Vehicles to load; default one `builtin:tank` called 'tank'.
             solver: Solver tuning; default `SolverConfig()`.
             device: 'auto', 'cpu' or 'cuda'.
