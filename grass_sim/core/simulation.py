@@ -138,6 +138,13 @@ tile on a 2-core CPU). At 5 m/s a new row of 8 m tiles is needed every 80 steps 
 and 1 s ahead overshoots a turn by at most 5 m (less than a tile). It changes no result: a
 tile planted early is at rest as it would be when planted later."""
 
+AHEAD_EVERY_M = 0.25
+"""Travel [m] (a patch) after which `Simulation._plant_ahead` looks ahead again once it found
+everything ahead planted: the look-ahead cost about 0.1-0.2 ms of host time a step (three
+shifted reach windows per vehicle), which made a device-resident step on a lazy 1 km field
+1.44x the 32 m field's on an H200 host; a row of tiles is 8 m, so a look every patch misses
+nothing."""
+
 MAX_LAZY_SIZE = 10_000.0
 """Largest field edge [m] a lazily resident field may have (10 km x 10 km: 10^11 blades
 nominal at the default density); a larger field is resident whole (and refused for memory)."""
@@ -280,6 +287,7 @@ class Simulation:
         self._clock = StepClock()
         self._fixed_ms = 0.0        # wall time of one fixed step, the latest call's [ms]
         self.plant_ahead_s: tuple[float, ...] = PLANT_AHEAD_S
+        self._looked_ahead_from: dict[int, np.ndarray] = {}   # where it last found all planted
         """Look-ahead times [s] of the planting ahead of the vehicles (`PLANT_AHEAD_S`); ()
         plants only what a step needs."""
         self._velocity = {n: VelocityEstimate() for n in names}
@@ -575,6 +583,12 @@ class Simulation:
         need (`_needed_windows`) after each of `plant_ahead_s` at their velocity, the viewpoint
         moving with a vehicle within `lod.billboard_far` of it (it follows one), if any."""
         moving = [c for c in controls if not c.stands_still()]
+        looked = self._looked_ahead_from
+        if moving and len(looked) == len(moving) and all(
+                float(np.abs(c.position[:2] - looked.get(c.index, np.inf)).max())
+                < AHEAD_EVERY_M for c in moving):
+            return              # everything ahead was planted a patch of travel ago
+        self._looked_ahead_from = {c.index: c.position[:2].copy() for c in moving}
         pool = self.model.pool
         for ahead in self.plant_ahead_s if moving else ():
             shifted = [dataclasses.replace(c, position=c.position + c.velocity * ahead)
@@ -591,6 +605,7 @@ class Simulation:
                 todo = pool.tiles_in(*window)
                 if todo:
                     self.make_resident(todo[:1])
+                    self._looked_ahead_from = {}        # more may wait: look again next step
                     return
 
     def _viewpoint_ahead(self, moving: Sequence[VehicleControl], ahead: float
@@ -882,6 +897,7 @@ class Simulation:
         for name in self._velocity:
             self._velocity[name] = VelocityEstimate()
         self._poses.clear()
+        self._looked_ahead_from = {}
         self._clock.reset()
         self._last_controls = []
         self._steps = 0
