@@ -107,7 +107,8 @@ class VehicleControl:
 
     def stands_still(self) -> bool:
         """True when no point of the vehicle moves (v = 0 and w = 0)."""
-        return not (np.any(self.velocity) or np.any(self.angular_velocity))
+        # (tolist: np.any on a 3-vector costs several times this, and it is asked per step.)
+        return not (any(self.velocity.tolist()) or any(self.angular_velocity.tolist()))
 
     def speed_bound(self, radius: float) -> float:
         """The largest speed [m/s] of a point within `radius` [m] of the origin,

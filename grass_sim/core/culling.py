@@ -90,6 +90,9 @@ class ContactCuller:
         # Every box's corners (vehicle frame), computed once: the poses only move them.
         self._corners = [m.tree.node_corners() for m in model.vehicles]
         self._reach_corners = [_box_corners(*m.tree.all_boxes_aabb()) for m in model.vehicles]
+        # `reach_window`'s corners: those of the box around all the tree's boxes and the root's.
+        self._reach_all = [np.concatenate([r, c[0]])
+                           for c, r in zip(self._corners, self._reach_corners)]
         self._radius = [float(max(np.linalg.norm(c[0], axis=-1).max(),
                                   np.linalg.norm(r, axis=-1).max()))
                         for c, r in zip(self._corners, self._reach_corners)]
@@ -181,9 +184,7 @@ class ContactCuller:
         reach) and clipped to the field; None when it is above the grass, below the ground or
         off the field. The tiles under it must be resident before the step
         (`Simulation`)."""
-        i = control.index
-        corners = np.concatenate([self._reach_corners[i], self._corners[i][0]]) \
-            @ control.rotation.T + control.position
+        corners = self._reach_all[control.index] @ control.rotation.T + control.position
         lo, hi = corners.min(axis=0), corners.max(axis=0)
         reach = self.model.max_length
         if lo[2] > reach or hi[2] < 0.0:

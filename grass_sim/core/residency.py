@@ -96,12 +96,14 @@ class TilePool:
         not resident yet, row by row."""
         if x0 >= x1 or y0 >= y1:
             return []
-        k = self.ppt
-        tx = np.arange(x0 // k, (x1 - 1) // k + 1)
-        ty = np.arange(y0 // k, (y1 - 1) // k + 1)
-        ids = (ty[:, None] * self.tiles_x + tx[None, :]).ravel()
-        missing = ids[self.tile_base[ids] < 0]
-        return [self.tile_xy(int(t)) for t in missing]
+        k, w, base = self.ppt, self.tiles_x, self.tile_base
+        tys, txs = range(y0 // k, (y1 - 1) // k + 1), range(x0 // k, (x1 - 1) // k + 1)
+        if len(tys) * len(txs) <= 64:
+            # A vehicle's window spans a few tiles (a few calls a step per vehicle): plain
+            # loops, several times faster than the arrays below at this size.
+            return [(tx, ty) for ty in tys for tx in txs if base[ty * w + tx] < 0]
+        ids = (np.asarray(tys)[:, None] * w + np.asarray(txs)[None, :]).ravel()
+        return [self.tile_xy(int(t)) for t in ids[base[ids] < 0]]
 
     def add(self, tiles: list[tuple[int, int]]) -> list[Slot]:
         """Give each listed (not yet resident) tile a storage block: a freed block of its size
