@@ -432,3 +432,48 @@ def test_good_stepping_settings_are_taken():
     assert sim.time_step is None
     sim.keep_s = 3
     assert sim.keep_s == 3.0 and isinstance(sim.keep_s, float)
+
+
+def test_tiles_in_lists_the_missing_tiles_row_by_row_at_any_window_size():
+    """`TilePool.tiles_in` (plain loops up to 64 tiles, arrays beyond) against every tile
+    tested one by one."""
+    sim = make('lazy', False, FieldConfig(size=(400.0, 200.0), blades_per_cell=16))
+    pool = sim.model.pool
+    sim.make_resident([(3, 2), (4, 2), (10, 5), (30, 7)])
+    k = pool.ppt
+    for x0, x1, y0, y1 in ((3 * k, 5 * k, 2 * k, 3 * k), (0, 1, 0, 1), (5, 9 * k + 3, 1, 3 * k),
+                           (0, 50 * k, 0, 25 * k), (4 * k - 1, 31 * k, 2 * k, 8 * k)):
+        want = [(tx, ty) for ty in range(y0 // k, (y1 - 1) // k + 1)
+                for tx in range(x0 // k, (x1 - 1) // k + 1) if not pool.is_resident(tx, ty)]
+        assert pool.tiles_in(x0, x1, y0, y1) == want
+    assert pool.tiles_in(5, 5, 0, 9) == []
+
+
+def test_the_look_ahead_waits_a_patch_of_travel_once_all_ahead_is_planted():
+    """Once a look ahead finds every tile ahead planted, the next is taken only after the
+    vehicles moved `AHEAD_EVERY_M` (fails with it 0: a look every step)."""
+    from grass_sim.core.simulation import AHEAD_EVERY_M
+
+    sim = make('lazy', False)
+    sim.plant_ahead_s = (0.5,)
+    looks = []
+    real = sim.solver.reach_windows
+
+    def spy(controls):
+        looks.append(len(controls))
+        return real(controls)
+
+    sim.solver.reach_windows = spy
+    dx = 0.02 * 5.0
+    for k in range(40):         # the first tiles and those ahead planted
+        sim.step({'tank': VehiclePose.from_xy_yaw(-15.0 + dx * k, -0.5, 0.0, speed=5.0)}, 0.02)
+    # Then one call a step for the step's reach, plus one for a look ahead about every
+    # 0.25 / 0.1 m = 3 steps (every step without the wait: 30).
+    steps, looked = [], 0
+    for k in range(40, 70):
+        looks.clear()
+        sim.step({'tank': VehiclePose.from_xy_yaw(-15.0 + dx * k, -0.5, 0.0, speed=5.0)}, 0.02)
+        steps.append(len(looks))
+        looked += len(looks) - 1
+    assert all(n in (1, 2) for n in steps)
+    assert looked <= math.ceil(30 * dx / AHEAD_EVERY_M) + 1 and looked >= 30 * dx / 0.5
