@@ -412,7 +412,10 @@ def test_a_patch_grid_window_reads_the_resident_values_and_fill_elsewhere():
                                       ('keep_s', '15'), ('release_every', -1),
                                       ('release_every', 2.5), ('release_every', True),
                                       ('time_step', 0.0), ('time_step', -0.02),
-                                      ('time_step', math.inf), ('time_step', '0.02')])
+                                      ('time_step', math.inf), ('time_step', '0.02'),
+                                      ('real_time', 1), ('real_time', 'yes'),
+                                      ('plant_ahead_s', 0.5), ('plant_ahead_s', (0.5, -1.0)),
+                                      ('plant_ahead_s', (math.inf,)), ('plant_ahead_s', '1')])
 def test_bad_stepping_settings_are_one_line_errors(name, bad):
     sim = Simulation(FieldConfig(size=(4.0, 4.0), blades_per_cell=16), [VehicleSpec()],
                      SolverConfig(), device='cpu')
@@ -430,6 +433,8 @@ def test_good_stepping_settings_are_taken():
     assert (sim.keep_s, sim.release_every, sim.time_step) == (math.inf, 0, 0.01)
     sim.time_step = None                         # one step of each call's dt
     assert sim.time_step is None
+    sim.plant_ahead_s, sim.real_time = [0.5, 1], True
+    assert sim.plant_ahead_s == (0.5, 1.0) and sim.real_time is True
     sim.keep_s = 3
     assert sim.keep_s == 3.0 and isinstance(sim.keep_s, float)
 

@@ -278,18 +278,10 @@ class Simulation:
         self.keep_s = KEEP_S
         self.time_step = TIME_STEP
         self.real_time = False
-        """A real-time caller (the node, whose dt jitters about its rate): each call runs the
-        number of steps of about `time_step` nearest to its time due, equal ones ending at the
-        call's end (a dt of 0.0199 s is one step, not none, and the next call's 0.0201 s one,
-        not two), and at most as many as dt of wall time holds at the last call's cost a step
-        (one that falls behind gets longer steps, not ever more of them). False (offline: the
-        replay, tests): the exact grid, every step due."""
         self._clock = StepClock()
         self._fixed_ms = 0.0        # wall time of one fixed step, the latest call's [ms]
-        self.plant_ahead_s: tuple[float, ...] = PLANT_AHEAD_S
+        self.plant_ahead_s = PLANT_AHEAD_S
         self._looked_ahead_from: dict[int, np.ndarray] = {}   # where it last found all planted
-        """Look-ahead times [s] of the planting ahead of the vehicles (`PLANT_AHEAD_S`); ()
-        plants only what a step needs."""
         self._velocity = {n: VelocityEstimate() for n in names}
         self._poses: dict[str, VehiclePose] = {}
         self._last_controls: list[VehicleControl] = []     # of the last substep
@@ -373,6 +365,38 @@ class Simulation:
     @keep_s.setter
     def keep_s(self, seconds: float) -> None:
         self._keep_s = _non_negative('keep_s', seconds)
+
+    @property
+    def real_time(self) -> bool:
+        """A real-time caller (the node, whose dt jitters about its rate): each call runs the
+        number of steps of about `time_step` nearest to its time due, equal ones ending at the
+        call's end (a dt of 0.0199 s is one step, not none, and the next call's 0.0201 s one,
+        not two), and at most as many as dt of wall time holds at the last call's cost a step
+        (one that falls behind gets longer steps, not ever more of them). False (offline: the
+        replay, tests): the exact grid, every step due."""
+        return self._real_time
+
+    @real_time.setter
+    def real_time(self, on: bool) -> None:
+        if not isinstance(on, bool):
+            raise ParameterError(f'real_time must be True or False, got {on!r}')
+        self._real_time = on
+
+    @property
+    def plant_ahead_s(self) -> tuple[float, ...]:
+        """Look-ahead times [s] of the planting ahead of the vehicles (`PLANT_AHEAD_S`); ()
+        plants only what a step needs."""
+        return self._plant_ahead_s
+
+    @plant_ahead_s.setter
+    def plant_ahead_s(self, seconds: Sequence[float]) -> None:
+        if isinstance(seconds, (str, bytes)) or not isinstance(seconds, Sequence):
+            raise ParameterError(f'plant_ahead_s must be a sequence of seconds >= 0, got '
+                                 f'{seconds!r}')
+        values = tuple(_non_negative('plant_ahead_s', s) for s in seconds)
+        if not all(math.isfinite(v) for v in values):
+            raise ParameterError(f'plant_ahead_s must be finite seconds, got {seconds!r}')
+        self._plant_ahead_s = values
 
     @property
     def time_step(self) -> float | None:
