@@ -148,7 +148,6 @@ class StepClock:
         step with no vehicle moving takes all the time due, off the grid)."""
         self._given: dict[str, _Given] = {}
         self._unapplied: dict[str, VehiclePose] = {}   # given after the last step's end
-        self._limits = InputLimits()                      # of the call being planned
 
     def reset(self) -> None:
         self.pending_s = self.offset_s = 0.0
@@ -176,26 +175,12 @@ class StepClock:
             # vehicle needs its motion tested).
             self._remember(poses, dt, unapplied={})
             return [(dict(poses), dt)]
-        self._limits = limits
         total = self.pending_s + dt
         held = {n: p for n, p in self._unapplied.items() if n not in poses}
         moving = {n for n, p in poses.items() if n in self._given
                   and _moved(self._given[n].pose, p)
                   and continues(self._given[n].pose, p, self._given[n].age_s + dt, limits)}
-        ends = self._grid_ends(total, step) if moving else []
-        if moving and nearest:
-            count = min(most, math.floor(total / step + 0.5))
-            ends = [total * j / count for j in range(1, count + 1)]
-            if ends:
-                self.offset_s = 0.0
-        elif len(ends) > most or not moving:
-            # One step of all the time due (or `most` equal ones): off the grid, which goes on
-            # from its last point (the next moving step ends there).
-            n = 1 if not moving else most
-            ends = [total * j / n for j in range(1, n + 1)]
-            self.offset_s = _wrap(self.offset_s + total, step)
-        elif ends:
-            self.offset_s = 0.0
+        ends = self._ends(total, step, bool(moving), nearest, most)
         if not ends:
             self._remember(poses, dt, unapplied={**self._unapplied, **poses})
             self.pending_s = total
@@ -207,8 +192,8 @@ class StepClock:
                 at = dict(poses)
             else:
                 since = end - self.pending_s             # since this call's start [s]
-                at = {name: self._between(name, pose, since, dt) if name in moving else pose
-                      for name, pose in poses.items()}
+                at = {name: self._between(name, pose, since, dt, limits) if name in moving
+                      else pose for name, pose in poses.items()}
             plan.append(({**held, **at} if j == 0 else at, end - start))
             start = end
         self._remember(poses, dt, unapplied={} if exact_end else
@@ -216,20 +201,37 @@ class StepClock:
         self.pending_s = 0.0 if exact_end else total - ends[-1]
         return plan
 
-    def _grid_ends(self, total: float, step: float) -> list[float]:
-        """The grid points within `total` [s] of the last step's end, as times since it."""
-        first = step - self.offset_s if self.offset_s > 0.0 else step
-        count = math.floor((total - first) / step + _ROUNDING) + 1
-        return [first + k * step for k in range(max(0, count))]
+    def _ends(self, total: float, step: float, moving: bool, nearest: bool, most: int
+              ) -> list[float]:
+        """The ends of this call's steps, as times [s] since the last step's end, `total`
+        being due (`plan`); keeps `offset_s`."""
+        if moving and nearest:
+            count = min(most, math.floor(total / step + 0.5))
+            if count:
+                self.offset_s = 0.0
+            return [total * j / count for j in range(1, count + 1)]
+        if moving:
+            first = step - self.offset_s if self.offset_s > 0.0 else step
+            count = max(0, math.floor((total - first) / step + _ROUNDING) + 1)
+            if count <= most:           # the grid's points within `total`
+                if count:
+                    self.offset_s = 0.0
+                return [first + k * step for k in range(count)]
+        # One step of all the time due (or `most` equal ones): off the grid, which goes on
+        # from its last point (the next moving step ends there).
+        n = most if moving else 1
+        self.offset_s = _wrap(self.offset_s + total, step)
+        return [total * j / n for j in range(1, n + 1)]
 
-    def _between(self, name: str, pose: VehiclePose, end: float, dt: float) -> VehiclePose:
+    def _between(self, name: str, pose: VehiclePose, end: float, dt: float,
+                 limits: InputLimits) -> VehiclePose:
         """`name`'s pose `end` [s] after this call's start, between its given pose before the
-        call and `pose` (given at dt)."""
+        call and `pose` (given at dt); `limits` tell a continued motion from a jump."""
         given = self._given[name]
         span = dt + given.age_s
         s = (end + given.age_s) / span
         if given.earlier is not None and (given.pose.velocity is None or pose.velocity is None) \
-                and continues(given.earlier[0], given.pose, given.earlier[1], self._limits):
+                and continues(given.earlier[0], given.pose, given.earlier[1], limits):
             return _through_three(given.earlier, given.pose, pose, s, span)
         return interpolate_pose(given.pose, pose, s, span)
 
