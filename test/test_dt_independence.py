@@ -202,6 +202,23 @@ def test_bare_poses_follow_the_arc_through_three():
     assert end['v'].position == pose_at('arc', 1.08).position
 
 
+@pytest.mark.parametrize('velocity', [(0.0, -5.0, 0.0), None])
+def test_after_a_long_gap_the_steps_follow_the_line_between_the_poses(velocity):
+    """A vehicle driving along -y sits out 10 s and comes back 1 m along +x: its steps' poses
+    lie on the segment between its last two poses (a curve through them, with v * span
+    tangents or through the pose before, would swing about 0.15 m off it at these steps)."""
+    clock, limits = StepClock(), InputLimits()
+    pose = lambda x, y: VehiclePose((x, y, 0.0), (0.0, 0.0, 0.0, 1.0), velocity)  # noqa: E731
+    clock.plan({'v': pose(0.0, 0.0)}, 0.02, 0.02, limits)
+    clock.plan({'v': pose(0.0, -0.1)}, 0.02, 0.02, limits)
+    clock.plan({}, 10.0, 0.02, limits)
+    plan = clock.plan({'v': pose(1.0, 0.0)}, 0.05, 0.02, limits)
+    assert len(plan) == 2
+    for at, _ in plan:
+        x, y, _z = at['v'].position
+        assert 0.0 <= x <= 1.0 and y == pytest.approx(-0.1 + 0.1 * x, abs=1e-9)
+
+
 def test_a_jump_is_not_swept_across_the_field():
     sim = _sim()
     sim.reset()

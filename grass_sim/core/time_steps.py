@@ -35,6 +35,12 @@ MAX_SUBSTEPS = 100
 """Most fixed steps one call of `Simulation.step` runs (2 s of motion at `TIME_STEP`): a vehicle
 that moves in a much longer call is stepped coarser (equal steps) rather than without end."""
 
+CURVE_SPAN_S = 0.25
+"""Longest time [s] between two given poses (and, for the parabola, between the earlier two)
+over which a step's pose follows a curve through them; beyond it, the straight line. A curve's
+tangents are the vehicle's velocity at the poses: over a long gap (a vehicle that sat out for
+a minute) v * span would carry it far off its path, where the line stays between the poses."""
+
 _ROUNDING = 1.0e-9
 """Share of a step below which time left over is rounding (a caller's dt of 0.02 s summed)."""
 
@@ -230,7 +236,10 @@ class StepClock:
         given = self._given[name]
         span = dt + given.age_s
         s = (end + given.age_s) / span
+        if span > CURVE_SPAN_S:
+            return interpolate_pose(given.pose, pose, s)
         if given.earlier is not None and (given.pose.velocity is None or pose.velocity is None) \
+                and given.earlier[1] <= CURVE_SPAN_S \
                 and continues(given.earlier[0], given.pose, given.earlier[1], limits):
             return _through_three(given.earlier, given.pose, pose, s, span)
         return interpolate_pose(given.pose, pose, s, span)
